@@ -1,0 +1,3 @@
+"""raccon: resilient CACC against V2V attacks."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,266 @@
+"""Attack mechanisms: how an attack acts on the V2V message stream.
+
+Each mechanism is registered by name (:data:`MECHANISMS`) with the taxonomy operations it can
+realise (paper, Table I) and a small parameter model. It compiles an attack spec into the
+engine's primitive channel actions (:mod:`raccon.world.layout`, ``ACT_*``):
+
+* ``mutate``: change the payload of genuine messages in transit (falsification, MITM);
+* ``inject``: add fabricated messages under the expected sender id with sequence numbers
+  ahead of the genuine ones, so the receiver's freshness checks pass and genuine messages
+  that follow are rejected as old (masquerade, MITM fabrication);
+* ``replay``: re-send genuine payloads recorded ``delay_s`` earlier, with fresh sequence
+  numbers and send times;
+* ``drop``: stop delivery (jamming, misdirection);
+* ``flood``: a burst of packets that crowds genuine messages out of a channel of limited
+  capacity; with ``spoof_sender`` the burst also carries fake payloads under the expected id.
+
+A user adds a mechanism by subclassing :class:`Mechanism` (and :class:`MechanismParams` for its
+parameters) and calling :func:`register_mechanism`; the new name is then valid in campaign
+files.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, ClassVar, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from raccon.world import layout as lay
+
+if TYPE_CHECKING:
+    from raccon.attacks.spec import AttackSpec
+
+Operation = Literal["mutation", "fabrication", "delivery_prevention"]
+
+
+class MechanismParams(BaseModel):
+    """Parameters of a mechanism; ``kind`` names it."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    kind: str
+
+
+class Mechanism:
+    """Base class: turns an attack spec into a row of the engine's attack array."""
+
+    name: ClassVar[str]
+    operations: ClassVar[frozenset[str]]
+    params_model: ClassVar[type[MechanismParams]]
+    needs_bias: ClassVar[bool | None] = True  # None: depends on the parameters
+    description: ClassVar[str] = ""
+
+    def requires_bias(self, spec: AttackSpec) -> bool:
+        return bool(self.needs_bias)
+
+    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+        raise NotImplementedError
+
+
+MECHANISMS: dict[str, Mechanism] = {}
+
+
+def register_mechanism(mechanism: Mechanism) -> Mechanism:
+    """Register a mechanism instance under its ``name``."""
+    if mechanism.name in MECHANISMS:
+        raise ValueError(f"a mechanism named {mechanism.name!r} is already registered")
+    MECHANISMS[mechanism.name] = mechanism
+    return mechanism
+
+
+def get_mechanism(name: str) -> Mechanism:
+    try:
+        return MECHANISMS[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown mechanism {name!r}; registered: {', '.join(sorted(MECHANISMS))}"
+        ) from None
+
+
+# ---------------------------------------------------------------- parameter models
+class PlainParams(MechanismParams):
+    kind: Literal["falsification", "jamming", "misdirection"]
+
+
+class FloodingParams(MechanismParams):
+    kind: Literal["flooding"]
+    burst_rate_hz: float = Field(2000.0, gt=0, le=1e6)
+    spoof_sender: bool | None = None  # default: True for fabrication, False otherwise
+
+
+class MasqueradeParams(MechanismParams):
+    kind: Literal["masquerade"]
+    rate_hz: float = Field(10.0, gt=0, le=100)
+    seq_jump: int = Field(1, ge=1, le=1_000_000)
+    phase_s: float = Field(0.05, ge=0, le=10)
+
+
+class ReplayParams(MechanismParams):
+    kind: Literal["replay"]
+    delay_s: float = Field(2.0, gt=0, le=50)
+    rate_hz: float = Field(10.0, gt=0, le=100)
+    seq_jump: int = Field(1, ge=1, le=1_000_000)
+    phase_s: float = Field(0.05, ge=0, le=10)
+
+
+class MitmParams(MechanismParams):
+    kind: Literal["mitm"]
+    rate_hz: float = Field(10.0, gt=0, le=100)
+    seq_jump: int = Field(1, ge=1, le=1_000_000)
+    phase_s: float = Field(0.05, ge=0, le=10)
+
+
+# ---------------------------------------------------------------- encoding helpers
+_BIAS = {"constant": lay.BIAS_CONSTANT, "linear": lay.BIAS_LINEAR,
+         "sinusoidal": lay.BIAS_SINUSOIDAL, "random": lay.BIAS_RANDOM}
+_FREQ = {"continuous": lay.FREQ_CONTINUOUS, "cluster": lay.FREQ_CLUSTER,
+         "discrete": lay.FREQ_DISCRETE}
+
+
+def encode_common(spec: AttackSpec, row: np.ndarray) -> None:
+    """Window, frequency, bias and field: shared by every mechanism."""
+    row[lay.A_FREQ] = _FREQ[spec.frequency]
+    row[lay.A_START] = spec.start_s
+    row[lay.A_END] = np.inf if spec.end_s is None else spec.end_s
+    row[lay.A_PERIOD] = spec.period_s if spec.period_s is not None else np.inf
+    row[lay.A_DURATION] = spec.duration_s if spec.duration_s is not None else 0.0
+    row[lay.A_FIELD] = 0.0 if spec.field == "acceleration" else 1.0
+    row[lay.A_SENDER] = -1.0
+    row[lay.A_SEQ_JUMP] = 1.0
+    row[lay.A_RATE] = 10.0
+    row[lay.A_PHASE] = 0.05
+    if spec.bias is not None:
+        row[lay.A_BIAS] = _BIAS[spec.bias.kind]
+        row[lay.A_B] = spec.bias.b if spec.bias.b is not None else 0.0
+        row[lay.A_F] = spec.bias.f if spec.bias.f is not None else 0.0
+        row[lay.A_LOW] = spec.bias.low if spec.bias.low is not None else 0.0
+        row[lay.A_HIGH] = spec.bias.high if spec.bias.high is not None else 0.0
+
+
+def _injection(row: np.ndarray, rate_hz: float, seq_jump: int, phase_s: float) -> None:
+    row[lay.A_ACTION] = lay.ACT_INJECT
+    row[lay.A_RATE] = rate_hz
+    row[lay.A_SEQ_JUMP] = seq_jump
+    row[lay.A_PHASE] = phase_s
+
+
+# ---------------------------------------------------------------- built-in mechanisms
+class Falsification(Mechanism):
+    name = "falsification"
+    operations = frozenset({"mutation"})
+    params_model = PlainParams
+    description = "a rogue preceding vehicle reports false values in its own messages"
+
+    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+        row[lay.A_ACTION] = lay.ACT_MUTATE
+
+
+class Mitm(Mechanism):
+    name = "mitm"
+    operations = frozenset({"mutation", "fabrication"})
+    params_model = MitmParams
+    description = "a man in the middle changes messages in transit or inserts its own"
+
+    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+        if spec.operation == "mutation":
+            row[lay.A_ACTION] = lay.ACT_MUTATE
+        else:
+            p = spec.mechanism
+            assert isinstance(p, MitmParams)
+            _injection(row, p.rate_hz, p.seq_jump, p.phase_s)
+
+
+class Masquerade(Mechanism):
+    name = "masquerade"
+    operations = frozenset({"mutation", "fabrication"})
+    params_model = MasqueradeParams
+    description = ("sends under the preceding vehicle's id; sequence numbers ahead of the "
+                   "genuine ones make the receiver drop the genuine messages as old")
+
+    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+        p = spec.mechanism
+        assert isinstance(p, MasqueradeParams)
+        _injection(row, p.rate_hz, p.seq_jump, p.phase_s)
+
+
+class Replay(Mechanism):
+    name = "replay"
+    operations = frozenset({"fabrication"})
+    params_model = ReplayParams
+    needs_bias = False
+    description = "re-sends genuine payloads from delay_s ago with fresh sequence numbers"
+
+    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+        p = spec.mechanism
+        assert isinstance(p, ReplayParams)
+        _injection(row, p.rate_hz, p.seq_jump, p.phase_s)
+        row[lay.A_ACTION] = lay.ACT_REPLAY
+        row[lay.A_DELAY] = p.delay_s
+
+
+class Jamming(Mechanism):
+    name = "jamming"
+    operations = frozenset({"delivery_prevention"})
+    params_model = PlainParams
+    needs_bias = False
+    description = "radio interference: no message gets through"
+
+    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+        row[lay.A_ACTION] = lay.ACT_DROP
+        row[lay.A_DROP_CODE] = lay.ST_JAMMED
+
+
+class Misdirection(Mechanism):
+    name = "misdirection"
+    operations = frozenset({"delivery_prevention"})
+    params_model = PlainParams
+    needs_bias = False
+    description = "messages are routed away from the ego (for example a forged address)"
+
+    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+        row[lay.A_ACTION] = lay.ACT_DROP
+        row[lay.A_DROP_CODE] = lay.ST_MISDIRECTED
+
+
+class Flooding(Mechanism):
+    name = "flooding"
+    operations = frozenset({"fabrication", "delivery_prevention"})
+    params_model = FloodingParams
+    needs_bias = None
+    description = ("a burst of packets beyond the channel's capacity crowds genuine messages "
+                   "out; spoofed bursts also carry fake payloads under the expected id")
+
+    def spoofed(self, spec: AttackSpec) -> bool:
+        p = spec.mechanism
+        assert isinstance(p, FloodingParams)
+        return p.spoof_sender if p.spoof_sender is not None else (
+            spec.operation == "fabrication")
+
+    def requires_bias(self, spec: AttackSpec) -> bool:
+        return self.spoofed(spec)
+
+    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+        p = spec.mechanism
+        assert isinstance(p, FloodingParams)
+        row[lay.A_ACTION] = lay.ACT_FLOOD
+        row[lay.A_BURST] = p.burst_rate_hz
+        row[lay.A_SPOOF] = 1.0 if self.spoofed(spec) else 0.0
+        row[lay.A_SEQ_JUMP] = 1.0
+
+
+for _m in (Falsification(), Mitm(), Masquerade(), Replay(), Jamming(), Misdirection(),
+           Flooding()):
+    register_mechanism(_m)
+
+
+def compile_attack(spec: AttackSpec | None) -> np.ndarray:
+    """The engine's attack row for ``spec`` (all zeros, no attack, for ``None``)."""
+    row = np.zeros(lay.N_A)
+    row[lay.A_END] = np.inf
+    row[lay.A_PERIOD] = np.inf
+    row[lay.A_SENDER] = -1.0
+    if spec is None:
+        return row
+    encode_common(spec, row)
+    get_mechanism(spec.mechanism.kind).encode(spec, row)
+    return row

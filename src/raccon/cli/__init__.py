@@ -1,0 +1,272 @@
+"""The ``raccon`` command line. Each command parses its options and calls one library function.
+
+``main(argv) -> int`` runs it without exiting, so tests call it directly.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, Any
+
+import click
+import pydantic
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from raccon.attacks.spec import Campaign, CampaignError, builtin_campaign, load_campaign
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="raccon: resilient CACC against V2V attacks.")
+data_app = typer.Typer(no_args_is_help=True, help="Build and validate data sets.")
+app.add_typer(data_app, name="data")
+
+console = Console(width=None if sys.stdout.isatty() else 160)
+err_console = Console(stderr=True)
+
+
+class UserError(Exception):
+    """An error caused by the user's input; printed without a traceback."""
+
+
+@contextmanager
+def progress_bar(description: str) -> Iterator[Callable[[float], None]]:
+    """A rich progress bar driven by a fraction-done callback."""
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
+                  TextColumn("{task.percentage:>5.1f}%"), TimeElapsedColumn(),
+                  TimeRemainingColumn(), console=err_console, transient=False) as prog:
+        task = prog.add_task(description, total=1.0)
+
+        def update(frac: float) -> None:
+            prog.update(task, completed=min(1.0, max(0.0, frac)))
+
+        yield update
+        prog.update(task, completed=1.0)
+
+
+def resolve_campaign(spec: str) -> Campaign:
+    """A campaign file path, or ``builtin:NAME`` for a suite shipped with raccon."""
+    if spec.startswith("builtin:"):
+        return builtin_campaign(spec.split(":", 1)[1])
+    return load_campaign(spec)
+
+
+def _world(lag_s: float | None, platoon: int, ego_index: int | None) -> Any:
+    from raccon.world.config import VehicleConfig, WorldConfig
+
+    kwargs: dict[str, Any] = {"platoon_size": platoon, "ego_index": ego_index}
+    if lag_s is not None:
+        kwargs["vehicle"] = VehicleConfig(lag_s=lag_s)
+    return WorldConfig(**kwargs)
+
+
+EnvOpt = Annotated[str, typer.Option("--env", help="one name, a comma-separated list, or 'all'")]
+
+
+@app.command()
+def envs(as_json: Annotated[bool, typer.Option("--json")] = False) -> int:
+    """List the 24 driving environments and their parameters."""
+    from raccon.world.environments import ENVIRONMENTS
+
+    if as_json:
+        console.print_json(json.dumps([e.describe() for e in ENVIRONMENTS.values()]))
+        return 0
+    table = Table(title="driving environments")
+    for col in ("name", "mu", "D_max m/s²", "cruise m/s", "signals m", "hard brakes/min",
+                "wind gust m/s", "radar noise x"):
+        table.add_column(col)
+    for e in ENVIRONMENTS.values():
+        table.add_row(e.name, f"{e.friction_mu:.2f}", f"{e.d_max_mps2:.2f}",
+                      f"{e.cruise_speed_mps:.1f}", str(e.signal_spacing_m or "-"),
+                      f"{e.hard_brake_rate_per_min:.2f}", f"{e.wind_gust_std_mps:.1f}",
+                      f"{e.radar_noise_factor:.1f}")
+    console.print(table)
+    return 0
+
+
+def _lead(lead_trace: str | None, real: Path | None) -> Any:
+    if lead_trace is None:
+        return None
+    from raccon.world.traces import parse_lead_trace
+
+    return parse_lead_trace(lead_trace, real)
+
+
+def print_runs(runs: Sequence[dict[str, Any]], title: str) -> None:
+    """A table of runs; with several environments, one row per attack and strategy."""
+    envs_seen = {r["env"] for r in runs}
+    table = Table(title=title)
+    if len(envs_seen) <= 1:
+        cols = ("env", "attack", "strategy", "collision", "min THW s", "<0.55 %", "0.55-0.75 %",
+                ">0.75 %", "min TTC s", "severity")
+        for c in cols:
+            table.add_column(c)
+        for r in runs:
+            thw = r["thw"]
+            table.add_row(
+                r["env"], r["attack"], r["strategy"],
+                f"yes @ {r['collision_time_s']:.1f}s" if r["collision"] else "no",
+                _f(thw["min_s"]), _f(thw["below_pct"], 1), _f(thw["band_pct"], 1),
+                _f(thw["above_pct"], 1), _f(r["min_ttc_s"], 1), r["severity"])
+    else:
+        cols = ("attack", "strategy", "envs", "collisions", "min THW s", "mean <0.55 %",
+                "mean >0.75 %", "worst severity")
+        for c in cols:
+            table.add_column(c)
+        order = ["non-effective", "negligible", "benign", "severe"]
+        groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+        for r in runs:
+            groups.setdefault((r["attack"], r["strategy"]), []).append(r)
+        for (attack, strategy), rs in groups.items():
+            mins = [r["thw"]["min_s"] for r in rs if r["thw"]["min_s"] is not None]
+            below = [r["thw"]["below_pct"] for r in rs if r["thw"]["below_pct"] is not None]
+            above = [r["thw"]["above_pct"] for r in rs if r["thw"]["above_pct"] is not None]
+            worst = max((r["severity"] for r in rs), key=order.index)
+            table.add_row(attack, strategy, str(len({r["env"] for r in rs})),
+                          str(sum(r["collision"] for r in rs)),
+                          _f(min(mins) if mins else None),
+                          _f(sum(below) / len(below) if below else None, 1),
+                          _f(sum(above) / len(above) if above else None, 1), worst)
+    console.print(table)
+
+
+def _f(x: float | None, nd: int = 3) -> str:
+    return "-" if x is None else f"{x:.{nd}f}"
+
+
+@app.command()
+def simulate(
+    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    env: EnvOpt = "highway-day-clear",
+    attacks: Annotated[str | None, typer.Option(
+        "--attacks", help="campaign file (YAML/JSON) or builtin:NAME")] = None,
+    strategy: Annotated[str, typer.Option("--strategy")] = "naive_cacc",
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    replicates: Annotated[int, typer.Option("--replicates", min=1,
+                                            help="seeds seed..seed+R-1")] = 1,
+    lag_s: Annotated[float | None, typer.Option("--lag-s", help="actuator lag (s)")] = None,
+    platoon: Annotated[int, typer.Option("--platoon", min=2, help="vehicles in the string")] = 2,
+    ego_index: Annotated[int | None, typer.Option("--ego-index", min=1)] = None,
+    minutes: Annotated[float, typer.Option("--minutes", min=0.01)] = 15.0,
+    lead_trace: Annotated[str | None, typer.Option(
+        "--lead-trace", help="CSV path, carma:RUN[:VEHICLE] or ngsim:LANE[:ROW]")] = None,
+    real: Annotated[Path | None, typer.Option("--real", help="real data directory")] = None,
+    no_traces: Annotated[bool, typer.Option("--no-traces")] = False,
+) -> int:
+    """Run every attack of a campaign (and a benign run) in each environment."""
+    from raccon.evaluation.campaign import run_campaign
+    from raccon.world.environments import parse_env_list
+
+    env_list = parse_env_list(env)
+    campaign = resolve_campaign(attacks) if attacks else None
+    world = _world(lag_s, platoon, ego_index)
+    lead = _lead(lead_trace, real)
+    duration = minutes * 60.0
+    if lead is not None:
+        duration = min(duration, lead.duration_s - 1.0)
+    with progress_bar("simulate") as update:
+        result = run_campaign(campaign, env_list, strategy, seeds=range(seed, seed + replicates),
+                              world=world, duration_s=duration, lead=lead, out_dir=out,
+                              traces=not no_traces, progress=update)
+    print_runs(result["runs"], f"{len(result['runs'])} runs, {duration:.0f} s each")
+    console.print(f"results: {out / 'results.json'}")
+    return 0
+
+
+@data_app.command("build")
+def data_build(
+    out: Annotated[Path, typer.Option("--out")],
+    minutes: Annotated[float, typer.Option("--minutes", min=0.1)] = 15.0,
+    env: EnvOpt = "all",
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    lag_s: Annotated[float | None, typer.Option("--lag-s")] = None,
+) -> int:
+    """Simulate benign CACC in each environment and write the Parquet data set."""
+    from raccon.data.dataset import build_dataset
+    from raccon.world.environments import parse_env_list
+
+    with progress_bar("data build") as update:
+        manifest = build_dataset(out, parse_env_list(env), minutes, seed, _world(lag_s, 2, None),
+                                 progress=update)
+    rows = sum(f["rows"] for f in manifest["files"].values())
+    console.print(f"{len(manifest['files'])} environments, {rows} rows -> {out} "
+                  f"(content {manifest['content_sha256'][:12]})")
+    return 0
+
+
+@data_app.command("validate")
+def data_validate(
+    real: Annotated[Path, typer.Option("--real", help="directory with carma/ and ngsim-i80/")],
+    out: Annotated[Path, typer.Option("--out")],
+    env: EnvOpt = "all",
+    minutes: Annotated[float, typer.Option("--minutes", min=0.1)] = 15.0,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+) -> int:
+    """Compare the generator's leaders with real recorded driving; write a report."""
+    from raccon.data.validation import run_validation
+    from raccon.world.environments import parse_env_list
+
+    with console.status("validating the generator against real driving"):
+        path = run_validation(real, out, envs=parse_env_list(env), minutes=minutes, seed=seed)
+    console.print(f"report: {path}")
+    return 0
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out")] = Path("demo-out"),
+    minutes: Annotated[float, typer.Option("--minutes", min=0.1)] = 3.0,
+) -> int:
+    """The main job: a quick 24-environment data set and a few attacks, with a summary."""
+    from raccon.data.dataset import build_dataset
+    from raccon.evaluation.campaign import run_campaign
+    from raccon.world.config import WorldConfig
+    from raccon.world.environments import ENVIRONMENTS, parse_env_list
+
+    with progress_bar("data set (24 environments, quick)") as update:
+        manifest = build_dataset(out / "dataset", list(ENVIRONMENTS.values()), 1.0, 0,
+                                 progress=update)
+    rows = sum(f["rows"] for f in manifest["files"].values())
+    console.print(f"data set: {rows} rows in {len(manifest['files'])} environments "
+                  f"-> {out / 'dataset'}")
+    envs_ = parse_env_list("highway-day-clear,suburban-night-rainy,city-day-snowy")
+    runs: list[dict[str, Any]] = []
+    for strat in ("naive_cacc", "acc"):
+        with progress_bar(f"attacks vs {strat}") as update:
+            res = run_campaign(builtin_campaign("demo"), envs_, strat, world=WorldConfig(),
+                               duration_s=minutes * 60, out_dir=out / "simulate" / strat,
+                               progress=update)
+        runs.extend(res["runs"])
+    for e in envs_:
+        print_runs([r for r in runs if r["env"] == e.name], f"{e.name}, {minutes:g} min")
+    console.print(f"plots: {out / 'simulate'}/*/plots, results: {out / 'simulate'}/*/results.json")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI; returns the exit status instead of exiting."""
+    try:
+        rv = app(args=list(argv) if argv is not None else None, prog_name="raccon",
+                 standalone_mode=False)
+    except click.exceptions.Exit as e:
+        return int(e.exit_code)
+    except click.ClickException as e:
+        e.show(file=sys.stderr)
+        return int(e.exit_code)
+    except click.exceptions.Abort:
+        err_console.print("aborted")
+        return 1
+    except (UserError, CampaignError, ValueError, FileNotFoundError, pydantic.ValidationError,
+            OSError) as e:
+        err_console.print(f"[red]error:[/red] {e}", highlight=False, markup=True)
+        return 2
+    return int(rv) if isinstance(rv, int) else 0
+
+
+def run() -> None:  # console-script entry point
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""raccon.evaluation: campaigns, scoring and experiments."""

@@ -1,0 +1,59 @@
+"""Figures for single runs (matplotlib, no pyplot state: safe in batch jobs)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from raccon.world import layout as lay
+
+
+def _shade(ax: Any, t: np.ndarray, active: np.ndarray) -> None:
+    """Shade the spans where ``active`` is set."""
+    if not active.any():
+        return
+    on = np.flatnonzero(np.diff(np.r_[0, active.astype(np.int8), 0]))
+    for s, e in zip(on[::2], on[1::2], strict=True):
+        ax.axvspan(t[s], t[min(e, len(t)) - 1], color="tab:red", alpha=0.15, lw=0)
+
+
+def plot_run(trace: np.ndarray, run: dict[str, Any], path: Path) -> None:
+    """THW, gap and accelerations over time with attack windows shaded."""
+    t = trace[:, lay.T_T]
+    active = trace[:, lay.T_ATTACK] > 0.5
+    fig = Figure(figsize=(9, 7), dpi=90)
+    axes = fig.subplots(3, 1, sharex=True)
+    ax = axes[0]
+    ax.plot(t, trace[:, lay.T_THW], lw=0.8, color="tab:blue", label="THW")
+    ax.axhline(0.55, color="k", ls="--", lw=0.7, label="0.55 s")
+    ax.axhline(0.75, color="gray", ls=":", lw=0.7, label="0.75 s")
+    ax.set_ylabel("THW (s)")
+    thw = trace[:, lay.T_THW]
+    finite = thw[np.isfinite(thw)]
+    if finite.size:
+        ax.set_ylim(0, min(3.0, max(1.0, float(np.nanpercentile(finite, 99.5)) * 1.1)))
+    ax.legend(loc="upper right", fontsize=7, ncol=3)
+    ax = axes[1]
+    ax.plot(t, trace[:, lay.T_GAP_TRUE], lw=0.8, label="gap (true)")
+    ax.plot(t, trace[:, lay.T_VE], lw=0.8, label="ego speed (m/s)")
+    ax.set_ylabel("gap (m), speed (m/s)")
+    ax.legend(loc="upper right", fontsize=7)
+    ax = axes[2]
+    ax.plot(t, trace[:, lay.T_AP_TRUE], lw=0.8, label="a_P true")
+    ax.plot(t, trace[:, lay.T_V2V_A], lw=0.8, alpha=0.8, label="a_P held (V2V)")
+    ax.plot(t, trace[:, lay.T_AE], lw=0.8, label="a_E actual")
+    ax.set_ylabel("acceleration (m/s²)")
+    ax.set_xlabel("time (s)")
+    ax.legend(loc="upper right", fontsize=7, ncol=3)
+    for a in axes:
+        _shade(a, t, active)
+        a.grid(alpha=0.3)
+    title = f"{run['env']} · {run['attack']} · {run['strategy']} · seed {run['seed']}"
+    if run.get("collision"):
+        title += f" · COLLISION at {run['collision_time_s']:.1f} s"
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)

@@ -1,0 +1,1 @@
+"""raccon.world."""

@@ -1,0 +1,870 @@
+"""Numba kernels of the closed-loop world: V2V channel, attacks, sensors, ACM, metrics.
+
+Everything here works on the batch arrays named in :mod:`raccon.world.layout`, one row per
+scenario. A step has two halves: :func:`sense_one` (the leader moves along its trace,
+vehicles send and receive V2V messages, the attacker acts on the ego's link, the radar
+samples, metrics are updated from the true state) and :func:`actuate_one` (COMP of the
+non-ego followers, the ACM of every follower, integration). The ego's desired acceleration
+comes in between, either from a numba law (fused runs) or from a Python strategy.
+
+Random numbers come from a counter-based generator (a SplitMix64 hash of the scenario's key,
+a stream id, the vehicle and a counter), so every draw is a pure function of the run's seed
+and never of the batch it shares, the chunking, or the order of evaluation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from raccon.world.control import G_MIN_M, T_GAP_CACC_S, acc_accel, cacc_accel, g_safe_m
+from raccon.world.layout import (
+    A_ACTION,
+    A_B,
+    A_BIAS,
+    A_BURST,
+    A_DELAY,
+    A_DROP_CODE,
+    A_DURATION,
+    A_END,
+    A_F,
+    A_FIELD,
+    A_FREQ,
+    A_HIGH,
+    A_LOW,
+    A_PERIOD,
+    A_PHASE,
+    A_RATE,
+    A_SENDER,
+    A_SEQ_JUMP,
+    A_SPOOF,
+    A_START,
+    ACT_DROP,
+    ACT_FLOOD,
+    ACT_INJECT,
+    ACT_MUTATE,
+    ACT_NONE,
+    ACT_REPLAY,
+    BIAS_CONSTANT,
+    BIAS_LINEAR,
+    BIAS_RANDOM,
+    BIAS_SINUSOIDAL,
+    FREQ_CLUSTER,
+    FREQ_CONTINUOUS,
+    FREQ_DISCRETE,
+    K_A_ABOVE,
+    K_A_BAND,
+    K_A_BELOW,
+    K_A_LOW,
+    K_A_THW_MAX,
+    K_A_THW_MIN,
+    K_A_THW_SUM,
+    K_ABOVE,
+    K_ACC_SQ,
+    K_ACCEPTED,
+    K_AN_THW,
+    K_ATTACK_STEPS,
+    K_BAND,
+    K_BELOW,
+    K_CA_MODE,
+    K_COLLIDED,
+    K_COLLIDED_VEH,
+    K_COLLISION_T,
+    K_DISC_IDX,
+    K_DROPPED,
+    K_FLOOD_PKTS,
+    K_HELD_TAMPERED,
+    K_INJ_IDX,
+    K_JERK_SQ,
+    K_LOG_N,
+    K_LOG_OVERFLOW,
+    K_MIN_GAP,
+    K_MIN_TTC,
+    K_N_LOW,
+    K_N_THW,
+    K_NO_COMM,
+    K_PEAK_DECEL,
+    K_REJECTED,
+    K_STEPS,
+    K_THW_MAX,
+    K_THW_MIN,
+    K_THW_SUM,
+    L_ACCEL,
+    L_ATTACK,
+    L_FABRICATED,
+    L_SEND,
+    L_SENDER,
+    L_SEQ,
+    L_SPEED,
+    L_STATUS,
+    L_T,
+    L_TAMPERED,
+    L_TRUE_A,
+    L_TRUE_V,
+    M_ACCEL,
+    M_ACTIVE,
+    M_ARRIVE,
+    M_ATTACK,
+    M_FABRICATED,
+    M_SEND,
+    M_SENDER,
+    M_SEQ,
+    M_SPEED,
+    M_TAMPERED,
+    M_TRUE_A,
+    M_TRUE_V,
+    O_AE,
+    O_ALIVE,
+    O_D_MAX,
+    O_GAP,
+    O_MSG_NEW,
+    O_NO_COMM,
+    O_RADAR_NEW,
+    O_T,
+    O_V2V_A,
+    O_V2V_AGE,
+    O_V2V_SEND_T,
+    O_V2V_V,
+    O_VE,
+    O_VP,
+    P_AR1,
+    P_BRAKE_LAG,
+    P_CAPACITY,
+    P_CDA,
+    P_CRR,
+    P_D_MAX,
+    P_DRIVE_ACC,
+    P_EGO,
+    P_EGO_A_NOISE,
+    P_EGO_V_NOISE,
+    P_GAP_NOISE,
+    P_GAP_OFFSET,
+    P_LAG,
+    P_LAT_MAX,
+    P_LAT_MIN,
+    P_LENGTH,
+    P_LOSS,
+    P_MASS,
+    P_N_VEH,
+    P_POWER,
+    P_RADAR_MAX_STEPS,
+    P_RADAR_STEPS,
+    P_REP_A_NOISE,
+    P_REP_A_OFFSET,
+    P_RHO,
+    P_SPEED_NOISE,
+    P_SPEED_OFFSET,
+    P_STALE,
+    P_T_END,
+    P_TRACE,
+    P_V2V_STEPS,
+    QUEUE_SLOTS,
+    R_ACCEL,
+    R_SEND,
+    R_SPEED,
+    REPLAY_SLOTS,
+    S_ACC_SQ,
+    S_SPACING_ERR_SQ,
+    S_SPEED_ERR_SQ,
+    ST_ACCEPTED,
+    ST_CROWDED_OUT,
+    ST_LOST,
+    ST_NONFINITE,
+    ST_OLD_SEQ,
+    ST_STALE,
+    ST_WRONG_SENDER,
+    T_A_DES,
+    T_AE,
+    T_AE_MEAS,
+    T_AP_TRUE,
+    T_ATTACK,
+    T_GAP_MEAS,
+    T_GAP_TRUE,
+    T_HELD_TAMPERED,
+    T_NO_COMM,
+    T_T,
+    T_THW,
+    T_V2V_A,
+    T_V2V_AGE,
+    T_VE,
+    T_VE_MEAS,
+    T_VP_MEAS,
+    T_VP_TRUE,
+    V_A,
+    V_A_DES,
+    V_A_PREV,
+    V_FB,
+    V_FD,
+    V_GAP_MEAS,
+    V_HELD_A,
+    V_HELD_ID,
+    V_HELD_SEND_T,
+    V_HELD_SEQ,
+    V_HELD_TAMPERED,
+    V_HELD_TRUE_A,
+    V_HELD_V,
+    V_LAST_RADAR,
+    V_MSG_NEW,
+    V_NEXT_ARRIVAL,
+    V_NG,
+    V_NV,
+    V_PHASE,
+    V_RADAR_FAST,
+    V_RADAR_NEW,
+    V_SEQ,
+    V_V,
+    V_VP_MEAS,
+    V_X,
+)
+
+#: fast-math flags without ``nnan``/``ninf``: the receiver's finiteness checks must survive
+_FM = {"contract", "arcp", "afn", "nsz", "reassoc"}
+GRAVITY = 9.81
+AIR_DENSITY = 1.225
+THW_LOW_S = T_GAP_CACC_S
+THW_HIGH_S = 0.75
+MIN_SPEED_FOR_THW_MPS = 1.0
+
+# random streams
+S_RADAR_GAP = 1
+S_RADAR_SPEED = 2
+S_EGO_V = 3
+S_EGO_A = 4
+S_LATENCY = 5
+S_LOSS = 6
+S_REPORT = 7
+S_ATTACK = 8
+S_CROWD = 9
+
+_C1 = np.uint64(0x9E3779B97F4A7C15)
+_C2 = np.uint64(0xD1B54A32D192ED03)
+_C3 = np.uint64(0x8CB92BA72F3D8DD7)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_S30 = np.uint64(30)
+_S27 = np.uint64(27)
+_S31 = np.uint64(31)
+_S11 = np.uint64(11)
+_INV53 = 1.0 / 9007199254740992.0
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def _mix(z: np.uint64) -> np.uint64:
+    z = (z ^ (z >> _S30)) * _M1
+    z = (z ^ (z >> _S27)) * _M2
+    return z ^ (z >> _S31)
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def rand_u(key: np.uint64, stream: int, veh: int, counter: int) -> float:
+    """Uniform draw in (0, 1), a pure function of its arguments."""
+    z = key + np.uint64(stream) * _C1 + np.uint64(veh) * _C2 + np.uint64(counter) * _C3
+    z = _mix(_mix(z))
+    return (float(z >> _S11) + 0.5) * _INV53
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def rand_n2(key: np.uint64, stream: int, veh: int, counter: int) -> tuple[float, float]:
+    """Two independent standard normal draws (Marsaglia's polar method).
+
+    Rejected pairs move on to the next sub-counter, so the result stays a pure function of
+    the arguments.
+    """
+    base = np.uint64(key + np.uint64(stream) * _C1 + np.uint64(veh) * _C2
+                     + np.uint64(counter) * _C3)
+    i = np.uint64(0)
+    while True:
+        z = _mix(_mix(base + i * _C1))
+        x = float(z >> np.uint64(40)) * (2.0 / 16777216.0) - 1.0
+        y = float((z >> np.uint64(16)) & np.uint64(0xFFFFFF)) * (2.0 / 16777216.0) - 1.0
+        r2 = x * x + y * y
+        if 0.0 < r2 < 1.0:
+            f = math.sqrt(-2.0 * math.log(r2) / r2)
+            return x * f, y * f
+        i += np.uint64(1)
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def rand_n(key: np.uint64, stream: int, veh: int, counter: int) -> float:
+    """Standard normal draw (Box-Muller on two counter-based uniforms)."""
+    u1 = rand_u(key, stream, veh, 2 * counter)
+    u2 = rand_u(key, stream, veh, 2 * counter + 1)
+    return math.sqrt(-2.0 * math.log(u1)) * math.cos(6.283185307179586 * u2)
+
+
+# ------------------------------------------------------------------------- attacks
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def attack_window(A: np.ndarray, b: int, t: float, v2v_period_s: float) -> bool:
+    """Is the attack's window open at ``t``? (Used for metrics and injections.)"""
+    if A[b, A_ACTION] == ACT_NONE:
+        return False
+    start = A[b, A_START]
+    if t < start or t >= A[b, A_END]:
+        return False
+    freq = A[b, A_FREQ]
+    if freq == FREQ_CONTINUOUS:
+        return True
+    phase = (t - start) % A[b, A_PERIOD]
+    if freq == FREQ_CLUSTER:
+        return phase < A[b, A_DURATION]
+    return phase < max(A[b, A_DURATION], v2v_period_s)
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def _message_hit(A: np.ndarray, K: np.ndarray, b: int, t: float, v2v_period_s: float) -> bool:
+    """Does the attack touch a genuine message sent at ``t``? Discrete: one per period."""
+    if A[b, A_FREQ] == FREQ_DISCRETE:
+        start = A[b, A_START]
+        if t < start or t >= A[b, A_END]:
+            return False
+        idx = math.floor((t - start) / A[b, A_PERIOD])
+        if idx > K[b, K_DISC_IDX]:
+            K[b, K_DISC_IDX] = idx
+            return True
+        return False
+    return attack_window(A, b, t, v2v_period_s)
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def bias_value(A: np.ndarray, b: int, t: float, key: np.uint64, counter: int) -> float:
+    """The bias the attacker adds at ``t``; ``t`` counts from ``start_s``."""
+    kind = A[b, A_BIAS]
+    tau = t - A[b, A_START]
+    if kind == BIAS_CONSTANT:
+        return A[b, A_B]
+    if kind == BIAS_LINEAR:
+        return A[b, A_B] * tau
+    if kind == BIAS_SINUSOIDAL:
+        return A[b, A_B] * math.sin(A[b, A_F] * tau)
+    if kind == BIAS_RANDOM:
+        return A[b, A_LOW] + (A[b, A_HIGH] - A[b, A_LOW]) * rand_u(key, S_ATTACK, 0, counter)
+    return 0.0
+
+
+# ------------------------------------------------------------------------- channel
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def _log(L: np.ndarray, K: np.ndarray, b: int, t: float, send: float, seq: float,
+         sender: float, accel: float, speed: float, true_a: float, true_v: float,
+         tampered: float, fabricated: float, status: int, attack: float) -> int:
+    n = int(K[b, K_LOG_N])
+    if n >= L.shape[1]:
+        if L.shape[1] > 0:
+            K[b, K_LOG_OVERFLOW] = 1.0
+        return -1
+    L[b, n, L_T] = t
+    L[b, n, L_SEND] = send
+    L[b, n, L_SEQ] = seq
+    L[b, n, L_SENDER] = sender
+    L[b, n, L_ACCEL] = accel
+    L[b, n, L_SPEED] = speed
+    L[b, n, L_TRUE_A] = true_a
+    L[b, n, L_TRUE_V] = true_v
+    L[b, n, L_TAMPERED] = tampered
+    L[b, n, L_FABRICATED] = fabricated
+    L[b, n, L_STATUS] = status
+    L[b, n, L_ATTACK] = attack
+    K[b, K_LOG_N] = n + 1
+    return n
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def _enqueue(Q: np.ndarray, V: np.ndarray, b: int, j: int, arrive: float, send: float,
+             seq: float,
+             sender: float, accel: float, speed: float, true_a: float, true_v: float,
+             tampered: float, fabricated: float, attack: float) -> bool:
+    for s in range(QUEUE_SLOTS):
+        if Q[b, j, s, M_ACTIVE] == 0.0:
+            Q[b, j, s, M_ACTIVE] = 1.0
+            Q[b, j, s, M_ARRIVE] = arrive
+            Q[b, j, s, M_SEND] = send
+            Q[b, j, s, M_SEQ] = seq
+            Q[b, j, s, M_SENDER] = sender
+            Q[b, j, s, M_ACCEL] = accel
+            Q[b, j, s, M_SPEED] = speed
+            Q[b, j, s, M_TRUE_A] = true_a
+            Q[b, j, s, M_TRUE_V] = true_v
+            Q[b, j, s, M_TAMPERED] = tampered
+            Q[b, j, s, M_FABRICATED] = fabricated
+            Q[b, j, s, M_ATTACK] = attack
+            if arrive < V[b, j, V_NEXT_ARRIVAL]:
+                V[b, j, V_NEXT_ARRIVAL] = arrive
+            return True
+    return False
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def _latency(P: np.ndarray, b: int, key: np.uint64, veh: int, counter: int) -> float:
+    lo = P[b, P_LAT_MIN]
+    return lo + (P[b, P_LAT_MAX] - lo) * rand_u(key, S_LATENCY, veh, counter)
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def _deliver(P: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndarray, K: np.ndarray,
+             b: int, j: int, t: float, is_ego: bool) -> None:
+    """Hand every message that has arrived to receiver ``j``'s acceptance checks."""
+    if V[b, j, V_NEXT_ARRIVAL] > t + 1e-9:
+        return
+    stale = P[b, P_STALE]
+    while True:
+        best = -1
+        best_t = t + 1e-9
+        nxt = np.inf
+        for s in range(QUEUE_SLOTS):
+            if Q[b, j, s, M_ACTIVE] != 0.0:
+                arr = Q[b, j, s, M_ARRIVE]
+                if arr <= best_t:
+                    if best >= 0 and Q[b, j, best, M_ARRIVE] < nxt:
+                        nxt = Q[b, j, best, M_ARRIVE]
+                    best = s
+                    best_t = arr
+                elif arr < nxt:
+                    nxt = arr
+        if best < 0:
+            V[b, j, V_NEXT_ARRIVAL] = nxt
+            return
+        q = Q[b, j, best]
+        q[M_ACTIVE] = 0.0
+        accel = q[M_ACCEL]
+        speed = q[M_SPEED]
+        if q[M_SENDER] != j - 1:
+            status = ST_WRONG_SENDER
+        elif not (np.isfinite(accel) and np.isfinite(speed) and np.isfinite(q[M_SEND])
+                  and np.isfinite(q[M_SEQ])):
+            status = ST_NONFINITE
+        elif q[M_SEQ] <= V[b, j, V_HELD_SEQ]:
+            status = ST_OLD_SEQ
+        elif t - q[M_SEND] > stale or q[M_SEND] > t + 1e-9:
+            status = ST_STALE
+        else:
+            status = ST_ACCEPTED
+        idx = -1
+        if is_ego:
+            idx = _log(L, K, b, t, q[M_SEND], q[M_SEQ], q[M_SENDER], accel, speed,
+                       q[M_TRUE_A], q[M_TRUE_V], q[M_TAMPERED], q[M_FABRICATED], status,
+                       q[M_ATTACK])
+            if status == ST_ACCEPTED:
+                K[b, K_ACCEPTED] += 1.0
+            else:
+                K[b, K_REJECTED] += 1.0
+        if status == ST_ACCEPTED:
+            V[b, j, V_HELD_A] = accel
+            V[b, j, V_HELD_V] = speed
+            V[b, j, V_HELD_SEND_T] = q[M_SEND]
+            V[b, j, V_HELD_SEQ] = q[M_SEQ]
+            V[b, j, V_HELD_TAMPERED] = q[M_TAMPERED]
+            V[b, j, V_HELD_TRUE_A] = q[M_TRUE_A]
+            V[b, j, V_HELD_ID] = idx
+            V[b, j, V_MSG_NEW] = 1.0
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def _inject(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, R: np.ndarray,
+            K: np.ndarray, keys: np.ndarray, b: int, k: int, t: float, ego: int,
+            v2v_period_s: float) -> None:
+    """Fabricated messages on the ego's link: fabrication, masquerade, replay, flooding."""
+    action = A[b, A_ACTION]
+    if action != ACT_INJECT and action != ACT_REPLAY and action != ACT_FLOOD:
+        return
+    dt = t / k if k > 0 else 0.01
+    pred = ego - 1
+    if action == ACT_FLOOD:
+        if not attack_window(A, b, t, v2v_period_s):
+            return
+        K[b, K_FLOOD_PKTS] += A[b, A_BURST] * dt
+        if A[b, A_SPOOF] == 0.0:
+            return
+    elif A[b, A_FREQ] == FREQ_DISCRETE:
+        start = A[b, A_START] + A[b, A_PHASE]
+        if t < start or t >= A[b, A_END]:
+            return
+        idx = math.floor((t - start) / A[b, A_PERIOD])
+        if idx <= K[b, K_INJ_IDX]:
+            return
+        K[b, K_INJ_IDX] = idx
+    else:
+        if not attack_window(A, b, t, v2v_period_s):
+            return
+        interval = max(1, int(round(1.0 / (A[b, A_RATE] * dt))))
+        k0 = int(round((A[b, A_START] + A[b, A_PHASE]) / dt))
+        if k < k0 or (k - k0) % interval != 0:
+            return
+    akey = keys[b, 1]
+    true_a = V[b, pred, V_A]
+    true_v = V[b, pred, V_V]
+    accel = true_a
+    speed = true_v
+    seq = V[b, pred, V_SEQ] + A[b, A_SEQ_JUMP]
+    if action == ACT_REPLAY:
+        old_seq = int(V[b, pred, V_SEQ] - round(A[b, A_DELAY] / v2v_period_s))
+        if old_seq < 1 or V[b, pred, V_SEQ] - old_seq >= REPLAY_SLOTS:
+            return
+        slot = old_seq % REPLAY_SLOTS
+        accel = R[b, slot, R_ACCEL]
+        speed = R[b, slot, R_SPEED]
+    else:
+        bias = bias_value(A, b, t, akey, k)
+        if A[b, A_FIELD] == 0.0:
+            accel = true_a + bias
+        else:
+            speed = true_v + bias
+    sender = float(pred) if A[b, A_SENDER] < 0 else A[b, A_SENDER]
+    arrive = t + _latency(P, b, keys[b, 0], 50 + ego, k)
+    if not _enqueue(Q, V, b, ego, arrive, t, seq, sender, accel, speed, true_a, true_v,
+                    1.0, 1.0, 1.0):
+        K[b, K_DROPPED] += 1.0
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def _send(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndarray,
+          R: np.ndarray, K: np.ndarray, keys: np.ndarray, b: int, k: int, t: float, j: int,
+          ego: int, v2v_period_s: float) -> None:
+    """Vehicle ``j`` broadcasts its BSM to ``j + 1`` (the caller checks its send slot)."""
+    wkey = keys[b, 0]
+    seq = V[b, j, V_SEQ] + 1.0
+    V[b, j, V_SEQ] = seq
+    true_a = V[b, j, V_A]
+    true_v = V[b, j, V_V]
+    accel = true_a + P[b, P_REP_A_OFFSET] + P[b, P_REP_A_NOISE] * rand_n(
+        wkey, S_REPORT, j, int(seq))
+    speed = true_v
+    receiver = j + 1
+    status = -1
+    tampered = 0.0
+    attacked = 0.0
+    if receiver == ego:
+        slot = int(seq) % REPLAY_SLOTS
+        R[b, slot, R_SEND] = t
+        R[b, slot, R_ACCEL] = accel
+        R[b, slot, R_SPEED] = speed
+        action = A[b, A_ACTION]
+        if action == ACT_MUTATE or action == ACT_DROP or action == ACT_FLOOD:
+            if _message_hit(A, K, b, t, v2v_period_s):
+                if action == ACT_MUTATE:
+                    bias = bias_value(A, b, t, keys[b, 1], int(seq))
+                    if A[b, A_FIELD] == 0.0:
+                        accel = accel + bias
+                    else:
+                        speed = speed + bias
+                    tampered = 1.0
+                    attacked = 1.0
+                elif action == ACT_DROP:
+                    status = int(A[b, A_DROP_CODE])
+                    attacked = 1.0
+                else:
+                    load = A[b, A_BURST] + 1.0 / v2v_period_s
+                    p_crowd = max(0.0, 1.0 - P[b, P_CAPACITY] / load)
+                    if rand_u(keys[b, 1], S_CROWD, 0, int(seq)) < p_crowd:
+                        status = ST_CROWDED_OUT
+                    attacked = 1.0
+    if status < 0 and rand_u(wkey, S_LOSS, j, int(seq)) < P[b, P_LOSS]:
+        status = ST_LOST
+    if status >= 0:
+        if receiver == ego:
+            _log(L, K, b, t, t, seq, float(j), accel, speed, true_a, true_v, tampered, 0.0,
+                 status, attacked)
+            K[b, K_DROPPED] += 1.0
+        return
+    arrive = t + _latency(P, b, wkey, j, int(seq))
+    if not _enqueue(Q, V, b, receiver, arrive, t, seq, float(j), accel, speed, true_a, true_v,
+                    tampered, 0.0, attacked):
+        if receiver == ego:
+            K[b, K_DROPPED] += 1.0
+
+
+# ------------------------------------------------------------------------- sensing
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def sense_one(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndarray,
+              R: np.ndarray, K: np.ndarray, S: np.ndarray, keys: np.ndarray,
+              lead: np.ndarray, b: int, k: int, dt: float) -> bool:
+    """First half of step ``k`` for scenario ``b``; returns whether it is still running."""
+    t = k * dt
+    if K[b, K_COLLIDED] != 0.0 or t >= P[b, P_T_END]:
+        return False
+    n = int(P[b, P_N_VEH])
+    ego = int(P[b, P_EGO])
+    length = P[b, P_LENGTH]
+    tr = int(P[b, P_TRACE])
+    V[b, 0, V_X] = lead[tr, 0, k]
+    V[b, 0, V_V] = lead[tr, 1, k]
+    V[b, 0, V_A] = lead[tr, 2, k]
+    v2v_period_s = P[b, P_V2V_STEPS] * dt
+    # collisions
+    for j in range(1, n):
+        gap = V[b, j - 1, V_X] - V[b, j, V_X] - length
+        if gap <= 0.0:
+            K[b, K_COLLIDED] = 1.0
+            K[b, K_COLLISION_T] = t
+            K[b, K_COLLIDED_VEH] = j
+            return False
+    # V2V
+    period = int(P[b, P_V2V_STEPS])
+    for j in range(n - 1):
+        if (k - int(V[b, j, V_PHASE])) % period == 0:
+            _send(P, A, V, Q, L, R, K, keys, b, k, t, j, ego, v2v_period_s)
+    action = A[b, A_ACTION]
+    if action == ACT_INJECT or action == ACT_REPLAY or action == ACT_FLOOD:
+        _inject(P, A, V, Q, R, K, keys, b, k, t, ego, v2v_period_s)
+    wkey = keys[b, 0]
+    rho = P[b, P_RHO]
+    innov = math.sqrt(1.0 - rho * rho) if P[b, P_AR1] != 0.0 else 1.0
+    for j in range(1, n):
+        V[b, j, V_MSG_NEW] = 0.0
+        if V[b, j, V_NEXT_ARRIVAL] <= t + 1e-9:
+            _deliver(P, V, Q, L, K, b, j, t, j == ego)
+        # radar of vehicle j looking at j - 1
+        steps = P[b, P_RADAR_MAX_STEPS] if V[b, j, V_RADAR_FAST] != 0.0 else P[b, P_RADAR_STEPS]
+        V[b, j, V_RADAR_NEW] = 0.0
+        if k == 0 or k - V[b, j, V_LAST_RADAR] >= steps:
+            V[b, j, V_LAST_RADAR] = k
+            zg, zv = rand_n2(wkey, S_RADAR_GAP, j, k)
+            if P[b, P_AR1] != 0.0 and k > 0:
+                V[b, j, V_NG] = rho * V[b, j, V_NG] + innov * P[b, P_GAP_NOISE] * zg
+                V[b, j, V_NV] = rho * V[b, j, V_NV] + innov * P[b, P_SPEED_NOISE] * zv
+            else:
+                V[b, j, V_NG] = P[b, P_GAP_NOISE] * zg
+                V[b, j, V_NV] = P[b, P_SPEED_NOISE] * zv
+            gap = V[b, j - 1, V_X] - V[b, j, V_X] - length
+            V[b, j, V_GAP_MEAS] = gap + V[b, j, V_NG] + P[b, P_GAP_OFFSET]
+            V[b, j, V_VP_MEAS] = V[b, j - 1, V_V] + V[b, j, V_NV] + P[b, P_SPEED_OFFSET]
+            V[b, j, V_RADAR_NEW] = 1.0
+    # metrics on the true state of the ego
+    gap = V[b, ego - 1, V_X] - V[b, ego, V_X] - length
+    v_e = V[b, ego, V_V]
+    v_p = V[b, ego - 1, V_V]
+    in_attack = attack_window(A, b, t, v2v_period_s)
+    K[b, K_STEPS] += 1.0
+    if in_attack:
+        K[b, K_ATTACK_STEPS] += 1.0
+    if gap < K[b, K_MIN_GAP]:
+        K[b, K_MIN_GAP] = gap
+    if v_e > v_p + 1e-6:
+        ttc = gap / (v_e - v_p)
+        if ttc < K[b, K_MIN_TTC]:
+            K[b, K_MIN_TTC] = ttc
+    if v_e >= MIN_SPEED_FOR_THW_MPS:
+        thw = gap / v_e
+        _thw_update(K, b, thw, K_N_THW, K_BELOW, K_BAND, K_ABOVE, K_THW_MIN, K_THW_MAX,
+                    K_THW_SUM)
+        if in_attack:
+            _thw_update(K, b, thw, K_AN_THW, K_A_BELOW, K_A_BAND, K_A_ABOVE, K_A_THW_MIN,
+                        K_A_THW_MAX, K_A_THW_SUM)
+    else:
+        K[b, K_N_LOW] += 1.0
+        if in_attack:
+            K[b, K_A_LOW] += 1.0
+    held_seq = V[b, ego, V_HELD_SEQ]
+    if held_seq == 0.0 or t - V[b, ego, V_HELD_SEND_T] > P[b, P_STALE]:
+        K[b, K_NO_COMM] += 1.0
+    if V[b, ego, V_HELD_TAMPERED] != 0.0:
+        K[b, K_HELD_TAMPERED] += 1.0
+    d = P[b, P_D_MAX]
+    if V[b, ego, V_GAP_MEAS] <= g_safe_m(v_e, V[b, ego, V_VP_MEAS], d, d):
+        K[b, K_CA_MODE] += 1.0
+    for j in range(1, n):
+        gj = V[b, j - 1, V_X] - V[b, j, V_X] - length
+        ev = V[b, j, V_V] - V[b, j - 1, V_V]
+        es = gj - (G_MIN_M + T_GAP_CACC_S * V[b, j, V_V])
+        S[b, j, S_SPEED_ERR_SQ] += ev * ev
+        S[b, j, S_SPACING_ERR_SQ] += es * es
+    return True
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def _thw_update(K: np.ndarray, b: int, thw: float, c_n: int, c_below: int, c_band: int,
+                c_above: int, c_min: int, c_max: int, c_sum: int) -> None:
+    K[b, c_n] += 1.0
+    if thw < THW_LOW_S:
+        K[b, c_below] += 1.0
+    elif thw <= THW_HIGH_S:
+        K[b, c_band] += 1.0
+    else:
+        K[b, c_above] += 1.0
+    if thw < K[b, c_min]:
+        K[b, c_min] = thw
+    if thw > K[b, c_max]:
+        K[b, c_max] = thw
+    K[b, c_sum] += thw
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def ego_inputs(P: np.ndarray, V: np.ndarray, keys: np.ndarray, b: int, k: int
+               ) -> tuple[float, float, float, float, float]:
+    """What the ego's COMP sees: held V2V accel, radar v_P, own speed, radar gap, own accel."""
+    ego = int(P[b, P_EGO])
+    wkey = keys[b, 0]
+    zv, za = rand_n2(wkey, S_EGO_V, ego, k)
+    v_e = V[b, ego, V_V] + P[b, P_EGO_V_NOISE] * zv
+    a_e = V[b, ego, V_A] + P[b, P_EGO_A_NOISE] * za
+    return V[b, ego, V_HELD_A], V[b, ego, V_VP_MEAS], v_e, V[b, ego, V_GAP_MEAS], a_e
+
+
+# ------------------------------------------------------------------------- actuation
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def acm_step(P: np.ndarray, V: np.ndarray, b: int, j: int, a_des: float, dt: float) -> float:
+    """ACM: desired acceleration -> throttle/brake -> lagged forces -> actual acceleration.
+
+    The feed-forward inverts the longitudinal model (aerodynamic drag, rolling resistance,
+    power- and traction-limited drive force, friction-limited brake force); the drive and
+    brake forces then follow their commands through first-order lags (``P_LAG`` and
+    ``P_BRAKE_LAG`` hold ``1 - exp(-dt / tau)``).
+    """
+    m = P[b, P_MASS]
+    v = V[b, j, V_V]
+    d_max = P[b, P_D_MAX]
+    f_res = 0.5 * AIR_DENSITY * P[b, P_CDA] * v * v
+    if v > 0.01:
+        f_res += P[b, P_CRR] * m * GRAVITY
+    f_req = m * a_des + f_res
+    f_dmax = min(m * P[b, P_DRIVE_ACC], P[b, P_POWER] / max(v, 1.0))
+    f_bmax = m * d_max
+    throttle = min(1.0, max(0.0, f_req / f_dmax))
+    brake = min(1.0, max(0.0, -f_req / f_bmax))
+    fd = V[b, j, V_FD] + (throttle * f_dmax - V[b, j, V_FD]) * P[b, P_LAG]
+    fb = V[b, j, V_FB] + (brake * f_bmax - V[b, j, V_FB]) * P[b, P_BRAKE_LAG]
+    V[b, j, V_FD] = fd
+    V[b, j, V_FB] = fb
+    a = (fd - fb - f_res) / m
+    if a < -d_max:
+        a = -d_max
+    if v <= 0.0 and a < 0.0:
+        a = 0.0
+    return a
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def actuate_one(P: np.ndarray, A: np.ndarray, V: np.ndarray, K: np.ndarray, S: np.ndarray,
+                keys: np.ndarray, T: np.ndarray, b: int, k: int, dt: float, a_des_ego: float,
+                decim: int) -> None:
+    """Second half of step ``k``: COMP of the other followers, ACM, integration, metrics."""
+    n = int(P[b, P_N_VEH])
+    ego = int(P[b, P_EGO])
+    d = P[b, P_D_MAX]
+    if not np.isfinite(a_des_ego):
+        a_des_ego = -d  # fail safe: a non-finite command brakes
+    for j in range(1, n):
+        if j == ego:
+            a_des = min(max(a_des_ego, -d), 10.0)
+        else:
+            a_des = cacc_accel(V[b, j, V_HELD_A], V[b, j, V_VP_MEAS], V[b, j, V_V],
+                               V[b, j, V_GAP_MEAS], d, d)
+        V[b, j, V_A_DES] = a_des
+        V[b, j, V_A_PREV] = V[b, j, V_A]
+        V[b, j, V_A] = acm_step(P, V, b, j, a_des, dt)
+    if decim > 0 and k % decim == 0 and k // decim < T.shape[1]:
+        _record(P, A, V, keys, T, b, k, dt, decim)
+    for j in range(1, n):
+        a = V[b, j, V_A]
+        v = V[b, j, V_V]
+        v_new = v + a * dt
+        if v_new < 0.0:
+            a = -v / dt
+            v_new = 0.0
+            V[b, j, V_A] = a
+        V[b, j, V_X] += v * dt + 0.5 * a * dt * dt
+        V[b, j, V_V] = v_new
+        S[b, j, S_ACC_SQ] += a * a
+    a = V[b, ego, V_A]
+    jerk = (a - V[b, ego, V_A_PREV]) / dt
+    K[b, K_ACC_SQ] += a * a
+    K[b, K_JERK_SQ] += jerk * jerk
+    if -a > K[b, K_PEAK_DECEL]:
+        K[b, K_PEAK_DECEL] = -a
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def _record(P: np.ndarray, A: np.ndarray, V: np.ndarray, keys: np.ndarray, T: np.ndarray,
+            b: int, k: int, dt: float, decim: int) -> None:
+    ego = int(P[b, P_EGO])
+    t = k * dt
+    row = T[b, k // decim]
+    gap = V[b, ego - 1, V_X] - V[b, ego, V_X] - P[b, P_LENGTH]
+    _, vp_meas, ve_meas, gap_meas, ae_meas = ego_inputs(P, V, keys, b, k)
+    row[T_T] = t
+    row[T_GAP_TRUE] = gap
+    row[T_GAP_MEAS] = gap_meas
+    row[T_VP_TRUE] = V[b, ego - 1, V_V]
+    row[T_VP_MEAS] = vp_meas
+    row[T_AP_TRUE] = V[b, ego - 1, V_A]
+    row[T_VE] = V[b, ego, V_V]
+    row[T_VE_MEAS] = ve_meas
+    row[T_AE] = V[b, ego, V_A]
+    row[T_AE_MEAS] = ae_meas
+    row[T_A_DES] = V[b, ego, V_A_DES]
+    row[T_V2V_A] = V[b, ego, V_HELD_A]
+    age = t - V[b, ego, V_HELD_SEND_T]
+    row[T_V2V_AGE] = age
+    row[T_NO_COMM] = 1.0 if (V[b, ego, V_HELD_SEQ] == 0.0 or age > P[b, P_STALE]) else 0.0
+    row[T_HELD_TAMPERED] = V[b, ego, V_HELD_TAMPERED]
+    row[T_ATTACK] = 1.0 if attack_window(A, b, t, P[b, P_V2V_STEPS] * dt) else 0.0
+    row[T_THW] = gap / V[b, ego, V_V] if V[b, ego, V_V] >= MIN_SPEED_FOR_THW_MPS else np.nan
+
+
+# ------------------------------------------------------------------------- drivers
+LAW_CACC = 0
+LAW_ACC = 1
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM)
+def run_fused(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndarray,
+              R: np.ndarray, K: np.ndarray, S: np.ndarray, keys: np.ndarray,
+              lead: np.ndarray, T: np.ndarray, k0: int, k1: int, dt: float, decim: int,
+              law: int) -> None:
+    """Steps ``k0 .. k1-1`` of every scenario with the ego driven by a built-in law.
+
+    Scenarios are independent, so each runs its whole time span before the next (cache
+    friendly); the result is the same as stepping them side by side. ``law`` is
+    ``LAW_CACC`` or ``LAW_ACC`` (a code, not a function, so that the compiled kernel can be
+    cached on disk).
+    """
+    for b in range(P.shape[0]):
+        for k in range(k0, k1):
+            if not sense_one(P, A, V, Q, L, R, K, S, keys, lead, b, k, dt):
+                break
+            a_p, v_p, v_e, gap, _ = ego_inputs(P, V, keys, b, k)
+            d = P[b, P_D_MAX]
+            if law == LAW_ACC:
+                a_des = acc_accel(a_p, v_p, v_e, gap, d, d)
+            else:
+                a_des = cacc_accel(a_p, v_p, v_e, gap, d, d)
+            actuate_one(P, A, V, K, S, keys, T, b, k, dt, a_des, decim)
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM)
+def sense_all(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndarray,
+              R: np.ndarray, K: np.ndarray, S: np.ndarray, keys: np.ndarray,
+              lead: np.ndarray, OBS: np.ndarray, k: int, dt: float) -> None:
+    """First half of step ``k`` for the whole batch; fills the observation array ``OBS``."""
+    for b in range(P.shape[0]):
+        alive = sense_one(P, A, V, Q, L, R, K, S, keys, lead, b, k, dt)
+        ego = int(P[b, P_EGO])
+        a_p, v_p, v_e, gap, a_e = ego_inputs(P, V, keys, b, k)
+        t = k * dt
+        OBS[b, O_T] = t
+        OBS[b, O_GAP] = gap
+        OBS[b, O_VP] = v_p
+        OBS[b, O_VE] = v_e
+        OBS[b, O_AE] = a_e
+        OBS[b, O_V2V_A] = a_p
+        OBS[b, O_V2V_V] = V[b, ego, V_HELD_V]
+        OBS[b, O_V2V_SEND_T] = V[b, ego, V_HELD_SEND_T]
+        age = t - V[b, ego, V_HELD_SEND_T]
+        OBS[b, O_V2V_AGE] = age
+        OBS[b, O_NO_COMM] = 1.0 if (V[b, ego, V_HELD_SEQ] == 0.0 or age > P[b, P_STALE]) else 0.0
+        OBS[b, O_D_MAX] = P[b, P_D_MAX]
+        OBS[b, O_RADAR_NEW] = V[b, ego, V_RADAR_NEW]
+        OBS[b, O_MSG_NEW] = V[b, ego, V_MSG_NEW]
+        OBS[b, O_ALIVE] = 1.0 if alive else 0.0
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM)
+def actuate_all(P: np.ndarray, A: np.ndarray, V: np.ndarray, K: np.ndarray, S: np.ndarray,
+                keys: np.ndarray, T: np.ndarray, OBS: np.ndarray, a_des: np.ndarray,
+                radar_fast: np.ndarray, k: int, dt: float, decim: int) -> None:
+    """Second half of step ``k`` for the whole batch, the ego commanded by ``a_des``."""
+    for b in range(P.shape[0]):
+        if OBS[b, O_ALIVE] == 0.0:
+            continue
+        V[b, int(P[b, P_EGO]), V_RADAR_FAST] = radar_fast[b]
+        actuate_one(P, A, V, K, S, keys, T, b, k, dt, a_des[b], decim)

@@ -1,0 +1,284 @@
+"""Batch simulation of the closed loop: scenarios in, online metrics (and optional traces) out.
+
+A :class:`Scenario` is an environment, an attack (or none), a seed and optionally a recorded
+lead trace. :func:`simulate` packs a list of scenarios into the engine's batch arrays and runs
+them with one strategy. Each scenario's random numbers derive from its own seed material
+(``SeedSequence([seed, env.index, ...])``), so its result does not depend on what else shares
+the batch; the benign run and the attacked runs of one environment and seed see the same
+leader and the same sensor noise (common random numbers), which makes their difference the
+attack's effect alone.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from raccon.attacks.mechanisms import compile_attack
+from raccon.attacks.spec import AttackSpec
+from raccon.world import kernels
+from raccon.world import layout as lay
+from raccon.world.config import WorldConfig
+from raccon.world.control import G_MIN_M, T_GAP_CACC_S
+from raccon.world.environments import Environment
+from raccon.world.leader import LeaderTrajectory, generate_leader
+from raccon.world.strategies import Strategy
+
+ProgressFn = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One run: an environment, an attack (``None`` for benign), a seed, a lead trace."""
+
+    env: Environment
+    attack: AttackSpec | None = None
+    seed: int = 0
+    lead: LeaderTrajectory | None = None
+
+    @property
+    def attack_name(self) -> str:
+        return "benign" if self.attack is None else self.attack.name
+
+
+@dataclass
+class BatchResult:
+    """Raw engine output for a batch; :mod:`raccon.metrics` turns it into run summaries."""
+
+    scenarios: list[Scenario]
+    world: WorldConfig
+    strategy: str
+    duration_s: float
+    metrics: np.ndarray  # (B, N_K)
+    string: np.ndarray  # (B, N, N_S)
+    traces: np.ndarray | None  # (B, steps, N_T) float32
+    trace_dt_s: float
+    messages: np.ndarray | None  # (B, cap, N_L)
+    strategy_results: dict[str, Any] = field(default_factory=dict)
+
+    def message_log(self, b: int) -> np.ndarray:
+        """Every message addressed to scenario ``b``'s ego, in order of reception/drop."""
+        if self.messages is None:
+            raise ValueError("messages were not logged; pass log_messages=True")
+        return self.messages[b, : int(self.metrics[b, lay.K_LOG_N])]
+
+    def trace(self, b: int) -> np.ndarray:
+        if self.traces is None:
+            raise ValueError("traces were not recorded; pass record_traces=True")
+        n = int(np.ceil(min(self.metrics[b, lay.K_STEPS], self.traces.shape[1] * self._decim)
+                        / self._decim))
+        return self.traces[b, :n]
+
+    @property
+    def _decim(self) -> int:
+        return max(1, int(round(self.trace_dt_s / self.world.dt_s)))
+
+
+def world_key(seed: int, env: Environment) -> np.uint64:
+    return np.uint64(np.random.SeedSequence([seed, env.index, 0]).generate_state(1, np.uint64)[0])
+
+
+def attack_key(seed: int, env: Environment, attack_name: str) -> np.uint64:
+    tag = zlib.crc32(attack_name.encode("utf-8"))
+    ss = np.random.SeedSequence([seed, env.index, 2, tag])
+    return np.uint64(ss.generate_state(1, np.uint64)[0])
+
+
+def leader_rng(seed: int, env: Environment) -> np.random.Generator:
+    """The generator that draws the synthetic leader of ``env`` for ``seed``."""
+    return np.random.default_rng(np.random.SeedSequence([seed, env.index, 1]))
+
+
+def _lead_table(scenarios: Sequence[Scenario], duration_s: float, dt_s: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Stack the unique leader trajectories as (n_traj, 3, steps): position, speed, accel."""
+    n_steps = int(round(duration_s / dt_s))
+    cache: dict[Any, int] = {}
+    trajs: list[LeaderTrajectory] = []
+    index = np.empty(len(scenarios), dtype=np.int64)
+    for i, sc in enumerate(scenarios):
+        key: Any = ("gen", sc.env.name, sc.seed) if sc.lead is None else ("trace", id(sc.lead))
+        if key not in cache:
+            if sc.lead is None:
+                traj = generate_leader(sc.env, duration_s, leader_rng(sc.seed, sc.env), dt_s)
+            else:
+                traj = sc.lead
+                if abs(traj.dt_s - dt_s) > 1e-12:
+                    raise ValueError(f"lead trace {traj.source} has dt {traj.dt_s} s, the "
+                                     f"world runs at {dt_s} s")
+                if traj.n_steps < n_steps:
+                    raise ValueError(
+                        f"lead trace {traj.source} lasts {traj.duration_s:.1f} s, shorter than "
+                        f"the requested {duration_s:.1f} s")
+            cache[key] = len(trajs)
+            trajs.append(traj)
+        index[i] = cache[key]
+    lead = np.empty((len(trajs), 3, n_steps + 1))
+    for t, traj in enumerate(trajs):
+        m = min(traj.n_steps, n_steps + 1)
+        lead[t, 0, :m] = traj.position_m[:m]
+        lead[t, 1, :m] = traj.speed_mps[:m]
+        lead[t, 2, :m] = traj.accel_mps2[:m]
+        lead[t, :, m:] = lead[t, :, m - 1 : m]
+    return lead, index
+
+
+def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: float,
+                ego_gap: Callable[[float, float], float] | None = None) -> dict[str, np.ndarray]:
+    """Allocate and initialise the engine arrays for ``scenarios``."""
+    B = len(scenarios)
+    n = world.platoon_size
+    dt = world.dt_s
+    veh, sen, v2v = world.vehicle, world.sensors, world.v2v
+    lead, trace_idx = _lead_table(scenarios, duration_s, dt)
+    P = np.zeros((B, lay.N_P))
+    A = np.zeros((B, lay.N_A))
+    keys = np.zeros((B, 2), dtype=np.uint64)
+    V = np.zeros((B, n, lay.N_V))
+    brake_lag = veh.brake_lag_s if veh.brake_lag_s is not None else veh.lag_s
+    v2v_steps = max(1, int(round(1.0 / (v2v.rate_hz * dt))))
+    for b, sc in enumerate(scenarios):
+        env = sc.env
+        p = P[b]
+        p[lay.P_D_MAX] = env.d_max_mps2
+        p[lay.P_LAG] = 1.0 - np.exp(-dt / veh.lag_s)
+        p[lay.P_BRAKE_LAG] = 1.0 - np.exp(-dt / brake_lag)
+        p[lay.P_GAP_NOISE] = sen.gap_noise_m * env.radar_noise_factor
+        p[lay.P_SPEED_NOISE] = sen.speed_noise_mps * env.radar_noise_factor
+        p[lay.P_AR1] = 1.0 if sen.noise == "ar1" else 0.0
+        p[lay.P_RHO] = sen.ar1_rho
+        p[lay.P_GAP_OFFSET] = sen.gap_offset_m
+        p[lay.P_SPEED_OFFSET] = sen.speed_offset_mps
+        p[lay.P_RADAR_STEPS] = max(1, int(round(1.0 / (sen.radar_hz * dt))))
+        p[lay.P_RADAR_MAX_STEPS] = max(1, int(round(1.0 / (sen.radar_max_hz * dt))))
+        p[lay.P_EGO_V_NOISE] = sen.ego_speed_noise_mps
+        p[lay.P_EGO_A_NOISE] = sen.ego_accel_noise_mps2
+        p[lay.P_REP_A_OFFSET] = sen.reported_accel_offset_mps2
+        p[lay.P_REP_A_NOISE] = sen.reported_accel_noise_mps2
+        p[lay.P_V2V_STEPS] = v2v_steps
+        p[lay.P_LAT_MIN] = v2v.latency_min_s
+        p[lay.P_LAT_MAX] = v2v.latency_max_s
+        p[lay.P_LOSS] = v2v.loss_prob
+        p[lay.P_STALE] = v2v.staleness_s
+        p[lay.P_CAPACITY] = v2v.capacity_hz
+        p[lay.P_MASS] = veh.mass_kg
+        p[lay.P_CDA] = veh.cda_m2
+        p[lay.P_CRR] = veh.rolling_resistance
+        p[lay.P_POWER] = veh.power_w
+        p[lay.P_DRIVE_ACC] = veh.max_drive_accel_mps2
+        p[lay.P_LENGTH] = veh.length_m
+        p[lay.P_TRACE] = trace_idx[b]
+        p[lay.P_N_VEH] = n
+        p[lay.P_EGO] = world.ego
+        p[lay.P_T_END] = duration_s - 1e-9
+        A[b] = compile_attack(sc.attack)
+        keys[b, 0] = world_key(sc.seed, env)
+        keys[b, 1] = attack_key(sc.seed, env, sc.attack_name)
+        # initial state: everyone at the leader's speed, followers at the CACC gap
+        tr = trace_idx[b]
+        v0 = lead[tr, 1, 0]
+        x = lead[tr, 0, 0]
+        V[b, 0, lay.V_X] = x
+        V[b, 0, lay.V_V] = v0
+        for j in range(1, n):
+            gap0 = G_MIN_M + T_GAP_CACC_S * v0
+            if j == world.ego and ego_gap is not None:
+                gap0 = ego_gap(v0, env.d_max_mps2)
+            x = x - veh.length_m - gap0
+            V[b, j, lay.V_X] = x
+            V[b, j, lay.V_V] = v0
+            f_res = 0.5 * kernels.AIR_DENSITY * veh.cda_m2 * v0 * v0 + (
+                veh.rolling_resistance * veh.mass_kg * kernels.GRAVITY if v0 > 0.01 else 0.0)
+            V[b, j, lay.V_FD] = f_res  # cruising: drive force balances resistance
+            V[b, j, lay.V_HELD_ID] = -1.0
+            V[b, j, lay.V_NEXT_ARRIVAL] = np.inf
+            V[b, j, lay.V_LAST_RADAR] = -1e9
+        for j in range(n):
+            # stagger the send slots of the vehicles of the string
+            V[b, j, lay.V_PHASE] = (3 * j) % v2v_steps
+    K = np.zeros((B, lay.N_K))
+    for c in (lay.K_THW_MIN, lay.K_A_THW_MIN, lay.K_MIN_TTC, lay.K_MIN_GAP):
+        K[:, c] = np.inf
+    for c in (lay.K_THW_MAX, lay.K_A_THW_MAX):
+        K[:, c] = -np.inf
+    K[:, lay.K_DISC_IDX] = -1.0
+    K[:, lay.K_INJ_IDX] = -1.0
+    return dict(
+        P=P, A=A, V=V, keys=keys, lead=lead,
+        Q=np.zeros((B, n, lay.QUEUE_SLOTS, lay.N_M)),
+        R=np.zeros((B, lay.REPLAY_SLOTS, lay.N_R)),
+        K=K,
+        S=np.zeros((B, n, lay.N_S)),
+    )
+
+
+def simulate(
+    scenarios: Sequence[Scenario],
+    strategy: Strategy,
+    world: WorldConfig | None = None,
+    duration_s: float = 900.0,
+    *,
+    record_traces: bool = False,
+    trace_dt_s: float = 0.1,
+    log_messages: bool = False,
+    progress: ProgressFn | None = None,
+    chunk_steps: int = 2000,
+) -> BatchResult:
+    """Run ``scenarios`` for ``duration_s`` seconds with ``strategy`` driving the ego."""
+    world = world or WorldConfig()
+    if not scenarios:
+        raise ValueError("no scenario to simulate")
+    if not np.isfinite(duration_s) or duration_s <= 0:
+        raise ValueError(f"duration_s must be positive, got {duration_s!r}")
+    dt = world.dt_s
+    n_steps = int(round(duration_s / dt))
+    arr = build_batch(scenarios, world, duration_s, strategy.equilibrium_gap_m)
+    B = len(scenarios)
+    decim = max(1, int(round(trace_dt_s / dt))) if record_traces else 0
+    T = (np.full((B, n_steps // decim + 1, lay.N_T), np.nan, dtype=np.float64)
+         if record_traces else np.zeros((B, 0, lay.N_T)))
+    cap = int(duration_s * (world.v2v.rate_hz + 100.0)) + 64 if log_messages else 0
+    L = np.zeros((B, cap, lay.N_L))
+    P, A, V, Q, R, K, S, keys, lead = (arr[k] for k in ("P", "A", "V", "Q", "R", "K", "S",
+                                                          "keys", "lead"))
+    strategy.start(B, {"scenarios": list(scenarios), "world": world, "dt_s": dt})
+    done = 0
+    if strategy.law_code is not None:
+        for k0 in range(0, n_steps, chunk_steps):
+            k1 = min(n_steps, k0 + chunk_steps)
+            kernels.run_fused(P, A, V, Q, L, R, K, S, keys, lead, T, k0, k1, dt, decim,
+                              strategy.law_code)
+            done = k1
+            if progress is not None:
+                progress(done, n_steps)
+    else:
+        OBS = np.zeros((B, lay.N_O))
+        zeros = np.zeros(B)
+        for k in range(n_steps):
+            kernels.sense_all(P, A, V, Q, L, R, K, S, keys, lead, OBS, k, dt)
+            if not OBS[:, lay.O_ALIVE].any():
+                break
+            a_des = np.asarray(strategy.act(OBS), dtype=np.float64)
+            if a_des.shape != (B,):
+                raise ValueError(f"strategy {strategy.name} returned shape {a_des.shape}, "
+                                 f"expected ({B},)")
+            fast = strategy.radar_fast()
+            kernels.actuate_all(P, A, V, K, S, keys, T, OBS, a_des,
+                                zeros if fast is None else np.asarray(fast, np.float64),
+                                k, dt, decim)
+            if progress is not None and (k + 1) % chunk_steps == 0:
+                progress(k + 1, n_steps)
+    if progress is not None:
+        progress(n_steps, n_steps)
+    return BatchResult(
+        scenarios=list(scenarios), world=world, strategy=strategy.name,
+        duration_s=duration_s, metrics=K, string=S,
+        traces=T.astype(np.float32) if record_traces else None,
+        trace_dt_s=decim * dt if record_traces else 0.0,
+        messages=L if log_messages else None,
+        strategy_results=strategy.finish(),
+    )

@@ -1,0 +1,218 @@
+"""Recorded preceding-vehicle traces: CSV loader, CARMA and NGSIM loaders, specs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from raccon.world.leader import LeaderTrajectory
+from raccon.world.traces import (
+    accel_from_speed,
+    list_real_leaders,
+    load_carma,
+    load_csv_trace,
+    load_ngsim,
+    moving_average,
+    parse_lead_trace,
+)
+
+REAL_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
+
+
+@pytest.fixture
+def real_dir() -> Path:
+    if not REAL_DIR.is_dir():
+        pytest.skip(f"real data not available at {REAL_DIR}")
+    return REAL_DIR
+
+
+def write_csv(path: Path, header: str, rows: list[str]) -> Path:
+    path.write_text(header + "\n" + "\n".join(rows) + "\n")
+    return path
+
+
+@pytest.fixture
+def ramp_csv(tmp_path: Path) -> Path:
+    """Speed 2 + 0.5 t m/s sampled at 10 Hz, time starting at 5 s, no acceleration column."""
+    t = 5.0 + np.arange(21) * 0.1
+    rows = [f"{ti:.1f},{2.0 + 0.5 * (ti - 5.0):.4f}" for ti in t]
+    return write_csv(tmp_path / "ramp.csv", "time_s,speed_mps", rows)
+
+
+# --------------------------------------------------------------------------- CSV
+
+
+def test_csv_ramp_resampled_and_accel_derived(ramp_csv: Path) -> None:
+    traj = load_csv_trace(ramp_csv, dt_s=0.01)
+    assert isinstance(traj, LeaderTrajectory)
+    assert traj.dt_s == 0.01
+    assert traj.n_steps == 201  # 0 .. 2.0 s inclusive
+    t = traj.time_s
+    assert t[0] == 0.0
+    np.testing.assert_allclose(traj.speed_mps, 2.0 + 0.5 * t, atol=1e-9)
+    # constant acceleration survives central differences and the edge-normalised average
+    np.testing.assert_allclose(traj.accel_mps2, 0.5, atol=1e-9)
+    # trapezoidal integration of a linear speed is exact
+    np.testing.assert_allclose(traj.position_m, 2.0 * t + 0.25 * t**2, atol=1e-9)
+    assert traj.source == f"csv:{ramp_csv}"
+
+
+def test_csv_recorded_accel_is_interpolated(tmp_path: Path) -> None:
+    path = write_csv(
+        tmp_path / "a.csv",
+        "speed_mps,time_s,accel_mps2,comment",
+        ["10,0,0,x", "10.5,1,1,y", "11,2,0,z"],
+    )
+    traj = load_csv_trace(path, dt_s=0.5)
+    np.testing.assert_allclose(traj.speed_mps, [10, 10.25, 10.5, 10.75, 11])
+    np.testing.assert_allclose(traj.accel_mps2, [0, 0.5, 1, 0.5, 0])
+
+
+def test_csv_small_negative_speed_is_clipped(tmp_path: Path) -> None:
+    path = write_csv(tmp_path / "n.csv", "time_s,speed_mps", ["0,-0.2", "1,1.0"])
+    traj = load_csv_trace(path, dt_s=0.5)
+    assert traj.speed_mps[0] == 0.0
+    assert np.all(traj.speed_mps >= 0)
+
+
+@pytest.mark.parametrize(
+    ("header", "rows", "needle"),
+    [
+        ("time_s,velocity", ["0,1", "1,2"], "missing column 'speed_mps'"),
+        ("t,speed_mps", ["0,1", "1,2"], "missing column 'time_s'"),
+        ("time_s,speed_mps", ["0,1", "1,nan"], "not finite"),
+        ("time_s,speed_mps", ["0,1", "1,inf"], "not finite"),
+        ("time_s,speed_mps", ["0,1", "1,fast"], "not a number"),
+        ("time_s,speed_mps,accel_mps2", ["0,1,0", "1,2,nan"], "'accel_mps2'"),
+        ("time_s,speed_mps", ["0,1", "1,2", "1,3"], "strictly increasing"),
+        ("time_s,speed_mps", ["0,1", "2,2", "1,3"], "line 4"),
+        ("time_s,speed_mps", ["0,1", "1,-2"], "negative speed"),
+        ("time_s,speed_mps", ["0,1"], "at least 2"),
+    ],
+)
+def test_csv_errors_name_the_problem(
+    tmp_path: Path, header: str, rows: list[str], needle: str
+) -> None:
+    path = write_csv(tmp_path / "bad.csv", header, rows)
+    with pytest.raises(ValueError, match=needle) as info:
+        load_csv_trace(path)
+    assert str(path) in str(info.value)
+
+
+def test_csv_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="does not exist"):
+        load_csv_trace(tmp_path / "nope.csv")
+
+
+def test_csv_bad_dt(ramp_csv: Path) -> None:
+    with pytest.raises(ValueError, match="dt_s"):
+        load_csv_trace(ramp_csv, dt_s=0.0)
+
+
+def test_moving_average_keeps_constant_and_interior_ramp() -> None:
+    np.testing.assert_allclose(moving_average(np.full(10, 3.0), 5), 3.0)
+    ramp = np.arange(20.0)
+    np.testing.assert_allclose(moving_average(ramp, 5)[2:-2], ramp[2:-2])
+
+
+def test_accel_from_speed_of_sine() -> None:
+    t = np.arange(0.0, 60.0, 0.1)
+    speed = 10.0 + np.sin(2 * np.pi * 0.1 * t)
+    accel = accel_from_speed(t, speed, 0.1)
+    expected = 2 * np.pi * 0.1 * np.cos(2 * np.pi * 0.1 * t)
+    # the 0.5 s average barely attenuates 0.1 Hz
+    np.testing.assert_allclose(accel[5:-5], expected[5:-5], atol=0.01)
+
+
+# --------------------------------------------------------------------------- real data
+
+
+def test_carma_leader(real_dir: Path) -> None:
+    traj = load_carma(real_dir, 5)
+    assert traj.source == "carma:5:leader"
+    assert traj.dt_s == 0.01
+    assert np.all(np.isfinite(traj.speed_mps)) and np.all(np.isfinite(traj.accel_mps2))
+    assert 0.0 <= traj.speed_mps.min() and traj.speed_mps.max() < 30.0
+    assert traj.duration_s == pytest.approx(400.0, abs=0.1)
+    assert np.all(np.diff(traj.position_m) >= 0)
+
+
+def test_carma_rows_are_time_sorted(real_dir: Path) -> None:
+    # run 6 logs rows out of order; unsorted, the wheel speed jumps by 1.8 m/s in 0.1 s
+    traj = load_carma(real_dir, 6, dt_s=0.1)
+    assert traj.n_steps == 3000
+    assert np.max(np.abs(np.diff(traj.speed_mps))) < 1.0
+
+
+@pytest.mark.parametrize(("run", "vehicle"), [(9, "leader"), (10, "follower4")])
+def test_carma_vehicles_without_gps_speed_load(real_dir: Path, run: int, vehicle: str) -> None:
+    traj = load_carma(real_dir, run, vehicle, dt_s=0.1, accel_source="speed")
+    assert traj.source == f"carma:{run}:{vehicle}"
+    assert np.all(np.isfinite(traj.speed_mps)) and np.all(np.isfinite(traj.accel_mps2))
+
+
+def test_carma_errors(real_dir: Path, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="unknown CARMA run 7.*available runs: 5, 6"):
+        load_carma(real_dir, 7)
+    with pytest.raises(ValueError, match="unknown CARMA vehicle 'follower9'"):
+        load_carma(real_dir, 5, "follower9")
+    with pytest.raises(ValueError, match="no CARMA files"):
+        load_carma(tmp_path, 5)
+
+
+def test_ngsim_head(real_dir: Path) -> None:
+    traj = load_ngsim(real_dir, 1, dt_s=0.1)
+    with np.load(real_dir / "ngsim-i80" / "ngsim_i80_platoons.npz") as z:
+        v = z["lane1_v"][4]
+        a = z["lane1_a"][4]
+    assert traj.source == "ngsim:1:4"
+    np.testing.assert_allclose(traj.speed_mps, v)
+    np.testing.assert_allclose(traj.accel_mps2, a)
+
+
+def test_ngsim_errors(real_dir: Path, tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="unknown NGSIM lane 9.*available lanes: 1, 2, 3, 4"):
+        load_ngsim(real_dir, 9)
+    with pytest.raises(ValueError, match="row must be an integer in 0..4"):
+        load_ngsim(real_dir, 1, row=5)
+    with pytest.raises(ValueError, match="does not exist"):
+        load_ngsim(tmp_path, 1)
+
+
+def test_parse_lead_trace(real_dir: Path, ramp_csv: Path) -> None:
+    assert parse_lead_trace("carma:5", real_dir).source == "carma:5:leader"
+    assert parse_lead_trace("carma:5:follower2", real_dir).source == "carma:5:follower2"
+    assert parse_lead_trace("ngsim:2", real_dir).source == "ngsim:2:4"
+    assert parse_lead_trace("ngsim:2:1", real_dir, dt_s=0.1).source == "ngsim:2:1"
+    assert parse_lead_trace(str(ramp_csv), real_dir).source == f"csv:{ramp_csv}"
+    with pytest.raises(ValueError, match="run 'x' is not an integer"):
+        parse_lead_trace("carma:x", real_dir)
+    with pytest.raises(ValueError, match=r"expected ngsim:LANE\[:ROW\]"):
+        parse_lead_trace("ngsim:1:2:3", real_dir)
+
+
+def test_parse_lead_trace_without_real_dir(ramp_csv: Path) -> None:
+    assert parse_lead_trace(str(ramp_csv), None).n_steps == 201
+    for spec in ("carma:5", "ngsim:1"):
+        with pytest.raises(ValueError, match="--real DIR"):
+            parse_lead_trace(spec, None)
+
+
+def test_list_real_leaders(real_dir: Path) -> None:
+    leaders = list_real_leaders(real_dir, dt_s=0.1)
+    names = [name for name, _ in leaders]
+    assert names == [
+        *(f"carma:{r}:leader" for r in (5, 6, 9, 10, 12, 13)),
+        *(f"ngsim:{lane}:4" for lane in (1, 2, 3, 4)),
+    ]
+    assert all(traj.source == name for name, traj in leaders)
+    assert len(list_real_leaders(real_dir, dt_s=0.1, include_preceding=True)) == 6 * 4 + 4 * 4
+
+
+def test_list_real_leaders_errors(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="does not exist"):
+        list_real_leaders(tmp_path / "missing")
+    with pytest.raises(ValueError, match="no real traces"):
+        list_real_leaders(tmp_path)
