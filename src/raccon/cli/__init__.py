@@ -27,7 +27,7 @@ data_app = typer.Typer(no_args_is_help=True, help="Build and validate data sets.
 app.add_typer(data_app, name="data")
 
 console = Console(width=None if sys.stdout.isatty() else 160)
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)
 
 
 class UserError(Exception):

@@ -11,11 +11,12 @@ Defaults and where they come from:
   middle; ``--lag-s`` changes it, and attack impact depends strongly on it.
 * The closed loop of the CACC law with a first-order lag ``tau`` loses stability as ``tau``
   approaches ``(K_v + T_gap^C K_g) / K_g`` (about 0.79 s), so larger lags are refused.
-* Radar: range noise 0.10 m and range-rate noise 0.08 m/s (1 sigma), in line with long-range
-  automotive radar data sheets (e.g. Bosch LRR4: range accuracy +-0.12 m, speed +-0.12 m/s),
-  correlated in time (AR(1), rho 0.7 per sample) because tracker outputs are filtered, sampled
+* Radar: range noise 0.05 m and range-rate noise 0.05 m/s (1 sigma) on the tracker output,
+  within long-range automotive radar data sheets (e.g. Bosch LRR4: range accuracy +-0.12 m,
+  speed +-0.12 m/s, raw detections) once the tracker has filtered them, and therefore
+  correlated in time (AR(1), rho 0.9 per sample: a correlation time of about 0.4 s); sampled
   at 25 Hz normally (F_normal) and 100 Hz on request (F_max). Rain and snow multiply the noise
-  (``Environment.radar_noise_factor``).
+  (``Environment.radar_noise_factor``). White noise (``noise="white"``) flatters detectors.
 * V2V: 10 Hz Basic Safety Messages (SAE J2735/J2945/1), 10-30 ms latency, 2 % random loss
   (DSRC packet error rates at platooning distances), staleness limit 0.5 s (five periods).
 """
@@ -60,10 +61,10 @@ class VehicleConfig(_Spec):
 
 
 class SensorConfig(_Spec):
-    gap_noise_m: float = Field(0.10, ge=0)
-    speed_noise_mps: float = Field(0.08, ge=0)
+    gap_noise_m: float = Field(0.05, ge=0)
+    speed_noise_mps: float = Field(0.05, ge=0)
     noise: Literal["white", "ar1"] = "ar1"
-    ar1_rho: float = Field(0.7, ge=0, lt=1)
+    ar1_rho: float = Field(0.9, ge=0, lt=1)
     gap_offset_m: float = 0.0
     speed_offset_mps: float = 0.0
     radar_hz: float = Field(25.0, gt=0, le=100)

@@ -660,8 +660,9 @@ def sense_one(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.
     if V[b, ego, V_HELD_TAMPERED] != 0.0:
         K[b, K_HELD_TAMPERED] += 1.0
     d = P[b, P_D_MAX]
-    if V[b, ego, V_GAP_MEAS] <= g_safe_m(v_e, V[b, ego, V_VP_MEAS], d, d):
-        K[b, K_CA_MODE] += 1.0
+    if v_e >= MIN_SPEED_FOR_THW_MPS and V[b, ego, V_GAP_MEAS] <= g_safe_m(
+            v_e, V[b, ego, V_VP_MEAS], d, d):
+        K[b, K_CA_MODE] += 1.0  # counted while moving, like THW
     for j in range(1, n):
         gj = V[b, j - 1, V_X] - V[b, j, V_X] - length
         ev = V[b, j, V_V] - V[b, j - 1, V_V]

@@ -55,7 +55,7 @@ class BatchResult:
     duration_s: float
     metrics: np.ndarray  # (B, N_K)
     string: np.ndarray  # (B, N, N_S)
-    traces: np.ndarray | None  # (B, steps, N_T) float32
+    traces: np.ndarray | None  # (B, steps, N_T)
     trace_dt_s: float
     messages: np.ndarray | None  # (B, cap, N_L)
     strategy_results: dict[str, Any] = field(default_factory=dict)
@@ -277,7 +277,7 @@ def simulate(
     return BatchResult(
         scenarios=list(scenarios), world=world, strategy=strategy.name,
         duration_s=duration_s, metrics=K, string=S,
-        traces=T.astype(np.float32) if record_traces else None,
+        traces=T if record_traces else None,
         trace_dt_s=decim * dt if record_traces else 0.0,
         messages=L if log_messages else None,
         strategy_results=strategy.finish(),

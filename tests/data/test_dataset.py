@@ -1,0 +1,89 @@
+"""The benign data set: schema, contiguous-block splits, manifest and hashes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from raccon.data.dataset import SCHEMA, assign_blocks, build_dataset, load_manifest, read_split
+from raccon.world.environments import parse_env_list
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds")
+    envs = parse_env_list("highway-day-clear,city-night-snowy")
+    manifest = build_dataset(out, envs, minutes=5.0, seed=4)
+    return out, manifest
+
+
+def test_files_follow_the_schema(dataset) -> None:
+    out, manifest = dataset
+    assert set(manifest["files"]) == {"data/highway-day-clear.parquet",
+                                      "data/city-night-snowy.parquet"}
+    t = pq.read_table(out / "data/highway-day-clear.parquet")
+    assert t.column_names == list(SCHEMA)
+    assert t.num_rows == 30000  # 5 min at 100 Hz
+    time_s = t["time_s"].to_numpy()
+    np.testing.assert_allclose(np.diff(time_s), 0.01, atol=1e-9)
+    # the COMP output is what the CACC law gives on the logged inputs (before limits)
+    comp = t["comp_accel_mps2"].to_numpy()
+    assert np.isfinite(comp).all() and comp.max() <= 2.5 + 1e-6
+
+
+def test_splits_are_contiguous_blocks_with_the_paper_fractions(dataset) -> None:
+    out, manifest = dataset
+    labels = manifest["blocks"]["highway-day-clear"]
+    assert len(labels) == 10  # 300 s / 30 s
+    assert labels.count("test") == 2 and labels.count("val") == 1
+    t = pq.read_table(out / "data/highway-day-clear.parquet").to_pandas()
+    for block, rows in t.groupby("block"):
+        splits = set(rows["split"]) - {"guard"}
+        assert splits == {labels[block]}
+    guard = t[t["split"] == "guard"]
+    assert (guard["time_s"] % 30.0 < 2.0 + 1e-6).all()
+
+
+def test_manifest_records_provenance_and_detects_tampering(dataset) -> None:
+    out, manifest = dataset
+    assert manifest["seed"] == 4 and manifest["world"]["vehicle"]["lag_s"] == 0.3
+    assert len(manifest["content_sha256"]) == 64
+    load_manifest(out)  # intact
+    train = read_split(out, "train")
+    assert set(train["split"].to_pylist()) == {"train"}
+    target = out / "data/city-night-snowy.parquet"
+    data = target.read_bytes()
+    try:
+        target.write_bytes(data[:-10] + b"0123456789")
+        with pytest.raises(ValueError, match="does not match its manifest hash"):
+            load_manifest(out)
+    finally:
+        target.write_bytes(data)
+
+
+def test_build_is_reproducible(tmp_path, dataset) -> None:
+    _, manifest = dataset
+    again = build_dataset(tmp_path, parse_env_list("highway-day-clear,city-night-snowy"),
+                          minutes=5.0, seed=4)
+    assert again["content_sha256"] == manifest["content_sha256"]
+
+
+def test_assign_blocks_keeps_a_training_block() -> None:
+    rng = np.random.default_rng(0)
+    assert assign_blocks(1, rng) == ["train"]
+    labels = assign_blocks(2, rng)
+    assert "train" in labels
+    with pytest.raises(ValueError):
+        assign_blocks(0, rng)
+
+
+def test_corrupt_manifest_is_reported(tmp_path) -> None:
+    (tmp_path / "manifest.json").write_text("{not json")
+    with pytest.raises(ValueError, match="corrupt"):
+        load_manifest(tmp_path)
+    (tmp_path / "manifest.json").write_text(json.dumps({"schema_version": "other"}))
+    with pytest.raises(ValueError, match="schema"):
+        load_manifest(tmp_path)
