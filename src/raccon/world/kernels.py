@@ -54,19 +54,15 @@ from raccon.world.layout import (
     FREQ_CLUSTER,
     FREQ_CONTINUOUS,
     FREQ_DISCRETE,
-    K_A_ABOVE,
-    K_A_BAND,
     K_A_BELOW,
     K_A_LOW,
     K_A_THW_MAX,
     K_A_THW_MIN,
     K_A_THW_SUM,
-    K_ABOVE,
     K_ACC_SQ,
     K_ACCEPTED,
     K_AN_THW,
     K_ATTACK_STEPS,
-    K_BAND,
     K_BELOW,
     K_CA_MODE,
     K_COLLIDED,
@@ -141,6 +137,7 @@ from raccon.world.layout import (
     P_EGO_V_NOISE,
     P_GAP_NOISE,
     P_GAP_OFFSET,
+    P_INV_MASS,
     P_LAG,
     P_LAT_MAX,
     P_LAT_MIN,
@@ -208,9 +205,9 @@ from raccon.world.layout import (
     V_LAST_RADAR,
     V_MSG_NEW,
     V_NEXT_ARRIVAL,
+    V_NEXT_SEND,
     V_NG,
     V_NV,
-    V_PHASE,
     V_RADAR_FAST,
     V_RADAR_NEW,
     V_SEQ,
@@ -295,21 +292,25 @@ def rand_n(key: np.uint64, stream: int, veh: int, counter: int) -> float:
 
 
 # ------------------------------------------------------------------------- attacks
-@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
-def attack_window(A: np.ndarray, b: int, t: float, v2v_period_s: float) -> bool:
-    """Is the attack's window open at ``t``? (Used for metrics and injections.)"""
-    if A[b, A_ACTION] == ACT_NONE:
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM)
+def window_open(action: float, freq: float, start: float, end: float, period: float,
+                duration: float, t: float, v2v_period_s: float) -> bool:
+    """Is an attack's window open at ``t``? Discrete windows last one V2V period."""
+    if action == ACT_NONE or t < start or t >= end:
         return False
-    start = A[b, A_START]
-    if t < start or t >= A[b, A_END]:
-        return False
-    freq = A[b, A_FREQ]
     if freq == FREQ_CONTINUOUS:
         return True
-    phase = (t - start) % A[b, A_PERIOD]
+    phase = (t - start) % period
     if freq == FREQ_CLUSTER:
-        return phase < A[b, A_DURATION]
-    return phase < max(A[b, A_DURATION], v2v_period_s)
+        return phase < duration
+    return phase < max(duration, v2v_period_s)
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def attack_window(A: np.ndarray, b: int, t: float, v2v_period_s: float) -> bool:
+    """:func:`window_open` for the attack of scenario ``b``."""
+    return window_open(A[b, A_ACTION], A[b, A_FREQ], A[b, A_START], A[b, A_END],
+                       A[b, A_PERIOD], A[b, A_DURATION], t, v2v_period_s)
 
 
 @nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
@@ -573,208 +574,279 @@ def _send(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndar
             K[b, K_DROPPED] += 1.0
 
 
-# ------------------------------------------------------------------------- sensing
-@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
-def sense_one(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndarray,
-              R: np.ndarray, K: np.ndarray, S: np.ndarray, keys: np.ndarray,
-              lead: np.ndarray, b: int, k: int, dt: float) -> bool:
-    """First half of step ``k`` for scenario ``b``; returns whether it is still running."""
-    t = k * dt
-    if K[b, K_COLLIDED] != 0.0 or t >= P[b, P_T_END]:
-        return False
-    n = int(P[b, P_N_VEH])
-    ego = int(P[b, P_EGO])
-    length = P[b, P_LENGTH]
-    tr = int(P[b, P_TRACE])
-    V[b, 0, V_X] = lead[tr, 0, k]
-    V[b, 0, V_V] = lead[tr, 1, k]
-    V[b, 0, V_A] = lead[tr, 2, k]
-    v2v_period_s = P[b, P_V2V_STEPS] * dt
-    # collisions
-    for j in range(1, n):
-        gap = V[b, j - 1, V_X] - V[b, j, V_X] - length
-        if gap <= 0.0:
-            K[b, K_COLLIDED] = 1.0
-            K[b, K_COLLISION_T] = t
-            K[b, K_COLLIDED_VEH] = j
-            return False
-    # V2V
-    period = int(P[b, P_V2V_STEPS])
-    for j in range(n - 1):
-        if (k - int(V[b, j, V_PHASE])) % period == 0:
-            _send(P, A, V, Q, L, R, K, keys, b, k, t, j, ego, v2v_period_s)
-    action = A[b, A_ACTION]
-    if action == ACT_INJECT or action == ACT_REPLAY or action == ACT_FLOOD:
-        _inject(P, A, V, Q, R, K, keys, b, k, t, ego, v2v_period_s)
-    wkey = keys[b, 0]
-    rho = P[b, P_RHO]
-    innov = math.sqrt(1.0 - rho * rho) if P[b, P_AR1] != 0.0 else 1.0
-    for j in range(1, n):
-        V[b, j, V_MSG_NEW] = 0.0
-        if V[b, j, V_NEXT_ARRIVAL] <= t + 1e-9:
-            _deliver(P, V, Q, L, K, b, j, t, j == ego)
-        # radar of vehicle j looking at j - 1
-        steps = P[b, P_RADAR_MAX_STEPS] if V[b, j, V_RADAR_FAST] != 0.0 else P[b, P_RADAR_STEPS]
-        V[b, j, V_RADAR_NEW] = 0.0
-        if k == 0 or k - V[b, j, V_LAST_RADAR] >= steps:
-            V[b, j, V_LAST_RADAR] = k
-            zg, zv = rand_n2(wkey, S_RADAR_GAP, j, k)
-            if P[b, P_AR1] != 0.0 and k > 0:
-                V[b, j, V_NG] = rho * V[b, j, V_NG] + innov * P[b, P_GAP_NOISE] * zg
-                V[b, j, V_NV] = rho * V[b, j, V_NV] + innov * P[b, P_SPEED_NOISE] * zv
-            else:
-                V[b, j, V_NG] = P[b, P_GAP_NOISE] * zg
-                V[b, j, V_NV] = P[b, P_SPEED_NOISE] * zv
-            gap = V[b, j - 1, V_X] - V[b, j, V_X] - length
-            V[b, j, V_GAP_MEAS] = gap + V[b, j, V_NG] + P[b, P_GAP_OFFSET]
-            V[b, j, V_VP_MEAS] = V[b, j - 1, V_V] + V[b, j, V_NV] + P[b, P_SPEED_OFFSET]
-            V[b, j, V_RADAR_NEW] = 1.0
-    # metrics on the true state of the ego
-    gap = V[b, ego - 1, V_X] - V[b, ego, V_X] - length
-    v_e = V[b, ego, V_V]
-    v_p = V[b, ego - 1, V_V]
-    in_attack = attack_window(A, b, t, v2v_period_s)
-    K[b, K_STEPS] += 1.0
-    if in_attack:
-        K[b, K_ATTACK_STEPS] += 1.0
-    if gap < K[b, K_MIN_GAP]:
-        K[b, K_MIN_GAP] = gap
-    if v_e > v_p + 1e-6:
-        ttc = gap / (v_e - v_p)
-        if ttc < K[b, K_MIN_TTC]:
-            K[b, K_MIN_TTC] = ttc
-    if v_e >= MIN_SPEED_FOR_THW_MPS:
-        thw = gap / v_e
-        _thw_update(K, b, thw, K_N_THW, K_BELOW, K_BAND, K_ABOVE, K_THW_MIN, K_THW_MAX,
-                    K_THW_SUM)
-        if in_attack:
-            _thw_update(K, b, thw, K_AN_THW, K_A_BELOW, K_A_BAND, K_A_ABOVE, K_A_THW_MIN,
-                        K_A_THW_MAX, K_A_THW_SUM)
-    else:
-        K[b, K_N_LOW] += 1.0
-        if in_attack:
-            K[b, K_A_LOW] += 1.0
-    held_seq = V[b, ego, V_HELD_SEQ]
-    if held_seq == 0.0 or t - V[b, ego, V_HELD_SEND_T] > P[b, P_STALE]:
-        K[b, K_NO_COMM] += 1.0
-    if V[b, ego, V_HELD_TAMPERED] != 0.0:
-        K[b, K_HELD_TAMPERED] += 1.0
-    d = P[b, P_D_MAX]
-    if v_e >= MIN_SPEED_FOR_THW_MPS and V[b, ego, V_GAP_MEAS] <= g_safe_m(
-            v_e, V[b, ego, V_VP_MEAS], d, d):
-        K[b, K_CA_MODE] += 1.0  # counted while moving, like THW
-    for j in range(1, n):
-        gj = V[b, j - 1, V_X] - V[b, j, V_X] - length
-        ev = V[b, j, V_V] - V[b, j - 1, V_V]
-        es = gj - (G_MIN_M + T_GAP_CACC_S * V[b, j, V_V])
-        S[b, j, S_SPEED_ERR_SQ] += ev * ev
-        S[b, j, S_SPACING_ERR_SQ] += es * es
-    return True
-
-
-@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
-def _thw_update(K: np.ndarray, b: int, thw: float, c_n: int, c_below: int, c_band: int,
-                c_above: int, c_min: int, c_max: int, c_sum: int) -> None:
-    K[b, c_n] += 1.0
+# ------------------------------------------------------------------------- stepping
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM)
+def thw_band(thw: float) -> int:
+    """0 below 0.55 s, 1 in 0.55-0.75 s, 2 above."""
     if thw < THW_LOW_S:
-        K[b, c_below] += 1.0
-    elif thw <= THW_HIGH_S:
-        K[b, c_band] += 1.0
-    else:
-        K[b, c_above] += 1.0
-    if thw < K[b, c_min]:
-        K[b, c_min] = thw
-    if thw > K[b, c_max]:
-        K[b, c_max] = thw
-    K[b, c_sum] += thw
+        return 0
+    if thw <= THW_HIGH_S:
+        return 1
+    return 2
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM)
+def acm_accel(v: float, a_des: float, fd: float, fb: float, mass: float, inv_mass: float,
+              cda: float, crr: float, power: float, drive_acc: float, d_max: float,
+              alpha_drive: float, alpha_brake: float) -> tuple[float, float, float]:
+    """ACM: desired acceleration -> throttle/brake -> lagged forces -> actual acceleration.
+
+    The feed-forward inverts the longitudinal model (aerodynamic drag, rolling resistance,
+    power- and traction-limited drive force, friction-limited brake force); the drive and
+    brake forces then follow their commands through first-order lags (``alpha = 1 -
+    exp(-dt / tau)``). Returns the acceleration and the new drive and brake forces (N).
+    """
+    f_res = 0.5 * AIR_DENSITY * cda * v * v
+    if v > 0.01:
+        f_res += crr * mass * GRAVITY
+    f_req = mass * a_des + f_res
+    f_dmax = min(mass * drive_acc, power / max(v, 1.0))
+    f_bmax = mass * d_max
+    throttle = min(1.0, max(0.0, f_req / f_dmax))
+    brake = min(1.0, max(0.0, -f_req / f_bmax))
+    fd = fd + (throttle * f_dmax - fd) * alpha_drive
+    fb = fb + (brake * f_bmax - fb) * alpha_brake
+    a = (fd - fb - f_res) * inv_mass
+    if a < -d_max:
+        a = -d_max
+    if v <= 0.0 and a < 0.0:
+        a = 0.0
+    return a, fd, fb
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM)
+def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndarray,
+            R: np.ndarray, K: np.ndarray, S: np.ndarray, keys: np.ndarray, lead: np.ndarray,
+            T: np.ndarray, OBS: np.ndarray, a_ext: np.ndarray, radar_fast: np.ndarray,
+            k0: int, k1: int, dt: float, decim: int, law: int, phase: int) -> None:
+    """Advance every scenario through control steps ``k0 .. k1-1``.
+
+    ``phase`` selects what runs: ``PHASE_BOTH`` runs whole steps with the ego driven by the
+    built-in ``law`` (fused runs: each scenario runs its whole span before the next, which
+    is cache friendly and gives the same result as stepping them side by side);
+    ``PHASE_SENSE`` runs the first half of step ``k0`` and fills ``OBS``; ``PHASE_ACT``
+    runs the second half with the ego commanded by ``a_ext`` (Python strategies).
+
+    The step's first half: the leader moves along its trace, collisions are checked,
+    vehicles send and receive V2V messages, the attacker acts on the ego's link, radars
+    sample, and the online metrics are updated from the true state. The second half: COMP
+    of the other followers, the ACM of every follower, integration, comfort metrics.
+    The body is written out here, not split into helpers that take arrays, because numba
+    reference-counts array arguments at every call and that costs more than the physics.
+    """
+    for b in range(P.shape[0]):
+        n = int(P[b, P_N_VEH])
+        ego = int(P[b, P_EGO])
+        length = P[b, P_LENGTH]
+        tr = int(P[b, P_TRACE])
+        d = P[b, P_D_MAX]
+        wkey = keys[b, 0]
+        period = P[b, P_V2V_STEPS]
+        v2v_period_s = period * dt
+        stale = P[b, P_STALE]
+        t_end = P[b, P_T_END]
+        rho = P[b, P_RHO]
+        ar1 = P[b, P_AR1] != 0.0
+        innov = math.sqrt(1.0 - rho * rho) if ar1 else 1.0
+        sig_g = P[b, P_GAP_NOISE]
+        sig_v = P[b, P_SPEED_NOISE]
+        action = A[b, A_ACTION]
+        a_freq = A[b, A_FREQ]
+        a_start = A[b, A_START]
+        a_end = A[b, A_END]
+        a_period = A[b, A_PERIOD]
+        a_dur = A[b, A_DURATION]
+        injects = action == ACT_INJECT or action == ACT_REPLAY or action == ACT_FLOOD
+        mass = P[b, P_MASS]
+        inv_mass = P[b, P_INV_MASS]
+        cda = P[b, P_CDA]
+        crr = P[b, P_CRR]
+        power = P[b, P_POWER]
+        drive_acc = P[b, P_DRIVE_ACC]
+        alpha_d = P[b, P_LAG]
+        alpha_b = P[b, P_BRAKE_LAG]
+        inv_dt = 1.0 / dt
+        for k in range(k0, k1):
+            t = k * dt
+            if phase != PHASE_ACT:
+                # ---------------------------------------------------------- sense
+                alive = K[b, K_COLLIDED] == 0.0 and t < t_end
+                if alive:
+                    V[b, 0, V_X] = lead[tr, 0, k]
+                    V[b, 0, V_V] = lead[tr, 1, k]
+                    V[b, 0, V_A] = lead[tr, 2, k]
+                    for j in range(1, n):
+                        if V[b, j - 1, V_X] - V[b, j, V_X] - length <= 0.0:
+                            K[b, K_COLLIDED] = 1.0
+                            K[b, K_COLLISION_T] = t
+                            K[b, K_COLLIDED_VEH] = j
+                            alive = False
+                            break
+                if not alive:
+                    if phase == PHASE_SENSE:
+                        OBS[b, O_ALIVE] = 0.0
+                    break
+                for j in range(n - 1):
+                    if k >= V[b, j, V_NEXT_SEND]:
+                        V[b, j, V_NEXT_SEND] += period
+                        _send(P, A, V, Q, L, R, K, keys, b, k, t, j, ego, v2v_period_s)
+                if injects:
+                    _inject(P, A, V, Q, R, K, keys, b, k, t, ego, v2v_period_s)
+                for j in range(1, n):
+                    V[b, j, V_MSG_NEW] = 0.0
+                    if V[b, j, V_NEXT_ARRIVAL] <= t + 1e-9:
+                        _deliver(P, V, Q, L, K, b, j, t, j == ego)
+                    # radar of vehicle j looking at j - 1
+                    steps = (P[b, P_RADAR_MAX_STEPS] if V[b, j, V_RADAR_FAST] != 0.0
+                             else P[b, P_RADAR_STEPS])
+                    V[b, j, V_RADAR_NEW] = 0.0
+                    if k - V[b, j, V_LAST_RADAR] >= steps:
+                        first = V[b, j, V_LAST_RADAR] < 0.0
+                        V[b, j, V_LAST_RADAR] = k
+                        zg, zv = rand_n2(wkey, S_RADAR_GAP, j, k)
+                        if ar1 and not first:
+                            V[b, j, V_NG] = rho * V[b, j, V_NG] + innov * sig_g * zg
+                            V[b, j, V_NV] = rho * V[b, j, V_NV] + innov * sig_v * zv
+                        else:
+                            V[b, j, V_NG] = sig_g * zg
+                            V[b, j, V_NV] = sig_v * zv
+                        gap_j = V[b, j - 1, V_X] - V[b, j, V_X] - length
+                        V[b, j, V_GAP_MEAS] = gap_j + V[b, j, V_NG] + P[b, P_GAP_OFFSET]
+                        V[b, j, V_VP_MEAS] = (V[b, j - 1, V_V] + V[b, j, V_NV]
+                                              + P[b, P_SPEED_OFFSET])
+                        V[b, j, V_RADAR_NEW] = 1.0
+                # metrics on the true state of the ego
+                gap = V[b, ego - 1, V_X] - V[b, ego, V_X] - length
+                v_e = V[b, ego, V_V]
+                v_p = V[b, ego - 1, V_V]
+                in_attack = window_open(action, a_freq, a_start, a_end, a_period, a_dur, t,
+                                        v2v_period_s)
+                K[b, K_STEPS] += 1.0
+                if in_attack:
+                    K[b, K_ATTACK_STEPS] += 1.0
+                if gap < K[b, K_MIN_GAP]:
+                    K[b, K_MIN_GAP] = gap
+                if v_e > v_p + 1e-6:
+                    ttc = gap / (v_e - v_p)
+                    if ttc < K[b, K_MIN_TTC]:
+                        K[b, K_MIN_TTC] = ttc
+                if v_e >= MIN_SPEED_FOR_THW_MPS:
+                    thw = gap / v_e
+                    band = thw_band(thw)
+                    K[b, K_N_THW] += 1.0
+                    K[b, K_BELOW + band] += 1.0
+                    K[b, K_THW_MIN] = min(K[b, K_THW_MIN], thw)
+                    K[b, K_THW_MAX] = max(K[b, K_THW_MAX], thw)
+                    K[b, K_THW_SUM] += thw
+                    if in_attack:
+                        K[b, K_AN_THW] += 1.0
+                        K[b, K_A_BELOW + band] += 1.0
+                        K[b, K_A_THW_MIN] = min(K[b, K_A_THW_MIN], thw)
+                        K[b, K_A_THW_MAX] = max(K[b, K_A_THW_MAX], thw)
+                        K[b, K_A_THW_SUM] += thw
+                    if V[b, ego, V_GAP_MEAS] <= g_safe_m(v_e, V[b, ego, V_VP_MEAS], d, d):
+                        K[b, K_CA_MODE] += 1.0  # counted while moving, like THW
+                else:
+                    K[b, K_N_LOW] += 1.0
+                    if in_attack:
+                        K[b, K_A_LOW] += 1.0
+                age = t - V[b, ego, V_HELD_SEND_T]
+                no_comm = V[b, ego, V_HELD_SEQ] == 0.0 or age > stale
+                if no_comm:
+                    K[b, K_NO_COMM] += 1.0
+                if V[b, ego, V_HELD_TAMPERED] != 0.0:
+                    K[b, K_HELD_TAMPERED] += 1.0
+                for j in range(1, n):
+                    gj = V[b, j - 1, V_X] - V[b, j, V_X] - length
+                    ev = V[b, j, V_V] - V[b, j - 1, V_V]
+                    es = gj - (G_MIN_M + T_GAP_CACC_S * V[b, j, V_V])
+                    S[b, j, S_SPEED_ERR_SQ] += ev * ev
+                    S[b, j, S_SPACING_ERR_SQ] += es * es
+            # ---------------------------------------------------------- the ego's inputs
+            zv, za = rand_n2(wkey, S_EGO_V, ego, k)
+            a_p_in = V[b, ego, V_HELD_A]
+            v_p_in = V[b, ego, V_VP_MEAS]
+            gap_in = V[b, ego, V_GAP_MEAS]
+            v_e_in = V[b, ego, V_V] + P[b, P_EGO_V_NOISE] * zv
+            if phase == PHASE_SENSE:
+                OBS[b, O_T] = t
+                OBS[b, O_GAP] = gap_in
+                OBS[b, O_VP] = v_p_in
+                OBS[b, O_VE] = v_e_in
+                OBS[b, O_AE] = V[b, ego, V_A] + P[b, P_EGO_A_NOISE] * za
+                OBS[b, O_V2V_A] = a_p_in
+                OBS[b, O_V2V_V] = V[b, ego, V_HELD_V]
+                OBS[b, O_V2V_SEND_T] = V[b, ego, V_HELD_SEND_T]
+                age = t - V[b, ego, V_HELD_SEND_T]
+                OBS[b, O_V2V_AGE] = age
+                OBS[b, O_NO_COMM] = 1.0 if (V[b, ego, V_HELD_SEQ] == 0.0 or age > stale) else 0.0
+                OBS[b, O_D_MAX] = d
+                OBS[b, O_RADAR_NEW] = V[b, ego, V_RADAR_NEW]
+                OBS[b, O_MSG_NEW] = V[b, ego, V_MSG_NEW]
+                OBS[b, O_ALIVE] = 1.0
+                continue
+            if phase == PHASE_ACT:
+                if OBS[b, O_ALIVE] == 0.0:
+                    break
+                V[b, ego, V_RADAR_FAST] = radar_fast[b]
+                a_des_ego = a_ext[b]
+            elif law == LAW_ACC:
+                a_des_ego = acc_accel(a_p_in, v_p_in, v_e_in, gap_in, d, d)
+            else:
+                a_des_ego = cacc_accel(a_p_in, v_p_in, v_e_in, gap_in, d, d)
+            # ---------------------------------------------------------- actuate
+            if not np.isfinite(a_des_ego):
+                a_des_ego = -d  # fail safe: a non-finite command brakes
+            for j in range(1, n):
+                if j == ego:
+                    a_des = min(max(a_des_ego, -d), 10.0)
+                else:
+                    a_des = cacc_accel(V[b, j, V_HELD_A], V[b, j, V_VP_MEAS], V[b, j, V_V],
+                                       V[b, j, V_GAP_MEAS], d, d)
+                V[b, j, V_A_DES] = a_des
+                V[b, j, V_A_PREV] = V[b, j, V_A]
+                a_j, fd, fb = acm_accel(V[b, j, V_V], a_des, V[b, j, V_FD], V[b, j, V_FB], mass,
+                                        inv_mass, cda, crr, power, drive_acc, d, alpha_d,
+                                        alpha_b)
+                V[b, j, V_A] = a_j
+                V[b, j, V_FD] = fd
+                V[b, j, V_FB] = fb
+            if decim > 0 and k % decim == 0 and k // decim < T.shape[1]:
+                _record(P, A, V, keys, T, b, k, dt, decim)
+            for j in range(1, n):
+                a_j = V[b, j, V_A]
+                v_j = V[b, j, V_V]
+                v_new = v_j + a_j * dt
+                if v_new < 0.0:
+                    a_j = -v_j * inv_dt
+                    v_new = 0.0
+                    V[b, j, V_A] = a_j
+                V[b, j, V_X] += v_j * dt + 0.5 * a_j * dt * dt
+                V[b, j, V_V] = v_new
+                S[b, j, S_ACC_SQ] += a_j * a_j
+            a_e = V[b, ego, V_A]
+            jerk = (a_e - V[b, ego, V_A_PREV]) * inv_dt
+            K[b, K_ACC_SQ] += a_e * a_e
+            K[b, K_JERK_SQ] += jerk * jerk
+            if -a_e > K[b, K_PEAK_DECEL]:
+                K[b, K_PEAK_DECEL] = -a_e
 
 
 @nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
 def ego_inputs(P: np.ndarray, V: np.ndarray, keys: np.ndarray, b: int, k: int
                ) -> tuple[float, float, float, float, float]:
-    """What the ego's COMP sees: held V2V accel, radar v_P, own speed, radar gap, own accel."""
+    """What the ego's COMP sees: held V2V accel, radar v_P, own speed, radar gap, own accel.
+
+    The same draws as in :func:`advance` (counter-based), for the trace recorder.
+    """
     ego = int(P[b, P_EGO])
-    wkey = keys[b, 0]
-    zv, za = rand_n2(wkey, S_EGO_V, ego, k)
+    zv, za = rand_n2(keys[b, 0], S_EGO_V, ego, k)
     v_e = V[b, ego, V_V] + P[b, P_EGO_V_NOISE] * zv
-    a_e = V[b, ego, V_A] + P[b, P_EGO_A_NOISE] * za
+    a_e = V[b, ego, V_A_PREV] + P[b, P_EGO_A_NOISE] * za
     return V[b, ego, V_HELD_A], V[b, ego, V_VP_MEAS], v_e, V[b, ego, V_GAP_MEAS], a_e
 
 
-# ------------------------------------------------------------------------- actuation
-@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
-def acm_step(P: np.ndarray, V: np.ndarray, b: int, j: int, a_des: float, dt: float) -> float:
-    """ACM: desired acceleration -> throttle/brake -> lagged forces -> actual acceleration.
-
-    The feed-forward inverts the longitudinal model (aerodynamic drag, rolling resistance,
-    power- and traction-limited drive force, friction-limited brake force); the drive and
-    brake forces then follow their commands through first-order lags (``P_LAG`` and
-    ``P_BRAKE_LAG`` hold ``1 - exp(-dt / tau)``).
-    """
-    m = P[b, P_MASS]
-    v = V[b, j, V_V]
-    d_max = P[b, P_D_MAX]
-    f_res = 0.5 * AIR_DENSITY * P[b, P_CDA] * v * v
-    if v > 0.01:
-        f_res += P[b, P_CRR] * m * GRAVITY
-    f_req = m * a_des + f_res
-    f_dmax = min(m * P[b, P_DRIVE_ACC], P[b, P_POWER] / max(v, 1.0))
-    f_bmax = m * d_max
-    throttle = min(1.0, max(0.0, f_req / f_dmax))
-    brake = min(1.0, max(0.0, -f_req / f_bmax))
-    fd = V[b, j, V_FD] + (throttle * f_dmax - V[b, j, V_FD]) * P[b, P_LAG]
-    fb = V[b, j, V_FB] + (brake * f_bmax - V[b, j, V_FB]) * P[b, P_BRAKE_LAG]
-    V[b, j, V_FD] = fd
-    V[b, j, V_FB] = fb
-    a = (fd - fb - f_res) / m
-    if a < -d_max:
-        a = -d_max
-    if v <= 0.0 and a < 0.0:
-        a = 0.0
-    return a
-
-
-@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
-def actuate_one(P: np.ndarray, A: np.ndarray, V: np.ndarray, K: np.ndarray, S: np.ndarray,
-                keys: np.ndarray, T: np.ndarray, b: int, k: int, dt: float, a_des_ego: float,
-                decim: int) -> None:
-    """Second half of step ``k``: COMP of the other followers, ACM, integration, metrics."""
-    n = int(P[b, P_N_VEH])
-    ego = int(P[b, P_EGO])
-    d = P[b, P_D_MAX]
-    if not np.isfinite(a_des_ego):
-        a_des_ego = -d  # fail safe: a non-finite command brakes
-    for j in range(1, n):
-        if j == ego:
-            a_des = min(max(a_des_ego, -d), 10.0)
-        else:
-            a_des = cacc_accel(V[b, j, V_HELD_A], V[b, j, V_VP_MEAS], V[b, j, V_V],
-                               V[b, j, V_GAP_MEAS], d, d)
-        V[b, j, V_A_DES] = a_des
-        V[b, j, V_A_PREV] = V[b, j, V_A]
-        V[b, j, V_A] = acm_step(P, V, b, j, a_des, dt)
-    if decim > 0 and k % decim == 0 and k // decim < T.shape[1]:
-        _record(P, A, V, keys, T, b, k, dt, decim)
-    for j in range(1, n):
-        a = V[b, j, V_A]
-        v = V[b, j, V_V]
-        v_new = v + a * dt
-        if v_new < 0.0:
-            a = -v / dt
-            v_new = 0.0
-            V[b, j, V_A] = a
-        V[b, j, V_X] += v * dt + 0.5 * a * dt * dt
-        V[b, j, V_V] = v_new
-        S[b, j, S_ACC_SQ] += a * a
-    a = V[b, ego, V_A]
-    jerk = (a - V[b, ego, V_A_PREV]) / dt
-    K[b, K_ACC_SQ] += a * a
-    K[b, K_JERK_SQ] += jerk * jerk
-    if -a > K[b, K_PEAK_DECEL]:
-        K[b, K_PEAK_DECEL] = -a
-
-
-@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM)
 def _record(P: np.ndarray, A: np.ndarray, V: np.ndarray, keys: np.ndarray, T: np.ndarray,
             b: int, k: int, dt: float, decim: int) -> None:
     ego = int(P[b, P_EGO])
@@ -802,70 +874,8 @@ def _record(P: np.ndarray, A: np.ndarray, V: np.ndarray, keys: np.ndarray, T: np
     row[T_THW] = gap / V[b, ego, V_V] if V[b, ego, V_V] >= MIN_SPEED_FOR_THW_MPS else np.nan
 
 
-# ------------------------------------------------------------------------- drivers
 LAW_CACC = 0
 LAW_ACC = 1
-
-
-@nb.njit(cache=True, error_model="numpy", fastmath=_FM)
-def run_fused(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndarray,
-              R: np.ndarray, K: np.ndarray, S: np.ndarray, keys: np.ndarray,
-              lead: np.ndarray, T: np.ndarray, k0: int, k1: int, dt: float, decim: int,
-              law: int) -> None:
-    """Steps ``k0 .. k1-1`` of every scenario with the ego driven by a built-in law.
-
-    Scenarios are independent, so each runs its whole time span before the next (cache
-    friendly); the result is the same as stepping them side by side. ``law`` is
-    ``LAW_CACC`` or ``LAW_ACC`` (a code, not a function, so that the compiled kernel can be
-    cached on disk).
-    """
-    for b in range(P.shape[0]):
-        for k in range(k0, k1):
-            if not sense_one(P, A, V, Q, L, R, K, S, keys, lead, b, k, dt):
-                break
-            a_p, v_p, v_e, gap, _ = ego_inputs(P, V, keys, b, k)
-            d = P[b, P_D_MAX]
-            if law == LAW_ACC:
-                a_des = acc_accel(a_p, v_p, v_e, gap, d, d)
-            else:
-                a_des = cacc_accel(a_p, v_p, v_e, gap, d, d)
-            actuate_one(P, A, V, K, S, keys, T, b, k, dt, a_des, decim)
-
-
-@nb.njit(cache=True, error_model="numpy", fastmath=_FM)
-def sense_all(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndarray,
-              R: np.ndarray, K: np.ndarray, S: np.ndarray, keys: np.ndarray,
-              lead: np.ndarray, OBS: np.ndarray, k: int, dt: float) -> None:
-    """First half of step ``k`` for the whole batch; fills the observation array ``OBS``."""
-    for b in range(P.shape[0]):
-        alive = sense_one(P, A, V, Q, L, R, K, S, keys, lead, b, k, dt)
-        ego = int(P[b, P_EGO])
-        a_p, v_p, v_e, gap, a_e = ego_inputs(P, V, keys, b, k)
-        t = k * dt
-        OBS[b, O_T] = t
-        OBS[b, O_GAP] = gap
-        OBS[b, O_VP] = v_p
-        OBS[b, O_VE] = v_e
-        OBS[b, O_AE] = a_e
-        OBS[b, O_V2V_A] = a_p
-        OBS[b, O_V2V_V] = V[b, ego, V_HELD_V]
-        OBS[b, O_V2V_SEND_T] = V[b, ego, V_HELD_SEND_T]
-        age = t - V[b, ego, V_HELD_SEND_T]
-        OBS[b, O_V2V_AGE] = age
-        OBS[b, O_NO_COMM] = 1.0 if (V[b, ego, V_HELD_SEQ] == 0.0 or age > P[b, P_STALE]) else 0.0
-        OBS[b, O_D_MAX] = P[b, P_D_MAX]
-        OBS[b, O_RADAR_NEW] = V[b, ego, V_RADAR_NEW]
-        OBS[b, O_MSG_NEW] = V[b, ego, V_MSG_NEW]
-        OBS[b, O_ALIVE] = 1.0 if alive else 0.0
-
-
-@nb.njit(cache=True, error_model="numpy", fastmath=_FM)
-def actuate_all(P: np.ndarray, A: np.ndarray, V: np.ndarray, K: np.ndarray, S: np.ndarray,
-                keys: np.ndarray, T: np.ndarray, OBS: np.ndarray, a_des: np.ndarray,
-                radar_fast: np.ndarray, k: int, dt: float, decim: int) -> None:
-    """Second half of step ``k`` for the whole batch, the ego commanded by ``a_des``."""
-    for b in range(P.shape[0]):
-        if OBS[b, O_ALIVE] == 0.0:
-            continue
-        V[b, int(P[b, P_EGO]), V_RADAR_FAST] = radar_fast[b]
-        actuate_one(P, A, V, K, S, keys, T, b, k, dt, a_des[b], decim)
+PHASE_BOTH = 0
+PHASE_SENSE = 1
+PHASE_ACT = 2

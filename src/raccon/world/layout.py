@@ -40,7 +40,8 @@ P_N_VEH = 28
 P_EGO = 29
 P_WIND = 30
 P_T_END = 31
-N_P = 32
+P_INV_MASS = 32
+N_P = 33
 
 # ---- attack A[b, :]
 A_ACTION = 0  # ACT_*
@@ -89,7 +90,7 @@ V_A = 2
 V_FD = 3  # lagged drive force (N)
 V_FB = 4  # lagged brake force (N)
 V_SEQ = 5  # last sequence number this vehicle sent
-V_PHASE = 6  # send phase (steps)
+V_NEXT_SEND = 6  # control step of this vehicle's next V2V broadcast
 # receiver state of vehicle j (messages from j-1)
 V_HELD_A = 7
 V_HELD_V = 8

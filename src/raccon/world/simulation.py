@@ -166,6 +166,7 @@ def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: f
         p[lay.P_STALE] = v2v.staleness_s
         p[lay.P_CAPACITY] = v2v.capacity_hz
         p[lay.P_MASS] = veh.mass_kg
+        p[lay.P_INV_MASS] = 1.0 / veh.mass_kg
         p[lay.P_CDA] = veh.cda_m2
         p[lay.P_CRR] = veh.rolling_resistance
         p[lay.P_POWER] = veh.power_w
@@ -199,7 +200,7 @@ def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: f
             V[b, j, lay.V_LAST_RADAR] = -1e9
         for j in range(n):
             # stagger the send slots of the vehicles of the string
-            V[b, j, lay.V_PHASE] = (3 * j) % v2v_steps
+            V[b, j, lay.V_NEXT_SEND] = (3 * j) % v2v_steps
     K = np.zeros((B, lay.N_K))
     for c in (lay.K_THW_MIN, lay.K_A_THW_MIN, lay.K_MIN_TTC, lay.K_MIN_GAP):
         K[:, c] = np.inf
@@ -246,30 +247,30 @@ def simulate(
     P, A, V, Q, R, K, S, keys, lead = (arr[k] for k in ("P", "A", "V", "Q", "R", "K", "S",
                                                           "keys", "lead"))
     strategy.start(B, {"scenarios": list(scenarios), "world": world, "dt_s": dt})
-    done = 0
+    OBS = np.zeros((B, lay.N_O))
+    a_ext = np.zeros(B)
+    fast = np.zeros(B)
     if strategy.law_code is not None:
         for k0 in range(0, n_steps, chunk_steps):
             k1 = min(n_steps, k0 + chunk_steps)
-            kernels.run_fused(P, A, V, Q, L, R, K, S, keys, lead, T, k0, k1, dt, decim,
-                              strategy.law_code)
-            done = k1
+            kernels.advance(P, A, V, Q, L, R, K, S, keys, lead, T, OBS, a_ext, fast, k0, k1,
+                            dt, decim, strategy.law_code, kernels.PHASE_BOTH)
             if progress is not None:
-                progress(done, n_steps)
+                progress(k1, n_steps)
     else:
-        OBS = np.zeros((B, lay.N_O))
-        zeros = np.zeros(B)
         for k in range(n_steps):
-            kernels.sense_all(P, A, V, Q, L, R, K, S, keys, lead, OBS, k, dt)
+            kernels.advance(P, A, V, Q, L, R, K, S, keys, lead, T, OBS, a_ext, fast, k, k + 1,
+                            dt, decim, 0, kernels.PHASE_SENSE)
             if not OBS[:, lay.O_ALIVE].any():
                 break
             a_des = np.asarray(strategy.act(OBS), dtype=np.float64)
             if a_des.shape != (B,):
                 raise ValueError(f"strategy {strategy.name} returned shape {a_des.shape}, "
                                  f"expected ({B},)")
-            fast = strategy.radar_fast()
-            kernels.actuate_all(P, A, V, K, S, keys, T, OBS, a_des,
-                                zeros if fast is None else np.asarray(fast, np.float64),
-                                k, dt, decim)
+            want_fast = strategy.radar_fast()
+            fast[:] = 0.0 if want_fast is None else want_fast
+            kernels.advance(P, A, V, Q, L, R, K, S, keys, lead, T, OBS, a_des, fast, k, k + 1,
+                            dt, decim, 0, kernels.PHASE_ACT)
             if progress is not None and (k + 1) % chunk_steps == 0:
                 progress(k + 1, n_steps)
     if progress is not None:
