@@ -102,8 +102,8 @@ def print_runs(runs: Sequence[dict[str, Any]], title: str) -> None:
     envs_seen = {r["env"] for r in runs}
     table = Table(title=title)
     if len(envs_seen) <= 1:
-        cols = ("env", "attack", "strategy", "collision", "min THW s", "<0.55 %", "0.55-0.75 %",
-                ">0.75 %", "min TTC s", "severity")
+        cols: tuple[str, ...] = ("env", "attack", "strategy", "collision", "min THW s",
+                                 "<0.55 %", "0.55-0.75 %", ">0.75 %", "min TTC s", "severity")
         for c in cols:
             table.add_column(c)
         for r in runs:
@@ -115,10 +115,9 @@ def print_runs(runs: Sequence[dict[str, Any]], title: str) -> None:
                 _f(thw["above_pct"], 1), _f(r["min_ttc_s"], 1), r["severity"])
     else:
         cols = ("attack", "strategy", "envs", "collisions", "min THW s", "mean <0.55 %",
-                "mean >0.75 %", "worst severity")
+                "mean >0.75 %", "severe runs")
         for c in cols:
             table.add_column(c)
-        order = ["non-effective", "negligible", "benign", "severe"]
         groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
         for r in runs:
             groups.setdefault((r["attack"], r["strategy"]), []).append(r)
@@ -126,12 +125,12 @@ def print_runs(runs: Sequence[dict[str, Any]], title: str) -> None:
             mins = [r["thw"]["min_s"] for r in rs if r["thw"]["min_s"] is not None]
             below = [r["thw"]["below_pct"] for r in rs if r["thw"]["below_pct"] is not None]
             above = [r["thw"]["above_pct"] for r in rs if r["thw"]["above_pct"] is not None]
-            worst = max((r["severity"] for r in rs), key=order.index)
+            severe = sum(r["severity"] == "severe" for r in rs)
             table.add_row(attack, strategy, str(len({r["env"] for r in rs})),
                           str(sum(r["collision"] for r in rs)),
                           _f(min(mins) if mins else None),
                           _f(sum(below) / len(below) if below else None, 1),
-                          _f(sum(above) / len(above) if above else None, 1), worst)
+                          _f(sum(above) / len(above) if above else None, 1), str(severe))
     console.print(table)
 
 

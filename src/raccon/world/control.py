@@ -119,7 +119,7 @@ class Controller:
 
 
 @nb.njit(cache=False)
-def _batch_impl(law, a, vp, ve, g, de, dp):  # type: ignore[no-untyped-def]
+def _batch_impl(law, a, vp, ve, g, de, dp):
     out = np.empty(a.shape[0])
     for i in range(a.shape[0]):
         out[i] = law(a[i], vp[i], ve[i], g[i], de[i], dp[i])

@@ -23,7 +23,7 @@ Sources for the defaults:
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -78,7 +78,7 @@ class Environment(BaseModel):
         return d
 
 
-_TERRAIN = {
+_TERRAIN: dict[str, dict[str, Any]] = {
     # speed limit, signal spacing, red-light probability, stop-and-go waves/min, hard brakes/min
     "highway": dict(speed_limit_mps=29.0, signal_spacing_m=None, red_light_prob=0.0,
                     stop_and_go_rate_per_min=0.05, hard_brake_rate_per_min=0.04),
@@ -87,7 +87,7 @@ _TERRAIN = {
     "city": dict(speed_limit_mps=13.9, signal_spacing_m=250.0, red_light_prob=0.5,
                  stop_and_go_rate_per_min=0.4, hard_brake_rate_per_min=0.1),
 }
-_WEATHER = {
+_WEATHER: dict[str, dict[str, Any]] = {
     # friction, speed factor, wind gust std, radar noise factor, comfort accel scale
     "clear": dict(friction_mu=0.9, speed_factor=1.0, wind_gust_std_mps=0.5,
                   radar_noise_factor=1.0, comfort=1.0),
@@ -98,7 +98,7 @@ _WEATHER = {
     "snowy": dict(friction_mu=0.3, speed_factor=0.7, wind_gust_std_mps=1.5,
                   radar_noise_factor=2.0, comfort=0.6),
 }
-_TIME = {
+_TIME: dict[str, dict[str, Any]] = {
     "day": dict(speed_factor=1.0, hard_brake_scale=1.0, comfort=1.0),
     "night": dict(speed_factor=0.95, hard_brake_scale=1.4, comfort=0.9),
 }
@@ -112,24 +112,24 @@ def _build() -> dict[str, Environment]:
             for weather in WEATHERS:
                 t, w, n = _TERRAIN[terrain], _WEATHER[weather], _TIME[time_of_day]
                 name = f"{terrain}-{time_of_day}-{weather}"
-                comfort = float(w["comfort"]) * float(n["comfort"])  # type: ignore[arg-type]
+                comfort = float(w["comfort"]) * float(n["comfort"])
                 envs[name] = Environment(
                     name=name,
                     index=index,
                     terrain=terrain,
                     weather=weather,
                     time_of_day=time_of_day,
-                    friction_mu=w["friction_mu"],  # type: ignore[arg-type]
-                    speed_limit_mps=t["speed_limit_mps"],  # type: ignore[arg-type]
-                    speed_factor=float(w["speed_factor"]) * float(n["speed_factor"]),  # type: ignore[arg-type]
-                    signal_spacing_m=t["signal_spacing_m"],  # type: ignore[arg-type]
-                    red_light_prob=t["red_light_prob"],  # type: ignore[arg-type]
-                    stop_and_go_rate_per_min=t["stop_and_go_rate_per_min"],  # type: ignore[arg-type]
-                    hard_brake_rate_per_min=float(t["hard_brake_rate_per_min"])  # type: ignore[arg-type]
+                    friction_mu=w["friction_mu"],
+                    speed_limit_mps=t["speed_limit_mps"],
+                    speed_factor=float(w["speed_factor"]) * float(n["speed_factor"]),
+                    signal_spacing_m=t["signal_spacing_m"],
+                    red_light_prob=t["red_light_prob"],
+                    stop_and_go_rate_per_min=t["stop_and_go_rate_per_min"],
+                    hard_brake_rate_per_min=float(t["hard_brake_rate_per_min"])
                     * float(n["hard_brake_scale"]),
                     emergency_brake_share=0.15,
-                    wind_gust_std_mps=w["wind_gust_std_mps"],  # type: ignore[arg-type]
-                    radar_noise_factor=w["radar_noise_factor"],  # type: ignore[arg-type]
+                    wind_gust_std_mps=w["wind_gust_std_mps"],
+                    radar_noise_factor=w["radar_noise_factor"],
                     comfort_accel_mps2=2.4 * comfort,
                     comfort_decel_mps2=2.5 * comfort,
                 )
