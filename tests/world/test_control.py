@@ -82,7 +82,9 @@ def test_batch_controller_matches_scalar() -> None:
     gap = rng.uniform(0, 40, n)
     out = CONTROLLERS["cacc"](a_p, v_p, v_e, gap, 8.0, 8.0)
     ref = [cacc_accel(*x, 8.0, 8.0) for x in zip(a_p, v_p, v_e, gap, strict=True)]
-    np.testing.assert_array_equal(out, ref)
+    # equal to rounding: numba may fuse a multiply-add differently once the law is inlined
+    # into another caller
+    np.testing.assert_allclose(out, ref, rtol=1e-14, atol=1e-14)
 
 
 def test_register_controller_rejects_duplicates_and_plain_functions() -> None:

@@ -104,7 +104,7 @@ class _StepStrategy(LawStrategy):
         return np.where(obs[:, lay.O_T] >= 10.0 - 1e-9, 1.0, 0.0)
 
 
-def test_python_step_path_matches_fused_path_bit_for_bit() -> None:
+def test_python_step_path_matches_fused_path() -> None:
     attack = AttackSpec(name="c", operation="mutation", frequency="cluster", period_s=20,
                         duration_s=5, start_s=10, bias={"kind": "random", "low": -2, "high": 2},
                         mechanism="mitm")
@@ -112,7 +112,9 @@ def test_python_step_path_matches_fused_path_bit_for_bit() -> None:
           for a in (None, attack)]
     fused = simulate(sc, make_strategy("naive_cacc"), duration_s=60.0)
     stepped = simulate(sc, LawStrategy("cacc"), duration_s=60.0)
-    np.testing.assert_array_equal(fused.metrics, stepped.metrics)
+    # the same world code; the law's last bits can differ where numba fuses a multiply-add
+    # in one compiled context and not the other, so equality is to rounding
+    np.testing.assert_allclose(fused.metrics, stepped.metrics, rtol=1e-12, atol=1e-9)
 
 
 def test_seeds_reproduce_and_differ() -> None:

@@ -123,6 +123,9 @@ class AttackSpec(_Spec):
                 raise ValueError("a cluster attack needs duration_s")
             if self.duration_s >= self.period_s:  # type: ignore[operator]
                 raise ValueError("a cluster attack needs duration_s < period_s")
+        if self.frequency == "discrete" and self.duration_s is not None and (
+                self.duration_s >= self.period_s):  # type: ignore[operator]
+            raise ValueError("a discrete attack needs duration_s < period_s")
         if self.frequency == "continuous" and (self.period_s is not None
                                                or self.duration_s is not None):
             raise ValueError("a continuous attack takes no period_s or duration_s")
@@ -144,7 +147,7 @@ class AttackSpec(_Spec):
         if self.bias is None:
             return "instability"
         m = self.bias.mean()
-        if self.bias.kind in ("constant", "linear", "random") and not math.isclose(m, 0.0):
+        if self.bias.kind in ("constant", "linear", "random") and abs(m) > 1e-12:
             return "collision" if m > 0 else "efficiency"
         return "instability"
 
@@ -198,7 +201,10 @@ def load_campaign(path: str | Path) -> Campaign:
     p = Path(path)
     if not p.is_file():
         raise CampaignError(f"campaign file not found: {p}")
-    text = p.read_text(encoding="utf-8", errors="strict")
+    try:
+        text = p.read_text(encoding="utf-8", errors="strict")
+    except UnicodeDecodeError as err:
+        raise CampaignError(f"campaign file {p} is not UTF-8 text: {err}") from None
     try:
         if p.suffix.lower() in (".yaml", ".yml"):
             data = yaml.safe_load(text)

@@ -70,6 +70,7 @@ from raccon.world.layout import (
     K_COLLISION_T,
     K_DISC_IDX,
     K_DROPPED,
+    K_FAB_SEQ,
     K_FLOOD_PKTS,
     K_HELD_TAMPERED,
     K_INJ_IDX,
@@ -462,13 +463,12 @@ def _deliver(P: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndarray, K: np.n
 
 @nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
 def _inject(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, R: np.ndarray,
-            K: np.ndarray, keys: np.ndarray, b: int, k: int, t: float, ego: int,
+            K: np.ndarray, keys: np.ndarray, b: int, k: int, t: float, dt: float, ego: int,
             v2v_period_s: float) -> None:
     """Fabricated messages on the ego's link: fabrication, masquerade, replay, flooding."""
     action = A[b, A_ACTION]
     if action != ACT_INJECT and action != ACT_REPLAY and action != ACT_FLOOD:
         return
-    dt = t / k if k > 0 else 0.01
     pred = ego - 1
     if action == ACT_FLOOD:
         if not attack_window(A, b, t, v2v_period_s):
@@ -496,7 +496,13 @@ def _inject(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, R: np.nd
     true_v = V[b, pred, V_V]
     accel = true_a
     speed = true_v
-    seq = V[b, pred, V_SEQ] + A[b, A_SEQ_JUMP]
+    if action == ACT_FLOOD:
+        # a burst repeats the same forged message: one sequence number per genuine one
+        seq = V[b, pred, V_SEQ] + A[b, A_SEQ_JUMP]
+    else:
+        # ahead of the genuine stream, never reusing a number the attacker already sent
+        seq = max(V[b, pred, V_SEQ] + A[b, A_SEQ_JUMP], K[b, K_FAB_SEQ] + 1.0)
+        K[b, K_FAB_SEQ] = seq
     if action == ACT_REPLAY:
         old_seq = int(V[b, pred, V_SEQ] - round(A[b, A_DELAY] / v2v_period_s))
         if old_seq < 1 or V[b, pred, V_SEQ] - old_seq >= REPLAY_SLOTS:
@@ -691,7 +697,7 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
                         V[b, j, V_NEXT_SEND] += period
                         _send(P, A, V, Q, L, R, K, keys, b, k, t, j, ego, v2v_period_s)
                 if injects:
-                    _inject(P, A, V, Q, R, K, keys, b, k, t, ego, v2v_period_s)
+                    _inject(P, A, V, Q, R, K, keys, b, k, t, dt, ego, v2v_period_s)
                 for j in range(1, n):
                     V[b, j, V_MSG_NEW] = 0.0
                     if V[b, j, V_NEXT_ARRIVAL] <= t + 1e-9:

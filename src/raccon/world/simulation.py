@@ -217,6 +217,18 @@ def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: f
     )
 
 
+def _log_capacity(A: np.ndarray, world: WorldConfig, duration_s: float) -> int:
+    """Rows for the ego's message log: genuine messages plus the most an attacker injects."""
+    inject = 0.0
+    for row in A:
+        action = row[lay.A_ACTION]
+        if action in (lay.ACT_INJECT, lay.ACT_REPLAY):
+            inject = max(inject, row[lay.A_RATE])
+        elif action == lay.ACT_FLOOD and row[lay.A_SPOOF]:
+            inject = max(inject, 1.0 / world.dt_s)  # one spoofed packet a control step
+    return int(duration_s * (world.v2v.rate_hz + inject) * 1.05) + 64
+
+
 def simulate(
     scenarios: Sequence[Scenario],
     strategy: Strategy,
@@ -242,7 +254,7 @@ def simulate(
     decim = max(1, int(round(trace_dt_s / dt))) if record_traces else 0
     T = (np.full((B, n_steps // decim + 1, lay.N_T), np.nan, dtype=np.float64)
          if record_traces else np.zeros((B, 0, lay.N_T)))
-    cap = int(duration_s * (world.v2v.rate_hz + 100.0)) + 64 if log_messages else 0
+    cap = _log_capacity(arr["A"], world, duration_s) if log_messages else 0
     L = np.zeros((B, cap, lay.N_L))
     P, A, V, Q, R, K, S, keys, lead = (arr[k] for k in ("P", "A", "V", "Q", "R", "K", "S",
                                                           "keys", "lead"))
