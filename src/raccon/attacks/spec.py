@@ -13,7 +13,6 @@ the field; see :func:`load_campaign`.
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Any, Literal
 
