@@ -51,6 +51,8 @@ SCHEMA: dict[str, tuple[pa.DataType, str]] = {
     "accel_e_mps2": (pa.float32(), "ego acceleration from the IMU (noisy)"),
     "v2v_age_s": (pa.float32(), "age of the held V2V message"),
     "no_comm": (pa.bool_(), "no fresh V2V message is held"),
+    "radar_new": (pa.bool_(), "the radar delivered a new sample this step"),
+    "v2v_seq": (pa.int64(), "sequence number of the held V2V message (0: none yet)"),
     # COMP output and the ego's response
     "comp_accel_mps2": (pa.float32(), "COMP output: desired ego acceleration"),
     "response_accel_mps2": (pa.float32(), "actual ego acceleration after the ACM"),
@@ -154,6 +156,8 @@ def build_dataset(
                 "block": pa.array(block),
                 "split": pa.array(split.tolist(), pa.string()),
                 "no_comm": pa.array(tr[:, lay.T_NO_COMM] > 0.5),
+                "radar_new": pa.array(tr[:, lay.T_RADAR_NEW] > 0.5),
+                "v2v_seq": pa.array(tr[:, lay.T_HELD_SEQ].astype(np.int64)),
             }
             for name, col in _FROM_TRACE.items():
                 typ = SCHEMA[name][0]

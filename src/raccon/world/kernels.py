@@ -115,6 +115,7 @@ from raccon.world.layout import (
     O_AE,
     O_ALIVE,
     O_D_MAX,
+    O_ENV,
     O_GAP,
     O_MSG_NEW,
     O_NO_COMM,
@@ -123,6 +124,7 @@ from raccon.world.layout import (
     O_V2V_A,
     O_V2V_AGE,
     O_V2V_SEND_T,
+    O_V2V_SEQ,
     O_V2V_V,
     O_VE,
     O_VP,
@@ -136,6 +138,7 @@ from raccon.world.layout import (
     P_EGO,
     P_EGO_A_NOISE,
     P_EGO_V_NOISE,
+    P_ENV,
     P_GAP_NOISE,
     P_GAP_OFFSET,
     P_INV_MASS,
@@ -180,8 +183,10 @@ from raccon.world.layout import (
     T_ATTACK,
     T_GAP_MEAS,
     T_GAP_TRUE,
+    T_HELD_SEQ,
     T_HELD_TAMPERED,
     T_NO_COMM,
+    T_RADAR_NEW,
     T_T,
     T_THW,
     T_V2V_A,
@@ -789,6 +794,8 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
                 OBS[b, O_D_MAX] = d
                 OBS[b, O_RADAR_NEW] = V[b, ego, V_RADAR_NEW]
                 OBS[b, O_MSG_NEW] = V[b, ego, V_MSG_NEW]
+                OBS[b, O_V2V_SEQ] = V[b, ego, V_HELD_SEQ]
+                OBS[b, O_ENV] = P[b, P_ENV]
                 OBS[b, O_ALIVE] = 1.0
                 continue
             if phase == PHASE_ACT:
@@ -878,6 +885,8 @@ def _record(P: np.ndarray, A: np.ndarray, V: np.ndarray, keys: np.ndarray, T: np
     row[T_HELD_TAMPERED] = V[b, ego, V_HELD_TAMPERED]
     row[T_ATTACK] = 1.0 if attack_window(A, b, t, P[b, P_V2V_STEPS] * dt) else 0.0
     row[T_THW] = gap / V[b, ego, V_V] if V[b, ego, V_V] >= MIN_SPEED_FOR_THW_MPS else np.nan
+    row[T_RADAR_NEW] = V[b, ego, V_RADAR_NEW]
+    row[T_HELD_SEQ] = V[b, ego, V_HELD_SEQ]
 
 
 LAW_CACC = 0

@@ -41,7 +41,8 @@ P_EGO = 29
 P_WIND = 30
 P_T_END = 31
 P_INV_MASS = 32
-N_P = 33
+P_ENV = 33  # environment index
+N_P = 34
 
 # ---- attack A[b, :]
 A_ACTION = 0  # ACT_*
@@ -234,7 +235,9 @@ O_RADAR_NEW = 10
 O_MSG_NEW = 11
 O_ALIVE = 12
 O_V2V_SEND_T = 13
-N_O = 14
+O_V2V_SEQ = 14
+O_ENV = 15
+N_O = 16
 
 # ---- trace T[b, step, :] (decimated)
 T_T = 0
@@ -254,10 +257,13 @@ T_NO_COMM = 13
 T_HELD_TAMPERED = 14
 T_ATTACK = 15
 T_THW = 16
-N_T = 17
+T_RADAR_NEW = 17
+T_HELD_SEQ = 18
+N_T = 19
 TRACE_COLUMNS = (
     "time_s", "gap_true_m", "gap_m", "speed_p_true_mps", "speed_p_mps", "accel_p_true_mps2",
     "speed_e_true_mps", "speed_e_mps", "accel_e_true_mps2", "accel_e_mps2", "comp_accel_mps2",
     "v2v_accel_mps2", "v2v_age_s", "no_comm", "held_tampered", "attack_active", "thw_s",
+    "radar_new", "v2v_seq",
 )
 assert len(TRACE_COLUMNS) == N_T

@@ -167,6 +167,7 @@ def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: f
         p[lay.P_CAPACITY] = v2v.capacity_hz
         p[lay.P_MASS] = veh.mass_kg
         p[lay.P_INV_MASS] = 1.0 / veh.mass_kg
+        p[lay.P_ENV] = env.index
         p[lay.P_CDA] = veh.cda_m2
         p[lay.P_CRR] = veh.rolling_resistance
         p[lay.P_POWER] = veh.power_w
