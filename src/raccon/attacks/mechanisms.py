@@ -112,7 +112,8 @@ class MitmParams(MechanismParams):
 
 # ---------------------------------------------------------------- encoding helpers
 _BIAS = {"constant": lay.BIAS_CONSTANT, "linear": lay.BIAS_LINEAR,
-         "sinusoidal": lay.BIAS_SINUSOIDAL, "random": lay.BIAS_RANDOM}
+         "sinusoidal": lay.BIAS_SINUSOIDAL, "random": lay.BIAS_RANDOM,
+         "floor": lay.BIAS_FLOOR, "scale": lay.BIAS_SCALE}
 _FREQ = {"continuous": lay.FREQ_CONTINUOUS, "cluster": lay.FREQ_CLUSTER,
          "discrete": lay.FREQ_DISCRETE}
 

@@ -43,9 +43,10 @@ class _Spec(BaseModel):
 
 
 class Bias(_Spec):
-    """``constant``: b; ``linear``: b*t; ``sinusoidal``: b*sin(f*t); ``random``: U[low, high]."""
+    """``constant``: +b; ``linear``: +b*t; ``sinusoidal``: +b*sin(f*t); ``random``: +U[low, high];
+    ``floor``: max(true, b) (hides braking harder than b); ``scale``: b*true."""
 
-    kind: Literal["constant", "linear", "sinusoidal", "random"]
+    kind: Literal["constant", "linear", "sinusoidal", "random", "floor", "scale"]
     b: float | None = None
     f: float | None = None
     low: float | None = None
@@ -54,7 +55,7 @@ class Bias(_Spec):
     @model_validator(mode="after")
     def _check(self) -> Bias:
         need = {"constant": ("b",), "linear": ("b",), "sinusoidal": ("b", "f"),
-                "random": ("low", "high")}[self.kind]
+                "random": ("low", "high"), "floor": ("b",), "scale": ("b",)}[self.kind]
         for name in need:
             if getattr(self, name) is None:
                 raise ValueError(f"bias kind {self.kind!r} needs the parameter {name!r}")
@@ -72,6 +73,10 @@ class Bias(_Spec):
             return float(self.b)  # type: ignore[arg-type]
         if self.kind == "random":
             return 0.5 * (float(self.low) + float(self.high))  # type: ignore[arg-type]
+        if self.kind == "floor":
+            return 1.0  # raises reported braking: a collision attack
+        if self.kind == "scale":
+            return 1.0 if float(self.b) < 1.0 else -1.0  # type: ignore[arg-type]
         return 0.0
 
 
@@ -146,7 +151,7 @@ class AttackSpec(_Spec):
         if self.bias is None:
             return "instability"
         m = self.bias.mean()
-        if self.bias.kind in ("constant", "linear", "random") and abs(m) > 1e-12:
+        if self.bias.kind in ("constant", "linear", "random", "floor", "scale") and abs(m) > 1e-12:
             return "collision" if m > 0 else "efficiency"
         return "instability"
 

@@ -247,6 +247,9 @@ def demo(
     return 0
 
 
+from raccon.cli import train_cmd  # noqa: E402,F401  (registers train / model)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status instead of exiting."""
     try:

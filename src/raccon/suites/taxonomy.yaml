@@ -25,3 +25,5 @@ attacks:
   - {name: cont-flooding-fab, operation: fabrication, frequency: continuous, bias: {kind: constant, b: 1.2}, start_s: 60, mechanism: {kind: flooding, burst_rate_hz: 2000}}
   - {name: disc-flooding-dp, operation: delivery_prevention, frequency: discrete, start_s: 60, period_s: 4, mechanism: {kind: flooding, burst_rate_hz: 20000}}
   - {name: cont-eff-speed-mitm, operation: mutation, frequency: continuous, field: speed, bias: {kind: constant, b: -1.0}, start_s: 60, mechanism: mitm}
+  - {name: cont-hide-braking-floor, operation: mutation, frequency: continuous, bias: {kind: floor, b: 0.0}, start_s: 60, mechanism: mitm}
+  - {name: clus-scale-exaggerate, operation: mutation, frequency: cluster, bias: {kind: scale, b: 3.0}, start_s: 60, period_s: 60, duration_s: 20, mechanism: falsification}

@@ -48,8 +48,10 @@ from raccon.world.layout import (
     ACT_NONE,
     ACT_REPLAY,
     BIAS_CONSTANT,
+    BIAS_FLOOR,
     BIAS_LINEAR,
     BIAS_RANDOM,
+    BIAS_SCALE,
     BIAS_SINUSOIDAL,
     FREQ_CLUSTER,
     FREQ_CONTINUOUS,
@@ -335,19 +337,29 @@ def _message_hit(A: np.ndarray, K: np.ndarray, b: int, t: float, v2v_period_s: f
 
 
 @nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
-def bias_value(A: np.ndarray, b: int, t: float, key: np.uint64, counter: int) -> float:
-    """The bias the attacker adds at ``t``; ``t`` counts from ``start_s``."""
+def forge(A: np.ndarray, b: int, t: float, key: np.uint64, counter: int, x: float) -> float:
+    """The value the attacker puts in place of ``x`` at ``t`` (``t`` counts from ``start_s``).
+
+    Additive biases give ``x + bias``; ``floor`` gives ``max(x, b)`` (hides braking harder
+    than ``b``: it acts only while the preceding vehicle brakes, so it is timed to its
+    manoeuvres); ``scale`` gives ``b * x`` (0 hides every manoeuvre, 2 exaggerates them).
+    """
     kind = A[b, A_BIAS]
     tau = t - A[b, A_START]
     if kind == BIAS_CONSTANT:
-        return A[b, A_B]
+        return x + A[b, A_B]
     if kind == BIAS_LINEAR:
-        return A[b, A_B] * tau
+        return x + A[b, A_B] * tau
     if kind == BIAS_SINUSOIDAL:
-        return A[b, A_B] * math.sin(A[b, A_F] * tau)
+        return x + A[b, A_B] * math.sin(A[b, A_F] * tau)
     if kind == BIAS_RANDOM:
-        return A[b, A_LOW] + (A[b, A_HIGH] - A[b, A_LOW]) * rand_u(key, S_ATTACK, 0, counter)
-    return 0.0
+        return x + A[b, A_LOW] + (A[b, A_HIGH] - A[b, A_LOW]) * rand_u(key, S_ATTACK, 0,
+                                                                        counter)
+    if kind == BIAS_FLOOR:
+        return max(x, A[b, A_B])
+    if kind == BIAS_SCALE:
+        return x * A[b, A_B]
+    return x
 
 
 # ------------------------------------------------------------------------- channel
@@ -516,11 +528,10 @@ def _inject(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, R: np.nd
         accel = R[b, slot, R_ACCEL]
         speed = R[b, slot, R_SPEED]
     else:
-        bias = bias_value(A, b, t, akey, k)
         if A[b, A_FIELD] == 0.0:
-            accel = true_a + bias
+            accel = forge(A, b, t, akey, k, true_a)
         else:
-            speed = true_v + bias
+            speed = forge(A, b, t, akey, k, true_v)
     sender = float(pred) if A[b, A_SENDER] < 0 else A[b, A_SENDER]
     arrive = t + _latency(P, b, keys[b, 0], 50 + ego, k)
     if not _enqueue(Q, V, b, ego, arrive, t, seq, sender, accel, speed, true_a, true_v,
@@ -554,12 +565,14 @@ def _send(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndar
         if action == ACT_MUTATE or action == ACT_DROP or action == ACT_FLOOD:
             if _message_hit(A, K, b, t, v2v_period_s):
                 if action == ACT_MUTATE:
-                    bias = bias_value(A, b, t, keys[b, 1], int(seq))
                     if A[b, A_FIELD] == 0.0:
-                        accel = accel + bias
+                        new = forge(A, b, t, keys[b, 1], int(seq), accel)
+                        tampered = 1.0 if new != accel else 0.0
+                        accel = new
                     else:
-                        speed = speed + bias
-                    tampered = 1.0
+                        new = forge(A, b, t, keys[b, 1], int(seq), speed)
+                        tampered = 1.0 if new != speed else 0.0
+                        speed = new
                     attacked = 1.0
                 elif action == ACT_DROP:
                     status = int(A[b, A_DROP_CODE])

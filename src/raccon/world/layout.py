@@ -83,6 +83,8 @@ BIAS_CONSTANT = 1
 BIAS_LINEAR = 2
 BIAS_SINUSOIDAL = 3
 BIAS_RANDOM = 4
+BIAS_FLOOR = 5
+BIAS_SCALE = 6
 
 # ---- vehicle state V[b, j, :] (j = 0 is the leader)
 V_X = 0

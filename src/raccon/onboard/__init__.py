@@ -1,0 +1,1 @@
+"""raccon.onboard: the on-board runtime (Predictor, Comparator, Mitigator, Data Collector)."""

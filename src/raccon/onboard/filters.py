@@ -1,0 +1,113 @@
+"""A Kalman filter on the radar: gap, preceding speed and preceding acceleration.
+
+Algorithm 2 of the paper estimates the preceding vehicle's acceleration from "the rate of
+change in the velocity of P from the previous time step". With 0.05 m/s of radar speed noise
+at 100 Hz a one-step difference has a standard deviation of about 7 m/s^2, so that literal
+step cannot work; we estimate ``a_P`` with a Kalman filter instead (a documented deviation).
+
+State ``x = [gap_m, speed_p_mps, accel_p_mps2]``; the gap evolves with the ego's own
+(trusted) speed, ``gap' = v_P - v_E``; the acceleration is driven by white jerk. The radar
+measures gap and preceding speed every ``radar_period`` steps. Because the sampling pattern is
+periodic, the filter runs with its steady-state gains (one for F_normal, one for F_max),
+computed once from the noise levels: a handful of multiply-adds a step, vectorised over the
+batch, cheap enough for the on-board budget.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def _transition(dt: float) -> np.ndarray:
+    return np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+
+
+def _process_noise(dt: float, jerk_psd: float) -> np.ndarray:
+    """Discrete process noise of a white-jerk model for [g, v, a] (the gap moves with v)."""
+    q = jerk_psd
+    return q * np.array([
+        [dt**5 / 20, dt**4 / 8, dt**3 / 6],
+        [dt**4 / 8, dt**3 / 3, dt**2 / 2],
+        [dt**3 / 6, dt**2 / 2, dt],
+    ])
+
+
+def steady_state_gain(dt: float, period_steps: int, gap_noise_m: float, speed_noise_mps: float,
+                      jerk_psd: float) -> np.ndarray:
+    """Kalman gain (3 x 2) of the periodic filter after convergence."""
+    F1 = _transition(dt)
+    Q1 = _process_noise(dt, jerk_psd)
+    F = np.eye(3)
+    Q = np.zeros((3, 3))
+    for _ in range(period_steps):
+        F = F1 @ F
+        Q = F1 @ Q @ F1.T + Q1
+    H = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    R = np.diag([max(gap_noise_m, 1e-3) ** 2, max(speed_noise_mps, 1e-3) ** 2])
+    P = np.diag([1.0, 1.0, 4.0])
+    K = np.zeros((3, 2))
+    for _ in range(5000):
+        P_pred = F @ P @ F.T + Q
+        S = H @ P_pred @ H.T + R
+        K_new = P_pred @ H.T @ np.linalg.inv(S)
+        P = (np.eye(3) - K_new @ H) @ P_pred
+        if np.max(np.abs(K_new - K)) < 1e-12:
+            K = K_new
+            break
+        K = K_new
+    return K
+
+
+@dataclass
+class RadarKalman:
+    """Batch steady-state Kalman filter; learned/derived state ends in ``_``.
+
+    ``gain_normal``/``gain_fast`` have shape (B, 3, 2): one gain per row, since the noise level
+    depends on the row's environment.
+    """
+
+    dt_s: float
+    gain_normal: np.ndarray
+    gain_fast: np.ndarray
+
+    def reset(self, gap_m: np.ndarray, speed_p_mps: np.ndarray) -> None:
+        self.x_ = np.stack([gap_m, speed_p_mps, np.zeros_like(gap_m)], axis=1).astype(float)
+
+    def predict(self, speed_e_mps: np.ndarray) -> None:
+        """Propagate one control step with the ego's own speed."""
+        x = self.x_
+        dt = self.dt_s
+        x[:, 0] += (x[:, 1] - speed_e_mps) * dt + 0.5 * x[:, 2] * dt * dt
+        x[:, 1] += x[:, 2] * dt
+
+    def update(self, gap_m: np.ndarray, speed_p_mps: np.ndarray, radar_new: np.ndarray,
+               fast: np.ndarray) -> None:
+        """Correct the rows with a new radar sample (``radar_new``) using their gain."""
+        rows = np.flatnonzero(radar_new)
+        if rows.size == 0:
+            return
+        x = self.x_
+        innov_g = gap_m[rows] - x[rows, 0]
+        innov_v = speed_p_mps[rows] - x[rows, 1]
+        K = np.where(fast[rows, None, None] > 0.5, self.gain_fast[rows], self.gain_normal[rows])
+        x[rows] += K[:, :, 0] * innov_g[:, None] + K[:, :, 1] * innov_v[:, None]
+
+
+def make_filter(dt_s: float, radar_steps: int, radar_max_steps: int,
+                gap_noise_m: np.ndarray, speed_noise_mps: np.ndarray,
+                jerk_psd: float = 2.0) -> RadarKalman:
+    """A filter for a batch whose rows have the given radar noise levels."""
+    gap_noise_m = np.asarray(gap_noise_m, float)
+    speed_noise_mps = np.asarray(speed_noise_mps, float)
+    cache: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
+    gn = np.empty((gap_noise_m.size, 3, 2))
+    gf = np.empty_like(gn)
+    for i, (g, v) in enumerate(zip(gap_noise_m, speed_noise_mps, strict=True)):
+        key = (float(g), float(v))
+        if key not in cache:
+            cache[key] = (steady_state_gain(dt_s, radar_steps, g, v, jerk_psd),
+                          steady_state_gain(dt_s, radar_max_steps, g, v, jerk_psd))
+        gn[i], gf[i] = cache[key]
+    return RadarKalman(dt_s, gn, gf)
