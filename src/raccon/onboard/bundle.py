@@ -58,6 +58,11 @@ class ModelBundle:
     def thresholds(self, predictor: str) -> dict[str, float]:
         return {k: float(v) for k, v in self.meta["thresholds"]["per_env"][predictor].items()}
 
+    def target(self, model: str) -> str:
+        """What ``model`` predicts: ``comp_accel`` (a_E^C directly) or ``v2v_accel``
+        (the preceding vehicle's reported acceleration, mapped through COMP)."""
+        return str(self.meta["models"][model].get("target", "comp_accel"))
+
     @property
     def persistence_steps(self) -> int:
         return int(self.meta["thresholds"].get("persistence_steps", 1))
@@ -83,7 +88,7 @@ def save_bundle(path: Path, meta: dict[str, Any], models: dict[str, MLP]) -> Pat
         })
     tmp = path / "weights.npz.tmp"
     with tmp.open("wb") as f:
-        np.savez(f, **arrays)
+        np.savez(f, **arrays)  # type: ignore[arg-type]
     tmp.replace(path / "weights.npz")
     (path / "bundle.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
     return path
@@ -121,6 +126,8 @@ def load_bundle(path: Path | str) -> ModelBundle:
             mlp = MLP.from_arrays(arrays, name, spec.get("activation", "tanh"))
         except (KeyError, ValueError) as err:
             raise BundleError(f"{path}: model {name!r} is malformed: {err}") from None
+        if spec.get("target", "comp_accel") not in ("comp_accel", "v2v_accel"):
+            raise BundleError(f"{path}: model {name!r} has unknown target {spec.get('target')!r}")
         if mlp.n_features != len(expected):
             raise BundleError(f"{path}: model {name!r} takes {mlp.n_features} inputs, "
                               f"expected {len(expected)}")

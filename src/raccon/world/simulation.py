@@ -259,7 +259,8 @@ def simulate(
     L = np.zeros((B, cap, lay.N_L))
     P, A, V, Q, R, K, S, keys, lead = (arr[k] for k in ("P", "A", "V", "Q", "R", "K", "S",
                                                           "keys", "lead"))
-    strategy.start(B, {"scenarios": list(scenarios), "world": world, "dt_s": dt})
+    strategy.start(B, {"scenarios": list(scenarios), "world": world, "dt_s": dt,
+                       "n_steps": n_steps})
     OBS = np.zeros((B, lay.N_O))
     a_ext = np.zeros(B)
     fast = np.zeros(B)

@@ -119,3 +119,18 @@ def make_strategy(name: str, **options: Any) -> Strategy:
 register_strategy("naive_cacc", lambda **_: NaiveCacc())
 register_strategy("acc", lambda **_: AccOnly())
 register_strategy("law", lambda controller="cacc", **_: LawStrategy(controller))
+
+
+def _onboard(mode: str) -> StrategyFactory:
+    def factory(model: Any = None, predictor: str | None = None, **_: Any) -> Strategy:
+        from raccon.onboard.strategy import RacconStrategy
+
+        if model is None:
+            raise ValueError(f"strategy {mode!r} needs a model bundle (--model DIR)")
+        return RacconStrategy(model, predictor=predictor, mode=mode)
+
+    return factory
+
+
+register_strategy("raccon", _onboard("raccon"))
+register_strategy("degrade_acc", _onboard("degrade_acc"))

@@ -1,0 +1,98 @@
+"""Data Collector: what happened on board, as Parquet batches ready for the fleet service.
+
+Batch format (``DATA_COLLECTOR_SCHEMA`` version ``raccon.dc/1``): one Parquet file per batch,
+named ``<batch_id>.parquet``, with the columns of :data:`COLUMNS` (float32 unless noted) and
+file metadata ``raccon.batch_id`` (UUID4), ``raccon.vehicle_id``, ``raccon.env``,
+``raccon.start_utc`` (ISO 8601, UTC, wall-clock start of the batch), ``raccon.model_version``
+and ``raccon.schema_version``. Rows are control steps in time order.
+
+The collector keeps a preallocated buffer per vehicle (no allocation on the control path);
+:meth:`DataCollector.flush` writes what it holds.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+DATA_COLLECTOR_SCHEMA = "raccon.dc/1"
+#: column -> (dtype, description)
+COLUMNS: dict[str, tuple[str, str]] = {
+    "time_s": ("float64", "time since the start of the drive (s)"),
+    "v2v_accel_mps2": ("float32", "COMP input: held V2V acceleration"),
+    "speed_p_mps": ("float32", "COMP input: radar preceding speed"),
+    "speed_e_mps": ("float32", "COMP input: own speed"),
+    "gap_m": ("float32", "COMP input: radar gap"),
+    "comp_accel_mps2": ("float32", "COMP output on the received V2V value"),
+    "pred_accel_mps2": ("float32", "Predictor output"),
+    "anomaly": ("bool", "Comparator flag"),
+    "no_comm": ("bool", "no fresh V2V message"),
+    "mode": ("int8", "0 normal CACC, 1 mitigation"),
+    "choice": ("int8", "0 CACC, 1 corrected CACC, 2 Response Estimator, 3 ACC fallback"),
+    "applied_accel_mps2": ("float32", "acceleration command sent to the ACM"),
+}
+
+
+def arrow_schema() -> pa.Schema:
+    return pa.schema([pa.field(k, pa.from_numpy_dtype(np.dtype(t)),
+                               metadata={"description": d}) for k, (t, d) in COLUMNS.items()])
+
+
+class DataCollector:
+    """Ring-free append buffer of ``capacity`` steps for each of ``batch_size`` vehicles."""
+
+    def __init__(self, batch_size: int, capacity: int, vehicle_ids: list[str],
+                 envs: list[str], model_version: str) -> None:
+        if len(vehicle_ids) != batch_size or len(envs) != batch_size:
+            raise ValueError("one vehicle id and one environment per row")
+        self.capacity = capacity
+        self.vehicle_ids = vehicle_ids
+        self.envs = envs
+        self.model_version = model_version
+        self.buf_ = {k: np.zeros((capacity, batch_size), dtype=t) for k, (t, _) in COLUMNS.items()}
+        self.n_ = 0
+        self.start_utc_ = _dt.datetime.now(_dt.UTC)
+        self.dropped_ = 0
+
+    def append(self, **cols: np.ndarray) -> None:
+        """Record one control step (every column of :data:`COLUMNS`)."""
+        if self.n_ >= self.capacity:
+            self.dropped_ += 1
+            return
+        i = self.n_
+        buf = self.buf_
+        for k, v in cols.items():
+            buf[k][i] = v
+        self.n_ = i + 1
+
+    def flush(self, out_dir: Path) -> list[Path]:
+        """Write one batch file per vehicle with what was recorded; empty the buffer."""
+        out_dir.mkdir(parents=True, exist_ok=True)
+        paths = []
+        n = self.n_
+        for j, vid in enumerate(self.vehicle_ids):
+            if n == 0:
+                break
+            batch_id = str(uuid.uuid4())
+            table = pa.table({k: self.buf_[k][:n, j] for k in COLUMNS}, schema=arrow_schema())
+            table = table.replace_schema_metadata({
+                "raccon.batch_id": batch_id,
+                "raccon.vehicle_id": vid,
+                "raccon.env": self.envs[j],
+                "raccon.start_utc": self.start_utc_.isoformat(),
+                "raccon.model_version": self.model_version,
+                "raccon.schema_version": DATA_COLLECTOR_SCHEMA,
+            })
+            tmp = out_dir / f".{batch_id}.parquet.tmp"
+            pq.write_table(table, tmp)
+            final = out_dir / f"{batch_id}.parquet"
+            tmp.replace(final)
+            paths.append(final)
+        self.n_ = 0
+        self.start_utc_ = _dt.datetime.now(_dt.UTC)
+        return paths

@@ -1,0 +1,74 @@
+"""RACCON and degrade-to-ACC as engine strategies, recording what the scorer needs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from raccon.onboard.bundle import ModelBundle, load_bundle
+from raccon.onboard.mitigator import MitigatorConfig
+from raccon.onboard.runtime import OnboardRuntime
+from raccon.world import layout as lay
+from raccon.world.strategies import Strategy
+
+
+class RacconStrategy(Strategy):
+    """Drives the ego with :class:`OnboardRuntime`; records flags per control step."""
+
+    detects = True
+
+    def __init__(self, model: ModelBundle | Path | str, predictor: str | None = None,
+                 mode: str = "raccon", cfg: MitigatorConfig | None = None,
+                 record: bool = True) -> None:
+        self.bundle = model if isinstance(model, ModelBundle) else load_bundle(model)
+        self.predictor = predictor or str(self.bundle.meta["default_predictor"])
+        self.mode = mode
+        self.name = mode if predictor is None else f"{mode}[{self.predictor}]"
+        self.cfg = cfg
+        self.record = record
+
+    def start(self, batch_size: int, context: dict[str, Any]) -> None:
+        envs = [sc.env.name for sc in context["scenarios"]]
+        self.runtime = OnboardRuntime(self.bundle, envs, context["world"], self.predictor,
+                                      self.mode, self.cfg)
+        n = int(context["n_steps"]) if self.record else 0
+        self.flag_ = np.zeros((n, batch_size), bool)
+        self.no_comm_ = np.zeros((n, batch_size), bool)
+        self.held_seq_ = np.zeros((n, batch_size), np.int64)
+        self.k_ = 0
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        cmd = self.runtime.step(obs)
+        k = self.k_
+        if k < self.flag_.shape[0]:
+            alive = obs[:, lay.O_ALIVE] > 0.5
+            self.flag_[k] = self.runtime.flag_ & alive
+            self.no_comm_[k] = self.runtime.no_comm_ & alive
+            self.held_seq_[k] = np.where(alive, obs[:, lay.O_V2V_SEQ], -1).astype(np.int64)
+        self.k_ = k + 1
+        return cmd
+
+    def radar_fast(self) -> np.ndarray:
+        return self.runtime.fast_
+
+    def finish(self) -> dict[str, Any]:
+        rt = self.runtime
+        steps = max(self.k_, 1)
+        cnt = rt.counters()
+        runs = []
+        for b in range(rt.threshold_.shape[0]):
+            runs.append({
+                "predictor": self.predictor,
+                "model_version": self.bundle.version,
+                "anomaly_steps_pct": 100.0 * float(cnt["anomaly_steps"][b]) / steps,
+                "mitigation_pct": 100.0 * float(cnt["mitigation_steps"][b]) / steps,
+                "mitigation_entries": int(cnt["entries"][b]),
+                "choice_pct": {name: 100.0 * float(cnt["choice_steps"][b, i]) / steps
+                               for i, name in enumerate(("cacc", "corrected_cacc",
+                                                         "response_estimator", "acc"))},
+            })
+        n = self.k_
+        return {"runs": runs, "steps": {"flag": self.flag_[:n], "no_comm": self.no_comm_[:n],
+                                        "held_seq": self.held_seq_[:n]}}
