@@ -156,6 +156,10 @@ def simulate(
         "--lead-trace", help="CSV path, carma:RUN[:VEHICLE] or ngsim:LANE[:ROW]")] = None,
     real: Annotated[Path | None, typer.Option("--real", help="real data directory")] = None,
     no_traces: Annotated[bool, typer.Option("--no-traces")] = False,
+    model: Annotated[Path | None, typer.Option(
+        "--model", help="model bundle, for --strategy raccon or degrade_acc")] = None,
+    predictor: Annotated[str | None, typer.Option(
+        "--predictor", help="paper or trusted (default: the bundle's)")] = None,
 ) -> int:
     """Run every attack of a campaign (and a benign run) in each environment."""
     from raccon.evaluation.campaign import run_campaign
@@ -169,11 +173,61 @@ def simulate(
     if lead is not None:
         duration = min(duration, lead.duration_s - 1.0)
     with progress_bar("simulate") as update:
-        result = run_campaign(campaign, env_list, strategy, seeds=range(seed, seed + replicates),
+        from raccon.world.strategies import make_strategy
+
+        make_strategy(strategy, model=model, predictor=predictor)  # fail early on bad options
+
+        def factory() -> Any:
+            return make_strategy(strategy, model=model, predictor=predictor)
+
+        result = run_campaign(campaign, env_list, factory, seeds=range(seed, seed + replicates),
                               world=world, duration_s=duration, lead=lead, out_dir=out,
                               traces=not no_traces, progress=update)
     print_runs(result["runs"], f"{len(result['runs'])} runs, {duration:.0f} s each")
     console.print(f"results: {out / 'results.json'}")
+    return 0
+
+
+@app.command()
+def evaluate(
+    model: Annotated[Path, typer.Option("--model", help="model bundle directory")],
+    out: Annotated[Path, typer.Option("--out")],
+    attacks: Annotated[str | None, typer.Option(
+        "--attacks", help="campaign files or builtin:NAME, comma-separated (default: all "
+        "built-in suites)")] = None,
+    env: EnvOpt = "all",
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    replicates: Annotated[int, typer.Option("--replicates", min=1)] = 1,
+    lag_s: Annotated[float | None, typer.Option("--lag-s")] = None,
+    platoon: Annotated[int, typer.Option("--platoon", min=2)] = 2,
+    ego_index: Annotated[int | None, typer.Option("--ego-index", min=1)] = None,
+    minutes: Annotated[float, typer.Option("--minutes", min=0.01)] = 15.0,
+    lead_trace: Annotated[str | None, typer.Option("--lead-trace")] = None,
+    real: Annotated[Path | None, typer.Option("--real")] = None,
+    no_traces: Annotated[bool, typer.Option("--no-traces", help="no example figures")] = False,
+) -> int:
+    """RACCON, degrade-to-ACC and naive CACC against attack suites, with detection scores."""
+    from raccon.evaluation.evaluate import evaluate as run_evaluation
+    from raccon.evaluation.evaluate import resolve_suites
+    from raccon.onboard.bundle import load_bundle
+    from raccon.world.environments import parse_env_list
+
+    bundle = load_bundle(model)
+    suites = resolve_suites(attacks)
+    lead = _lead(lead_trace, real)
+    duration = minutes * 60.0
+    if lead is not None:
+        duration = min(duration, lead.duration_s - 1.0)
+    with progress_bar("evaluate") as update:
+        result = run_evaluation(bundle, suites, parse_env_list(env),
+                                seeds=range(seed, seed + replicates),
+                                world=_world(lag_s, platoon, ego_index), duration_s=duration,
+                                lead=lead, out_dir=out, progress=update,
+                                examples=not no_traces)
+    from raccon.reports.evaluation import goals_markdown
+
+    console.print(goals_markdown(result["goals"]), markup=False)
+    console.print(f"report: {out / 'report.md'}; results: {out / 'results.json'}")
     return 0
 
 

@@ -57,3 +57,29 @@ def plot_run(trace: np.ndarray, run: dict[str, Any], path: Path) -> None:
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path)
+
+
+def plot_strategies(traces: dict[str, np.ndarray], title: str, path: Path) -> None:
+    """THW and ego acceleration of one scenario under several strategies."""
+    fig = Figure(figsize=(9, 6), dpi=90)
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    active = None
+    for name, tr in traces.items():
+        t = tr[:, lay.T_T]
+        ax1.plot(t, tr[:, lay.T_THW], lw=0.9, label=name)
+        ax2.plot(t, tr[:, lay.T_AE], lw=0.8, label=name)
+        active = (t, tr[:, lay.T_ATTACK] > 0.5)
+    ax1.axhline(0.55, color="k", ls="--", lw=0.7)
+    ax1.axhline(0.75, color="gray", ls=":", lw=0.7)
+    ax1.set_ylabel("THW (s)")
+    ax1.set_ylim(0, 2.0)
+    ax2.set_ylabel("ego acceleration (m/s²)")
+    ax2.set_xlabel("time (s)")
+    for ax in (ax1, ax2):
+        if active is not None:
+            _shade(ax, active[0], active[1])
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=7, ncol=4)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)

@@ -314,6 +314,16 @@ def window_open(action: float, freq: float, start: float, end: float, period: fl
     return phase < max(duration, v2v_period_s)
 
 
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM)
+def window_series(A: np.ndarray, b: int, n_steps: int, dt: float, v2v_period_s: float
+                  ) -> np.ndarray:
+    """The attack-window indicator of scenario ``b`` at every control step."""
+    out = np.zeros(n_steps, np.bool_)
+    for k in range(n_steps):
+        out[k] = attack_window(A, b, k * dt, v2v_period_s)
+    return out
+
+
 @nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
 def attack_window(A: np.ndarray, b: int, t: float, v2v_period_s: float) -> bool:
     """:func:`window_open` for the attack of scenario ``b``."""

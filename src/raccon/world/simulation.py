@@ -59,6 +59,15 @@ class BatchResult:
     trace_dt_s: float
     messages: np.ndarray | None  # (B, cap, N_L)
     strategy_results: dict[str, Any] = field(default_factory=dict)
+    attack_rows: np.ndarray | None = None  # (B, N_A) the compiled attacks
+
+    def attack_window(self, b: int, n_steps: int) -> np.ndarray:
+        """Per control step: is scenario ``b``'s attack window open?"""
+        if self.attack_rows is None:
+            raise ValueError("no attack rows kept")
+        dt = self.world.dt_s
+        period = max(1, int(round(1.0 / (self.world.v2v.rate_hz * dt)))) * dt
+        return kernels.window_series(self.attack_rows, b, n_steps, dt, period)
 
     def message_log(self, b: int) -> np.ndarray:
         """Every message addressed to scenario ``b``'s ego, in order of reception/drop."""
@@ -296,4 +305,5 @@ def simulate(
         trace_dt_s=decim * dt if record_traces else 0.0,
         messages=L if log_messages else None,
         strategy_results=strategy.finish(),
+        attack_rows=A,
     )

@@ -1,0 +1,226 @@
+"""``raccon evaluate``: RACCON, degrade-to-ACC and naive CACC on attack suites (paper section X).
+
+For every suite and environment and seed, each attack (and a benign run) is driven by
+``naive_cacc``, ``degrade_acc``, ``raccon`` (the bundle's default predictor) and, for the
+side-by-side comparison of the detector designs, ``raccon`` with the other predictor
+(``raccon[paper]`` or ``raccon[trusted]``). Runs of strategies that detect carry a
+``detection`` object (precision, recall, F1, false-positive %, latency), scored per accepted
+message from the ground truth of the message log (delivery-prevention attacks: per window).
+An attack is *impactful* if, under ``naive_cacc`` in the same environment and seed, it moves
+the minimum THW by 0.02 s or a THW band by one point, or collides.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Sequence
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from raccon.attacks.spec import Campaign, builtin_campaign
+from raccon.evaluation.campaign import _jsonable, add_severity, build_scenarios, summarize_batch
+from raccon.evaluation.scoring import is_impactful, pooled_detection, score_run
+from raccon.onboard.bundle import ModelBundle, load_bundle
+from raccon.onboard.strategy import RacconStrategy
+from raccon.world.config import WorldConfig
+from raccon.world.environments import Environment
+from raccon.world.leader import LeaderTrajectory
+from raccon.world.simulation import Scenario, simulate
+from raccon.world.strategies import Strategy, make_strategy
+
+#: built-in suites and the paper's table each one reproduces
+SUITES: dict[str, str | None] = {
+    "paper-collision": "V",
+    "paper-efficiency": "VI",
+    "paper-random-dp": "VII",
+    "paper-nday": None,
+    "paper-impact": None,
+    "closed-loop": None,
+}
+
+
+def paper_tables_path() -> Path:
+    """The package's own copy of the paper's transcribed tables."""
+    return Path(str(resources.files("raccon") / "reference" / "paper-tables.json"))
+
+
+def strategy_factories(bundle: ModelBundle) -> list[Callable[[], Strategy]]:
+    default = str(bundle.meta["default_predictor"])
+    other = "paper" if default == "trusted" else "trusted"
+    return [
+        lambda: make_strategy("naive_cacc"),
+        lambda: RacconStrategy(bundle, mode="degrade_acc"),
+        lambda: RacconStrategy(bundle, mode="raccon"),
+        lambda: RacconStrategy(bundle, predictor=other, mode="raccon"),
+    ]
+
+
+def _run_batch(scenarios: Sequence[Scenario], strategy: Strategy, world: WorldConfig,
+               duration_s: float) -> list[dict[str, Any]]:
+    res = simulate(scenarios, strategy, world, duration_s, log_messages=strategy.detects)
+    runs = summarize_batch(res)
+    steps = res.strategy_results.get("steps")
+    if steps is None:
+        return runs
+    n = steps["flag"].shape[0]
+    for b, (sc, run) in enumerate(zip(scenarios, runs, strict=True)):
+        window = res.attack_window(b, n)
+        run["detection"] = score_run(
+            res.message_log(b), steps["held_seq"][:, b], steps["flag"][:, b],
+            steps["no_comm"][:, b], window, world.dt_s,
+            sc.attack.operation if sc.attack is not None else None)
+    return runs
+
+
+def evaluate(
+    model: Path | str | ModelBundle,
+    suites: Sequence[tuple[str, Campaign]],
+    envs: Sequence[Environment],
+    *,
+    seeds: Sequence[int] = (0,),
+    world: WorldConfig | None = None,
+    duration_s: float = 900.0,
+    lead: LeaderTrajectory | None = None,
+    out_dir: Path | None = None,
+    batch_size: int = 96,
+    progress: Callable[[float], None] | None = None,
+    examples: bool = True,
+) -> dict[str, Any]:
+    """Run the suites against every strategy; return (and write) results, tables, goals."""
+    world = world or WorldConfig()
+    bundle = model if isinstance(model, ModelBundle) else load_bundle(model)
+    factories = strategy_factories(bundle)
+    work = [(name, camp, build_scenarios(camp, envs, seeds, lead)) for name, camp in suites]
+    total = sum(len(sc) for _, _, sc in work) * len(factories)
+    done = 0
+    runs: list[dict[str, Any]] = []
+    for suite, _camp, scenarios in work:
+        for make in factories:
+            for start in range(0, len(scenarios), batch_size):
+                chunk = scenarios[start:start + batch_size]
+                batch_runs = _run_batch(chunk, make(), world, duration_s)
+                for r in batch_runs:
+                    r["suite"] = suite
+                runs.extend(batch_runs)
+                done += len(chunk)
+                if progress is not None:
+                    progress(done / total)
+    _mark_impactful(runs)
+    for suite, _, _ in work:
+        add_severity([r for r in runs if r["suite"] == suite])
+    result: dict[str, Any] = {
+        "schema": "raccon.results/1",
+        "model_version": bundle.version,
+        "model": str(bundle.path),
+        "duration_s": duration_s,
+        "world": world.model_dump(),
+        "suites": [name for name, _ in suites],
+        "runs": runs,
+        "goals": goals(runs),
+    }
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "results.json").write_text(json.dumps(_jsonable(result), indent=1))
+        from raccon.reports.evaluation import write_evaluation_report
+
+        if examples:
+            result["figures"] = _example_figures(work, factories, world, duration_s, out_dir)
+        write_evaluation_report(result, out_dir, paper_tables_path())
+    return result
+
+
+def _example_figures(work: Sequence[tuple[str, Campaign, list[Scenario]]],
+                     factories: Sequence[Callable[[], Strategy]], world: WorldConfig,
+                     duration_s: float, out_dir: Path) -> dict[str, str]:
+    """One figure per suite: its first attack in the first environment, every strategy."""
+    from raccon.reports.graphics import plot_strategies
+
+    figs: dict[str, str] = {}
+    (out_dir / "figures").mkdir(parents=True, exist_ok=True)
+    for suite, _camp, scenarios in work:
+        example = next((sc for sc in scenarios if sc.attack is not None), None)
+        if example is None:
+            continue
+        traces = {}
+        for make in factories:
+            strat = make()
+            res = simulate([example], strat, world, duration_s, record_traces=True)
+            traces[res.strategy] = res.trace(0)
+        path = out_dir / "figures" / f"{suite}.png"
+        plot_strategies(traces, f"{suite}: {example.attack_name} in {example.env.name}", path)
+        figs[suite] = str(path.relative_to(out_dir))
+    return figs
+
+
+def _key(r: dict[str, Any]) -> tuple[Any, ...]:
+    return (r["suite"], r["env"], r["seed"], r["lead"])
+
+
+def _mark_impactful(runs: list[dict[str, Any]]) -> None:
+    naive = {(_key(r), r["attack"]): r for r in runs if r["strategy"] == "naive_cacc"}
+    for r in runs:
+        if r["attack"] == "benign":
+            r["impactful"] = False
+            continue
+        attacked = naive.get((_key(r), r["attack"]))
+        benign = naive.get((_key(r), "benign"))
+        r["impactful"] = bool(attacked is not None and benign is not None
+                              and is_impactful(attacked, benign))
+
+
+def goals(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The issue's goals, measured: safety and efficiency of RACCON, detection quality."""
+    benign_cacc = {(r["env"], r["seed"], r["lead"]): r for r in runs
+                   if r["strategy"] == "naive_cacc" and r["attack"] == "benign"}
+    out: dict[str, Any] = {}
+    for strat in sorted({r["strategy"] for r in runs if r["strategy"] != "naive_cacc"}):
+        mine = [r for r in runs if r["strategy"] == strat]
+        collisions = [f"{r['suite']}/{r['attack']}/{r['env']}" for r in mine if r["collision"]]
+        below_worse, above_off = [], []
+        for r in mine:
+            ref = benign_cacc.get((r["env"], r["seed"], r["lead"]))
+            if ref is None or r["thw"]["below_pct"] is None or ref["thw"]["below_pct"] is None:
+                continue
+            if r["thw"]["below_pct"] > ref["thw"]["below_pct"] + 1e-9:
+                below_worse.append(r["thw"]["below_pct"] - ref["thw"]["below_pct"])
+            above_off.append(abs(r["thw"]["above_pct"] - ref["thw"]["above_pct"]))
+        det_benign = [r["detection"] for r in mine if r["attack"] == "benign" and "detection"
+                      in r]
+        det_impact = [r["detection"] for r in mine if r.get("impactful") and "detection" in r
+                      and r.get("operation") != "delivery_prevention"]
+        pooled_b = pooled_detection(det_benign) if det_benign else None
+        pooled_i = pooled_detection(det_impact) if det_impact else None
+        lat = [d["latency_s"] for d in det_impact if d.get("latency_s") is not None]
+        out[strat] = {
+            "runs": len(mine),
+            "collisions": len(collisions),
+            "collision_runs": collisions[:20],
+            "runs_below_055_worse_than_benign_cacc": len(below_worse),
+            "max_excess_below_055_pct": max(below_worse) if below_worse else 0.0,
+            "max_abs_diff_above_075_pct": max(above_off) if above_off else None,
+            "runs_above_075_off_by_more_than_2pts": sum(x > 2.0 for x in above_off),
+            "benign_false_positive_pct": pooled_b["false_positive_pct"] if pooled_b else None,
+            "impactful_recall": pooled_i["recall"] if pooled_i else None,
+            "impactful_precision": pooled_i["precision"] if pooled_i else None,
+            "impactful_runs": len(det_impact),
+            "mean_latency_s": sum(lat) / len(lat) if lat else None,
+        }
+    return out
+
+
+def resolve_suites(spec: str | None) -> list[tuple[str, Campaign]]:
+    """``None`` for every built-in suite, else a file path or ``builtin:NAME`` list."""
+    from raccon.attacks.spec import load_campaign
+
+    if spec is None:
+        return [(name, builtin_campaign(name)) for name in SUITES]
+    out = []
+    for item in spec.split(","):
+        item = item.strip()
+        if item.startswith("builtin:"):
+            name = item.split(":", 1)[1]
+            out.append((name, builtin_campaign(name)))
+        else:
+            out.append((Path(item).stem, load_campaign(item)))
+    return out

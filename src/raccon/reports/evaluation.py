@@ -1,0 +1,95 @@
+"""The report of ``raccon evaluate``: the paper's Tables V-VII beside ours, detection, goals."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from raccon.evaluation.tables import (
+    detection_table,
+    render_markdown,
+    resiliency_table,
+    write_table,
+)
+
+SUITE_TABLES = {"paper-collision": "V", "paper-efficiency": "VI", "paper-random-dp": "VII"}
+WHY = (
+    "Our numbers come from a physical closed loop (the paper's CACC law with a first-order "
+    "actuator lag, noisy radar and a message-level V2V channel) behind our embedded leader "
+    "generator, not from the paper's RDS1000 driving simulator; small biases barely move THW "
+    "in such a loop (a constant bias b shifts the CACC equilibrium gap by K_a b / K_g = 0.16 b "
+    "m), so naive CACC's THW stays near its benign distribution under most of the paper's "
+    "attacks, and the paper's large effects are not reproduced. No number was tuned to match."
+)
+
+
+def _fmt(x: Any, nd: int = 2) -> str:
+    if x is None:
+        return "n/a"
+    if isinstance(x, float):
+        return f"{x:.{nd}f}"
+    return str(x)
+
+
+def goals_markdown(goals: dict[str, Any]) -> str:
+    rows = [
+        ("collisions (goal 0)", "collisions"),
+        ("runs with more time below 0.55 s than benign CACC (goal 0)",
+         "runs_below_055_worse_than_benign_cacc"),
+        ("max excess time below 0.55 s, points", "max_excess_below_055_pct"),
+        ("max |time above 0.75 s - benign CACC|, points (goal <= 2)",
+         "max_abs_diff_above_075_pct"),
+        ("runs off by more than 2 points above 0.75 s", "runs_above_075_off_by_more_than_2pts"),
+        ("benign false positives, % of messages (goal <= 1)", "benign_false_positive_pct"),
+        ("recall over tampered messages of impactful attacks (goal >= 0.95)",
+         "impactful_recall"),
+        ("precision on impactful attacks", "impactful_precision"),
+        ("mean detection latency, s", "mean_latency_s"),
+        ("impactful attack runs scored", "impactful_runs"),
+        ("runs", "runs"),
+    ]
+    strategies = list(goals)
+    lines = ["| goal | " + " | ".join(strategies) + " |",
+             "|---|" + "---|" * len(strategies)]
+    for label, key in rows:
+        lines.append(f"| {label} | " + " | ".join(_fmt(goals[s].get(key), 3)
+                                                   for s in strategies) + " |")
+    return "\n".join(lines)
+
+
+def write_evaluation_report(result: dict[str, Any], out_dir: Path, paper_json: Path) -> Path:
+    """Write ``report.md`` and the tables (Markdown, CSV, JSON) under ``out_dir/tables``."""
+    runs = result["runs"]
+    tables_dir = out_dir / "tables"
+    parts = [
+        f"# RACCON evaluation (model {result['model_version']})",
+        "",
+        f"Suites: {', '.join(result['suites'])}; {len(runs)} runs of "
+        f"{result['duration_s']:.0f} s; actuator lag {result['world']['vehicle']['lag_s']} s.",
+        "Strategies: `raccon` (the bundle's default predictor), `degrade_acc` (the paper's "
+        "literal switch to ACC), `naive_cacc` (no resiliency), and `raccon[...]` with the other "
+        "predictor, for the side-by-side comparison of the paper-faithful Predictor (previous "
+        "COMP inputs) and the project's (trusted sensor history).",
+        "",
+        "## Goals",
+        "",
+        goals_markdown(result["goals"]),
+        "",
+    ]
+    for suite, table_id in SUITE_TABLES.items():
+        suite_runs = [r for r in runs if r.get("suite") == suite]
+        if not suite_runs:
+            continue
+        table = resiliency_table(suite_runs, table_id, paper_json)
+        write_table(table, tables_dir / f"table-{table_id}")
+        parts += [f"## Table {table_id} ({suite})", "", render_markdown(table), "", WHY, ""]
+    det_runs = [r for r in runs if "detection" in r]
+    if det_runs:
+        table = detection_table(det_runs, "Detection per attack and strategy")
+        write_table(table, tables_dir / "detection")
+        parts += ["## Detection", "", render_markdown(table), ""]
+    for suite, fig in result.get("figures", {}).items():
+        parts += [f"![{suite}]({fig})", ""]
+    path = out_dir / "report.md"
+    path.write_text("\n".join(parts))
+    return path
