@@ -22,6 +22,7 @@ error that says what is wrong.
 from __future__ import annotations
 
 import json
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -113,7 +114,7 @@ def load_bundle(path: Path | str) -> ModelBundle:
     try:
         with np.load(path / "weights.npz") as z:
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
         raise BundleError(f"{path}/weights.npz is missing or corrupt: {err}") from None
     models: dict[str, MLP] = {}
     for name, spec in meta["models"].items():

@@ -1,0 +1,423 @@
+"""Training the Predictors off board and writing a model bundle (paper section IV-B).
+
+Pipeline of :func:`train_bundle`:
+
+1. :func:`dataset_features` replays every environment's benign drive through the on-board
+   feature pipeline (:class:`raccon.onboard.features.FeatureState` with the radar Kalman
+   filter), all environments as one batch, so the networks see exactly the inputs the vehicle
+   will compute. The first :data:`WARMUP_S` seconds of each drive (filter warm-up) are dropped.
+2. :class:`MlpRegressor` trains one single-hidden-layer network per feature set (``paper``,
+   ``trusted``) on the ``train`` rows of all environments to predict (by default) the COMP
+   output ``comp_accel_mps2``, keeping the epoch with the best ``val`` MAE, and exports it to the
+   numpy :class:`raccon.onboard.mlp.MLP` the vehicle runs. The Response Estimator uses the
+   trusted inputs and the same target, so the bundle stores the trusted network under
+   ``response_estimator`` too (``"same_as": "trusted"``).
+3. Test-split MAE per environment, Comparator thresholds per environment calibrated on the
+   ``val`` split (:mod:`raccon.training.thresholds`), and :func:`raccon.onboard.bundle.save_bundle`.
+
+Target. By default (``target="comp_accel"``, the paper's design) the networks predict the COMP
+output directly. With ``target="v2v_accel"`` they predict the preceding vehicle's acceleration
+as its V2V messages report it (``v2v_accel_mps2``), and the predicted COMP output is that value
+put through COMP with the current radar, own speed and the road's ``D_max``, as
+:class:`raccon.onboard.runtime.OnboardRuntime` does for such bundles: COMP's collision-avoidance
+switching and the raw radar noise then appear in both sides of the residual and cancel, which
+the comp_accel networks cannot learn from their inputs. Metrics and thresholds are always on the
+predicted COMP output (m/s^2), the quantity the Comparator compares.
+
+``model_version`` is ``"1-"`` followed by the first 12 hex digits of a SHA-256 over the
+exported weights and the threshold table: the same data, seed and settings give the same
+version (training is bit-reproducible), and any change to what a vehicle would run changes it.
+``created_utc`` records when it was made.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import platform
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+
+import raccon
+from raccon.data.dataset import load_manifest
+from raccon.onboard.bundle import BundleError, save_bundle
+from raccon.onboard.features import PAPER_FEATURES, TRUSTED_FEATURES, FeatureState
+from raccon.onboard.filters import make_filter
+from raccon.onboard.mitigator import cacc_np
+from raccon.onboard.mlp import MLP
+from raccon.training import thresholds as thr_mod
+from raccon.world.config import WorldConfig
+from raccon.world.environments import get_environment
+
+#: white-jerk power spectral density of the radar Kalman filter (m^2/s^5), recorded in bundles
+JERK_PSD = 0.5
+#: seconds dropped at the start of each drive while the filter converges
+WARMUP_S = 1.0
+#: version of the bundle's model-version scheme (the part before the hash)
+MODEL_VERSION_SCHEME = "1"
+PREDICTORS: dict[str, tuple[str, ...]] = {"paper": PAPER_FEATURES, "trusted": TRUSTED_FEATURES}
+#: bundle target name -> the data set column the networks learn
+TARGETS = {"comp_accel": "comp_accel_mps2", "v2v_accel": "v2v_accel_mps2"}
+TARGET = TARGETS["comp_accel"]
+_INPUT_COLUMNS = ("gap_m", "speed_p_mps", "speed_e_mps", "accel_e_mps2", "v2v_accel_mps2")
+
+Progress = Callable[[float], None]
+
+
+@dataclass(frozen=True)
+class EnvFeatures:
+    """One environment's drive after the feature pipeline (warm-up dropped), in time order."""
+
+    paper_X: np.ndarray  # (n, len(PAPER_FEATURES))
+    trusted_X: np.ndarray  # (n, len(TRUSTED_FEATURES))
+    y: np.ndarray  # (n,) COMP output a_E^C (m/s^2), the target
+    split: np.ndarray  # (n,) "train", "val", "test" or "guard"
+    v2v_seq: np.ndarray  # (n,) sequence number of the held V2V message (0: none)
+    time_s: np.ndarray  # (n,)
+    # the COMP inputs of the same step (for the v2v_accel target) and the road's D_max
+    v2v_accel_mps2: np.ndarray  # (n,) held V2V acceleration
+    gap_m: np.ndarray  # (n,) radar gap
+    speed_p_mps: np.ndarray  # (n,) radar preceding speed
+    speed_e_mps: np.ndarray  # (n,) own speed
+    d_max_mps2: float
+
+    def X(self, predictor: str) -> np.ndarray:
+        return self.paper_X if predictor == "paper" else self.trusted_X
+
+    def target(self, target: str) -> np.ndarray:
+        """What a network with bundle target ``target`` learns (m/s^2)."""
+        return self.y if target == "comp_accel" else self.v2v_accel_mps2
+
+    def comp(self, output: np.ndarray, target: str) -> np.ndarray:
+        """The predicted COMP output a_E^pred for a network's ``output`` (m/s^2)."""
+        if target == "comp_accel":
+            return output
+        return cacc_np(output, self.speed_p_mps, self.speed_e_mps, self.gap_m,
+                       np.full(len(output), self.d_max_mps2))
+
+
+def _read_env(path: Path) -> dict[str, np.ndarray]:
+    cols = (*_INPUT_COLUMNS, "radar_new", "time_s", TARGET, "split", "v2v_seq")
+    t = pq.read_table(path, columns=list(cols))
+    out = {c: t[c].to_numpy(zero_copy_only=False) for c in cols}
+    order = np.argsort(out["time_s"], kind="stable")
+    return {c: np.asarray(v)[order] for c, v in out.items()}
+
+
+def dataset_features(data_dir: Path, progress: Progress | None = None) -> dict[str, EnvFeatures]:
+    """Feature arrays of every environment of a data set (keyed by environment name).
+
+    All environments run as one batch through one :class:`FeatureState`; a shorter drive is
+    padded with its last row (rows are independent in the filter) and the padding dropped.
+    """
+    data_dir = Path(data_dir)
+    manifest = load_manifest(data_dir)
+    world = WorldConfig.model_validate(manifest["world"])
+    dt = world.dt_s
+    names = [Path(rel).stem for rel in manifest["files"]]
+    if not names:
+        raise ValueError(f"data set {data_dir} has no environment files")
+    raw = [_read_env(data_dir / rel) for rel in manifest["files"]]
+    lengths = np.array([len(r["time_s"]) for r in raw])
+    n_steps, batch = int(lengths.max()), len(raw)
+
+    def stacked(col: str) -> np.ndarray:
+        out = np.empty((n_steps, batch))
+        for b, r in enumerate(raw):
+            v = np.asarray(r[col], float)
+            out[:len(v), b] = v
+            out[len(v):, b] = v[-1] if len(v) else 0.0
+        return out
+
+    inputs = {c: stacked(c) for c in _INPUT_COLUMNS}
+    radar_new = stacked("radar_new") > 0.5
+    factor = np.array([get_environment(n).radar_noise_factor for n in names])
+    kf = make_filter(dt, radar_steps=max(1, round(1.0 / (world.sensors.radar_hz * dt))),
+                     radar_max_steps=max(1, round(1.0 / (world.sensors.radar_max_hz * dt))),
+                     gap_noise_m=world.sensors.gap_noise_m * factor,
+                     speed_noise_mps=world.sensors.speed_noise_mps * factor, jerk_psd=JERK_PSD)
+    state = FeatureState(kf, batch)
+    paper = np.empty((n_steps, batch, len(PAPER_FEATURES)))
+    trusted = np.empty((n_steps, batch, len(TRUSTED_FEATURES)))
+    fast = np.zeros(batch)
+    report_every = max(1, n_steps // 100)
+    for t in range(n_steps):
+        p, tr = state.step(inputs["gap_m"][t], inputs["speed_p_mps"][t],
+                           inputs["speed_e_mps"][t], inputs["accel_e_mps2"][t],
+                           inputs["v2v_accel_mps2"][t], radar_new[t], fast)
+        paper[t] = p
+        trusted[t] = tr
+        if progress is not None and t % report_every == 0:
+            progress(t / n_steps)
+    out: dict[str, EnvFeatures] = {}
+    for b, (name, r) in enumerate(zip(names, raw, strict=True)):
+        n = int(lengths[b])
+        time_s = np.asarray(r["time_s"], float)
+        keep = time_s >= time_s[0] + WARMUP_S - 0.5 * dt if n else np.zeros(0, bool)
+        out[name] = EnvFeatures(
+            paper_X=paper[:n, b][keep], trusted_X=trusted[:n, b][keep],
+            y=np.asarray(r[TARGET], float)[keep],
+            split=np.asarray(r["split"]).astype(str)[keep],
+            v2v_seq=np.asarray(r["v2v_seq"], np.int64)[keep], time_s=time_s[keep],
+            **{c: np.asarray(r[c], float)[keep]
+               for c in ("v2v_accel_mps2", "gap_m", "speed_p_mps", "speed_e_mps")},
+            d_max_mps2=get_environment(name).d_max_mps2)
+    if progress is not None:
+        progress(1.0)
+    return out
+
+
+def _std(x: np.ndarray) -> np.ndarray:
+    s = x.std(axis=0)
+    return np.where(s > 1e-9, s, 1.0)
+
+
+class MlpRegressor:
+    """A single-hidden-layer tanh network trained with PyTorch (Adam, MSE), exported to numpy.
+
+    scikit-learn style: ``__init__`` stores hyperparameters, :meth:`fit` returns ``self``;
+    learned state ends in ``_``: ``mlp_`` (the exported :class:`MLP`), ``best_epoch_``
+    (1-based), ``val_mae_`` (MAE per epoch on the validation rows, m/s^2).
+
+    Training is bit-reproducible for a given ``seed``: torch's generator is seeded inside
+    ``torch.random.fork_rng`` (the caller's global state is left alone), batches are shuffled
+    by a seeded ``numpy.random.Generator``, and deterministic algorithms and one thread are
+    used while fitting (the previous settings are restored).
+    """
+
+    def __init__(self, hidden: int = 32, epochs: int = 30, batch_size: int = 512,
+                 lr: float = 3e-3, seed: int = 0) -> None:
+        self.hidden = hidden
+        self.epochs = epochs
+        self.batch_size = batch_size
+        self.lr = lr
+        self.seed = seed
+
+    def fit(self, X: np.ndarray, y: np.ndarray, X_val: np.ndarray, y_val: np.ndarray,
+            progress: Progress | None = None) -> MlpRegressor:
+        import torch
+
+        if self.hidden < 1 or self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
+            raise ValueError("hidden, epochs and batch_size must be >= 1 and lr > 0")
+        X, y = np.asarray(X, float), np.asarray(y, float)
+        X_val, y_val = np.asarray(X_val, float), np.asarray(y_val, float)
+        if len(X) == 0 or len(X_val) == 0:
+            raise ValueError("training needs rows in both the train and the val split")
+        x_mean, x_std = X.mean(axis=0), _std(X)
+        y_mean, y_std = float(y.mean()), float(_std(y[:, None])[0])
+        prev_threads = torch.get_num_threads()
+        prev_det = torch.are_deterministic_algorithms_enabled()
+        torch.set_num_threads(1)
+        torch.use_deterministic_algorithms(True)
+        try:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(self.seed)
+                net, self.best_epoch_, self.val_mae_ = self._train(
+                    torch, (X - x_mean) / x_std, (y - y_mean) / y_std,
+                    (X_val - x_mean) / x_std, y_val, y_mean, y_std, progress)
+        finally:
+            torch.set_num_threads(prev_threads)
+            torch.use_deterministic_algorithms(prev_det)
+        lin1, lin2 = net[0], net[2]
+        self.mlp_ = MLP(
+            weights=(lin1.weight.detach().numpy().T.astype(float),
+                     lin2.weight.detach().numpy().T.astype(float)),
+            biases=(lin1.bias.detach().numpy().astype(float),
+                    lin2.bias.detach().numpy().astype(float)),
+            x_mean=x_mean, x_std=x_std, y_mean=y_mean, y_std=y_std, activation="tanh")
+        # the export must reproduce torch's predictions (same weights, evaluated in float64)
+        check = X_val[: min(len(X_val), 4096)]
+        net64 = copy.deepcopy(net).double()
+        with torch.no_grad():
+            ref = net64(torch.from_numpy((check - x_mean) / x_std)).numpy()[:, 0]
+        ref = ref * y_std + y_mean
+        diff = float(np.max(np.abs(self.mlp_.predict(check) - ref)))
+        assert diff <= 1e-5, f"numpy MLP differs from torch by {diff:.3g} m/s^2"
+        return self
+
+    def _train(self, torch: Any, Xn: np.ndarray, yn: np.ndarray, Xn_val: np.ndarray,
+               y_val: np.ndarray, y_mean: float, y_std: float,
+               progress: Progress | None) -> tuple[Any, int, list[float]]:
+        nn = torch.nn
+        net = nn.Sequential(nn.Linear(Xn.shape[1], self.hidden), nn.Tanh(),
+                            nn.Linear(self.hidden, 1))
+        opt = torch.optim.Adam(net.parameters(), lr=self.lr)
+        Xt = torch.from_numpy(Xn.astype(np.float32))
+        yt = torch.from_numpy(yn.astype(np.float32))[:, None]
+        Xv = torch.from_numpy(Xn_val.astype(np.float32))
+        rng = np.random.default_rng(self.seed)
+        n = len(Xt)
+        best_mae, best_epoch, best_state = np.inf, 0, copy.deepcopy(net.state_dict())
+        history: list[float] = []
+        for epoch in range(1, self.epochs + 1):
+            net.train()
+            order = torch.from_numpy(rng.permutation(n))
+            for start in range(0, n, self.batch_size):
+                idx = order[start:start + self.batch_size]
+                opt.zero_grad(set_to_none=True)
+                loss = torch.mean((net(Xt[idx]) - yt[idx]) ** 2)
+                loss.backward()
+                opt.step()
+            net.eval()
+            with torch.no_grad():
+                pred = net(Xv).numpy()[:, 0].astype(float) * y_std + y_mean
+            mae = float(np.mean(np.abs(pred - y_val)))
+            history.append(mae)
+            if mae < best_mae:
+                best_mae, best_epoch, best_state = mae, epoch, copy.deepcopy(net.state_dict())
+            if progress is not None:
+                progress(epoch / self.epochs)
+        net.load_state_dict(best_state)
+        net.eval()
+        return net, best_epoch, history
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        if not hasattr(self, "mlp_"):
+            raise RuntimeError("MlpRegressor is not fitted; call fit first")
+        return self.mlp_.predict(np.asarray(X, float))
+
+
+def _rows(feats: dict[str, EnvFeatures], predictor: str, split: str,
+          target: str = "comp_accel") -> tuple[np.ndarray, np.ndarray]:
+    X = np.concatenate([f.X(predictor)[f.split == split] for f in feats.values()])
+    y = np.concatenate([f.target(target)[f.split == split] for f in feats.values()])
+    return X, y
+
+
+def predicted_comp(mlp: MLP, f: EnvFeatures, predictor: str,
+                   target: str = "comp_accel") -> np.ndarray:
+    """a_E^pred over an environment's rows for a network of ``predictor`` and ``target``."""
+    return f.comp(mlp.predict(f.X(predictor)), target)
+
+
+def _model_version(models: dict[str, MLP], per_env: dict[str, dict[str, float]]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(models):
+        for key, arr in sorted(models[name].to_arrays(name).items()):
+            h.update(key.encode())
+            h.update(np.ascontiguousarray(arr, dtype="<f8").tobytes())
+    h.update(json.dumps(per_env, sort_keys=True).encode())
+    return f"{MODEL_VERSION_SCHEME}-{h.hexdigest()[:12]}"
+
+
+def _versions() -> dict[str, str]:
+    import torch
+
+    return {"raccon": raccon.__version__, "numpy": np.__version__, "torch": torch.__version__,
+            "python": platform.python_version()}
+
+
+def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int = 32,
+                 seed: int = 0, batch_size: int = 512, lr: float = 3e-3,
+                 target_fp_pct: float = 0.5, persistence_steps: int = 3,
+                 target: str = "default", progress: Progress | None = None) -> Path:
+    """Train the ``paper`` and ``trusted`` Predictors on a data set and write a bundle.
+
+    Thresholds per environment come from the ``val`` split with
+    :func:`raccon.training.thresholds.calibrate_threshold` (benign message-level FP rate
+    ``<= target_fp_pct`` %, ``persistence_steps`` consecutive exceedances, 1.1 margin); the
+    bundle records the method as ``"raccon-val-message-fp"``. ``target`` is ``"comp_accel"``
+    (predict a_E^C) or ``"v2v_accel"`` (see the module docstring) for both predictors, or
+    ``"default"``: the paper-faithful Predictor predicts a_E^C as in the paper, the trusted one
+    (and the Response Estimator) ``v2v_accel``, which cancels COMP's collision-avoidance
+    switching at standstill on both sides of the residual. MAE (m/s^2) is on the
+    predicted COMP output per environment and split. Returns the bundle directory.
+    """
+    data_dir, out_dir = Path(data_dir), Path(out_dir)
+    if (out_dir / "bundle.json").exists():
+        raise BundleError(f"{out_dir} already holds a bundle; bundles are never edited in place")
+    if not 0.0 <= target_fp_pct < 100.0 or persistence_steps < 1:
+        raise ValueError("target_fp_pct must be in [0, 100) and persistence_steps >= 1")
+    if target != "default" and target not in TARGETS:
+        raise ValueError(f"unknown target {target!r}; expected default or one of "
+                         f"{', '.join(TARGETS)}")
+    tmap = ({"paper": "comp_accel", "trusted": "v2v_accel"} if target == "default"
+            else {"paper": target, "trusted": target})
+
+    def stage(lo: float, hi: float) -> Progress | None:
+        if progress is None:
+            return None
+        cb = progress
+        return lambda frac: cb(lo + (hi - lo) * frac)
+
+    manifest = load_manifest(data_dir)
+    feats = dataset_features(data_dir, progress=stage(0.0, 0.2))
+    models: dict[str, MLP] = {}
+    best_epoch: dict[str, int] = {}
+    spans = {"paper": (0.2, 0.6), "trusted": (0.6, 0.98)}
+    for name in PREDICTORS:
+        X, y = _rows(feats, name, "train", tmap[name])
+        X_val, y_val = _rows(feats, name, "val", tmap[name])
+        reg = MlpRegressor(hidden=hidden, epochs=epochs, batch_size=batch_size, lr=lr,
+                           seed=seed).fit(X, y, X_val, y_val, progress=stage(*spans[name]))
+        models[name] = reg.mlp_
+        best_epoch[name] = reg.best_epoch_
+    models["response_estimator"] = models["trusted"]
+
+    mae: dict[str, dict[str, dict[str, float | None]]] = {
+        split: {name: {} for name in models} for split in ("test", "val")}
+    per_env: dict[str, dict[str, float]] = {name: {} for name in PREDICTORS}
+    val_fp: dict[str, dict[str, float]] = {name: {} for name in PREDICTORS}
+    for name in PREDICTORS:
+        for env, f in feats.items():
+            residual = np.abs(f.y - predicted_comp(models[name], f, name, tmap[name]))
+            for split in ("test", "val"):
+                rows = f.split == split
+                mae[split][name][env] = float(residual[rows].mean()) if rows.any() else None
+            val = f.split == "val"
+            thr = thr_mod.calibrate_threshold(residual, f.v2v_seq, target_fp_pct,
+                                              persistence_steps, mask=val)
+            per_env[name][env] = thr
+            val_fp[name][env] = thr_mod.message_fp_pct(residual, f.v2v_seq, thr,
+                                                        persistence_steps, mask=val)
+    for split in mae:
+        mae[split]["response_estimator"] = dict(mae[split]["trusted"])
+    meta: dict[str, Any] = {
+        "model_version": _model_version(models, per_env),
+        "created_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "default_predictor": "trusted",
+        "models": {
+            "paper": {"target": tmap["paper"], "target_column": TARGETS[tmap["paper"]],
+                      "best_epoch": best_epoch["paper"]},
+            "trusted": {"target": tmap["trusted"], "target_column": TARGETS[tmap["trusted"]],
+                        "best_epoch": best_epoch["trusted"]},
+            "response_estimator": {"target": tmap["trusted"],
+                                   "target_column": TARGETS[tmap["trusted"]],
+                                   "same_as": "trusted"},
+        },
+        "thresholds": {
+            "method": thr_mod.METHOD,
+            "split": "val",
+            "target_fp_pct": target_fp_pct,
+            "persistence_steps": persistence_steps,
+            "safety_margin": thr_mod.SAFETY_MARGIN,
+            "per_env": per_env,
+            "val_message_fp_pct": val_fp,
+        },
+        "metrics": {"mae_test": mae["test"], "mae_val": mae["val"]},
+        "data": {
+            "manifest_sha256": manifest["content_sha256"],
+            "seed": manifest.get("seed"),
+            "minutes": manifest.get("minutes"),
+            "path": str(data_dir.resolve()),
+            "environments": list(feats),
+            "warmup_s": WARMUP_S,
+        },
+        "world": manifest["world"],
+        "kalman": {"jerk_psd": JERK_PSD, "radar_noise": "sensors noise x radar_noise_factor"},
+        "versions": _versions(),
+        "training": {"epochs": epochs, "hidden": hidden, "seed": seed, "lr": lr,
+                     "batch_size": batch_size, "best_epoch": best_epoch,
+                     "loss": "mse", "optimizer": "adam", "selection": "best val MAE"},
+    }
+    path = save_bundle(out_dir, meta, models)
+    if progress is not None:
+        progress(1.0)
+    return path

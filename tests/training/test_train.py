@@ -1,0 +1,258 @@
+"""Training: features, reproducibility, the bundle it writes, and the CLI around it."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from raccon.cli import main
+from raccon.data.dataset import build_dataset
+from raccon.onboard.bundle import BundleError, load_bundle, save_bundle
+from raccon.onboard.features import PAPER_FEATURES, TRUSTED_FEATURES
+from raccon.training import MlpRegressor, dataset_features, message_fp_pct, train_bundle
+from raccon.training.thresholds import METHOD
+from raccon.training.train import WARMUP_S, predicted_comp
+from raccon.world.environments import parse_env_list
+
+ENVS = ("highway-day-clear", "city-day-rainy")
+EPOCHS = 8
+BATCH = 128
+# highway cruising is predictable; city-day-rainy's 2 minutes are mostly a standstill at red
+# lights, where the gap sits at G_min = g_safe and the COMP output chatters between the gap law
+# and collision-avoidance braking (-D_max), which no input of the shared network reveals
+MAX_TEST_MAE = {"highway-day-clear": 0.3, "city-day-rainy": 0.8}
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("ds")
+    build_dataset(out, parse_env_list(",".join(ENVS)), minutes=2.0)
+    return out
+
+
+@pytest.fixture(scope="module")
+def features(data_dir: Path) -> dict:
+    return dataset_features(data_dir)
+
+
+@pytest.fixture(scope="module")
+def bundle_dir(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("models") / "m"
+    seen: list[float] = []
+    path = train_bundle(data_dir, out, epochs=EPOCHS, batch_size=BATCH, seed=0,
+                        progress=seen.append)
+    assert seen and all(0.0 <= f <= 1.0 for f in seen) and seen[-1] == 1.0
+    assert seen == sorted(seen)
+    return path
+
+
+def test_features_cover_every_env_after_the_warm_up(features: dict) -> None:
+    assert set(features) == set(ENVS)
+    for f in features.values():
+        n = len(f.y)
+        assert n == 12000 - round(WARMUP_S / 0.01)  # 2 min at 100 Hz less the warm-up
+        assert f.paper_X.shape == (n, len(PAPER_FEATURES))
+        assert f.trusted_X.shape == (n, len(TRUSTED_FEATURES))
+        assert f.time_s[0] == pytest.approx(WARMUP_S) and np.all(np.diff(f.time_s) > 0)
+        assert np.isfinite(f.paper_X).all() and np.isfinite(f.trusted_X).all()
+        assert {"train", "val", "test"} <= set(f.split)
+        # the filtered gap tracks the radar gap
+        gap_prev = f.paper_X[:, 3]
+        assert np.mean(np.abs(f.trusted_X[:, 0] - gap_prev)) < 0.2
+
+
+def test_features_handle_unequal_lengths(data_dir: Path, features: dict,
+                                         tmp_path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    from raccon.data.dataset import _file_sha256
+
+    short = tmp_path / "ds"
+    shutil.copytree(data_dir, short)
+    rel = f"data/{ENVS[1]}.parquet"
+    table = pq.read_table(short / rel)
+    pq.write_table(table.slice(0, 7000), short / rel)
+    manifest = json.loads((short / "manifest.json").read_text())
+    manifest["files"][rel] = {"rows": 7000, "sha256": _file_sha256(short / rel)}
+    (short / "manifest.json").write_text(json.dumps(manifest))
+    got = dataset_features(short)
+    assert len(got[ENVS[1]].y) == 7000 - 100 and len(got[ENVS[0]].y) == len(features[ENVS[0]].y)
+    # rows are independent in the batch: the shortened drive's features are unchanged
+    np.testing.assert_array_equal(got[ENVS[1]].trusted_X, features[ENVS[1]].trusted_X[:6900])
+    np.testing.assert_array_equal(got[ENVS[0]].trusted_X, features[ENVS[0]].trusted_X)
+
+
+def _xy(features: dict, split: str) -> tuple[np.ndarray, np.ndarray]:
+    X = np.concatenate([f.trusted_X[f.split == split] for f in features.values()])
+    y = np.concatenate([f.y[f.split == split] for f in features.values()])
+    return X, y
+
+
+def test_training_is_reproducible_and_seed_dependent(features: dict) -> None:
+    X, y = _xy(features, "train")
+    Xv, yv = _xy(features, "val")
+    fits = [MlpRegressor(hidden=8, epochs=2, seed=s).fit(X, y, Xv, yv) for s in (3, 3, 4)]
+    a, b, c = (f.mlp_ for f in fits)
+    for wa, wb in zip(a.weights + a.biases, b.weights + b.biases, strict=True):
+        np.testing.assert_array_equal(wa, wb)
+    assert fits[0].val_mae_ == fits[1].val_mae_
+    assert not np.array_equal(a.weights[0], c.weights[0])
+    assert 1 <= fits[0].best_epoch_ <= 2
+    with pytest.raises(RuntimeError, match="not fitted"):
+        MlpRegressor().predict(X)
+
+
+def test_train_bundle_reproduces_bit_for_bit(data_dir: Path, bundle_dir: Path,
+                                             tmp_path: Path) -> None:
+    again = train_bundle(data_dir, tmp_path / "again", epochs=EPOCHS, batch_size=BATCH, seed=0)
+    with np.load(bundle_dir / "weights.npz") as z1, np.load(again / "weights.npz") as z2:
+        assert z1.files == z2.files
+        for k in z1.files:
+            np.testing.assert_array_equal(z1[k], z2[k])
+    m1, m2 = load_bundle(bundle_dir), load_bundle(again)
+    assert m1.version == m2.version
+    assert m1.meta["thresholds"]["per_env"] == m2.meta["thresholds"]["per_env"]
+
+
+def test_bundle_contents(bundle_dir: Path, features: dict, data_dir: Path) -> None:
+    b = load_bundle(bundle_dir)
+    meta = b.meta
+    assert b.version.startswith("1-") and meta["default_predictor"] == "trusted"
+    th = meta["thresholds"]
+    assert th["method"] == METHOD and th["persistence_steps"] == 3
+    for pred in ("paper", "trusted"):
+        table = b.thresholds(pred)
+        assert set(table) == set(ENVS)
+        assert all(np.isfinite(v) and v > 0 for v in table.values())
+    assert meta["models"]["response_estimator"]["same_as"] == "trusted"
+    assert b.target("paper") == "comp_accel"  # the paper's design
+    assert b.target("trusted") == b.target("response_estimator") == "v2v_accel"
+    for w1, w2 in zip(b.models["trusted"].weights, b.models["response_estimator"].weights,
+                      strict=True):
+        np.testing.assert_array_equal(w1, w2)
+    manifest = json.loads((data_dir / "manifest.json").read_text())
+    assert meta["data"]["manifest_sha256"] == manifest["content_sha256"]
+    assert meta["world"] == manifest["world"]
+    assert meta["kalman"]["jerk_psd"] == 0.5
+    assert set(meta["versions"]) >= {"raccon", "numpy", "torch", "python"}
+    assert meta["training"]["epochs"] == EPOCHS
+    assert 1 <= meta["training"]["best_epoch"]["trusted"] <= EPOCHS
+    for env, f in features.items():
+        test = f.split == "test"
+        pred = predicted_comp(b.models["trusted"], f, "trusted", b.target("trusted"))
+        mae = float(np.mean(np.abs(pred[test] - f.y[test])))
+        assert mae == pytest.approx(meta["metrics"]["mae_test"]["trusted"][env])
+        assert mae < MAX_TEST_MAE[env], env
+        # the recorded thresholds meet the target on the val rows
+        for pred in ("paper", "trusted"):
+            resid = np.abs(f.y - predicted_comp(b.models[pred], f, pred, b.target(pred)))
+            fp = message_fp_pct(resid, f.v2v_seq, b.thresholds(pred)[env], 3,
+                                mask=f.split == "val")
+            assert fp <= th["target_fp_pct"]
+
+
+def test_cli_train_and_model_info(data_dir: Path, tmp_path: Path, capsys) -> None:
+    out = tmp_path / "cli-model"
+    assert main(["train", "--data", str(data_dir), "--out", str(out), "--epochs", "2",
+                 "--hidden", "8", "--seed", "1"]) == 0
+    version = load_bundle(out).version
+    printed = capsys.readouterr().out
+    assert version in printed and ENVS[0] in printed
+    assert main(["model", "info", str(out)]) == 0
+    printed = capsys.readouterr().out
+    for text in (version, METHOD, ENVS[1], "torch", "lag"):
+        assert text in printed
+    # a second train into the same directory is refused
+    assert main(["train", "--data", str(data_dir), "--out", str(out), "--epochs", "1"]) == 2
+    assert "already holds a bundle" in capsys.readouterr().err
+
+
+def _corrupt_schema(p: Path) -> None:
+    meta = json.loads((p / "bundle.json").read_text())
+    meta["schema_version"] = "raccon.bundle/0"
+    (p / "bundle.json").write_text(json.dumps(meta))
+
+
+def _corrupt_features(p: Path) -> None:
+    meta = json.loads((p / "bundle.json").read_text())
+    meta["models"]["trusted"]["features"] = meta["models"]["trusted"]["features"][:-1]
+    (p / "bundle.json").write_text(json.dumps(meta))
+
+
+def _truncate_weights(p: Path) -> None:
+    data = (p / "weights.npz").read_bytes()
+    (p / "weights.npz").write_bytes(data[: len(data) // 2])
+
+
+@pytest.mark.parametrize(("corrupt", "message"), [
+    (_corrupt_schema, "schema"),
+    (_corrupt_features, "features"),
+    (_truncate_weights, "weights.npz"),
+])
+def test_corrupt_bundle_exits_2_with_a_message(bundle_dir: Path, tmp_path: Path, capsys,
+                                                corrupt, message: str) -> None:
+    bad = tmp_path / "bad"
+    shutil.copytree(bundle_dir, bad)
+    corrupt(bad)
+    assert main(["model", "info", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    if corrupt is not _truncate_weights:
+        with pytest.raises(BundleError, match=message):
+            load_bundle(bad)
+
+
+def test_load_bundle_reports_truncated_weights(bundle_dir: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "bad"
+    shutil.copytree(bundle_dir, bad)
+    _truncate_weights(bad)
+    with pytest.raises(BundleError, match="weights.npz"):
+        load_bundle(bad)
+
+
+def test_missing_bundle_and_data(tmp_path: Path, capsys) -> None:
+    assert main(["model", "info", str(tmp_path / "nothing")]) == 2
+    assert "no bundle.json" in capsys.readouterr().err
+    assert main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "m")]) == 2
+    assert "manifest" in capsys.readouterr().err
+
+
+def test_bundles_are_never_overwritten(bundle_dir: Path, data_dir: Path) -> None:
+    b = load_bundle(bundle_dir)
+    before = (bundle_dir / "bundle.json").read_text()
+    with pytest.raises(BundleError, match="already holds a bundle"):
+        save_bundle(bundle_dir, b.meta, b.models)
+    with pytest.raises(BundleError, match="already holds a bundle"):
+        train_bundle(data_dir, bundle_dir, epochs=1)
+    assert (bundle_dir / "bundle.json").read_text() == before
+
+
+def test_comp_mapping_reproduces_the_logged_comp_output(features: dict) -> None:
+    # with the true V2V value as the "prediction", the v2v_accel mapping gives a_E^C exactly
+    for f in features.values():
+        np.testing.assert_allclose(f.comp(f.v2v_accel_mps2, "v2v_accel"), f.y, atol=1e-4)
+        assert f.comp(f.y, "comp_accel") is f.y
+
+
+def test_v2v_accel_target(data_dir: Path, bundle_dir: Path, tmp_path: Path) -> None:
+    path = train_bundle(data_dir, tmp_path / "v2v", epochs=EPOCHS, batch_size=BATCH,
+                        target="v2v_accel")
+    b, ref = load_bundle(path), load_bundle(bundle_dir)
+    for name in ("paper", "trusted", "response_estimator"):
+        assert b.target(name) == "v2v_accel"
+    for pred in ("paper", "trusted"):
+        assert all(np.isfinite(v) and v > 0 for v in b.thresholds(pred).values())
+    # the default bundle already trains the trusted predictor on v2v_accel: same networks
+    for env in ENVS:
+        assert (b.meta["metrics"]["mae_test"]["trusted"][env]
+                == ref.meta["metrics"]["mae_test"]["trusted"][env])
+    # the paper-faithful predictor on v2v_accel repeats the previous V2V value: a threshold
+    # far below the comp_accel one (the design trap)
+    for env in ENVS:
+        assert b.thresholds("paper")[env] < ref.thresholds("paper")[env]
+    with pytest.raises(ValueError, match="unknown target"):
+        train_bundle(data_dir, tmp_path / "x", target="speed")
