@@ -196,7 +196,7 @@ def evaluate(
         "--attacks", help="campaign files or builtin:NAME, comma-separated (default: all "
         "built-in suites)")] = None,
     env: EnvOpt = "all",
-    seed: Annotated[int, typer.Option("--seed")] = 0,
+    seed: Annotated[int, typer.Option("--seed", help="default 1: not the data set's seed")] = 1,
     replicates: Annotated[int, typer.Option("--replicates", min=1)] = 1,
     lag_s: Annotated[float | None, typer.Option("--lag-s")] = None,
     platoon: Annotated[int, typer.Option("--platoon", min=2)] = 2,

@@ -78,7 +78,7 @@ def evaluate(
     suites: Sequence[tuple[str, Campaign]],
     envs: Sequence[Environment],
     *,
-    seeds: Sequence[int] = (0,),
+    seeds: Sequence[int] = (1,),
     world: WorldConfig | None = None,
     duration_s: float = 900.0,
     lead: LeaderTrajectory | None = None,
@@ -87,7 +87,11 @@ def evaluate(
     progress: Callable[[float], None] | None = None,
     examples: bool = True,
 ) -> dict[str, Any]:
-    """Run the suites against every strategy; return (and write) results, tables, goals."""
+    """Run the suites against every strategy; return (and write) results, tables, goals.
+
+    The default seed (1) differs from ``raccon data build``'s (0), so the benign drives the
+    detector is scored on are not the drives it was trained and calibrated on.
+    """
     world = world or WorldConfig()
     bundle = model if isinstance(model, ModelBundle) else load_bundle(model)
     factories = strategy_factories(bundle)
@@ -116,6 +120,8 @@ def evaluate(
         "duration_s": duration_s,
         "world": world.model_dump(),
         "suites": [name for name, _ in suites],
+        "seeds": list(seeds),
+        "data_seed": bundle.meta.get("data", {}).get("seed"),
         "runs": runs,
         "goals": goals(runs),
     }

@@ -65,7 +65,11 @@ def write_evaluation_report(result: dict[str, Any], out_dir: Path, paper_json: P
         f"# RACCON evaluation (model {result['model_version']})",
         "",
         f"Suites: {', '.join(result['suites'])}; {len(runs)} runs of "
-        f"{result['duration_s']:.0f} s; actuator lag {result['world']['vehicle']['lag_s']} s.",
+        f"{result['duration_s']:.0f} s; actuator lag {result['world']['vehicle']['lag_s']} s; "
+        f"seeds {result.get('seeds')} (the model's data set used seed "
+        f"{result.get('data_seed')}"
+        + ("; the SAME seed: these benign drives overlap the training data)."
+           if result.get("data_seed") in (result.get("seeds") or []) else ")."),
         "Strategies: `raccon` (the bundle's default predictor), `degrade_acc` (the paper's "
         "literal switch to ACC), `naive_cacc` (no resiliency), and `raccon[...]` with the other "
         "predictor, for the side-by-side comparison of the paper-faithful Predictor (previous "

@@ -63,6 +63,9 @@ WARMUP_S = 1.0
 #: version of the bundle's model-version scheme (the part before the hash)
 MODEL_VERSION_SCHEME = "1"
 PREDICTORS: dict[str, tuple[str, ...]] = {"paper": PAPER_FEATURES, "trusted": TRUSTED_FEATURES}
+#: no environment's threshold below this fraction of the median over environments
+THRESHOLD_FLOOR_FRACTION = 0.75
+
 #: bundle target name -> the data set column the networks learn
 TARGETS = {"comp_accel": "comp_accel_mps2", "v2v_accel": "v2v_accel_mps2"}
 TARGET = TARGETS["comp_accel"]
@@ -365,6 +368,7 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
         split: {name: {} for name in models} for split in ("test", "val")}
     per_env: dict[str, dict[str, float]] = {name: {} for name in PREDICTORS}
     val_fp: dict[str, dict[str, float]] = {name: {} for name in PREDICTORS}
+    residuals: dict[tuple[str, str], np.ndarray] = {}
     for name in PREDICTORS:
         for env, f in feats.items():
             residual = np.abs(f.y - predicted_comp(models[name], f, name, tmap[name]))
@@ -372,11 +376,18 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
                 rows = f.split == split
                 mae[split][name][env] = float(residual[rows].mean()) if rows.any() else None
             val = f.split == "val"
-            thr = thr_mod.calibrate_threshold(residual, f.v2v_seq, target_fp_pct,
-                                              persistence_steps, mask=val)
-            per_env[name][env] = thr
-            val_fp[name][env] = thr_mod.message_fp_pct(residual, f.v2v_seq, thr,
-                                                        persistence_steps, mask=val)
+            per_env[name][env] = thr_mod.calibrate_threshold(residual, f.v2v_seq, target_fp_pct,
+                                                             persistence_steps, mask=val)
+            residuals[(name, env)] = residual
+        # a validation slice of a few minutes can miss an environment's rare manoeuvres, so
+        # no environment's threshold goes below a fraction of the median over environments
+        if len(per_env[name]) >= 3:
+            floor = THRESHOLD_FLOOR_FRACTION * float(np.median(list(per_env[name].values())))
+            per_env[name] = {e: max(t, floor) for e, t in per_env[name].items()}
+        for env, f in feats.items():
+            val_fp[name][env] = thr_mod.message_fp_pct(
+                residuals[(name, env)], f.v2v_seq, per_env[name][env], persistence_steps,
+                mask=f.split == "val")
     for split in mae:
         mae[split]["response_estimator"] = dict(mae[split]["trusted"])
     meta: dict[str, Any] = {
@@ -398,6 +409,7 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
             "target_fp_pct": target_fp_pct,
             "persistence_steps": persistence_steps,
             "safety_margin": thr_mod.SAFETY_MARGIN,
+            "floor_fraction_of_median": THRESHOLD_FLOOR_FRACTION,
             "per_env": per_env,
             "val_message_fp_pct": val_fp,
         },
