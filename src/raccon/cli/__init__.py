@@ -275,7 +275,8 @@ def demo(
     out: Annotated[Path, typer.Option("--out")] = Path("demo-out"),
     minutes: Annotated[float, typer.Option("--minutes", min=0.1)] = 3.0,
 ) -> int:
-    """The main job: a quick 24-environment data set and a few attacks, with a summary."""
+    """The main job: a quick 24-environment data set, a few attacks against CACC and ACC,
+    then RACCON trained on that data set and evaluated beside the baselines."""
     from raccon.data.dataset import build_dataset
     from raccon.evaluation.campaign import run_campaign
     from raccon.world.config import WorldConfig
@@ -298,6 +299,27 @@ def demo(
     for e in envs_:
         print_runs([r for r in runs if r["env"] == e.name], f"{e.name}, {minutes:g} min")
     console.print(f"plots: {out / 'simulate'}/*/plots, results: {out / 'simulate'}/*/results.json")
+    try:
+        from raccon.training.train import train_bundle
+    except ImportError:
+        console.print("torch is not installed (pip install -e '.[train]'): skipping RACCON")
+        return 0
+    from raccon.evaluation.evaluate import evaluate as run_evaluation
+    from raccon.evaluation.evaluate import resolve_suites
+    from raccon.reports.evaluation import goals_markdown
+
+    import shutil
+
+    shutil.rmtree(out / "model", ignore_errors=True)  # the demo's own scratch bundle
+    with progress_bar("train RACCON's models (quick)") as update:
+        model = train_bundle(out / "dataset", out / "model", epochs=5, progress=update)
+    with progress_bar("RACCON vs degrade-to-ACC vs naive CACC") as update:
+        result = run_evaluation(model, resolve_suites("builtin:paper-collision,"
+                                                      "builtin:closed-loop"), envs_,
+                                duration_s=minutes * 60, out_dir=out / "evaluate",
+                                progress=update)
+    console.print(goals_markdown(result["goals"]), markup=False)
+    console.print(f"RACCON report: {out / 'evaluate' / 'report.md'}")
     return 0
 
 
