@@ -304,11 +304,11 @@ def demo(
     except ImportError:
         console.print("torch is not installed (pip install -e '.[train]'): skipping RACCON")
         return 0
+    import shutil
+
     from raccon.evaluation.evaluate import evaluate as run_evaluation
     from raccon.evaluation.evaluate import resolve_suites
     from raccon.reports.evaluation import goals_markdown
-
-    import shutil
 
     shutil.rmtree(out / "model", ignore_errors=True)  # the demo's own scratch bundle
     with progress_bar("train RACCON's models (quick)") as update:

@@ -20,12 +20,11 @@ import numpy as np
 from raccon.onboard.mlp import MLP
 from raccon.world.control import (
     A_MAX_MPS2,
-    G_MIN_M,
     K_A,
-    K_G_PER_S2,
-    K_V_PER_S,
     T_GAP_ACC_S,
     T_GAP_CACC_S,
+    cacc_gap_control,
+    g_safe_m,
 )
 from raccon.world.layout import (
     O_AE,
@@ -103,11 +102,11 @@ def _mlp(p: np.ndarray, x: np.ndarray) -> float:
 @nb.njit(cache=True, error_model="numpy")
 def _law(a_p: float, v_p: float, v_e: float, gap: float, d: float, t_gap: float,
          acc_term: float) -> float:
-    a = (acc_term + K_A * a_p + K_V_PER_S * (v_p - v_e)
-         + K_G_PER_S2 * (gap - v_e * t_gap - G_MIN_M))
-    g_safe = 0.1 * v_e + (v_e * v_e - v_p * v_p) / (2.0 * d) + G_MIN_M
-    if gap <= g_safe:
+    """COMP's gap-control law with time gap ``t_gap`` plus ``acc_term``, with collision
+    avoidance and limits (CACC: ``t_gap = T_gap^C``, ``acc_term = 0``)."""
+    if gap <= g_safe_m(v_e, v_p, d, d):
         return -d
+    a = acc_term + cacc_gap_control(a_p, v_p, v_e, gap, t_gap)
     return min(max(a, -d), A_MAX_MPS2)
 
 

@@ -49,33 +49,35 @@ CHOICE_ESTIMATOR = 2
 CHOICE_ACC = 3
 
 
-def cacc_np(a_p: np.ndarray, v_p: np.ndarray, v_e: np.ndarray, gap: np.ndarray,
-            d_max: np.ndarray, t_gap: float | np.ndarray = T_GAP_CACC_S) -> np.ndarray:
-    """COMP (the paper's CACC law with collision avoidance and limits) in numpy."""
-    a = K_A * a_p + K_V_PER_S * (v_p - v_e) + K_G_PER_S2 * (gap - v_e * t_gap - G_MIN_M)
+def _law_np(a_p: np.ndarray, v_p: np.ndarray, v_e: np.ndarray, gap: np.ndarray,
+            d_max: np.ndarray, t_gap: float | np.ndarray, acc_term: float | np.ndarray
+            ) -> np.ndarray:
+    """COMP's gap-control law plus ``acc_term``, with collision avoidance and limits."""
+    a = (acc_term + K_A * a_p + K_V_PER_S * (v_p - v_e)
+         + K_G_PER_S2 * (gap - v_e * t_gap - G_MIN_M))
     g_safe = 0.1 * v_e + (v_e * v_e - v_p * v_p) / (2.0 * d_max) + G_MIN_M
     a = np.minimum(np.maximum(a, -d_max), A_MAX_MPS2)
     return np.where(gap <= g_safe, -d_max, a)
+
+
+def cacc_np(a_p: np.ndarray, v_p: np.ndarray, v_e: np.ndarray, gap: np.ndarray,
+            d_max: np.ndarray, t_gap: float | np.ndarray = T_GAP_CACC_S) -> np.ndarray:
+    """COMP (the paper's CACC law with collision avoidance and limits) in numpy."""
+    return _law_np(a_p, v_p, v_e, gap, d_max, t_gap, 0.0)
 
 
 def acc_np(v_p: np.ndarray, v_e: np.ndarray, gap: np.ndarray, d_max: np.ndarray
            ) -> np.ndarray:
     """The paper's ACC law (literal), with collision avoidance and limits."""
-    a = -K_A * d_max + K_V_PER_S * (v_p - v_e) + K_G_PER_S2 * (gap - v_e * T_GAP_ACC_S - G_MIN_M)
-    g_safe = 0.1 * v_e + (v_e * v_e - v_p * v_p) / (2.0 * d_max) + G_MIN_M
-    a = np.minimum(np.maximum(a, -d_max), A_MAX_MPS2)
-    return np.where(gap <= g_safe, -d_max, a)
+    return _law_np(np.zeros_like(v_p), v_p, v_e, gap, d_max, T_GAP_ACC_S, -K_A * d_max)
 
 
 def smooth_acc_np(v_p: np.ndarray, v_e: np.ndarray, gap: np.ndarray, d_max: np.ndarray,
                   s: np.ndarray) -> np.ndarray:
-    """ACC with the time gap ramped by ``s`` in [0, 1] from T_gap^C to T_gap^A."""
+    """ACC with the time gap ramped by ``s`` in [0, 1] from T_gap^C to T_gap^A (and the
+    paper's ``-K_a D_P`` term faded in)."""
     t_gap = T_GAP_CACC_S + (T_GAP_ACC_S - T_GAP_CACC_S) * s
-    a = (-s * K_A * d_max + K_V_PER_S * (v_p - v_e)
-         + K_G_PER_S2 * (gap - v_e * t_gap - G_MIN_M))
-    g_safe = 0.1 * v_e + (v_e * v_e - v_p * v_p) / (2.0 * d_max) + G_MIN_M
-    a = np.minimum(np.maximum(a, -d_max), A_MAX_MPS2)
-    return np.where(gap <= g_safe, -d_max, a)
+    return _law_np(np.zeros_like(v_p), v_p, v_e, gap, d_max, t_gap, -s * K_A * d_max)
 
 
 def worst_case_thw(a_e: np.ndarray, gap: np.ndarray, v_e: np.ndarray, v_p: np.ndarray,
@@ -116,8 +118,8 @@ def plausibility_check(candidates: np.ndarray, gap: np.ndarray, v_e: np.ndarray,
 
 @dataclass
 class MitigatorConfig:
-    hold_s: float = 3.0
-    clean_messages: int = 10
+    hold_s: float = 1.0
+    clean_messages: int = 5
     ramp_s: float = 6.0
     max_jerk_mps3: float = 5.0
     horizon_s: float = 0.3
