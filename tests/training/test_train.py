@@ -123,7 +123,7 @@ def test_bundle_contents(bundle_dir: Path, features: dict, data_dir: Path) -> No
     meta = b.meta
     assert b.version.startswith("1-") and meta["default_predictor"] == "trusted"
     th = meta["thresholds"]
-    assert th["method"] == METHOD and th["persistence_steps"] == 3
+    assert th["method"] == METHOD and th["persistence_steps"] == 5
     for pred in ("paper", "trusted"):
         table = b.thresholds(pred)
         assert set(table) == set(ENVS)
@@ -150,7 +150,7 @@ def test_bundle_contents(bundle_dir: Path, features: dict, data_dir: Path) -> No
         # the recorded thresholds meet the target on the val rows
         for pred in ("paper", "trusted"):
             resid = np.abs(f.y - predicted_comp(b.models[pred], f, pred, b.target(pred)))
-            fp = message_fp_pct(resid, f.v2v_seq, b.thresholds(pred)[env], 3,
+            fp = message_fp_pct(resid, f.v2v_seq, b.thresholds(pred)[env], 5,
                                 mask=f.split == "val")
             assert fp <= th["target_fp_pct"]
 

@@ -319,7 +319,7 @@ def _versions() -> dict[str, str]:
 
 def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int = 32,
                  seed: int = 0, batch_size: int = 512, lr: float = 3e-3,
-                 target_fp_pct: float = 0.5, persistence_steps: int = 3,
+                 target_fp_pct: float = 0.5, persistence_steps: int = 5,
                  target: str = "default", progress: Progress | None = None) -> Path:
     """Train the ``paper`` and ``trusted`` Predictors on a data set and write a bundle.
 
