@@ -283,7 +283,7 @@ def demo(
     from raccon.world.environments import ENVIRONMENTS, parse_env_list
 
     with progress_bar("data set (24 environments, quick)") as update:
-        manifest = build_dataset(out / "dataset", list(ENVIRONMENTS.values()), 1.0, 0,
+        manifest = build_dataset(out / "dataset", list(ENVIRONMENTS.values()), 3.0, 0,
                                  progress=update)
     rows = sum(f["rows"] for f in manifest["files"].values())
     console.print(f"data set: {rows} rows in {len(manifest['files'])} environments "
