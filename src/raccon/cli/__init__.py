@@ -231,6 +231,42 @@ def evaluate(
     return 0
 
 
+@app.command()
+def reproduce(
+    out: Annotated[Path, typer.Option("--out")],
+    quick: Annotated[bool, typer.Option("--quick", help="6 envs, short drives, few epochs")
+                     ] = False,
+    only: Annotated[str | None, typer.Option(
+        "--only", help="comma-separated experiments: validation, architectures, "
+        "global-vs-env, impact, thresholds, resiliency, subversion")] = None,
+    data: Annotated[Path | None, typer.Option("--data", help="reuse a data set")] = None,
+    model: Annotated[Path | None, typer.Option("--model", help="reuse a model bundle")] = None,
+    real: Annotated[Path | None, typer.Option("--real", help="real data sets")] = None,
+    env: Annotated[str | None, typer.Option("--env", help="override the environments")] = None,
+) -> int:
+    """Every experiment of the paper into one report (index.md, index.html, tables)."""
+    from raccon.experiments.reproduce import parse_only
+    from raccon.experiments.reproduce import reproduce as run_reproduce
+    from raccon.world.environments import parse_env_list
+
+    names = parse_only(only)
+    envs_ = parse_env_list(env) if env else None
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
+                  TextColumn("{task.percentage:>5.1f}%"), TimeElapsedColumn(),
+                  console=err_console) as prog:
+        tasks: dict[str, Any] = {}
+
+        def update(stage: str, frac: float) -> None:
+            if stage not in tasks:
+                tasks[stage] = prog.add_task(stage, total=1.0)
+            prog.update(tasks[stage], completed=frac)
+
+        path = run_reproduce(out, quick=quick, only=names, data_dir=data, model_dir=model,
+                             real_dir=real, envs=envs_, progress=update)
+    console.print(f"report: {path} and {path.with_suffix('.html')}")
+    return 0
+
+
 @data_app.command("build")
 def data_build(
     out: Annotated[Path, typer.Option("--out")],

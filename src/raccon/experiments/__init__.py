@@ -1,0 +1,1 @@
+"""raccon.experiments: every experiment of the paper, each a library function."""

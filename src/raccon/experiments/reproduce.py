@@ -1,0 +1,234 @@
+"""``raccon reproduce``: every experiment of the paper into one report.
+
+:func:`reproduce` builds (or reuses) a data set and a model, runs the experiments named in
+:data:`EXPERIMENTS` (or those asked for), and writes ``index.md`` and a self-contained
+``index.html`` (figures as PNG files beside it) plus every table as CSV and JSON. The measured
+times go in the footer; quick mode says so on the first page.
+"""
+
+from __future__ import annotations
+
+import html
+import importlib
+import json
+import re
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from raccon.evaluation.tables import records_csv
+from raccon.experiments.base import ExperimentContext, ExperimentResult
+from raccon.world.config import WorldConfig
+from raccon.world.environments import ENVIRONMENTS, Environment, parse_env_list
+
+#: experiment name -> "module:function", in the paper's order
+EXPERIMENTS: dict[str, str] = {
+    "validation": "raccon.experiments.closed_loop:run_validation",
+    "architectures": "raccon.experiments.models:run_architectures",
+    "global-vs-env": "raccon.experiments.models:run_global_vs_env",
+    "impact": "raccon.experiments.closed_loop:run_impact",
+    "thresholds": "raccon.experiments.thresholds:run_thresholds",
+    "resiliency": "raccon.experiments.closed_loop:run_resiliency",
+    "subversion": "raccon.experiments.subversion:run_subversion",
+}
+QUICK_ENVS = ("highway-day-windy,highway-night-rainy,suburban-day-clear,suburban-night-snowy,"
+              "city-day-rainy,city-night-snowy")
+
+
+def _experiment(name: str) -> Callable[[ExperimentContext], ExperimentResult]:
+    mod, fn = EXPERIMENTS[name].split(":")
+    func: Callable[[ExperimentContext], ExperimentResult] = getattr(
+        importlib.import_module(mod), fn)
+    return func
+
+
+def _stage_progress(note: Callable[[str, float], None], name: str
+                    ) -> Callable[[float], None]:
+    return lambda frac: note(name, frac)
+
+
+def parse_only(only: str | None) -> list[str]:
+    if not only:
+        return list(EXPERIMENTS)
+    names = [n.strip() for n in only.split(",") if n.strip()]
+    bad = [n for n in names if n not in EXPERIMENTS]
+    if bad:
+        raise ValueError(f"unknown experiment(s) {', '.join(bad)}; choose from "
+                         f"{', '.join(EXPERIMENTS)}")
+    return names
+
+
+def reproduce(out_dir: Path, *, quick: bool = False, only: Sequence[str] | None = None,
+              data_dir: Path | None = None, model_dir: Path | None = None,
+              real_dir: Path | None = None, envs: Sequence[Environment] | None = None,
+              progress: Callable[[str, float], None] | None = None) -> Path:
+    """Run the experiments and write the report; returns the path of ``index.md``."""
+    from raccon.data.dataset import build_dataset, load_manifest
+    from raccon.evaluation.evaluate import paper_tables_path
+    from raccon.onboard.bundle import load_bundle
+    from raccon.training.train import train_bundle
+
+    t_start = time.perf_counter()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names = list(only) if only else list(EXPERIMENTS)
+    timings: dict[str, float] = {}
+
+    def note(stage: str, frac: float) -> None:
+        if progress is not None:
+            progress(stage, frac)
+
+    if data_dir is None:
+        data_dir = out_dir / "dataset"
+        t0 = time.perf_counter()
+        build_dataset(data_dir, list(ENVIRONMENTS.values()), 3.0 if quick else 15.0, 0,
+                      progress=lambda f: note("data set", f))
+        timings["data set"] = time.perf_counter() - t0
+    manifest = load_manifest(data_dir)
+    if model_dir is None:
+        model_dir = out_dir / "model"
+        if (model_dir / "bundle.json").exists():
+            load_bundle(model_dir)  # reuse a bundle this report folder already trained
+        else:
+            t0 = time.perf_counter()
+            train_bundle(data_dir, model_dir, epochs=5 if quick else 30,
+                         progress=lambda f: note("train", f))
+            timings["train"] = time.perf_counter() - t0
+    bundle = load_bundle(model_dir)
+    env_list = list(envs) if envs else (parse_env_list(QUICK_ENVS) if quick
+                                        else list(ENVIRONMENTS.values()))
+    results: list[ExperimentResult] = []
+    for name in names:
+        ctx = ExperimentContext(
+            out_dir=out_dir / name, data_dir=data_dir, model_dir=model_dir, envs=env_list,
+            quick=quick, minutes=1.0 if quick else 5.0, epochs=3 if quick else 20,
+            world=WorldConfig.model_validate(manifest["world"]), real_dir=real_dir,
+            paper_tables=paper_tables_path(),
+            progress=_stage_progress(note, name))
+        ctx.out_dir.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        results.append(_experiment(name)(ctx))
+        timings[name] = time.perf_counter() - t0
+        note(name, 1.0)
+    timings["total"] = time.perf_counter() - t_start
+    return write_report(out_dir, results, timings, quick=quick, bundle_version=bundle.version,
+                        data_hash=manifest["content_sha256"], envs=env_list)
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, float):
+        return f"{v:.3g}" if abs(v) < 1e4 else f"{v:.0f}"
+    if isinstance(v, dict | list):
+        return json.dumps(v)[:60]
+    return str(v)
+
+
+def rows_markdown(rows: list[dict[str, Any]], max_rows: int = 60) -> str:
+    if not rows:
+        return "(no rows)"
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows[:max_rows]:
+        lines.append("| " + " | ".join(_fmt(r.get(c)).replace("|", "/") for c in cols) + " |")
+    if len(rows) > max_rows:
+        lines.append(f"\n({len(rows) - max_rows} more rows in the CSV)")
+    return "\n".join(lines)
+
+
+def write_report(out_dir: Path, results: list[ExperimentResult], timings: dict[str, float], *,
+                 quick: bool, bundle_version: str, data_hash: str,
+                 envs: Sequence[Environment]) -> Path:
+    parts = ["# RACCON: the paper's experiments, reproduced", ""]
+    if quick:
+        parts += ["> **Quick mode**: 6 environments, 1-minute drives, a 3-minute-per-environment "
+                  "data set and few training epochs. Numbers are indicative only; run without "
+                  "`--quick` for the full report.", ""]
+    parts += [f"Model {bundle_version}, data set {data_hash[:12]}, environments: "
+              f"{', '.join(e.name for e in envs)}.", "",
+              "Every table also lies beside this page as CSV and JSON (`tables/`). Where our "
+              "numbers differ from the paper's, the table says why; nothing was tuned to "
+              "match.", ""]
+    (out_dir / "tables").mkdir(exist_ok=True)
+    index: list[dict[str, Any]] = []
+    for res in results:
+        parts += [f"## {res.title}", ""]
+        if res.skipped:
+            parts += [f"*Skipped: {res.skipped}.*", ""]
+            continue
+        parts += [res.summary, ""]
+        for t in res.tables:
+            stem = out_dir / "tables" / f"{res.name}--{t.name}"
+            stem.with_suffix(".csv").write_text(records_csv(t.rows))
+            stem.with_suffix(".json").write_text(json.dumps(
+                {"title": t.title, "why": t.why, "rows": t.rows}, indent=1, default=str))
+            body = t.markdown if t.markdown is not None else rows_markdown(t.rows)
+            parts += [f"### {t.title}", "", body, ""]
+            if t.why:
+                parts += [f"*Why ours differ:* {t.why}.", ""]
+            index.append({"experiment": res.name, "table": t.name, "rows": len(t.rows)})
+        for fig in res.figures:
+            rel = fig.relative_to(out_dir) if fig.is_absolute() else fig
+            parts += [f"![{res.name}]({rel.as_posix()})", ""]
+    parts += ["---", "", "Measured times on this machine (s): "
+              + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), ""]
+    md = "\n".join(parts)
+    path = out_dir / "index.md"
+    path.write_text(md)
+    (out_dir / "index.html").write_text(markdown_to_html(md))
+    (out_dir / "tables" / "index.json").write_text(json.dumps(index, indent=1))
+    return path
+
+
+def markdown_to_html(md: str) -> str:
+    """A small converter for the report's own Markdown (headings, tables, images, text)."""
+    out = ["<!doctype html><html><head><meta charset='utf-8'><title>RACCON report</title>",
+           "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;}"
+           "table{border-collapse:collapse;font-size:12px;margin:1em 0;}"
+           "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right;}"
+           "img{max-width:100%;}blockquote{background:#fff3cd;padding:.5em 1em;}</style>"
+           "</head><body>"]
+    lines = md.splitlines()
+    i = 0
+    inline = [(re.compile(r"\*\*(.+?)\*\*"), r"<b>\1</b>"),
+              (re.compile(r"\*(.+?)\*"), r"<i>\1</i>"),
+              (re.compile(r"`(.+?)`"), r"<code>\1</code>")]
+
+    def fmt(s: str) -> str:
+        s = html.escape(s)
+        for rx, rep in inline:
+            s = rx.sub(rep, s)
+        return s
+
+    while i < len(lines):
+        line = lines[i]
+        if line.startswith("|"):
+            rows = []
+            while i < len(lines) and lines[i].startswith("|"):
+                cells = [c.strip() for c in lines[i].strip().strip("|").split("|")]
+                if not all(re.fullmatch(r":?-+:?", c) for c in cells if c):
+                    rows.append(cells)
+                i += 1
+            out.append("<table>")
+            for j, r in enumerate(rows):
+                tag = "th" if j == 0 else "td"
+                out.append("<tr>" + "".join(f"<{tag}>{fmt(c)}</{tag}>" for c in r) + "</tr>")
+            out.append("</table>")
+            continue
+        m = re.match(r"!\[(.*?)\]\((.*?)\)", line)
+        if m:
+            out.append(f"<p><img alt='{html.escape(m.group(1))}' src='{html.escape(m.group(2))}'>"
+                       "</p>")
+        elif line.startswith("#"):
+            level = len(line) - len(line.lstrip("#"))
+            out.append(f"<h{level}>{fmt(line[level:].strip())}</h{level}>")
+        elif line.startswith(">"):
+            out.append(f"<blockquote>{fmt(line[1:].strip())}</blockquote>")
+        elif line.strip() == "---":
+            out.append("<hr>")
+        elif line.strip():
+            out.append(f"<p>{fmt(line)}</p>")
+        i += 1
+    out.append("</body></html>")
+    return "\n".join(out)
