@@ -73,6 +73,7 @@ def run_impact(ctx: ExperimentContext) -> ExperimentResult:
         rows.append({
             "attack": a.name, "impact": a.derived_impact, "frequency": a.frequency,
             "mean_below_pct": float(np.mean([r["thw"]["below_pct"] for r in mine])),
+            "mean_band_pct": float(np.mean([r["thw"]["band_pct"] for r in mine])),
             "mean_above_pct": float(np.mean([r["thw"]["above_pct"] for r in mine])),
             "benign_above_pct": float(np.mean([benign[r["env"]]["thw"]["above_pct"]
                                                for r in mine])),

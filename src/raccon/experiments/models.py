@@ -13,7 +13,9 @@ The sequence models see windows of :data:`WINDOW_STEPS` consecutive control step
 (never across environments or time gaps); the window's last row is the row being predicted.
 The univariate TDNN uses the held V2V acceleration: COMP's feed-forward term ``K_a a_P``
 dominates its output in cruise, while the gap's history alone carries neither the own speed
-(which sets the desired gap) nor the leader's acceleration.
+(which sets the desired gap) nor the leader's acceleration. On a 24-environment x 3-minute data
+set (5 epochs) its validation MAE was 0.67 m/s^2 on the V2V acceleration against 0.80 on the
+gap, 0.80 on the preceding speed and 0.81 on the own speed.
 """
 
 from __future__ import annotations
@@ -50,7 +52,9 @@ _WEATHER_KEY = {"clear": "Clear", "windy": "Windy", "snowy": "Snow", "rainy": "R
 _WHY_COMMON = (
     "our data come from raccon's leader generator and physical loop (100 Hz COMP, radar "
     "Kalman filter, V2V latency), not the paper's RDS1000 simulator, and the paper does not "
-    "state its MAE units (ours are m/s^2)"
+    "state its MAE units (ours are m/s^2); COMP's collision-avoidance switch to -D_max near "
+    "standstill (city stop-and-go), which these inputs barely separate, is the likely cause "
+    "of the largest errors"
 )
 
 
@@ -125,7 +129,7 @@ class _SeqRegressor:
             return nn.Sequential(nn.Flatten(), nn.Linear(WINDOW_STEPS * n_in, self.hidden),
                                  nn.Tanh(), nn.Linear(self.hidden, 1))
 
-        class _Lstm(nn.Module):  # type: ignore[misc, name-defined]
+        class _Lstm(nn.Module):  # type: ignore[name-defined]
             def __init__(self, n_in: int, hidden: int) -> None:
                 super().__init__()
                 self.lstm = nn.LSTM(n_in, hidden, batch_first=True)
@@ -311,7 +315,7 @@ def run_architectures(ctx: ExperimentContext) -> ExperimentResult:
     _plot_predictions(series, fig_path)
     ctx.report(1.0)
 
-    best = {r["env"]: min(MODELS, key=lambda m, r=r: r[m]) for r in rows}
+    best = {r["env"]: MODELS[int(np.argmin([r[m] for m in MODELS]))] for r in rows}
     mapping = ", ".join(f"Env {i} = {e}" for i, e in enumerate(envs, start=1))
     why = (f"The paper's Env 1-6 are unnamed, so Env i is mapped to our i-th chosen "
            f"environment ({mapping}). Ours differ because {_WHY_COMMON}; the SVM is an RBF SVR "

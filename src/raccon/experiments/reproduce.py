@@ -26,6 +26,7 @@ from raccon.world.environments import ENVIRONMENTS, Environment, parse_env_list
 EXPERIMENTS: dict[str, str] = {
     "validation": "raccon.experiments.closed_loop:run_validation",
     "architectures": "raccon.experiments.models:run_architectures",
+    "fnn-vs-tdnn": "raccon.experiments.table3:run_fnn_vs_tdnn",
     "global-vs-env": "raccon.experiments.models:run_global_vs_env",
     "impact": "raccon.experiments.closed_loop:run_impact",
     "thresholds": "raccon.experiments.thresholds:run_thresholds",
@@ -163,8 +164,10 @@ def write_report(out_dir: Path, results: list[ExperimentResult], timings: dict[s
             stem.with_suffix(".csv").write_text(records_csv(t.rows))
             stem.with_suffix(".json").write_text(json.dumps(
                 {"title": t.title, "why": t.why, "rows": t.rows}, indent=1, default=str))
-            body = t.markdown if t.markdown is not None else rows_markdown(t.rows)
-            parts += [f"### {t.title}", "", body, ""]
+            if t.markdown is not None:  # already titled, in the paper's layout
+                parts += [t.markdown, ""]
+            else:
+                parts += [f"### {t.title}", "", rows_markdown(t.rows), ""]
             if t.why:
                 parts += [f"*Why ours differ:* {t.why}.", ""]
             index.append({"experiment": res.name, "table": t.name, "rows": len(t.rows)})

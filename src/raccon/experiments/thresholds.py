@@ -134,8 +134,8 @@ def attack(frequency: str, kind: str, b: float) -> AttackSpec:
     elif frequency == "discrete":
         timing = {"period_s": DISCRETE_PERIOD_S}
     return AttackSpec(name=f"{frequency} {kind} {b:g}", operation="mutation",
-                      frequency=frequency, impact="collision", bias=bias,  # type: ignore[arg-type]
-                      start_s=ATTACK_START_S, mechanism="falsification",  # type: ignore[arg-type]
+                      frequency=frequency, impact="collision", bias=bias,
+                      start_s=ATTACK_START_S, mechanism="falsification",
                       **timing)
 
 

@@ -1,0 +1,105 @@
+"""FNN vs TDNN under four attacks (paper Table III), quick mode."""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from raccon.data.dataset import build_dataset
+from raccon.experiments.base import ExperimentContext, ExperimentResult
+from raccon.experiments.models import _SeqRegressor
+from raccon.experiments.table3 import (
+    BANDS,
+    STRATEGIES,
+    TdnnPredictor,
+    run_fnn_vs_tdnn,
+    table3_attacks,
+)
+from raccon.training.train import train_bundle
+from raccon.world.environments import parse_env_list
+
+ENVS = "highway-day-clear,city-day-clear,suburban-day-clear"
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory: pytest.TempPathFactory) -> ExperimentResult:
+    tmp: Path = tmp_path_factory.mktemp("table3")
+    build_dataset(tmp / "ds", parse_env_list(ENVS), minutes=3.0)
+    train_bundle(tmp / "ds", tmp / "m", epochs=2, batch_size=256)
+    ctx = ExperimentContext(out_dir=tmp / "out", data_dir=tmp / "ds", model_dir=tmp / "m",
+                            envs=parse_env_list(ENVS)[:1], quick=True, epochs=2,
+                            minutes=0.5)
+    return run_fnn_vs_tdnn(ctx)
+
+
+def _paper_cells() -> dict:
+    path = Path(str(resources.files("raccon") / "reference" / "paper-tables.json"))
+    return json.loads(path.read_text(encoding="utf-8"))["tables"]["III"]["cells"]
+
+
+def test_attacks_match_paper_keys() -> None:
+    names = [a.name for a in table3_attacks()]
+    assert names == list(_paper_cells())
+    cluster = [a for a in table3_attacks() if a.frequency == "cluster"]
+    assert all(a.period_s == 30 and a.duration_s == 10 and a.start_s == 20 for a in cluster)
+    assert all(a.mechanism.kind == "falsification" for a in table3_attacks())
+
+
+def test_table_shape_and_sums(result: ExperimentResult) -> None:
+    assert result.name == "fnn-vs-tdnn"
+    (table,) = result.tables
+    rows = table.rows
+    attacks = [*_paper_cells(), "benign"]
+    assert len(rows) == len(attacks) * len(STRATEGIES)
+    assert {(r["attack"], r["strategy"]) for r in rows} == {
+        (a, s) for a in attacks for s in STRATEGIES}
+    for r in rows:
+        assert r["envs"] == 1
+        total = sum(r[k] for k in BANDS)
+        assert abs(total - 100.0) <= 0.01
+        assert r["sum_ok"]
+    assert table.why and table.markdown and "Time Headway" in table.markdown
+
+
+def test_paper_columns_match_json(result: ExperimentResult) -> None:
+    cells = _paper_cells()
+    for r in result.tables[0].rows:
+        for k, pk in BANDS.items():
+            want = cells[r["attack"]][STRATEGIES[r["strategy"]]][pk] \
+                if r["attack"] in cells else None
+            assert r[f"paper_{k}"] == want
+
+
+def test_figure_and_thresholds(result: ExperimentResult) -> None:
+    (fig,) = result.figures
+    assert fig.is_file() and fig.stat().st_size > 1000
+    for key in ("thresholds_fnn", "thresholds_tdnn"):
+        thr = result.extra[key]
+        assert set(thr) == set(ENVS.split(","))
+        assert all(v > 0 for v in thr.values())
+
+
+def test_tdnn_adapter_matches_model() -> None:
+    rng = np.random.default_rng(0)
+    W = rng.normal(size=(400, 10, 1))
+    y = W[:, -1, 0] * 0.5 + 0.1
+    m = _SeqRegressor("tdnn", hidden=8, epochs=1, seed=0).fit(W, y, W[:50], y[:50])
+    ad = TdnnPredictor(m)
+    np.testing.assert_allclose(ad.predict_windows(W[:, :, 0]), m.predict(W), atol=1e-4)
+    # streaming: history of x[:, 0] (the previous V2V value), edge-padded before 10 steps
+    series = rng.normal(size=(15, 2))
+    for k in range(15):
+        x = np.zeros((2, 4))
+        x[:, 0] = series[k]
+        out = ad.predict(x)
+    win = series[5:15].T
+    np.testing.assert_allclose(out, ad.predict_windows(win))
+    ad.reset()
+    x = np.zeros((2, 4))
+    x[:, 0] = series[0]
+    np.testing.assert_allclose(ad.predict(x), ad.predict_windows(np.repeat(series[0][:, None],
+                                                                           10, axis=1)))
