@@ -54,3 +54,23 @@ def test_only_rejects_unknown_experiments() -> None:
 def test_markdown_to_html_renders_tables_and_images() -> None:
     html = markdown_to_html("# T\n\n| a | b |\n|---|---|\n| 1 | 2 |\n\n![x](f.png)\n")
     assert "<h1>T</h1>" in html and "<td>1</td>" in html and "src='f.png'" in html
+
+
+def test_resiliency_over_seeds_and_lags(inputs, tmp_path: Path) -> None:
+    from raccon.evaluation.evaluate import paper_tables_path
+    from raccon.experiments.base import ExperimentContext
+    from raccon.experiments.closed_loop import run_resiliency
+
+    data, model = inputs
+    ctx = ExperimentContext(out_dir=tmp_path, data_dir=data, model_dir=model,
+                            envs=parse_env_list("highway-day-clear"), quick=True, minutes=0.4,
+                            paper_tables=paper_tables_path())
+    res = run_resiliency(ctx, lags=(0.1, 0.4), seeds=2)
+    names = [t.name for t in res.tables]
+    assert names[:3] == ["table-V", "table-VI", "table-VII"]
+    lags = next(t for t in res.tables if t.name == "lags").rows
+    assert sorted({r["lag_s"] for r in lags}) == [0.1, 0.4]
+    assert {r["strategy"] for r in lags} == {"raccon", "degrade_acc", "raccon[paper]"}
+    table_v = next(t for t in res.tables if t.name == "table-V")
+    assert "84.54" in (table_v.markdown or "")  # the paper's cell stands beside ours
+    assert all(p.is_file() for p in res.figures)

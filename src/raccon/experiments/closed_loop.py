@@ -94,14 +94,52 @@ def run_impact(ctx: ExperimentContext) -> ExperimentResult:
     fig.tight_layout()
     path = ctx.out_dir / "impact.png"
     fig.savefig(path)
+    figures = [path] + _impact_traces(ctx, camp)
     res = ExperimentResult(
         "impact", "Attack impact analysis (section VIII)",
         "The paper's 12 attack instances under naive CACC: time in the THW bands and the "
         "change of the minimum THW against the benign run of the same environment and seed.",
         [ResultTable("impact", "Impact of the 12 attack instances under naive CACC", rows,
                      "the paper shows these as figures without numbers; " + WHY_LOOP)],
-        [path])
+        figures)
     return res
+
+
+def _impact_traces(ctx: ExperimentContext, camp: Any) -> list[Any]:
+    """The paper's four impact figures: THW over time, three attacks each, naive CACC."""
+    from raccon.world.simulation import Scenario, simulate
+    from raccon.world.strategies import make_strategy
+
+    env = ctx.envs[0]
+    attacks = list(camp.attacks)
+    scen = [Scenario(env, None, ctx.seed)] + [Scenario(env, a, ctx.seed) for a in attacks]
+    res = simulate(scen, make_strategy("naive_cacc"), ctx.world, ctx.minutes * 60.0,
+                   record_traces=True)
+    from raccon.world import layout as lay
+
+    base = res.trace(0)
+    paths = []
+    groups = ("continuous", "cluster", "discrete", "random and delivery prevention")
+    for g, name in enumerate(groups):
+        fig = Figure(figsize=(8, 3.2), dpi=90)
+        ax = fig.subplots()
+        ax.plot(base[:, lay.T_T], base[:, lay.T_THW], color="k", lw=0.8, label="benign")
+        for i in range(3 * g, min(3 * g + 3, len(attacks))):
+            tr = res.trace(i + 1)
+            ax.plot(tr[:, lay.T_T], tr[:, lay.T_THW], lw=0.9, label=attacks[i].name)
+        ax.axhline(0.55, color="gray", ls="--", lw=0.7)
+        ax.axhline(0.75, color="gray", ls=":", lw=0.7)
+        ax.set_ylim(0, 2.0)
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("THW (s)")
+        ax.set_title(f"Impact under naive CACC, {name} attacks ({env.name})", fontsize=9)
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        p = ctx.out_dir / f"impact-{g + 1}.png"
+        fig.savefig(p)
+        paths.append(p)
+    return paths
 
 
 def _table_rows(table: Table) -> list[dict[str, Any]]:

@@ -249,7 +249,7 @@ def _plot(rows: list[dict[str, Any]], attacks: list[str], path: Path) -> None:
     ax.set_ylabel("% of driving time")
     ax.set_title("THW bands per attack: RACCON with FNN / TDNN Predictor vs naive CACC",
                  fontsize=10)
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
     fig.savefig(path)
 
@@ -338,7 +338,10 @@ def run_fnn_vs_tdnn(ctx: ExperimentContext) -> ExperimentResult:
             f"{STRATEGIES[s]} {idx[(a, s)]['band_pct'] or 0.0:.1f} %" for s in STRATEGIES))
     summary = (f"RACCON with the FNN (paper inputs) or the univariate TDNN (last "
                f"{WINDOW_STEPS} V2V accelerations) as Predictor, against naive CACC, in "
-               f"{len(envs)} environment(s): " + "; ".join(parts) + ".")
+               f"{len(envs)} environment(s): " + "; ".join(parts) + ". Benign runs: "
+               + ", ".join(f"{STRATEGIES[s]} flags {idx[('benign', s)]['anomaly_steps_pct']:.1f} %"
+                           for s in ("raccon_fnn", "raccon_tdnn"))
+               + " of the steps.")
     return ExperimentResult(
         name="fnn-vs-tdnn", title="FNN vs TDNN Predictor under attacks (Table III)",
         summary=summary, tables=[table], figures=[fig_path],
