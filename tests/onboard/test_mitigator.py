@@ -49,8 +49,8 @@ def test_checker_prefers_the_first_safe_candidate_and_falls_back() -> None:
     cands = np.array([[2.5, 0.0, -3.0], [2.5, 0.0, -3.0]])
     chosen, col = plausibility_check(cands, gap, v, v, np.array([8.0, 8.0]))
     assert col[0] == 0 and chosen[0] == 2.5 or col[0] in (1, 2)
-    # in a far too short gap no candidate is safe: the most conservative one is applied
-    assert col[1] == 2 and chosen[1] == -3.0
+    # in a far too short gap no candidate is safe: the ego brakes at its maximum
+    assert col[1] == 3 and chosen[1] == -8.0
 
 
 @settings(max_examples=300, deadline=None)
@@ -61,7 +61,7 @@ def test_checker_prefers_the_first_safe_candidate_and_falls_back() -> None:
 )
 def test_checker_never_applies_an_unsafe_command_when_a_safe_one_exists(
         cands: list[float], gap: float, v_e: float, v_p: float, d: float) -> None:
-    c = np.array([cands])
+    c = np.maximum(np.array([cands]), -d)  # commands are limited to the road's D_max
     g, ve, vp, dd = (np.array([x]) for x in (gap, v_e, v_p, d))
     chosen, col = plausibility_check(c, g, ve, vp, dd)
     thw = np.array([worst_case_thw(c[:, i], g, ve, vp, dd, 0.3)[0] for i in range(3)])
@@ -69,7 +69,8 @@ def test_checker_never_applies_an_unsafe_command_when_a_safe_one_exists(
         assert thw[col[0]] >= 0.55
         assert col[0] == int(np.argmax(thw >= 0.55))  # the most efficient safe one
     else:
-        assert thw[col[0]] == thw.max()
+        assert col[0] == 3 and chosen[0] == -d  # full braking: more conservative than any
+        assert worst_case_thw(np.array([-d]), g, ve, vp, dd, 0.3)[0] >= thw.max() - 1e-9
     assert np.isfinite(chosen).all()
 
 

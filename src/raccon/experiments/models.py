@@ -69,7 +69,7 @@ def _paper_tables(ctx: ExperimentContext) -> dict[str, Any]:
 
 def _stride(ctx: ExperimentContext) -> int:
     """Row subsampling for training (consecutive 10 ms rows are nearly identical)."""
-    return 5 if ctx.quick else 2
+    return 5 if ctx.quick else 10
 
 
 def _window_ends(f: EnvFeatures) -> np.ndarray:

@@ -102,7 +102,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, only: Sequence[str] | None 
     for name in names:
         ctx = ExperimentContext(
             out_dir=out_dir / name, data_dir=data_dir, model_dir=model_dir, envs=env_list,
-            quick=quick, minutes=1.0 if quick else 5.0, epochs=3 if quick else 20,
+            quick=quick, minutes=1.0 if quick else 5.0, epochs=3 if quick else 10,
             world=WorldConfig.model_validate(manifest["world"]), real_dir=real_dir,
             paper_tables=paper_tables_path(),
             progress=_stage_progress(note, name))

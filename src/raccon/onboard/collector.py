@@ -33,7 +33,8 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "anomaly": ("bool", "Comparator flag"),
     "no_comm": ("bool", "no fresh V2V message"),
     "mode": ("int8", "0 normal CACC, 1 mitigation"),
-    "choice": ("int8", "0 CACC, 1 corrected CACC, 2 Response Estimator, 3 ACC fallback"),
+    "choice": ("int8", "0 CACC, 1 corrected CACC, 2 Response Estimator, 3 ACC fallback, "
+                       "4 emergency braking"),
     "applied_accel_mps2": ("float32", "acceleration command sent to the ACM"),
 }
 

@@ -117,7 +117,10 @@ def _worst_thw(a_e: float, gap: float, v_e: float, v_p: float, d_p: float, h: fl
     t_e = h if a_e >= 0.0 else min(h, v_e / max(-a_e, 1e-6))
     dist_e = v_e * t_e + 0.5 * a_e * t_e * t_e
     v_h = max(v_e + a_e * t_e, 0.0)
-    return (gap + dist_p - dist_e) / max(v_h, 1.0)
+    gap_h = gap + dist_p - dist_e
+    if gap_h >= 0.0:
+        return gap_h / max(v_h, 1.0)
+    return gap_h / max(v_e, 1.0)
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -225,7 +228,10 @@ def onboard_step(obs: np.ndarray, S: np.ndarray, G: np.ndarray, H: np.ndarray,
             if mit:
                 g_kf = S[b, S_G]
                 vp_kf = S[b, S_V]
-                c0 = _law(S[b, S_A], vp_kf, v_e, g_kf, d, T_GAP_CACC_S, 0.0)
+                a_p_est = S[b, S_A]
+                if not no_comm and v2v < a_p_est:
+                    a_p_est = v2v  # trust a V2V value that reports harder braking
+                c0 = _law(a_p_est, vp_kf, v_e, g_kf, d, T_GAP_CACC_S, 0.0)
                 est = _mlp(em, xt)
                 if C[C_EST_V2V] != 0.0:
                     est = _law(est, vp_kf, v_e, g_kf, d, T_GAP_CACC_S, 0.0)
@@ -243,12 +249,8 @@ def onboard_step(obs: np.ndarray, S: np.ndarray, G: np.ndarray, H: np.ndarray,
                     chosen, col = c1, 1
                 elif w2 >= T_GAP_CACC_S:
                     chosen, col = c2, 2
-                elif w0 >= w1 and w0 >= w2:
-                    chosen, col = c0, 0
-                elif w1 >= w2:
-                    chosen, col = c1, 1
                 else:
-                    chosen, col = c2, 2
+                    chosen, col = -d, 3  # nothing is safe: brake at the maximum
                 cmd = min(chosen, S[b, S_PREV_CMD] + C[C_JERK] * dt)
                 choice = col + 1
         if not np.isfinite(cmd):

@@ -14,8 +14,12 @@ Algorithm 2 of the paper, as built here (deviations are marked):
    brakes at its maximum deceleration from now on and the ego applies the candidate
    (*definition*: the paper leaves ``GetTGap`` unspecified). The first candidate, in the order
    above (most efficient first), whose worst-case headway is at least ``T_gap^C`` is applied;
-   the ACC fallback is checked like the others; when none is safe the most conservative
-   candidate (largest worst-case headway) is applied.
+   the ACC fallback is checked like the others; when none is safe the ego brakes at its
+   maximum (*addition*: in a benign emergency stop the filtered estimate lags the real
+   braking, and a choice among three mild commands collided where naive CACC did not).
+   The corrected CACC uses the lower of the filtered ``a_P`` and a fresh V2V value (*addition*:
+   a V2V message may be trusted when it reports harder braking than the radar shows; an
+   attacker gains only an efficiency loss from that).
 5. Leave mitigation only after ``hold_s`` seconds without an anomaly or ``no_comm`` and
    ``clean_messages`` fresh messages in a row that the Comparator accepts (no flapping).
 
@@ -86,7 +90,8 @@ def worst_case_thw(a_e: np.ndarray, gap: np.ndarray, v_e: np.ndarray, v_p: np.nd
 
     Both vehicles stop rather than reverse. The headway uses the ego's speed at the horizon,
     floored at 1 m/s (as the THW metric leaves out slower samples); a negative gap (a
-    collision within the horizon) gives a negative headway.
+    collision within the horizon) gives a negative headway, over the current speed so that
+    the score is monotone in the command.
     """
     h = horizon_s
     t_p = np.minimum(h, v_p / np.maximum(d_p_max, 1e-6))
@@ -95,7 +100,9 @@ def worst_case_thw(a_e: np.ndarray, gap: np.ndarray, v_e: np.ndarray, v_p: np.nd
     t_e = np.minimum(h, stop_e)
     dist_e = v_e * t_e + 0.5 * a_e * t_e * t_e
     v_e_h = np.maximum(v_e + a_e * t_e, 0.0)
-    return (gap + dist_p - dist_e) / np.maximum(v_e_h, 1.0)
+    gap_h = gap + dist_p - dist_e
+    # a negative gap is divided by today's speed, so that harder braking always scores better
+    return np.where(gap_h >= 0.0, gap_h / np.maximum(v_e_h, 1.0), gap_h / np.maximum(v_e, 1.0))
 
 
 def plausibility_check(candidates: np.ndarray, gap: np.ndarray, v_e: np.ndarray,
@@ -104,16 +111,18 @@ def plausibility_check(candidates: np.ndarray, gap: np.ndarray, v_e: np.ndarray,
     """Choose per row the first safe candidate (columns in order of preference).
 
     Returns the chosen acceleration and the chosen column. When no candidate is safe, the
-    one with the largest worst-case headway is chosen.
+    ego brakes at its maximum (column ``n_candidates``): under the worst case, braking harder
+    always leaves a longer headway, so that is the most conservative command there is.
     """
     thw = np.stack([worst_case_thw(candidates[:, i], gap, v_e, v_p, d_p_max, horizon_s)
                     for i in range(candidates.shape[1])], axis=1)
     safe = thw >= min_thw_s
+    any_safe = safe.any(axis=1)
     first = np.argmax(safe, axis=1)
-    best = np.argmax(thw, axis=1)
-    choice = np.where(safe.any(axis=1), first, best)
     rows = np.arange(candidates.shape[0])
-    return candidates[rows, choice], choice
+    choice = np.where(any_safe, first, candidates.shape[1])
+    chosen = np.where(any_safe, candidates[rows, first], -d_p_max)
+    return chosen, choice
 
 
 @dataclass

@@ -97,7 +97,7 @@ class OnboardRuntime:
         self.choice_ = np.zeros(B, np.int8)
         self.anomaly_steps_ = np.zeros(B, np.int64)
         self.mitigation_steps_ = np.zeros(B, np.int64)
-        self.choice_steps_ = np.zeros((B, 4), np.int64)
+        self.choice_steps_ = np.zeros((B, 5), np.int64)
         self.compiled = compiled and all(len(m.weights) == 2 for m in
                                          (self.predictor, self.estimator))
         if self.compiled:
@@ -210,6 +210,8 @@ class OnboardRuntime:
                 r = np.flatnonzero(mit)
                 kx = self.features.kf.x_
                 a_p_est = kx[r, 2]
+                fresh = ~no_comm[r]
+                a_p_est = np.where(fresh, np.minimum(a_p_est, v2v[r]), a_p_est)
                 g_kf, vp_kf = kx[r, 0], kx[r, 1]
                 corrected = cacc_np(a_p_est, vp_kf, v_e[r], g_kf, d[r])
                 est = self.estimator.predict(trusted_x[r])

@@ -67,7 +67,8 @@ class RacconStrategy(Strategy):
                 "mitigation_entries": int(cnt["entries"][b]),
                 "choice_pct": {name: 100.0 * float(cnt["choice_steps"][b, i]) / steps
                                for i, name in enumerate(("cacc", "corrected_cacc",
-                                                         "response_estimator", "acc"))},
+                                                         "response_estimator", "acc",
+                                                         "emergency_brake"))},
             })
         n = self.k_
         return {"runs": runs, "steps": {"flag": self.flag_[:n], "no_comm": self.no_comm_[:n],
