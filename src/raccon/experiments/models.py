@@ -52,9 +52,11 @@ _WEATHER_KEY = {"clear": "Clear", "windy": "Windy", "snowy": "Snow", "rainy": "R
 _WHY_COMMON = (
     "our data come from raccon's leader generator and physical loop (100 Hz COMP, radar "
     "Kalman filter, V2V latency), not the paper's RDS1000 simulator, and the paper does not "
-    "state its MAE units (ours are m/s^2); COMP's collision-avoidance switch to -D_max near "
-    "standstill (city stop-and-go), which these inputs barely separate, is the likely cause "
-    "of the largest errors"
+    "state its MAE units (ours are m/s^2); the largest errors come from COMP's "
+    "collision-avoidance switch to -D_max at standstill (city stop-and-go: the gap sits at "
+    "g_safe and radar noise flips the law), which the previous step's inputs cannot predict "
+    "(training the trusted Predictor on a_P and mapping it through COMP removes them: MAE "
+    "0.03-0.05 m/s^2)"
 )
 
 
