@@ -311,8 +311,7 @@ def demo(
     out: Annotated[Path, typer.Option("--out")] = Path("demo-out"),
     minutes: Annotated[float, typer.Option("--minutes", min=0.1)] = 3.0,
 ) -> int:
-    """The main job: a quick 24-environment data set, a few attacks against CACC and ACC,
-    then RACCON trained on that data set and evaluated beside the baselines."""
+    """A light tour: quick data set, a few attacks on CACC and ACC, then RACCON on them."""
     from raccon.data.dataset import build_dataset
     from raccon.evaluation.campaign import run_campaign
     from raccon.world.config import WorldConfig
