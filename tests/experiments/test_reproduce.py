@@ -8,19 +8,15 @@ from pathlib import Path
 import pytest
 
 from raccon.cli import main
-from raccon.data.dataset import build_dataset
 from raccon.experiments.reproduce import EXPERIMENTS, markdown_to_html, parse_only
-from raccon.training.train import train_bundle
 from raccon.world.environments import parse_env_list
 
 ENVS = "highway-day-clear,city-day-clear,suburban-day-clear"
 
 
 @pytest.fixture(scope="module")
-def inputs(tmp_path_factory) -> tuple[Path, Path]:
-    root = tmp_path_factory.mktemp("rep")
-    build_dataset(root / "ds", parse_env_list(ENVS), minutes=3.0)
-    return root / "ds", train_bundle(root / "ds", root / "m", epochs=3, batch_size=256)
+def inputs(tiny_inputs: tuple[Path, Path]) -> tuple[Path, Path]:
+    return tiny_inputs
 
 
 def test_report_with_impact_and_skipped_validation(inputs, tmp_path: Path, capsys) -> None:

@@ -6,21 +6,19 @@ from pathlib import Path
 
 import pytest
 
-from raccon.data.dataset import build_dataset
 from raccon.experiments.base import ExperimentContext
 from raccon.experiments.subversion import FREQS, KINDS, detectability, run_subversion
-from raccon.training.train import train_bundle
 from raccon.world.environments import parse_env_list
 
 ENVS = "highway-day-clear,city-day-clear,suburban-day-clear"
 
 
 @pytest.fixture(scope="module")
-def ctx(tmp_path_factory: pytest.TempPathFactory) -> ExperimentContext:
+def ctx(tmp_path_factory: pytest.TempPathFactory, tiny_inputs: tuple[Path, Path]
+        ) -> ExperimentContext:
     tmp: Path = tmp_path_factory.mktemp("subv")
-    build_dataset(tmp / "ds", parse_env_list(ENVS), minutes=3.0)
-    train_bundle(tmp / "ds", tmp / "m", epochs=4, batch_size=256)
-    return ExperimentContext(out_dir=tmp / "out", data_dir=tmp / "ds", model_dir=tmp / "m",
+    data, model = tiny_inputs
+    return ExperimentContext(out_dir=tmp / "out", data_dir=data, model_dir=model,
                              envs=parse_env_list(ENVS), quick=True)
 
 

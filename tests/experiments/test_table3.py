@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from raccon.data.dataset import build_dataset
 from raccon.experiments.base import ExperimentContext, ExperimentResult
 from raccon.experiments.models import _SeqRegressor
 from raccon.experiments.table3 import (
@@ -19,18 +18,17 @@ from raccon.experiments.table3 import (
     run_fnn_vs_tdnn,
     table3_attacks,
 )
-from raccon.training.train import train_bundle
 from raccon.world.environments import parse_env_list
 
 ENVS = "highway-day-clear,city-day-clear,suburban-day-clear"
 
 
 @pytest.fixture(scope="module")
-def result(tmp_path_factory: pytest.TempPathFactory) -> ExperimentResult:
+def result(tmp_path_factory: pytest.TempPathFactory, tiny_inputs: tuple[Path, Path]
+           ) -> ExperimentResult:
     tmp: Path = tmp_path_factory.mktemp("table3")
-    build_dataset(tmp / "ds", parse_env_list(ENVS), minutes=3.0)
-    train_bundle(tmp / "ds", tmp / "m", epochs=2, batch_size=256)
-    ctx = ExperimentContext(out_dir=tmp / "out", data_dir=tmp / "ds", model_dir=tmp / "m",
+    data, model = tiny_inputs
+    ctx = ExperimentContext(out_dir=tmp / "out", data_dir=data, model_dir=model,
                             envs=parse_env_list(ENVS)[:1], quick=True, epochs=2,
                             minutes=0.5)
     return run_fnn_vs_tdnn(ctx)

@@ -7,11 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from raccon.data.dataset import build_dataset
 from raccon.experiments.base import ExperimentContext
 from raccon.experiments.thresholds import GRID, METHOD, run_thresholds
 from raccon.onboard.bundle import load_bundle
-from raccon.training.train import train_bundle
 from raccon.world.environments import parse_env_list
 
 ENVS = "highway-day-clear,city-day-clear,suburban-day-clear"
@@ -23,13 +21,13 @@ def _digest(d: Path) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory: pytest.TempPathFactory) -> tuple[ExperimentContext, dict[str, str]]:
+def setup(tmp_path_factory: pytest.TempPathFactory, tiny_inputs: tuple[Path, Path]
+          ) -> tuple[ExperimentContext, dict[str, str]]:
     tmp = tmp_path_factory.mktemp("thr")
-    build_dataset(tmp / "ds", parse_env_list(ENVS), minutes=3.0)
-    train_bundle(tmp / "ds", tmp / "m", epochs=4, batch_size=256)
-    ctx = ExperimentContext(out_dir=tmp / "out", data_dir=tmp / "ds", model_dir=tmp / "m",
+    data, model = tiny_inputs
+    ctx = ExperimentContext(out_dir=tmp / "out", data_dir=data, model_dir=model,
                             envs=parse_env_list(ENVS), quick=True)
-    return ctx, _digest(tmp / "m")
+    return ctx, _digest(model)
 
 
 def test_run_thresholds(setup: tuple[ExperimentContext, dict[str, str]]) -> None:
