@@ -99,3 +99,31 @@ def test_mode_needs_clean_messages_to_leave() -> None:
     for _ in range(500):  # no messages at all: no evidence the stream is clean
         mode = tr.step(np.array([False]), np.array([False]))
     assert mode[0] == MODE_MITIGATION
+
+
+@settings(max_examples=300, deadline=None)
+@given(cmd=st.floats(-8.0, 2.5), gap=st.floats(0.0, 80.0), v_e=st.floats(0.0, 35.0),
+       v_p=st.floats(0.0, 35.0), d=st.floats(2.0, 8.0), lag=st.floats(0.1, 0.7))
+def test_stopping_guard_never_raises_and_restores_the_margin(cmd: float, gap: float,
+                                                             v_e: float, v_p: float, d: float,
+                                                             lag: float) -> None:
+    from raccon.onboard.mitigator import stop_margin_m, stopping_guard
+
+    c, g, ve, vp, dd = (np.array([x]) for x in (max(cmd, -d), gap, v_e, v_p, d))
+    out = stopping_guard(c, g, ve, vp, dd, lag)
+    assert out[0] <= c[0] + 1e-12 and out[0] >= -d - 1e-12
+    if stop_margin_m(c, g, ve, vp, dd, lag)[0] >= 0:
+        assert out[0] == c[0]  # no intervention while the leader's stop leaves room
+    elif stop_margin_m(-dd, g, ve, vp, dd, lag)[0] >= 0:
+        assert stop_margin_m(out, g, ve, vp, dd, lag)[0] >= -1e-6
+    else:
+        assert out[0] == pytest.approx(-d)  # nothing restores it: full braking
+
+
+def test_stopping_guard_leaves_steady_cacc_alone_at_the_default_lag() -> None:
+    from raccon.onboard.mitigator import stopping_guard
+
+    v = np.array([10.0, 25.0, 30.0])
+    gap = 1.0 + 0.55 * v
+    out = stopping_guard(np.zeros(3), gap, v, v, np.full(3, 7.9), 0.3 + 0.2)
+    np.testing.assert_array_equal(out, 0.0)

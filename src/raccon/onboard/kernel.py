@@ -20,6 +20,7 @@ import numpy as np
 from raccon.onboard.mlp import MLP
 from raccon.world.control import (
     A_MAX_MPS2,
+    G_MIN_M,
     K_A,
     T_GAP_ACC_S,
     T_GAP_CACC_S,
@@ -58,7 +59,8 @@ N_S = 19
 C_DT, C_PERSIST, C_HOLD, C_CLEAN, C_RAMP, C_JERK, C_HORIZON = 0, 1, 2, 3, 4, 5, 6
 C_PRED_TRUSTED, C_PRED_V2V, C_EST_V2V, C_DEGRADE = 7, 8, 9, 10
 C_HIST_POS = 11  # mutable: position in the history ring
-N_C = 12
+C_REACTION = 12  # the stopping guard's reaction time (s)
+N_C = 13
 # outputs OUT[b, :]
 OUT_CMD, OUT_FLAG, OUT_NO_COMM, OUT_MODE, OUT_CHOICE, OUT_PRED, OUT_AC = 0, 1, 2, 3, 4, 5, 6
 N_OUT = 7
@@ -121,6 +123,30 @@ def _worst_thw(a_e: float, gap: float, v_e: float, v_p: float, d_p: float, h: fl
     if gap_h >= 0.0:
         return gap_h / max(v_h, 1.0)
     return gap_h / max(v_e, 1.0)
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _stop_margin(a_e: float, gap: float, v_e: float, v_p: float, d: float, t: float) -> float:
+    t_e = t if a_e >= 0.0 else min(t, v_e / max(-a_e, 1e-6))
+    dist = v_e * t_e + 0.5 * a_e * t_e * t_e
+    v1 = max(v_e + a_e * t_e, 0.0)
+    return gap + v_p * v_p / (2.0 * d) - dist - v1 * v1 / (2.0 * d) - G_MIN_M
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, t: float) -> float:
+    """The stopping guard of the numpy reference (same bisection)."""
+    if _stop_margin(cmd, gap, v_e, v_p, d, t) >= 0.0:
+        return cmd
+    lo = -d
+    hi = cmd
+    for _ in range(12):
+        mid = 0.5 * (lo + hi)
+        if _stop_margin(mid, gap, v_e, v_p, d, t) >= 0.0:
+            lo = mid
+        else:
+            hi = mid
+    return lo
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -253,6 +279,9 @@ def onboard_step(obs: np.ndarray, S: np.ndarray, G: np.ndarray, H: np.ndarray,
                     chosen, col = -d, 3  # nothing is safe: brake at the maximum
                 cmd = min(chosen, S[b, S_PREV_CMD] + C[C_JERK] * dt)
                 choice = col + 1
+        if C[C_DEGRADE] == 0.0:
+            cmd = _guard(cmd, min(gap, S[b, S_G]), v_e, min(v_p, S[b, S_V]), d,
+                         C[C_REACTION])
         if not np.isfinite(cmd):
             cmd = -d
         S[b, S_FAST] = 1.0 if mit else 0.0

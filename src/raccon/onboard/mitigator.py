@@ -125,6 +125,43 @@ def plausibility_check(candidates: np.ndarray, gap: np.ndarray, v_e: np.ndarray,
     return chosen, choice
 
 
+def stop_margin_m(a_e: np.ndarray, gap: np.ndarray, v_e: np.ndarray, v_p: np.ndarray,
+                  d_max: np.ndarray, reaction_s: float) -> np.ndarray:
+    """Distance left (m, beyond G_min) if P brakes at ``d_max`` now and the ego applies
+    ``a_e`` for ``reaction_s`` (its actuator lag plus a decision step) and then brakes at
+    ``d_max``. With a first-order lag ``tau`` this matches the exact stopping distance to
+    first order when ``reaction_s >= tau``."""
+    t = reaction_s
+    t_e = np.where(a_e < 0.0, np.minimum(t, v_e / np.maximum(-a_e, 1e-6)), t)
+    dist = v_e * t_e + 0.5 * a_e * t_e * t_e
+    v1 = np.maximum(v_e + a_e * t_e, 0.0)
+    s_e = dist + v1 * v1 / (2.0 * d_max)
+    s_p = v_p * v_p / (2.0 * d_max)
+    return gap + s_p - s_e - G_MIN_M
+
+
+def stopping_guard(cmd: np.ndarray, gap: np.ndarray, v_e: np.ndarray, v_p: np.ndarray,
+                   d_max: np.ndarray, reaction_s: float, iters: int = 12) -> np.ndarray:
+    """The largest command not above ``cmd`` that keeps :func:`stop_margin_m` >= 0.
+
+    RACCON's last line in every mode (*addition*, beyond the paper): the paper's CACC law,
+    closing a large gap at full throttle, can leave no room for the leader's emergency stop
+    once the actuator lag is 0.3 s or more; when even full braking does not restore the
+    margin, full braking is applied.
+    """
+    ok = stop_margin_m(cmd, gap, v_e, v_p, d_max, reaction_s) >= 0.0
+    if ok.all():
+        return cmd
+    lo = -d_max.astype(float)
+    hi = cmd.astype(float)
+    for _ in range(iters):
+        mid = 0.5 * (lo + hi)
+        good = stop_margin_m(mid, gap, v_e, v_p, d_max, reaction_s) >= 0.0
+        lo = np.where(good, mid, lo)
+        hi = np.where(good, hi, mid)
+    return np.where(ok, cmd, lo)
+
+
 @dataclass
 class MitigatorConfig:
     hold_s: float = 1.0
@@ -132,6 +169,7 @@ class MitigatorConfig:
     ramp_s: float = 6.0
     max_jerk_mps3: float = 5.0
     horizon_s: float = 0.3
+    guard_extra_s: float = 0.2  # the guard's reaction time is the actuator lag plus this
 
 
 class ModeTracker:

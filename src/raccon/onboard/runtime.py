@@ -30,6 +30,7 @@ from raccon.onboard.mitigator import (
     cacc_np,
     plausibility_check,
     smooth_acc_np,
+    stopping_guard,
 )
 from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
@@ -86,6 +87,7 @@ class OnboardRuntime:
                          float(bundle.meta.get("kalman", {}).get("jerk_psd", 0.5)))
         self.features = FeatureState(kf, B)
         self.dt_s = dt
+        self.reaction_s = world.vehicle.lag_s + self.cfg.guard_extra_s
         self.persistence = bundle.persistence_steps
         self.run_ = np.zeros(B, np.int64)
         self.tracker = ModeTracker(B, dt, self.cfg)
@@ -125,6 +127,7 @@ class OnboardRuntime:
         c[K.C_PRED_V2V] = 1.0 if self.pred_target == "v2v_accel" else 0.0
         c[K.C_EST_V2V] = 1.0 if self.est_target == "v2v_accel" else 0.0
         c[K.C_DEGRADE] = 1.0 if self.mode == STRATEGY_DEGRADE else 0.0
+        c[K.C_REACTION] = self.reaction_s
         self.C_ = c
         self.OUT_ = np.zeros((B, K.N_OUT))
 
@@ -226,6 +229,10 @@ class OnboardRuntime:
                 rise = self.prev_cmd_[r] + self.cfg.max_jerk_mps3 * self.dt_s
                 cmd[r] = np.minimum(chosen, rise)
                 choice[r] = (col + CHOICE_CORRECTED).astype(np.int8)
+        if self.mode != STRATEGY_DEGRADE:
+            kx = self.features.kf.x_
+            cmd = stopping_guard(cmd, np.minimum(gap, kx[:, 0]), v_e, np.minimum(v_p, kx[:, 1]),
+                                 d, self.reaction_s)
         cmd = np.where(np.isfinite(cmd), cmd, -d)
         self.fast_ = mit.astype(float)
         self.prev_cmd_ = cmd
