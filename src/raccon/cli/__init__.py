@@ -358,7 +358,7 @@ def demo(
     return 0
 
 
-from raccon.cli import train_cmd  # noqa: E402,F401  (registers train / model)
+from raccon.cli import fleet_cmd, train_cmd  # noqa: E402,F401,I001  (register their commands)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -143,7 +143,9 @@ class OnboardRuntime:
             self.collector.append(
                 time_s=obs[:, lay.O_T], v2v_accel_mps2=obs[:, lay.O_V2V_A],
                 speed_p_mps=obs[:, lay.O_VP], speed_e_mps=obs[:, lay.O_VE],
-                gap_m=obs[:, lay.O_GAP], comp_accel_mps2=out[:, K.OUT_AC],
+                gap_m=obs[:, lay.O_GAP], accel_e_mps2=obs[:, lay.O_AE],
+                radar_new=obs[:, lay.O_RADAR_NEW] > 0.5, v2v_seq=obs[:, lay.O_V2V_SEQ],
+                comp_accel_mps2=out[:, K.OUT_AC],
                 pred_accel_mps2=out[:, K.OUT_PRED], anomaly=self.flag_, no_comm=self.no_comm_,
                 mode=out[:, K.OUT_MODE], choice=self.choice_, applied_accel_mps2=cmd)
         return cmd.copy()
@@ -245,6 +247,7 @@ class OnboardRuntime:
         if self.collector is not None:
             self.collector.append(
                 time_s=obs[:, lay.O_T], v2v_accel_mps2=v2v, speed_p_mps=v_p, speed_e_mps=v_e,
-                gap_m=gap, comp_accel_mps2=a_c, pred_accel_mps2=pred, anomaly=flag,
+                gap_m=gap, accel_e_mps2=a_e, radar_new=radar_new, v2v_seq=obs[:, lay.O_V2V_SEQ],
+                comp_accel_mps2=a_c, pred_accel_mps2=pred, anomaly=flag,
                 no_comm=no_comm, mode=mode, choice=choice, applied_accel_mps2=cmd)
         return cmd

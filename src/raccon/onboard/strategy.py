@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from raccon.onboard.bundle import ModelBundle, load_bundle
+from raccon.onboard.collector import DataCollector
 from raccon.onboard.mitigator import MitigatorConfig
 from raccon.onboard.runtime import OnboardRuntime
 from raccon.world import layout as lay
@@ -21,18 +22,30 @@ class RacconStrategy(Strategy):
 
     def __init__(self, model: ModelBundle | Path | str, predictor: str | None = None,
                  mode: str = "raccon", cfg: MitigatorConfig | None = None,
-                 record: bool = True) -> None:
+                 record: bool = True, collect_as: list[str] | None = None,
+                 collect_start_utc: Any = None) -> None:
         self.bundle = model if isinstance(model, ModelBundle) else load_bundle(model)
         self.predictor = predictor or str(self.bundle.meta["default_predictor"])
         self.mode = mode
         self.name = mode if predictor is None else f"{mode}[{self.predictor}]"
         self.cfg = cfg
         self.record = record
+        # vehicle id of each row: when given, a Data Collector records every control step
+        self.collect_as = collect_as
+        self.collect_start_utc = collect_start_utc
+        self.collector_: DataCollector | None = None
 
     def start(self, batch_size: int, context: dict[str, Any]) -> None:
         envs = [sc.env.name for sc in context["scenarios"]]
+        if self.collect_as is not None:
+            if len(self.collect_as) != batch_size:
+                raise ValueError(f"collect_as names {len(self.collect_as)} vehicles for "
+                                 f"{batch_size} scenarios")
+            self.collector_ = DataCollector(batch_size, int(context["n_steps"]),
+                                            list(self.collect_as), envs, self.bundle.version,
+                                            start_utc=self.collect_start_utc)
         self.runtime = OnboardRuntime(self.bundle, envs, context["world"], self.predictor,
-                                      self.mode, self.cfg)
+                                      self.mode, self.cfg, collector=self.collector_)
         n = int(context["n_steps"]) if self.record else 0
         self.flag_ = np.zeros((n, batch_size), bool)
         self.no_comm_ = np.zeros((n, batch_size), bool)

@@ -36,7 +36,7 @@ import copy
 import hashlib
 import json
 import platform
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -115,19 +115,29 @@ def _read_env(path: Path) -> dict[str, np.ndarray]:
 
 
 def dataset_features(data_dir: Path, progress: Progress | None = None) -> dict[str, EnvFeatures]:
-    """Feature arrays of every environment of a data set (keyed by environment name).
-
-    All environments run as one batch through one :class:`FeatureState`; a shorter drive is
-    padded with its last row (rows are independent in the filter) and the padding dropped.
-    """
+    """Feature arrays of every environment of a data set (keyed by environment name)."""
     data_dir = Path(data_dir)
     manifest = load_manifest(data_dir)
     world = WorldConfig.model_validate(manifest["world"])
-    dt = world.dt_s
     names = [Path(rel).stem for rel in manifest["files"]]
     if not names:
         raise ValueError(f"data set {data_dir} has no environment files")
     raw = [_read_env(data_dir / rel) for rel in manifest["files"]]
+    return dict(zip(names, drive_features(raw, names, world, progress), strict=True))
+
+
+def drive_features(raw: Sequence[dict[str, np.ndarray]], envs: Sequence[str],
+                   world: WorldConfig, progress: Progress | None = None) -> list[EnvFeatures]:
+    """Replay drives (columns of :data:`_INPUT_COLUMNS` plus ``radar_new``, ``time_s``, the
+    target, ``split`` and ``v2v_seq``, in time order) through the on-board feature pipeline.
+
+    All drives run as one batch through one :class:`FeatureState`; a shorter drive is
+    padded with its last row (rows are independent in the filter) and the padding dropped.
+    ``envs[i]`` is drive i's environment (its radar noise and ``D_max``).
+    """
+    dt = world.dt_s
+    if not raw:
+        return []
     lengths = np.array([len(r["time_s"]) for r in raw])
     n_steps, batch = int(lengths.max()), len(raw)
 
@@ -141,7 +151,7 @@ def dataset_features(data_dir: Path, progress: Progress | None = None) -> dict[s
 
     inputs = {c: stacked(c) for c in _INPUT_COLUMNS}
     radar_new = stacked("radar_new") > 0.5
-    factor = np.array([get_environment(n).radar_noise_factor for n in names])
+    factor = np.array([get_environment(n).radar_noise_factor for n in envs])
     kf = make_filter(dt, radar_steps=max(1, round(1.0 / (world.sensors.radar_hz * dt))),
                      radar_max_steps=max(1, round(1.0 / (world.sensors.radar_max_hz * dt))),
                      gap_noise_m=world.sensors.gap_noise_m * factor,
@@ -159,19 +169,19 @@ def dataset_features(data_dir: Path, progress: Progress | None = None) -> dict[s
         trusted[t] = tr
         if progress is not None and t % report_every == 0:
             progress(t / n_steps)
-    out: dict[str, EnvFeatures] = {}
-    for b, (name, r) in enumerate(zip(names, raw, strict=True)):
+    out: list[EnvFeatures] = []
+    for b, (name, r) in enumerate(zip(envs, raw, strict=True)):
         n = int(lengths[b])
         time_s = np.asarray(r["time_s"], float)
         keep = time_s >= time_s[0] + WARMUP_S - 0.5 * dt if n else np.zeros(0, bool)
-        out[name] = EnvFeatures(
+        out.append(EnvFeatures(
             paper_X=paper[:n, b][keep], trusted_X=trusted[:n, b][keep],
             y=np.asarray(r[TARGET], float)[keep],
             split=np.asarray(r["split"]).astype(str)[keep],
             v2v_seq=np.asarray(r["v2v_seq"], np.int64)[keep], time_s=time_s[keep],
             **{c: np.asarray(r[c], float)[keep]
                for c in ("v2v_accel_mps2", "gap_m", "speed_p_mps", "speed_e_mps")},
-            d_max_mps2=get_environment(name).d_max_mps2)
+            d_max_mps2=get_environment(name).d_max_mps2))
     if progress is not None:
         progress(1.0)
     return out
@@ -288,9 +298,11 @@ class MlpRegressor:
 
 
 def _rows(feats: dict[str, EnvFeatures], predictor: str, split: str,
-          target: str = "comp_accel") -> tuple[np.ndarray, np.ndarray]:
-    X = np.concatenate([f.X(predictor)[f.split == split] for f in feats.values()])
-    y = np.concatenate([f.target(target)[f.split == split] for f in feats.values()])
+          target: str = "comp_accel",
+          extra: Sequence[EnvFeatures] = ()) -> tuple[np.ndarray, np.ndarray]:
+    parts = [*feats.values(), *extra]
+    X = np.concatenate([f.X(predictor)[f.split == split] for f in parts])
+    y = np.concatenate([f.target(target)[f.split == split] for f in parts])
     return X, y
 
 
@@ -320,7 +332,9 @@ def _versions() -> dict[str, str]:
 def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int = 32,
                  seed: int = 0, batch_size: int = 512, lr: float = 3e-3,
                  target_fp_pct: float = 0.5, persistence_steps: int = 5,
-                 target: str = "default", progress: Progress | None = None) -> Path:
+                 target: str = "default", progress: Progress | None = None,
+                 extra_train: Sequence[EnvFeatures] = (),
+                 provenance: dict[str, Any] | None = None) -> Path:
     """Train the ``paper`` and ``trusted`` Predictors on a data set and write a bundle.
 
     Thresholds per environment come from the ``val`` split with
@@ -331,7 +345,10 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     ``"default"``: the paper-faithful Predictor predicts a_E^C as in the paper, the trusted one
     (and the Response Estimator) ``v2v_accel``, which cancels COMP's collision-avoidance
     switching at standstill on both sides of the residual. MAE (m/s^2) is on the
-    predicted COMP output per environment and split. Returns the bundle directory.
+    predicted COMP output per environment and split. ``extra_train`` adds drives whose
+    ``"train"`` rows join the training set (the fleet's logs, see :mod:`raccon.fleet.retrain`);
+    validation, thresholds and metrics stay on the data set alone. ``provenance`` is recorded
+    under ``data.fleet``. Returns the bundle directory.
     """
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     if (out_dir / "bundle.json").exists():
@@ -356,7 +373,7 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     best_epoch: dict[str, int] = {}
     spans = {"paper": (0.2, 0.6), "trusted": (0.6, 0.98)}
     for name in PREDICTORS:
-        X, y = _rows(feats, name, "train", tmap[name])
+        X, y = _rows(feats, name, "train", tmap[name], extra_train)
         X_val, y_val = _rows(feats, name, "val", tmap[name])
         reg = MlpRegressor(hidden=hidden, epochs=epochs, batch_size=batch_size, lr=lr,
                            seed=seed).fit(X, y, X_val, y_val, progress=stage(*spans[name]))
@@ -421,6 +438,7 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
             "path": str(data_dir.resolve()),
             "environments": list(feats),
             "warmup_s": WARMUP_S,
+            **({"fleet": provenance} if provenance is not None else {}),
         },
         "world": manifest["world"],
         "kalman": {"jerk_psd": JERK_PSD, "radar_noise": "sensors noise x radar_noise_factor"},

@@ -1,0 +1,267 @@
+"""``raccon fleet`` (the service side) and ``raccon vehicle`` (one vehicle's side)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.table import Table
+
+from raccon.cli import UserError, app, console, err_console, progress_bar, resolve_campaign
+
+fleet_app = typer.Typer(no_args_is_help=True,
+                        help="The fleet service: logs in, retrained and signed models out.")
+vehicle_app = typer.Typer(no_args_is_help=True,
+                          help="One vehicle: drive with the Data Collector, upload, sync models.")
+app.add_typer(fleet_app, name="fleet")
+app.add_typer(vehicle_app, name="vehicle")
+
+DbOpt = Annotated[str | None, typer.Option(
+    "--db", help="database URL: sqlite:///PATH (default STORE/fleet.db) or "
+                 "postgresql://USER@HOST:PORT/DB")]
+StoreOpt = Annotated[Path, typer.Option("--store", help="file store directory")]
+DEFAULT_STORE = Path("fleet-store")
+
+
+def _fleet(db: str | None, store: Path, recover: bool = False) -> Any:
+    from raccon.fleet.service import Fleet
+
+    return Fleet(db, store, recover=recover)
+
+
+@fleet_app.command("serve")
+def fleet_serve(
+    db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
+    host: Annotated[str, typer.Option("--host")] = "127.0.0.1",
+    port: Annotated[int, typer.Option("--port", min=1, max=65535)] = 8750,
+    max_batch_mb: Annotated[float, typer.Option("--max-batch-mb", min=0.01)] = 8.0,
+) -> int:
+    """Serve the fleet API (OpenAPI schema at /docs and /openapi.json)."""
+    from raccon.fleet.app import serve
+
+    fleet = _fleet(db, store, recover=True)
+    fleet.max_batch_bytes = int(max_batch_mb * (1 << 20))
+    rec = fleet.recovered
+    if rec.get("tmp") or rec.get("orphan_logs"):
+        console.print(f"recovered the store: removed {rec['tmp']} temporary and "
+                      f"{rec['orphan_logs']} unacknowledged files")
+    console.print(f"fleet service on http://{host}:{port} (db {fleet.db.url}, store {store})")
+    try:
+        serve(fleet, host, port)
+    finally:
+        fleet.close()
+    return 0
+
+
+@fleet_app.command("keygen")
+def fleet_keygen(out: Annotated[Path, typer.Option(
+        "--out", help="directory for signing.key (0600) and signing.pub; keep it outside the "
+                      "repository and the store")]) -> int:
+    """Create the fleet's Ed25519 signing key pair."""
+    from raccon.fleet.signing import generate_keypair, key_id, load_public_key
+
+    key, pub = generate_keypair(out)
+    console.print(f"private key: {key} (mode 0600)\npublic key:  {pub} "
+                  f"(key id {key_id(load_public_key(pub))[:16]}); give it to the vehicles")
+    return 0
+
+
+def _add(db: str | None, store: Path, pid: str, role: str) -> int:
+    fleet = _fleet(db, store)
+    try:
+        token = fleet.db.add_principal(pid, role)
+    finally:
+        fleet.close()
+    err_console.print(f"{role} {pid} added. Its token (shown once, only its hash is kept):")
+    print(token)
+    return 0
+
+
+@fleet_app.command("add-vehicle")
+def fleet_add_vehicle(vehicle_id: str, db: DbOpt = None, store: StoreOpt = DEFAULT_STORE) -> int:
+    """Register a vehicle and print its upload token once."""
+    return _add(db, store, vehicle_id, "vehicle")
+
+
+@fleet_app.command("add-admin")
+def fleet_add_admin(name: str, db: DbOpt = None, store: StoreOpt = DEFAULT_STORE) -> int:
+    """Register an administrator (for the /v1/admin API) and print its token once."""
+    return _add(db, store, name, "admin")
+
+
+@fleet_app.command("revoke-vehicle")
+def fleet_revoke(vehicle_id: str, db: DbOpt = None, store: StoreOpt = DEFAULT_STORE) -> int:
+    """Revoke a vehicle's (or administrator's) token."""
+    fleet = _fleet(db, store)
+    try:
+        fleet.db.revoke(vehicle_id)
+    finally:
+        fleet.close()
+    console.print(f"{vehicle_id} revoked")
+    return 0
+
+
+@fleet_app.command("publish")
+def fleet_publish(
+    model: Annotated[Path, typer.Option("--model", help="bundle made by raccon train")],
+    key: Annotated[Path, typer.Option("--key", help="signing.key from raccon fleet keygen")],
+    db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
+    expiry_days: Annotated[float, typer.Option("--expiry-days", min=0.001)] = 30.0,
+) -> int:
+    """Publish a bundle as the next version, with signed metadata."""
+    fleet = _fleet(db, store)
+    try:
+        version = fleet.publish(model, key, expiry_days=expiry_days)
+        latest = fleet.db.latest_version()
+    finally:
+        fleet.close()
+    console.print(f"published version {version} (model {latest['model_version']}, expires "
+                  f"{latest['expires_utc']})")
+    return 0
+
+
+@fleet_app.command("retrain")
+def fleet_retrain(
+    data: Annotated[Path, typer.Option("--data", help="base data set (raccon data build); its "
+                                                      "val split is the reference for the gate")],
+    key: Annotated[Path, typer.Option("--key", help="signing.key")],
+    db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
+    epochs: Annotated[int, typer.Option("--epochs", min=1)] = 30,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    guard_s: Annotated[float, typer.Option("--guard-s", min=0.0)] = 5.0,
+    vehicle_cap: Annotated[float, typer.Option("--vehicle-cap", min=0.0)] = 0.25,
+    mae_tolerance: Annotated[float, typer.Option("--mae-tolerance", min=0.0)] = 0.02,
+    fp_tolerance: Annotated[float, typer.Option("--fp-tolerance", min=0.0)] = 0.1,
+    expiry_days: Annotated[float, typer.Option("--expiry-days", min=0.001)] = 30.0,
+) -> int:
+    """Retrain on the stored logs plus DATA; publish only if no worse than the current version.
+
+    Exit status 0 when a version was published, 3 when the candidate was kept back.
+    """
+    from raccon.fleet.retrain import retrain
+
+    fleet = _fleet(db, store)
+    try:
+        with progress_bar("retrain") as update:
+            rep = retrain(fleet, data, key, epochs=epochs, seed=seed, guard_s=guard_s,
+                          vehicle_cap=vehicle_cap, mae_tolerance=mae_tolerance,
+                          fp_tolerance=fp_tolerance, expiry_days=expiry_days, progress=update)
+    finally:
+        fleet.close()
+    rows = rep.fleet_rows
+    console.print(f"fleet rows: {rows.get('kept', 0)} kept from {rows.get('batches', 0)} "
+                  f"batches; excluded {rows.get('flagged_or_mitigating', 0)} flagged or "
+                  f"mitigating, {rows.get('residual_screen', 0)} by the residual screen, "
+                  f"{rows.get('guard', 0)} near them, {rows.get('over_vehicle_cap', 0)} over "
+                  "the per-vehicle cap")
+    console.print(rep.reason, markup=False)
+    if rep.published:
+        console.print(f"version {rep.version} (model {rep.candidate_model_version})")
+        return 0
+    console.print(f"kept version {rep.version}")
+    return 3
+
+
+@fleet_app.command("status")
+def fleet_status(db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
+                 as_json: Annotated[bool, typer.Option("--json")] = False) -> int:
+    """Vehicles, stored batches and published versions."""
+    fleet = _fleet(db, store)
+    try:
+        stats = fleet.stats()
+        versions = fleet.db.list_versions()
+        people = fleet.db.list_principals()
+    finally:
+        fleet.close()
+    if as_json:
+        print(json.dumps({"stats": stats, "versions": versions, "principals": people},
+                         indent=1))
+        return 0
+    t = Table(title="published versions")
+    for c in ("version", "model", "created", "expires", "source"):
+        t.add_column(c)
+    for v in versions:
+        t.add_row(str(v["version"]), v["model_version"], v["created_utc"], v["expires_utc"],
+                  v["source"])
+    console.print(t)
+    console.print(f"{len(people)} vehicles and administrators; {stats['batches']} batches, "
+                  f"{stats['rows']} rows ({stats['flagged_rows']} flagged)")
+    return 0
+
+
+# ------------------------------------------------------------------ vehicle side
+@vehicle_app.command("drive")
+def vehicle_drive(
+    models: Annotated[Path, typer.Option("--models", help="synced models dir or a bundle")],
+    env: Annotated[str, typer.Option("--env")],
+    logs: Annotated[Path, typer.Option("--logs", help="where the Data Collector writes")],
+    vehicle_id: Annotated[str, typer.Option("--vehicle-id", help="this vehicle's id")],
+    minutes: Annotated[float, typer.Option("--minutes", min=0.05)] = 5.0,
+    attacks: Annotated[str | None, typer.Option(
+        "--attacks", help="campaign file or builtin:NAME: one trip per attack")] = None,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+) -> int:
+    """A simulated drive of a RACCON vehicle, logging with its Data Collector."""
+    from raccon.vehicle.drive import drive
+    from raccon.vehicle.sync import SyncError
+
+    campaign = resolve_campaign(attacks) if attacks else None
+    try:
+        with console.status("driving"):
+            res = drive(models, env, logs, vehicle_id, minutes=minutes, campaign=campaign,
+                        seed=seed)
+    except SyncError as err:
+        raise UserError(str(err)) from None
+    t = Table(title=f"{vehicle_id} in {env}, model {res.model_version}")
+    for c in ("trip", "collision", "THW<0.55 %", "THW>0.75 %", "anomaly %", "mitigation %"):
+        t.add_column(c)
+    for r in res.runs:
+        thw = r["thw"]
+        t.add_row(r["attack"], str(r["collision"]), f"{thw['below_pct'] or 0:.1f}",
+                  f"{thw['above_pct'] or 0:.1f}", f"{r.get('anomaly_steps_pct', 0):.2f}",
+                  f"{r.get('mitigation_pct', 0):.2f}")
+    console.print(t)
+    console.print(f"{len(res.batches)} batches -> {logs}")
+    return 0
+
+
+@vehicle_app.command("upload")
+def vehicle_upload(
+    server: Annotated[str, typer.Option("--server", help="e.g. http://127.0.0.1:8750")],
+    token: Annotated[str, typer.Option("--token", envvar="RACCON_TOKEN")],
+    logs: Annotated[Path, typer.Option("--logs")],
+) -> int:
+    """Send pending batches; each is marked sent only once the service acknowledges it."""
+    from raccon.vehicle.upload import UploadError, upload
+
+    try:
+        rep = upload(server, token, logs)
+    except UploadError as err:
+        raise UserError(str(err)) from None
+    console.print(f"stored {len(rep.sent)}, already stored {len(rep.duplicate)}, rejected "
+                  f"{len(rep.rejected)}, pending {len(rep.pending)}")
+    for bid, why in rep.rejected.items():
+        console.print(f"rejected {bid}: {why}", markup=False)
+    if rep.error:
+        raise UserError(f"upload stopped, {len(rep.pending)} batches still pending "
+                        f"(run it again to resume): {rep.error}")
+    return 0
+
+
+@vehicle_app.command("sync")
+def vehicle_sync(
+    server: Annotated[str, typer.Option("--server")],
+    trust_key: Annotated[Path, typer.Option("--trust-key", help="the fleet's signing.pub")],
+    models: Annotated[Path, typer.Option("--models", help="the vehicle's models directory")],
+) -> int:
+    """Download, verify and atomically install the latest model version."""
+    from raccon.vehicle.sync import SyncError, sync
+
+    try:
+        res = sync(server, trust_key, models)
+    except SyncError as err:
+        raise UserError(f"{err}; keeping the installed version") from None
+    console.print(res.message, markup=False)
+    return 0

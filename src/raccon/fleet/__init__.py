@@ -1,0 +1,1 @@
+"""raccon.fleet: the fleet service (signed model metadata, publishing, the update server)."""

@@ -1,0 +1,254 @@
+"""The fleet service's metadata: vehicles and their token hashes, stored batches, versions.
+
+One SQLAlchemy Core schema for both back ends:
+
+* SQLite (the default, one file): opened in WAL mode with ``synchronous=FULL``, so a commit
+  is on disk when it returns (an acknowledged batch survives a crash), and a busy timeout so
+  concurrent uploads queue instead of failing.
+* PostgreSQL, with a ``postgresql+psycopg://`` URL (or ``postgresql://``, mapped to psycopg).
+
+Tokens: a token is 32 random bytes (URL-safe base64) shown once; the database keeps only its
+SHA-256. A fast hash is enough for a secret of 256 random bits (there is nothing to brute
+force), and lookup by hash needs no per-token salt. A revoked token stays in the table (with
+``revoked_utc``) so that its id cannot be re-issued silently.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import secrets
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+import sqlalchemy as sa
+from sqlalchemy.engine import Connection, Engine
+
+ROLE_VEHICLE = "vehicle"
+ROLE_ADMIN = "admin"
+#: vehicle ids appear in paths of the log store: a conservative character set
+ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+
+metadata = sa.MetaData()
+principals = sa.Table(
+    "principals", metadata,
+    sa.Column("id", sa.String(64), primary_key=True),
+    sa.Column("role", sa.String(16), nullable=False),
+    sa.Column("token_sha256", sa.String(64), nullable=False, unique=True),
+    sa.Column("created_utc", sa.String(32), nullable=False),
+    sa.Column("revoked_utc", sa.String(32), nullable=True),
+)
+batches = sa.Table(
+    "batches", metadata,
+    sa.Column("batch_id", sa.String(36), primary_key=True),
+    sa.Column("vehicle_id", sa.String(64), nullable=False, index=True),
+    sa.Column("env", sa.String(64), nullable=False),
+    sa.Column("day", sa.String(10), nullable=False),
+    sa.Column("start_utc", sa.String(40), nullable=False),
+    sa.Column("model_version", sa.String(64), nullable=False),
+    sa.Column("rows", sa.Integer, nullable=False),
+    sa.Column("flagged_rows", sa.Integer, nullable=False),
+    sa.Column("bytes", sa.Integer, nullable=False),
+    sa.Column("sha256", sa.String(64), nullable=False),
+    sa.Column("path", sa.String(300), nullable=False),
+    sa.Column("received_utc", sa.String(32), nullable=False),
+)
+versions = sa.Table(
+    "versions", metadata,
+    sa.Column("version", sa.Integer, primary_key=True, autoincrement=False),
+    sa.Column("model_version", sa.String(64), nullable=False),
+    sa.Column("created_utc", sa.String(32), nullable=False),
+    sa.Column("expires_utc", sa.String(32), nullable=False),
+    sa.Column("source", sa.String(300), nullable=False),
+    sa.Column("report", sa.Text, nullable=False),
+)
+
+
+class FleetDBError(ValueError):
+    """A database URL that cannot be used, or a request the metadata refuses."""
+
+
+def utc_now() -> datetime:
+    return datetime.now(UTC)
+
+
+def _iso(t: datetime) -> str:
+    return t.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def token_sha256(token: str) -> str:
+    return hashlib.sha256(token.encode("utf-8")).hexdigest()
+
+
+def check_id(kind: str, value: str) -> str:
+    if not ID_RE.match(value):
+        raise FleetDBError(f"invalid {kind} id {value!r}: 1-64 characters of letters, digits, "
+                           "'.', '_' and '-', starting with a letter or digit")
+    return value
+
+
+def make_engine(url: str) -> Engine:
+    """An engine for a SQLite or PostgreSQL URL, with the settings described above."""
+    if url.startswith("postgresql://"):
+        url = "postgresql+psycopg://" + url[len("postgresql://"):]
+    try:
+        parsed = sa.engine.make_url(url)
+    except sa.exc.ArgumentError as err:
+        raise FleetDBError(f"invalid database URL {url!r}: {err}") from None
+    if parsed.get_backend_name() == "sqlite":
+        engine = sa.create_engine(url, connect_args={"timeout": 30, "check_same_thread": False},
+                                  pool_size=8, max_overflow=8)
+
+        @sa.event.listens_for(engine, "connect")
+        def _pragmas(dbapi_conn: Any, _record: Any) -> None:
+            cur = dbapi_conn.cursor()
+            cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute("PRAGMA synchronous=FULL")
+            cur.execute("PRAGMA busy_timeout=30000")
+            cur.close()
+
+        return engine
+    if parsed.get_backend_name() == "postgresql":
+        return sa.create_engine(url, pool_size=8, max_overflow=8, pool_pre_ping=True)
+    raise FleetDBError(f"unsupported database {parsed.get_backend_name()!r} in {url!r}: "
+                       "use sqlite:///PATH or postgresql://USER@HOST:PORT/DB")
+
+
+@dataclass(frozen=True)
+class Principal:
+    id: str
+    role: str
+
+
+@dataclass(frozen=True)
+class BatchRecord:
+    batch_id: str
+    vehicle_id: str
+    env: str
+    day: str
+    start_utc: str
+    model_version: str
+    rows: int
+    flagged_rows: int
+    bytes: int
+    sha256: str
+    path: str
+    received_utc: str
+
+
+class FleetDB:
+    """Metadata access; every method is one short transaction."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.engine = make_engine(url)
+        try:
+            metadata.create_all(self.engine)
+        except sa.exc.OperationalError as err:
+            raise FleetDBError(f"cannot open database {url!r}: {err.orig}") from None
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    @contextmanager
+    def _tx(self) -> Iterator[Connection]:
+        with self.engine.begin() as conn:
+            yield conn
+
+    # ---------------------------------------------------------------- principals
+    def add_principal(self, pid: str, role: str = ROLE_VEHICLE,
+                      now: datetime | None = None) -> str:
+        """Register a vehicle (or an administrator); returns its token, which is not stored."""
+        check_id(role, pid)
+        if role not in (ROLE_VEHICLE, ROLE_ADMIN):
+            raise FleetDBError(f"unknown role {role!r}")
+        token = secrets.token_urlsafe(32)
+        with self._tx() as conn:
+            if conn.execute(sa.select(principals.c.id).where(principals.c.id == pid)).first():
+                raise FleetDBError(f"{pid!r} is already registered (revoked ids are not reused)")
+            conn.execute(principals.insert().values(
+                id=pid, role=role, token_sha256=token_sha256(token),
+                created_utc=_iso(now or utc_now()), revoked_utc=None))
+        return token
+
+    def revoke(self, pid: str, now: datetime | None = None) -> None:
+        with self._tx() as conn:
+            res = conn.execute(principals.update().where(
+                (principals.c.id == pid) & principals.c.revoked_utc.is_(None)
+            ).values(revoked_utc=_iso(now or utc_now())))
+            if res.rowcount == 0:
+                raise FleetDBError(f"no active vehicle or administrator {pid!r}")
+
+    def authenticate(self, token: str) -> Principal | None:
+        """The principal whose live token this is, or ``None``."""
+        if not token or len(token) > 256:
+            return None
+        digest = token_sha256(token)
+        with self.engine.connect() as conn:
+            row = conn.execute(sa.select(principals.c.id, principals.c.role,
+                                         principals.c.token_sha256, principals.c.revoked_utc)
+                               .where(principals.c.token_sha256 == digest)).first()
+        if row is None or row.revoked_utc is not None:
+            return None
+        if not secrets.compare_digest(row.token_sha256, digest):
+            return None
+        return Principal(row.id, row.role)
+
+    def list_principals(self) -> list[dict[str, Any]]:
+        with self.engine.connect() as conn:
+            rows = conn.execute(sa.select(principals.c.id, principals.c.role,
+                                          principals.c.created_utc, principals.c.revoked_utc)
+                                .order_by(principals.c.id)).all()
+        return [dict(r._mapping) for r in rows]
+
+    # ---------------------------------------------------------------- batches
+    def get_batch(self, batch_id: str) -> BatchRecord | None:
+        with self.engine.connect() as conn:
+            row = conn.execute(sa.select(batches).where(batches.c.batch_id == batch_id)).first()
+        return None if row is None else BatchRecord(**row._mapping)
+
+    def insert_batch(self, rec: BatchRecord) -> bool:
+        """Record a stored batch; ``False`` if the id was already recorded (a race lost)."""
+        try:
+            with self._tx() as conn:
+                conn.execute(batches.insert().values(**rec.__dict__))
+        except sa.exc.IntegrityError:
+            return False
+        return True
+
+    def list_batches(self, vehicle_id: str | None = None) -> list[BatchRecord]:
+        q = sa.select(batches).order_by(batches.c.vehicle_id, batches.c.start_utc,
+                                        batches.c.batch_id)
+        if vehicle_id is not None:
+            q = q.where(batches.c.vehicle_id == vehicle_id)
+        with self.engine.connect() as conn:
+            return [BatchRecord(**r._mapping) for r in conn.execute(q).all()]
+
+    def batch_paths(self) -> set[str]:
+        with self.engine.connect() as conn:
+            return {r[0] for r in conn.execute(sa.select(batches.c.path)).all()}
+
+    # ---------------------------------------------------------------- versions
+    def latest_version(self) -> dict[str, Any] | None:
+        with self.engine.connect() as conn:
+            row = conn.execute(sa.select(versions).order_by(versions.c.version.desc())
+                               .limit(1)).first()
+        return None if row is None else dict(row._mapping)
+
+    def list_versions(self) -> list[dict[str, Any]]:
+        with self.engine.connect() as conn:
+            rows = conn.execute(sa.select(versions).order_by(versions.c.version)).all()
+        return [dict(r._mapping) for r in rows]
+
+    def add_version(self, version: int, model_version: str, created: datetime,
+                    expires: datetime, source: str, report: str) -> None:
+        try:
+            with self._tx() as conn:
+                conn.execute(versions.insert().values(
+                    version=version, model_version=model_version, created_utc=_iso(created),
+                    expires_utc=_iso(expires), source=source, report=report))
+        except sa.exc.IntegrityError:
+            raise FleetDBError(f"version {version} is already published") from None

@@ -1,0 +1,231 @@
+"""Retraining from the fleet's logs, with a publication gate (paper section IV-D, hardened).
+
+:func:`retrain` builds a candidate bundle from the base data set (a ``raccon data build``
+directory) plus the rows of the stored Data Collector batches that pass the poisoning
+defences below, recalibrates the per-environment thresholds, and publishes the candidate as
+the next version only if it is no worse than the current version on the base data set's
+validation split, the fixed reference set that no upload can touch.
+
+Poisoning defences (an attacker who controls V2V messages, or a compromised vehicle, must not
+be able to teach the Predictor its bias):
+
+1. **Detector-clean rows only.** Rows the on-board Comparator flagged, rows without a fresh
+   V2V message, rows in mitigation mode, and every row within ``guard_s`` seconds of one of
+   them are excluded (an attack starts before it is detected and persists after).
+2. **Residual screen.** Rows whose logged residual ``|a_E^C - a_E^pred|`` exceeds the current
+   version's threshold for their environment are excluded too, even when the persistence
+   rule did not raise a flag: sub-threshold-duration spikes are where a patient attacker hides.
+3. **Per-vehicle cap.** One vehicle contributes at most ``vehicle_cap`` x the base training
+   rows (whole batches, oldest first), so one compromised vehicle cannot dominate.
+4. **Validation and thresholds on the fixed reference set only.** Model selection, the
+   thresholds and the gate use the base data set's ``val`` split; fleet rows only ever enter
+   the ``train`` rows, so they cannot widen the thresholds.
+5. **The gate.** Mean MAE of the default Predictor over the reference rows must not exceed the
+   current version's by more than ``mae_tolerance`` (relative), and the benign message-level
+   false-positive rate on the reference rows (each version with its own thresholds) must not
+   exceed the current one's by more than ``fp_tolerance`` percentage points. Otherwise the
+   current version stays and the report says which criterion failed.
+6. Uploads were already validated (schema, finite values, plausible ranges) and are
+   authenticated per vehicle (:mod:`raccon.fleet.validate`, :mod:`raccon.fleet.app`).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from raccon.data.dataset import load_manifest
+from raccon.fleet.db import BatchRecord
+from raccon.fleet.service import Fleet
+from raccon.onboard.bundle import ModelBundle, load_bundle
+from raccon.training import thresholds as thr_mod
+from raccon.training.train import (
+    _INPUT_COLUMNS,
+    TARGET,
+    EnvFeatures,
+    dataset_features,
+    drive_features,
+    predicted_comp,
+    train_bundle,
+)
+from raccon.world.config import WorldConfig
+
+GUARD_S = 5.0
+VEHICLE_CAP = 0.25
+MAE_TOLERANCE = 0.02
+FP_TOLERANCE_PCT = 0.1
+_LOG_COLUMNS = (*_INPUT_COLUMNS, "radar_new", "time_s", TARGET, "v2v_seq", "anomaly",
+                "no_comm", "mode", "pred_accel_mps2")
+
+
+@dataclass
+class RetrainReport:
+    published: bool
+    version: int | None  # the version now current
+    candidate_model_version: str
+    reason: str
+    gate: dict[str, Any] = field(default_factory=dict)
+    fleet_rows: dict[str, int] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float,
+               guard_s: float = GUARD_S) -> tuple[np.ndarray, dict[str, int]]:
+    """Mask of a batch's rows usable for training, and counts of why rows were dropped."""
+    suspect = (cols["anomaly"].astype(bool) | cols["no_comm"].astype(bool)
+               | (cols["mode"] != 0))
+    resid = np.abs(cols[TARGET] - cols["pred_accel_mps2"])
+    screened = resid > threshold if threshold is not None else np.zeros(len(resid), bool)
+    bad = suspect | screened
+    w = int(round(guard_s / dt_s))
+    if bad.any() and w > 0:  # dilate: every row within guard_s of a bad row
+        kernel = np.ones(2 * w + 1)
+        near = np.convolve(bad.astype(float), kernel, mode="same") > 0
+    else:
+        near = bad
+    keep = ~near
+    return keep, {"flagged_or_mitigating": int(suspect.sum()), "residual_screen": int(
+        (screened & ~suspect).sum()), "guard": int((near & ~bad).sum()), "kept": int(keep.sum())}
+
+
+def _read_batch(fleet: Fleet, rec: BatchRecord) -> dict[str, np.ndarray]:
+    t = pq.read_table(fleet.store.root / rec.path, columns=list(_LOG_COLUMNS))
+    return {c: t[c].to_numpy(zero_copy_only=False) for c in _LOG_COLUMNS}
+
+
+def fleet_drives(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
+                 base_train_rows: int, guard_s: float = GUARD_S,
+                 vehicle_cap: float = VEHICLE_CAP) -> tuple[list[EnvFeatures], dict[str, Any]]:
+    """The stored batches as training drives (rows outside the defences marked ``guard``)."""
+    predictor = None if current is None else str(current.meta["default_predictor"])
+    thresholds = {} if current is None or predictor is None else current.thresholds(predictor)
+    cap = int(vehicle_cap * base_train_rows)
+    raws: list[dict[str, np.ndarray]] = []
+    envs: list[str] = []
+    used: list[str] = []
+    per_vehicle: dict[str, int] = {}
+    counts = {"flagged_or_mitigating": 0, "residual_screen": 0, "guard": 0, "kept": 0,
+              "over_vehicle_cap": 0, "batches": 0}
+    for rec in fleet.db.list_batches():  # ordered by vehicle, then start time
+        cols = _read_batch(fleet, rec)
+        keep, why = clean_rows(cols, thresholds.get(rec.env), world.dt_s, guard_s)
+        have = per_vehicle.get(rec.vehicle_id, 0)
+        if have + int(keep.sum()) > cap:
+            counts["over_vehicle_cap"] += int(keep.sum())
+            continue
+        per_vehicle[rec.vehicle_id] = have + int(keep.sum())
+        for k in why:
+            counts[k] += why[k]
+        counts["batches"] += 1
+        cols["split"] = np.where(keep, "train", "guard")
+        raws.append(cols)
+        envs.append(rec.env)
+        used.append(rec.batch_id)
+    feats = drive_features(raws, envs, world)
+    return feats, {"batches_used": used, "rows": counts, "rows_per_vehicle": per_vehicle,
+                   "guard_s": guard_s, "vehicle_cap": vehicle_cap,
+                   "residual_screen": "current version's thresholds" if thresholds else "none"}
+
+
+def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures]) -> dict[str, float]:
+    """Mean MAE (m/s^2) and benign message FP (%) of a bundle's default Predictor on ``val``."""
+    name = str(bundle.meta["default_predictor"])
+    model = bundle.models[name]
+    target = bundle.target(name)
+    table = bundle.thresholds(name)
+    errs, fps = [], []
+    for env, f in feats.items():
+        val = f.split == "val"
+        if not val.any():
+            continue
+        if env not in table:
+            raise ValueError(f"bundle {bundle.version} has no threshold for {env}")
+        resid = np.abs(f.y - predicted_comp(model, f, name, target))
+        errs.append(resid[val])
+        fp = thr_mod.message_fp_pct(resid, f.v2v_seq, table[env], bundle.persistence_steps,
+                                    mask=val)
+        if np.isfinite(fp):
+            fps.append(fp)
+    if not errs:
+        raise ValueError("the reference data set has no validation rows")
+    return {"mae_mps2": float(np.mean(np.concatenate(errs))),
+            "fp_pct": float(np.mean(fps)) if fps else 0.0}
+
+
+def gate(current: dict[str, float] | None, candidate: dict[str, float],
+         mae_tolerance: float = MAE_TOLERANCE,
+         fp_tolerance: float = FP_TOLERANCE_PCT) -> tuple[bool, str]:
+    """Whether the candidate may be published, and why (or why not)."""
+    if current is None:
+        return True, "no version is published yet"
+    fails = []
+    if candidate["mae_mps2"] > current["mae_mps2"] * (1.0 + mae_tolerance):
+        fails.append(f"reference MAE {candidate['mae_mps2']:.4f} m/s^2 is worse than the "
+                     f"current {current['mae_mps2']:.4f} (+{100 * mae_tolerance:g} % allowed)")
+    if candidate["fp_pct"] > current["fp_pct"] + fp_tolerance:
+        fails.append(f"benign false positives {candidate['fp_pct']:.2f} % are worse than the "
+                     f"current {current['fp_pct']:.2f} % (+{fp_tolerance:g} points allowed)")
+    if fails:
+        return False, "; ".join(fails)
+    return True, (f"reference MAE {candidate['mae_mps2']:.4f} m/s^2 (current "
+                  f"{current['mae_mps2']:.4f}), benign FP {candidate['fp_pct']:.2f} % "
+                  f"(current {current['fp_pct']:.2f} %)")
+
+
+def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, seed: int = 0,
+            guard_s: float = GUARD_S, vehicle_cap: float = VEHICLE_CAP,
+            mae_tolerance: float = MAE_TOLERANCE, fp_tolerance: float = FP_TOLERANCE_PCT,
+            expiry_days: float | None = None, now: datetime | None = None,
+            progress: Callable[[float], None] | None = None) -> RetrainReport:
+    """Train a candidate from the base data set and the fleet's logs; publish it if it passes."""
+    from raccon.fleet import signing
+
+    signing.load_private_key(Path(key_path))  # fail before the long part
+    data_dir = Path(data_dir)
+    manifest = load_manifest(data_dir)
+    world = WorldConfig.model_validate(manifest["world"])
+    cur_dir = fleet.current_bundle_dir()
+    current = load_bundle(cur_dir) if cur_dir is not None else None
+    base = dataset_features(data_dir)
+    base_train = sum(int((f.split == "train").sum()) for f in base.values())
+    extra, provenance = fleet_drives(fleet, current, world, base_train, guard_s, vehicle_cap)
+    fleet_rows = dict(provenance["rows"])
+    work = fleet.store.tmp / f"candidate-{uuid.uuid4().hex}"
+    try:
+        path = train_bundle(data_dir, work, epochs=epochs, seed=seed, progress=progress,
+                            extra_train=extra, provenance=provenance)
+        candidate = load_bundle(path)
+        cand_scores = reference_scores(candidate, base)
+        cur_scores = reference_scores(current, base) if current is not None else None
+        ok, why = gate(cur_scores, cand_scores, mae_tolerance, fp_tolerance)
+        report = {"candidate": cand_scores, "current": cur_scores,
+                  "current_model_version": None if current is None else current.version,
+                  "mae_tolerance": mae_tolerance, "fp_tolerance_pct": fp_tolerance,
+                  "reference": f"{data_dir} val split ({manifest['content_sha256'][:12]})",
+                  "fleet": {k: v for k, v in provenance.items() if k != "batches_used"}}
+        if not ok:
+            latest = fleet.db.latest_version()
+            return RetrainReport(False, None if latest is None else int(latest["version"]),
+                                 candidate.version, f"not published: {why}", report, fleet_rows)
+        version = fleet.publish(path, key_path, expiry_days=expiry_days, now=now,
+                                source=f"retrain of {len(provenance['batches_used'])} batches "
+                                       f"+ {data_dir}", report=report)
+        return RetrainReport(True, version, candidate.version, f"published: {why}", report,
+                             fleet_rows)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def report_json(rep: RetrainReport) -> str:
+    return json.dumps(rep.to_json(), indent=1, default=str)

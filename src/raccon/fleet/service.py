@@ -1,0 +1,173 @@
+"""The fleet service's operations, shared by the HTTP app and the ``raccon fleet`` commands.
+
+:class:`Fleet` joins the metadata database (:mod:`raccon.fleet.db`) and the file store
+(:mod:`raccon.fleet.store`). Storing a batch is idempotent on its client-chosen batch id: the
+same id with the same bytes is stored once (``"duplicate"`` the second time), the same id with
+other bytes is refused (``BatchConflict``), and a batch is recorded only once its file is
+durable. Publishing copies a bundle into ``models/<N>`` with metadata signed by the fleet's
+Ed25519 key (:mod:`raccon.fleet.signing`), then records version ``N``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+from raccon.fleet import signing
+from raccon.fleet.db import BatchRecord, FleetDB, FleetDBError, _iso, check_id, utc_now
+from raccon.fleet.store import FileStore, fsync_dir
+from raccon.fleet.validate import MAX_BATCH_BYTES, BatchInfo, validate_batch
+from raccon.onboard.bundle import BundleError, load_bundle
+
+DEFAULT_DB = "sqlite:///fleet-store/fleet.db"
+DEFAULT_STORE = Path("fleet-store")
+
+
+class BatchConflict(ValueError):
+    """A batch id already stored with other content."""
+
+
+@dataclass(frozen=True)
+class StoreResult:
+    status: str  # "stored" or "duplicate"
+    record: BatchRecord
+
+
+def default_db_url(store: Path) -> str:
+    return f"sqlite:///{Path(store) / 'fleet.db'}"
+
+
+class Fleet:
+    """One fleet: its database and its store."""
+
+    def __init__(self, db_url: str | None, store: Path, recover: bool = False,
+                 max_batch_bytes: int = MAX_BATCH_BYTES) -> None:
+        self.store = FileStore(Path(store))
+        self.db = FleetDB(db_url or default_db_url(Path(store)))
+        self.max_batch_bytes = max_batch_bytes
+        self.recovered: dict[str, int] = {}
+        if recover:
+            self.recovered = self.store.recover(self.db.batch_paths())
+
+    def close(self) -> None:
+        self.db.close()
+
+    # ---------------------------------------------------------------- uploads
+    def store_batch(self, vehicle_id: str, batch_id: str, data: bytes,
+                    now: datetime | None = None) -> StoreResult:
+        """Validate and durably store one upload of ``vehicle_id`` (raises ``BatchInvalid``)."""
+        digest = hashlib.sha256(data).hexdigest()
+        prior = self.db.get_batch(batch_id)
+        if prior is not None:
+            return self._same(prior, vehicle_id, digest)
+        info: BatchInfo = validate_batch(data, vehicle_id, batch_id, self.max_batch_bytes)
+        rel = self.store.log_relpath(vehicle_id, info.day, batch_id)
+        self.store.write_log(rel, data)
+        rec = BatchRecord(batch_id=batch_id, vehicle_id=vehicle_id, env=info.env, day=info.day,
+                          start_utc=info.start_utc, model_version=info.model_version,
+                          rows=info.rows, flagged_rows=info.flagged_rows, bytes=len(data),
+                          sha256=digest, path=rel, received_utc=_iso(now or utc_now()))
+        if not self.db.insert_batch(rec):  # another request stored the same id meanwhile
+            prior = self.db.get_batch(batch_id)
+            assert prior is not None
+            return self._same(prior, vehicle_id, digest)
+        return StoreResult("stored", rec)
+
+    @staticmethod
+    def _same(prior: BatchRecord, vehicle_id: str, digest: str) -> StoreResult:
+        if prior.vehicle_id != vehicle_id or prior.sha256 != digest:
+            raise BatchConflict(f"batch {prior.batch_id} is already stored with other content")
+        return StoreResult("duplicate", prior)
+
+    # ---------------------------------------------------------------- versions
+    def latest_metadata(self) -> dict[str, Any] | None:
+        latest = self.db.latest_version()
+        if latest is None:
+            return None
+        doc: dict[str, Any] = json.loads(
+            (self.store.model_dir(latest["version"]) / "metadata.json").read_text())
+        return doc
+
+    def model_file(self, version: int, name: str) -> Path | None:
+        """A published file, or ``None`` (unknown version, or a name not in its metadata)."""
+        d = self.store.model_dir(version)
+        meta = d / "metadata.json"
+        if not meta.is_file():
+            return None
+        files = json.loads(meta.read_text())["signed"]["files"]
+        if name == "metadata.json":
+            return meta
+        if name not in files:
+            return None
+        return d / name
+
+    def publish(self, bundle_dir: Path, key_path: Path, *, expiry_days: float | None = None,
+                now: datetime | None = None, source: str | None = None,
+                report: dict[str, Any] | None = None) -> int:
+        """Publish a bundle as the next version; returns its number."""
+        key = signing.load_private_key(Path(key_path))
+        try:
+            bundle = load_bundle(bundle_dir)
+        except BundleError as err:
+            raise BundleError(f"cannot publish {bundle_dir}: {err}") from None
+        days = signing.DEFAULT_EXPIRY_DAYS if expiry_days is None else expiry_days
+        if not days > 0:
+            raise ValueError("expiry must be a positive number of days")
+        latest = self.db.latest_version()
+        version = 1 if latest is None else int(latest["version"]) + 1
+        created = now or utc_now()
+        expires = created + timedelta(days=days)
+        staging = self.store.staging_dir()
+        files: dict[str, Path] = {}
+        for p in sorted(Path(bundle_dir).iterdir()):
+            if p.is_file() and not p.name.startswith("."):
+                shutil.copyfile(p, staging / p.name)
+                files[p.name] = staging / p.name
+        signed = signing.build_targets(version, files, model_version=bundle.version,
+                                       created=created, expires=expires,
+                                       extra={"source": source or str(Path(bundle_dir))})
+        doc = signing.sign_metadata(signed, key)
+        (staging / "metadata.json").write_text(json.dumps(doc, indent=1, sort_keys=True))
+        for p in staging.iterdir():
+            fd = os.open(p, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        final = self.store.model_dir(version)
+        if final.exists():  # left by a publish that crashed before recording it
+            shutil.rmtree(final)
+        os.replace(staging, final)
+        fsync_dir(final.parent)
+        try:
+            self.db.add_version(version, bundle.version, created, expires,
+                                source or str(Path(bundle_dir)), json.dumps(report or {}))
+        except FleetDBError:
+            shutil.rmtree(final, ignore_errors=True)
+            raise
+        return version
+
+    def current_bundle_dir(self) -> Path | None:
+        latest = self.db.latest_version()
+        return None if latest is None else self.store.model_dir(latest["version"])
+
+    def stats(self) -> dict[str, Any]:
+        recs = self.db.list_batches()
+        per_vehicle: dict[str, int] = {}
+        for r in recs:
+            per_vehicle[r.vehicle_id] = per_vehicle.get(r.vehicle_id, 0) + 1
+        latest = self.db.latest_version()
+        return {"batches": len(recs), "rows": sum(r.rows for r in recs),
+                "flagged_rows": sum(r.flagged_rows for r in recs),
+                "batches_per_vehicle": per_vehicle,
+                "latest_version": None if latest is None else latest["version"]}
+
+
+__all__ = ["BatchConflict", "DEFAULT_DB", "DEFAULT_STORE", "Fleet", "StoreResult", "check_id",
+           "default_db_url"]

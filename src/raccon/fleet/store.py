@@ -1,0 +1,117 @@
+"""The fleet's file store: uploaded logs as Parquet, published model versions.
+
+Layout of ``STORE``::
+
+    logs/vehicle=<id>/day=<YYYY-MM-DD>/<batch_id>.parquet   Hive partitioning: DuckDB
+                                                            (read_parquet('logs/**/*.parquet',
+                                                            hive_partitioning=true)), Spark or
+                                                            Ray read the store as one table
+    models/<N>/bundle.json, weights.npz, metadata.json      published version N (immutable)
+    tmp/                                                    writes in progress
+
+Durability: a file is written under ``tmp/``, flushed and fsynced, renamed into place (atomic
+on POSIX), and the directory fsynced, before the database row that makes it visible is
+committed; the upload is acknowledged only after that commit. A crash can therefore leave a
+temporary file (removed by :meth:`FileStore.recover` at start-up) or a complete log file with
+no row (an unacknowledged upload the vehicle will send again; recovery removes it too), but never
+an acknowledged batch without its file, nor a half-written file under ``logs/``.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+
+def fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_durably(final: Path, data: bytes, tmp_dir: Path) -> None:
+    """Write ``data`` to ``final`` atomically and durably (temp file, fsync, rename, fsync)."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_dir / f"{uuid.uuid4().hex}.part"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o640)
+    try:
+        view = memoryview(data)
+        while view:
+            n = os.write(fd, view)
+            view = view[n:]
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, final)
+    fsync_dir(final.parent)
+
+
+class FileStore:
+    """Paths and durable writes under one root directory."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+        self.logs = self.root / "logs"
+        self.models = self.root / "models"
+        self.tmp = self.root / "tmp"
+        for d in (self.logs, self.models, self.tmp):
+            d.mkdir(parents=True, exist_ok=True)
+
+    def log_relpath(self, vehicle_id: str, day: str, batch_id: str) -> str:
+        return f"logs/vehicle={vehicle_id}/day={day}/{batch_id}.parquet"
+
+    def write_log(self, relpath: str, data: bytes) -> None:
+        write_durably(self.root / relpath, data, self.tmp)
+
+    def read(self, relpath: str) -> bytes:
+        return (self.root / relpath).read_bytes()
+
+    def model_dir(self, version: int) -> Path:
+        return self.models / str(int(version))
+
+    def staging_dir(self) -> Path:
+        d = self.tmp / f"model-{uuid.uuid4().hex}"
+        d.mkdir()
+        return d
+
+    def recover(self, known_logs: set[str]) -> dict[str, int]:
+        """Remove what a crash can leave: temporary files, and log files no row refers to.
+
+        Returns counts of what was removed (``tmp`` and ``orphan_logs``).
+        """
+        removed_tmp = 0
+        for p in list(self.tmp.iterdir()):
+            if p.is_dir():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+            removed_tmp += 1
+        orphans = 0
+        for p in self.logs.rglob("*"):
+            if p.is_file():
+                rel = p.relative_to(self.root).as_posix()
+                if rel not in known_logs:
+                    p.unlink()
+                    orphans += 1
+        return {"tmp": removed_tmp, "orphan_logs": orphans}
+
+    def partial_files(self) -> list[Path]:
+        """Files under ``logs/`` that are not complete Parquet files (should always be none)."""
+        bad = []
+        for p in self.logs.rglob("*"):
+            if not p.is_file():
+                continue
+            if p.suffix != ".parquet" or p.stat().st_size < 12:
+                bad.append(p)
+                continue
+            with open(p, "rb") as f:
+                head = f.read(4)
+                f.seek(-4, os.SEEK_END)
+                tail = f.read(4)
+            if head != b"PAR1" or tail != b"PAR1":
+                bad.append(p)
+        return bad

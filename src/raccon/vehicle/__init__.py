@@ -1,0 +1,1 @@
+"""raccon.vehicle: the vehicle side of the fleet (pulling and installing signed model updates)."""
