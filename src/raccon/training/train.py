@@ -151,6 +151,9 @@ def drive_features(raw: Sequence[dict[str, np.ndarray]], envs: Sequence[str],
 
     inputs = {c: stacked(c) for c in _INPUT_COLUMNS}
     radar_new = stacked("radar_new") > 0.5
+    # a vehicle's log says when it was in mitigation: the radar filter then ran with its F_max
+    # gain from the next step on (benign data sets never mitigate)
+    mode = stacked("mode") if all("mode" in r for r in raw) else np.zeros((n_steps, batch))
     factor = np.array([get_environment(n).radar_noise_factor for n in envs])
     kf = make_filter(dt, radar_steps=max(1, round(1.0 / (world.sensors.radar_hz * dt))),
                      radar_max_steps=max(1, round(1.0 / (world.sensors.radar_max_hz * dt))),
@@ -162,6 +165,7 @@ def drive_features(raw: Sequence[dict[str, np.ndarray]], envs: Sequence[str],
     fast = np.zeros(batch)
     report_every = max(1, n_steps // 100)
     for t in range(n_steps):
+        fast = mode[t - 1] if t > 0 else fast
         p, tr = state.step(inputs["gap_m"][t], inputs["speed_p_mps"][t],
                            inputs["speed_e_mps"][t], inputs["accel_e_mps2"][t],
                            inputs["v2v_accel_mps2"][t], radar_new[t], fast)

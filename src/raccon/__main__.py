@@ -1,0 +1,5 @@
+"""``python -m raccon``: the command line."""
+
+from raccon.cli import run
+
+run()

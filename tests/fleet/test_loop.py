@@ -1,0 +1,138 @@
+"""The whole update loop through the command line, against a real server on loopback:
+publish, add vehicles, sync, drive with the Data Collector, upload, retrain, sync, drive."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from raccon.cli import main
+from raccon.fleet.local import LocalServer
+from raccon.fleet.service import Fleet
+from raccon.vehicle.sync import current_bundle_dir, installed_version
+
+ATTACK = """
+attacks:
+  - {name: hide-braking, operation: mutation, frequency: continuous, start_s: 10,
+     bias: {kind: constant, b: 1.5}, mechanism: falsification}
+"""
+
+
+def _token(capsys: pytest.CaptureFixture[str], *args: str) -> str:
+    capsys.readouterr()
+    assert main(list(args)) == 0
+    return capsys.readouterr().out.strip().splitlines()[-1]
+
+
+def test_the_whole_loop(tmp_path: Path, tiny_dataset: Path, tiny_bundle: Path,
+                        capsys: pytest.CaptureFixture[str]) -> None:
+    store, keys = tmp_path / "store", tmp_path / "keys"
+    fleet_opts = ["--store", str(store)]
+    assert main(["fleet", "keygen", "--out", str(keys)]) == 0
+    assert main(["fleet", "publish", "--model", str(tiny_bundle), "--key",
+                 str(keys / "signing.key"), *fleet_opts]) == 0
+    tokens = {v: _token(capsys, "fleet", "add-vehicle", v, *fleet_opts)
+              for v in ("car-1", "car-2")}
+    (tmp_path / "attack.yaml").write_text(ATTACK)
+    with LocalServer(store) as srv:
+        models = {v: tmp_path / v / "models" for v in tokens}
+        logs = {v: tmp_path / v / "logs" for v in tokens}
+        for v in tokens:
+            assert main(["vehicle", "sync", "--server", srv.url, "--trust-key",
+                         str(keys / "signing.pub"), "--models", str(models[v])]) == 0
+            assert installed_version(models[v]) == 1
+        assert main(["vehicle", "drive", "--models", str(models["car-1"]), "--env",
+                     "highway-day-clear", "--minutes", "1.5", "--logs", str(logs["car-1"]),
+                     "--vehicle-id", "car-1", "--seed", "3"]) == 0
+        assert main(["vehicle", "drive", "--models", str(models["car-2"]), "--env",
+                     "highway-day-clear", "--minutes", "1", "--logs", str(logs["car-2"]),
+                     "--vehicle-id", "car-2", "--attacks", str(tmp_path / "attack.yaml")]) == 0
+        assert len(list(logs["car-1"].glob("*.parquet"))) == 2  # 1.5 min: two batches
+        # another vehicle's logs are refused and stay pending
+        assert main(["vehicle", "upload", "--server", srv.url, "--token", tokens["car-1"],
+                     "--logs", str(logs["car-2"])]) == 2
+        assert len(list(logs["car-2"].glob("*.parquet"))) == 1
+        for v in tokens:
+            assert main(["vehicle", "upload", "--server", srv.url, "--token", tokens[v],
+                         "--logs", str(logs[v])]) == 0
+            assert not list(logs[v].glob("*.parquet"))
+            assert list((logs[v] / "sent").glob("*.parquet"))
+        fleet = Fleet(None, store)
+        recs = fleet.db.list_batches()
+        assert sorted(r.vehicle_id for r in recs) == ["car-1", "car-1", "car-2"]
+        attacked = [r for r in recs if r.vehicle_id == "car-2"][0]
+        assert attacked.flagged_rows > 0  # the detector flagged the attack on board
+        fleet.close()
+
+        # the gate is tested on its own below; here it must let the candidate through (two
+        # epochs on one minute of data are far from converged, so MAE moves a lot)
+        rc = main(["fleet", "retrain", "--data", str(tiny_dataset), "--key",
+                   str(keys / "signing.key"), "--epochs", "2", "--mae-tolerance", "100",
+                   "--fp-tolerance", "100", "--vehicle-cap", "10", *fleet_opts])
+        assert rc == 0
+        fleet = Fleet(None, store)
+        v2 = fleet.current_bundle_dir()
+        assert v2 is not None and v2.name == "2"
+        meta = json.loads((v2 / "bundle.json").read_text())
+        prov = meta["data"]["fleet"]
+        assert sorted(prov["batches_used"]) == sorted(r.batch_id for r in recs)
+        assert prov["rows"]["flagged_or_mitigating"] >= attacked.flagged_rows
+        report = json.loads(fleet.db.latest_version()["report"])
+        assert set(report) >= {"candidate", "current", "reference"}
+        fleet.close()
+
+        assert main(["vehicle", "sync", "--server", srv.url, "--trust-key",
+                     str(keys / "signing.pub"), "--models", str(models["car-1"])]) == 0
+        assert installed_version(models["car-1"]) == 2
+        shutil.rmtree(logs["car-1"])
+        assert main(["vehicle", "drive", "--models", str(models["car-1"]), "--env",
+                     "highway-day-clear", "--minutes", "0.5", "--logs", str(logs["car-1"]),
+                     "--vehicle-id", "car-1"]) == 0
+        (batch,) = logs["car-1"].glob("*.parquet")
+        md = pq.read_schema(batch).metadata
+        assert md[b"raccon.model_version"].decode() == meta["model_version"]
+        assert current_bundle_dir(models["car-1"]) == models["car-1"] / "versions" / "2"
+
+        # a revoked vehicle can no longer upload; its batch stays pending
+        assert main(["fleet", "revoke-vehicle", "car-1", *fleet_opts]) == 0
+        assert main(["vehicle", "upload", "--server", srv.url, "--token", tokens["car-1"],
+                     "--logs", str(logs["car-1"])]) == 2
+        assert batch.exists()
+
+
+def test_retrain_keeps_the_current_version_when_the_candidate_is_worse(
+        tmp_path: Path, tiny_dataset: Path, tiny_bundle: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    store, keys = tmp_path / "store", tmp_path / "keys"
+    assert main(["fleet", "keygen", "--out", str(keys)]) == 0
+    assert main(["fleet", "publish", "--model", str(tiny_bundle), "--key",
+                 str(keys / "signing.key"), "--store", str(store)]) == 0
+    capsys.readouterr()
+    # one epoch (the current version had two) cannot match it with no tolerance
+    rc = main(["fleet", "retrain", "--data", str(tiny_dataset), "--key",
+               str(keys / "signing.key"), "--epochs", "1", "--mae-tolerance", "0",
+               "--fp-tolerance", "0", "--store", str(store)])
+    out = capsys.readouterr().out
+    assert rc == 3, out
+    assert "not published" in out and "kept version 1" in out
+    fleet = Fleet(None, store)
+    assert [v["version"] for v in fleet.db.list_versions()] == [1]
+    assert not list(fleet.store.tmp.iterdir())
+    fleet.close()
+
+
+def test_fleet_commands_refuse_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                         ) -> None:
+    assert main(["fleet", "add-vehicle", "../etc", "--store", str(tmp_path / "s")]) == 2
+    assert "invalid vehicle id" in capsys.readouterr().err
+    assert main(["fleet", "status", "--db", "mysql://x/y", "--store", str(tmp_path / "s")]) == 2
+    assert "unsupported database" in capsys.readouterr().err
+    assert main(["fleet", "publish", "--model", str(tmp_path), "--key",
+                 str(tmp_path / "nokey"), "--store", str(tmp_path / "s")]) == 2
+    assert main(["vehicle", "drive", "--models", str(tmp_path / "none"), "--env",
+                 "highway-day-clear", "--logs", str(tmp_path / "l"), "--vehicle-id", "c"]) == 2
+    assert "no model is installed" in capsys.readouterr().err

@@ -1,0 +1,326 @@
+"""The fleet service: upload validation, idempotent durable storage, authentication over a real
+server on loopback, publishing signed versions, the retraining defences and gate, PostgreSQL."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import uuid
+from collections.abc import Iterator
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from raccon.fleet import signing
+from raccon.fleet.db import FleetDB, FleetDBError
+from raccon.fleet.local import LocalServer, synthetic_batch
+from raccon.fleet.retrain import clean_rows, gate
+from raccon.fleet.service import BatchConflict, Fleet
+from raccon.fleet.validate import BatchInvalid, validate_batch
+from raccon.onboard.bundle import BundleError
+
+NOW = datetime(2026, 12, 1, 12, 0, tzinfo=UTC)
+
+
+def _rewrite(data: bytes, change) -> bytes:
+    """Read a batch, let ``change(columns dict, metadata dict)`` alter it, write it again."""
+    table = pq.read_table(io.BytesIO(data))
+    cols = {n: table.column(n) for n in table.column_names}
+    meta = {k.decode(): v.decode() for k, v in table.schema.metadata.items()}
+    change(cols, meta)
+    out = pa.table(cols).replace_schema_metadata(meta)
+    buf = io.BytesIO()
+    pq.write_table(out, buf)
+    return buf.getvalue()
+
+
+def _set(name: str, values):
+    def change(cols, meta):
+        arr = cols[name].to_numpy().copy()
+        values(arr)
+        cols[name] = pa.array(arr)
+    return change
+
+
+# ------------------------------------------------------------------ validation
+def test_a_valid_batch_is_described() -> None:
+    bid, data = synthetic_batch("car-1", rows=300)
+    info = validate_batch(data, "car-1", bid)
+    assert (info.rows, info.flagged_rows, info.env) == (300, 0, "highway-day-clear")
+    assert info.day == "2026-12-01"
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (_set("gap_m", lambda a: a.__setitem__(7, np.nan)), "gap_m has 1 non-finite"),
+    (_set("v2v_accel_mps2", lambda a: a.__setitem__(3, np.inf)), "v2v_accel_mps2 has 1 non-finite"),
+    (_set("speed_e_mps", lambda a: a.__setitem__(0, 400.0)), "speed_e_mps has 1 values outside"),
+    (_set("mode", lambda a: a.__setitem__(0, 7)), "mode has 1 values outside"),
+    (_set("time_s", lambda a: a.__setitem__(5, 0.0)), "not strictly increasing"),
+    (lambda c, m: c.pop("gap_m"), "missing gap_m"),
+    (lambda c, m: c.__setitem__("extra", c["gap_m"]), "unexpected extra"),
+    (lambda c, m: c.__setitem__("gap_m", c["gap_m"].cast(pa.float64())), "gap_m is double"),
+    (lambda c, m: m.__setitem__("raccon.vehicle_id", "car-2"), "file says vehicle 'car-2'"),
+    (lambda c, m: m.__setitem__("raccon.batch_id", str(uuid.uuid4())), "file says batch"),
+    (lambda c, m: m.__setitem__("raccon.env", "mars-day-dusty"), "unknown environment"),
+    (lambda c, m: m.__setitem__("raccon.schema_version", "raccon.dc/1"), "schema 'raccon.dc/1'"),
+    (lambda c, m: m.__setitem__("raccon.start_utc", "yesterday"), "not an ISO 8601"),
+    (lambda c, m: m.pop("raccon.env"), "lacks raccon.env"),
+])
+def test_invalid_batches_are_refused_with_the_reason(change, message) -> None:
+    bid, data = synthetic_batch("car-1", rows=200)
+    with pytest.raises(BatchInvalid, match=message):
+        validate_batch(_rewrite(data, change), "car-1", bid)
+
+
+def test_garbage_truncation_size_and_ids_are_refused() -> None:
+    bid, data = synthetic_batch("car-1", rows=200)
+    with pytest.raises(BatchInvalid, match="not a Parquet file"):
+        validate_batch(b"hello" * 10, "car-1", bid)
+    with pytest.raises(BatchInvalid, match="PAR1"):
+        validate_batch(data[: len(data) // 2], "car-1", bid)
+    with pytest.raises(BatchInvalid, match="unreadable"):
+        validate_batch(data[:4] + b"\0" * (len(data) - 8) + data[-4:], "car-1", bid)
+    with pytest.raises(BatchInvalid, match="over the limit"):
+        validate_batch(data, "car-1", bid, max_bytes=len(data) - 1)
+    with pytest.raises(BatchInvalid, match="rows, over the limit"):
+        validate_batch(data, "car-1", bid, max_rows=100)
+    with pytest.raises(BatchInvalid, match="not a UUID"):
+        validate_batch(data, "car-1", "../../etc/passwd")
+
+
+# ------------------------------------------------------------------ storage
+def test_same_batch_is_stored_once_and_conflicts_are_refused(tmp_path: Path) -> None:
+    fleet = Fleet(None, tmp_path / "store")
+    bid, data = synthetic_batch("car-1")
+    first = fleet.store_batch("car-1", bid, data)
+    again = fleet.store_batch("car-1", bid, data)
+    assert (first.status, again.status) == ("stored", "duplicate")
+    assert len(fleet.db.list_batches()) == 1
+    path = fleet.store.root / first.record.path
+    assert path.read_bytes() == data
+    assert path.parent.name == "day=2026-12-01" and path.parent.parent.name == "vehicle=car-1"
+    _, other = synthetic_batch("car-1", seed=9, batch_id=bid)
+    with pytest.raises(BatchConflict):
+        fleet.store_batch("car-1", bid, other)
+    assert path.read_bytes() == data  # nothing already stored is lost
+    with pytest.raises(BatchInvalid):
+        fleet.store_batch("car-2", *synthetic_batch("car-1", seed=2))
+    assert len(fleet.db.list_batches()) == 1
+    assert not list(fleet.store.tmp.iterdir())
+    fleet.close()
+
+
+def test_tokens_are_hashed_and_revocable(tmp_path: Path) -> None:
+    db = FleetDB(f"sqlite:///{tmp_path / 'f.db'}")
+    token = db.add_principal("car-1")
+    assert db.authenticate(token).id == "car-1"
+    raw = (tmp_path / "f.db").read_bytes() + b"".join(
+        p.read_bytes() for p in tmp_path.glob("f.db-*"))
+    assert token.encode() not in raw  # only the hash is kept
+    assert db.authenticate(token[:-1] + "x") is None
+    with pytest.raises(FleetDBError, match="already registered"):
+        db.add_principal("car-1")
+    with pytest.raises(FleetDBError, match="invalid vehicle id"):
+        db.add_principal("../car")
+    db.revoke("car-1")
+    assert db.authenticate(token) is None
+    with pytest.raises(FleetDBError, match="no active"):
+        db.revoke("car-1")
+    db.close()
+
+
+# ------------------------------------------------------------------ over HTTP
+@pytest.fixture
+def served(tmp_path: Path) -> Iterator[tuple[LocalServer, dict[str, str]]]:
+    fleet = Fleet(None, tmp_path / "store")
+    tokens = {pid: fleet.db.add_principal(pid) for pid in ("car-1", "car-2")}
+    tokens["ops"] = fleet.db.add_principal("ops", "admin")
+    fleet.close()
+    with LocalServer(tmp_path / "store", extra_args=("--max-batch-mb", "0.5")) as srv:
+        yield srv, tokens
+
+
+def _put(srv: LocalServer, vehicle: str, bid: str, data: bytes, token: str | None):
+    headers = {} if token is None else {"Authorization": f"Bearer {token}"}
+    return httpx.put(f"{srv.url}/v1/vehicles/{vehicle}/batches/{bid}", content=data,
+                     headers=headers, timeout=30)
+
+
+def test_uploads_are_authenticated_and_confined_to_the_own_vehicle(served) -> None:
+    srv, tok = served
+    bid, data = synthetic_batch("car-1")
+    assert _put(srv, "car-1", bid, data, None).status_code == 401
+    assert _put(srv, "car-1", bid, data, "not-a-token").status_code == 401
+    r = _put(srv, "car-1", bid, data, tok["car-2"])  # another vehicle's logs
+    assert r.status_code == 403 and "car-2" in r.json()["detail"]
+    assert _put(srv, "car-1", bid, data, tok["ops"]).status_code == 403
+    r = _put(srv, "car-1", bid, data, tok["car-1"])
+    assert r.status_code == 201 and r.json()["status"] == "stored"
+    r = _put(srv, "car-1", bid, data, tok["car-1"])
+    assert r.status_code == 200 and r.json()["status"] == "duplicate"
+    # admin API: needs the administrator token
+    assert httpx.get(f"{srv.url}/v1/admin/batches",
+                     headers={"Authorization": f"Bearer {tok['car-1']}"}).status_code == 403
+    rows = httpx.get(f"{srv.url}/v1/admin/batches",
+                     headers={"Authorization": f"Bearer {tok['ops']}"}).json()
+    assert [r["batch_id"] for r in rows] == [bid]
+    r = httpx.delete(f"{srv.url}/v1/admin/vehicles/car-1",
+                     headers={"Authorization": f"Bearer {tok['ops']}"})
+    assert r.status_code == 200
+    bid2, data2 = synthetic_batch("car-1", seed=5)
+    assert _put(srv, "car-1", bid2, data2, tok["car-1"]).status_code == 401  # revoked
+
+
+def test_bad_uploads_are_refused_and_store_nothing(served) -> None:
+    srv, tok = served
+    bid, data = synthetic_batch("car-1")
+    bad = _rewrite(data, _set("gap_m", lambda a: a.__setitem__(1, np.nan)))
+    r = _put(srv, "car-1", bid, bad, tok["car-1"])
+    assert r.status_code == 422 and r.json()["refused"] is True
+    assert "gap_m has 1 non-finite" in r.json()["detail"]
+    big_id, big = synthetic_batch("car-1", rows=20000)
+    assert len(big) > 0.5 * (1 << 20)
+    r = _put(srv, "car-1", big_id, big, tok["car-1"])
+    assert r.status_code == 413 and r.json()["refused"] is True
+    stats = httpx.get(f"{srv.url}/v1/admin/stats",
+                      headers={"Authorization": f"Bearer {tok['ops']}"}).json()
+    assert stats["batches"] == 0
+    assert not list((srv.store / "logs").rglob("*.parquet"))
+    assert httpx.get(f"{srv.url}/v1/models/latest").status_code == 404
+    schema = httpx.get(f"{srv.url}/openapi.json").json()
+    assert "/v1/vehicles/{vehicle_id}/batches/{batch_id}" in schema["paths"]
+
+
+# ------------------------------------------------------------------ publishing
+def test_publish_signs_versions_in_order(tmp_path: Path, tiny_bundle: Path) -> None:
+    key, pub = signing.generate_keypair(tmp_path / "keys")
+    fleet = Fleet(None, tmp_path / "store")
+    assert fleet.publish(tiny_bundle, key, now=NOW) == 1
+    assert fleet.publish(tiny_bundle, key, now=NOW + timedelta(hours=1), expiry_days=2) == 2
+    doc = fleet.latest_metadata()
+    signed = signing.verify_metadata(doc, signing.load_public_key(pub), NOW + timedelta(days=1))
+    assert signed["version"] == 2 and signed["expires"] == "2026-12-03T13:00:00Z"
+    for name, info in signed["files"].items():
+        assert signing.file_info(fleet.store.model_dir(2) / name) == info
+    with pytest.raises(signing.ExpiredError):
+        signing.verify_metadata(doc, signing.load_public_key(pub), NOW + timedelta(days=3))
+    with pytest.raises(BundleError, match="cannot publish"):
+        fleet.publish(tmp_path / "keys", key)
+    os.chmod(key, 0o644)
+    with pytest.raises(signing.SigningError):
+        fleet.publish(tiny_bundle, key)
+    assert [v["version"] for v in fleet.db.list_versions()] == [1, 2]
+    assert not list(fleet.store.tmp.iterdir())
+    fleet.close()
+
+
+# ------------------------------------------------------------------ retraining
+def test_clean_rows_drop_flags_mitigation_and_their_surroundings() -> None:
+    n = 2000
+    cols = {"anomaly": np.zeros(n, bool), "no_comm": np.zeros(n, bool),
+            "mode": np.zeros(n, np.int8), "comp_accel_mps2": np.zeros(n),
+            "pred_accel_mps2": np.zeros(n)}
+    cols["anomaly"][1000] = True
+    cols["mode"][1500:1510] = 1
+    cols["pred_accel_mps2"][300] = 2.0  # one spike above the threshold, never flagged
+    keep, why = clean_rows(cols, threshold=0.5, dt_s=0.01, guard_s=1.0)
+    assert not keep[900:1101].any() and keep[899] and keep[1101]
+    assert not keep[1400:1610].any() and keep[1399] and keep[1610]
+    assert not keep[200:401].any() and keep[199]
+    assert why["residual_screen"] == 1 and why["flagged_or_mitigating"] == 11
+    assert why["kept"] == int(keep.sum()) == n - 201 - 210 - 201
+
+
+def test_gate_publishes_only_what_is_no_worse() -> None:
+    cur = {"mae_mps2": 0.10, "fp_pct": 0.5}
+    assert gate(None, cur)[0]
+    assert gate(cur, {"mae_mps2": 0.101, "fp_pct": 0.55})[0]
+    ok, why = gate(cur, {"mae_mps2": 0.11, "fp_pct": 0.5})
+    assert not ok and "MAE" in why
+    ok, why = gate(cur, {"mae_mps2": 0.09, "fp_pct": 0.8})
+    assert not ok and "false positives" in why
+    assert not gate(cur, {"mae_mps2": 0.1001, "fp_pct": 0.5}, mae_tolerance=0.0)[0]
+
+
+# ------------------------------------------------------------------ PostgreSQL
+@pytest.fixture
+def pg_url() -> Iterator[str]:
+    url = os.environ.get("RACCON_TEST_PG_URL")
+    if not url:
+        if os.environ.get("CI"):
+            pytest.fail("RACCON_TEST_PG_URL is not set: .ci/run must start PostgreSQL")
+        pytest.skip("no PostgreSQL (set RACCON_TEST_PG_URL; .ci/run starts one)")
+    from raccon.fleet.db import make_engine, metadata
+
+    engine = make_engine(url)
+    metadata.drop_all(engine)
+    engine.dispose()
+    yield url
+
+
+def test_postgresql_back_end_serves_the_same_api(pg_url: str, tmp_path: Path,
+                                                 tiny_bundle: Path) -> None:
+    fleet = Fleet(pg_url, tmp_path / "store")
+    token = fleet.db.add_principal("car-1")
+    key, pub = signing.generate_keypair(tmp_path / "keys")
+    assert fleet.publish(tiny_bundle, key) == 1
+    fleet.close()
+    with LocalServer(tmp_path / "store", db=pg_url) as srv:
+        bid, data = synthetic_batch("car-1")
+        assert _put(srv, "car-1", bid, data, token).status_code == 201
+        assert _put(srv, "car-1", bid, data, token).status_code == 200
+        doc = httpx.get(f"{srv.url}/v1/models/latest").json()
+        assert signing.verify_metadata(doc, signing.load_public_key(pub),
+                                       datetime.now(UTC))["version"] == 1
+    fleet = Fleet(pg_url, tmp_path / "store")
+    assert [r.batch_id for r in fleet.db.list_batches()] == [bid]
+    assert fleet.db.authenticate(token).id == "car-1"
+    fleet.close()
+    assert json.loads(json.dumps(doc))["signed"]["_type"] == signing.METADATA_TYPE
+
+
+def test_offline_replay_of_a_log_reproduces_the_on_board_predictions(
+        tmp_path: Path, tiny_bundle: Path) -> None:
+    """Retraining sees exactly the inputs the vehicle computed: replaying a logged drive
+    through the feature pipeline gives the logged Predictor output (to float32 rounding),
+    mitigation periods (F_max radar gain) included."""
+    from raccon.onboard.bundle import load_bundle
+    from raccon.training.train import drive_features, predicted_comp
+    from raccon.vehicle.drive import drive
+    from raccon.world.config import WorldConfig
+
+    res = drive(tiny_bundle, "highway-day-clear", tmp_path / "logs", "car-1", minutes=0.5,
+                seed=4)
+    (path,) = res.batches
+    t = pq.read_table(path)
+    cols = {c: t[c].to_numpy(zero_copy_only=False) for c in t.column_names}
+    cols["split"] = np.full(len(cols["time_s"]), "train")
+    bundle = load_bundle(tiny_bundle)
+    (f,) = drive_features([cols], ["highway-day-clear"],
+                          WorldConfig.model_validate(bundle.meta["world"]))
+    pred = predicted_comp(bundle.models["trusted"], f, "trusted", bundle.target("trusted"))
+    logged = cols["pred_accel_mps2"][len(cols["time_s"]) - len(pred):]
+    assert np.max(np.abs(pred - logged)) < 1e-4
+
+
+def test_one_vehicle_cannot_dominate_the_training_rows(tmp_path: Path) -> None:
+    from raccon.fleet.retrain import fleet_drives
+    from raccon.world.config import WorldConfig
+
+    fleet = Fleet(None, tmp_path / "store")
+    start = datetime(2026, 12, 1, 8, 0, tzinfo=UTC)
+    for i in range(3):
+        fleet.store_batch("car-1", *synthetic_batch("car-1", rows=600, seed=i,
+                                                    start_utc=start + timedelta(minutes=i)))
+    fleet.store_batch("car-2", *synthetic_batch("car-2", rows=600, seed=7))
+    feats, prov = fleet_drives(fleet, None, WorldConfig(), base_train_rows=4000,
+                               vehicle_cap=0.3)
+    assert prov["rows_per_vehicle"] == {"car-1": 1200, "car-2": 600}
+    assert prov["rows"]["over_vehicle_cap"] == 600 and len(feats) == 3
+    fleet.close()
