@@ -10,11 +10,14 @@ bounded by a count and by a deadline (a ``time.monotonic()`` instant, in seconds
 from __future__ import annotations
 
 import hashlib
+import tempfile
 import threading
 import time
 import uuid
 from collections import Counter
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from itertools import zip_longest
@@ -54,6 +57,17 @@ def db_kind(db: str | None) -> str:
     if db is None:
         return "sqlite (STORE/fleet.db in a temporary directory; WAL, synchronous=FULL)"
     return db.split(":", 1)[0]
+
+
+@contextmanager
+def work_dir(path: Path | None, prefix: str) -> Iterator[Path]:
+    """``path`` (created; kept, to look at afterwards), or a temporary directory."""
+    if path is not None:
+        Path(path).mkdir(parents=True, exist_ok=True)
+        yield Path(path)
+        return
+    with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
+        yield Path(tmp)
 
 
 def make_batches(vehicles: list[str], per_vehicle: int, rows: int,

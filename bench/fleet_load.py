@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,6 +38,7 @@ from fleet_common import (  # noqa: E402
     make_batches,
     register,
     vehicle_ids,
+    work_dir,
 )
 
 
@@ -49,6 +49,7 @@ class LoadResult:
     wall_s: float  # of the first pass
     rows_before_duplicates: int
     check: StoreCheck
+    warm_up_s: list[float]  # latency of the warm-up batch (not counted)
 
     @property
     def acked(self) -> list[Outcome]:
@@ -86,28 +87,34 @@ class LoadResult:
 
 def run_load(vehicles: int = 32, per_vehicle: int = 10, rows: int = 6000,
              concurrency: int = 16, db: str | None = None, time_limit_s: float = 120.0,
-             duplicate_fraction: float = 0.05, seed: int = 0) -> LoadResult:
-    """Make the batches, serve a temporary store, upload, re-send a sample, check the store."""
+             duplicate_fraction: float = 0.05, seed: int = 0,
+             workdir: Path | None = None) -> LoadResult:
+    """Make the batches, serve a store (in ``workdir``, kept, or a temporary directory),
+    upload, re-send a sample, check the store."""
     deadline = time.monotonic() + time_limit_s
     rng = np.random.default_rng(seed)
     ids = vehicle_ids(vehicles, db)
     queues = make_batches(ids, per_vehicle, rows, seed)
-    with tempfile.TemporaryDirectory(prefix="fleet-load-") as tmp:
-        store = Path(tmp) / "store"
-        tokens = register(store, db, ids)
+    # the server's first stored batch costs some 300 ms more (once per process): a vehicle
+    # outside the measured fleet sends one first
+    warm = f"{ids[0]}-warm-up"
+    warm_up = make_batches([warm], 1, rows, seed + 1)[warm]
+    with work_dir(workdir, "fleet-load-") as tmp:
+        store = tmp / "store"
+        tokens = register(store, db, [*ids, warm])
         with LocalServer(store, db) as server:
             up = Uploader(server.url, tokens)
+            warm_s = up.run([warm_up], 1, deadline)[0].latencies_s
             t0 = time.perf_counter()
             outcomes = up.run(list(queues.values()), concurrency, deadline)
             wall_s = time.perf_counter() - t0
             acked = [o for o in outcomes if o.acked]
             rows_before = check_store(store, db, {}, ids).rows
             n_dup = min(len(acked), max(1, round(duplicate_fraction * len(acked))))
-            picks = rng.choice(len(acked), n_dup, replace=False) if acked else []
-            sample = [acked[i].batch for i in picks]
+            sample = [acked[i].batch for i in rng.permutation(len(acked))[:n_dup]]
             duplicates = up.run([[b] for b in sample], concurrency, deadline)
         check = check_store(store, db, {o.batch.batch_id: o.batch.sha256 for o in acked}, ids)
-    return LoadResult(outcomes, duplicates, wall_s, rows_before, check)
+    return LoadResult(outcomes, duplicates, wall_s, rows_before, check, warm_s)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -128,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     res = run_load(args.vehicles, args.batches_per_vehicle, args.rows, args.concurrency,
                    args.db, args.time_limit_s, args.duplicate_fraction)
     lat = res.latency_ms()
+    print("warm-up: 1 batch of a vehicle outside the fleet, not counted: "
+          f"{', '.join(f'{t * 1e3:.0f}' for t in res.warm_up_s)} ms")
     print(f"acknowledged {len(res.acked)}/{n} in {res.wall_s:.2f} s: "
           f"{res.batches_per_s:.1f} batches/s, {res.mb_per_s:.2f} MB/s")
     print(f"latency ms: p50 {lat['p50']:.1f}  p95 {lat['p95']:.1f}  p99 {lat['p99']:.1f}  "

@@ -3,6 +3,7 @@ server on loopback, publishing signed versions, the retraining defences and gate
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import os
@@ -114,6 +115,43 @@ def test_same_batch_is_stored_once_and_conflicts_are_refused(tmp_path: Path) -> 
     assert len(fleet.db.list_batches()) == 1
     assert not list(fleet.store.tmp.iterdir())
     fleet.close()
+
+
+def test_racing_uploads_of_one_id_keep_the_acknowledged_bytes(tmp_path: Path) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    fleet = Fleet(None, tmp_path / "store")
+    for k in range(20):
+        bid = str(uuid.UUID(int=k + 1, version=4))
+        a = synthetic_batch("car-1", seed=2 * k, batch_id=bid)[1]
+        b = synthetic_batch("car-1", seed=2 * k + 1, batch_id=bid)[1]
+
+        def put(data: bytes, _bid: str = bid) -> str:
+            try:
+                return fleet.store_batch("car-1", _bid, data).status
+            except BatchConflict:
+                return "conflict"
+
+        with ThreadPoolExecutor(2) as pool:
+            outcomes = sorted(pool.map(put, (a, b)))
+        assert outcomes == ["conflict", "stored"]
+        rec = fleet.db.get_batch(bid)
+        stored = (fleet.store.root / rec.path).read_bytes()
+        assert hashlib.sha256(stored).hexdigest() == rec.sha256
+    files = list((fleet.store.root / "logs").rglob("*.parquet"))
+    assert len(files) == len(fleet.db.list_batches()) == 20  # the losers removed their files
+    fleet.close()
+
+
+def test_one_server_per_store(tmp_path: Path) -> None:
+    from raccon.fleet.store import StoreBusy
+
+    first = Fleet(None, tmp_path / "store", recover=True)
+    with pytest.raises(StoreBusy, match="in use"):
+        Fleet(None, tmp_path / "store", recover=True)
+    Fleet(None, tmp_path / "store").close()  # commands that do not serve may still open it
+    first.close()
+    Fleet(None, tmp_path / "store", recover=True).close()
 
 
 def test_tokens_are_hashed_and_revocable(tmp_path: Path) -> None:
@@ -235,6 +273,18 @@ def test_clean_rows_drop_flags_mitigation_and_their_surroundings() -> None:
     assert not keep[200:401].any() and keep[199]
     assert why["residual_screen"] == 1 and why["flagged_or_mitigating"] == 11
     assert why["kept"] == int(keep.sum()) == n - 201 - 210 - 201
+
+
+def test_a_batch_with_many_flags_is_quarantined_whole() -> None:
+    n = 1000
+    cols = {"anomaly": np.zeros(n, bool), "no_comm": np.zeros(n, bool),
+            "mode": np.zeros(n, np.int8), "comp_accel_mps2": np.zeros(n),
+            "pred_accel_mps2": np.zeros(n)}
+    cols["anomaly"][500:530] = True  # 3 % of the rows: an attacked trip
+    keep, why = clean_rows(cols, threshold=0.5, dt_s=0.01, guard_s=1.0)
+    assert not keep.any() and why["quarantined"] == n - 230
+    keep, why = clean_rows(cols, threshold=0.5, dt_s=0.01, guard_s=1.0, quarantine_pct=5.0)
+    assert keep.sum() == n - 230 and why["quarantined"] == 0
 
 
 def test_gate_publishes_only_what_is_no_worse() -> None:

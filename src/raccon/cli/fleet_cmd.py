@@ -40,8 +40,12 @@ def fleet_serve(
 ) -> int:
     """Serve the fleet API (OpenAPI schema at /docs and /openapi.json)."""
     from raccon.fleet.app import serve
+    from raccon.fleet.store import StoreBusy
 
-    fleet = _fleet(db, store, recover=True)
+    try:
+        fleet = _fleet(db, store, recover=True)
+    except StoreBusy as err:
+        raise UserError(str(err)) from None
     fleet.max_batch_bytes = int(max_batch_mb * (1 << 20))
     rec = fleet.recovered
     if rec.get("tmp") or rec.get("orphan_logs"):
@@ -131,7 +135,10 @@ def fleet_retrain(
     epochs: Annotated[int, typer.Option("--epochs", min=1)] = 30,
     seed: Annotated[int, typer.Option("--seed")] = 0,
     guard_s: Annotated[float, typer.Option("--guard-s", min=0.0)] = 5.0,
-    vehicle_cap: Annotated[float, typer.Option("--vehicle-cap", min=0.0)] = 0.25,
+    vehicle_cap: Annotated[float, typer.Option(
+        "--vehicle-cap", min=0.0, help="most rows per vehicle, x the base training rows")] = 0.25,
+    quarantine_pct: Annotated[float, typer.Option(
+        "--quarantine-pct", min=0.0, help="drop a batch whole above this % flagged")] = 2.0,
     mae_tolerance: Annotated[float, typer.Option("--mae-tolerance", min=0.0)] = 0.02,
     fp_tolerance: Annotated[float, typer.Option("--fp-tolerance", min=0.0)] = 0.1,
     expiry_days: Annotated[float, typer.Option("--expiry-days", min=0.001)] = 30.0,
@@ -146,7 +153,8 @@ def fleet_retrain(
     try:
         with progress_bar("retrain") as update:
             rep = retrain(fleet, data, key, epochs=epochs, seed=seed, guard_s=guard_s,
-                          vehicle_cap=vehicle_cap, mae_tolerance=mae_tolerance,
+                          vehicle_cap=vehicle_cap, quarantine_pct=quarantine_pct,
+                          mae_tolerance=mae_tolerance,
                           fp_tolerance=fp_tolerance, expiry_days=expiry_days, progress=update)
     finally:
         fleet.close()
@@ -154,8 +162,9 @@ def fleet_retrain(
     console.print(f"fleet rows: {rows.get('kept', 0)} kept from {rows.get('batches', 0)} "
                   f"batches; excluded {rows.get('flagged_or_mitigating', 0)} flagged or "
                   f"mitigating, {rows.get('residual_screen', 0)} by the residual screen, "
-                  f"{rows.get('guard', 0)} near them, {rows.get('over_vehicle_cap', 0)} over "
-                  "the per-vehicle cap")
+                  f"{rows.get('guard', 0)} near them, {rows.get('quarantined', 0)} in "
+                  f"quarantined batches, {rows.get('over_vehicle_cap', 0)} over the "
+                  "per-vehicle cap")
     console.print(rep.reason, markup=False)
     if rep.published:
         console.print(f"version {rep.version} (model {rep.candidate_model_version})")

@@ -15,17 +15,20 @@ be able to teach the Predictor its bias):
 2. **Residual screen.** Rows whose logged residual ``|a_E^C - a_E^pred|`` exceeds the current
    version's threshold for their environment are excluded too, even when the persistence
    rule did not raise a flag: sub-threshold-duration spikes are where a patient attacker hides.
-3. **Per-vehicle cap.** One vehicle contributes at most ``vehicle_cap`` x the base training
+3. **Quarantine.** A batch with more than ``quarantine_pct`` % (default 2) of its rows flagged
+   or in mitigation is an attacked trip: it is dropped whole, since the attack's undetected
+   rows are in it too (``bench/fleet_poisoning.py`` measures what each defence keeps out).
+4. **Per-vehicle cap.** One vehicle contributes at most ``vehicle_cap`` x the base training
    rows (whole batches, oldest first), so one compromised vehicle cannot dominate.
-4. **Validation and thresholds on the fixed reference set only.** Model selection, the
+5. **Validation and thresholds on the fixed reference set only.** Model selection, the
    thresholds and the gate use the base data set's ``val`` split; fleet rows only ever enter
    the ``train`` rows, so they cannot widen the thresholds.
-5. **The gate.** Mean MAE of the default Predictor over the reference rows must not exceed the
+6. **The gate.** Mean MAE of the default Predictor over the reference rows must not exceed the
    current version's by more than ``mae_tolerance`` (relative), and the benign message-level
    false-positive rate on the reference rows (each version with its own thresholds) must not
    exceed the current one's by more than ``fp_tolerance`` percentage points. Otherwise the
    current version stays and the report says which criterion failed.
-6. Uploads were already validated (schema, finite values, plausible ranges) and are
+7. Uploads were already validated (schema, finite values, plausible ranges) and are
    authenticated per vehicle (:mod:`raccon.fleet.validate`, :mod:`raccon.fleet.app`).
 """
 
@@ -60,6 +63,7 @@ from raccon.training.train import (
 from raccon.world.config import WorldConfig
 
 GUARD_S = 5.0
+QUARANTINE_PCT = 2.0
 VEHICLE_CAP = 0.25
 MAE_TOLERANCE = 0.02
 FP_TOLERANCE_PCT = 0.1
@@ -81,8 +85,17 @@ class RetrainReport:
 
 
 def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float,
-               guard_s: float = GUARD_S) -> tuple[np.ndarray, dict[str, int]]:
-    """Mask of a batch's rows usable for training, and counts of why rows were dropped."""
+               guard_s: float = GUARD_S, screen: bool = True,
+               quarantine_pct: float = QUARANTINE_PCT) -> tuple[np.ndarray, dict[str, int]]:
+    """Mask of a batch's rows usable for training, and counts of why rows were dropped.
+
+    A batch with more than ``quarantine_pct`` % of its rows flagged or mitigating is dropped
+    whole (an attacked trip: the attack's undetected rows are in it too).
+    ``screen=False`` keeps every row (no defence: only for measuring what they buy)."""
+    n = len(cols["anomaly"])
+    if not screen:
+        return np.ones(n, bool), {"flagged_or_mitigating": 0, "residual_screen": 0,
+                                  "guard": 0, "quarantined": 0, "kept": n}
     suspect = (cols["anomaly"].astype(bool) | cols["no_comm"].astype(bool)
                | (cols["mode"] != 0))
     resid = np.abs(cols[TARGET] - cols["pred_accel_mps2"])
@@ -95,8 +108,13 @@ def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float
     else:
         near = bad
     keep = ~near
+    quarantined = 0
+    if n and 100.0 * suspect.sum() / n > quarantine_pct:
+        quarantined = int(keep.sum())
+        keep = np.zeros(n, bool)
     return keep, {"flagged_or_mitigating": int(suspect.sum()), "residual_screen": int(
-        (screened & ~suspect).sum()), "guard": int((near & ~bad).sum()), "kept": int(keep.sum())}
+        (screened & ~suspect).sum()), "guard": int((near & ~bad).sum()),
+        "quarantined": quarantined, "kept": int(keep.sum())}
 
 
 def _read_batch(fleet: Fleet, rec: BatchRecord) -> dict[str, np.ndarray]:
@@ -106,7 +124,9 @@ def _read_batch(fleet: Fleet, rec: BatchRecord) -> dict[str, np.ndarray]:
 
 def fleet_drives(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
                  base_train_rows: int, guard_s: float = GUARD_S,
-                 vehicle_cap: float = VEHICLE_CAP) -> tuple[list[EnvFeatures], dict[str, Any]]:
+                 vehicle_cap: float = VEHICLE_CAP, screen: bool = True,
+                 quarantine_pct: float = QUARANTINE_PCT
+                 ) -> tuple[list[EnvFeatures], dict[str, Any]]:
     """The stored batches as training drives (rows outside the defences marked ``guard``)."""
     predictor = None if current is None else str(current.meta["default_predictor"])
     thresholds = {} if current is None or predictor is None else current.thresholds(predictor)
@@ -115,11 +135,13 @@ def fleet_drives(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
     envs: list[str] = []
     used: list[str] = []
     per_vehicle: dict[str, int] = {}
-    counts = {"flagged_or_mitigating": 0, "residual_screen": 0, "guard": 0, "kept": 0,
+    counts = {"flagged_or_mitigating": 0, "residual_screen": 0, "guard": 0, "quarantined": 0,
+              "kept": 0,
               "over_vehicle_cap": 0, "batches": 0}
     for rec in fleet.db.list_batches():  # ordered by vehicle, then start time
         cols = _read_batch(fleet, rec)
-        keep, why = clean_rows(cols, thresholds.get(rec.env), world.dt_s, guard_s)
+        keep, why = clean_rows(cols, thresholds.get(rec.env), world.dt_s, guard_s, screen,
+                               quarantine_pct)
         have = per_vehicle.get(rec.vehicle_id, 0)
         if have + int(keep.sum()) > cap:
             counts["over_vehicle_cap"] += int(keep.sum())
@@ -134,7 +156,8 @@ def fleet_drives(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
         used.append(rec.batch_id)
     feats = drive_features(raws, envs, world)
     return feats, {"batches_used": used, "rows": counts, "rows_per_vehicle": per_vehicle,
-                   "guard_s": guard_s, "vehicle_cap": vehicle_cap,
+                   "guard_s": guard_s, "vehicle_cap": vehicle_cap, "screen": screen,
+                   "quarantine_pct": quarantine_pct,
                    "residual_screen": "current version's thresholds" if thresholds else "none"}
 
 
@@ -183,15 +206,24 @@ def gate(current: dict[str, float] | None, candidate: dict[str, float],
                   f"(current {current['fp_pct']:.2f} %)")
 
 
-def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, seed: int = 0,
-            guard_s: float = GUARD_S, vehicle_cap: float = VEHICLE_CAP,
-            mae_tolerance: float = MAE_TOLERANCE, fp_tolerance: float = FP_TOLERANCE_PCT,
-            expiry_days: float | None = None, now: datetime | None = None,
-            progress: Callable[[float], None] | None = None) -> RetrainReport:
-    """Train a candidate from the base data set and the fleet's logs; publish it if it passes."""
-    from raccon.fleet import signing
+@dataclass
+class Candidate:
+    """A candidate bundle trained from the base data set plus the fleet's clean rows."""
 
-    signing.load_private_key(Path(key_path))  # fail before the long part
+    path: Path
+    bundle: ModelBundle
+    current: ModelBundle | None
+    scores: dict[str, float]
+    current_scores: dict[str, float] | None
+    provenance: dict[str, Any]
+    reference: str
+
+
+def build_candidate(fleet: Fleet, data_dir: Path, out_dir: Path, *, epochs: int = 30,
+                    seed: int = 0, guard_s: float = GUARD_S, vehicle_cap: float = VEHICLE_CAP,
+                    screen: bool = True, quarantine_pct: float = QUARANTINE_PCT,
+                    progress: Callable[[float], None] | None = None) -> Candidate:
+    """Train a candidate into ``out_dir`` and score it and the current version on ``val``."""
     data_dir = Path(data_dir)
     manifest = load_manifest(data_dir)
     world = WorldConfig.model_validate(manifest["world"])
@@ -199,29 +231,49 @@ def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, s
     current = load_bundle(cur_dir) if cur_dir is not None else None
     base = dataset_features(data_dir)
     base_train = sum(int((f.split == "train").sum()) for f in base.values())
-    extra, provenance = fleet_drives(fleet, current, world, base_train, guard_s, vehicle_cap)
-    fleet_rows = dict(provenance["rows"])
+    extra, provenance = fleet_drives(fleet, current, world, base_train, guard_s, vehicle_cap,
+                                     screen, quarantine_pct)
+    path = train_bundle(data_dir, out_dir, epochs=epochs, seed=seed, progress=progress,
+                        extra_train=extra, provenance=provenance)
+    candidate = load_bundle(path)
+    return Candidate(path, candidate, current, reference_scores(candidate, base),
+                     reference_scores(current, base) if current is not None else None,
+                     provenance, f"{data_dir} val split ({manifest['content_sha256'][:12]})")
+
+
+def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, seed: int = 0,
+            guard_s: float = GUARD_S, vehicle_cap: float = VEHICLE_CAP,
+            quarantine_pct: float = QUARANTINE_PCT,
+            mae_tolerance: float = MAE_TOLERANCE, fp_tolerance: float = FP_TOLERANCE_PCT,
+            expiry_days: float | None = None, now: datetime | None = None,
+            progress: Callable[[float], None] | None = None) -> RetrainReport:
+    """Train a candidate from the base data set and the fleet's logs; publish it if it passes."""
+    from raccon.fleet import signing
+
+    signing.load_private_key(Path(key_path))  # fail before the long part
     work = fleet.store.tmp / f"candidate-{uuid.uuid4().hex}"
     try:
-        path = train_bundle(data_dir, work, epochs=epochs, seed=seed, progress=progress,
-                            extra_train=extra, provenance=provenance)
-        candidate = load_bundle(path)
-        cand_scores = reference_scores(candidate, base)
-        cur_scores = reference_scores(current, base) if current is not None else None
-        ok, why = gate(cur_scores, cand_scores, mae_tolerance, fp_tolerance)
-        report = {"candidate": cand_scores, "current": cur_scores,
-                  "current_model_version": None if current is None else current.version,
+        cand = build_candidate(fleet, data_dir, work, epochs=epochs, seed=seed,
+                               guard_s=guard_s, vehicle_cap=vehicle_cap,
+                               quarantine_pct=quarantine_pct, progress=progress)
+        ok, why = gate(cand.current_scores, cand.scores, mae_tolerance, fp_tolerance)
+        prov = cand.provenance
+        report = {"candidate": cand.scores, "current": cand.current_scores,
+                  "current_model_version": None if cand.current is None
+                  else cand.current.version,
                   "mae_tolerance": mae_tolerance, "fp_tolerance_pct": fp_tolerance,
-                  "reference": f"{data_dir} val split ({manifest['content_sha256'][:12]})",
-                  "fleet": {k: v for k, v in provenance.items() if k != "batches_used"}}
+                  "reference": cand.reference,
+                  "fleet": {k: v for k, v in prov.items() if k != "batches_used"}}
+        fleet_rows = dict(prov["rows"])
         if not ok:
             latest = fleet.db.latest_version()
             return RetrainReport(False, None if latest is None else int(latest["version"]),
-                                 candidate.version, f"not published: {why}", report, fleet_rows)
-        version = fleet.publish(path, key_path, expiry_days=expiry_days, now=now,
-                                source=f"retrain of {len(provenance['batches_used'])} batches "
+                                 cand.bundle.version, f"not published: {why}", report,
+                                 fleet_rows)
+        version = fleet.publish(cand.path, key_path, expiry_days=expiry_days, now=now,
+                                source=f"retrain of {len(prov['batches_used'])} batches "
                                        f"+ {data_dir}", report=report)
-        return RetrainReport(True, version, candidate.version, f"published: {why}", report,
+        return RetrainReport(True, version, cand.bundle.version, f"published: {why}", report,
                              fleet_rows)
     finally:
         shutil.rmtree(work, ignore_errors=True)

@@ -21,7 +21,7 @@ from typing import Any
 
 from raccon.fleet import signing
 from raccon.fleet.db import BatchRecord, FleetDB, FleetDBError, _iso, check_id, utc_now
-from raccon.fleet.store import FileStore, fsync_dir
+from raccon.fleet.store import FileStore, StoreBusy, fsync_dir
 from raccon.fleet.validate import MAX_BATCH_BYTES, BatchInfo, validate_batch
 from raccon.onboard.bundle import BundleError, load_bundle
 
@@ -52,11 +52,16 @@ class Fleet:
         self.db = FleetDB(db_url or default_db_url(Path(store)))
         self.max_batch_bytes = max_batch_bytes
         self.recovered: dict[str, int] = {}
-        if recover:
+        self._lock = None
+        if recover:  # the serving process: own the store, then clean what a crash left
+            self._lock = self.store.lock()
             self.recovered = self.store.recover(self.db.batch_paths())
 
     def close(self) -> None:
         self.db.close()
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
 
     # ---------------------------------------------------------------- uploads
     def store_batch(self, vehicle_id: str, batch_id: str, data: bytes,
@@ -67,7 +72,7 @@ class Fleet:
         if prior is not None:
             return self._same(prior, vehicle_id, digest)
         info: BatchInfo = validate_batch(data, vehicle_id, batch_id, self.max_batch_bytes)
-        rel = self.store.log_relpath(vehicle_id, info.day, batch_id)
+        rel = self.store.log_relpath(vehicle_id, info.day, batch_id, digest)
         self.store.write_log(rel, data)
         rec = BatchRecord(batch_id=batch_id, vehicle_id=vehicle_id, env=info.env, day=info.day,
                           start_utc=info.start_utc, model_version=info.model_version,
@@ -76,6 +81,8 @@ class Fleet:
         if not self.db.insert_batch(rec):  # another request stored the same id meanwhile
             prior = self.db.get_batch(batch_id)
             assert prior is not None
+            if prior.path != rel:  # other bytes: ours was never acknowledged, remove it
+                self.store.remove(rel)
             return self._same(prior, vehicle_id, digest)
         return StoreResult("stored", rec)
 
@@ -169,5 +176,5 @@ class Fleet:
                 "latest_version": None if latest is None else latest["version"]}
 
 
-__all__ = ["BatchConflict", "DEFAULT_DB", "DEFAULT_STORE", "Fleet", "StoreResult", "check_id",
-           "default_db_url"]
+__all__ = ["BatchConflict", "DEFAULT_DB", "DEFAULT_STORE", "Fleet", "StoreBusy", "StoreResult",
+           "check_id", "default_db_url"]

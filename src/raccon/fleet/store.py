@@ -2,7 +2,7 @@
 
 Layout of ``STORE``::
 
-    logs/vehicle=<id>/day=<YYYY-MM-DD>/<batch_id>.parquet   Hive partitioning: DuckDB
+    logs/vehicle=<id>/day=<YYYY-MM-DD>/<batch_id>_<sha16>.parquet   Hive partitioning: DuckDB
                                                             (read_parquet('logs/**/*.parquet',
                                                             hive_partitioning=true)), Spark or
                                                             Ray read the store as one table
@@ -14,15 +14,29 @@ on POSIX), and the directory fsynced, before the database row that makes it visi
 committed; the upload is acknowledged only after that commit. A crash can therefore leave a
 temporary file (removed by :meth:`FileStore.recover` at start-up) or a complete log file with
 no row (an unacknowledged upload the vehicle will send again; recovery removes it too), but never
-an acknowledged batch without its file, nor a half-written file under ``logs/``.
+an acknowledged batch without its file, nor a half-written file under ``logs/``. Directories
+created for a write are fsynced into their parents too (the first batch of a vehicle or a day
+survives a power loss). A log file's name carries the first 16 hex digits of its SHA-256, so
+two racing uploads of one batch id with different bytes never write the same path: the one
+whose row commits keeps its file, the other removes its own.
+
+One server process owns a store: :meth:`FileStore.lock` takes an exclusive lock on
+``STORE/.lock`` for its lifetime, so a second ``raccon fleet serve`` on the same store refuses
+to start (its start-up recovery would remove the first one's files in progress).
 """
 
 from __future__ import annotations
 
+import fcntl
 import os
 import shutil
 import uuid
 from pathlib import Path
+from typing import IO
+
+
+class StoreBusy(RuntimeError):
+    """Another server process holds the store."""
 
 
 def fsync_dir(path: Path) -> None:
@@ -33,9 +47,24 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def make_dirs_durably(path: Path) -> None:
+    """``mkdir -p`` that fsyncs each new directory's parent, so the new entries are durable."""
+    missing = []
+    p = path
+    while not p.exists():
+        missing.append(p)
+        p = p.parent
+    for d in reversed(missing):
+        try:
+            d.mkdir()
+        except FileExistsError:
+            continue
+        fsync_dir(d.parent)
+
+
 def write_durably(final: Path, data: bytes, tmp_dir: Path) -> None:
     """Write ``data`` to ``final`` atomically and durably (temp file, fsync, rename, fsync)."""
-    final.parent.mkdir(parents=True, exist_ok=True)
+    make_dirs_durably(final.parent)
     tmp = tmp_dir / f"{uuid.uuid4().hex}.part"
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o640)
     try:
@@ -61,11 +90,24 @@ class FileStore:
         for d in (self.logs, self.models, self.tmp):
             d.mkdir(parents=True, exist_ok=True)
 
-    def log_relpath(self, vehicle_id: str, day: str, batch_id: str) -> str:
-        return f"logs/vehicle={vehicle_id}/day={day}/{batch_id}.parquet"
+    def log_relpath(self, vehicle_id: str, day: str, batch_id: str, sha256: str) -> str:
+        return f"logs/vehicle={vehicle_id}/day={day}/{batch_id}_{sha256[:16]}.parquet"
 
     def write_log(self, relpath: str, data: bytes) -> None:
         write_durably(self.root / relpath, data, self.tmp)
+
+    def remove(self, relpath: str) -> None:
+        (self.root / relpath).unlink(missing_ok=True)
+
+    def lock(self) -> IO[bytes]:
+        """Hold ``STORE/.lock`` exclusively (until the returned file is closed)."""
+        f = open(self.root / ".lock", "ab")
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.close()
+            raise StoreBusy(f"store {self.root} is in use by another fleet server") from None
+        return f
 
     def read(self, relpath: str) -> bytes:
         return (self.root / relpath).read_bytes()

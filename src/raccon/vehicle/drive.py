@@ -16,6 +16,8 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from raccon.attacks.spec import Campaign
 from raccon.evaluation.campaign import summarize_batch
 from raccon.fleet.db import check_id
@@ -34,6 +36,10 @@ class DriveResult:
     bundle_dir: Path
     batches: list[Path]
     runs: list[dict[str, Any]]
+    #: ground truth the vehicle does not have (for measuring the fleet's defences): per batch
+    #: file name and row, how far the held V2V acceleration is from what P really sent
+    #: (m/s^2; 0 for genuine messages and before the first one)
+    forgery_mps2: dict[str, np.ndarray]
 
 
 def drive(models_dir: Path, env: str, logs_dir: Path, vehicle_id: str, *,
@@ -52,11 +58,32 @@ def drive(models_dir: Path, env: str, logs_dir: Path, vehicle_id: str, *,
     t0 = start_utc or datetime.now(UTC)
     batches: list[Path] = []
     runs: list[dict[str, Any]] = []
+    truth: dict[str, np.ndarray] = {}
     for i, sc in enumerate(scenarios):  # one trip after the other, each with its own clock
         strat = RacconStrategy(bundle, collect_as=[vehicle_id], record=False,
                                collect_start_utc=t0 + timedelta(minutes=minutes * i))
-        res = simulate([sc], strat, world, duration_s=minutes * 60.0)
-        assert strat.collector_ is not None
-        batches.extend(strat.collector_.flush(Path(logs_dir), max_rows=batch_rows))
+        res = simulate([sc], strat, world, duration_s=minutes * 60.0,
+                       log_messages=sc.attack is not None)
+        coll = strat.collector_
+        assert coll is not None
+        seq = coll.buf_["v2v_seq"][:coll.n_, 0]
+        forged = _forgery(res.message_log(0), seq) if sc.attack is not None else np.zeros(
+            len(seq))
+        written = coll.flush(Path(logs_dir), max_rows=batch_rows)
+        for j, path in enumerate(written):
+            truth[path.name] = forged[j * batch_rows:(j + 1) * batch_rows]
+        batches.extend(written)
         runs.append(summarize_batch(res)[0])
-    return DriveResult(bundle.version, bundle_dir, batches, runs)
+    return DriveResult(bundle.version, bundle_dir, batches, runs, truth)
+
+
+def _forgery(messages: np.ndarray, held_seq: np.ndarray) -> np.ndarray:
+    """Per row, |reported - true acceleration| of the held message if it was forged."""
+    from raccon.world import layout as lay
+
+    fake = (messages[:, lay.L_TAMPERED] > 0.5) | (messages[:, lay.L_FABRICATED] > 0.5)
+    dev = np.where(fake, np.abs(messages[:, lay.L_ACCEL] - messages[:, lay.L_TRUE_A]), 0.0)
+    by_seq: dict[int, float] = {}
+    for s, d in zip(messages[:, lay.L_SEQ].astype(np.int64), dev, strict=True):
+        by_seq[int(s)] = max(by_seq.get(int(s), 0.0), float(d))
+    return np.array([by_seq.get(int(s), 0.0) for s in held_seq])
