@@ -28,10 +28,10 @@ from raccon.attacks.spec import builtin_campaign
 from raccon.data.dataset import build_dataset
 from raccon.evaluation.evaluate import evaluate, resolve_suites
 from raccon.fleet import signing
-from raccon.fleet.retrain import VEHICLE_CAP, build_candidate, clean_rows
+from raccon.fleet.retrain import VEHICLE_CAP, build_candidate, clean_rows, sustained_thresholds
 from raccon.fleet.service import Fleet
 from raccon.onboard.bundle import load_bundle
-from raccon.training.train import train_bundle
+from raccon.training.train import dataset_features, train_bundle
 from raccon.vehicle.drive import drive
 from raccon.world.environments import parse_env_list
 
@@ -75,11 +75,13 @@ def main() -> None:
         for rec in fleet.db.list_batches():
             t = pq.read_table(fleet.store.root / rec.path)
             logs.append((rec, {c: t[c].to_numpy(zero_copy_only=False) for c in t.column_names}))
-        for q in (100.0, 10.0, 2.0, 0.5):
+        sustained = sustained_thresholds(bundle, dataset_features(root / "data"), dt)
+        for q, sus in ((100.0, None), (2.0, None), (100.0, sustained), (2.0, sustained)):
             tot = {"rows": 0, "attacked": 0, "kept": 0, "kept_attacked": 0, "benign_kept": 0,
                    "benign": 0}
             for rec, cols in logs:
-                keep, _ = clean_rows(cols, thr.get(rec.env), dt, quarantine_pct=q)
+                keep, _ = clean_rows(cols, thr.get(rec.env), dt, quarantine_pct=q,
+                                     sustained=None if sus is None else sus.get(rec.env))
                 att = truth[rec.batch_id]
                 tot["rows"] += len(keep)
                 tot["attacked"] += int(att.sum())
@@ -88,11 +90,12 @@ def main() -> None:
                 if rec.vehicle_id.endswith("-benign"):
                     tot["benign"] += len(keep)
                     tot["benign_kept"] += int(keep.sum())
-            if q == 100.0:
+            if q == 100.0 and sus is None:
                 print(f"fleet logs: {fleet.stats()['batches']} batches, {tot['rows']} rows, "
                       f"{tot['attacked']} under attack "
                       f"({100 * tot['attacked'] / tot['rows']:.1f} %)")
-            print(f"defended, quarantine above {q:g} % flagged: keeps {tot['kept']} rows "
+            print(f"screens: quarantine above {q:g} % flagged, sustained screen "
+                  f"{'on' if sus else 'off'}: keeps {tot['kept']} rows "
                   f"(before the per-vehicle cap; {100 * tot['benign_kept'] / tot['benign']:.1f}"
                   f" % of the benign vehicles' rows), of which {tot['kept_attacked']} under "
                   f"attack ({100 * tot['kept_attacked'] / max(tot['kept'], 1):.2f} %; "

@@ -275,6 +275,24 @@ def test_clean_rows_drop_flags_mitigation_and_their_surroundings() -> None:
     assert why["kept"] == int(keep.sum()) == n - 201 - 210 - 201
 
 
+def test_a_small_sustained_bias_is_screened_where_noise_is_not() -> None:
+    rng = np.random.default_rng(0)
+    n = 6000
+    noise = rng.normal(0.0, 0.2, n)  # benign residual noise, never above the threshold
+    noise = np.clip(noise, -0.45, 0.45)
+    cols = {"anomaly": np.zeros(n, bool), "no_comm": np.zeros(n, bool),
+            "mode": np.zeros(n, np.int8), "comp_accel_mps2": noise,
+            "pred_accel_mps2": np.zeros(n)}
+    keep, why = clean_rows(cols, threshold=0.5, dt_s=0.01, guard_s=1.0, sustained=0.1)
+    assert keep.all() and why["sustained_screen"] == 0
+    biased = noise.copy()
+    biased[3000:4000] += 0.25  # 10 s of a 0.25 m/s^2 bias: under the threshold at every row
+    cols["comp_accel_mps2"] = biased
+    keep, why = clean_rows(cols, threshold=0.7, dt_s=0.01, guard_s=1.0, sustained=0.1)
+    assert not keep[3000:4000].any() and keep[:2500].all() and keep[4500:].all()
+    assert why["residual_screen"] == 0 and why["sustained_screen"] > 900
+
+
 def test_a_batch_with_many_flags_is_quarantined_whole() -> None:
     n = 1000
     cols = {"anomaly": np.zeros(n, bool), "no_comm": np.zeros(n, bool),

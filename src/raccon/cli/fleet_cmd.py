@@ -161,7 +161,8 @@ def fleet_retrain(
     rows = rep.fleet_rows
     console.print(f"fleet rows: {rows.get('kept', 0)} kept from {rows.get('batches', 0)} "
                   f"batches; excluded {rows.get('flagged_or_mitigating', 0)} flagged or "
-                  f"mitigating, {rows.get('residual_screen', 0)} by the residual screen, "
+                  f"mitigating, {rows.get('residual_screen', 0)} above the threshold, "
+                  f"{rows.get('sustained_screen', 0)} with a sustained residual, "
                   f"{rows.get('guard', 0)} near them, {rows.get('quarantined', 0)} in "
                   f"quarantined batches, {rows.get('over_vehicle_cap', 0)} over the "
                   "per-vehicle cap")

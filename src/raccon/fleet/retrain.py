@@ -12,9 +12,13 @@ be able to teach the Predictor its bias):
 1. **Detector-clean rows only.** Rows the on-board Comparator flagged, rows without a fresh
    V2V message, rows in mitigation mode, and every row within ``guard_s`` seconds of one of
    them are excluded (an attack starts before it is detected and persists after).
-2. **Residual screen.** Rows whose logged residual ``|a_E^C - a_E^pred|`` exceeds the current
+2. **Residual screens.** Rows whose logged residual ``|a_E^C - a_E^pred|`` exceeds the current
    version's threshold for their environment are excluded too, even when the persistence
-   rule did not raise a flag: sub-threshold-duration spikes are where a patient attacker hides.
+   rule did not raise a flag: sub-threshold-duration spikes are where a patient attacker
+   hides. So are rows where the residual's centred 5 s average exceeds what benign driving
+   gives on the reference set (per environment, 1.1 x its 99.9th percentile): off board the
+   whole drive is known, and averaging brings out a small sustained bias that the on-board
+   Comparator, which must decide within 50 ms, cannot see under the noise.
 3. **Quarantine.** A batch with more than ``quarantine_pct`` % (default 2) of its rows flagged
    or in mitigation is an attacked trip: it is dropped whole, since the attack's undetected
    rows are in it too (``bench/fleet_poisoning.py`` measures what each defence keeps out).
@@ -64,6 +68,9 @@ from raccon.world.config import WorldConfig
 
 GUARD_S = 5.0
 QUARANTINE_PCT = 2.0
+#: window of the sustained-residual screen (s), and the margin on its calibrated threshold
+SUSTAINED_WINDOW_S = 5.0
+SAFETY = 1.1
 VEHICLE_CAP = 0.25
 MAE_TOLERANCE = 0.02
 FP_TOLERANCE_PCT = 0.1
@@ -84,23 +91,53 @@ class RetrainReport:
         return dict(self.__dict__)
 
 
+def rolling_mean(x: np.ndarray, steps: int) -> np.ndarray:
+    """Centred moving average over ``steps`` rows (off board, the future may be used)."""
+    steps = max(1, min(steps, len(x)))
+    return np.convolve(x, np.ones(steps) / steps, mode="same")
+
+
+def sustained_thresholds(current: ModelBundle, feats: dict[str, EnvFeatures], dt_s: float,
+                         window_s: float = SUSTAINED_WINDOW_S) -> dict[str, float]:
+    """Per environment, 1.1 x the 99.9th percentile of ``|rolling mean of the signed
+    residual|`` over ``window_s`` on the reference ``val`` rows (benign), for the current
+    version's default Predictor."""
+    name = str(current.meta["default_predictor"])
+    out = {}
+    for env, f in feats.items():
+        val = f.split == "val"
+        if not val.any():
+            continue
+        signed = f.y - predicted_comp(current.models[name], f, name, current.target(name))
+        m = np.abs(rolling_mean(signed, int(round(window_s / dt_s))))[val]
+        out[env] = SAFETY * float(np.percentile(m, 99.9))
+    return out
+
+
 def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float,
                guard_s: float = GUARD_S, screen: bool = True,
-               quarantine_pct: float = QUARANTINE_PCT) -> tuple[np.ndarray, dict[str, int]]:
+               quarantine_pct: float = QUARANTINE_PCT, sustained: float | None = None,
+               window_s: float = SUSTAINED_WINDOW_S) -> tuple[np.ndarray, dict[str, int]]:
     """Mask of a batch's rows usable for training, and counts of why rows were dropped.
 
-    A batch with more than ``quarantine_pct`` % of its rows flagged or mitigating is dropped
-    whole (an attacked trip: the attack's undetected rows are in it too).
-    ``screen=False`` keeps every row (no defence: only for measuring what they buy)."""
+    Rows whose residual exceeds ``threshold``, or whose residual's centred ``window_s``
+    average exceeds ``sustained`` in magnitude (a small bias: noise averages out, a bias does
+    not), are dropped with their ``guard_s`` surroundings. A batch with more than
+    ``quarantine_pct`` % of its rows flagged or mitigating is dropped whole (an attacked
+    trip: the attack's undetected rows are in it too). ``screen=False`` keeps every row (no
+    defence: only for measuring what they buy)."""
     n = len(cols["anomaly"])
     if not screen:
         return np.ones(n, bool), {"flagged_or_mitigating": 0, "residual_screen": 0,
-                                  "guard": 0, "quarantined": 0, "kept": n}
+                                  "sustained_screen": 0, "guard": 0, "quarantined": 0,
+                                  "kept": n}
     suspect = (cols["anomaly"].astype(bool) | cols["no_comm"].astype(bool)
                | (cols["mode"] != 0))
-    resid = np.abs(cols[TARGET] - cols["pred_accel_mps2"])
-    screened = resid > threshold if threshold is not None else np.zeros(len(resid), bool)
-    bad = suspect | screened
+    signed = cols[TARGET].astype(float) - cols["pred_accel_mps2"]
+    screened = np.abs(signed) > threshold if threshold is not None else np.zeros(n, bool)
+    drift = (np.abs(rolling_mean(signed, int(round(window_s / dt_s)))) > sustained
+             if sustained is not None else np.zeros(n, bool))
+    bad = suspect | screened | drift
     w = int(round(guard_s / dt_s))
     if bad.any() and w > 0:  # dilate: every row within guard_s of a bad row
         kernel = np.ones(2 * w + 1)
@@ -113,8 +150,9 @@ def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float
         quarantined = int(keep.sum())
         keep = np.zeros(n, bool)
     return keep, {"flagged_or_mitigating": int(suspect.sum()), "residual_screen": int(
-        (screened & ~suspect).sum()), "guard": int((near & ~bad).sum()),
-        "quarantined": quarantined, "kept": int(keep.sum())}
+        (screened & ~suspect).sum()), "sustained_screen": int((drift & ~screened & ~suspect)
+                                                              .sum()),
+        "guard": int((near & ~bad).sum()), "quarantined": quarantined, "kept": int(keep.sum())}
 
 
 def _read_batch(fleet: Fleet, rec: BatchRecord) -> dict[str, np.ndarray]:
@@ -125,9 +163,11 @@ def _read_batch(fleet: Fleet, rec: BatchRecord) -> dict[str, np.ndarray]:
 def fleet_drives(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
                  base_train_rows: int, guard_s: float = GUARD_S,
                  vehicle_cap: float = VEHICLE_CAP, screen: bool = True,
-                 quarantine_pct: float = QUARANTINE_PCT
+                 quarantine_pct: float = QUARANTINE_PCT,
+                 sustained: dict[str, float] | None = None
                  ) -> tuple[list[EnvFeatures], dict[str, Any]]:
     """The stored batches as training drives (rows outside the defences marked ``guard``)."""
+    sustained = sustained or {}
     predictor = None if current is None else str(current.meta["default_predictor"])
     thresholds = {} if current is None or predictor is None else current.thresholds(predictor)
     cap = int(vehicle_cap * base_train_rows)
@@ -135,13 +175,12 @@ def fleet_drives(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
     envs: list[str] = []
     used: list[str] = []
     per_vehicle: dict[str, int] = {}
-    counts = {"flagged_or_mitigating": 0, "residual_screen": 0, "guard": 0, "quarantined": 0,
-              "kept": 0,
-              "over_vehicle_cap": 0, "batches": 0}
+    counts = {"flagged_or_mitigating": 0, "residual_screen": 0, "sustained_screen": 0,
+              "guard": 0, "quarantined": 0, "kept": 0, "over_vehicle_cap": 0, "batches": 0}
     for rec in fleet.db.list_batches():  # ordered by vehicle, then start time
         cols = _read_batch(fleet, rec)
         keep, why = clean_rows(cols, thresholds.get(rec.env), world.dt_s, guard_s, screen,
-                               quarantine_pct)
+                               quarantine_pct, sustained.get(rec.env))
         have = per_vehicle.get(rec.vehicle_id, 0)
         if have + int(keep.sum()) > cap:
             counts["over_vehicle_cap"] += int(keep.sum())
@@ -157,7 +196,8 @@ def fleet_drives(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
     feats = drive_features(raws, envs, world)
     return feats, {"batches_used": used, "rows": counts, "rows_per_vehicle": per_vehicle,
                    "guard_s": guard_s, "vehicle_cap": vehicle_cap, "screen": screen,
-                   "quarantine_pct": quarantine_pct,
+                   "quarantine_pct": quarantine_pct, "sustained_thresholds": sustained,
+                   "sustained_window_s": SUSTAINED_WINDOW_S,
                    "residual_screen": "current version's thresholds" if thresholds else "none"}
 
 
@@ -231,8 +271,10 @@ def build_candidate(fleet: Fleet, data_dir: Path, out_dir: Path, *, epochs: int 
     current = load_bundle(cur_dir) if cur_dir is not None else None
     base = dataset_features(data_dir)
     base_train = sum(int((f.split == "train").sum()) for f in base.values())
+    sustained = (sustained_thresholds(current, base, world.dt_s)
+                 if current is not None and screen else None)
     extra, provenance = fleet_drives(fleet, current, world, base_train, guard_s, vehicle_cap,
-                                     screen, quarantine_pct)
+                                     screen, quarantine_pct, sustained)
     path = train_bundle(data_dir, out_dir, epochs=epochs, seed=seed, progress=progress,
                         extra_train=extra, provenance=provenance)
     candidate = load_bundle(path)
