@@ -38,6 +38,7 @@ from urllib.parse import quote
 import httpx
 
 from raccon.fleet.signing import MetadataError, SigningError, load_public_key, verify_metadata
+from raccon.fleet.store import fsync_dir
 from raccon.onboard.bundle import BundleError, load_bundle
 
 METADATA_FILE = "metadata.json"
@@ -186,14 +187,14 @@ def _install(http: httpx.Client, base: str, models_dir: Path, signed: dict[str, 
             raise SyncError(f"version {version}: the bundle's model_version {bundle.version!r} "
                             f"differs from the signed {signed['model_version']!r}")
         _write_synced(staging / METADATA_FILE, raw_metadata)
-        _fsync_dir(staging)
+        fsync_dir(staging)
         versions = models_dir / "versions"
         versions.mkdir(exist_ok=True)
         final = versions / str(version)
         if final.exists():  # left over from an interrupted attempt (it is not current)
             shutil.rmtree(final)
         os.replace(staging, final)
-        _fsync_dir(versions)
+        fsync_dir(versions)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -207,7 +208,7 @@ def _install(http: httpx.Client, base: str, models_dir: Path, signed: dict[str, 
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    _fsync_dir(models_dir)
+    fsync_dir(models_dir)
 
 
 def _child(folder: Path, name: str) -> Path:
@@ -271,10 +272,3 @@ def _write_synced(path: Path, data: bytes) -> None:
         f.flush()
         os.fsync(f.fileno())
 
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
