@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import hashlib
 import importlib.util
+import os
 import sys
+import time
 import uuid
 from pathlib import Path
 from types import ModuleType
@@ -19,7 +21,7 @@ import httpx
 
 from raccon.fleet.local import LocalServer, synthetic_batch
 from raccon.fleet.service import Fleet
-from raccon.fleet.store import FileStore
+from raccon.fleet.store import STALE_S, FileStore
 
 BENCH = Path(__file__).resolve().parents[2] / "bench"
 
@@ -92,9 +94,13 @@ def test_start_up_recovery_removes_what_a_crash_leaves(tmp_path: Path) -> None:
         fleet.close()
     temp = store / "tmp" / f"{uuid.uuid4().hex}.part"
     temp.write_bytes(kept_data[: len(kept_data) // 2])
-    staging = store / "tmp" / f"model-{uuid.uuid4().hex}"
+    staging = store / "tmp" / f"model-{uuid.uuid4().hex}"  # an abandoned publish (a day old)
     staging.mkdir()
     (staging / "weights.npz").write_bytes(b"half a model")
+    day_ago = time.time() - STALE_S - 60
+    os.utime(staging, (day_ago, day_ago))
+    fresh = store / "tmp" / f"model-{uuid.uuid4().hex}"  # a publish running beside the server
+    fresh.mkdir()
     orphan_id, orphan_data = synthetic_batch("x", seed=2)
     orphan = store / "logs" / "vehicle=x" / "day=2026-12-01" / f"{orphan_id}.parquet"
     orphan.parent.mkdir(parents=True)
@@ -103,7 +109,7 @@ def test_start_up_recovery_removes_what_a_crash_leaves(tmp_path: Path) -> None:
 
     with LocalServer(store) as server:
         assert not temp.exists() and not staging.exists() and not orphan.exists()
-        assert list((store / "tmp").iterdir()) == []
+        assert list((store / "tmp").iterdir()) == [fresh]
         assert kept.read_bytes() == kept_data
         r = httpx.put(f"{server.url}/v1/vehicles/veh-001/batches/{kept_id}", content=kept_data,
                       headers={"Authorization": f"Bearer {token}"}, timeout=30)

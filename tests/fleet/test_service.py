@@ -17,6 +17,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from raccon.fleet import signing
 from raccon.fleet.db import FleetDB, FleetDBError
@@ -258,6 +260,32 @@ def test_publish_signs_versions_in_order(tmp_path: Path, tiny_bundle: Path) -> N
     fleet.close()
 
 
+def test_concurrent_publishers_get_consecutive_versions(tmp_path: Path,
+                                                       tiny_bundle: Path) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    key, pub = signing.generate_keypair(tmp_path / "keys")
+    Fleet(None, tmp_path / "store").close()
+
+    def publish(_: int) -> int:
+        fleet = Fleet(None, tmp_path / "store")  # one process each, as two CLI commands
+        try:
+            return fleet.publish(tiny_bundle, key)
+        finally:
+            fleet.close()
+
+    with ThreadPoolExecutor(4) as pool:
+        assert sorted(pool.map(publish, range(4))) == [1, 2, 3, 4]
+    fleet = Fleet(None, tmp_path / "store")
+    for v in (1, 2, 3, 4):
+        doc = json.loads((fleet.store.model_dir(v) / "metadata.json").read_text())
+        signed = signing.verify_metadata(doc, signing.load_public_key(pub), datetime.now(UTC))
+        assert signed["version"] == v
+        for name, info in signed["files"].items():
+            assert signing.file_info(fleet.store.model_dir(v) / name) == info
+    fleet.close()
+
+
 # ------------------------------------------------------------------ retraining
 def test_clean_rows_drop_flags_mitigation_and_their_surroundings() -> None:
     n = 2000
@@ -392,3 +420,26 @@ def test_one_vehicle_cannot_dominate_the_training_rows(tmp_path: Path) -> None:
     assert prov["rows_per_vehicle"] == {"car-1": 1200, "car-2": 600}
     assert prov["rows"]["over_vehicle_cap"] == 600 and len(feats) == 3
     fleet.close()
+
+
+_VALID = synthetic_batch("car-1", rows=300, seed=11)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 10**9), st.integers(0, 255)), min_size=1, max_size=8),
+       st.integers(0, 10**9))
+def test_corrupted_bytes_are_refused_cleanly_or_still_valid(flips, cut) -> None:
+    """Byte flips and truncation anywhere: a BatchInvalid with a reason, or (when the flips
+    hit padding or statistics) a batch that still passes every check; nothing else."""
+    bid, data = _VALID
+    buf = bytearray(data)
+    for pos, value in flips:
+        buf[pos % len(buf)] = value
+    if cut % 3 == 0:
+        buf = buf[: cut % len(buf)]
+    try:
+        info = validate_batch(bytes(buf), "car-1", bid)
+    except BatchInvalid as err:
+        assert str(err)
+    else:
+        assert info.rows == 300

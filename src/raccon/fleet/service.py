@@ -126,17 +126,27 @@ class Fleet:
         days = signing.DEFAULT_EXPIRY_DAYS if expiry_days is None else expiry_days
         if not days > 0:
             raise ValueError("expiry must be a positive number of days")
-        latest = self.db.latest_version()
-        version = 1 if latest is None else int(latest["version"]) + 1
-        created = now or utc_now()
-        expires = created + timedelta(days=days)
-        staging = self.store.staging_dir()
+        with self.store.publish_lock():  # one publisher at a time: version numbers in order
+            latest = self.db.latest_version()
+            version = 1 if latest is None else int(latest["version"]) + 1
+            created = now or utc_now()
+            expires = created + timedelta(days=days)
+            staging = self.store.staging_dir()
+            try:
+                return self._publish_staged(staging, Path(bundle_dir), bundle.version, key,
+                                            version, created, expires, source, report)
+            finally:
+                shutil.rmtree(staging, ignore_errors=True)  # gone already once published
+
+    def _publish_staged(self, staging: Path, bundle_dir: Path, model_version: str,
+                        key: Any, version: int, created: datetime, expires: datetime,
+                        source: str | None, report: dict[str, Any] | None) -> int:
         files: dict[str, Path] = {}
         for p in sorted(Path(bundle_dir).iterdir()):
             if p.is_file() and not p.name.startswith("."):
                 shutil.copyfile(p, staging / p.name)
                 files[p.name] = staging / p.name
-        signed = signing.build_targets(version, files, model_version=bundle.version,
+        signed = signing.build_targets(version, files, model_version=model_version,
                                        created=created, expires=expires,
                                        extra={"source": source or str(Path(bundle_dir))})
         doc = signing.sign_metadata(signed, key)
@@ -153,7 +163,7 @@ class Fleet:
         os.replace(staging, final)
         fsync_dir(final.parent)
         try:
-            self.db.add_version(version, bundle.version, created, expires,
+            self.db.add_version(version, model_version, created, expires,
                                 source or str(Path(bundle_dir)), json.dumps(report or {}))
         except FleetDBError:
             shutil.rmtree(final, ignore_errors=True)

@@ -30,9 +30,15 @@ from __future__ import annotations
 import fcntl
 import os
 import shutil
+import time
 import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import IO
+
+#: age (s) after which a staging directory in ``tmp/`` counts as abandoned
+STALE_S = 24 * 3600.0
 
 
 class StoreBusy(RuntimeError):
@@ -99,6 +105,16 @@ class FileStore:
     def remove(self, relpath: str) -> None:
         (self.root / relpath).unlink(missing_ok=True)
 
+    @contextmanager
+    def publish_lock(self) -> Iterator[None]:
+        """Wait for, then hold, ``STORE/.publish.lock`` (publishers run one at a time)."""
+        with open(self.root / ".publish.lock", "ab") as f:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
     def lock(self) -> IO[bytes]:
         """Hold ``STORE/.lock`` exclusively (until the returned file is closed)."""
         f = open(self.root / ".lock", "ab")
@@ -120,13 +136,19 @@ class FileStore:
         d.mkdir()
         return d
 
-    def recover(self, known_logs: set[str]) -> dict[str, int]:
+    def recover(self, known_logs: set[str], now: float | None = None) -> dict[str, int]:
         """Remove what a crash can leave: temporary files, and log files no row refers to.
 
-        Returns counts of what was removed (``tmp`` and ``orphan_logs``).
+        Upload temporaries (``*.part``) are the dead server's own and always go; model
+        staging and retraining directories may belong to a ``raccon fleet publish`` or
+        ``retrain`` running beside the new server, so only those older than
+        :data:`STALE_S` go. Returns counts of what was removed (``tmp``, ``orphan_logs``).
         """
         removed_tmp = 0
+        now = time.time() if now is None else now
         for p in list(self.tmp.iterdir()):
+            if p.suffix != ".part" and now - p.stat().st_mtime < STALE_S:
+                continue
             if p.is_dir():
                 shutil.rmtree(p, ignore_errors=True)
             else:

@@ -91,13 +91,10 @@ def validate_batch(data: bytes, vehicle_id: str, batch_id: str,
         pf = pq.ParquetFile(io.BytesIO(data))
         n_rows = pf.metadata.num_rows
         schema = pf.schema_arrow
-        if n_rows > max_rows:
-            raise BatchInvalid(f"batch has {n_rows} rows, over the limit of {max_rows}")
-        table = pf.read()
-    except BatchInvalid:
-        raise
     except (pa.ArrowException, OSError, ValueError) as err:
         raise BatchInvalid(f"unreadable Parquet file: {err}") from None
+    if n_rows > max_rows:
+        raise BatchInvalid(f"batch has {n_rows} rows, over the limit of {max_rows}")
     meta = {k.decode("utf-8", "replace"): v.decode("utf-8", "replace")
             for k, v in (schema.metadata or {}).items()}
     missing = [k for k in REQUIRED_META if k not in meta]
@@ -119,7 +116,8 @@ def validate_batch(data: bytes, vehicle_id: str, batch_id: str,
     if not 0 < len(model_version) <= 64:
         raise BatchInvalid("raccon.model_version must be 1-64 characters")
     start = parse_start(meta["raccon.start_utc"])
-    names = table.column_names
+    # the schema is checked before any data is decoded (a hostile file may hide a huge column)
+    names = schema.names
     if names != list(COLUMNS):
         extra = sorted(set(names) - set(COLUMNS))
         lack = [c for c in COLUMNS if c not in names]
@@ -127,13 +125,20 @@ def validate_batch(data: bytes, vehicle_id: str, batch_id: str,
                            + (f"; missing {', '.join(lack)}" if lack else "")
                            + (f"; unexpected {', '.join(extra)}" if extra else "")
                            + ("; wrong order" if not lack and not extra else ""))
+    for name, (dtype, _) in COLUMNS.items():
+        want = pa.from_numpy_dtype(np.dtype(dtype))
+        if schema.field(name).type != want:
+            raise BatchInvalid(f"column {name} is {schema.field(name).type}, expected {want}")
     if n_rows == 0:
         raise BatchInvalid("batch has no rows")
-    for name, (dtype, _) in COLUMNS.items():
+    try:
+        table = pf.read(columns=list(COLUMNS))
+    except (pa.ArrowException, OSError, ValueError) as err:
+        raise BatchInvalid(f"unreadable Parquet file: {err}") from None
+    if table.num_rows != n_rows:
+        raise BatchInvalid(f"file metadata says {n_rows} rows, its data holds {table.num_rows}")
+    for name in COLUMNS:
         col = table.column(name)
-        want = pa.from_numpy_dtype(np.dtype(dtype))
-        if col.type != want:
-            raise BatchInvalid(f"column {name} is {col.type}, expected {want}")
         if col.null_count:
             raise BatchInvalid(f"column {name} has {col.null_count} null values")
         if name not in RANGES:
