@@ -136,3 +136,29 @@ def test_fleet_commands_refuse_bad_input(tmp_path: Path, capsys: pytest.CaptureF
     assert main(["vehicle", "drive", "--models", str(tmp_path / "none"), "--env",
                  "highway-day-clear", "--logs", str(tmp_path / "l"), "--vehicle-id", "c"]) == 2
     assert "no model is installed" in capsys.readouterr().err
+
+
+def test_upload_resumes_after_the_server_was_unreachable(tmp_path: Path) -> None:
+    from raccon.fleet.local import free_port, synthetic_batch
+    from raccon.vehicle.upload import upload
+
+    store, logs = tmp_path / "store", tmp_path / "logs"
+    logs.mkdir()
+    fleet = Fleet(None, store)
+    token = fleet.db.add_principal("car-1")
+    fleet.close()
+    ids = []
+    for k in range(4):
+        bid, data = synthetic_batch("car-1", seed=k)
+        (logs / f"{bid}.parquet").write_bytes(data)
+        ids.append(bid)
+    port = free_port()
+    naps: list[float] = []
+    rep = upload(f"http://127.0.0.1:{port}", token, logs, retries=2, sleep=naps.append)
+    assert rep.error and "ConnectError" in rep.error and sorted(rep.pending) == sorted(ids)
+    assert naps == [0.5, 1.0]  # backed off, then gave up: nothing marked sent
+    assert len(list(logs.glob("*.parquet"))) == 4
+    with LocalServer(store, port=port) as srv:
+        rep = upload(srv.url, token, logs)
+    assert rep.error is None and sorted(rep.sent) == sorted(ids)
+    assert not list(logs.glob("*.parquet")) and len(list((logs / "sent").iterdir())) == 4
