@@ -443,3 +443,19 @@ def test_corrupted_bytes_are_refused_cleanly_or_still_valid(flips, cut) -> None:
         assert str(err)
     else:
         assert info.rows == 300
+
+
+def test_the_log_store_reads_as_one_hive_partitioned_table(tmp_path: Path) -> None:
+    import pyarrow.dataset as ds
+
+    fleet = Fleet(None, tmp_path / "store")
+    for k, (v, day) in enumerate((("car-1", 1), ("car-1", 2), ("car-2", 1))):
+        fleet.store_batch(v, *synthetic_batch(v, rows=100, seed=k,
+                                              start_utc=datetime(2026, 12, day, tzinfo=UTC)))
+    table = ds.dataset(fleet.store.logs, format="parquet", partitioning="hive").to_table()
+    assert table.num_rows == 300
+    pairs = sorted(set(zip(table["vehicle"].to_pylist(), table["day"].to_pylist(),
+                           strict=True)))
+    assert pairs == [("car-1", "2026-12-01"), ("car-1", "2026-12-02"),
+                     ("car-2", "2026-12-01")]
+    fleet.close()
