@@ -201,15 +201,21 @@ def fleet_drives(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
                    "residual_screen": "current version's thresholds" if thresholds else "none"}
 
 
-def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures]) -> dict[str, float]:
-    """Mean MAE (m/s^2) and benign message FP (%) of a bundle's default Predictor on ``val``."""
+def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures],
+                     split: str = "val") -> dict[str, float]:
+    """Mean MAE (m/s^2) and benign message FP (%) of a bundle's default Predictor on a split.
+
+    The thresholds are calibrated on ``val`` (at most 0.5 % FP with a 1.1 margin), so the FP
+    there is near zero by construction: the FP criterion of the gate catches a broken
+    calibration, MAE is what mostly decides. ``test`` is reported beside it, for information.
+    """
     name = str(bundle.meta["default_predictor"])
     model = bundle.models[name]
     target = bundle.target(name)
     table = bundle.thresholds(name)
     errs, fps = [], []
     for env, f in feats.items():
-        val = f.split == "val"
+        val = f.split == split
         if not val.any():
             continue
         if env not in table:
@@ -221,7 +227,7 @@ def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures]) -> dict
         if np.isfinite(fp):
             fps.append(fp)
     if not errs:
-        raise ValueError("the reference data set has no validation rows")
+        raise ValueError(f"the reference data set has no {split} rows")
     return {"mae_mps2": float(np.mean(np.concatenate(errs))),
             "fp_pct": float(np.mean(fps)) if fps else 0.0}
 
@@ -257,6 +263,7 @@ class Candidate:
     current_scores: dict[str, float] | None
     provenance: dict[str, Any]
     reference: str
+    test_scores: dict[str, dict[str, float] | None] = field(default_factory=dict)
 
 
 def build_candidate(fleet: Fleet, data_dir: Path, out_dir: Path, *, epochs: int = 30,
@@ -278,9 +285,14 @@ def build_candidate(fleet: Fleet, data_dir: Path, out_dir: Path, *, epochs: int 
     path = train_bundle(data_dir, out_dir, epochs=epochs, seed=seed, progress=progress,
                         extra_train=extra, provenance=provenance)
     candidate = load_bundle(path)
+    has_test = any((f.split == "test").any() for f in base.values())
+    test = {"candidate": reference_scores(candidate, base, "test") if has_test else None,
+            "current": reference_scores(current, base, "test")
+            if has_test and current is not None else None}
     return Candidate(path, candidate, current, reference_scores(candidate, base),
                      reference_scores(current, base) if current is not None else None,
-                     provenance, f"{data_dir} val split ({manifest['content_sha256'][:12]})")
+                     provenance, f"{data_dir} val split ({manifest['content_sha256'][:12]})",
+                     test)
 
 
 def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, seed: int = 0,
@@ -304,7 +316,7 @@ def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, s
                   "current_model_version": None if cand.current is None
                   else cand.current.version,
                   "mae_tolerance": mae_tolerance, "fp_tolerance_pct": fp_tolerance,
-                  "reference": cand.reference,
+                  "reference": cand.reference, "test_split": cand.test_scores,
                   "fleet": {k: v for k, v in prov.items() if k != "batches_used"}}
         fleet_rows = dict(prov["rows"])
         if not ok:
