@@ -92,7 +92,16 @@ def make_batches(vehicles: list[str], per_vehicle: int, rows: int,
 
 
 def register(store: Path, db: str | None, vehicles: list[str]) -> dict[str, str]:
-    """Register the vehicles in the fleet's database; returns vehicle id -> token."""
+    """Register the vehicles in the fleet's database; returns vehicle id -> token.
+
+    A ``db`` URL must name a scratch database: its raccon tables are dropped first (each run
+    is a new fleet with a new store, and a database belongs to one store)."""
+    if db is not None and not (store / ".store-id").exists():
+        from raccon.fleet.db import make_engine, metadata
+
+        engine = make_engine(db)
+        metadata.drop_all(engine)
+        engine.dispose()
     fleet = Fleet(db, store)
     try:
         return {v: fleet.db.add_principal(v) for v in vehicles}

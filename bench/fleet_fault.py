@@ -51,7 +51,8 @@ from fleet_common import (  # noqa: E402
 )
 
 #: what ``raccon fleet serve`` prints when its start-up recovery removed something
-RECOVERED_RE = re.compile(r"removed\s+(\d+)\s+temporary\s+and\s+(\d+)\s+unacknowledged")
+RECOVERED_RE = re.compile(r"removed\s+(\d+)\s+temporary\s+files,\s+moved\s+(\d+)\s+"
+                          r"unacknowledged")
 #: a vehicle's patience: attempts per batch (the deadline bounds it too)
 MAX_ATTEMPTS = 2000
 
@@ -62,7 +63,7 @@ class FaultResult:
     kills_in_flight: int  # kills with at least one request in flight
     outcomes: list[Outcome]
     recovered_tmp: int  # temporary files removed by the restarts' recovery
-    recovered_orphans: int  # unacknowledged log files removed by it
+    recovered_orphans: int  # unacknowledged log files it moved aside
     check: StoreCheck
 
     @property
@@ -174,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--kills", type=int, default=5)
     ap.add_argument("--concurrency", type=int, default=8, help="uploading threads")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--db", help="database URL (default: sqlite in the temporary store)")
+    ap.add_argument("--db", help="URL of a scratch database (its raccon tables are dropped "
+                    "first; default: sqlite in the temporary store)")
     ap.add_argument("--time-limit-s", type=float, default=180.0)
     args = ap.parse_args(argv)
     n = args.vehicles * args.batches_per_vehicle
@@ -189,8 +191,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{time.perf_counter() - t0:.1f} s; acknowledged {len(res.acked)}/{n} after "
           f"{attempts} attempts ({attempts - len(res.outcomes)} retries); {late_dup} answered "
           "200 duplicate on a retry (stored, but the answer was lost in a kill)")
-    print(f"start-up recovery removed {res.recovered_tmp} temporary and "
-          f"{res.recovered_orphans} unacknowledged log files")
+    print(f"start-up recovery removed {res.recovered_tmp} temporary files and moved "
+          f"{res.recovered_orphans} unacknowledged log files aside")
     c = res.check
     print(f"(a) acknowledged batches lost: {res.lost}")
     print(f"(b) partial files left: {res.partial}")

@@ -123,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batches-per-vehicle", type=int, default=10)
     ap.add_argument("--rows", type=int, default=6000, help="rows per batch (100 Hz)")
     ap.add_argument("--concurrency", type=int, default=16, help="uploading threads")
-    ap.add_argument("--db", help="database URL (default: sqlite in the temporary store)")
+    ap.add_argument("--db", help="URL of a scratch database (its raccon tables are dropped "
+                    "first; default: sqlite in the temporary store)")
     ap.add_argument("--time-limit-s", type=float, default=120.0)
     ap.add_argument("--duplicate-fraction", type=float, default=0.05,
                     help="share of the acknowledged batches sent again")

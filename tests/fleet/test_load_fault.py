@@ -114,5 +114,7 @@ def test_start_up_recovery_removes_what_a_crash_leaves(tmp_path: Path) -> None:
         r = httpx.put(f"{server.url}/v1/vehicles/veh-001/batches/{kept_id}", content=kept_data,
                       headers={"Authorization": f"Bearer {token}"}, timeout=30)
         assert (r.status_code, r.json()["status"]) == (200, "duplicate")
-    assert "removed 2 temporary and 1 unacknowledged" in server.log.read_text()
+    log = " ".join(server.log.read_text().split())  # rich may wrap the line
+    assert "removed 2 temporary files, moved 1 unacknowledged log files" in log
+    assert (store / "orphans" / orphan.relative_to(store / "logs")).read_bytes() == orphan_data
     assert _file_shas(store) == {kept_id: (hashlib.sha256(kept_data).hexdigest(),) * 2}

@@ -459,3 +459,62 @@ def test_the_log_store_reads_as_one_hive_partitioned_table(tmp_path: Path) -> No
     assert pairs == [("car-1", "2026-12-01"), ("car-1", "2026-12-02"),
                      ("car-2", "2026-12-01")]
     fleet.close()
+
+
+def test_a_store_opened_with_another_database_is_refused_untouched(tmp_path: Path) -> None:
+    from raccon.fleet.store import StoreMismatch
+
+    fleet = Fleet(None, tmp_path / "store")
+    rec = fleet.store_batch("car-1", *synthetic_batch("car-1")).record
+    fleet.close()
+    other = f"sqlite:///{tmp_path / 'other.db'}"
+    for url in (other, other):  # a forgotten or mistyped --db, twice
+        with pytest.raises(StoreMismatch, match="belongs to another database"):
+            Fleet(url, tmp_path / "store", recover=True)
+    with pytest.raises(StoreMismatch, match="is not it"):  # a mistyped --store
+        Fleet(f"sqlite:///{tmp_path / 'store' / 'fleet.db'}", tmp_path / "elsewhere")
+    assert (tmp_path / "store" / rec.path).is_file()  # nothing was moved or deleted
+    fleet = Fleet(None, tmp_path / "store", recover=True)
+    assert fleet.recovered["orphan_logs"] == 0 and len(fleet.db.list_batches()) == 1
+    fleet.close()
+
+
+def test_republishing_an_installed_version_gives_a_version_vehicles_accept(
+        tmp_path: Path, tiny_bundle: Path) -> None:
+    key, pub = signing.generate_keypair(tmp_path / "keys")
+    fleet = Fleet(None, tmp_path / "store")
+    assert fleet.publish(tiny_bundle, key) == 1
+    assert fleet.publish(fleet.store.model_dir(1), key) == 2  # roll forward to a known bundle
+    signed = signing.verify_metadata(fleet.latest_metadata(), signing.load_public_key(pub),
+                                     datetime.now(UTC))
+    assert sorted(signed["files"]) == ["bundle.json", "weights.npz"]
+    fleet.close()
+
+
+@pytest.mark.parametrize("start", ["0001-01-01T00:00:00+01:00", "9999-12-31T23:59:59-01:00",
+                                   "1850-01-01T00:00:00+00:00"])
+def test_implausible_start_times_are_refused(start: str) -> None:
+    bid, data = synthetic_batch("car-1", rows=100)
+    with pytest.raises(BatchInvalid, match="raccon.start_utc"):
+        validate_batch(_rewrite(data, lambda c, m: m.__setitem__("raccon.start_utc", start)),
+                       "car-1", bid)
+
+
+def test_only_canonical_batch_ids_are_accepted() -> None:
+    bid, data = synthetic_batch("car-1", rows=100)
+    for other in (bid.upper(), bid.replace("-", ""), f"urn:uuid:{bid}", "{" + bid + "}",
+                  "-" * 250 + bid.replace("-", "")):
+        with pytest.raises(BatchInvalid, match="canonical"):
+            validate_batch(data, "car-1", other)
+
+
+@pytest.mark.parametrize("n", [1, 7, 300, 1000, 1001, 3000])
+def test_screens_keep_the_length_of_short_batches(n: int) -> None:
+    cols = {"anomaly": np.zeros(n, bool), "no_comm": np.zeros(n, bool),
+            "mode": np.zeros(n, np.int8), "comp_accel_mps2": np.zeros(n),
+            "pred_accel_mps2": np.zeros(n)}
+    cols["no_comm"][n // 2] = True
+    keep, why = clean_rows(cols, threshold=0.5, dt_s=0.01, sustained=0.1, quarantine_pct=100)
+    assert keep.shape == (n,)
+    lo, hi = max(0, n // 2 - 500), min(n, n // 2 + 501)
+    assert not keep[lo:hi].any() and keep[:lo].all() and keep[hi:].all()

@@ -27,8 +27,12 @@ DEFAULT_STORE = Path("fleet-store")
 
 def _fleet(db: str | None, store: Path, recover: bool = False) -> Any:
     from raccon.fleet.service import Fleet
+    from raccon.fleet.store import StoreMismatch
 
-    return Fleet(db, store, recover=recover)
+    try:
+        return Fleet(db, store, recover=recover)
+    except StoreMismatch as err:
+        raise UserError(f"{err} (nothing was changed)") from None
 
 
 @fleet_app.command("serve")
@@ -49,8 +53,8 @@ def fleet_serve(
     fleet.max_batch_bytes = int(max_batch_mb * (1 << 20))
     rec = fleet.recovered
     if rec.get("tmp") or rec.get("orphan_logs"):
-        console.print(f"recovered the store: removed {rec['tmp']} temporary and "
-                      f"{rec['orphan_logs']} unacknowledged files")
+        console.print(f"recovered the store: removed {rec['tmp']} temporary files, moved "
+                      f"{rec['orphan_logs']} unacknowledged log files to {store}/orphans")
     console.print(f"fleet service on http://{host}:{port} (db {fleet.db.url}, store {store})")
     try:
         serve(fleet, host, port)

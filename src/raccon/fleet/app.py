@@ -30,7 +30,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 import raccon
 from raccon.fleet.db import ROLE_ADMIN, ROLE_VEHICLE, FleetDBError, Principal
-from raccon.fleet.service import BatchConflict, Fleet
+from raccon.fleet.service import BatchConflict, Fleet, StoreDamaged
 from raccon.fleet.validate import BatchInvalid
 
 _bearer = HTTPBearer(auto_error=False)
@@ -97,7 +97,10 @@ def create_app(fleet: Fleet) -> FastAPI:
 
     @app.get("/v1/models/latest")
     def latest() -> JSONResponse:
-        doc = fleet.latest_metadata()
+        try:
+            doc = fleet.latest_metadata()
+        except StoreDamaged as err:
+            raise HTTPException(503, str(err)) from None
         if doc is None:
             raise HTTPException(404, "no model version is published yet")
         return JSONResponse(doc)

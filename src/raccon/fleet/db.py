@@ -56,6 +56,11 @@ batches = sa.Table(
     sa.Column("path", sa.String(300), nullable=False),
     sa.Column("received_utc", sa.String(32), nullable=False),
 )
+fleet_meta = sa.Table(
+    "fleet_meta", metadata,
+    sa.Column("key", sa.String(64), primary_key=True),
+    sa.Column("value", sa.String(200), nullable=False),
+)
 versions = sa.Table(
     "versions", metadata,
     sa.Column("version", sa.Integer, primary_key=True, autoincrement=False),
@@ -157,6 +162,24 @@ class FleetDB:
     def _tx(self) -> Iterator[Connection]:
         with self.engine.begin() as conn:
             yield conn
+
+    # ---------------------------------------------------------------- fleet facts
+    def get_meta(self, key: str) -> str | None:
+        with self.engine.connect() as conn:
+            row = conn.execute(sa.select(fleet_meta.c.value)
+                               .where(fleet_meta.c.key == key)).first()
+        return None if row is None else str(row[0])
+
+    def claim_meta(self, key: str, value: str) -> str:
+        """Set ``key`` unless it is set; returns the value now stored (first writer wins)."""
+        try:
+            with self._tx() as conn:
+                conn.execute(fleet_meta.insert().values(key=key, value=value))
+        except sa.exc.IntegrityError:
+            pass
+        got = self.get_meta(key)
+        assert got is not None
+        return got
 
     # ---------------------------------------------------------------- principals
     def add_principal(self, pid: str, role: str = ROLE_VEHICLE,

@@ -91,6 +91,15 @@ class RetrainReport:
         return dict(self.__dict__)
 
 
+def dilate(mask: np.ndarray, w: int) -> np.ndarray:
+    """Rows within ``w`` rows of a true row (same length as ``mask``, whatever ``w``)."""
+    c = np.concatenate([[0], np.cumsum(mask.astype(np.int64))])
+    n = len(mask)
+    i = np.arange(n)
+    lo, hi = np.clip(i - w, 0, n), np.clip(i + w + 1, 0, n)
+    return (c[hi] - c[lo]) > 0
+
+
 def rolling_mean(x: np.ndarray, steps: int) -> np.ndarray:
     """Centred moving average over ``steps`` rows (off board, the future may be used)."""
     steps = max(1, min(steps, len(x)))
@@ -140,8 +149,7 @@ def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float
     bad = suspect | screened | drift
     w = int(round(guard_s / dt_s))
     if bad.any() and w > 0:  # dilate: every row within guard_s of a bad row
-        kernel = np.ones(2 * w + 1)
-        near = np.convolve(bad.astype(float), kernel, mode="same") > 0
+        near = dilate(bad, w)
     else:
         near = bad
     keep = ~near

@@ -14,6 +14,7 @@ import hashlib
 import json
 import os
 import shutil
+import uuid
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from pathlib import Path
@@ -21,7 +22,7 @@ from typing import Any
 
 from raccon.fleet import signing
 from raccon.fleet.db import BatchRecord, FleetDB, FleetDBError, _iso, check_id, utc_now
-from raccon.fleet.store import FileStore, StoreBusy, fsync_dir
+from raccon.fleet.store import FileStore, StoreBusy, StoreMismatch, fsync_dir, write_durably
 from raccon.fleet.validate import MAX_BATCH_BYTES, BatchInfo, validate_batch
 from raccon.onboard.bundle import BundleError, load_bundle
 
@@ -29,8 +30,16 @@ DEFAULT_DB = "sqlite:///fleet-store/fleet.db"
 DEFAULT_STORE = Path("fleet-store")
 
 
+METADATA_FILE = "metadata.json"
+STORE_ID_FILE = ".store-id"
+
+
 class BatchConflict(ValueError):
     """A batch id already stored with other content."""
+
+
+class StoreDamaged(RuntimeError):
+    """A recorded file of the store is missing or unreadable (the operator must look)."""
 
 
 @dataclass(frozen=True)
@@ -50,12 +59,45 @@ class Fleet:
                  max_batch_bytes: int = MAX_BATCH_BYTES) -> None:
         self.store = FileStore(Path(store))
         self.db = FleetDB(db_url or default_db_url(Path(store)))
+        try:
+            self.store_id = self._bind()
+        except BaseException:
+            self.db.close()
+            raise
         self.max_batch_bytes = max_batch_bytes
         self.recovered: dict[str, int] = {}
         self._lock = None
         if recover:  # the serving process: own the store, then clean what a crash left
             self._lock = self.store.lock()
-            self.recovered = self.store.recover(self.db.batch_paths())
+            try:
+                self.recovered = self.store.recover(self.db.batch_paths())
+            except BaseException:
+                self.close()
+                raise
+
+    def _bind(self) -> str:
+        """The store and the database name each other (one random id in ``STORE/.store-id``
+        and in the database): opening a store with another fleet's database, a forgotten or
+        mistyped ``--db``, is refused before anything is changed."""
+        path = self.store.root / STORE_ID_FILE
+        mine = path.read_text().strip() if path.is_file() else None
+        theirs = self.db.get_meta("store_id")
+        if mine is None and theirs is None:  # a new fleet
+            claimed = self.db.claim_meta("store_id", str(uuid.uuid4()))
+            write_durably(path, claimed.encode(), self.store.tmp)
+            return claimed
+        if mine == theirs:
+            assert mine is not None
+            return mine
+        if mine is None:
+            raise StoreMismatch(f"database {self.db.url} belongs to the store with id "
+                                f"{theirs}, and {self.store.root} is not it (no {STORE_ID_FILE})")
+        if theirs is None:
+            raise StoreMismatch(f"store {self.store.root} (id {mine}) belongs to another "
+                                f"database than {self.db.url}, which is new: pass the --db it "
+                                "was created with")
+        raise StoreMismatch(f"store {self.store.root} has id {mine} but database {self.db.url} "
+                            f"belongs to store {theirs}")
 
     def close(self) -> None:
         self.db.close()
@@ -97,18 +139,22 @@ class Fleet:
         latest = self.db.latest_version()
         if latest is None:
             return None
-        doc: dict[str, Any] = json.loads(
-            (self.store.model_dir(latest["version"]) / "metadata.json").read_text())
+        path = self.store.model_dir(latest["version"]) / METADATA_FILE
+        try:
+            doc: dict[str, Any] = json.loads(path.read_text())
+        except (OSError, ValueError) as err:
+            raise StoreDamaged(f"version {latest['version']}'s metadata is unreadable: "
+                               f"{err}") from None
         return doc
 
     def model_file(self, version: int, name: str) -> Path | None:
         """A published file, or ``None`` (unknown version, or a name not in its metadata)."""
         d = self.store.model_dir(version)
-        meta = d / "metadata.json"
+        meta = d / METADATA_FILE
         if not meta.is_file():
             return None
         files = json.loads(meta.read_text())["signed"]["files"]
-        if name == "metadata.json":
+        if name == METADATA_FILE:
             return meta
         if name not in files:
             return None
@@ -143,20 +189,25 @@ class Fleet:
                         source: str | None, report: dict[str, Any] | None) -> int:
         files: dict[str, Path] = {}
         for p in sorted(Path(bundle_dir).iterdir()):
-            if p.is_file() and not p.name.startswith("."):
+            # a version directory republished (a known-good rollback) holds the old signed
+            # metadata: never a bundle file, and a name vehicles refuse
+            if p.is_file() and not p.name.startswith(".") and p.name != METADATA_FILE:
                 shutil.copyfile(p, staging / p.name)
                 files[p.name] = staging / p.name
         signed = signing.build_targets(version, files, model_version=model_version,
                                        created=created, expires=expires,
                                        extra={"source": source or str(Path(bundle_dir))})
         doc = signing.sign_metadata(signed, key)
-        (staging / "metadata.json").write_text(json.dumps(doc, indent=1, sort_keys=True))
+        # what vehicles will check, checked before anything is recorded
+        signing.verify_metadata(doc, key.public_key(), created)
+        (staging / METADATA_FILE).write_text(json.dumps(doc, indent=1, sort_keys=True))
         for p in staging.iterdir():
             fd = os.open(p, os.O_RDONLY)
             try:
                 os.fsync(fd)
             finally:
                 os.close(fd)
+        fsync_dir(staging)
         final = self.store.model_dir(version)
         if final.exists():  # left by a publish that crashed before recording it
             shutil.rmtree(final)
@@ -186,5 +237,5 @@ class Fleet:
                 "latest_version": None if latest is None else latest["version"]}
 
 
-__all__ = ["BatchConflict", "DEFAULT_DB", "DEFAULT_STORE", "Fleet", "StoreBusy", "StoreResult",
-           "check_id", "default_db_url"]
+__all__ = ["BatchConflict", "DEFAULT_DB", "DEFAULT_STORE", "Fleet", "StoreBusy", "StoreMismatch",
+           "StoreResult", "check_id", "default_db_url"]

@@ -13,7 +13,8 @@ Durability: a file is written under ``tmp/``, flushed and fsynced, renamed into 
 on POSIX), and the directory fsynced, before the database row that makes it visible is
 committed; the upload is acknowledged only after that commit. A crash can therefore leave a
 temporary file (removed by :meth:`FileStore.recover` at start-up) or a complete log file with
-no row (an unacknowledged upload the vehicle will send again; recovery removes it too), but never
+no row (an unacknowledged upload the vehicle will send again; recovery moves it to
+``orphans/``), but never
 an acknowledged batch without its file, nor a half-written file under ``logs/``. Directories
 created for a write are fsynced into their parents too (the first batch of a vehicle or a day
 survives a power loss). A log file's name carries the first 16 hex digits of its SHA-256, so
@@ -45,6 +46,10 @@ class StoreBusy(RuntimeError):
     """Another server process holds the store."""
 
 
+class StoreMismatch(RuntimeError):
+    """The database does not describe this store (a wrong ``--db`` or ``--store``)."""
+
+
 def fsync_dir(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -74,14 +79,18 @@ def write_durably(final: Path, data: bytes, tmp_dir: Path) -> None:
     tmp = tmp_dir / f"{uuid.uuid4().hex}.part"
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o640)
     try:
-        view = memoryview(data)
-        while view:
-            n = os.write(fd, view)
-            view = view[n:]
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    os.replace(tmp, final)
+        try:
+            view = memoryview(data)
+            while view:
+                n = os.write(fd, view)
+                view = view[n:]
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, final)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a full disk or a bad name leaves nothing behind
+        raise
     fsync_dir(final.parent)
 
 
@@ -93,6 +102,7 @@ class FileStore:
         self.logs = self.root / "logs"
         self.models = self.root / "models"
         self.tmp = self.root / "tmp"
+        self.orphans = self.root / "orphans"
         for d in (self.logs, self.models, self.tmp):
             d.mkdir(parents=True, exist_ok=True)
 
@@ -137,7 +147,9 @@ class FileStore:
         return d
 
     def recover(self, known_logs: set[str], now: float | None = None) -> dict[str, int]:
-        """Remove what a crash can leave: temporary files, and log files no row refers to.
+        """Clean what a crash can leave: temporary files, and log files no row refers to
+        (moved to ``STORE/orphans/``, never deleted). The caller has checked that the database
+        is this store's (:class:`raccon.fleet.service.Fleet` binds them by id).
 
         Upload temporaries (``*.part``) are the dead server's own and always go; model
         staging and retraining directories may belong to a ``raccon fleet publish`` or
@@ -154,14 +166,13 @@ class FileStore:
             else:
                 p.unlink(missing_ok=True)
             removed_tmp += 1
-        orphans = 0
-        for p in self.logs.rglob("*"):
-            if p.is_file():
-                rel = p.relative_to(self.root).as_posix()
-                if rel not in known_logs:
-                    p.unlink()
-                    orphans += 1
-        return {"tmp": removed_tmp, "orphan_logs": orphans}
+        files = [p for p in self.logs.rglob("*") if p.is_file()]
+        unknown = [p for p in files if p.relative_to(self.root).as_posix() not in known_logs]
+        for p in unknown:  # set aside, never deleted: the vehicle will send the batch again
+            dest = self.orphans / p.relative_to(self.logs)
+            make_dirs_durably(dest.parent)
+            os.replace(p, dest)
+        return {"tmp": removed_tmp, "orphan_logs": len(unknown)}
 
     def partial_files(self) -> list[Path]:
         """Files under ``logs/`` that are not complete Parquet files (should always be none)."""

@@ -43,6 +43,8 @@ RANGES: dict[str, tuple[float, float]] = {
     "choice": (0, 4),
     "applied_accel_mps2": (-30.0, 30.0),
 }
+#: plausible years of a batch's start
+START_RANGE = (2000, 2200)
 #: the control step must be within this range (s)
 DT_RANGE = (1e-3, 1.0)
 REQUIRED_META = ("raccon.batch_id", "raccon.vehicle_id", "raccon.env", "raccon.start_utc",
@@ -65,14 +67,27 @@ class BatchInfo:
     flagged_rows: int
 
 
+def is_canonical_uuid(value: str) -> bool:
+    """``value`` is a UUID written the one way ``str(uuid.UUID(...))`` writes it (so that one
+    batch cannot be stored under several spellings of its id)."""
+    try:
+        return len(value) == 36 and str(uuid.UUID(value)) == value
+    except ValueError:
+        return False
+
+
 def parse_start(value: str) -> datetime:
     try:
         t = datetime.fromisoformat(value)
-    except ValueError:
+        if t.tzinfo is None:
+            raise BatchInvalid(f"raccon.start_utc {value!r} has no time zone (UTC expected)")
+        t = t.astimezone(UTC)
+    except (ValueError, OverflowError):
         raise BatchInvalid(f"raccon.start_utc {value!r} is not an ISO 8601 time") from None
-    if t.tzinfo is None:
-        raise BatchInvalid(f"raccon.start_utc {value!r} has no time zone (UTC expected)")
-    return t.astimezone(UTC)
+    if not START_RANGE[0] <= t.year <= START_RANGE[1]:
+        raise BatchInvalid(f"raccon.start_utc {value!r} is outside the years "
+                           f"{START_RANGE[0]}-{START_RANGE[1]}")
+    return t
 
 
 def validate_batch(data: bytes, vehicle_id: str, batch_id: str,
@@ -80,10 +95,9 @@ def validate_batch(data: bytes, vehicle_id: str, batch_id: str,
     """Check an upload of ``vehicle_id`` under ``batch_id``; returns what the service records."""
     if len(data) > max_bytes:
         raise BatchInvalid(f"batch is {len(data)} bytes, over the limit of {max_bytes}")
-    try:
-        uuid.UUID(batch_id)
-    except ValueError:
-        raise BatchInvalid(f"batch id {batch_id!r} is not a UUID") from None
+    if not is_canonical_uuid(batch_id):
+        raise BatchInvalid(f"batch id {batch_id[:80]!r} is not a UUID in canonical form "
+                           "(36 lowercase characters, as str(uuid.uuid4()) writes it)")
     if len(data) < 12 or data[:4] != b"PAR1" or data[-4:] != b"PAR1":
         raise BatchInvalid("not a Parquet file (missing PAR1 magic bytes: truncated or "
                            "another format)")

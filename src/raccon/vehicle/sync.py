@@ -113,7 +113,7 @@ def sync(server: str, trust_key: Path, models_dir: Path, *,
         raw = _fetch(http, f"{base}/v1/models/latest", max_metadata_bytes, "metadata")
         try:
             doc = json.loads(raw)
-        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as err:
+        except (ValueError, RecursionError) as err:  # bad JSON, bad UTF-8, huge integers
             raise SyncError(f"metadata from {base}/v1/models/latest is not JSON: {err}") from None
         try:
             signed = verify_metadata(doc, trusted, (now or _utc_now)())
