@@ -22,17 +22,22 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from raccon.attacks.spec import builtin_campaign
 from raccon.data.dataset import build_dataset
 from raccon.evaluation.evaluate import evaluate, resolve_suites
 from raccon.fleet import signing
-from raccon.fleet.retrain import VEHICLE_CAP, build_candidate, clean_rows, sustained_thresholds
+from raccon.fleet.retrain import (
+    VEHICLE_CAP,
+    build_candidate,
+    screen_fleet,
+    sustained_thresholds,
+)
 from raccon.fleet.service import Fleet
 from raccon.onboard.bundle import load_bundle
 from raccon.training.train import dataset_features, train_bundle
 from raccon.vehicle.drive import drive
+from raccon.world.config import WorldConfig
 from raccon.world.environments import parse_env_list
 
 ENVS = "highway-day-clear,city-day-clear,suburban-night-rainy"
@@ -57,7 +62,6 @@ def main() -> None:
         fleet = Fleet(None, root / "store")
         fleet.publish(v1, key)
         bundle = load_bundle(v1)
-        thr = bundle.thresholds(str(bundle.meta["default_predictor"]))
         truth: dict[str, np.ndarray] = {}
         for i, env in enumerate(envs):
             for kind, camp in (("benign", None), ("cl", builtin_campaign("closed-loop")),
@@ -69,25 +73,20 @@ def main() -> None:
                 for p in res.batches:
                     fleet.store_batch(vid, p.stem, p.read_bytes())
                     truth[p.stem] = res.forgery_mps2[p.name] > FORGED_MPS2
-        # how many attacked rows each policy would train on (per-row ground truth)
-        dt = 0.01
-        logs = []
-        for rec in fleet.db.list_batches():
-            t = pq.read_table(fleet.store.root / rec.path)
-            logs.append((rec, {c: t[c].to_numpy(zero_copy_only=False) for c in t.column_names}))
-        sustained = sustained_thresholds(bundle, dataset_features(root / "data"), dt)
+        # how many attacked rows each screening would train on (per-row ground truth)
+        world = WorldConfig.model_validate(bundle.meta["world"])
+        sustained = sustained_thresholds(bundle, dataset_features(root / "data"), world.dt_s)
         for q, sus in ((100.0, None), (2.0, None), (100.0, sustained), (2.0, sustained)):
             tot = {"rows": 0, "attacked": 0, "kept": 0, "kept_attacked": 0, "benign_kept": 0,
                    "benign": 0}
-            for rec, cols in logs:
-                keep, _ = clean_rows(cols, thr.get(rec.env), dt, quarantine_pct=q,
-                                     sustained=None if sus is None else sus.get(rec.env))
-                att = truth[rec.batch_id]
+            for trip in screen_fleet(fleet, bundle, world, quarantine_pct=q, sustained=sus):
+                att = np.concatenate([truth[b] for b in trip.batch_ids])
+                keep = trip.keep
                 tot["rows"] += len(keep)
                 tot["attacked"] += int(att.sum())
                 tot["kept"] += int(keep.sum())
                 tot["kept_attacked"] += int((keep & att).sum())
-                if rec.vehicle_id.endswith("-benign"):
+                if trip.vehicle_id.endswith("-benign"):
                     tot["benign"] += len(keep)
                     tot["benign_kept"] += int(keep.sum())
             if q == 100.0 and sus is None:

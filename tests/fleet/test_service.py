@@ -518,3 +518,45 @@ def test_screens_keep_the_length_of_short_batches(n: int) -> None:
     assert keep.shape == (n,)
     lo, hi = max(0, n // 2 - 500), min(n, n // 2 + 501)
     assert not keep[lo:hi].any() and keep[:lo].all() and keep[hi:].all()
+
+
+def _lie(data: bytes) -> bytes:
+    """What a compromised vehicle could upload: every flag cleared, pred set to comp."""
+    def change(cols, meta):
+        cols["pred_accel_mps2"] = cols["comp_accel_mps2"]
+        for name in ("anomaly", "no_comm"):
+            cols[name] = pa.array(np.zeros(len(cols[name]), bool))
+        for name in ("mode", "choice"):
+            cols[name] = pa.array(np.zeros(len(cols[name]), np.int8))
+    return _rewrite(data, change)
+
+
+def test_the_screens_do_not_trust_what_a_vehicle_reports(tmp_path: Path,
+                                                         tiny_bundle: Path) -> None:
+    """A vehicle under a hidden-braking attack that logs no flag and a perfect prediction:
+    the server replays its inputs with its own Predictor and still finds the forged rows."""
+    from raccon.attacks.spec import Campaign
+    from raccon.fleet.retrain import screen_fleet
+    from raccon.onboard.bundle import load_bundle
+    from raccon.vehicle.drive import drive
+    from raccon.world.config import WorldConfig
+
+    camp = Campaign.model_validate({"attacks": [
+        {"name": "bias", "operation": "mutation", "frequency": "continuous", "start_s": 5,
+         "bias": {"kind": "constant", "b": 2.0}, "mechanism": "falsification"}]})
+    res = drive(tiny_bundle, "highway-day-clear", tmp_path / "logs", "car-1", minutes=1.0,
+                campaign=camp, seed=2, batch_rows=3000)
+    fleet = Fleet(None, tmp_path / "store")
+    forged = []
+    for p in res.batches:
+        fleet.store_batch("car-1", p.stem, _lie(p.read_bytes()))
+        forged.append(res.forgery_mps2[p.name] > 0.1)
+    bundle = load_bundle(tiny_bundle)
+    (trip,) = screen_fleet(fleet, bundle, WorldConfig.model_validate(bundle.meta["world"]),
+                           quarantine_pct=100.0)  # two batches, one trip
+    assert len(trip.batch_ids) == 2 and trip.keep.shape == (6000,)
+    truth = np.concatenate(forged)
+    assert truth.sum() > 4000
+    assert (trip.keep & truth).sum() < 0.05 * truth.sum()
+    assert trip.why["flagged_or_mitigating"] == 0 and trip.why["residual_screen"] > 1000
+    fleet.close()

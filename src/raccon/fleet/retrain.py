@@ -9,21 +9,28 @@ validation split, the fixed reference set that no upload can touch.
 Poisoning defences (an attacker who controls V2V messages, or a compromised vehicle, must not
 be able to teach the Predictor its bias):
 
+Screening is per trip (a vehicle's consecutive batches with continuous time), so that a
+guard reaches across batch boundaries, and its residuals are the server's own: the current
+version's Predictor on the features replayed from the logged inputs, never the prediction a
+vehicle reports (a compromised vehicle can log anything, but cannot make forged V2V values
+agree with its radar history).
+
 1. **Detector-clean rows only.** Rows the on-board Comparator flagged, rows without a fresh
    V2V message, rows in mitigation mode, and every row within ``guard_s`` seconds of one of
    them are excluded (an attack starts before it is detected and persists after).
-2. **Residual screens.** Rows whose logged residual ``|a_E^C - a_E^pred|`` exceeds the current
+2. **Residual screens.** Rows whose residual ``|a_E^C - a_E^pred|`` exceeds the current
    version's threshold for their environment are excluded too, even when the persistence
    rule did not raise a flag: sub-threshold-duration spikes are where a patient attacker
    hides. So are rows where the residual's centred 5 s average exceeds what benign driving
    gives on the reference set (per environment, 1.1 x its 99.9th percentile): off board the
    whole drive is known, and averaging brings out a small sustained bias that the on-board
    Comparator, which must decide within 50 ms, cannot see under the noise.
-3. **Quarantine.** A batch with more than ``quarantine_pct`` % (default 2) of its rows flagged
-   or in mitigation is an attacked trip: it is dropped whole, since the attack's undetected
-   rows are in it too (``bench/fleet_poisoning.py`` measures what each defence keeps out).
+3. **Quarantine.** A trip with more than ``quarantine_pct`` % (default 2) of its rows flagged,
+   in mitigation or above the threshold is an attacked trip: it is dropped whole, since the
+   attack's undetected rows are in it too (``bench/fleet_poisoning.py`` measures what each
+   defence keeps out).
 4. **Per-vehicle cap.** One vehicle contributes at most ``vehicle_cap`` x the base training
-   rows (whole batches, oldest first), so one compromised vehicle cannot dominate.
+   rows (whole trips, oldest first), so one compromised vehicle cannot dominate.
 5. **Validation and thresholds on the fixed reference set only.** Model selection, the
    thresholds and the gate use the base data set's ``val`` split; fleet rows only ever enter
    the ``train`` rows, so they cannot widen the thresholds.
@@ -42,7 +49,7 @@ import json
 import shutil
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -126,14 +133,16 @@ def sustained_thresholds(current: ModelBundle, feats: dict[str, EnvFeatures], dt
 def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float,
                guard_s: float = GUARD_S, screen: bool = True,
                quarantine_pct: float = QUARANTINE_PCT, sustained: float | None = None,
-               window_s: float = SUSTAINED_WINDOW_S) -> tuple[np.ndarray, dict[str, int]]:
+               window_s: float = SUSTAINED_WINDOW_S, residual: np.ndarray | None = None
+               ) -> tuple[np.ndarray, dict[str, int]]:
     """Mask of a batch's rows usable for training, and counts of why rows were dropped.
 
     Rows whose residual exceeds ``threshold``, or whose residual's centred ``window_s``
     average exceeds ``sustained`` in magnitude (a small bias: noise averages out, a bias does
     not), are dropped with their ``guard_s`` surroundings. A batch with more than
     ``quarantine_pct`` % of its rows flagged or mitigating is dropped whole (an attacked
-    trip: the attack's undetected rows are in it too). ``screen=False`` keeps every row (no
+    trip: the attack's undetected rows are in it too). ``residual`` is the signed residual to
+    screen (default: the logged ``comp - pred``). ``screen=False`` keeps every row (no
     defence: only for measuring what they buy)."""
     n = len(cols["anomaly"])
     if not screen:
@@ -142,7 +151,8 @@ def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float
                                   "kept": n}
     suspect = (cols["anomaly"].astype(bool) | cols["no_comm"].astype(bool)
                | (cols["mode"] != 0))
-    signed = cols[TARGET].astype(float) - cols["pred_accel_mps2"]
+    signed = (cols[TARGET].astype(float) - cols["pred_accel_mps2"] if residual is None
+              else np.asarray(residual, float))
     screened = np.abs(signed) > threshold if threshold is not None else np.zeros(n, bool)
     drift = (np.abs(rolling_mean(signed, int(round(window_s / dt_s)))) > sustained
              if sustained is not None else np.zeros(n, bool))
@@ -154,7 +164,7 @@ def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float
         near = bad
     keep = ~near
     quarantined = 0
-    if n and 100.0 * suspect.sum() / n > quarantine_pct:
+    if n and 100.0 * (suspect | screened).sum() / n > quarantine_pct:
         quarantined = int(keep.sum())
         keep = np.zeros(n, bool)
     return keep, {"flagged_or_mitigating": int(suspect.sum()), "residual_screen": int(
@@ -168,45 +178,107 @@ def _read_batch(fleet: Fleet, rec: BatchRecord) -> dict[str, np.ndarray]:
     return {c: t[c].to_numpy(zero_copy_only=False) for c in _LOG_COLUMNS}
 
 
+@dataclass
+class Trip:
+    """Consecutive batches of one vehicle in one environment with continuous time (one
+    drive), screened as a whole: an attack detected early in one batch has its undetected
+    start at the end of the batch before."""
+
+    vehicle_id: str
+    env: str
+    batch_ids: list[str]
+    keep: np.ndarray  # (rows,) usable for training
+    why: dict[str, int]
+    features: EnvFeatures  # warm-up dropped; split "train" where kept, else "guard"
+
+
+def _trips(fleet: Fleet, dt_s: float) -> list[tuple[list[BatchRecord], dict[str, np.ndarray]]]:
+    out: list[tuple[list[BatchRecord], dict[str, np.ndarray]]] = []
+    for rec in fleet.db.list_batches():  # ordered by vehicle, then start time
+        cols = _read_batch(fleet, rec)
+        if out:
+            recs, prev = out[-1]
+            if (recs[-1].vehicle_id == rec.vehicle_id and recs[-1].env == rec.env
+                    and abs(cols["time_s"][0] - prev["time_s"][-1] - dt_s) < 0.5 * dt_s):
+                recs.append(rec)
+                out[-1] = (recs, {c: np.concatenate([prev[c], cols[c]]) for c in prev})
+                continue
+        out.append(([rec], cols))
+    return out
+
+
+def screen_fleet(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
+                 guard_s: float = GUARD_S, screen: bool = True,
+                 quarantine_pct: float = QUARANTINE_PCT,
+                 sustained: dict[str, float] | None = None, chunk: int = 16) -> list[Trip]:
+    """Every stored trip, replayed through the feature pipeline and screened.
+
+    The residual screens use the server's own prediction, the current version's Predictor on
+    the features replayed from the logged inputs, not the ``pred_accel_mps2`` a vehicle
+    reports: a compromised vehicle can log anything, but not make its forged inputs agree
+    with the radar history. (The vehicle's own flags are used as well: an honest vehicle's
+    flags only remove more rows.)
+    """
+    sustained = sustained or {}
+    name = None if current is None else str(current.meta["default_predictor"])
+    thresholds = {} if current is None or name is None else current.thresholds(name)
+    groups = _trips(fleet, world.dt_s)
+    trips: list[Trip] = []
+    for lo in range(0, len(groups), chunk):
+        part = groups[lo:lo + chunk]
+        raws = [dict(cols, split=np.full(len(cols["time_s"]), "train")) for _, cols in part]
+        feats = drive_features(raws, [recs[0].env for recs, _ in part], world)
+        for (recs, cols), f in zip(part, feats, strict=True):
+            n, k0 = len(cols["time_s"]), len(cols["time_s"]) - len(f.y)
+            residual = None
+            if current is not None and name is not None:
+                residual = np.zeros(n)  # warm-up rows: no prediction (never trained on)
+                residual[k0:] = f.y - predicted_comp(current.models[name], f, name,
+                                                     current.target(name))
+            env = recs[0].env
+            keep, why = clean_rows(cols, thresholds.get(env), world.dt_s, guard_s, screen,
+                                   quarantine_pct, sustained.get(env), residual=residual)
+            trips.append(Trip(recs[0].vehicle_id, env, [r.batch_id for r in recs], keep, why,
+                              replace(f, split=np.where(keep[k0:], "train", "guard"))))
+    return trips
+
+
 def fleet_drives(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
                  base_train_rows: int, guard_s: float = GUARD_S,
                  vehicle_cap: float = VEHICLE_CAP, screen: bool = True,
                  quarantine_pct: float = QUARANTINE_PCT,
                  sustained: dict[str, float] | None = None
                  ) -> tuple[list[EnvFeatures], dict[str, Any]]:
-    """The stored batches as training drives (rows outside the defences marked ``guard``)."""
-    sustained = sustained or {}
-    predictor = None if current is None else str(current.meta["default_predictor"])
-    thresholds = {} if current is None or predictor is None else current.thresholds(predictor)
+    """The stored trips as training drives (rows outside the defences marked ``guard``),
+    at most ``vehicle_cap`` x ``base_train_rows`` kept rows per vehicle (whole trips,
+    oldest first)."""
     cap = int(vehicle_cap * base_train_rows)
-    raws: list[dict[str, np.ndarray]] = []
-    envs: list[str] = []
-    used: list[str] = []
     per_vehicle: dict[str, int] = {}
     counts = {"flagged_or_mitigating": 0, "residual_screen": 0, "sustained_screen": 0,
-              "guard": 0, "quarantined": 0, "kept": 0, "over_vehicle_cap": 0, "batches": 0}
-    for rec in fleet.db.list_batches():  # ordered by vehicle, then start time
-        cols = _read_batch(fleet, rec)
-        keep, why = clean_rows(cols, thresholds.get(rec.env), world.dt_s, guard_s, screen,
-                               quarantine_pct, sustained.get(rec.env))
-        have = per_vehicle.get(rec.vehicle_id, 0)
-        if have + int(keep.sum()) > cap:
-            counts["over_vehicle_cap"] += int(keep.sum())
+              "guard": 0, "quarantined": 0, "kept": 0, "over_vehicle_cap": 0, "batches": 0,
+              "trips": 0}
+    feats: list[EnvFeatures] = []
+    used: list[str] = []
+    for trip in screen_fleet(fleet, current, world, guard_s, screen, quarantine_pct,
+                             sustained):
+        kept = int(trip.keep.sum())
+        have = per_vehicle.get(trip.vehicle_id, 0)
+        if have + kept > cap:
+            counts["over_vehicle_cap"] += kept
             continue
-        per_vehicle[rec.vehicle_id] = have + int(keep.sum())
-        for k in why:
-            counts[k] += why[k]
-        counts["batches"] += 1
-        cols["split"] = np.where(keep, "train", "guard")
-        raws.append(cols)
-        envs.append(rec.env)
-        used.append(rec.batch_id)
-    feats = drive_features(raws, envs, world)
+        per_vehicle[trip.vehicle_id] = have + kept
+        for k, v in trip.why.items():
+            counts[k] += v
+        counts["batches"] += len(trip.batch_ids)
+        counts["trips"] += 1
+        feats.append(trip.features)
+        used.extend(trip.batch_ids)
     return feats, {"batches_used": used, "rows": counts, "rows_per_vehicle": per_vehicle,
                    "guard_s": guard_s, "vehicle_cap": vehicle_cap, "screen": screen,
-                   "quarantine_pct": quarantine_pct, "sustained_thresholds": sustained,
+                   "quarantine_pct": quarantine_pct, "sustained_thresholds": sustained or {},
                    "sustained_window_s": SUSTAINED_WINDOW_S,
-                   "residual_screen": "current version's thresholds" if thresholds else "none"}
+                   "residual": "server-side, current version" if current is not None
+                   else "none (no current version)"}
 
 
 def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures],
