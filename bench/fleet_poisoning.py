@@ -76,7 +76,8 @@ def main() -> None:
         # how many attacked rows each screening would train on (per-row ground truth)
         world = WorldConfig.model_validate(bundle.meta["world"])
         sustained = sustained_thresholds(bundle, dataset_features(root / "data"), world.dt_s)
-        for q, sus in ((100.0, None), (2.0, None), (100.0, sustained), (2.0, sustained)):
+        for q, sus in ((100.0, None), (2.0, None), (100.0, sustained), (5.0, sustained),
+                       (2.0, sustained)):
             tot = {"rows": 0, "attacked": 0, "kept": 0, "kept_attacked": 0, "benign_kept": 0,
                    "benign": 0}
             for trip in screen_fleet(fleet, bundle, world, quarantine_pct=q, sustained=sus):

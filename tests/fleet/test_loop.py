@@ -162,3 +162,64 @@ def test_upload_resumes_after_the_server_was_unreachable(tmp_path: Path) -> None
         rep = upload(srv.url, token, logs)
     assert rep.error is None and sorted(rep.sent) == sorted(ids)
     assert not list(logs.glob("*.parquet")) and len(list((logs / "sent").iterdir())) == 4
+
+
+def _self_signed(tmp_path: Path) -> tuple[Path, Path]:
+    """A certificate for 127.0.0.1 (its own CA), made with ``cryptography``."""
+    import datetime as dt
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "raccon-test")])
+    now = dt.datetime.now(dt.UTC)
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name)
+            .public_key(key.public_key()).serial_number(1)
+            .not_valid_before(now - dt.timedelta(minutes=5))
+            .not_valid_after(now + dt.timedelta(days=1))
+            .add_extension(x509.SubjectAlternativeName(
+                [x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]), critical=False)
+            .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+            .sign(key, hashes.SHA256()))
+    cert_path, key_path = tmp_path / "cert.pem", tmp_path / "key.pem"
+    cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    key_path.write_bytes(key.private_bytes(serialization.Encoding.PEM,
+                                           serialization.PrivateFormat.PKCS8,
+                                           serialization.NoEncryption()))
+    return cert_path, key_path
+
+
+def test_https_upload_and_sync_and_unreadable_batches_set_aside(
+        tmp_path: Path, tiny_bundle: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from raccon.fleet.local import synthetic_batch
+
+    cert, key = _self_signed(tmp_path)
+    store, keys = tmp_path / "store", tmp_path / "keys"
+    assert main(["fleet", "keygen", "--out", str(keys)]) == 0
+    assert main(["fleet", "publish", "--model", str(tiny_bundle), "--key",
+                 str(keys / "signing.key"), "--store", str(store)]) == 0
+    token = _token(capsys, "fleet", "add-vehicle", "car-1", "--store", str(store))
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    bid, data = synthetic_batch("car-1")
+    (logs / f"{bid}.parquet").write_bytes(data)
+    (logs / "0f0f0f0f-0000-4000-8000-000000000000.parquet").write_bytes(data[:100])  # cut
+    with LocalServer(store, tls=(cert, key)) as srv:
+        assert srv.url.startswith("https://")
+        # without the fleet's CA the certificate is not trusted: nothing is sent
+        assert main(["vehicle", "upload", "--server", srv.url, "--token", token,
+                     "--logs", str(logs)]) == 2
+        assert (logs / f"{bid}.parquet").exists()
+        assert main(["vehicle", "upload", "--server", srv.url, "--token", token,
+                     "--logs", str(logs), "--ca-cert", str(cert)]) == 0
+        assert (logs / "sent" / f"{bid}.parquet").exists()
+        assert (logs / "rejected" / "0f0f0f0f-0000-4000-8000-000000000000.reason.txt"
+                ).read_text().startswith("unreadable")
+        assert main(["vehicle", "sync", "--server", srv.url, "--trust-key",
+                     str(keys / "signing.pub"), "--models", str(tmp_path / "m"),
+                     "--ca-cert", str(cert)]) == 0
+        assert installed_version(tmp_path / "m") == 1

@@ -23,6 +23,8 @@ DbOpt = Annotated[str | None, typer.Option(
                  "postgresql://USER@HOST:PORT/DB")]
 StoreOpt = Annotated[Path, typer.Option("--store", help="file store directory")]
 DEFAULT_STORE = Path("fleet-store")
+CaOpt = Annotated[Path | None, typer.Option(
+    "--ca-cert", help="CA certificate of an HTTPS fleet server (default: the system's)")]
 
 
 def _fleet(db: str | None, store: Path, recover: bool = False) -> Any:
@@ -41,8 +43,21 @@ def fleet_serve(
     host: Annotated[str, typer.Option("--host")] = "127.0.0.1",
     port: Annotated[int, typer.Option("--port", min=1, max=65535)] = 8750,
     max_batch_mb: Annotated[float, typer.Option("--max-batch-mb", min=0.01)] = 8.0,
+    max_uploads: Annotated[int, typer.Option(
+        "--max-uploads", min=1, help="upload bodies held at once")] = 16,
+    tls_cert: Annotated[Path | None, typer.Option(
+        "--tls-cert", help="PEM certificate: serve HTTPS (with --tls-key)")] = None,
+    tls_key: Annotated[Path | None, typer.Option("--tls-key", help="PEM private key")] = None,
 ) -> int:
-    """Serve the fleet API (OpenAPI schema at /docs and /openapi.json)."""
+    """Serve the fleet API (OpenAPI schema at /docs and /openapi.json).
+
+    Plain HTTP sends tokens in the clear: use it on loopback or behind a TLS proxy, or give
+    --tls-cert and --tls-key."""
+    if (tls_cert is None) != (tls_key is None):
+        raise UserError("--tls-cert and --tls-key go together")
+    for f in (tls_cert, tls_key):
+        if f is not None and not f.is_file():
+            raise UserError(f"no such file: {f}")
     from raccon.fleet.app import serve
     from raccon.fleet.store import StoreBusy
 
@@ -55,9 +70,11 @@ def fleet_serve(
     if rec.get("tmp") or rec.get("orphan_logs"):
         console.print(f"recovered the store: removed {rec['tmp']} temporary files, moved "
                       f"{rec['orphan_logs']} unacknowledged log files to {store}/orphans")
-    console.print(f"fleet service on http://{host}:{port} (db {fleet.db.url}, store {store})")
+    scheme = "https" if tls_cert else "http"
+    console.print(f"fleet service on {scheme}://{host}:{port} (db {fleet.db.url}, store {store})")
     try:
-        serve(fleet, host, port)
+        serve(fleet, host, port, ssl_certfile=str(tls_cert) if tls_cert else None,
+              ssl_keyfile=str(tls_key) if tls_key else None, max_uploads=max_uploads)
     finally:
         fleet.close()
     return 0
@@ -246,12 +263,13 @@ def vehicle_upload(
     server: Annotated[str, typer.Option("--server", help="e.g. http://127.0.0.1:8750")],
     token: Annotated[str, typer.Option("--token", envvar="RACCON_TOKEN")],
     logs: Annotated[Path, typer.Option("--logs")],
+    ca_cert: CaOpt = None,
 ) -> int:
     """Send pending batches; each is marked sent only once the service acknowledges it."""
     from raccon.vehicle.upload import UploadError, upload
 
     try:
-        rep = upload(server, token, logs)
+        rep = upload(server, token, logs, ca_cert=ca_cert)
     except UploadError as err:
         raise UserError(str(err)) from None
     console.print(f"stored {len(rep.sent)}, already stored {len(rep.duplicate)}, rejected "
@@ -269,12 +287,13 @@ def vehicle_sync(
     server: Annotated[str, typer.Option("--server")],
     trust_key: Annotated[Path, typer.Option("--trust-key", help="the fleet's signing.pub")],
     models: Annotated[Path, typer.Option("--models", help="the vehicle's models directory")],
+    ca_cert: CaOpt = None,
 ) -> int:
     """Download, verify and atomically install the latest model version."""
     from raccon.vehicle.sync import SyncError, sync
 
     try:
-        res = sync(server, trust_key, models)
+        res = sync(server, trust_key, models, ca_cert=ca_cert)
     except SyncError as err:
         raise UserError(f"{err}; keeping the installed version") from None
     console.print(res.message, markup=False)

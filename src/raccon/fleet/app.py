@@ -21,6 +21,7 @@ tell a batch that will never be accepted from any other failure (which it retrie
 of the nested handlers at run time.)
 """
 
+import asyncio
 from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, HTTPException, Request
@@ -40,12 +41,17 @@ def refused(status: int, detail: str) -> JSONResponse:
     return JSONResponse({"detail": detail, "refused": True}, status_code=status)
 
 
-def create_app(fleet: Fleet) -> FastAPI:
-    """The API over one :class:`Fleet` (the caller owns and closes it)."""
+def create_app(fleet: Fleet, max_uploads: int = 16) -> FastAPI:
+    """The API over one :class:`Fleet` (the caller owns and closes it).
+
+    At most ``max_uploads`` upload bodies are held at once (the others wait their turn), so
+    memory stays below about ``2 x max_uploads x`` the batch size limit however many
+    clients send at once."""
     app = FastAPI(title="raccon fleet service", version=raccon.__version__,
                   description="Vehicles upload Data Collector logs and download signed "
                               "model bundles.")
     app.state.fleet = fleet
+    slots = asyncio.Semaphore(max_uploads)
 
     def principal(cred: Annotated[HTTPAuthorizationCredentials | None,
                                   Depends(_bearer)]) -> Principal:
@@ -77,20 +83,20 @@ def create_app(fleet: Fleet) -> FastAPI:
         declared = request.headers.get("content-length")
         if declared is not None and declared.isdigit() and int(declared) > cap:
             return refused(413, f"batch of {declared} bytes is over the limit of {cap}")
-        chunks: list[bytes] = []
-        size = 0
-        async for chunk in request.stream():
-            size += len(chunk)
-            if size > cap:
-                return refused(413, f"batch is over the limit of {cap} bytes")
-            chunks.append(chunk)
-        data = b"".join(chunks)
-        try:
-            res = await run_in_threadpool(fleet.store_batch, vehicle_id, batch_id, data)
-        except BatchInvalid as err:
-            return refused(422, f"invalid batch: {err}")
-        except BatchConflict as err:
-            return refused(409, str(err))
+        async with slots:
+            buf = bytearray()
+            async for chunk in request.stream():
+                if len(buf) + len(chunk) > cap:
+                    return refused(413, f"batch is over the limit of {cap} bytes")
+                buf += chunk
+            data = bytes(buf)
+            del buf
+            try:
+                res = await run_in_threadpool(fleet.store_batch, vehicle_id, batch_id, data)
+            except BatchInvalid as err:
+                return refused(422, f"invalid batch: {err}")
+            except BatchConflict as err:
+                return refused(409, str(err))
         body = {"status": res.status, "batch_id": batch_id, "rows": res.record.rows,
                 "sha256": res.record.sha256}
         return JSONResponse(body, status_code=201 if res.status == "stored" else 200)
@@ -145,9 +151,13 @@ def create_app(fleet: Fleet) -> FastAPI:
 
 
 def serve(fleet: Fleet, host: str = "127.0.0.1", port: int = 8750,
-          log_level: str = "warning") -> None:
-    """Run the API under uvicorn until interrupted."""
+          log_level: str = "warning", ssl_certfile: str | None = None,
+          ssl_keyfile: str | None = None, max_uploads: int = 16) -> None:
+    """Run the API under uvicorn until interrupted (HTTPS when given a certificate and key:
+    tokens travel in the clear otherwise, so serve plain HTTP on loopback or behind a TLS
+    proxy only)."""
     import uvicorn
 
-    uvicorn.run(create_app(fleet), host=host, port=port, log_level=log_level,
-                timeout_graceful_shutdown=5)
+    uvicorn.run(create_app(fleet, max_uploads), host=host, port=port, log_level=log_level,
+                timeout_graceful_shutdown=5, ssl_certfile=ssl_certfile,
+                ssl_keyfile=ssl_keyfile)

@@ -25,6 +25,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from raccon.onboard.collector import COLUMNS, DATA_COLLECTOR_SCHEMA, arrow_schema
+from raccon.vehicle.http import tls_context
 
 
 def free_port() -> int:
@@ -37,8 +38,10 @@ class LocalServer:
     """``raccon fleet serve`` in a child process (loopback only)."""
 
     def __init__(self, store: Path, db: str | None = None, port: int | None = None,
-                 extra_args: tuple[str, ...] = (), log: Path | None = None) -> None:
+                 extra_args: tuple[str, ...] = (), log: Path | None = None,
+                 tls: tuple[Path, Path] | None = None) -> None:
         self.store = Path(store)
+        self.tls = tls  # (certificate, key): serve HTTPS
         self.db = db
         self.port = port or free_port()
         self.extra_args = extra_args
@@ -47,7 +50,7 @@ class LocalServer:
 
     @property
     def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
+        return f"{'https' if self.tls else 'http'}://127.0.0.1:{self.port}"
 
     def start(self, timeout_s: float = 30.0) -> LocalServer:
         import httpx
@@ -56,6 +59,8 @@ class LocalServer:
                "--host", "127.0.0.1", "--port", str(self.port), *self.extra_args]
         if self.db:
             cmd += ["--db", self.db]
+        if self.tls:
+            cmd += ["--tls-cert", str(self.tls[0]), "--tls-key", str(self.tls[1])]
         self.log.parent.mkdir(parents=True, exist_ok=True)
         with open(self.log, "ab") as out:
             self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT,
@@ -66,7 +71,9 @@ class LocalServer:
                 raise RuntimeError(f"fleet server exited with {self.proc.returncode}: "
                                    f"{self.log.read_text()[-2000:]}")
             try:
-                if httpx.get(f"{self.url}/healthz", timeout=1.0).status_code == 200:
+                ctx = tls_context(self.tls[0] if self.tls else None)
+                if httpx.get(f"{self.url}/healthz", timeout=1.0,
+                             verify=ctx).status_code == 200:
                     return self
             except httpx.HTTPError:
                 pass

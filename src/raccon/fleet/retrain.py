@@ -25,10 +25,10 @@ agree with its radar history).
    gives on the reference set (per environment, 1.1 x its 99.9th percentile): off board the
    whole drive is known, and averaging brings out a small sustained bias that the on-board
    Comparator, which must decide within 50 ms, cannot see under the noise.
-3. **Quarantine.** A trip with more than ``quarantine_pct`` % (default 2) of its rows flagged,
-   in mitigation or above the threshold is an attacked trip: it is dropped whole, since the
-   attack's undetected rows are in it too (``bench/fleet_poisoning.py`` measures what each
-   defence keeps out).
+3. **Quarantine.** A trip with more than ``quarantine_pct`` % (default 2) of its rows flagged
+   by the vehicle or above the threshold on the server is an attacked trip: it is dropped
+   whole, since the attack's undetected rows are in it too (``bench/fleet_poisoning.py``
+   measures what each defence keeps out).
 4. **Per-vehicle cap.** One vehicle contributes at most ``vehicle_cap`` x the base training
    rows (whole trips, oldest first), so one compromised vehicle cannot dominate.
 5. **Validation and thresholds on the fixed reference set only.** Model selection, the
@@ -139,11 +139,11 @@ def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float
 
     Rows whose residual exceeds ``threshold``, or whose residual's centred ``window_s``
     average exceeds ``sustained`` in magnitude (a small bias: noise averages out, a bias does
-    not), are dropped with their ``guard_s`` surroundings. A batch with more than
-    ``quarantine_pct`` % of its rows flagged or mitigating is dropped whole (an attacked
-    trip: the attack's undetected rows are in it too). ``residual`` is the signed residual to
-    screen (default: the logged ``comp - pred``). ``screen=False`` keeps every row (no
-    defence: only for measuring what they buy)."""
+    not), are dropped with their ``guard_s`` surroundings. A trip with more than
+    ``quarantine_pct`` % of its rows flagged or above the threshold is dropped whole (an
+    attacked trip: the attack's undetected rows are in it too). ``residual`` is the signed
+    residual to screen (default: the logged ``comp - pred``). ``screen=False`` keeps every
+    row (no defence: only for measuring what they buy)."""
     n = len(cols["anomaly"])
     if not screen:
         return np.ones(n, bool), {"flagged_or_mitigating": 0, "residual_screen": 0,
@@ -164,7 +164,10 @@ def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float
         near = bad
     keep = ~near
     quarantined = 0
-    if n and 100.0 * (suspect | screened).sum() / n > quarantine_pct:
+    # an attacked trip: many detections (benign mitigation, with its hold after every flag,
+    # and message loss do not count: they would quarantine benign trips)
+    detected = cols["anomaly"].astype(bool) | screened
+    if n and 100.0 * detected.sum() / n > quarantine_pct:
         quarantined = int(keep.sum())
         keep = np.zeros(n, bool)
     return keep, {"flagged_or_mitigating": int(suspect.sum()), "residual_screen": int(

@@ -19,6 +19,7 @@ The collector keeps a preallocated buffer per vehicle (no allocation on the cont
 from __future__ import annotations
 
 import datetime as _dt
+import os
 import uuid
 from pathlib import Path
 
@@ -110,7 +111,10 @@ class DataCollector:
                     "raccon.schema_version": DATA_COLLECTOR_SCHEMA,
                 })
                 tmp = out_dir / f".{batch_id}.parquet.tmp"
-                pq.write_table(table, tmp)
+                with open(tmp, "wb") as f:  # durable before it is visible (a power loss)
+                    pq.write_table(table, f)
+                    f.flush()
+                    os.fsync(f.fileno())
                 final = out_dir / f"{batch_id}.parquet"
                 tmp.replace(final)
                 paths.append(final)

@@ -40,6 +40,7 @@ import httpx
 from raccon.fleet.signing import MetadataError, SigningError, load_public_key, verify_metadata
 from raccon.fleet.store import fsync_dir
 from raccon.onboard.bundle import BundleError, load_bundle
+from raccon.vehicle.http import client as http_client
 
 METADATA_FILE = "metadata.json"
 
@@ -94,7 +95,7 @@ def current_bundle_dir(models_dir: Path) -> Path:
 def sync(server: str, trust_key: Path, models_dir: Path, *,
          now: Callable[[], datetime] | None = None, client: httpx.Client | None = None,
          timeout_s: float = 30.0, max_metadata_bytes: int = 1 << 20,
-         max_file_bytes: int = 256 << 20) -> SyncResult:
+         max_file_bytes: int = 256 << 20, ca_cert: Path | None = None) -> SyncResult:
     """Bring ``models_dir`` to the server's latest signed version (see the module docstring).
 
     ``now`` is the clock for the expiry check (default: the system clock in UTC); ``client`` an
@@ -108,7 +109,7 @@ def sync(server: str, trust_key: Path, models_dir: Path, *,
     models_dir = Path(models_dir)
     base = server.rstrip("/")
     own = client is None
-    http = httpx.Client(timeout=timeout_s) if client is None else client
+    http = http_client(timeout_s, ca_cert) if client is None else client
     try:
         raw = _fetch(http, f"{base}/v1/models/latest", max_metadata_bytes, "metadata")
         try:

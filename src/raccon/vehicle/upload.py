@@ -5,7 +5,8 @@ A batch in ``logs_dir`` (``<batch_id>.parquet``) is pending until the service ac
 then it moves to ``logs_dir/sent/``. A batch the service refuses for good (``422`` invalid,
 ``409`` conflicting, ``413`` too large, with ``"refused": true`` in the body) moves to
 ``logs_dir/rejected/`` with the service's reason beside it, so nothing is deleted and it is
-not retried forever. A network error or a ``5xx`` is retried a few times with back-off, then
+not retried forever; so does a file that is no readable batch (a power loss can truncate the
+newest one). A network error or a ``5xx`` is retried a few times with back-off, then
 the upload stops and the batch stays pending: running the command again resumes where it
 stopped. Any other answer (``401``/``403``: a wrong or revoked token, another vehicle's logs)
 stops at once, the batch still pending.
@@ -20,7 +21,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
+import pyarrow as pa
 import pyarrow.parquet as pq
+
+from raccon.vehicle.http import client as http_client
 
 
 class UploadError(RuntimeError):
@@ -42,12 +46,14 @@ def pending_batches(logs_dir: Path) -> list[Path]:
     return sorted(files, key=lambda p: (p.stat().st_mtime_ns, p.name))
 
 
-def _vehicle_of(path: Path) -> str:
-    meta = pq.read_schema(path).metadata or {}
+def _vehicle_of(path: Path) -> str | None:
+    """The vehicle a batch file names, or ``None`` if it is no readable batch."""
+    try:
+        meta = pq.read_schema(path).metadata or {}
+    except (OSError, ValueError, pa.ArrowException):
+        return None
     vid = meta.get(b"raccon.vehicle_id")
-    if vid is None:
-        raise UploadError(f"{path} has no raccon.vehicle_id: not a Data Collector batch")
-    return vid.decode()
+    return None if vid is None else vid.decode("utf-8", "replace")
 
 
 def _move(path: Path, sub: str) -> Path:
@@ -60,20 +66,27 @@ def _move(path: Path, sub: str) -> Path:
 
 def upload(server: str, token: str, logs_dir: Path, *, client: httpx.Client | None = None,
            retries: int = 3, backoff_s: float = 0.5, timeout_s: float = 60.0,
-           sleep: Callable[[float], None] = time.sleep) -> UploadReport:
+           sleep: Callable[[float], None] = time.sleep,
+           ca_cert: Path | None = None) -> UploadReport:
     """Upload every pending batch; returns what happened to each (see the module docstring)."""
     logs_dir = Path(logs_dir)
     if not logs_dir.is_dir():
         raise UploadError(f"no logs directory {logs_dir}")
     report = UploadReport()
     own = client is None
-    http = client or httpx.Client(timeout=timeout_s)
+    http = client or http_client(timeout_s, ca_cert)
     base = server.rstrip("/")
     queue = pending_batches(logs_dir)
     try:
         for i, path in enumerate(queue):
             batch_id = path.stem
-            url = f"{base}/v1/vehicles/{_vehicle_of(path)}/batches/{batch_id}"
+            vehicle = _vehicle_of(path)
+            if vehicle is None:  # truncated by a power loss, or not a batch: set aside
+                why = "unreadable: not a complete Data Collector batch"
+                report.rejected[batch_id] = why
+                _move(path, "rejected").with_suffix(".reason.txt").write_text(why + "\n")
+                continue
+            url = f"{base}/v1/vehicles/{vehicle}/batches/{batch_id}"
             data = path.read_bytes()
             attempt = 0
             while True:
