@@ -185,7 +185,7 @@ def fleet_retrain(
                   f"mitigating, {rows.get('residual_screen', 0)} above the threshold, "
                   f"{rows.get('sustained_screen', 0)} with a sustained residual, "
                   f"{rows.get('guard', 0)} near them, {rows.get('quarantined', 0)} in "
-                  f"quarantined batches, {rows.get('over_vehicle_cap', 0)} over the "
+                  f"quarantined trips, {rows.get('over_vehicle_cap', 0)} over the "
                   "per-vehicle cap")
     console.print(rep.reason, markup=False)
     if rep.published:
