@@ -115,6 +115,11 @@ def test_same_batch_is_stored_once_and_conflicts_are_refused(tmp_path: Path) -> 
     with pytest.raises(BatchInvalid):
         fleet.store_batch("car-2", *synthetic_batch("car-1", seed=2))
     assert len(fleet.db.list_batches()) == 1
+    # another vehicle using the same batch id stores its own batch; car-1's is untouched
+    _, theirs = synthetic_batch("car-2", seed=3, batch_id=bid)
+    assert fleet.store_batch("car-2", bid, theirs).status == "stored"
+    assert fleet.store_batch("car-1", bid, data).status == "duplicate"
+    assert path.read_bytes() == data and len(fleet.db.list_batches()) == 2
     assert not list(fleet.store.tmp.iterdir())
     fleet.close()
 
@@ -137,7 +142,7 @@ def test_racing_uploads_of_one_id_keep_the_acknowledged_bytes(tmp_path: Path) ->
         with ThreadPoolExecutor(2) as pool:
             outcomes = sorted(pool.map(put, (a, b)))
         assert outcomes == ["conflict", "stored"]
-        rec = fleet.db.get_batch(bid)
+        rec = fleet.db.get_batch("car-1", bid)
         stored = (fleet.store.root / rec.path).read_bytes()
         assert hashlib.sha256(stored).hexdigest() == rec.sha256
     files = list((fleet.store.root / "logs").rglob("*.parquet"))

@@ -43,8 +43,9 @@ principals = sa.Table(
 )
 batches = sa.Table(
     "batches", metadata,
+    # a batch id is the vehicle's: keyed by (vehicle, id), so no vehicle can claim another's
+    sa.Column("vehicle_id", sa.String(64), primary_key=True),
     sa.Column("batch_id", sa.String(36), primary_key=True),
-    sa.Column("vehicle_id", sa.String(64), nullable=False, index=True),
     sa.Column("env", sa.String(64), nullable=False),
     sa.Column("day", sa.String(10), nullable=False),
     sa.Column("start_utc", sa.String(40), nullable=False),
@@ -228,9 +229,10 @@ class FleetDB:
         return [dict(r._mapping) for r in rows]
 
     # ---------------------------------------------------------------- batches
-    def get_batch(self, batch_id: str) -> BatchRecord | None:
+    def get_batch(self, vehicle_id: str, batch_id: str) -> BatchRecord | None:
         with self.engine.connect() as conn:
-            row = conn.execute(sa.select(batches).where(batches.c.batch_id == batch_id)).first()
+            row = conn.execute(sa.select(batches).where(
+                (batches.c.vehicle_id == vehicle_id) & (batches.c.batch_id == batch_id))).first()
         return None if row is None else BatchRecord(**row._mapping)
 
     def insert_batch(self, rec: BatchRecord) -> bool:

@@ -110,7 +110,7 @@ class Fleet:
                     now: datetime | None = None) -> StoreResult:
         """Validate and durably store one upload of ``vehicle_id`` (raises ``BatchInvalid``)."""
         digest = hashlib.sha256(data).hexdigest()
-        prior = self.db.get_batch(batch_id)
+        prior = self.db.get_batch(vehicle_id, batch_id)
         if prior is not None:
             return self._same(prior, vehicle_id, digest)
         info: BatchInfo = validate_batch(data, vehicle_id, batch_id, self.max_batch_bytes)
@@ -121,7 +121,7 @@ class Fleet:
                           rows=info.rows, flagged_rows=info.flagged_rows, bytes=len(data),
                           sha256=digest, path=rel, received_utc=_iso(now or utc_now()))
         if not self.db.insert_batch(rec):  # another request stored the same id meanwhile
-            prior = self.db.get_batch(batch_id)
+            prior = self.db.get_batch(vehicle_id, batch_id)
             assert prior is not None
             if prior.path != rel:  # other bytes: ours was never acknowledged, remove it
                 self.store.remove(rel)
@@ -130,7 +130,7 @@ class Fleet:
 
     @staticmethod
     def _same(prior: BatchRecord, vehicle_id: str, digest: str) -> StoreResult:
-        if prior.vehicle_id != vehicle_id or prior.sha256 != digest:
+        if prior.sha256 != digest:
             raise BatchConflict(f"batch {prior.batch_id} is already stored with other content")
         return StoreResult("duplicate", prior)
 
