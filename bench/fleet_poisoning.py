@@ -31,6 +31,7 @@ from raccon.fleet.retrain import (
     VEHICLE_CAP,
     build_candidate,
     screen_fleet,
+    signed_residuals,
     sustained_thresholds,
 )
 from raccon.fleet.service import Fleet
@@ -75,7 +76,8 @@ def main() -> None:
                     truth[p.stem] = res.forgery_mps2[p.name] > FORGED_MPS2
         # how many attacked rows each screening would train on (per-row ground truth)
         world = WorldConfig.model_validate(bundle.meta["world"])
-        sustained = sustained_thresholds(bundle, dataset_features(root / "data"), world.dt_s)
+        base = dataset_features(root / "data")
+        sustained = sustained_thresholds(signed_residuals(bundle, base), base, world.dt_s)
         for q, sus in ((100.0, None), (2.0, None), (100.0, sustained), (5.0, sustained),
                        (2.0, sustained)):
             tot = {"rows": 0, "attacked": 0, "kept": 0, "kept_attacked": 0, "benign_kept": 0,

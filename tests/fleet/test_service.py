@@ -120,6 +120,9 @@ def test_same_batch_is_stored_once_and_conflicts_are_refused(tmp_path: Path) -> 
     assert fleet.store_batch("car-2", bid, theirs).status == "stored"
     assert fleet.store_batch("car-1", bid, data).status == "duplicate"
     assert path.read_bytes() == data and len(fleet.db.list_batches()) == 2
+    stats = fleet.stats()
+    assert (stats["batches"], stats["rows"], stats["flagged_rows"]) == (2, 1200, 0)
+    assert stats["batches_per_vehicle"] == {"car-1": 1, "car-2": 1}
     assert not list(fleet.store.tmp.iterdir())
     fleet.close()
 

@@ -252,6 +252,15 @@ class FleetDB:
         with self.engine.connect() as conn:
             return [BatchRecord(**r._mapping) for r in conn.execute(q).all()]
 
+    def batch_totals(self) -> dict[str, dict[str, int]]:
+        """Per vehicle: batches, rows and flagged rows stored."""
+        q = (sa.select(batches.c.vehicle_id, sa.func.count(), sa.func.sum(batches.c.rows),
+                       sa.func.sum(batches.c.flagged_rows))
+             .group_by(batches.c.vehicle_id).order_by(batches.c.vehicle_id))
+        with self.engine.connect() as conn:
+            return {v: {"batches": int(n), "rows": int(r or 0), "flagged_rows": int(f or 0)}
+                    for v, n, r, f in conn.execute(q).all()}
+
     def batch_paths(self) -> set[str]:
         with self.engine.connect() as conn:
             return {r[0] for r in conn.execute(sa.select(batches.c.path)).all()}

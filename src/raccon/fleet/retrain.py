@@ -113,19 +113,25 @@ def rolling_mean(x: np.ndarray, steps: int) -> np.ndarray:
     return np.convolve(x, np.ones(steps) / steps, mode="same")
 
 
-def sustained_thresholds(current: ModelBundle, feats: dict[str, EnvFeatures], dt_s: float,
-                         window_s: float = SUSTAINED_WINDOW_S) -> dict[str, float]:
+def signed_residuals(bundle: ModelBundle,
+                     feats: dict[str, EnvFeatures]) -> dict[str, np.ndarray]:
+    """Per environment, ``a_E^C - a_E^pred`` of the bundle's default Predictor on every row."""
+    name = str(bundle.meta["default_predictor"])
+    model, target = bundle.models[name], bundle.target(name)
+    return {env: f.y - predicted_comp(model, f, name, target) for env, f in feats.items()}
+
+
+def sustained_thresholds(residuals: dict[str, np.ndarray], feats: dict[str, EnvFeatures],
+                         dt_s: float, window_s: float = SUSTAINED_WINDOW_S) -> dict[str, float]:
     """Per environment, 1.1 x the 99.9th percentile of ``|rolling mean of the signed
-    residual|`` over ``window_s`` on the reference ``val`` rows (benign), for the current
-    version's default Predictor."""
-    name = str(current.meta["default_predictor"])
+    residual|`` over ``window_s`` on the reference ``val`` rows (benign); ``residuals`` are
+    the current version's (:func:`signed_residuals`)."""
     out = {}
     for env, f in feats.items():
         val = f.split == "val"
         if not val.any():
             continue
-        signed = f.y - predicted_comp(current.models[name], f, name, current.target(name))
-        m = np.abs(rolling_mean(signed, int(round(window_s / dt_s))))[val]
+        m = np.abs(rolling_mean(residuals[env], int(round(window_s / dt_s))))[val]
         out[env] = SAFETY * float(np.percentile(m, 99.9))
     return out
 
@@ -285,17 +291,18 @@ def fleet_drives(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
 
 
 def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures],
-                     split: str = "val") -> dict[str, float]:
+                     split: str = "val",
+                     residuals: dict[str, np.ndarray] | None = None) -> dict[str, float]:
     """Mean MAE (m/s^2) and benign message FP (%) of a bundle's default Predictor on a split.
 
     The thresholds are calibrated on ``val`` (at most 0.5 % FP with a 1.1 margin), so the FP
     there is near zero by construction: the FP criterion of the gate catches a broken
     calibration, MAE is what mostly decides. ``test`` is reported beside it, for information.
+    ``residuals`` (:func:`signed_residuals` of the bundle) are computed when not given.
     """
-    name = str(bundle.meta["default_predictor"])
-    model = bundle.models[name]
-    target = bundle.target(name)
-    table = bundle.thresholds(name)
+    table = bundle.thresholds(str(bundle.meta["default_predictor"]))
+    if residuals is None:
+        residuals = signed_residuals(bundle, feats)
     errs, fps = [], []
     for env, f in feats.items():
         val = f.split == split
@@ -303,7 +310,7 @@ def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures],
             continue
         if env not in table:
             raise ValueError(f"bundle {bundle.version} has no threshold for {env}")
-        resid = np.abs(f.y - predicted_comp(model, f, name, target))
+        resid = np.abs(residuals[env])
         errs.append(resid[val])
         fp = thr_mod.message_fp_pct(resid, f.v2v_seq, table[env], bundle.persistence_steps,
                                     mask=val)
@@ -359,23 +366,31 @@ def build_candidate(fleet: Fleet, data_dir: Path, out_dir: Path, *, epochs: int 
     world = WorldConfig.model_validate(manifest["world"])
     cur_dir = fleet.current_bundle_dir()
     current = load_bundle(cur_dir) if cur_dir is not None else None
-    base = dataset_features(data_dir)
+    base = dataset_features(data_dir)  # once: screens, training and both scorings use it
     base_train = sum(int((f.split == "train").sum()) for f in base.values())
-    sustained = (sustained_thresholds(current, base, world.dt_s)
-                 if current is not None and screen else None)
+    cur_res = signed_residuals(current, base) if current is not None else None
+    sustained = (sustained_thresholds(cur_res, base, world.dt_s)
+                 if cur_res is not None and screen else None)
     extra, provenance = fleet_drives(fleet, current, world, base_train, guard_s, vehicle_cap,
                                      screen, quarantine_pct, sustained)
     path = train_bundle(data_dir, out_dir, epochs=epochs, seed=seed, progress=progress,
-                        extra_train=extra, provenance=provenance)
+                        extra_train=extra, provenance=provenance, feats=base)
     candidate = load_bundle(path)
+    cand_res = signed_residuals(candidate, base)
     has_test = any((f.split == "test").any() for f in base.values())
-    test = {"candidate": reference_scores(candidate, base, "test") if has_test else None,
-            "current": reference_scores(current, base, "test")
-            if has_test and current is not None else None}
-    return Candidate(path, candidate, current, reference_scores(candidate, base),
-                     reference_scores(current, base) if current is not None else None,
+
+    def scores(bundle: ModelBundle | None, res: dict[str, np.ndarray] | None,
+               split: str) -> dict[str, float] | None:
+        if bundle is None or (split == "test" and not has_test):
+            return None
+        return reference_scores(bundle, base, split, res)
+
+    cand_val = scores(candidate, cand_res, "val")
+    assert cand_val is not None
+    return Candidate(path, candidate, current, cand_val, scores(current, cur_res, "val"),
                      provenance, f"{data_dir} val split ({manifest['content_sha256'][:12]})",
-                     test)
+                     {"candidate": scores(candidate, cand_res, "test"),
+                      "current": scores(current, cur_res, "test")})
 
 
 def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, seed: int = 0,

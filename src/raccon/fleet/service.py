@@ -226,14 +226,12 @@ class Fleet:
         return None if latest is None else self.store.model_dir(latest["version"])
 
     def stats(self) -> dict[str, Any]:
-        recs = self.db.list_batches()
-        per_vehicle: dict[str, int] = {}
-        for r in recs:
-            per_vehicle[r.vehicle_id] = per_vehicle.get(r.vehicle_id, 0) + 1
+        per_vehicle = self.db.batch_totals()  # one aggregate query, not every row
         latest = self.db.latest_version()
-        return {"batches": len(recs), "rows": sum(r.rows for r in recs),
-                "flagged_rows": sum(r.flagged_rows for r in recs),
-                "batches_per_vehicle": per_vehicle,
+        return {"batches": sum(t["batches"] for t in per_vehicle.values()),
+                "rows": sum(t["rows"] for t in per_vehicle.values()),
+                "flagged_rows": sum(t["flagged_rows"] for t in per_vehicle.values()),
+                "batches_per_vehicle": {v: t["batches"] for v, t in per_vehicle.items()},
                 "latest_version": None if latest is None else latest["version"]}
 
 

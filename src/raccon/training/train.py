@@ -338,7 +338,8 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
                  target_fp_pct: float = 0.5, persistence_steps: int = 5,
                  target: str = "default", progress: Progress | None = None,
                  extra_train: Sequence[EnvFeatures] = (),
-                 provenance: dict[str, Any] | None = None) -> Path:
+                 provenance: dict[str, Any] | None = None,
+                 feats: dict[str, EnvFeatures] | None = None) -> Path:
     """Train the ``paper`` and ``trusted`` Predictors on a data set and write a bundle.
 
     Thresholds per environment come from the ``val`` split with
@@ -352,7 +353,8 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     predicted COMP output per environment and split. ``extra_train`` adds drives whose
     ``"train"`` rows join the training set (the fleet's logs, see :mod:`raccon.fleet.retrain`);
     validation, thresholds and metrics stay on the data set alone. ``provenance`` is recorded
-    under ``data.fleet``. Returns the bundle directory.
+    under ``data.fleet``. ``feats`` is :func:`dataset_features` of ``data_dir`` when the caller
+    has it already (it is not computed again). Returns the bundle directory.
     """
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     if (out_dir / "bundle.json").exists():
@@ -372,7 +374,8 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
         return lambda frac: cb(lo + (hi - lo) * frac)
 
     manifest = load_manifest(data_dir)
-    feats = dataset_features(data_dir, progress=stage(0.0, 0.2))
+    if feats is None:
+        feats = dataset_features(data_dir, progress=stage(0.0, 0.2))
     models: dict[str, MLP] = {}
     best_epoch: dict[str, int] = {}
     spans = {"paper": (0.2, 0.6), "trusted": (0.6, 0.98)}
