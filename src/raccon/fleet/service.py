@@ -112,7 +112,7 @@ class Fleet:
         digest = hashlib.sha256(data).hexdigest()
         prior = self.db.get_batch(vehicle_id, batch_id)
         if prior is not None:
-            return self._same(prior, vehicle_id, digest)
+            return self._same(prior, digest)
         info: BatchInfo = validate_batch(data, vehicle_id, batch_id, self.max_batch_bytes)
         rel = self.store.log_relpath(vehicle_id, info.day, batch_id, digest)
         self.store.write_log(rel, data)
@@ -125,11 +125,11 @@ class Fleet:
             assert prior is not None
             if prior.path != rel:  # other bytes: ours was never acknowledged, remove it
                 self.store.remove(rel)
-            return self._same(prior, vehicle_id, digest)
+            return self._same(prior, digest)
         return StoreResult("stored", rec)
 
     @staticmethod
-    def _same(prior: BatchRecord, vehicle_id: str, digest: str) -> StoreResult:
+    def _same(prior: BatchRecord, digest: str) -> StoreResult:
         if prior.sha256 != digest:
             raise BatchConflict(f"batch {prior.batch_id} is already stored with other content")
         return StoreResult("duplicate", prior)
