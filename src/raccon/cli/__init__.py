@@ -12,7 +12,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Any
 
-import click
 import pydantic
 import typer
 from rich.console import Console
@@ -290,8 +289,10 @@ def data_build(
 
 @data_app.command("validate")
 def data_validate(
-    real: Annotated[Path, typer.Option("--real", help="directory with carma/ and ngsim-i80/")],
     out: Annotated[Path, typer.Option("--out")],
+    real: Annotated[Path | None, typer.Option(
+        "--real", help="directory with carma/ and ngsim-i80/ (default: the subsets shipped "
+        "with raccon)")] = None,
     env: EnvOpt = "all",
     minutes: Annotated[float, typer.Option("--minutes", min=0.1)] = 15.0,
     seed: Annotated[int, typer.Option("--seed")] = 0,
@@ -361,22 +362,37 @@ def demo(
 from raccon.cli import fleet_cmd, train_cmd  # noqa: E402,F401,I001  (register their commands)
 
 
+def _usage_line(err: typer.TyperException) -> str:
+    """One line for a usage error: the command, the problem, where to find help."""
+    ctx = getattr(err, "ctx", None)
+    path = ctx.command_path if ctx is not None else "raccon"
+    return f"{path}: error: {err.format_message()} (see '{path} --help')"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the CLI; returns the exit status instead of exiting."""
+    """Run the CLI; returns the exit status instead of exiting.
+
+    A usage error (unknown option, missing or malformed value) prints one line and returns 2;
+    an error in the user's input files or values prints one line and returns 2 as well;
+    nothing prints a traceback.
+    """
     try:
         rv = app(args=list(argv) if argv is not None else None, prog_name="raccon",
                  standalone_mode=False)
-    except click.exceptions.Exit as e:
+    except typer.Exit as e:
         return int(e.exit_code)
-    except click.ClickException as e:
-        e.show(file=sys.stderr)
-        return int(e.exit_code)
-    except click.exceptions.Abort:
-        err_console.print("aborted")
+    except typer.Abort:
+        err_console.print("aborted", markup=False, highlight=False)
         return 1
+    except typer.TyperException as e:
+        if type(e).__name__ == "NoArgsIsHelpError":  # a bare group: its help, as usage
+            e.show(file=sys.stderr)  # type: ignore[attr-defined]
+        else:
+            err_console.print(_usage_line(e), markup=False, highlight=False)
+        return int(getattr(e, "exit_code", 2))
     except (UserError, CampaignError, ValueError, FileNotFoundError, pydantic.ValidationError,
             OSError) as e:
-        err_console.print(f"[red]error:[/red] {e}", highlight=False, markup=True)
+        err_console.print(f"error: {e}", highlight=False, markup=False)
         return 2
     return int(rv) if isinstance(rv, int) else 0
 
