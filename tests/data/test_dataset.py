@@ -39,12 +39,15 @@ def test_splits_are_contiguous_blocks_with_the_paper_fractions(dataset) -> None:
     labels = manifest["blocks"]["highway-day-clear"]
     assert len(labels) == 10  # 300 s / 30 s
     assert labels.count("test") == 2 and labels.count("val") == 1
-    t = pq.read_table(out / "data/highway-day-clear.parquet").to_pandas()
-    for block, rows in t.groupby("block"):
-        splits = set(rows["split"]) - {"guard"}
-        assert splits == {labels[block]}
-    guard = t[t["split"] == "guard"]
-    assert (guard["time_s"] % 30.0 < 2.0 + 1e-6).all()
+    t = pq.read_table(out / "data/highway-day-clear.parquet", columns=["block", "split", "time_s"])
+    block = t["block"].to_numpy()
+    split = np.asarray(t["split"].to_pylist())
+    time_s = t["time_s"].to_numpy()
+    for b in np.unique(block):
+        splits = set(split[block == b]) - {"guard"}
+        assert splits == {labels[b]}
+    guard = split == "guard"
+    assert guard.any() and (time_s[guard] % 30.0 < 2.0 + 1e-6).all()
 
 
 def test_manifest_records_provenance_and_detects_tampering(dataset) -> None:
