@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 
 from raccon.cli import main
-from raccon.experiments.reproduce import EXPERIMENTS, markdown_to_html, parse_only
+from raccon.experiments.reproduce import EXPERIMENTS, parse_only
+from raccon.reports.markdown import figure_markdown, markdown_to_html, relative_link
 from raccon.world.environments import parse_env_list
 
 ENVS = "highway-day-clear,city-day-clear,suburban-day-clear"
@@ -19,7 +20,8 @@ def inputs(tiny_inputs: tuple[Path, Path]) -> tuple[Path, Path]:
     return tiny_inputs
 
 
-def test_report_with_impact_and_skipped_validation(inputs, tmp_path: Path, capsys) -> None:
+def test_report_with_impact_and_validation_on_the_packaged_data(inputs, tmp_path: Path,
+                                                                 capsys) -> None:
     data, model = inputs
     out = tmp_path / "r"
     rc = main(["reproduce", "--quick", "--only", "validation,impact", "--data", str(data),
@@ -27,7 +29,9 @@ def test_report_with_impact_and_skipped_validation(inputs, tmp_path: Path, capsy
     assert rc == 0
     md = (out / "index.md").read_text()
     assert "Quick mode" in md.split("##")[0]  # said on the first page
-    assert "Skipped: no --real directory" in md
+    validation = md.split("## Data validation")[1].split("\n## ")[0]
+    assert "Skipped" not in validation and "packaged subset" in validation
+    assert "![" in validation  # its figures
     assert "Attack impact analysis" in md and "Measured times" in md
     rows = json.loads((out / "tables" / "impact--impact.json").read_text())["rows"]
     assert len(rows) == 12
@@ -47,9 +51,24 @@ def test_only_rejects_unknown_experiments() -> None:
         parse_only("impact,nope")
 
 
-def test_markdown_to_html_renders_tables_and_images() -> None:
-    html = markdown_to_html("# T\n\n| a | b |\n|---|---|\n| 1 | 2 |\n\n![x](f.png)\n")
-    assert "<h1>T</h1>" in html and "<td>1</td>" in html and "src='f.png'" in html
+def test_markdown_to_html_renders_tables_images_and_escapes() -> None:
+    html = markdown_to_html("# T\n\n| a | b |\n|---|---|\n| 1 | 2 |\n\n![x](f.png)\n\n"
+                            "*a caption* with <script>x</script> and `co|de`\n", "My <page>")
+    assert "<h1>T</h1>" in html and "<td>1</td>" in html and "<th>a</th>" in html
+    assert '<img src="f.png" alt="x"' in html
+    assert "<em>a caption</em>" in html
+    assert "<script>" not in html and "&lt;script&gt;" in html  # raw HTML is not passed on
+    assert "<title>My &lt;page&gt;</title>" in html
+
+
+def test_links_are_relative_to_the_file_that_holds_them(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert relative_link(Path("report/a/f.png"), Path("report")) == "a/f.png"
+    assert relative_link(tmp_path / "report/a/f.png", Path("report")) == "a/f.png"
+    assert relative_link(Path("report/a b/f#1.png"), Path("report")) == "a%20b/f%231.png"
+    assert relative_link(Path("x/f.png"), Path("report/deep")) == "../../x/f.png"
+    md = figure_markdown(Path("report/a/f.png"), Path("report"), "Figure [1]: a")
+    assert md == "![Figure (1): a](a/f.png)\n\n*Figure [1]: a*"
 
 
 def test_resiliency_over_seeds_and_lags(inputs, tmp_path: Path) -> None:
@@ -70,3 +89,33 @@ def test_resiliency_over_seeds_and_lags(inputs, tmp_path: Path) -> None:
     table_v = next(t for t in res.tables if t.name == "table-V")
     assert "84.54" in (table_v.markdown or "")  # the paper's cell stands beside ours
     assert all(p.is_file() for p in res.figures)
+    nday = next(t for t in res.tables if t.name == "nday")
+    mechanisms = {"mitm", "jamming", "flooding", "masquerade", "replay", "misdirection"}
+    assert {r["mechanism"] for r in nday.rows} == mechanisms | {"none"}
+    assert all(m in nday.title for m in mechanisms)
+    raccon_jam = [r for r in nday.rows if r["strategy"] == "raccon" and r["mechanism"] == "jamming"]
+    assert raccon_jam and raccon_jam[0]["runs"] == 2 and raccon_jam[0]["recall"] is not None
+
+
+@pytest.mark.parametrize("style", ["relative", "absolute", "nested"])
+def test_written_reports_resolve_from_their_own_folder(inputs, tmp_path: Path, monkeypatch,
+                                                       style: str) -> None:
+    """Every src/href of index.md, index.html and report.md exists, whatever --out was."""
+    from raccon.reports.links import check_report, references
+
+    data, model = inputs
+    monkeypatch.chdir(tmp_path)
+    out = {"relative": Path("rep"), "absolute": tmp_path / "rep",
+           "nested": Path("a") / ".." / "a" / "b" / "rep"}[style]
+    assert main(["reproduce", "--quick", "--only", "impact", "--data", str(data), "--model",
+                 str(model), "--env", "highway-day-clear", "--out", str(out)]) == 0
+    ev = out / "ev"
+    assert main(["evaluate", "--model", str(model), "--attacks", "builtin:paper-nday",
+                 "--env", "highway-day-clear", "--minutes", "0.3", "--out", str(ev)]) == 0
+    monkeypatch.chdir("/")  # a reader opens the report from anywhere
+    root = (tmp_path / out).resolve() if not out.is_absolute() else out
+    assert check_report(root) == []
+    assert check_report(root / "ev") == []
+    images = [r for r in references(root / "index.html") if r.kind == "<img> src"]
+    assert images and all(not r.target.startswith(("/", "rep", "a/")) for r in images)
+    assert any(r.kind == "image" for r in references(root / "ev" / "report.md"))

@@ -8,10 +8,8 @@ times go in the footer; quick mode says so on the first page.
 
 from __future__ import annotations
 
-import html
 import importlib
 import json
-import re
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -19,6 +17,7 @@ from typing import Any
 
 from raccon.evaluation.tables import records_csv
 from raccon.experiments.base import ExperimentContext, ExperimentResult
+from raccon.reports.markdown import figure_markdown, markdown_to_html
 from raccon.world.config import WorldConfig
 from raccon.world.environments import ENVIRONMENTS, Environment, parse_env_list
 
@@ -172,66 +171,13 @@ def write_report(out_dir: Path, results: list[ExperimentResult], timings: dict[s
                 parts += [f"*Why ours differ:* {t.why}.", ""]
             index.append({"experiment": res.name, "table": t.name, "rows": len(t.rows)})
         for fig in res.figures:
-            rel = fig.relative_to(out_dir) if fig.is_absolute() else fig
-            parts += [f"![{res.name}]({rel.as_posix()})", ""]
+            caption = f"{res.title}: {fig.stem.replace('_', ' ').replace('--', ', ')}"
+            parts += [figure_markdown(fig, out_dir, caption), ""]
     parts += ["---", "", "Measured times on this machine (s): "
               + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()), ""]
     md = "\n".join(parts)
     path = out_dir / "index.md"
     path.write_text(md)
-    (out_dir / "index.html").write_text(markdown_to_html(md))
+    (out_dir / "index.html").write_text(markdown_to_html(md, "RACCON: the paper's experiments"))
     (out_dir / "tables" / "index.json").write_text(json.dumps(index, indent=1))
     return path
-
-
-def markdown_to_html(md: str) -> str:
-    """A small converter for the report's own Markdown (headings, tables, images, text)."""
-    out = ["<!doctype html><html><head><meta charset='utf-8'><title>RACCON report</title>",
-           "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto;}"
-           "table{border-collapse:collapse;font-size:12px;margin:1em 0;}"
-           "td,th{border:1px solid #ccc;padding:2px 6px;text-align:right;}"
-           "img{max-width:100%;}blockquote{background:#fff3cd;padding:.5em 1em;}</style>"
-           "</head><body>"]
-    lines = md.splitlines()
-    i = 0
-    inline = [(re.compile(r"\*\*(.+?)\*\*"), r"<b>\1</b>"),
-              (re.compile(r"\*(.+?)\*"), r"<i>\1</i>"),
-              (re.compile(r"`(.+?)`"), r"<code>\1</code>")]
-
-    def fmt(s: str) -> str:
-        s = html.escape(s)
-        for rx, rep in inline:
-            s = rx.sub(rep, s)
-        return s
-
-    while i < len(lines):
-        line = lines[i]
-        if line.startswith("|"):
-            rows = []
-            while i < len(lines) and lines[i].startswith("|"):
-                cells = [c.strip() for c in lines[i].strip().strip("|").split("|")]
-                if not all(re.fullmatch(r":?-+:?", c) for c in cells if c):
-                    rows.append(cells)
-                i += 1
-            out.append("<table>")
-            for j, r in enumerate(rows):
-                tag = "th" if j == 0 else "td"
-                out.append("<tr>" + "".join(f"<{tag}>{fmt(c)}</{tag}>" for c in r) + "</tr>")
-            out.append("</table>")
-            continue
-        m = re.match(r"!\[(.*?)\]\((.*?)\)", line)
-        if m:
-            out.append(f"<p><img alt='{html.escape(m.group(1))}' src='{html.escape(m.group(2))}'>"
-                       "</p>")
-        elif line.startswith("#"):
-            level = len(line) - len(line.lstrip("#"))
-            out.append(f"<h{level}>{fmt(line[level:].strip())}</h{level}>")
-        elif line.startswith(">"):
-            out.append(f"<blockquote>{fmt(line[1:].strip())}</blockquote>")
-        elif line.strip() == "---":
-            out.append("<hr>")
-        elif line.strip():
-            out.append(f"<p>{fmt(line)}</p>")
-        i += 1
-    out.append("</body></html>")
-    return "\n".join(out)

@@ -11,6 +11,7 @@ from raccon.evaluation.tables import (
     resiliency_table,
     write_table,
 )
+from raccon.reports.markdown import figure_markdown
 
 SUITE_TABLES = {"paper-collision": "V", "paper-efficiency": "VI", "paper-random-dp": "VII"}
 WHY = (
@@ -93,7 +94,8 @@ def write_evaluation_report(result: dict[str, Any], out_dir: Path, paper_json: P
         write_table(table, tables_dir / "detection")
         parts += ["## Detection", "", render_markdown(table), ""]
     for suite, fig in result.get("figures", {}).items():
-        parts += [f"![{suite}]({fig})", ""]
+        parts += [figure_markdown(out_dir / fig, out_dir, f"Suite {suite}: its first attack "
+                                  "in the first environment, every strategy"), ""]
     path = out_dir / "report.md"
     path.write_text("\n".join(parts))
     return path
