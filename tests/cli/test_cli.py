@@ -93,8 +93,10 @@ def test_bad_options_are_clear_errors(tmp_path: Path, capsys) -> None:
     assert "unknown environment 'moon-day-clear'" in capsys.readouterr().err
     assert main(["simulate", "--lag-s", "0.9", "--out", str(tmp_path)]) == 2
     assert "loses stability" in capsys.readouterr().err
-    assert main(["simulate", "--lead-trace", "carma:5", "--out", str(tmp_path)]) == 2
-    assert "--real" in capsys.readouterr().err
+    assert main(["simulate", "--lead-trace", "carma:4", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "run 4" in err and "5, 6, 9, 10, 12, 13" in err
+    assert "--real" in err  # the packaged subset lacks it: where to find fuller sets
     assert main(["simulate", "--attacks", "builtin:nope", "--out", str(tmp_path)]) == 2
     assert "no built-in campaign" in capsys.readouterr().err
 

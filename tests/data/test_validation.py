@@ -176,6 +176,61 @@ def test_run_validation_on_real_data(tmp_path: Path) -> None:
     assert "Sensitivity" in md.read_text()
 
 
+def _packaged_run(out: Path, minutes: float = 1.0) -> dict:
+    envs = [ENVIRONMENTS["highway-day-clear"], "city-night-rainy"]
+    run_validation(None, out, envs=envs, minutes=minutes)
+    return json.loads((out / "validation.json").read_text())
+
+
+def test_run_validation_from_the_packaged_subset(tmp_path: Path) -> None:
+    data = _packaged_run(tmp_path)
+    for name in FILES:
+        assert (tmp_path / name).stat().st_size > 0
+    assert "packaged subset" in data["real_source"]
+    assert "packaged subset" in (tmp_path / "validation.md").read_text()
+    assert set(data["per_trace"]["real"]) == {
+        *(f"carma:{r}:leader" for r in (5, 6, 9, 10, 12, 13)),
+        *(f"ngsim:{lane}:4" for lane in (1, 2, 3, 4)),
+    }
+    for regime in ("highway", "congested", "moving"):
+        block = data["regimes"][regime]
+        for key in ("accel_std_mps2", "abs_jerk_p99_mps3", "psd_centroid_hz", "stop_frac"):
+            assert math.isfinite(block["real"][key]), (regime, key)
+        assert 0.0 <= block["ks"]["accel"] <= 1.0
+    assert data["regimes"]["highway"]["real"]["n_traces"] == 6  # CARMA
+    assert data["regimes"]["congested"]["real"]["n_traces"] == 4  # NGSIM
+    assert set(data["sensitivity"]) == {"highway", "congested", "moving"}
+
+
+def test_packaged_subset_validation_equals_the_full_set(tmp_path: Path) -> None:
+    if not REAL_DIR.is_dir():
+        pytest.skip(f"real data not available at {REAL_DIR}")
+    packaged = _packaged_run(tmp_path / "packaged")
+    envs = [ENVIRONMENTS["highway-day-clear"], "city-night-rainy"]
+    run_validation(REAL_DIR, tmp_path / "full", envs=envs, minutes=1.0)
+    full = json.loads((tmp_path / "full" / "validation.json").read_text())
+    assert full.pop("real_source") == str(REAL_DIR)
+    packaged.pop("real_source")
+    assert packaged == full  # a lossless subset: every statistic identical
+    for name in FILES[2:]:  # and the figures, byte for byte
+        assert (tmp_path / "packaged" / name).read_bytes() == (
+            tmp_path / "full" / name
+        ).read_bytes()
+
+
+def test_validation_experiment_runs_without_real_dir(tmp_path: Path) -> None:
+    from raccon.experiments.base import ExperimentContext
+    from raccon.experiments.closed_loop import run_validation as experiment
+
+    ctx = ExperimentContext(out_dir=tmp_path, data_dir=tmp_path, model_dir=tmp_path,
+                            envs=[ENVIRONMENTS["suburban-day-clear"]], quick=True)
+    res = experiment(ctx)
+    assert res.skipped is None
+    assert "packaged subset" in res.summary and "raccon/data/real" in res.summary
+    assert res.tables and res.tables[0].rows
+    assert len(res.figures) == 4
+
+
 def test_run_validation_missing_or_empty_real_dir(tmp_path: Path) -> None:
     missing = tmp_path / "nowhere"
     with pytest.raises(ValueError, match=str(missing)):

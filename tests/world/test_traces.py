@@ -1,28 +1,56 @@
-"""Recorded preceding-vehicle traces: CSV loader, CARMA and NGSIM loaders, specs."""
+"""Recorded preceding-vehicle traces: CSV loader, CARMA and NGSIM loaders, specs, and the
+packaged subset of the real data sets."""
 
 from __future__ import annotations
 
+import hashlib
+import json
+import re
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+import raccon.data
+from raccon.world import traces
 from raccon.world.leader import LeaderTrajectory
 from raccon.world.traces import (
+    CARMA_VEHICLES,
+    REAL_SUBSET_FILES,
+    RealData,
     accel_from_speed,
+    carma_runs,
     list_real_leaders,
     load_carma,
     load_csv_trace,
     load_ngsim,
     moving_average,
+    ngsim_lanes,
+    open_real_data,
+    packaged_real_data,
     parse_lead_trace,
 )
 
-REAL_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
+REPO = Path(__file__).resolve().parents[2]
+REAL_DIR = REPO.parent / "shared" / "data" / "real"
+SUBSET_DIR = Path(raccon.data.__file__).resolve().parent / "real"
+SCRIPT = REPO / "tools" / "make_real_subsets.py"
 
 
 @pytest.fixture
 def real_dir() -> Path:
+    if not REAL_DIR.is_dir():
+        pytest.skip(f"real data not available at {REAL_DIR}")
+    return REAL_DIR
+
+
+@pytest.fixture(params=["full", "packaged"])
+def source(request: pytest.FixtureRequest) -> Path | None:
+    """The full sets (skipped when absent) or None, the packaged subset."""
+    if request.param == "packaged":
+        return None
     if not REAL_DIR.is_dir():
         pytest.skip(f"real data not available at {REAL_DIR}")
     return REAL_DIR
@@ -129,8 +157,8 @@ def test_accel_from_speed_of_sine() -> None:
 # --------------------------------------------------------------------------- real data
 
 
-def test_carma_leader(real_dir: Path) -> None:
-    traj = load_carma(real_dir, 5)
+def test_carma_leader(source: Path | None) -> None:
+    traj = load_carma(source, 5)
     assert traj.source == "carma:5:leader"
     assert traj.dt_s == 0.01
     assert np.all(np.isfinite(traj.speed_mps)) and np.all(np.isfinite(traj.accel_mps2))
@@ -139,16 +167,18 @@ def test_carma_leader(real_dir: Path) -> None:
     assert np.all(np.diff(traj.position_m) >= 0)
 
 
-def test_carma_rows_are_time_sorted(real_dir: Path) -> None:
+def test_carma_rows_are_time_sorted(source: Path | None) -> None:
     # run 6 logs rows out of order; unsorted, the wheel speed jumps by 1.8 m/s in 0.1 s
-    traj = load_carma(real_dir, 6, dt_s=0.1)
+    traj = load_carma(source, 6, dt_s=0.1)
     assert traj.n_steps == 3000
     assert np.max(np.abs(np.diff(traj.speed_mps))) < 1.0
 
 
 @pytest.mark.parametrize(("run", "vehicle"), [(9, "leader"), (10, "follower4")])
-def test_carma_vehicles_without_gps_speed_load(real_dir: Path, run: int, vehicle: str) -> None:
-    traj = load_carma(real_dir, run, vehicle, dt_s=0.1, accel_source="speed")
+def test_carma_vehicles_without_gps_speed_load(
+    source: Path | None, run: int, vehicle: str
+) -> None:
+    traj = load_carma(source, run, vehicle, dt_s=0.1, accel_source="speed")
     assert traj.source == f"carma:{run}:{vehicle}"
     assert np.all(np.isfinite(traj.speed_mps)) and np.all(np.isfinite(traj.accel_mps2))
 
@@ -181,34 +211,39 @@ def test_ngsim_errors(real_dir: Path, tmp_path: Path) -> None:
         load_ngsim(tmp_path, 1)
 
 
-def test_parse_lead_trace(real_dir: Path, ramp_csv: Path) -> None:
-    assert parse_lead_trace("carma:5", real_dir).source == "carma:5:leader"
-    assert parse_lead_trace("carma:5:follower2", real_dir).source == "carma:5:follower2"
-    assert parse_lead_trace("ngsim:2", real_dir).source == "ngsim:2:4"
-    assert parse_lead_trace("ngsim:2:1", real_dir, dt_s=0.1).source == "ngsim:2:1"
-    assert parse_lead_trace(str(ramp_csv), real_dir).source == f"csv:{ramp_csv}"
+def test_parse_lead_trace(source: Path | None, ramp_csv: Path) -> None:
+    assert parse_lead_trace("carma:5", source).source == "carma:5:leader"
+    assert parse_lead_trace("carma:5:follower2", source).source == "carma:5:follower2"
+    assert parse_lead_trace("ngsim:2", source).source == "ngsim:2:4"
+    assert parse_lead_trace("ngsim:2:1", source, dt_s=0.1).source == "ngsim:2:1"
+    assert parse_lead_trace(str(ramp_csv), source).source == f"csv:{ramp_csv}"
     with pytest.raises(ValueError, match="run 'x' is not an integer"):
-        parse_lead_trace("carma:x", real_dir)
+        parse_lead_trace("carma:x", source)
     with pytest.raises(ValueError, match=r"expected ngsim:LANE\[:ROW\]"):
-        parse_lead_trace("ngsim:1:2:3", real_dir)
+        parse_lead_trace("ngsim:1:2:3", source)
 
 
-def test_parse_lead_trace_without_real_dir(ramp_csv: Path) -> None:
+def test_parse_lead_trace_without_real_dir_reads_the_packaged_subset(ramp_csv: Path) -> None:
     assert parse_lead_trace(str(ramp_csv), None).n_steps == 201
-    for spec in ("carma:5", "ngsim:1"):
-        with pytest.raises(ValueError, match="--real DIR"):
-            parse_lead_trace(spec, None)
+    assert parse_lead_trace("carma:5").source == "carma:5:leader"
+    assert parse_lead_trace("carma:13:follower4", None).source == "carma:13:follower4"
+    # 419 (lane 2, row 3) is a valid trajectory: only its gap to 402 is left out
+    assert parse_lead_trace("ngsim:2:3", None, dt_s=0.1).n_steps == 369
+    with pytest.raises(ValueError, match="packaged subset.*available runs: 5, 6.*--real DIR"):
+        parse_lead_trace("carma:7", None)
+    with pytest.raises(ValueError, match="unknown NGSIM lane 9 in the packaged subset"):
+        parse_lead_trace("ngsim:9", None)
 
 
-def test_list_real_leaders(real_dir: Path) -> None:
-    leaders = list_real_leaders(real_dir, dt_s=0.1)
+def test_list_real_leaders(source: Path | None) -> None:
+    leaders = list_real_leaders(source, dt_s=0.1)
     names = [name for name, _ in leaders]
     assert names == [
         *(f"carma:{r}:leader" for r in (5, 6, 9, 10, 12, 13)),
         *(f"ngsim:{lane}:4" for lane in (1, 2, 3, 4)),
     ]
     assert all(traj.source == name for name, traj in leaders)
-    assert len(list_real_leaders(real_dir, dt_s=0.1, include_preceding=True)) == 6 * 4 + 4 * 4
+    assert len(list_real_leaders(source, dt_s=0.1, include_preceding=True)) == 6 * 4 + 4 * 4
 
 
 def test_list_real_leaders_errors(tmp_path: Path) -> None:
@@ -216,3 +251,93 @@ def test_list_real_leaders_errors(tmp_path: Path) -> None:
         list_real_leaders(tmp_path / "missing")
     with pytest.raises(ValueError, match="no real traces"):
         list_real_leaders(tmp_path)
+
+
+# --------------------------------------------------------------------------- packaged subset
+
+
+def test_packaged_subset_loads() -> None:
+    data = packaged_real_data()
+    assert data.packaged and "packaged subset" in data.describe()
+    assert open_real_data(None) is data and open_real_data(data) is data
+    assert carma_runs() == [5, 6, 9, 10, 12, 13] == data.carma_runs()
+    assert ngsim_lanes() == [1, 2, 3, 4]
+    run = data.carma(5)
+    assert run.time_s.shape == (4000,) and np.all(np.diff(run.time_s) > 0)
+    for field in (run.speed_mps, run.accel_mps2, run.radar1_m):
+        assert field.shape == (len(CARMA_VEHICLES), 4000) and field.dtype == np.float64
+        assert not field.flags.writeable
+    platoon = data.ngsim(2)
+    assert platoon.speed_mps.shape == platoon.spacing_m.shape == (5, 369)
+    assert list(platoon.vehicle_ids) == [444, 439, 432, 419, 402]
+
+
+def test_packaged_subset_leaves_the_cut_in_pair_out() -> None:
+    for lane in ngsim_lanes():
+        spacing = packaged_real_data().ngsim(lane).spacing_m
+        missing = [j for j in range(5) if np.isnan(spacing[j]).any()]
+        assert missing == ([3] if lane == 2 else []), lane  # lane 2: 419 follows 402
+        assert np.isfinite(packaged_real_data().ngsim(lane).speed_mps).all()
+
+
+def test_packaged_subset_is_small_and_documented() -> None:
+    files = sorted(p.name for p in SUBSET_DIR.iterdir())
+    assert files == sorted([*REAL_SUBSET_FILES, "SOURCES.md"])
+    assert sum(p.stat().st_size for p in SUBSET_DIR.iterdir()) < 2_000_000
+    text = (SUBSET_DIR / "SOURCES.md").read_text()
+    for needle in ("doi:10.21949/1503647", "Tiernan et al. 2019", "licit-lab/vrt_analysis",
+                   "NGSIM", "I-80 Emeryville", "DongChen06/NGSIM_DATA_PROCESSING",
+                   "419 follows 402", "tools/make_real_subsets.py", "US government works"):
+        assert needle in text, needle
+    for name in REAL_SUBSET_FILES:  # the documented hashes are those of the shipped files
+        digest = hashlib.sha256((SUBSET_DIR / name).read_bytes()).hexdigest()
+        assert re.search(rf"\| {re.escape(name)} \| \d+ \| `{digest}` \|", text), name
+    for name in ("data5.csv", "data13.csv", "ngsim_i80_platoons.npz"):
+        assert re.search(rf"{re.escape(name)} \| \d+ \| `[0-9a-f]{{64}}`", text), name
+    with np.load(SUBSET_DIR / REAL_SUBSET_FILES[0]) as z:
+        prov = json.loads(z["provenance"].item())
+    assert prov["derived_by"] == "tools/make_real_subsets.py"
+    assert set(prov["sources"]) == {f"carma/data{r}.csv" for r in carma_runs()}
+
+
+def test_packaged_subset_equals_the_full_set(real_dir: Path) -> None:
+    full, packaged = RealData(real_dir), packaged_real_data()
+    assert full.carma_runs() == packaged.carma_runs()
+    for run in full.carma_runs():
+        a, b = full.carma(run), packaged.carma(run)
+        for name in ("time_s", "speed_mps", "accel_mps2", "radar1_m"):
+            x, y = getattr(a, name), getattr(b, name)
+            assert x.dtype == y.dtype and x.tobytes() == y.tobytes(), (run, name)
+    assert full.ngsim_lanes() == packaged.ngsim_lanes()
+    for lane in full.ngsim_lanes():
+        a2, b2 = full.ngsim(lane), packaged.ngsim(lane)
+        for name in ("speed_mps", "accel_mps2", "spacing_m", "vehicle_ids", "frames"):
+            assert getattr(a2, name).tobytes() == getattr(b2, name).tobytes(), (lane, name)
+    for (n1, t1), (n2, t2) in zip(
+        list_real_leaders(real_dir, include_preceding=True),
+        list_real_leaders(None, include_preceding=True),
+        strict=True,
+    ):
+        assert n1 == n2
+        np.testing.assert_array_equal(t1.speed_mps, t2.speed_mps)
+        np.testing.assert_array_equal(t1.accel_mps2, t2.accel_mps2)
+
+
+def test_subset_script_is_deterministic_and_up_to_date(real_dir: Path, tmp_path: Path) -> None:
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"out{k}"
+        subprocess.run([sys.executable, str(SCRIPT), "--real", str(real_dir), "--out", str(out)],
+                       check=True, capture_output=True)
+        outs.append({p.name: p.read_bytes() for p in out.iterdir()})
+    assert outs[0] == outs[1]
+    assert outs[0] == {p.name: p.read_bytes() for p in SUBSET_DIR.iterdir()}
+    check = subprocess.run([sys.executable, str(SCRIPT), "--real", str(real_dir), "--check"],
+                           capture_output=True, text=True)
+    assert check.returncode == 0, check.stderr
+
+
+def test_missing_packaged_subset_says_so(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(traces, "REAL_SUBSET_FOLDER", "no-such-folder")
+    with pytest.raises(ValueError, match="packaged real-data subset.*missing.*--real DIR"):
+        RealData().carma_runs()

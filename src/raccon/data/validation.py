@@ -3,7 +3,9 @@
 The embedded generator (:mod:`raccon.world.leader`) drives the preceding vehicle in every
 campaign, so its acceleration, jerk and spectrum set the difficulty of detection and the false
 positive rate. This module compares them with recorded leaders (:mod:`raccon.world.traces`):
-CARMA test-track runs (highway speeds) and NGSIM I-80 platoons (congested freeway).
+CARMA test-track runs (highway speeds) and NGSIM I-80 platoons (congested freeway), read from
+a folder with the full sets or, by default, from the lossless subset of them packaged in
+``raccon/data/real`` (same records, so the same statistics).
 
 Everything is computed at one common rate, 10 Hz, because jerk and spectra depend on the
 sampling rate: a 100 Hz generated trace is block-averaged to 10 Hz, a 10 Hz recording is kept
@@ -29,7 +31,7 @@ from scipy import signal, stats
 
 from raccon.world.environments import ENVIRONMENTS, Environment, get_environment
 from raccon.world.leader import LeaderTrajectory, generate_leader
-from raccon.world.traces import list_real_leaders, moving_average
+from raccon.world.traces import RealData, list_real_leaders, moving_average, open_real_data
 
 VALIDATION_DT_S = 0.1
 """Common sampling step (s) of all statistics: 10 Hz, the rate of both real sets."""
@@ -531,6 +533,11 @@ def _markdown(result: Stats, figures: list[str]) -> str:
     lines = [
         "# Data validation: generated vs real preceding-vehicle driving",
         "",
+        *(
+            [f"Real leaders read from {result['real_source']}.", ""]
+            if result.get("real_source")
+            else []
+        ),
         "Statistics at a common rate of "
         f"{1 / s['resample_dt_s']:.0f} Hz; jerk is the difference of the acceleration after a "
         f"{s['smoothing_s']} s centred moving average; spectra are Welch estimates with "
@@ -665,6 +672,7 @@ def write_validation_report(
     synthetic: Traces,
     real: Traces,
     sensitivity: Traces | None = None,
+    real_source: str | None = None,
 ) -> Path:
     """Compare, then write ``validation.md``, ``validation.json`` and PNG figures.
 
@@ -679,6 +687,9 @@ def write_validation_report(
         are then compared a second time (``sensitivity`` in the JSON, one more section in the
         Markdown), which shows how much of a gap is due to the recorded acceleration signal
         (CARMA's 0.1 m/s^2 quantisation, NGSIM's noise).
+    real_source
+        Where the real traces come from (a folder, the packaged subset); named in the report
+        and stored as ``real_source`` in the JSON.
 
     Returns
     -------
@@ -688,6 +699,8 @@ def write_validation_report(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     result = compare(synthetic, real)
+    if real_source is not None:
+        result["real_source"] = real_source
     if sensitivity:
         result["sensitivity"] = compare(synthetic, sensitivity)["regimes"]
     figures = _plot_all(out, synthetic, real, result)
@@ -705,7 +718,7 @@ def write_validation_report(
 
 
 def run_validation(
-    real_dir: str | Path,
+    real_dir: str | Path | RealData | None,
     out_dir: str | Path,
     envs: Sequence[Environment | str] | None = None,
     minutes: float = 15.0,
@@ -716,8 +729,10 @@ def run_validation(
     Parameters
     ----------
     real_dir
-        Folder with ``carma/`` and ``ngsim-i80/``
-        (:func:`raccon.world.traces.list_real_leaders`).
+        Folder with the full ``carma/`` and ``ngsim-i80/`` sets
+        (:func:`raccon.world.traces.list_real_leaders`), or None for the subset packaged in
+        ``raccon/data/real``: the same records, so the same statistics. The report names the
+        source (``real_source`` in the JSON).
     out_dir
         Where the report goes.
     envs
@@ -732,9 +747,11 @@ def run_validation(
     Path
         ``out_dir/validation.md``.
     """
-    real_path = Path(real_dir)
-    if not real_path.is_dir() or not any(real_path.iterdir()):
-        raise ValueError(f"real data folder {real_path} does not exist or is empty")
+    if real_dir is not None and not isinstance(real_dir, RealData):
+        real_path = Path(real_dir)
+        if not real_path.is_dir() or not any(real_path.iterdir()):
+            raise ValueError(f"real data folder {real_path} does not exist or is empty")
+    data = open_real_data(real_dir)
     if not (math.isfinite(minutes) and minutes > 0):
         raise ValueError(f"minutes must be positive, got {minutes!r}")
     chosen = list(ENVIRONMENTS.values()) if envs is None else [
@@ -747,9 +764,11 @@ def run_validation(
         rng = np.random.default_rng(np.random.SeedSequence([seed, env.index, 1]))
         traj = generate_leader(env, minutes * 60.0, rng, dt_s=0.01)
         synthetic.append((traj.source, traj))
-    real = list_real_leaders(real_path, dt_s=VALIDATION_DT_S)
-    from_speed = list_real_leaders(real_path, dt_s=VALIDATION_DT_S, accel_source="speed")
-    return write_validation_report(out_dir, synthetic, real, sensitivity=from_speed)
+    real = list_real_leaders(data, dt_s=VALIDATION_DT_S)
+    from_speed = list_real_leaders(data, dt_s=VALIDATION_DT_S, accel_source="speed")
+    return write_validation_report(
+        out_dir, synthetic, real, sensitivity=from_speed, real_source=data.describe()
+    )
 
 
 # --------------------------------------------------------------------------- figures

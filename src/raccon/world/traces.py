@@ -5,7 +5,7 @@ generator, so a recorded leader can replace a generated one anywhere. A trace is
 ``dt_s`` by linear interpolation, its time starts at 0 and its position is the trapezoidal
 integral of the speed (``position_m[0] == 0``).
 
-Sources (see ``shared/data/real/SOURCES.md``):
+Sources (see ``shared/data/real/SOURCES.md`` and ``raccon/data/real/SOURCES.md``):
 
 * ``carma/data{RUN}.csv``: FHWA CARMA platooning runs at 10 Hz. Speed comes from
   ``{vehicle}_avg_speed_driven_wheels``: it exists for every vehicle of every run, resolves
@@ -19,6 +19,13 @@ Sources (see ``shared/data/real/SOURCES.md``):
   ``lane{i}_a`` shaped (5, T); row 4 heads the platoon and row j follows row j + 1. The NGSIM
   acceleration is noisy and clipped at +-3.41 m/s^2.
 
+Both sets are read either from a folder with the full sets (``--real DIR``) or, without one,
+from the compact subset packaged in ``raccon/data/real`` (derived from the full sets by
+``tools/make_real_subsets.py``; provenance and citations in its ``SOURCES.md``). The subset
+keeps the columns used here losslessly, so both sources decode into the same records
+(:class:`CarmaRun`, :class:`NgsimPlatoon`, through :class:`RealData`) and every loader below
+returns the same trajectory from either.
+
 A trace spec (:func:`parse_lead_trace`) is a CSV path, ``carma:RUN[:VEHICLE]`` or
 ``ngsim:LANE[:ROW]``.
 """
@@ -26,8 +33,12 @@ A trace spec (:func:`parse_lead_trace`) is a CSV path, ``carma:RUN[:VEHICLE]`` o
 from __future__ import annotations
 
 import csv
+import functools
+import io
 import math
 import re
+from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 from typing import Literal
 
@@ -246,18 +257,82 @@ def load_csv_trace(path: str | Path, dt_s: float = 0.01) -> LeaderTrajectory:
     return _build(time_s, speed, accel, dt_s, source=f"csv:{path}")
 
 
-# --------------------------------------------------------------------------- CARMA
+# --------------------------------------------------------------------------- real data sets
+#
+# One loader for both sources: a folder with the full sets (``--real DIR``) and the subset
+# packaged in ``raccon/data/real``. Each source is decoded into the same in-memory records,
+# :class:`CarmaRun` and :class:`NgsimPlatoon`; everything downstream (gap filling, clipping,
+# resampling in :func:`load_carma` and :func:`load_ngsim`) runs on those records alone, so a
+# trace, and every statistic computed from it, does not depend on which source it came from.
+
+REAL_SUBSET_PACKAGE = "raccon.data"
+REAL_SUBSET_FOLDER = "real"
+CARMA_SUBSET_FILE = "carma_subset.npz"
+NGSIM_SUBSET_FILE = "ngsim_i80_subset.npz"
+REAL_SUBSET_FILES: tuple[str, ...] = (CARMA_SUBSET_FILE, NGSIM_SUBSET_FILE)
+REAL_SUBSET_FORMAT = 1
+"""Layout version of the packaged subset (stored in each file's ``provenance``)."""
+
+NGSIM_EXCLUDED_PAIRS: tuple[tuple[int, int, int], ...] = ((2, 419, 402),)
+"""``(lane, follower id, preceding id)`` pairs left out (SOURCES.md): in lane 2, 419 follows
+402 fails the d(gap)/dt = v_lead - v_follow check (a cut-in). Their gap is NaN from every
+source; both vehicles' own trajectories stay (402 heads lane 2, 419 precedes 432)."""
+
+_CARMA_FIELDS: tuple[tuple[str, str], ...] = (
+    ("speed_mps", "avg_speed_driven_wheels"),
+    ("accel_mps2", "acceleration"),
+    ("radar1_m", "radar1"),
+)
+_NGSIM_FIELDS: tuple[tuple[str, str], ...] = (
+    ("speed_mps", "v"),
+    ("accel_mps2", "a"),
+    ("spacing_m", "spacing"),
+)
 
 
-def carma_runs(real_dir: str | Path) -> list[int]:
-    """Run numbers of the CARMA files ``real_dir/carma/data{RUN}.csv``, sorted."""
-    carma_dir = Path(real_dir) / "carma"
-    runs = []
-    for f in carma_dir.glob("data*.csv"):
-        m = re.fullmatch(r"data(\d+)\.csv", f.name)
-        if m:
-            runs.append(int(m.group(1)))
-    return sorted(runs)
+@dataclass(frozen=True, eq=False)
+class CarmaRun:
+    """The columns of one CARMA run that the project uses, rows sorted by time.
+
+    ``time_s`` (T,) is strictly increasing and finite: rows without a finite ``Time`` are
+    dropped, the rest sorted by ``Time`` (stable) and a repeated time keeps its first row.
+    ``speed_mps`` (``{vehicle}_avg_speed_driven_wheels``), ``accel_mps2``
+    (``{vehicle}_acceleration``) and ``radar1_m`` (``{vehicle}_radar1``, the range of radar
+    track 1: usually, not always, the vehicle ahead; 0 when there is no track) are (5, T), one
+    row per vehicle in :data:`CARMA_VEHICLES` order, NaN where a cell is empty. Arrays are
+    float64 and read-only.
+    """
+
+    run: int
+    time_s: np.ndarray
+    speed_mps: np.ndarray
+    accel_mps2: np.ndarray
+    radar1_m: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class NgsimPlatoon:
+    """One NGSIM I-80 platoon: five vehicles of one lane at 10 Hz (time implicit).
+
+    ``speed_mps``, ``accel_mps2`` and ``spacing_m`` are (5, T): row 4 heads the platoon and
+    row j follows row j + 1; ``spacing_m[j]`` is row j's front-to-front gap to row j + 1
+    (row 4: to the vehicle ahead of the platoon, 0 when there is none), NaN for the pairs of
+    :data:`NGSIM_EXCLUDED_PAIRS`. ``vehicle_ids`` (5,) are NGSIM vehicle ids and ``frames``
+    (2,) the first and last frame. Arrays are read-only.
+    """
+
+    lane: int
+    speed_mps: np.ndarray
+    accel_mps2: np.ndarray
+    spacing_m: np.ndarray
+    vehicle_ids: np.ndarray
+    frames: np.ndarray
+
+
+def _frozen(x: np.ndarray, dtype: type = np.float64) -> np.ndarray:
+    out: np.ndarray = np.array(x, dtype=dtype, copy=True)
+    out.setflags(write=False)
+    return out
 
 
 def _read_columns(path: Path, wanted: list[str]) -> dict[str, np.ndarray]:
@@ -284,8 +359,301 @@ def _read_columns(path: Path, wanted: list[str]) -> dict[str, np.ndarray]:
     return {w: data[:, j] for j, w in enumerate(wanted)}
 
 
+def read_carma_csv(path: str | Path, run: int) -> CarmaRun:
+    """Decode one CARMA file of the full set (``carma/data{RUN}.csv``) into a :class:`CarmaRun`."""
+    path = Path(path)
+    wanted = ["Time"] + [f"{v}_{col}" for _, col in _CARMA_FIELDS for v in CARMA_VEHICLES]
+    cols = _read_columns(path, wanted)
+    time_s = cols["Time"]
+    keep = np.flatnonzero(np.isfinite(time_s))
+    rows = keep[np.argsort(time_s[keep], kind="stable")]
+    time_s = time_s[rows]
+    unique = np.concatenate(([True], np.diff(time_s) > 1e-9))
+    rows, time_s = rows[unique], time_s[unique]
+    if time_s.size < 2:
+        raise ValueError(f"{path}: fewer than 2 rows with a finite Time")
+    fields = {
+        name: _frozen(np.stack([cols[f"{v}_{col}"][rows] for v in CARMA_VEHICLES]))
+        for name, col in _CARMA_FIELDS
+    }
+    return CarmaRun(run=run, time_s=_frozen(time_s), **fields)
+
+
+def _lanes_in(keys: list[str], suffix: str) -> list[int]:
+    pattern = re.compile(rf"lane(\d+)_{re.escape(suffix)}")
+    return sorted(int(m.group(1)) for k in keys if (m := pattern.fullmatch(k)))
+
+
+def _platoon(
+    what: str, lane: int, arrays: dict[str, np.ndarray], ids: np.ndarray, frames: np.ndarray
+) -> NgsimPlatoon:
+    shape = arrays["speed_mps"].shape
+    for name, a in arrays.items():
+        if a.ndim != 2 or a.shape != shape or a.shape[0] != NGSIM_ROWS:
+            raise ValueError(
+                f"{what}: lane {lane} {name} has shape {a.shape}, expected ({NGSIM_ROWS}, T) "
+                "like the other arrays"
+            )
+    if ids.shape != (NGSIM_ROWS,):
+        raise ValueError(f"{what}: lane {lane} vehicle ids have shape {ids.shape}")
+    spacing = np.array(arrays["spacing_m"], dtype=float)
+    for ex_lane, follower, leader in NGSIM_EXCLUDED_PAIRS:
+        if ex_lane != lane:
+            continue
+        for j in range(NGSIM_ROWS - 1):
+            if int(ids[j]) == follower and int(ids[j + 1]) == leader:
+                spacing[j] = math.nan
+    return NgsimPlatoon(
+        lane=lane,
+        speed_mps=_frozen(arrays["speed_mps"]),
+        accel_mps2=_frozen(arrays["accel_mps2"]),
+        spacing_m=_frozen(spacing),
+        vehicle_ids=_frozen(ids, np.int64),
+        frames=_frozen(frames, np.int64),
+    )
+
+
+def read_ngsim_npz(path: str | Path) -> dict[int, NgsimPlatoon]:
+    """Decode the NGSIM file of the full set (``ngsim_i80_platoons.npz``), by lane."""
+    path = Path(path)
+    out: dict[int, NgsimPlatoon] = {}
+    with np.load(path) as z:
+        for lane in _lanes_in(list(z.files), "v"):
+            keys = [f"lane{lane}_{key}" for _, key in _NGSIM_FIELDS]
+            keys += [f"lane{lane}_vehicle_ids", f"lane{lane}_frames"]
+            missing = [k for k in keys if k not in z.files]
+            if missing:
+                raise ValueError(f"{path}: missing array(s) {', '.join(missing)}")
+            arrays = {
+                name: np.asarray(z[f"lane{lane}_{key}"], dtype=float)
+                for name, key in _NGSIM_FIELDS
+            }
+            out[lane] = _platoon(
+                str(path), lane, arrays, z[f"lane{lane}_vehicle_ids"], z[f"lane{lane}_frames"]
+            )
+    return out
+
+
+# --- the packaged subset: the same records, stored field by field (lossless float64)
+
+
+def real_subset_arrays(data: RealData) -> dict[str, dict[str, np.ndarray]]:
+    """The packaged subset's arrays for every record of ``data``, by file name.
+
+    The encoder of the packaged layout (used by ``tools/make_real_subsets.py``, never at run
+    time); its inverse is how :class:`RealData` reads the subset. ``carma_subset.npz`` holds
+    ``vehicles`` and, per run, ``run{RUN}_{time_s,speed_mps,accel_mps2,radar1_m}``;
+    ``ngsim_i80_subset.npz`` holds, per lane,
+    ``lane{LANE}_{speed_mps,accel_mps2,spacing_m,vehicle_ids,frames}``.
+    """
+    carma: dict[str, np.ndarray] = {"vehicles": np.asarray(CARMA_VEHICLES)}
+    for run in data.carma_runs():
+        rec = data.carma(run)
+        carma[f"run{run}_time_s"] = np.asarray(rec.time_s)
+        for name, _ in _CARMA_FIELDS:
+            carma[f"run{run}_{name}"] = np.asarray(getattr(rec, name))
+    ngsim: dict[str, np.ndarray] = {}
+    for lane in data.ngsim_lanes() if data.has_ngsim() else []:
+        p = data.ngsim(lane)
+        for name in ("speed_mps", "accel_mps2", "spacing_m", "vehicle_ids", "frames"):
+            ngsim[f"lane{lane}_{name}"] = np.asarray(getattr(p, name))
+    return {CARMA_SUBSET_FILE: carma, NGSIM_SUBSET_FILE: ngsim}
+
+
+def _subset_file(name: str) -> dict[str, np.ndarray]:
+    res = resources.files(REAL_SUBSET_PACKAGE) / REAL_SUBSET_FOLDER / name
+    try:
+        raw = res.read_bytes()
+    except (FileNotFoundError, OSError):
+        raise ValueError(
+            f"the packaged real-data subset raccon/data/real/{name} is missing; reinstall "
+            "raccon or pass --real DIR (the folder holding carma/ and ngsim-i80/)"
+        ) from None
+    with np.load(io.BytesIO(raw)) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _subset_key(arrays: dict[str, np.ndarray], key: str, name: str) -> np.ndarray:
+    if key not in arrays:
+        raise ValueError(f"packaged real-data subset {name}: array {key!r} is missing")
+    return arrays[key]
+
+
+def _carma_from_subset(arrays: dict[str, np.ndarray]) -> dict[int, CarmaRun]:
+    name = CARMA_SUBSET_FILE
+    vehicles = tuple(str(v) for v in _subset_key(arrays, "vehicles", name))
+    if vehicles != CARMA_VEHICLES:
+        raise ValueError(f"packaged real-data subset {name}: vehicles {vehicles}")
+    runs = sorted(
+        int(m.group(1)) for k in arrays if (m := re.fullmatch(r"run(\d+)_time_s", k))
+    )
+    out: dict[int, CarmaRun] = {}
+    for run in runs:
+        time_s = _subset_key(arrays, f"run{run}_time_s", name)
+        fields = {f: _frozen(_subset_key(arrays, f"run{run}_{f}", name)) for f, _ in _CARMA_FIELDS}
+        for f, a in fields.items():
+            if a.shape != (len(CARMA_VEHICLES), time_s.size):
+                raise ValueError(f"packaged real-data subset {name}: run{run}_{f} is {a.shape}")
+        out[run] = CarmaRun(run=run, time_s=_frozen(time_s), **fields)
+    return out
+
+
+def _ngsim_from_subset(arrays: dict[str, np.ndarray]) -> dict[int, NgsimPlatoon]:
+    name = NGSIM_SUBSET_FILE
+    out: dict[int, NgsimPlatoon] = {}
+    for lane in _lanes_in(list(arrays), "speed_mps"):
+        fields = {
+            f: np.asarray(_subset_key(arrays, f"lane{lane}_{f}", name), dtype=float)
+            for f, _ in _NGSIM_FIELDS
+        }
+        out[lane] = _platoon(
+            f"packaged real-data subset {name}",
+            lane,
+            fields,
+            _subset_key(arrays, f"lane{lane}_vehicle_ids", name),
+            _subset_key(arrays, f"lane{lane}_frames", name),
+        )
+    return out
+
+
+class RealData:
+    """A source of the real data sets: a folder with the full sets, or the packaged subset.
+
+    ``RealData(path)`` reads ``path/carma/data{RUN}.csv`` and
+    ``path/ngsim-i80/ngsim_i80_platoons.npz``, each file once, when first needed;
+    ``RealData()`` (or :func:`packaged_real_data`) reads the compact subset derived from them
+    and shipped in ``raccon/data/real`` (its ``SOURCES.md`` gives the provenance). Both give
+    the same :class:`CarmaRun` and :class:`NgsimPlatoon` records.
+    """
+
+    def __init__(self, root: str | Path | None = None) -> None:
+        self.root = None if root is None else Path(root)
+        self._carma: dict[int, CarmaRun] = {}
+        self._ngsim: dict[int, NgsimPlatoon] | None = None
+        self._subset_carma: dict[int, CarmaRun] | None = None
+
+    @property
+    def packaged(self) -> bool:
+        """True for the packaged subset."""
+        return self.root is None
+
+    def describe(self) -> str:
+        """Where the data come from, for reports."""
+        if self.root is None:
+            return (
+                "the packaged subset raccon/data/real (derived from the FHWA CARMA and NGSIM "
+                "I-80 sets; provenance in its SOURCES.md)"
+            )
+        return str(self.root)
+
+    def _carma_dir(self) -> Path:
+        assert self.root is not None
+        return self.root / "carma"
+
+    def _packaged_carma(self) -> dict[int, CarmaRun]:
+        if self._subset_carma is None:
+            self._subset_carma = _carma_from_subset(_subset_file(CARMA_SUBSET_FILE))
+        return self._subset_carma
+
+    def carma_runs(self) -> list[int]:
+        """CARMA run numbers, sorted."""
+        if self.root is None:
+            return sorted(self._packaged_carma())
+        runs = []
+        for f in self._carma_dir().glob("data*.csv"):
+            m = re.fullmatch(r"data(\d+)\.csv", f.name)
+            if m:
+                runs.append(int(m.group(1)))
+        return sorted(runs)
+
+    def carma(self, run: int) -> CarmaRun:
+        """The record of one CARMA run."""
+        if self.root is None:
+            runs = self._packaged_carma()
+            if run not in runs:
+                raise ValueError(
+                    f"unknown CARMA run {run!r} in the packaged subset (available runs: "
+                    f"{', '.join(map(str, sorted(runs)))}); pass --real DIR for other runs"
+                )
+            return runs[run]
+        if run not in self._carma:
+            path = self._carma_dir() / f"data{run}.csv"
+            if not path.is_file():
+                available = self.carma_runs()
+                hint = (
+                    f"available runs: {', '.join(map(str, available))}"
+                    if available
+                    else f"no CARMA files in {self._carma_dir()}"
+                )
+                raise ValueError(f"unknown CARMA run {run!r}: {path} does not exist ({hint})")
+            self._carma[run] = read_carma_csv(path, run)
+        return self._carma[run]
+
+    def _ngsim_file(self) -> Path:
+        assert self.root is not None
+        return self.root / "ngsim-i80" / NGSIM_FILE
+
+    def has_ngsim(self) -> bool:
+        """Whether the source holds the NGSIM platoons."""
+        return self.root is None or self._ngsim_file().is_file()
+
+    def _platoons(self) -> dict[int, NgsimPlatoon]:
+        if self._ngsim is None:
+            if self.root is None:
+                self._ngsim = _ngsim_from_subset(_subset_file(NGSIM_SUBSET_FILE))
+            else:
+                path = self._ngsim_file()
+                if not path.is_file():
+                    raise ValueError(f"NGSIM file {path} does not exist")
+                self._ngsim = read_ngsim_npz(path)
+        return self._ngsim
+
+    def ngsim_lanes(self) -> list[int]:
+        """Lane numbers with a platoon, sorted."""
+        return sorted(self._platoons())
+
+    def ngsim(self, lane: int) -> NgsimPlatoon:
+        """The platoon of one lane."""
+        platoons = self._platoons()
+        if lane not in platoons:
+            where = "the packaged subset" if self.root is None else str(self._ngsim_file())
+            raise ValueError(
+                f"unknown NGSIM lane {lane!r} in {where}; available lanes: "
+                f"{', '.join(map(str, sorted(platoons)))}"
+            )
+        return platoons[lane]
+
+
+RealSource = str | Path | RealData | None
+"""A folder with the full sets, a :class:`RealData`, or None for the packaged subset."""
+
+
+@functools.cache
+def packaged_real_data() -> RealData:
+    """The packaged subset (one shared, lazily read instance)."""
+    return RealData()
+
+
+def open_real_data(source: RealSource = None) -> RealData:
+    """``source`` as a :class:`RealData`; None is the packaged subset."""
+    if isinstance(source, RealData):
+        return source
+    if source is None:
+        return packaged_real_data()
+    return RealData(source)
+
+
+# --------------------------------------------------------------------------- CARMA
+
+
+def carma_runs(real_dir: RealSource = None) -> list[int]:
+    """Run numbers of the CARMA files ``real_dir/carma/data{RUN}.csv`` (or of the packaged
+    subset when ``real_dir`` is None), sorted."""
+    return open_real_data(real_dir).carma_runs()
+
+
 def load_carma(
-    real_dir: str | Path,
+    real_dir: RealSource,
     run: int,
     vehicle: str = "leader",
     dt_s: float = 0.01,
@@ -296,7 +664,8 @@ def load_carma(
     Parameters
     ----------
     real_dir
-        The real-data folder holding ``carma/data{run}.csv``.
+        The real-data folder holding ``carma/data{run}.csv``, a :class:`RealData`, or None for
+        the packaged subset (same records, see :class:`RealData`).
     run
         CARMA run number (5, 6, 9, 10, 12, 13 in the shipped set).
     vehicle
@@ -319,58 +688,32 @@ def load_carma(
         raise ValueError(
             f"unknown CARMA vehicle {vehicle!r}; expected one of: {', '.join(CARMA_VEHICLES)}"
         )
-    path = Path(real_dir) / "carma" / f"data{run}.csv"
-    if not path.is_file():
-        available = carma_runs(real_dir)
-        hint = (
-            f"available runs: {', '.join(map(str, available))}"
-            if available
-            else f"no CARMA files in {Path(real_dir) / 'carma'}"
-        )
-        raise ValueError(f"unknown CARMA run {run!r}: {path} does not exist ({hint})")
-    speed_col = f"{vehicle}_avg_speed_driven_wheels"
-    accel_col = f"{vehicle}_acceleration"
-    cols = _read_columns(path, ["Time", speed_col, accel_col])
-    time_s = cols["Time"]
-    keep = np.isfinite(time_s)
-    order = np.argsort(time_s[keep], kind="stable")
-    time_s = time_s[keep][order]
-    speed = cols[speed_col][keep][order]
-    accel = cols[accel_col][keep][order]
-    unique = np.concatenate(([True], np.diff(time_s) > 1e-9))
-    time_s, speed, accel = time_s[unique], speed[unique], accel[unique]
-    if time_s.size < 2:
-        raise ValueError(f"{path}: fewer than 2 rows with a finite Time")
+    if accel_source not in ("recorded", "speed"):
+        raise ValueError(f"accel_source must be 'recorded' or 'speed', got {accel_source!r}")
+    rec = open_real_data(real_dir).carma(run)
+    i = CARMA_VEHICLES.index(vehicle)
+    time_s = rec.time_s
     what = f"carma:{run}:{vehicle}"
-    speed = _fill_gaps(speed, CARMA_DT_S, MAX_GAP_S, f"{what} {speed_col}")
+    speed_col = f"{vehicle}_avg_speed_driven_wheels"
+    speed = _fill_gaps(rec.speed_mps[i], CARMA_DT_S, MAX_GAP_S, f"{what} {speed_col}")
     speed = _clip_speed(speed, time_s, what)
     recorded: np.ndarray | None = None
     if accel_source == "recorded":
-        recorded = _fill_gaps(accel, CARMA_DT_S, MAX_GAP_S, f"{what} {accel_col}")
-    elif accel_source != "speed":
-        raise ValueError(f"accel_source must be 'recorded' or 'speed', got {accel_source!r}")
+        accel_col = f"{vehicle}_acceleration"
+        recorded = _fill_gaps(rec.accel_mps2[i], CARMA_DT_S, MAX_GAP_S, f"{what} {accel_col}")
     return _build(time_s, speed, recorded, dt_s, source=what)
 
 
 # --------------------------------------------------------------------------- NGSIM
 
 
-def _ngsim_file(real_dir: str | Path) -> Path:
-    path = Path(real_dir) / "ngsim-i80" / NGSIM_FILE
-    if not path.is_file():
-        raise ValueError(f"NGSIM file {path} does not exist")
-    return path
-
-
-def ngsim_lanes(real_dir: str | Path) -> list[int]:
-    """Lane numbers with a platoon in the NGSIM file, sorted."""
-    with np.load(_ngsim_file(real_dir)) as z:
-        lanes = [int(m.group(1)) for k in z.files if (m := re.fullmatch(r"lane(\d+)_v", k))]
-    return sorted(lanes)
+def ngsim_lanes(real_dir: RealSource = None) -> list[int]:
+    """Lane numbers with a platoon in the NGSIM file (or the packaged subset), sorted."""
+    return open_real_data(real_dir).ngsim_lanes()
 
 
 def load_ngsim(
-    real_dir: str | Path,
+    real_dir: RealSource,
     lane: int,
     row: int = NGSIM_LEAD_ROW,
     dt_s: float = 0.01,
@@ -381,7 +724,8 @@ def load_ngsim(
     Parameters
     ----------
     real_dir
-        The real-data folder holding ``ngsim-i80/ngsim_i80_platoons.npz``.
+        The real-data folder holding ``ngsim-i80/ngsim_i80_platoons.npz``, a
+        :class:`RealData`, or None for the packaged subset.
     lane
         Lane number (1..4 in the shipped file).
     row
@@ -405,30 +749,16 @@ def load_ngsim(
             f"NGSIM row must be an integer in 0..{NGSIM_ROWS - 1} "
             f"(row {NGSIM_LEAD_ROW} heads the platoon), got {row!r}"
         )
-    path = _ngsim_file(real_dir)
-    with np.load(path) as z:
-        key_v, key_a = f"lane{lane}_v", f"lane{lane}_a"
-        if key_v not in z.files or key_a not in z.files:
-            lanes = sorted(
-                int(m.group(1)) for k in z.files if (m := re.fullmatch(r"lane(\d+)_v", k))
-            )
-            raise ValueError(
-                f"unknown NGSIM lane {lane!r} in {path}; available lanes: "
-                f"{', '.join(map(str, lanes))}"
-            )
-        speed_all = np.asarray(z[key_v], dtype=float)
-        accel_all = np.asarray(z[key_a], dtype=float)
-    if speed_all.ndim != 2 or row >= speed_all.shape[0]:
-        raise ValueError(f"{path}: {key_v} has shape {speed_all.shape}, no row {row}")
-    speed = speed_all[row]
-    accel = accel_all[row]
+    if accel_source not in ("recorded", "speed"):
+        raise ValueError(f"accel_source must be 'recorded' or 'speed', got {accel_source!r}")
+    platoon = open_real_data(real_dir).ngsim(lane)
+    speed = platoon.speed_mps[row]
+    accel = platoon.accel_mps2[row]
     what = f"ngsim:{lane}:{row}"
     if not (np.all(np.isfinite(speed)) and np.all(np.isfinite(accel))):
         raise ValueError(f"{what}: non-finite speed or acceleration samples")
     time_s = np.arange(speed.size) * NGSIM_DT_S
     speed = _clip_speed(speed, time_s, what)
-    if accel_source not in ("recorded", "speed"):
-        raise ValueError(f"accel_source must be 'recorded' or 'speed', got {accel_source!r}")
     return _build(time_s, speed, accel if accel_source == "recorded" else None, dt_s, what)
 
 
@@ -442,7 +772,9 @@ def _int_field(text: str, spec: str, field: str) -> int:
         raise ValueError(f"trace spec {spec!r}: {field} {text!r} is not an integer") from None
 
 
-def parse_lead_trace(spec: str, real_dir: Path | None, dt_s: float = 0.01) -> LeaderTrajectory:
+def parse_lead_trace(
+    spec: str, real_dir: RealSource = None, dt_s: float = 0.01
+) -> LeaderTrajectory:
     """Load the preceding vehicle's trace named by ``spec``.
 
     Parameters
@@ -451,18 +783,14 @@ def parse_lead_trace(spec: str, real_dir: Path | None, dt_s: float = 0.01) -> Le
         A CSV path (see :func:`load_csv_trace`), ``carma:RUN[:VEHICLE]`` (vehicle defaults to
         ``leader``) or ``ngsim:LANE[:ROW]`` (row defaults to 4, the platoon head).
     real_dir
-        The real-data folder; needed for the ``carma:`` and ``ngsim:`` forms.
+        The real-data folder for the ``carma:`` and ``ngsim:`` forms; None reads them from the
+        packaged subset, which holds every vehicle of every CARMA run and NGSIM platoon.
     dt_s
         Step (s) of the returned trajectory.
     """
     spec = spec.strip()
     kind, _, rest = spec.partition(":")
     if kind in ("carma", "ngsim"):
-        if real_dir is None:
-            raise ValueError(
-                f"trace spec {spec!r} reads the real data sets: pass --real DIR "
-                "(the folder holding carma/ and ngsim-i80/)"
-            )
         parts = rest.split(":") if rest else []
         if not 1 <= len(parts) <= 2 or not parts[0]:
             form = "carma:RUN[:VEHICLE]" if kind == "carma" else "ngsim:LANE[:ROW]"
@@ -480,7 +808,7 @@ def parse_lead_trace(spec: str, real_dir: Path | None, dt_s: float = 0.01) -> Le
 
 
 def list_real_leaders(
-    real_dir: str | Path,
+    real_dir: RealSource = None,
     dt_s: float = 0.01,
     include_preceding: bool = False,
     accel_source: AccelSource = "recorded",
@@ -492,31 +820,33 @@ def list_real_leaders(
     ``follower1``..``follower3`` (automated ACC/CACC driving, not human) and NGSIM rows 1..3.
     The cut-in pair of SOURCES.md (lane 2, 419 follows 402) only disqualifies 402 as the
     *preceding vehicle of that pair*; 402 is lane 2's head and stays as a leader.
-    ``dt_s`` and ``accel_source`` are passed to :func:`load_carma` and :func:`load_ngsim`.
+    ``real_dir`` is a folder with the full sets, a :class:`RealData`, or None for the packaged
+    subset; ``dt_s`` and ``accel_source`` are passed to :func:`load_carma` and
+    :func:`load_ngsim`.
 
     Raises
     ------
     ValueError
         ``real_dir`` does not exist or holds neither CARMA runs nor the NGSIM file.
     """
-    real_dir = Path(real_dir)
-    if not real_dir.is_dir():
-        raise ValueError(f"real data folder {real_dir} does not exist")
+    data = open_real_data(real_dir)
+    if data.root is not None and not data.root.is_dir():
+        raise ValueError(f"real data folder {data.root} does not exist")
     out: list[tuple[str, LeaderTrajectory]] = []
     carma_vehicles = CARMA_VEHICLES[:4] if include_preceding else CARMA_VEHICLES[:1]
-    for run in carma_runs(real_dir):
+    for run in data.carma_runs():
         for vehicle in carma_vehicles:
-            traj = load_carma(real_dir, run, vehicle, dt_s=dt_s, accel_source=accel_source)
+            traj = load_carma(data, run, vehicle, dt_s=dt_s, accel_source=accel_source)
             out.append((traj.source, traj))
-    if (real_dir / "ngsim-i80" / NGSIM_FILE).is_file():
+    if data.has_ngsim():
         rows = range(NGSIM_LEAD_ROW, 0, -1) if include_preceding else [NGSIM_LEAD_ROW]
-        for lane in ngsim_lanes(real_dir):
+        for lane in data.ngsim_lanes():
             for row in rows:
-                traj = load_ngsim(real_dir, lane, row, dt_s=dt_s, accel_source=accel_source)
+                traj = load_ngsim(data, lane, row, dt_s=dt_s, accel_source=accel_source)
                 out.append((traj.source, traj))
     if not out:
         raise ValueError(
-            f"no real traces in {real_dir}: expected carma/data*.csv or "
+            f"no real traces in {data.describe()}: expected carma/data*.csv or "
             f"ngsim-i80/{NGSIM_FILE}"
         )
     return out
