@@ -11,9 +11,10 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from raccon.attacks.spec import builtin_campaign
+from raccon.attacks.spec import Campaign, builtin_campaign
 from raccon.evaluation.campaign import run_campaign
 from raccon.evaluation.evaluate import evaluate, resolve_suites
+from raccon.evaluation.scoring import pooled_detection
 from raccon.evaluation.tables import Table, render_markdown, resiliency_table
 from raccon.experiments.base import ExperimentContext, ExperimentResult, ResultTable
 from raccon.world.config import VehicleConfig
@@ -24,16 +25,18 @@ WHY_LOOP = ("our physical closed loop (CACC law, first-order actuator lag, noisy
 
 
 def run_validation(ctx: ExperimentContext) -> ExperimentResult:
-    """Section VI: synthetic leaders against the real recorded leaders."""
+    """Section VI: synthetic leaders against the real recorded leaders.
+
+    The real leaders come from ``ctx.real_dir`` (the full sets) or, without one, from the
+    subset packaged in ``raccon/data/real`` (lossless, so the same statistics); the summary
+    names the source.
+    """
     res = ExperimentResult("validation", "Data validation (section VI)", "")
-    if ctx.real_dir is None:
-        res.skipped = "no --real directory given: the real data sets are needed"
-        res.summary = res.skipped
-        return res
     from raccon.data.validation import run_validation as validate
 
     envs = ctx.envs
     # full-length drives even in quick mode: hard braking is rare, short drives misstate it
+    # (the whole experiment takes a few seconds)
     path = validate(ctx.real_dir, ctx.out_dir, envs=envs, minutes=15.0, seed=0)
     import json
 
@@ -53,8 +56,11 @@ def run_validation(ctx: ExperimentContext) -> ExperimentResult:
                                   "the paper compares with a public data set it does not name "
                                   "numerically; we compare with CARMA and NGSIM I-80"))
     res.figures = sorted(ctx.out_dir.glob("validation_*.png"))
+    source = data.get("real_source") or (str(ctx.real_dir) if ctx.real_dir else "?")
     res.summary = (f"Leaders from the generator in {len(envs)} environments against the real "
-                   f"CARMA and NGSIM leaders; full report: {path.name}.")
+                   f"CARMA and NGSIM I-80 leaders, read from {source}; full report: "
+                   f"{path.name}.")
+    res.extra["real_source"] = source
     return res
 
 
@@ -146,6 +152,38 @@ def _table_rows(table: Table) -> list[dict[str, Any]]:
     return [dict(r) for r in table.records]
 
 
+def nday_table(runs: list[dict[str, Any]], suites: list[tuple[str, Campaign]]) -> ResultTable:
+    """Section X-C: each N-day attack with the mechanism that realises it, per strategy."""
+    camp = dict(suites)["paper-nday"]
+    specs = {a.name: a for a in camp.attacks}
+    nday = [r for r in runs if r["suite"] == "paper-nday"]
+    rows: list[dict[str, Any]] = []
+    for name, spec in [("benign", None), *specs.items()]:
+        for strategy in dict.fromkeys(r["strategy"] for r in nday):
+            mine = [r for r in nday if r["attack"] == name and r["strategy"] == strategy]
+            if not mine:
+                continue
+            mins = [r["thw"]["min_s"] for r in mine if r["thw"]["min_s"] is not None]
+            det = pooled_detection([r["detection"] for r in mine if "detection" in r])
+            rows.append({
+                "attack": name,
+                "mechanism": spec.mechanism.kind if spec is not None else "none",
+                "operation": spec.operation if spec is not None else "none",
+                "strategy": strategy, "runs": len(mine),
+                "collisions": sum(bool(r["collision"]) for r in mine),
+                "min_thw_s": min(mins) if mins else None,
+                "mean_below_0.55_pct": float(np.mean([r["thw"]["below_pct"] for r in mine])),
+                "mean_above_0.75_pct": float(np.mean([r["thw"]["above_pct"] for r in mine])),
+                "recall": det["recall"] if det["n_runs"] else None,
+            })
+    mechanisms = sorted({s.mechanism.kind for s in specs.values()})
+    return ResultTable(
+        "nday", f"N-day attacks by mechanism ({', '.join(mechanisms)})", rows,
+        "the paper runs MITM, jamming and flooding (section X-C, shown as figures only); we add "
+        "one instance of each other mechanism of its Table I (masquerade, replay, "
+        "misdirection) and give the numbers")
+
+
 def run_resiliency(ctx: ExperimentContext, lags: tuple[float, ...] | None = None,
                    seeds: int | None = None) -> ExperimentResult:
     """Section X: Tables V-VII and the N-day attacks over seeds, then across actuator lags."""
@@ -168,6 +206,7 @@ def run_resiliency(ctx: ExperimentContext, lags: tuple[float, ...] | None = None
             t = resiliency_table(runs, tid, paper)
             res.tables.append(ResultTable(f"table-{tid}", t.title, _table_rows(t), WHY_LOOP,
                                           markdown=render_markdown(t)))
+    res.tables.append(nday_table(result["runs"], suites))
     goals = result["goals"]
     res.tables.append(ResultTable("goals", "Goals (all four suites)",
                                   [{"strategy": s, **{k: v for k, v in g.items()
