@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import solve_discrete_are
 
 
 def _transition(dt: float) -> np.ndarray:
@@ -36,7 +37,13 @@ def _process_noise(dt: float, jerk_psd: float) -> np.ndarray:
 
 def steady_state_gain(dt: float, period_steps: int, gap_noise_m: float, speed_noise_mps: float,
                       jerk_psd: float) -> np.ndarray:
-    """Kalman gain (3 x 2) of the periodic filter after convergence."""
+    """Kalman gain (3 x 2) of the periodic filter after convergence.
+
+    Over one radar period the prior covariance ``P`` of the steady state solves the filter's
+    discrete algebraic Riccati equation ``P = F P F' - F P H' (H P H' + R)^-1 H P F' + Q``
+    (scipy's :func:`~scipy.linalg.solve_discrete_are` on the dual system ``F'``, ``H'``); it
+    raises rather than return an unconverged gain when no stabilising solution exists.
+    """
     F1 = _transition(dt)
     Q1 = _process_noise(dt, jerk_psd)
     F = np.eye(3)
@@ -46,18 +53,9 @@ def steady_state_gain(dt: float, period_steps: int, gap_noise_m: float, speed_no
         Q = F1 @ Q @ F1.T + Q1
     H = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
     R = np.diag([max(gap_noise_m, 1e-3) ** 2, max(speed_noise_mps, 1e-3) ** 2])
-    P = np.diag([1.0, 1.0, 4.0])
-    K = np.zeros((3, 2))
-    for _ in range(5000):
-        P_pred = F @ P @ F.T + Q
-        S = H @ P_pred @ H.T + R
-        K_new = P_pred @ H.T @ np.linalg.inv(S)
-        P = (np.eye(3) - K_new @ H) @ P_pred
-        if np.max(np.abs(K_new - K)) < 1e-12:
-            K = K_new
-            break
-        K = K_new
-    return K
+    P = solve_discrete_are(F.T, H.T, Q, R)
+    gain: np.ndarray = np.linalg.solve(H @ P @ H.T + R, H @ P).T
+    return gain
 
 
 @dataclass
