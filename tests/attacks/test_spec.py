@@ -126,145 +126,171 @@ Mut = Callable[[dict[str, dict[str, Any]]], dict[str, Any]]
 
 BAD_CASES: list[tuple[str, Mut, list[str]]] = [
     ("unknown top-level field",
-     lambda a: _campaign(a["mutation"], xyz=1), ["xyz: unknown field 'xyz'"]),
+     lambda a: _campaign(a["mutation"], xyz=1), ["xyz: got 1; unknown field 'xyz'"]),
     ("unknown attack field",
-     lambda a: _campaign({**a["mutation"], "xyz": 1}), ["attacks[0].xyz: unknown field 'xyz'"]),
+     lambda a: _campaign({**a["mutation"], "xyz": 1}),
+     ["attacks[0].xyz: got 1; unknown field 'xyz'"]),
     ("unknown field in a later attack",
      lambda a: _campaign(a["mutation"], {**a["replay"], "xyz": 1}),
-     ["attacks[1].xyz: unknown field 'xyz'"]),
+     ["attacks[1].xyz: got 1; unknown field 'xyz'"]),
     ("unknown bias field",
      lambda a: _campaign({**a["mutation"], "bias": {"kind": "constant", "b": 1, "xyz": 2}}),
-     ["attacks[0].bias.xyz: unknown field 'xyz'"]),
+     ["attacks[0].bias.xyz: got 2; unknown field 'xyz'"]),
     ("unknown mechanism field",
      lambda a: _campaign({**a["replay"], "mechanism": {"kind": "replay", "xyz": 1}}),
-     ["attacks[0].mechanism.xyz: unknown field 'xyz'"]),
+     ["attacks[0].mechanism.xyz: got 1; unknown field 'xyz'"]),
     ("unknown field for a plain mechanism",
      lambda a: _campaign({**a["jamming"], "mechanism": {"kind": "jamming", "delay_s": 1}}),
-     ["attacks[0].mechanism.delay_s: unknown field 'delay_s'"]),
+     ["attacks[0].mechanism.delay_s: got 1; unknown field 'delay_s'"]),
     ("missing bias for mutation",
      lambda a: _campaign({k: v for k, v in a["mutation"].items() if k != "bias"}),
-     ["attacks[0]", "needs a bias"]),
+     ["attacks[0].bias: not given; a mutation attack by 'mitm' needs a bias"]),
     ("missing bias for spoofed flooding",
      lambda a: _campaign({**a["replay"], "mechanism": {"kind": "flooding"}}),
-     ["attacks[0]", "needs a bias"]),
+     ["attacks[0].bias: not given; a fabrication attack by 'flooding' needs a bias"]),
     ("bias given for jamming",
      lambda a: _campaign({**a["jamming"], "bias": {"kind": "constant", "b": 1}}),
-     ["attacks[0]", "'jamming'", "takes no bias"]),
+     ["attacks[0].bias: got {'kind': 'constant', 'b': 1.0}; 'jamming' with operation "
+      "'delivery_prevention' takes no bias (it does not change payload values)"]),
     ("bias given for replay",
      lambda a: _campaign({**a["replay"], "bias": {"kind": "constant", "b": 1}}),
-     ["attacks[0]", "'replay'", "takes no bias"]),
+     ["attacks[0].bias: got {'kind': 'constant', 'b': 1.0}; 'replay' with operation "
+      "'fabrication' takes no bias (it does not change payload values)"]),
     ("bias given for non-spoofed flooding",
      lambda a: _campaign({**a["jamming"], "mechanism": "flooding",
                           "bias": {"kind": "constant", "b": 1}}),
-     ["'flooding'", "takes no bias"]),
+     ["attacks[0].bias: got {'kind': 'constant', 'b': 1.0}; 'flooding' with operation "
+      "'delivery_prevention' takes no bias (it does not change payload values)"]),
     ("cluster without period_s",
      lambda a: _campaign({k: v for k, v in a["replay"].items() if k != "period_s"}),
-     ["attacks[0]", "cluster attack needs period_s"]),
+     ["attacks[0].period_s: not given; a cluster attack needs period_s"]),
     ("cluster without duration_s",
      lambda a: _campaign({k: v for k, v in a["replay"].items() if k != "duration_s"}),
-     ["attacks[0]", "cluster attack needs duration_s"]),
+     ["attacks[0].duration_s: not given; a cluster attack needs duration_s"]),
     ("cluster with duration_s == period_s",
      lambda a: _campaign({**a["replay"], "duration_s": 10.0}),
-     ["duration_s < period_s"]),
+     ["attacks[0].duration_s: got 10.0; a cluster attack needs duration_s < period_s (period_s "
+      "= 10.0)"]),
     ("cluster with duration_s > period_s",
      lambda a: _campaign({**a["replay"], "duration_s": 12.0}),
-     ["duration_s < period_s"]),
+     ["attacks[0].duration_s: got 12.0; a cluster attack needs duration_s < period_s (period_s "
+      "= 10.0)"]),
     ("discrete without period_s",
      lambda a: _campaign({k: v for k, v in a["jamming"].items() if k != "period_s"}),
-     ["discrete attack needs period_s"]),
+     ["attacks[0].period_s: not given; a discrete attack needs period_s"]),
     ("continuous with period_s",
      lambda a: _campaign({**a["mutation"], "period_s": 2.0}),
-     ["continuous attack takes no period_s or duration_s"]),
+     ["attacks[0].period_s: got 2.0; a continuous attack takes no period_s or duration_s"]),
     ("end_s not after start_s",
-     lambda a: _campaign({**a["mutation"], "end_s": 10.0}), ["end_s must be after start_s"]),
+     lambda a: _campaign({**a["mutation"], "end_s": 10.0}),
+     ["attacks[0].end_s: got 10.0; end_s must be after start_s (start_s = 10.0)"]),
     ("negative start_s",
-     lambda a: _campaign({**a["mutation"], "start_s": -1.0}), ["attacks[0].start_s"]),
+     lambda a: _campaign({**a["mutation"], "start_s": -1.0}),
+     ["attacks[0].start_s: got -1.0; out of range: must be within [0, 1e6] s"]),
     ("jamming + mutation",
      lambda a: _campaign({**a["mutation"], "mechanism": "jamming"}),
-     ["mechanism 'jamming' cannot perform operation 'mutation'"]),
+     ["attacks[0].operation: got 'mutation'; mechanism 'jamming' cannot perform operation "
+      "'mutation' (it can: delivery_prevention)"]),
     ("replay + mutation",
      lambda a: _campaign({**a["mutation"], "mechanism": "replay"}),
-     ["mechanism 'replay' cannot perform operation 'mutation'"]),
+     ["attacks[0].operation: got 'mutation'; mechanism 'replay' cannot perform operation "
+      "'mutation' (it can: fabrication)"]),
     ("falsification + fabrication",
      lambda a: _campaign({**a["mutation"], "operation": "fabrication",
                           "mechanism": "falsification"}),
-     ["mechanism 'falsification' cannot perform operation 'fabrication'"]),
+     ["attacks[0].operation: got 'fabrication'; mechanism 'falsification' cannot perform "
+      "operation 'fabrication' (it can: mutation)"]),
     ("mitm + delivery_prevention",
      lambda a: _campaign({**a["jamming"], "mechanism": "mitm"}),
-     ["mechanism 'mitm' cannot perform operation 'delivery_prevention'"]),
+     ["attacks[0].operation: got 'delivery_prevention'; mechanism 'mitm' cannot perform "
+      "operation 'delivery_prevention' (it can: fabrication, mutation)"]),
     ("unknown operation",
-     lambda a: _campaign({**a["mutation"], "operation": "teleport"}), ["attacks[0].operation"]),
+     lambda a: _campaign({**a["mutation"], "operation": "teleport"}),
+     ["attacks[0].operation: got 'teleport'; expected one of 'mutation', 'fabrication', "
+      "'delivery_prevention'"]),
     ("unknown frequency",
-     lambda a: _campaign({**a["mutation"], "frequency": "sometimes"}), ["attacks[0].frequency"]),
+     lambda a: _campaign({**a["mutation"], "frequency": "sometimes"}),
+     ["attacks[0].frequency: got 'sometimes'; expected one of 'discrete', 'cluster', "
+      "'continuous'"]),
     ("unknown mechanism kind",
      lambda a: _campaign({**a["mutation"], "mechanism": "telepathy"}),
-     ["attacks[0].mechanism", "unknown mechanism 'telepathy'", "jamming"]),
+     ["attacks[0].mechanism: got 'telepathy'; unknown mechanism 'telepathy'", "jamming"]),
     ("unknown mechanism kind in a mapping",
      lambda a: _campaign({**a["mutation"], "mechanism": {"kind": "telepathy"}}),
-     ["unknown mechanism 'telepathy'"]),
+     ["attacks[0].mechanism.kind: got 'telepathy'; unknown mechanism 'telepathy'", "jamming"]),
     ("mechanism without kind",
      lambda a: _campaign({**a["mutation"], "mechanism": {"delay_s": 1}}),
-     ["attacks[0].mechanism", "needs a 'kind'"]),
+     ["attacks[0].mechanism.kind: not given; mechanism needs a 'kind' (one of: ", "jamming"]),
     ("mechanism of the wrong type",
      lambda a: _campaign({**a["mutation"], "mechanism": 5}),
-     ["attacks[0].mechanism", "must be a name or a mapping"]),
+     ["attacks[0].mechanism: got 5; mechanism must be a name or a mapping with 'kind'"]),
     ("mechanism parameter out of range",
      lambda a: _campaign({**a["replay"], "mechanism": {"kind": "replay", "delay_s": -1}}),
-     ["attacks[0].mechanism.delay_s"]),
+     ["attacks[0].mechanism.delay_s: got -1; out of range: must be within [0.1, 50] s"]),
     ("unknown bias kind",
      lambda a: _campaign({**a["mutation"], "bias": {"kind": "exponential", "b": 1}}),
-     ["attacks[0].bias.kind"]),
+     ["attacks[0].bias.kind: got 'exponential'; expected one of 'constant', 'linear', "
+      "'sinusoidal', 'random', 'floor', 'scale'"]),
     ("random bias low == high",
      lambda a: _campaign({**a["mutation"], "bias": {"kind": "random", "low": 1, "high": 1}}),
-     ["attacks[0].bias", "low < high"]),
+     ["attacks[0].bias.high: got 1.0; random bias needs low < high (low = 1.0)"]),
     ("random bias low > high",
      lambda a: _campaign({**a["mutation"], "bias": {"kind": "random", "low": 2, "high": -1}}),
-     ["attacks[0].bias", "low < high"]),
+     ["attacks[0].bias.high: got -1.0; random bias needs low < high (low = 2.0)"]),
     ("sinusoidal bias without f",
      lambda a: _campaign({**a["mutation"], "bias": {"kind": "sinusoidal", "b": 1}}),
-     ["attacks[0].bias", "needs the parameter 'f'"]),
+     ["attacks[0].bias.f: not given; bias kind 'sinusoidal' needs the parameter 'f'"]),
     ("constant bias with a stray f",
      lambda a: _campaign({**a["mutation"], "bias": {"kind": "constant", "b": 1, "f": 2}}),
-     ["attacks[0].bias", "takes no parameter 'f'"]),
+     ["attacks[0].bias.f: got 2.0; bias kind 'constant' takes no parameter 'f'"]),
     ("NaN bias",
      lambda a: _campaign({**a["mutation"], "bias": {"kind": "constant", "b": math.nan}}),
-     ["attacks[0].bias.b", "finite"]),
+     ["attacks[0].bias.b: got nan; not a finite number: must be within [-1000, 1000]"]),
     ("inf bias",
      lambda a: _campaign({**a["mutation"], "bias": {"kind": "linear", "b": -math.inf}}),
-     ["attacks[0].bias.b", "finite"]),
+     ["attacks[0].bias.b: got -inf; not a finite number: must be within [-1000, 1000]"]),
     ("NaN random bound",
      lambda a: _campaign({**a["mutation"], "bias": {"kind": "random", "low": math.nan,
                                                     "high": 1}}),
-     ["attacks[0].bias.low"]),
+     ["attacks[0].bias.low: got nan; not a finite number: must be within [-1000, 1000]"]),
     ("inf start_s",
-     lambda a: _campaign({**a["mutation"], "start_s": math.inf}), ["attacks[0].start_s"]),
+     lambda a: _campaign({**a["mutation"], "start_s": math.inf}),
+     ["attacks[0].start_s: got inf; not a finite number: must be within [0, 1e6] s"]),
     ("NaN end_s",
-     lambda a: _campaign({**a["mutation"], "end_s": math.nan}), ["attacks[0].end_s"]),
+     lambda a: _campaign({**a["mutation"], "end_s": math.nan}),
+     ["attacks[0].end_s: got nan; not a finite number: must be within (0, 1e6] s"]),
     ("inf period_s",
-     lambda a: _campaign({**a["replay"], "period_s": math.inf}), ["attacks[0].period_s"]),
+     lambda a: _campaign({**a["replay"], "period_s": math.inf}),
+     ["attacks[0].period_s: got inf; not a finite number: must be within [0.01, 1e6] s"]),
     ("NaN duration_s",
-     lambda a: _campaign({**a["replay"], "duration_s": math.nan}), ["attacks[0].duration_s"]),
+     lambda a: _campaign({**a["replay"], "duration_s": math.nan}),
+     ["attacks[0].duration_s: got nan; not a finite number: must be within [0.01, 1e6] s"]),
     ("NaN mechanism parameter",
      lambda a: _campaign({**a["replay"], "mechanism": {"kind": "replay", "delay_s": math.nan}}),
-     ["attacks[0].mechanism.delay_s"]),
+     ["attacks[0].mechanism.delay_s: got nan; not a finite number: must be within [0.1, 50] s"]),
     ("inf mechanism parameter",
      lambda a: _campaign({**a["replay"], "mechanism": {"kind": "flooding",
                                                        "burst_rate_hz": math.inf},
                           "bias": {"kind": "constant", "b": 1}}),
-     ["attacks[0].mechanism.burst_rate_hz"]),
+     ["attacks[0].mechanism.burst_rate_hz: got inf; not a finite number: must be within [1, "
+      "1e6] Hz"]),
     ("duplicate attack names",
      lambda a: _campaign(a["mutation"], {**a["replay"], "name": a["mutation"]["name"]}),
-     ["attack name 'mut' appears twice"]),
+     ["attacks[1].name: got 'mut'; attack name 'mut' appears twice (also attacks[0])"]),
     ("reserved name benign",
-     lambda a: _campaign({**a["mutation"], "name": "benign"}), ["'benign' is reserved"]),
+     lambda a: _campaign({**a["mutation"], "name": "benign"}),
+     ["attacks[0].name: got 'benign'; 'benign' is reserved for the run without attack"]),
     ("empty name",
-     lambda a: _campaign({**a["mutation"], "name": ""}), ["attacks[0].name"]),
-    ("empty attacks list", lambda a: _campaign(), ["attacks", "at least 1"]),
-    ("no attacks key", lambda a: {"description": "x"}, ["attacks", "required"]),
-    ("attacks not a list", lambda a: {"attacks": {"a": 1}}, ["attacks"]),
+     lambda a: _campaign({**a["mutation"], "name": ""}),
+     ["attacks[0].name: got ''; String should have at least 1 character"]),
+    ("empty attacks list", lambda a: _campaign(),
+     ["attacks: got []; List should have at least 1 item after validation, not 0"]),
+    ("no attacks key", lambda a: {"description": "x"}, ["attacks: not given; a required field"]),
+    ("attacks not a list", lambda a: {"attacks": {"a": 1}},
+     ["attacks: got {'a': 1}; expected a valid list"]),
     ("missing operation",
      lambda a: _campaign({k: v for k, v in a["mutation"].items() if k != "operation"}),
-     ["attacks[0].operation", "required"]),
+     ["attacks[0].operation: not given; a required field"]),
 ]
 
 
@@ -286,9 +312,9 @@ def test_valid_base_attacks_are_valid(attack: dict[str, dict[str, Any]]) -> None
 def test_every_error_is_reported(attack: dict[str, dict[str, Any]]) -> None:
     msg = _err(_campaign({**attack["mutation"], "xyz": 1}, {**attack["replay"], "abc": 2},
                          foo=3))
-    assert "unknown field 'xyz'" in msg
-    assert "unknown field 'abc'" in msg
-    assert "unknown field 'foo'" in msg
+    assert "attacks[0].xyz: got 1; unknown field 'xyz'" in msg
+    assert "attacks[1].abc: got 2; unknown field 'abc'" in msg
+    assert "foo: got 3; unknown field 'foo'" in msg
 
 
 @pytest.mark.parametrize("data", [[], [1, 2], "attacks", 3, None])
@@ -300,7 +326,7 @@ def test_nan_in_json_file(tmp_path: Path) -> None:
     p = tmp_path / "nan.json"
     p.write_text('{"attacks": [{"name": "a", "operation": "mutation", "frequency": '
                  '"continuous", "mechanism": "mitm", "bias": {"kind": "constant", "b": NaN}}]}')
-    with pytest.raises(CampaignError, match=r"attacks\[0\]\.bias\.b: .*finite"):
+    with pytest.raises(CampaignError, match=r"attacks\[0\]\.bias\.b: got nan; not a finite"):
         load_campaign(p)
 
 
@@ -308,7 +334,7 @@ def test_inf_in_yaml_file(tmp_path: Path) -> None:
     p = tmp_path / "inf.yaml"
     p.write_text("attacks:\n  - {name: a, operation: mutation, frequency: continuous,\n"
                  "     mechanism: mitm, start_s: .inf, bias: {kind: constant, b: 1}}\n")
-    with pytest.raises(CampaignError, match=r"attacks\[0\]\.start_s"):
+    with pytest.raises(CampaignError, match=r"attacks\[0\]\.start_s: got inf; not a finite"):
         load_campaign(p)
 
 
@@ -373,7 +399,7 @@ def test_file_error_names_the_file(tmp_path: Path, attack: dict[str, dict[str, A
     with pytest.raises(CampaignError) as exc:
         load_campaign(p)
     assert str(p) in str(exc.value)
-    assert "attacks[0].xyz: unknown field 'xyz'" in str(exc.value)
+    assert "attacks[0].xyz: got 1; unknown field 'xyz'" in str(exc.value)
 
 
 def test_unknown_builtin_campaign_lists_the_available_ones() -> None:
@@ -427,30 +453,32 @@ def test_bad_impact_is_rejected(attack: dict[str, dict[str, Any]]) -> None:
 
 # --------------------------------------------------------------------------- round trip
 
-_finite = st.floats(min_value=-1e6, max_value=1e6, allow_nan=False, allow_infinity=False)
+# the whole valid ranges (see raccon.attacks.spec: MAX_BIAS, MAX_BIAS_FREQ_RAD_S, MIN_PERIOD_S)
+_finite = st.floats(min_value=-1e3, max_value=1e3, allow_nan=False, allow_infinity=False)
 _pos = st.floats(min_value=1e-3, max_value=1e5, allow_nan=False, allow_infinity=False)
+_period = st.floats(min_value=0.02, max_value=1e5, allow_nan=False, allow_infinity=False)
 
 _MECH_PARAMS: dict[str, st.SearchStrategy[dict[str, Any]]] = {
     "falsification": st.just({}),
     "jamming": st.just({}),
     "misdirection": st.just({}),
     "flooding": st.fixed_dictionaries({}, optional={
-        "burst_rate_hz": st.floats(min_value=1e-3, max_value=1e6),
+        "burst_rate_hz": st.floats(min_value=1, max_value=1e6),
         "spoof_sender": st.none() | st.booleans(),
     }),
     "masquerade": st.fixed_dictionaries({}, optional={
-        "rate_hz": st.floats(min_value=1e-3, max_value=100),
+        "rate_hz": st.floats(min_value=0.01, max_value=100),
         "seq_jump": st.integers(1, 1_000_000),
         "phase_s": st.floats(min_value=0, max_value=10),
     }),
     "mitm": st.fixed_dictionaries({}, optional={
-        "rate_hz": st.floats(min_value=1e-3, max_value=100),
+        "rate_hz": st.floats(min_value=0.01, max_value=100),
         "seq_jump": st.integers(1, 1_000_000),
         "phase_s": st.floats(min_value=0, max_value=10),
     }),
     "replay": st.fixed_dictionaries({}, optional={
-        "delay_s": st.floats(min_value=1e-3, max_value=50),
-        "rate_hz": st.floats(min_value=1e-3, max_value=100),
+        "delay_s": st.floats(min_value=0.1, max_value=50),
+        "rate_hz": st.floats(min_value=0.01, max_value=100),
         "seq_jump": st.integers(1, 1_000_000),
         "phase_s": st.floats(min_value=0, max_value=10),
     }),
@@ -485,10 +513,10 @@ def attack_specs(draw: st.DrawFn) -> AttackSpec:
     if draw(st.booleans()):
         d["end_s"] = d["start_s"] + draw(_pos)
     if d["frequency"] == "cluster":
-        d["period_s"] = draw(_pos)
-        d["duration_s"] = d["period_s"] * draw(st.floats(min_value=0.01, max_value=0.99))
+        d["period_s"] = draw(_period)
+        d["duration_s"] = draw(st.floats(min_value=0.01, max_value=0.99 * d["period_s"]))
     elif d["frequency"] == "discrete":
-        d["period_s"] = draw(_pos)
+        d["period_s"] = draw(_period)
     if draw(st.booleans()):
         d["impact"] = draw(st.sampled_from(["collision", "efficiency", "instability"]))
     if draw(st.booleans()):

@@ -110,3 +110,26 @@ def test_data_build_and_validate(tmp_path: Path, real_dir: Path) -> None:
     assert main(["data", "validate", "--real", str(real_dir), "--out", str(val),
                  "--env", "highway-day-clear,city-day-clear", "--minutes", "1"]) == 0
     assert (val / "validation.md").is_file()
+
+
+def test_a_lead_trace_beyond_the_road_is_reported_on_the_console(tmp_path: Path,
+                                                                 capsys) -> None:
+    """A dry-road emergency stop replayed on a wet road: said once, and in results.json."""
+    csv = tmp_path / "dry-stop.csv"
+    rows = ["time_s,speed_mps"]
+    for i in range(700):  # 25 m/s, then -7.5 m/s^2 to a standstill from t = 30 s
+        t = 0.1 * i
+        rows.append(f"{t:.1f},{max(0.0, 25.0 - 7.5 * max(0.0, t - 30.0)):.4f}")
+    csv.write_text("\n".join(rows))
+    out = tmp_path / "o"
+    assert main(["simulate", "--lead-trace", str(csv), "--env",
+                 "highway-day-clear,highway-day-rainy", "--no-traces", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("warning:")]
+    assert len(lines) == 1 and "highway-day-rainy" in lines[0] and "dry-stop.csv" in lines[0]
+    assert "highway-day-clear" not in lines[0] and "PhysicsWarning" not in err
+    res = json.loads((out / "results.json").read_text())
+    (w,) = res["physics_warnings"]
+    assert w["env"] == "highway-day-rainy" and 7.0 < w["peak_decel_mps2"] < 8.0
+    assert {r["env"]: r["lead_exceeds_d_max"] for r in res["runs"]} == {
+        "highway-day-clear": False, "highway-day-rainy": True}

@@ -73,8 +73,11 @@ def test_hiding_emergency_braking_collides_only_with_a_slow_actuator(lag_s: floa
 
 
 def test_lag_beyond_stability_limit_is_refused() -> None:
-    with pytest.raises(ValueError, match="loses stability"):
+    with pytest.raises(ValueError, match=r"lag_s: got 0\.79; out of range: must be within "
+                                         r"\(0, 0\.75\] s \(.*loses stability"):
         VehicleConfig(lag_s=0.79)
+    with pytest.raises(ValueError, match=r"vehicle\.brake_lag_s: got 0\.8; .*loses stability"):
+        WorldConfig(vehicle={"brake_lag_s": 0.8})
 
 
 def test_acm_follows_a_first_order_lag() -> None:

@@ -17,15 +17,27 @@ engine's primitive channel actions (:mod:`raccon.world.layout`, ``ACT_*``):
 A user adds a mechanism by subclassing :class:`Mechanism` (and :class:`MechanismParams` for its
 parameters) and calling :func:`register_mechanism`; the new name is then valid in campaign
 files.
+
+Parameter bounds (every message names the field, the value and the range):
+
+* ``rate_hz`` (injected messages per second) within [0.01, 100] Hz: the injection interval is
+  ``round(1 / (rate_hz * dt_s))`` control steps, which stays a small finite integer;
+* ``burst_rate_hz`` (flood packets per second) within [1, 1e6] Hz;
+* ``seq_jump`` within [1, 1e6] sequence numbers;
+* ``phase_s`` (offset of the first injection after ``start_s``) within [0, 10] s;
+* ``delay_s`` (age of replayed payloads) within [0.1, 50] s: at least one V2V period at the
+  default 10 Hz (a shorter delay rounds to zero periods and replays the current message) and
+  at most 500 periods, inside the replay buffer (``REPLAY_SLOTS`` = 512).
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, ClassVar, Literal
+from typing import TYPE_CHECKING, Annotated, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import ConfigDict, Field
 
+from raccon.validation_errors import NamedErrorsModel, Range
 from raccon.world import layout as lay
 
 if TYPE_CHECKING:
@@ -34,10 +46,11 @@ if TYPE_CHECKING:
 Operation = Literal["mutation", "fabrication", "delivery_prevention"]
 
 
-class MechanismParams(BaseModel):
-    """Parameters of a mechanism; ``kind`` names it."""
+class MechanismParams(NamedErrorsModel):
+    """Parameters of a mechanism; ``kind`` names it. NaN and infinite numbers are refused."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+    error_header = "invalid mechanism parameters"
     kind: str
 
 
@@ -78,36 +91,56 @@ def get_mechanism(name: str) -> Mechanism:
 
 
 # ---------------------------------------------------------------- parameter models
+MIN_RATE_HZ, MAX_RATE_HZ = 0.01, 100.0
+MIN_BURST_RATE_HZ, MAX_BURST_RATE_HZ = 1.0, 1e6
+MAX_SEQ_JUMP = 1_000_000
+MAX_PHASE_S = 10.0
+MIN_DELAY_S, MAX_DELAY_S = 0.1, 50.0
+
+RateHz = Annotated[float, Range(MIN_RATE_HZ, MAX_RATE_HZ, "Hz")]
+BurstRateHz = Annotated[float, Range(MIN_BURST_RATE_HZ, MAX_BURST_RATE_HZ, "Hz")]
+SeqJump = Annotated[int, Range(1, MAX_SEQ_JUMP)]
+PhaseS = Annotated[float, Range(0.0, MAX_PHASE_S, "s")]
+DelayS = Annotated[float, Range(MIN_DELAY_S, MAX_DELAY_S, "s")]
+
+_RATE_DOC = "injected messages per second, within [0.01, 100] Hz"
+_SEQ_DOC = "how far ahead of the genuine sequence numbers, within [1, 1e6]"
+_PHASE_DOC = "first injection this long after start_s, within [0, 10] s"
+
+
 class PlainParams(MechanismParams):
     kind: Literal["falsification", "jamming", "misdirection"]
 
 
 class FloodingParams(MechanismParams):
     kind: Literal["flooding"]
-    burst_rate_hz: float = Field(2000.0, gt=0, le=1e6)
+    burst_rate_hz: BurstRateHz = Field(2000.0, description=(
+        "flood packets per second, within [1, 1e6] Hz"))
     spoof_sender: bool | None = None  # default: True for fabrication, False otherwise
 
 
 class MasqueradeParams(MechanismParams):
     kind: Literal["masquerade"]
-    rate_hz: float = Field(10.0, gt=0, le=100)
-    seq_jump: int = Field(1, ge=1, le=1_000_000)
-    phase_s: float = Field(0.05, ge=0, le=10)
+    rate_hz: RateHz = Field(10.0, description=_RATE_DOC)
+    seq_jump: SeqJump = Field(1, description=_SEQ_DOC)
+    phase_s: PhaseS = Field(0.05, description=_PHASE_DOC)
 
 
 class ReplayParams(MechanismParams):
     kind: Literal["replay"]
-    delay_s: float = Field(2.0, gt=0, le=50)
-    rate_hz: float = Field(10.0, gt=0, le=100)
-    seq_jump: int = Field(1, ge=1, le=1_000_000)
-    phase_s: float = Field(0.05, ge=0, le=10)
+    delay_s: DelayS = Field(2.0, description=(
+        "age of the replayed payloads, within [0.1, 50] s (one V2V period at 10 Hz up to "
+        "500 periods, the replay buffer)"))
+    rate_hz: RateHz = Field(10.0, description=_RATE_DOC)
+    seq_jump: SeqJump = Field(1, description=_SEQ_DOC)
+    phase_s: PhaseS = Field(0.05, description=_PHASE_DOC)
 
 
 class MitmParams(MechanismParams):
     kind: Literal["mitm"]
-    rate_hz: float = Field(10.0, gt=0, le=100)
-    seq_jump: int = Field(1, ge=1, le=1_000_000)
-    phase_s: float = Field(0.05, ge=0, le=10)
+    rate_hz: RateHz = Field(10.0, description=_RATE_DOC)
+    seq_jump: SeqJump = Field(1, description=_SEQ_DOC)
+    phase_s: PhaseS = Field(0.05, description=_PHASE_DOC)
 
 
 # ---------------------------------------------------------------- encoding helpers

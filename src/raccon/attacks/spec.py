@@ -6,19 +6,36 @@ The bias time ``t`` is seconds since ``start_s`` (also inside later cluster wind
 A positive bias (reporting more acceleration than true) is a collision attack, a negative one
 an efficiency attack; zero-mean biases (sinusoidal, symmetric random) target stability.
 
-Campaign files are YAML or JSON with a list ``attacks``. Unknown fields are errors that name
-the field; see :func:`load_campaign`.
+Campaign files are YAML or JSON with a list ``attacks``. Every error names the field and the
+value it got (``attacks[0].period_s: got 5e-324; out of range: must be within [0.01, 1e6] s``);
+unknown fields are errors too; see :func:`load_campaign`.
+
+Bounds. Every number of a spec lies in a range an honest experiment never leaves but that keeps
+every quantity the engine derives from it finite (:mod:`raccon.world.kernels`, ``forge`` and
+``window_open``):
+
+* times (``start_s``, ``end_s``, ``period_s``, ``duration_s``) at most :data:`MAX_TIME_S`
+  (1e6 s, eleven days of driving); ``period_s`` and ``duration_s`` at least
+  :data:`MIN_PERIOD_S` (0.01 s: one control step at the default ``dt_s``, and the V2V period
+  at the highest rate of 100 Hz). A shorter period would make ``(t - start) / period``
+  overflow and the window test meaningless;
+* bias magnitudes ``b``, ``low``, ``high`` at most :data:`MAX_BIAS` (1000, in m/s^2 for the
+  acceleration field and m/s for speed; ``scale``'s ``b`` is a factor). A linear ramp grows by
+  at most ``MAX_BIAS * MAX_TIME_S`` = 1e9 and a random bias spans at most 2000, so a forged
+  value is always finite: a bias can never silently turn an attack into jamming;
+* the sinusoid's angular frequency ``f`` (rad/s, ``sin(f * t)``) at most
+  :data:`MAX_BIAS_FREQ_RAD_S` (1000 rad/s, above the Nyquist rate of any V2V stream up to
+  100 Hz).
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import (
-    BaseModel,
     ConfigDict,
     Field,
     SerializeAsAny,
@@ -28,29 +45,71 @@ from pydantic import (
 )
 
 from raccon.attacks.mechanisms import MECHANISMS, MechanismParams, get_mechanism
+from raccon.validation_errors import (
+    NOT_GIVEN,
+    NamedErrorsModel,
+    Range,
+    field_error,
+    format_validation_error,
+    range_text,
+)
 
 Operation = Literal["mutation", "fabrication", "delivery_prevention"]
 Frequency = Literal["discrete", "cluster", "continuous"]
 Impact = Literal["collision", "efficiency", "instability"]
 
 
+MAX_TIME_S = 1e6
+"""Latest start or end and longest period or duration of an attack (s): about 11.6 days."""
+
+MIN_PERIOD_S = 0.01
+"""Shortest ``period_s`` and ``duration_s`` (s): one control step at the default ``dt_s`` and
+the V2V period at the highest rate (100 Hz)."""
+
+MAX_BIAS = 1000.0
+"""Largest magnitude of ``b``, ``low`` and ``high`` (m/s^2 or m/s as the attacked field; a
+factor for ``scale``; per second for ``linear``)."""
+
+MAX_BIAS_FREQ_RAD_S = 1000.0
+"""Largest magnitude of a sinusoidal bias's angular frequency ``f`` (rad/s)."""
+
+TimeS = Annotated[float, Range(0.0, MAX_TIME_S, "s")]
+PositiveTimeS = Annotated[float, Range(0.0, MAX_TIME_S, "s", lo_open=True)]
+PeriodS = Annotated[float, Range(MIN_PERIOD_S, MAX_TIME_S, "s")]
+BiasValue = Annotated[float, Range(-MAX_BIAS, MAX_BIAS)]
+BiasFreq = Annotated[float, Range(-MAX_BIAS_FREQ_RAD_S, MAX_BIAS_FREQ_RAD_S, "rad/s")]
+
+_BIAS_RANGE = range_text(-MAX_BIAS, MAX_BIAS)
+
+
 class CampaignError(ValueError):
     """A campaign file or attack spec is malformed; the message says where and why."""
 
 
-class _Spec(BaseModel):
+class _Spec(NamedErrorsModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 class Bias(_Spec):
     """``constant``: +b; ``linear``: +b*t; ``sinusoidal``: +b*sin(f*t); ``random``: +U[low, high];
-    ``floor``: max(true, b) (hides braking harder than b); ``scale``: b*true."""
+    ``floor``: max(true, b) (hides braking harder than b); ``scale``: b*true.
+
+    ``b``, ``low`` and ``high`` lie within [-1000, 1000] (:data:`MAX_BIAS`, in the attacked
+    field's unit), ``f`` within [-1000, 1000] rad/s (:data:`MAX_BIAS_FREQ_RAD_S`)."""
+
+    error_header = "invalid bias"
 
     kind: Literal["constant", "linear", "sinusoidal", "random", "floor", "scale"]
-    b: float | None = None
-    f: float | None = None
-    low: float | None = None
-    high: float | None = None
+    b: BiasValue | None = Field(None, description=(
+        f"constant, amplitude, ramp rate (per s), floor or factor, within {_BIAS_RANGE} "
+        "(m/s^2 or m/s as the attacked field)"))
+    f: BiasFreq | None = Field(None, description=(
+        "angular frequency of sin(f*t) (rad/s), within "
+        f"{range_text(-MAX_BIAS_FREQ_RAD_S, MAX_BIAS_FREQ_RAD_S, 'rad/s')}"))
+    low: BiasValue | None = Field(None, description=(
+        f"lower bound of the uniform random bias, within {_BIAS_RANGE}"))
+    high: BiasValue | None = Field(None, description=(
+        f"upper bound of the uniform random bias (> low), within {_BIAS_RANGE}"))
 
     @model_validator(mode="after")
     def _check(self) -> Bias:
@@ -58,12 +117,15 @@ class Bias(_Spec):
                 "random": ("low", "high"), "floor": ("b",), "scale": ("b",)}[self.kind]
         for name in need:
             if getattr(self, name) is None:
-                raise ValueError(f"bias kind {self.kind!r} needs the parameter {name!r}")
+                raise field_error(name, NOT_GIVEN,
+                                  f"bias kind {self.kind!r} needs the parameter {name!r}")
         for name in ("b", "f", "low", "high"):
             if name not in need and getattr(self, name) is not None:
-                raise ValueError(f"bias kind {self.kind!r} takes no parameter {name!r}")
+                raise field_error(name, getattr(self, name),
+                                  f"bias kind {self.kind!r} takes no parameter {name!r}")
         if self.kind == "random" and not self.low < self.high:  # type: ignore[operator]
-            raise ValueError("random bias needs low < high")
+            raise field_error("high", self.high,
+                              f"random bias needs low < high (low = {self.low!r})")
         return self
 
     def mean(self) -> float:
@@ -83,15 +145,25 @@ class Bias(_Spec):
 class AttackSpec(_Spec):
     """One attack of a campaign."""
 
+    error_header = "invalid attack spec"
+
     name: str = Field(min_length=1, max_length=200)
     operation: Operation
     frequency: Frequency
     impact: Impact | None = None
     bias: Bias | None = None
-    start_s: float = Field(0.0, ge=0)
-    end_s: float | None = Field(None, gt=0)
-    period_s: float | None = Field(None, gt=0)
-    duration_s: float | None = Field(None, gt=0)
+    start_s: TimeS = Field(0.0, description=(
+        f"start of the attack (s), within {range_text(0, MAX_TIME_S, 's')}"))
+    end_s: PositiveTimeS | None = Field(None, description=(
+        f"end of the attack (s), after start_s, within "
+        f"{range_text(0, MAX_TIME_S, 's', lo_open=True)}; default: the end of the drive"))
+    period_s: PeriodS | None = Field(None, description=(
+        f"period of a cluster or discrete attack (s), within "
+        f"{range_text(MIN_PERIOD_S, MAX_TIME_S, 's')}"))
+    duration_s: PeriodS | None = Field(None, description=(
+        f"length of each window (s), below period_s, within "
+        f"{range_text(MIN_PERIOD_S, MAX_TIME_S, 's')}; a discrete window lasts at least one "
+        "V2V period"))
     field: Literal["acceleration", "speed"] = "acceleration"
     mechanism: SerializeAsAny[MechanismParams]
     description: str | None = None
@@ -102,45 +174,54 @@ class AttackSpec(_Spec):
         if isinstance(value, MechanismParams):
             return value
         if isinstance(value, str):
+            get_mechanism(value)  # unknown name: a ValueError naming it and the known ones
             value = {"kind": value}
         if not isinstance(value, dict):
             raise ValueError("mechanism must be a name or a mapping with 'kind'")
-        kind = value.get("kind")
+        kind = value.get("kind", NOT_GIVEN)
         if not isinstance(kind, str):
-            raise ValueError("mechanism needs a 'kind' (one of: "
-                             + ", ".join(sorted(MECHANISMS)) + ")")
-        mech = get_mechanism(kind)
+            raise field_error("kind", kind, "mechanism needs a 'kind' (one of: "
+                              + ", ".join(sorted(MECHANISMS)) + ")")
+        try:
+            mech = get_mechanism(kind)
+        except ValueError as err:
+            raise field_error("kind", kind, str(err)) from None
         return mech.params_model.model_validate(value)
 
     @model_validator(mode="after")
     def _check(self) -> AttackSpec:
         mech = get_mechanism(self.mechanism.kind)
         if self.operation not in mech.operations:
-            raise ValueError(
+            raise field_error(
+                "operation", self.operation,
                 f"mechanism {mech.name!r} cannot perform operation {self.operation!r} "
                 f"(it can: {', '.join(sorted(mech.operations))})"
             )
         if self.frequency in ("cluster", "discrete") and self.period_s is None:
-            raise ValueError(f"a {self.frequency} attack needs period_s")
-        if self.frequency == "cluster":
-            if self.duration_s is None:
-                raise ValueError("a cluster attack needs duration_s")
-            if self.duration_s >= self.period_s:  # type: ignore[operator]
-                raise ValueError("a cluster attack needs duration_s < period_s")
-        if self.frequency == "discrete" and self.duration_s is not None and (
+            raise field_error("period_s", NOT_GIVEN, f"a {self.frequency} attack needs period_s")
+        if self.frequency == "cluster" and self.duration_s is None:
+            raise field_error("duration_s", NOT_GIVEN, "a cluster attack needs duration_s")
+        if self.frequency in ("cluster", "discrete") and self.duration_s is not None and (
                 self.duration_s >= self.period_s):  # type: ignore[operator]
-            raise ValueError("a discrete attack needs duration_s < period_s")
-        if self.frequency == "continuous" and (self.period_s is not None
-                                               or self.duration_s is not None):
-            raise ValueError("a continuous attack takes no period_s or duration_s")
+            raise field_error("duration_s", self.duration_s,
+                              f"a {self.frequency} attack needs duration_s < period_s "
+                              f"(period_s = {self.period_s!r})")
+        if self.frequency == "continuous":
+            for name in ("period_s", "duration_s"):
+                if getattr(self, name) is not None:
+                    raise field_error(name, getattr(self, name),
+                                      "a continuous attack takes no period_s or duration_s")
         if self.end_s is not None and self.end_s <= self.start_s:
-            raise ValueError("end_s must be after start_s")
+            raise field_error("end_s", self.end_s,
+                              f"end_s must be after start_s (start_s = {self.start_s!r})")
         needs_bias = mech.requires_bias(self)
         if needs_bias and self.bias is None:
-            raise ValueError(f"a {self.operation} attack by {mech.name!r} needs a bias")
+            raise field_error("bias", NOT_GIVEN,
+                              f"a {self.operation} attack by {mech.name!r} needs a bias")
         if not needs_bias and self.bias is not None:
-            raise ValueError(f"{mech.name!r} with operation {self.operation!r} takes no bias "
-                             "(it does not change payload values)")
+            raise field_error("bias", self.bias.model_dump(exclude_none=True),
+                              f"{mech.name!r} with operation {self.operation!r} takes no bias "
+                              "(it does not change payload values)")
         return self
 
     @property
@@ -159,34 +240,29 @@ class AttackSpec(_Spec):
 class Campaign(_Spec):
     """A named list of attacks."""
 
+    error_header = "invalid campaign"
+
     attacks: list[AttackSpec] = Field(min_length=1)
     description: str | None = None
 
     @model_validator(mode="after")
     def _unique(self) -> Campaign:
-        seen: set[str] = set()
-        for a in self.attacks:
+        seen: dict[str, int] = {}
+        for i, a in enumerate(self.attacks):
             if a.name in seen:
-                raise ValueError(f"attack name {a.name!r} appears twice")
+                raise field_error(("attacks", i, "name"), a.name,
+                                  f"attack name {a.name!r} appears twice (also attacks"
+                                  f"[{seen[a.name]}])")
             if a.name == "benign":
-                raise ValueError("'benign' is reserved for the run without attack")
-            seen.add(a.name)
+                raise field_error(("attacks", i, "name"), a.name,
+                                  "'benign' is reserved for the run without attack")
+            seen[a.name] = i
         return self
 
 
 def _format_error(err: ValidationError, source: str) -> str:
-    lines = [f"invalid campaign {source}:"]
-    for e in err.errors():
-        loc = ""
-        for part in e["loc"]:
-            loc += f"[{part}]" if isinstance(part, int) else (f".{part}" if loc else str(part))
-        msg = e["msg"]
-        if e["type"] == "extra_forbidden":
-            msg = f"unknown field {e['loc'][-1]!r}"
-        elif msg.startswith("Value error, "):
-            msg = msg[len("Value error, "):]
-        lines.append(f"  {loc or '(top level)'}: {msg}")
-    return "\n".join(lines)
+    """``invalid campaign SOURCE:`` and one ``field: got VALUE; reason`` line per error."""
+    return format_validation_error(err, f"invalid campaign {source}")
 
 
 def parse_campaign(data: Any, source: str = "<data>") -> Campaign:

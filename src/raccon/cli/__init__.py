@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import sys
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -19,6 +20,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from raccon.attacks.spec import Campaign, CampaignError, builtin_campaign, load_campaign
+from raccon.evaluation.campaign import PhysicsWarning
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="raccon: resilient CACC against V2V attacks.")
@@ -133,6 +135,17 @@ def print_runs(runs: Sequence[dict[str, Any]], title: str) -> None:
     console.print(table)
 
 
+def print_physics_warnings(result: dict[str, Any]) -> None:
+    """Say on the console which environments cannot deliver the lead trace's braking."""
+    for w in result.get("physics_warnings", []):
+        err_console.print(
+            f"warning: lead trace {w['trace']} brakes at {w['peak_decel_mps2']:.2f} m/s^2 "
+            f"(t = {w['at_s']:.1f} s), beyond what the road of {w['env']} allows "
+            f"({w['d_max_mps2']:.2f} m/s^2): collisions there, benign runs included, are "
+            "the road's, not the controller's (results.json: physics_warnings)",
+            style="yellow", markup=False, highlight=False)
+
+
 def _f(x: float | None, nd: int = 3) -> str:
     return "-" if x is None else f"{x:.{nd}f}"
 
@@ -183,6 +196,7 @@ def simulate(
                               world=world, duration_s=duration, lead=lead, out_dir=out,
                               traces=not no_traces, progress=update)
     print_runs(result["runs"], f"{len(result['runs'])} runs, {duration:.0f} s each")
+    print_physics_warnings(result)
     console.print(f"results: {out / 'results.json'}")
     return 0
 
@@ -226,6 +240,7 @@ def evaluate(
     from raccon.reports.evaluation import goals_markdown
 
     console.print(goals_markdown(result["goals"]), markup=False)
+    print_physics_warnings(result)
     console.print(f"report: {out / 'report.md'}; results: {out / 'results.json'}")
     return 0
 
@@ -377,8 +392,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     nothing prints a traceback.
     """
     try:
-        rv = app(args=list(argv) if argv is not None else None, prog_name="raccon",
-                 standalone_mode=False)
+        with warnings.catch_warnings():
+            # said once, in the console's words, by print_physics_warnings
+            warnings.simplefilter("ignore", PhysicsWarning)
+            rv = app(args=list(argv) if argv is not None else None, prog_name="raccon",
+                     standalone_mode=False)
     except typer.Exit as e:
         return int(e.exit_code)
     except typer.Abort:

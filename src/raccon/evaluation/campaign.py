@@ -5,6 +5,14 @@ through the engine, summarises each run from the online counters, classifies its
 against the benign run of the same environment and seed, and (optionally) writes a Parquet
 trace and plots per run. Scenarios run in batches of bounded size, so a large campaign never
 holds more than one batch of traces in memory.
+
+Physically impossible lead traces. A recorded lead trace replayed in an environment whose road
+cannot deliver its braking (its smoothed peak deceleration exceeds
+:attr:`~raccon.world.environments.Environment.d_max_mps2`, for example a dry-road trace in
+``highway-day-rainy``) makes every strategy collide, benign runs included. :func:`run_campaign`
+then emits a :class:`PhysicsWarning` and records each such (trace, environment) pair in the
+results' top-level ``physics_warnings`` list (and ``lead_exceeds_d_max`` on every run); see
+:func:`check_lead_physics`.
 """
 
 from __future__ import annotations
@@ -12,9 +20,10 @@ from __future__ import annotations
 import json
 import math
 import re
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
@@ -28,6 +37,112 @@ from raccon.world.simulation import BatchResult, Scenario, simulate
 from raccon.world.strategies import Strategy, make_strategy
 
 ProgressFn = Callable[[float], None]
+
+PEAK_DECEL_SMOOTHING_S = 0.5
+"""Width (s) of the centred running median taken before a trace's peak deceleration: a spike
+shorter than half of it (a noisy sample of NGSIM's acceleration or of a differenced speed)
+does not count as braking, while braking held that long passes unchanged."""
+
+D_MAX_TOLERANCE_MPS2 = 0.05
+"""Margin (m/s^2) above ``d_max_mps2`` for rounding and resampling before a trace is flagged."""
+
+
+class PhysicsWarning(UserWarning):
+    """A lead trace brakes harder than the road of an environment allows (``d_max_mps2``):
+    the ego cannot match it, and even benign runs may collide."""
+
+
+class PeakDeceleration(NamedTuple):
+    """A trace's hardest braking: how hard (m/s^2, >= 0), when, and which signal shows it."""
+
+    decel_mps2: float
+    at_s: float
+    basis: Literal["speed", "acceleration", "none"]
+
+
+def peak_deceleration(lead: Any, duration_s: float | None = None,
+                      smoothing_s: float = PEAK_DECEL_SMOOTHING_S) -> PeakDeceleration:
+    """The peak deceleration (m/s^2), its time (s) and basis, over the first ``duration_s``.
+
+    ``lead`` needs ``dt_s`` and ``speed_mps``; ``accel_mps2`` is used when present (and not
+    ``None``). The deceleration is the larger of the recorded acceleration's and the speed
+    derivative's (central differences), each after a centred running median over
+    ``smoothing_s`` (isolated noisy samples drop out, sustained braking stays): the speed is
+    what moves the lead (its position integrates the speed), so a recorded acceleration that
+    understates the braking does not hide it (NGSIM's recorded acceleration is clipped at
+    3.41 m/s^2 where its speed drops faster). ``basis`` says which signal gave the peak.
+    Non-finite samples are ignored. ``(0.0, 0.0, "none")`` when the trace never brakes.
+    """
+    dt = float(lead.dt_s)
+    speed = np.asarray(lead.speed_mps, dtype=float).ravel()
+    n = speed.size
+    if duration_s is not None:
+        n = min(n, int(math.floor(duration_s / dt + 1e-9)) + 1)
+    window = max(1, int(round(smoothing_s / dt)))
+    series: list[tuple[Literal["speed", "acceleration"], np.ndarray]] = []
+    if n >= 2:
+        series.append(("speed", np.gradient(speed[:n], dt)))
+    accel = getattr(lead, "accel_mps2", None)
+    if accel is not None:
+        series.append(("acceleration", np.asarray(accel, dtype=float).ravel()[:n]))
+    best = PeakDeceleration(0.0, 0.0, "none")
+    for basis, x in series:
+        if not np.isfinite(x).any():
+            continue
+        smooth = running_median(x, window)
+        smooth = np.where(np.isfinite(smooth), smooth, np.inf)
+        k = int(np.argmin(smooth))
+        if -smooth[k] > best.decel_mps2:
+            best = PeakDeceleration(float(-smooth[k]), k * dt, basis)
+    return best
+
+
+def running_median(x: np.ndarray, window: int, chunk: int = 65536) -> np.ndarray:
+    """Centred running median over ``window`` samples (forced odd; edges repeat the end
+    values), same length as ``x``; NaN samples are ignored (all-NaN windows give NaN)."""
+    x = np.asarray(x, dtype=float)
+    window = max(1, int(window)) | 1
+    if window == 1 or x.size < 2:
+        return x.copy()
+    half = window // 2
+    padded = np.pad(x, half, mode="edge")
+    view = np.lib.stride_tricks.sliding_window_view(padded, window)
+    median = np.nanmedian if not np.isfinite(x).all() else np.median
+    out = np.empty(x.size)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows
+        for i in range(0, x.size, chunk):
+            out[i:i + chunk] = median(view[i:i + chunk], axis=1)
+    return out
+
+
+def check_lead_physics(lead: LeaderTrajectory | None, envs: Sequence[Environment],
+                       duration_s: float | None = None, *, warn: bool = True,
+                       stacklevel: int = 2) -> list[dict[str, Any]]:
+    """The environments whose road cannot deliver the braking of ``lead``.
+
+    One record per flagged environment: ``{"trace", "env", "peak_decel_mps2", "d_max_mps2",
+    "at_s", "basis"}`` (the trace's ``source``, the environment's name, the smoothed peak
+    deceleration over the first ``duration_s``, the road's limit, when the peak happens and
+    whether the speed or the recorded acceleration shows it; see :func:`peak_deceleration`).
+    A trace is flagged where its peak exceeds ``d_max_mps2 + D_MAX_TOLERANCE_MPS2``. With
+    ``warn`` (and any record) one :class:`PhysicsWarning` names them all.
+    """
+    if lead is None:
+        return []
+    peak, at, basis = peak_deceleration(lead, duration_s)
+    trace = str(getattr(lead, "source", "lead trace"))
+    records = [{"trace": trace, "env": env.name, "peak_decel_mps2": round(peak, 3),
+                "d_max_mps2": round(env.d_max_mps2, 3), "at_s": round(at, 2), "basis": basis}
+               for env in envs if peak > env.d_max_mps2 + D_MAX_TOLERANCE_MPS2]
+    if warn and records:
+        limits = ", ".join(f"{r['env']} (d_max {r['d_max_mps2']:.2f})" for r in records)
+        warnings.warn(
+            f"lead trace {trace!r} brakes at {peak:.2f} m/s^2 (t = {at:.1f} s), harder than "
+            f"the road allows in {len(records)} environment(s): {limits} m/s^2; the ego "
+            "cannot match it, so even benign runs may collide",
+            PhysicsWarning, stacklevel=stacklevel + 1)
+    return records
 
 
 def _safe(name: str) -> str:
@@ -95,8 +210,15 @@ def run_campaign(
     batch_size: int | None = None,
     progress: ProgressFn | None = None,
 ) -> dict[str, Any]:
-    """Run the campaign and return ``{"runs": [...], ...}``; write files when ``out_dir``."""
+    """Run the campaign and return ``{"runs": [...], ...}``; write files when ``out_dir``.
+
+    ``result["physics_warnings"]`` lists the environments whose road cannot deliver the
+    braking of ``lead`` (see :func:`check_lead_physics`; a :class:`PhysicsWarning` is emitted
+    too), and every run has ``lead_exceeds_d_max``. Both are empty/False without ``lead``.
+    """
     world = world or WorldConfig()
+    physics = check_lead_physics(lead, envs, duration_s, stacklevel=2)
+    flagged = {r["env"] for r in physics}
     scenarios = build_scenarios(campaign, envs, seeds, lead)
     if batch_size is None:
         batch_size = 24 if traces else 512
@@ -115,6 +237,8 @@ def run_campaign(
         res = simulate(chunk, strat, world, duration_s, record_traces=traces and out_dir
                        is not None, progress=_progress)
         batch_runs = summarize_batch(res)
+        for r in batch_runs:
+            r["lead_exceeds_d_max"] = r["env"] in flagged
         if traces and out_dir is not None:
             _write_traces(res, batch_runs, out_dir)
         runs.extend(batch_runs)
@@ -125,6 +249,7 @@ def run_campaign(
         "duration_s": duration_s,
         "world": world.model_dump(),
         "attacks": [a.model_dump(mode="json") for a in campaign.attacks] if campaign else [],
+        "physics_warnings": physics,
         "runs": runs,
     }
     if out_dir is not None:

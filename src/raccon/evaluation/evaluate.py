@@ -19,7 +19,13 @@ from pathlib import Path
 from typing import Any
 
 from raccon.attacks.spec import Campaign, builtin_campaign
-from raccon.evaluation.campaign import _jsonable, add_severity, build_scenarios, summarize_batch
+from raccon.evaluation.campaign import (
+    _jsonable,
+    add_severity,
+    build_scenarios,
+    check_lead_physics,
+    summarize_batch,
+)
 from raccon.evaluation.scoring import is_impactful, pooled_detection, score_run
 from raccon.onboard.bundle import ModelBundle, load_bundle
 from raccon.onboard.strategy import RacconStrategy
@@ -95,6 +101,8 @@ def evaluate(
     world = world or WorldConfig()
     bundle = model if isinstance(model, ModelBundle) else load_bundle(model)
     factories = strategy_factories(bundle)
+    physics = check_lead_physics(lead, envs, duration_s, stacklevel=2)
+    flagged = {r["env"] for r in physics}
     work = [(name, camp, build_scenarios(camp, envs, seeds, lead)) for name, camp in suites]
     total = sum(len(sc) for _, _, sc in work) * len(factories)
     done = 0
@@ -106,6 +114,7 @@ def evaluate(
                 batch_runs = _run_batch(chunk, make(), world, duration_s)
                 for r in batch_runs:
                     r["suite"] = suite
+                    r["lead_exceeds_d_max"] = r["env"] in flagged
                 runs.extend(batch_runs)
                 done += len(chunk)
                 if progress is not None:
@@ -122,6 +131,7 @@ def evaluate(
         "suites": [name for name, _ in suites],
         "seeds": list(seeds),
         "data_seed": bundle.meta.get("data", {}).get("seed"),
+        "physics_warnings": physics,
         "runs": runs,
         "goals": goals(runs),
     }

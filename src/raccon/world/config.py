@@ -19,92 +19,138 @@ Defaults and where they come from:
   (``Environment.radar_noise_factor``). White noise (``noise="white"``) flatters detectors.
 * V2V: 10 Hz Basic Safety Messages (SAE J2735/J2945/1), 10-30 ms latency, 2 % random loss
   (DSRC packet error rates at platooning distances), staleness limit 0.5 s (five periods).
+
+Every number has a range (stated in its description and in the error message); a NaN or
+infinite value is refused as "not a finite number". Errors name the field and the value:
+``WorldConfig(...)`` raises :class:`~raccon.validation_errors.NamedValidationError` (a
+pydantic ``ValidationError``, hence a ``ValueError``) whose text is one line per problem, for
+example ``vehicle.lag_s: got 0.9; out of range: must be within (0, 0.75] s (the CACC loop
+loses stability ...)``.
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import ConfigDict, Field, ValidationInfo, field_validator
 
+from raccon.validation_errors import NamedErrorsModel, Range
 from raccon.world.control import K_G_PER_S2, K_V_PER_S, T_GAP_CACC_S
 
 #: CACC loses stability as the actuator lag approaches this value (s)
 LAG_STABILITY_LIMIT_S = (K_V_PER_S + T_GAP_CACC_S * K_G_PER_S2) / K_G_PER_S2
 MAX_LAG_S = 0.75
+MAX_PLATOON = 16
 
 
-class _Spec(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+_LAG_NOTE = (f"at most {MAX_LAG_S} s: the CACC loop loses stability as the lag approaches "
+             f"(K_v + T_gap^C K_g)/K_g = {LAG_STABILITY_LIMIT_S:.2f} s")
+
+
+def _r(lo: float, hi: float, unit: str = "", *, lo_open: bool = False,
+       hi_open: bool = False, note: str = "") -> Range:
+    return Range(lo, hi, unit, lo_open=lo_open, hi_open=hi_open, note=note)
+
+
+class _Spec(NamedErrorsModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+    error_header = "invalid world option"
 
 
 class VehicleConfig(_Spec):
-    mass_kg: float = Field(1500.0, gt=0)
-    cda_m2: float = Field(0.66, gt=0)
-    rolling_resistance: float = Field(0.01, ge=0, lt=0.1)
-    power_w: float = Field(100_000.0, gt=0)
-    max_drive_accel_mps2: float = Field(3.5, gt=0)
-    length_m: float = Field(4.5, gt=0)
-    lag_s: float = Field(0.3, gt=0)
-    brake_lag_s: float | None = Field(None, gt=0)
+    error_header = "invalid vehicle option"
 
-    @model_validator(mode="after")
-    def _check_lag(self) -> VehicleConfig:
-        for name, value in (("lag_s", self.lag_s), ("brake_lag_s", self.brake_lag_s)):
-            if value is not None and value > MAX_LAG_S:
-                raise ValueError(
-                    f"{name}={value} s is too large: the CACC loop loses stability as the lag "
-                    f"approaches (K_v + T_gap^C K_g)/K_g = {LAG_STABILITY_LIMIT_S:.2f} s; "
-                    f"use at most {MAX_LAG_S} s"
-                )
-        return self
+    mass_kg: Annotated[float, _r(100, 100_000, "kg")] = Field(
+        1500.0, description="vehicle mass, within [100, 100000] kg")
+    cda_m2: Annotated[float, _r(0, 20, "m^2", lo_open=True)] = Field(
+        0.66, description="drag coefficient x frontal area, within (0, 20] m^2")
+    rolling_resistance: Annotated[float, _r(0, 0.1, hi_open=True)] = Field(
+        0.01, description="rolling resistance coefficient, within [0, 0.1)")
+    power_w: Annotated[float, _r(1_000, 1e7, "W")] = Field(
+        100_000.0, description="engine power, within [1000, 1e7] W")
+    max_drive_accel_mps2: Annotated[float, _r(0, 20, "m/s^2", lo_open=True)] = Field(
+        3.5, description="largest drive acceleration, within (0, 20] m/s^2")
+    length_m: Annotated[float, _r(0, 50, "m", lo_open=True)] = Field(
+        4.5, description="vehicle length, within (0, 50] m")
+    lag_s: Annotated[float, _r(0, MAX_LAG_S, "s", lo_open=True, note=_LAG_NOTE)] = Field(
+        0.3, description=f"powertrain time constant, within (0, {MAX_LAG_S}] s ({_LAG_NOTE})")
+    brake_lag_s: Annotated[float, _r(0, MAX_LAG_S, "s", lo_open=True, note=_LAG_NOTE)] | None = (
+        Field(None, description=f"brake time constant, within (0, {MAX_LAG_S}] s; default "
+              "lag_s"))
 
 
 class SensorConfig(_Spec):
-    gap_noise_m: float = Field(0.05, ge=0)
-    speed_noise_mps: float = Field(0.05, ge=0)
+    error_header = "invalid sensor option"
+
+    gap_noise_m: Annotated[float, _r(0, 10, "m")] = Field(
+        0.05, description="radar range noise (1 sigma), within [0, 10] m")
+    speed_noise_mps: Annotated[float, _r(0, 10, "m/s")] = Field(
+        0.05, description="radar range-rate noise (1 sigma), within [0, 10] m/s")
     noise: Literal["white", "ar1"] = "ar1"
-    ar1_rho: float = Field(0.9, ge=0, lt=1)
-    gap_offset_m: float = 0.0
-    speed_offset_mps: float = 0.0
-    radar_hz: float = Field(25.0, gt=0, le=100)
-    radar_max_hz: float = Field(100.0, gt=0, le=100)
-    ego_speed_noise_mps: float = Field(0.02, ge=0)
-    ego_accel_noise_mps2: float = Field(0.05, ge=0)
-    reported_accel_offset_mps2: float = 0.0
-    reported_accel_noise_mps2: float = Field(0.02, ge=0)
+    ar1_rho: Annotated[float, _r(0, 1, hi_open=True)] = Field(
+        0.9, description="AR(1) correlation per radar sample, within [0, 1)")
+    gap_offset_m: Annotated[float, _r(-50, 50, "m")] = Field(
+        0.0, description="radar range bias, within [-50, 50] m")
+    speed_offset_mps: Annotated[float, _r(-50, 50, "m/s")] = Field(
+        0.0, description="radar range-rate bias, within [-50, 50] m/s")
+    radar_hz: Annotated[float, _r(1, 100, "Hz")] = Field(
+        25.0, description="normal radar rate, within [1, 100] Hz")
+    radar_max_hz: Annotated[float, _r(1, 100, "Hz")] = Field(
+        100.0, description="radar rate on request, within [1, 100] Hz")
+    ego_speed_noise_mps: Annotated[float, _r(0, 10, "m/s")] = Field(
+        0.02, description="ego speed sensor noise, within [0, 10] m/s")
+    ego_accel_noise_mps2: Annotated[float, _r(0, 10, "m/s^2")] = Field(
+        0.05, description="ego accelerometer noise, within [0, 10] m/s^2")
+    reported_accel_offset_mps2: Annotated[float, _r(-20, 20, "m/s^2")] = Field(
+        0.0, description="bias of the acceleration a vehicle reports, within [-20, 20] m/s^2")
+    reported_accel_noise_mps2: Annotated[float, _r(0, 10, "m/s^2")] = Field(
+        0.02, description="noise of the acceleration a vehicle reports, within [0, 10] m/s^2")
 
 
 class V2VConfig(_Spec):
-    rate_hz: float = Field(10.0, gt=0, le=100)
-    latency_min_s: float = Field(0.01, ge=0)
-    latency_max_s: float = Field(0.03, ge=0)
-    loss_prob: float = Field(0.02, ge=0, lt=1)
-    staleness_s: float = Field(0.5, gt=0)
-    capacity_hz: float = Field(1000.0, gt=0)
+    error_header = "invalid V2V option"
 
-    @model_validator(mode="after")
-    def _check_latency(self) -> V2VConfig:
-        if self.latency_max_s < self.latency_min_s:
-            raise ValueError("latency_max_s must be >= latency_min_s")
-        return self
+    rate_hz: Annotated[float, _r(1, 100, "Hz")] = Field(
+        10.0, description="message rate, within [1, 100] Hz")
+    latency_min_s: Annotated[float, _r(0, 1, "s")] = Field(
+        0.01, description="shortest latency, within [0, 1] s")
+    latency_max_s: Annotated[float, _r(0, 1, "s")] = Field(
+        0.03, description="longest latency, at least latency_min_s, within [0, 1] s")
+    loss_prob: Annotated[float, _r(0, 1, hi_open=True)] = Field(
+        0.02, description="random loss probability, within [0, 1)")
+    staleness_s: Annotated[float, _r(0.01, 60, "s")] = Field(
+        0.5, description="age beyond which the last message is stale, within [0.01, 60] s")
+    capacity_hz: Annotated[float, _r(1, 1e6, "Hz")] = Field(
+        1000.0, description="channel capacity in packets per second, within [1, 1e6] Hz")
+
+    @field_validator("latency_max_s")
+    @classmethod
+    def _check_latency(cls, value: float, info: ValidationInfo) -> float:
+        low = info.data.get("latency_min_s")
+        if low is not None and value < low:
+            raise ValueError(f"latency_max_s must be >= latency_min_s = {low!r}")
+        return value
 
 
 class WorldConfig(_Spec):
-    dt_s: float = Field(0.01, gt=0, le=0.05)
-    platoon_size: int = Field(2, ge=2, le=16)
-    ego_index: int | None = Field(None, ge=1)
+    dt_s: Annotated[float, _r(0.001, 0.05, "s")] = Field(
+        0.01, description="control step, within [0.001, 0.05] s")
+    platoon_size: Annotated[int, _r(2, MAX_PLATOON)] = Field(
+        2, description=f"vehicles in the string, leader included, within [2, {MAX_PLATOON}]")
+    ego_index: Annotated[int, _r(1, MAX_PLATOON - 1)] | None = Field(
+        None, description="index of the ego (0 is the leader), below platoon_size; default 1")
     vehicle: VehicleConfig = VehicleConfig()
     sensors: SensorConfig = SensorConfig()
     v2v: V2VConfig = V2VConfig()
 
-    @model_validator(mode="after")
-    def _check_ego(self) -> WorldConfig:
-        if self.ego_index is not None and self.ego_index >= self.platoon_size:
-            raise ValueError(
-                f"ego_index={self.ego_index} must be below platoon_size={self.platoon_size}"
-            )
-        return self
+    @field_validator("ego_index")
+    @classmethod
+    def _check_ego(cls, value: int | None, info: ValidationInfo) -> int | None:
+        size = info.data.get("platoon_size")
+        if value is not None and size is not None and value >= size:
+            raise ValueError(f"must be below platoon_size = {size} (the ego is one of "
+                             f"vehicles 1..{size - 1}; 0 is the leader)")
+        return value
 
     @property
     def ego(self) -> int:

@@ -22,10 +22,13 @@ Sources for the defaults:
 
 from __future__ import annotations
 
+import difflib
 from collections.abc import Iterable
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import ConfigDict, Field
+
+from raccon.validation_errors import NamedErrorsModel, short_repr
 
 GRAVITY_MPS2 = 9.81
 BRAKE_EFFICIENCY = 0.9
@@ -39,10 +42,11 @@ WEATHERS: tuple[Weather, ...] = ("clear", "windy", "snowy", "rainy")
 TIMES: tuple[TimeOfDay, ...] = ("day", "night")
 
 
-class Environment(BaseModel):
-    """One driving environment. Units are in the field names."""
+class Environment(NamedErrorsModel):
+    """One driving environment. Units are in the field names; errors name field and value."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+    error_header = "invalid environment"
 
     name: str
     index: int = Field(ge=0)
@@ -140,29 +144,55 @@ def _build() -> dict[str, Environment]:
 ENVIRONMENTS: dict[str, Environment] = _build()
 
 
+def _unknown(name: object, allow_all: bool = True) -> str:
+    close = difflib.get_close_matches(name, list(ENVIRONMENTS), n=1, cutoff=0.8) if (
+        isinstance(name, str)) else []
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    expected = "'all' or one of" if allow_all else "one of"
+    return (f"unknown environment {short_repr(name)}{hint}; expected {expected}: "
+            f"{', '.join(ENVIRONMENTS)}")
+
+
 def get_environment(name: str) -> Environment:
-    """Look an environment up by name (``terrain-time-weather``)."""
+    """Look an environment up by name (``terrain-time-weather``).
+
+    Raises ``ValueError`` naming the value, a close match and the known names.
+    """
     try:
         return ENVIRONMENTS[name]
-    except KeyError:
-        raise ValueError(
-            f"unknown environment {name!r}; expected one of: {', '.join(ENVIRONMENTS)}"
-        ) from None
+    except (KeyError, TypeError):
+        raise ValueError(f"environment: got {short_repr(name)}; {_unknown(name, False)}"
+                         ) from None
 
 
 def parse_env_list(value: str | Iterable[str]) -> list[Environment]:
-    """Parse ``all``, one name, or a comma-separated list of names."""
+    """Parse ``all``, one name, or a comma-separated list of names (or an iterable of names).
+
+    Raises ``ValueError`` as ``environment list: got VALUE; reason`` (the whole value, then
+    the item at fault): empty, an unknown or non-string name, or ``all`` mixed with names.
+    """
     if isinstance(value, str):
-        items = [v.strip() for v in value.split(",") if v.strip()]
+        items: list[Any] = [v.strip() for v in value.split(",") if v.strip()]
     else:
-        items = list(value)
+        try:
+            items = list(value)
+        except TypeError:
+            raise ValueError(f"environment list: got {short_repr(value)}; expected a name, a "
+                             "comma-separated list of names, or 'all'") from None
+    got = f"environment list: got {short_repr(value)}"
     if not items:
-        raise ValueError("no environment given; use a name, a comma-separated list, or 'all'")
+        raise ValueError(f"{got}; no environment given; use a name, a comma-separated list, "
+                         "or 'all'")
     if items == ["all"]:
         return list(ENVIRONMENTS.values())
     out: list[Environment] = []
-    for item in items:
-        env = get_environment(item)
+    for i, item in enumerate(items):
+        if item == "all":
+            raise ValueError(f"{got}; 'all' cannot be combined with other names")
+        if not isinstance(item, str) or item not in ENVIRONMENTS:
+            where = f" (item {i + 1} of {len(items)})" if len(items) > 1 else ""
+            raise ValueError(f"{got}{where}; {_unknown(item)}")
+        env = ENVIRONMENTS[item]
         if env not in out:
             out.append(env)
     return out

@@ -1,0 +1,150 @@
+"""Lead traces that brake harder than the road allows are reported (warning + results field)."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+from types import SimpleNamespace
+from typing import cast
+
+import numpy as np
+import pytest
+
+from raccon.evaluation.campaign import (
+    D_MAX_TOLERANCE_MPS2,
+    PhysicsWarning,
+    check_lead_physics,
+    peak_deceleration,
+    run_campaign,
+    running_median,
+)
+from raccon.world.environments import ENVIRONMENTS
+from raccon.world.leader import LeaderTrajectory
+
+DRY = ENVIRONMENTS["highway-day-clear"]
+RAINY = ENVIRONMENTS["highway-day-rainy"]
+SNOWY = ENVIRONMENTS["highway-day-snowy"]
+DT = 0.01
+
+
+def _stop_trace(decel: float, total_s: float = 70.0, t0: float = 30.0, v0: float = 25.0,
+                source: str = "test:dry-stop") -> LeaderTrajectory:
+    """Cruise at ``v0``, then brake at ``decel`` to a standstill at ``t0``."""
+    t = np.arange(int(round(total_s / DT))) * DT
+    a = np.where((t >= t0) & (t < t0 + v0 / decel), -decel, 0.0)
+    v = np.maximum(0.0, v0 + np.cumsum(a) * DT)
+    a = np.r_[np.diff(v) / DT, 0.0]
+    return LeaderTrajectory(DT, v, a, 200.0 + np.cumsum(v) * DT, source)
+
+
+def test_dry_road_stop_exceeds_the_rainy_limit_only() -> None:
+    lead = _stop_trace(DRY.d_max_mps2)
+    peak, at, basis = peak_deceleration(lead)
+    assert basis in ("speed", "acceleration")
+    assert peak == pytest.approx(DRY.d_max_mps2, rel=1e-6)
+    assert 30.0 <= at <= 30.0 + 25.0 / DRY.d_max_mps2
+    assert RAINY.d_max_mps2 < peak  # 4.86 < 7.95 m/s^2
+    with pytest.warns(PhysicsWarning, match=r"lead trace 'test:dry-stop' brakes at 7\.95 "
+                                            r"m/s\^2 .*highway-day-rainy \(d_max 4\.86\)"):
+        records = check_lead_physics(lead, [DRY, RAINY])
+    assert records == [{"trace": "test:dry-stop", "env": "highway-day-rainy",
+                        "peak_decel_mps2": round(peak, 3), "d_max_mps2": round(RAINY.d_max_mps2, 3),
+                        "at_s": round(at, 2), "basis": basis}]
+
+
+def test_no_lead_or_a_feasible_lead_is_silent() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PhysicsWarning)
+        assert check_lead_physics(None, list(ENVIRONMENTS.values())) == []
+        # braking exactly at the road's limit is feasible
+        assert check_lead_physics(_stop_trace(RAINY.d_max_mps2), [DRY, RAINY]) == []
+        assert check_lead_physics(
+            _stop_trace(RAINY.d_max_mps2 + 0.5 * D_MAX_TOLERANCE_MPS2), [RAINY]) == []
+    assert check_lead_physics(_stop_trace(RAINY.d_max_mps2 + 0.2), [RAINY], warn=False)
+
+
+def test_braking_after_the_drive_does_not_count() -> None:
+    lead = _stop_trace(DRY.d_max_mps2, t0=50.0)
+    assert peak_deceleration(lead, duration_s=45.0) == (0.0, 0.0, "none")
+    assert check_lead_physics(lead, [RAINY], 45.0, warn=False) == []
+    assert check_lead_physics(lead, [RAINY], 60.0, warn=False)
+
+
+def test_single_noisy_samples_do_not_trigger() -> None:
+    rng = np.random.default_rng(3)
+    n = 6000
+    v = np.full(n, 20.0) + rng.normal(0.0, 0.005, n)
+    a = rng.normal(0.0, 0.3, n)
+    a[[1000, 2500, 4000]] = -15.0  # isolated spikes, 0.01 s each
+    a[3000:3010] = -12.0  # one 10 Hz sample resampled to 0.01 s
+    trace = SimpleNamespace(dt_s=DT, speed_mps=v, accel_mps2=a, source="test:noisy")
+    peak = peak_deceleration(trace).decel_mps2
+    assert peak < SNOWY.d_max_mps2  # 2.65 m/s^2: not even the snowy road is exceeded
+    assert check_lead_physics(cast(LeaderTrajectory, trace), list(ENVIRONMENTS.values()),
+                              warn=False) == []
+
+
+def test_sustained_braking_in_a_native_10_hz_trace() -> None:
+    """A 0.1 s trace (CARMA/NGSIM rate) without acceleration: the speed is differentiated."""
+    dt = 0.1
+    t = np.arange(600) * dt
+    v = np.where(t < 20.0, 25.0, np.maximum(0.0, 25.0 - 6.0 * (t - 20.0)))
+    v[100] = 35.0  # a glitch: one sample 10 m/s too fast
+    trace = SimpleNamespace(dt_s=dt, speed_mps=v, source="test:speed-only")
+    peak, at, basis = peak_deceleration(trace)
+    assert basis == "speed"
+    assert peak == pytest.approx(6.0, abs=0.05)
+    assert 20.0 <= at <= 20.0 + 25.0 / 6.0
+    records = check_lead_physics(cast(LeaderTrajectory, trace), [DRY, RAINY, SNOWY],
+                                 warn=False)
+    assert [r["env"] for r in records] == ["highway-day-rainy", "highway-day-snowy"]
+
+
+def test_recorded_acceleration_that_hides_braking_is_not_trusted() -> None:
+    lead = _stop_trace(DRY.d_max_mps2)
+    hidden = SimpleNamespace(dt_s=DT, speed_mps=lead.speed_mps,
+                             accel_mps2=np.zeros_like(lead.speed_mps), source="test:hidden")
+    peak = peak_deceleration(hidden)
+    assert peak.decel_mps2 == pytest.approx(DRY.d_max_mps2, rel=1e-3)
+    assert peak.basis == "speed"
+
+
+def test_nan_samples_are_ignored() -> None:
+    lead = _stop_trace(RAINY.d_max_mps2 + 1.0)
+    a = lead.accel_mps2.copy()
+    a[::7] = np.nan
+    trace = SimpleNamespace(dt_s=DT, speed_mps=lead.speed_mps, accel_mps2=a, source="x")
+    assert peak_deceleration(trace)[0] == pytest.approx(RAINY.d_max_mps2 + 1.0, rel=1e-3)
+    assert np.isnan(running_median(np.full(5, np.nan), 3)).all()
+    assert running_median(np.array([0.0, 0.0, 9.0, 0.0, 0.0]), 3).tolist() == [0.0] * 5
+
+
+def test_run_campaign_reports_the_impossible_trace(tmp_path: Path) -> None:
+    lead = _stop_trace(DRY.d_max_mps2)
+    with pytest.warns(PhysicsWarning, match="highway-day-rainy") as caught:
+        res = run_campaign(None, [DRY, RAINY], "naive_cacc", duration_s=60.0, lead=lead,
+                           out_dir=tmp_path, traces=False)
+    assert len([w for w in caught if w.category is PhysicsWarning]) == 1
+    assert caught[0].filename == __file__  # points at the caller of run_campaign
+    expected = [{"trace": "test:dry-stop", "env": "highway-day-rainy",
+                 "peak_decel_mps2": round(DRY.d_max_mps2, 3),
+                 "d_max_mps2": round(RAINY.d_max_mps2, 3),
+                 "at_s": pytest.approx(30.5, abs=3.0), "basis": "speed"}]
+    assert res["physics_warnings"] == expected
+    written = json.loads((tmp_path / "results.json").read_text())
+    assert written["physics_warnings"] == expected
+    by_env = {r["env"]: r for r in written["runs"]}
+    assert by_env["highway-day-rainy"]["lead_exceeds_d_max"] is True
+    assert by_env["highway-day-clear"]["lead_exceeds_d_max"] is False
+    # why it matters: even the benign run collides where the road cannot match the trace
+    assert by_env["highway-day-rainy"]["collision"]
+    assert not by_env["highway-day-clear"]["collision"]
+
+
+def test_run_campaign_without_a_lead_has_no_physics_warnings() -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PhysicsWarning)
+        res = run_campaign(None, [RAINY], "naive_cacc", duration_s=20.0, traces=False)
+    assert res["physics_warnings"] == []
+    assert [r["lead_exceeds_d_max"] for r in res["runs"]] == [False]
