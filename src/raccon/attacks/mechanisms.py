@@ -7,7 +7,15 @@ engine's primitive channel actions (:mod:`raccon.world.layout`, ``ACT_*``):
 * ``mutate``: change the payload of genuine messages in transit (falsification, MITM);
 * ``inject``: add fabricated messages under the expected sender id with sequence numbers
   ahead of the genuine ones, so the receiver's freshness checks pass and genuine messages
-  that follow are rejected as old (masquerade, MITM fabrication);
+  that follow are rejected as old (masquerade, MITM fabrication). The receiver's sequence
+  window (:func:`raccon.world.kernels._deliver`) bounds how far ahead: at most
+  ``(t - t_held) * rate + SEQ_SLACK`` numbers (8 plus the messages the sender can have
+  sent since the held one). A ``seq_jump`` inside it takes the stream over as intended
+  (the default 1, and up to 8 at 10 Hz with the default phase); one beyond it is
+  rejected (``ST_SEQ_JUMP``) and the genuine stream stays held, where an unbounded receiver
+  would have been locked out for good (the forged counter gets in only if no genuine
+  message is accepted while ``RESYNC_RUN`` forged ones arrive in a row, as after a sender
+  restart, and the genuine stream takes it back the same way once the attack stops);
 * ``replay``: re-send genuine payloads recorded ``delay_s`` earlier, with fresh sequence
   numbers and send times;
 * ``drop``: stop delivery (jamming, misdirection);
@@ -23,7 +31,8 @@ Parameter bounds (every message names the field, the value and the range):
 * ``rate_hz`` (injected messages per second) within [0.01, 100] Hz: the injection interval is
   ``round(1 / (rate_hz * dt_s))`` control steps, which stays a small finite integer;
 * ``burst_rate_hz`` (flood packets per second) within [1, 1e6] Hz;
-* ``seq_jump`` within [1, 1e6] sequence numbers;
+* ``seq_jump`` within [1, 1e6] sequence numbers (beyond the receiver's window, about 9 at
+  10 Hz, the fabricated messages are rejected: see ``inject`` above);
 * ``phase_s`` (offset of the first injection after ``start_s``) within [0, 10] s;
 * ``delay_s`` (age of replayed payloads) within [0.1, 50] s: at least one V2V period at the
   default 10 Hz (a shorter delay rounds to zero periods and replays the current message) and

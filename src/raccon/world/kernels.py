@@ -176,6 +176,7 @@ from raccon.world.layout import (
     ST_LOST,
     ST_NONFINITE,
     ST_OLD_SEQ,
+    ST_SEQ_JUMP,
     ST_STALE,
     ST_WRONG_SENDER,
     T_A_DES,
@@ -219,6 +220,8 @@ from raccon.world.layout import (
     V_RADAR_FAST,
     V_RADAR_NEW,
     V_SEQ,
+    V_SEQ_CAND,
+    V_SEQ_RUN,
     V_V,
     V_VP_MEAS,
     V_X,
@@ -242,6 +245,14 @@ S_LOSS = 6
 S_REPORT = 7
 S_ATTACK = 8
 S_CROWD = 9
+
+# the receiver's sequence window (see _deliver)
+#: messages a sender may be ahead of the time bound: jitter, clock offsets, a modest jump
+SEQ_SLACK = 8.0
+#: consecutive plausible rejected messages after which the receiver adopts the newest
+RESYNC_RUN = 3.0
+#: the V2V rate the receiver assumes when its caller does not pass one (WorldConfig's)
+DEFAULT_V2V_RATE_HZ = 10.0
 
 _C1 = np.uint64(0x9E3779B97F4A7C15)
 _C2 = np.uint64(0xD1B54A32D192ED03)
@@ -431,8 +442,36 @@ def _latency(P: np.ndarray, b: int, key: np.uint64, veh: int, counter: int) -> f
 
 @nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
 def _deliver(P: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndarray, K: np.ndarray,
-             b: int, j: int, t: float, is_ego: bool) -> None:
-    """Hand every message that has arrived to receiver ``j``'s acceptance checks."""
+             b: int, j: int, t: float, is_ego: bool,
+             v2v_rate_hz: float = DEFAULT_V2V_RATE_HZ) -> None:
+    """Hand every message that has arrived to receiver ``j``'s acceptance checks.
+
+    In order: the sender must be ``j - 1`` (``ST_WRONG_SENDER``), every field finite
+    (``ST_NONFINITE``), the sequence number inside the window (below), the send time at
+    most ``P_STALE`` old and not in the future (``ST_STALE``).
+
+    Sequence window: with ``h`` the held number and ``t_h`` its send time, a message is
+    accepted only if ``h < seq <= h + (t - t_h) * v2v_rate_hz + SEQ_SLACK``; the sender
+    cannot have counted further since. Not above ``h``: ``ST_OLD_SEQ``; above the bound:
+    ``ST_SEQ_JUMP`` (one forged number such as ``2**63 - 1`` no longer locks the receiver
+    out). Before the first message ``h = 0`` and ``t_h = 0``, the start of the drive.
+
+    Resynchronisation: a fresh, finite, right-sender message with ``seq >= 1`` that the
+    window rejects as jumped, or as old by more than ``SEQ_SLACK`` (``seq < h -
+    SEQ_SLACK``: another counter, not a late or shadowed message, which the sender's own
+    counting catches up with), is a candidate. A candidate 1 to ``SEQ_SLACK`` above the
+    previous candidate extends the run, any other starts a run of one, and every
+    acceptance ends the run. The ``RESYNC_RUN``-th candidate of a run is accepted and
+    becomes the new base: a sender that restarts its counter (or really jumps) is followed
+    again from its ``RESYNC_RUN``-th message, and a base an attacker managed to plant is
+    shaken off by the genuine stream as soon as the attacker stops. An attacker's forged
+    counter gets in this way only while no message of the held stream is accepted for
+    ``RESYNC_RUN`` of its messages in a row (jamming, a burst of losses, a burst of
+    forged messages), and it is then no stronger than a masquerade with a small jump.
+    Comparisons and subtractions only, in float64: no number, however large (``2**63``,
+    ``1e308``), is converted to an integer, and since the held number is 0 or above and
+    candidates are 1 or above, no difference of finite numbers here can overflow.
+    """
     if V[b, j, V_NEXT_ARRIVAL] > t + 1e-9:
         return
     stale = P[b, P_STALE]
@@ -457,20 +496,36 @@ def _deliver(P: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndarray, K: np.n
         q[M_ACTIVE] = 0.0
         accel = q[M_ACCEL]
         speed = q[M_SPEED]
+        seq = q[M_SEQ]
+        send = q[M_SEND]
         if q[M_SENDER] != j - 1:
             status = ST_WRONG_SENDER
-        elif not (np.isfinite(accel) and np.isfinite(speed) and np.isfinite(q[M_SEND])
-                  and np.isfinite(q[M_SEQ])):
+        elif not (np.isfinite(accel) and np.isfinite(speed) and np.isfinite(send)
+                  and np.isfinite(seq)):
             status = ST_NONFINITE
-        elif q[M_SEQ] <= V[b, j, V_HELD_SEQ]:
-            status = ST_OLD_SEQ
-        elif t - q[M_SEND] > stale or q[M_SEND] > t + 1e-9:
-            status = ST_STALE
         else:
-            status = ST_ACCEPTED
+            fresh = t - send <= stale and send <= t + 1e-9
+            held = V[b, j, V_HELD_SEQ]
+            if seq <= held:
+                status = ST_OLD_SEQ
+            elif seq - held > (t - V[b, j, V_HELD_SEND_T]) * v2v_rate_hz + SEQ_SLACK:
+                status = ST_SEQ_JUMP
+            elif not fresh:
+                status = ST_STALE
+            else:
+                status = ST_ACCEPTED
+            if fresh and seq >= 1.0 and (status == ST_SEQ_JUMP or seq < held - SEQ_SLACK):
+                step = seq - V[b, j, V_SEQ_CAND]
+                if V[b, j, V_SEQ_RUN] > 0.0 and step >= 1.0 and step <= SEQ_SLACK:
+                    V[b, j, V_SEQ_RUN] += 1.0
+                else:
+                    V[b, j, V_SEQ_RUN] = 1.0
+                V[b, j, V_SEQ_CAND] = seq
+                if V[b, j, V_SEQ_RUN] >= RESYNC_RUN:
+                    status = ST_ACCEPTED
         idx = -1
         if is_ego:
-            idx = _log(L, K, b, t, q[M_SEND], q[M_SEQ], q[M_SENDER], accel, speed,
+            idx = _log(L, K, b, t, send, seq, q[M_SENDER], accel, speed,
                        q[M_TRUE_A], q[M_TRUE_V], q[M_TAMPERED], q[M_FABRICATED], status,
                        q[M_ATTACK])
             if status == ST_ACCEPTED:
@@ -480,12 +535,13 @@ def _deliver(P: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndarray, K: np.n
         if status == ST_ACCEPTED:
             V[b, j, V_HELD_A] = accel
             V[b, j, V_HELD_V] = speed
-            V[b, j, V_HELD_SEND_T] = q[M_SEND]
-            V[b, j, V_HELD_SEQ] = q[M_SEQ]
+            V[b, j, V_HELD_SEND_T] = send
+            V[b, j, V_HELD_SEQ] = seq
             V[b, j, V_HELD_TAMPERED] = q[M_TAMPERED]
             V[b, j, V_HELD_TRUE_A] = q[M_TRUE_A]
             V[b, j, V_HELD_ID] = idx
             V[b, j, V_MSG_NEW] = 1.0
+            V[b, j, V_SEQ_RUN] = 0.0
 
 
 @nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
@@ -700,6 +756,7 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
         alpha_d = P[b, P_LAG]
         alpha_b = P[b, P_BRAKE_LAG]
         inv_dt = 1.0 / dt
+        v2v_rate_hz = 1.0 / v2v_period_s
         for k in range(k0, k1):
             t = k * dt
             if phase != PHASE_ACT:
@@ -729,7 +786,7 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
                 for j in range(1, n):
                     V[b, j, V_MSG_NEW] = 0.0
                     if V[b, j, V_NEXT_ARRIVAL] <= t + 1e-9:
-                        _deliver(P, V, Q, L, K, b, j, t, j == ego)
+                        _deliver(P, V, Q, L, K, b, j, t, j == ego, v2v_rate_hz)
                     # radar of vehicle j looking at j - 1
                     steps = (P[b, P_RADAR_MAX_STEPS] if V[b, j, V_RADAR_FAST] != 0.0
                              else P[b, P_RADAR_STEPS])

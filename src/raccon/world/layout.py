@@ -114,7 +114,10 @@ V_A_PREV = 21
 V_RADAR_NEW = 22
 V_MSG_NEW = 23
 V_NEXT_ARRIVAL = 24  # earliest arrival among queued messages (inf when none)
-N_V = 25
+# receiver resynchronisation of vehicle j (see kernels._deliver)
+V_SEQ_CAND = 25  # sequence number of the latest rejected-but-plausible message
+V_SEQ_RUN = 26  # how many such messages in a row had consecutive numbers (0: none)
+N_V = 27
 
 # ---- message queue Q[b, j, slot, :] of messages travelling to vehicle j
 M_ACTIVE = 0
@@ -152,6 +155,7 @@ ST_WRONG_SENDER = 1
 ST_NONFINITE = 2
 ST_OLD_SEQ = 3
 ST_STALE = 4
+ST_SEQ_JUMP = 5  # sequence number further ahead than the sender can have counted
 ST_LOST = 10
 ST_JAMMED = 11
 ST_MISDIRECTED = 12
@@ -162,6 +166,7 @@ STATUS_NAMES = {
     ST_NONFINITE: "rejected_nonfinite",
     ST_OLD_SEQ: "rejected_old_seq",
     ST_STALE: "rejected_stale",
+    ST_SEQ_JUMP: "rejected_seq_jump",
     ST_LOST: "lost",
     ST_JAMMED: "jammed",
     ST_MISDIRECTED: "misdirected",
