@@ -3,7 +3,7 @@
 # chromedriver (same source package, so their versions always agree). Idempotent and quiet:
 # does nothing when both binaries are already there. Needs root (CI runs as root) and apt.
 # The Python side (selenium) is installed by the caller into its venv:
-#   python -m pip install "selenium>=4.11,<5"
+#   python -m pip install "selenium>=4.20,<5"   (the same range as .ci/run)
 set -euo pipefail
 
 have() { [ -x "/usr/bin/chromium" ] && [ -x "/usr/bin/chromedriver" ]; }

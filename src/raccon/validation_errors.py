@@ -14,7 +14,8 @@ The pieces:
   closed or open range whose errors state the range (a NaN or infinite value is "not a
   finite number", never a misleading bound);
 * :func:`field_error` lets a cross-field check (a model validator) blame one field and its
-  value, so the error lands on ``attacks[0].duration_s`` instead of ``attacks[0]``;
+  value, so the error lands on ``attacks[0].duration_s`` instead of ``attacks[0]``
+  (:func:`field_errors`: several at once);
 * :class:`NamedErrorsModel` is a base model whose constructor raises
   :class:`NamedValidationError`: still a :class:`~pydantic.ValidationError` (and so a
   ``ValueError``), but ``str(err)`` is the readable lines instead of pydantic's dump.
@@ -146,17 +147,33 @@ def field_error(loc: str | int | Sequence[str | int], value: Any, message: str,
     """A :class:`~pydantic.ValidationError` blaming ``loc`` (relative to the model) and
     ``value``; raise it from a validator and pydantic merges it, location prefixed, into the
     model's error. Pass :data:`NOT_GIVEN` as ``value`` when the field is missing."""
-    path = (loc,) if isinstance(loc, str | int) else tuple(loc)
-    missing = value is NOT_GIVEN
-    return ValidationError.from_exception_data(title, [InitErrorDetails(
-        type=PydanticCustomError("not_given" if missing else "invalid_value", _escape(message)),
-        loc=path,
-        input=None if missing else value,
-    )])
+    return field_errors([(loc, value, message)], title)
+
+
+def field_errors(problems: Sequence[tuple[str | int | Sequence[str | int], Any, str]],
+                 title: str = "spec") -> ValidationError:
+    """:func:`field_error` for several ``(loc, value, message)`` problems at once (a cross-field
+    check that finds more than one fault reports them all, one line each)."""
+    details = []
+    for loc, value, message in problems:
+        path = (loc,) if isinstance(loc, str | int) else tuple(loc)
+        missing = value is NOT_GIVEN
+        details.append(InitErrorDetails(
+            type=PydanticCustomError("not_given" if missing else "invalid_value",
+                                     _escape(message)),
+            loc=path,
+            input=None if missing else value,
+        ))
+    return ValidationError.from_exception_data(title, details)
 
 
 def format_number(x: float) -> str:
-    """A bound as people write it: ``0.01``, ``1000``, ``1e6``, ``-1e-3``."""
+    """A bound as people write it: ``0.01``, ``1000``, ``1e6``, ``-1e-3``; an ``int`` beyond
+    2^53, which ``1e6``-style rounding would misstate, exactly (``9223372036854775808``)."""
+    if isinstance(x, int) and abs(x) > 2**53:
+        return str(x)
+    if not math.isfinite(x):
+        return str(x)
     if x == int(x) and abs(x) < 1e5:
         return str(int(x))
     text = f"{x:g}"
@@ -172,6 +189,17 @@ def range_text(lo: float, hi: float, unit: str = "", *, lo_open: bool = False,
     text = (f"{'(' if lo_open else '['}{format_number(lo)}, {format_number(hi)}"
             f"{')' if hi_open else ']'}")
     return f"{text} {unit}" if unit else text
+
+
+def _finite(value: Any) -> bool:
+    """``math.isfinite`` that takes an int of any size (ints are finite; converting a
+    400-digit one to a float to ask would raise ``OverflowError``)."""
+    if isinstance(value, int):
+        return True
+    try:
+        return math.isfinite(value)
+    except (TypeError, OverflowError):
+        return False
 
 
 def _not_bool(value: Any) -> Any:
@@ -205,12 +233,30 @@ class Range:
         return f"{text} ({self.note})" if self.note else text
 
     def __contains__(self, value: float) -> bool:
-        return bool(math.isfinite(value) and (self.lo < value if self.lo_open else
-                                              self.lo <= value)
+        # an int is compared as an int (exactly, whatever its size): math.isfinite(int) would
+        # convert it to a float and overflow beyond 1e308
+        return bool(_finite(value) and (self.lo < value if self.lo_open else self.lo <= value)
                     and (value < self.hi if self.hi_open else value <= self.hi))
 
+    def problem(self, value: float) -> str | None:
+        """Why ``value`` is refused (``not a finite number: ...``, ``out of range: ...``, both
+        stating the range), or None when it lies within."""
+        if not _finite(value):
+            return f"not a finite number: must be within {self.text}"
+        if value not in self:
+            return f"out of range: must be within {self.text}"
+        return None
+
+    def require(self, value: float, field: str) -> float:
+        """``value``, or :class:`ValueError` ``FIELD: got VALUE; REASON`` (see
+        :meth:`problem`), for checks outside a pydantic model."""
+        why = self.problem(value)
+        if why is not None:
+            raise ValueError(f"{field}: got {short_repr(value)}; {why}")
+        return value
+
     def check(self, value: float) -> float:
-        if not math.isfinite(value):
+        if not _finite(value):
             raise PydanticCustomError("finite_number", "not a finite number: must be within "
                                       "{range}", {"range": self.text})
         if value not in self:
@@ -223,7 +269,14 @@ class Range:
         base = (core_schema.int_schema() if source is int
                 else core_schema.float_schema(allow_inf_nan=True))
         return core_schema.no_info_before_validator_function(
-            _not_bool, core_schema.no_info_after_validator_function(self.check, base))
+            self._before, core_schema.no_info_after_validator_function(self.check, base))
+
+    def _before(self, value: Any) -> Any:
+        value = _not_bool(value)
+        if isinstance(value, int) and value not in self:
+            # judged before pydantic converts it (an int beyond 1e308 has no float)
+            self.check(value)
+        return value
 
     def __get_pydantic_json_schema__(self, schema: core_schema.CoreSchema,
                                      handler: GetJsonSchemaHandler) -> JsonSchemaValue:

@@ -37,21 +37,42 @@ def _one_line(err: str) -> str:
 
 
 @pytest.mark.parametrize(("args", "expected"), [
-    (["simulate", "--bogus"], "No such option: --bogus"),
+    (["simulate", "--bogus"], ["No such option: --bogus"]),
     (["vehicle", "drive", "--models", "m", "--env", "highway-day-clear", "--logs", "l"],
-     "Missing option '--vehicle-id'"),
-    (["simulate", "--out", "o", "--minutes", "abc"], "'--minutes'"),
-    (["simulate", "--out", "o", "--platoon", "1"], "'--platoon'"),
-    (["nosuchcommand"], "No such command 'nosuchcommand'"),
+     ["Missing option '--vehicle-id'"]),
+    (["simulate", "--out", "o", "--minutes", "abc"],
+     ["'--minutes'", "got 'abc'; not a number", "[0.01, 1440] min"]),
+    (["simulate", "--out", "o", "--minutes", "nan"],
+     ["'--minutes'", "got nan; not a finite number: must be within [0.01, 1440] min"]),
+    (["simulate", "--out", "o", "--platoon", "1"],
+     ["'--platoon'", "got 1;", "out of range: must be within [2, 16]"]),
+    (["simulate", "--out", "o", "--platoon", "9" * 400],
+     ["'--platoon'", "got " + "9" * 77 + "...;", "must be within [2, 16]"]),
+    (["simulate", "--out", "o", "--seed", "-1"],
+     ["'--seed'", "got -1;", "must be within [0, 9223372036854775808)"]),
+    (["nosuchcommand"], ["No such command 'nosuchcommand'"]),
 ])
 def test_usage_errors_are_one_line_and_exit_2(tmp_path: Path, args: list[str],
-                                              expected: str) -> None:
+                                              expected: list[str]) -> None:
     proc = _run(*args, cwd=tmp_path)
     assert proc.returncode == 2
     line = _one_line(proc.stderr)
-    assert expected in line
+    for part in expected:  # the option, the value and the range
+        assert part in line
     assert "--help" in line  # says where to look
     assert proc.stdout == ""
+    assert not (tmp_path / "o").exists()
+
+
+def test_an_unbounded_drive_is_refused_not_allocated(tmp_path: Path) -> None:
+    """``--minutes 1e9`` once tried to allocate 262 TiB; a 1e9 s lead trace 745 GiB."""
+    proc = _run("simulate", "--out", "o", "--minutes", "1e9", cwd=tmp_path)
+    assert proc.returncode == 2
+    assert "must be within [0.01, 1440] min (at most 24 h)" in _one_line(proc.stderr)
+    (tmp_path / "long.csv").write_text("time_s,speed_mps\n0,10\n1e9,10\n")
+    proc = _run("simulate", "--out", "o", "--lead-trace", "long.csv", cwd=tmp_path)
+    assert proc.returncode == 2
+    assert "at most 86400 s (24 h) is supported" in _one_line(proc.stderr)
 
 
 def test_input_errors_are_one_line_and_exit_2(tmp_path: Path) -> None:

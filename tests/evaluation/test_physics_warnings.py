@@ -120,6 +120,76 @@ def test_nan_samples_are_ignored() -> None:
     assert running_median(np.array([0.0, 0.0, 9.0, 0.0, 0.0]), 3).tolist() == [0.0] * 5
 
 
+@pytest.mark.parametrize("where", ["first", "last"])
+def test_a_glitch_in_an_end_sample_is_not_sustained_braking(where: str) -> None:
+    """Speed 11, 10, 10, ... m/s at 10 Hz differentiates to -10 m/s^2 at t = 0; padding the
+    median's window with the end value made it count, flagged in all 24 environments."""
+    v = np.full(600, 10.0)
+    if where == "first":
+        v[0] = 11.0
+    else:
+        v[-1] = 9.0  # ... 10, 10, 9: -10 m/s^2 in the last sample
+    trace = SimpleNamespace(dt_s=0.1, speed_mps=v, source=f"test:{where}-glitch")
+    assert peak_deceleration(trace).decel_mps2 < 0.5
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PhysicsWarning)
+        assert check_lead_physics(cast(LeaderTrajectory, trace),
+                                  list(ENVIRONMENTS.values())) == []
+    # resampled to the world's 0.01 s (the glitch then spans 10 samples) it still drops out
+    fine = SimpleNamespace(dt_s=DT, speed_mps=np.repeat(v, 10), source="test:fine")
+    assert peak_deceleration(fine).decel_mps2 < 0.5
+
+
+@pytest.mark.parametrize("where", ["start", "end"])
+def test_sustained_hard_braking_at_a_trace_edge_is_still_flagged(where: str) -> None:
+    """A 2 s stop at 9 m/s^2 that starts the trace, or that the trace ends in."""
+    dt = 0.1
+    n = 600
+    v = np.full(n, 18.0)
+    ramp = np.maximum(0.0, 18.0 - 9.0 * np.arange(21) * dt)  # 18 -> 0 m/s in 2 s
+    if where == "start":
+        v[:21] = ramp
+        v[21:] = 0.0
+    else:
+        v[-21:] = ramp
+    trace = SimpleNamespace(dt_s=dt, speed_mps=v, source=f"test:stop-at-{where}")
+    peak, at, basis = peak_deceleration(trace)
+    assert basis == "speed" and peak == pytest.approx(9.0, abs=0.05)
+    assert peak > DRY.d_max_mps2 + D_MAX_TOLERANCE_MPS2  # beyond even the dry road
+    if where == "start":
+        assert 0.0 < at <= 2.0  # the centre of the first full window, not sample 0
+    else:
+        assert n * dt - 2.1 <= at < n * dt
+    records = check_lead_physics(cast(LeaderTrajectory, trace), [DRY, RAINY, SNOWY],
+                                 warn=False)
+    assert [r["env"] for r in records] == ["highway-day-clear", "highway-day-rainy",
+                                           "highway-day-snowy"]
+
+
+def test_running_median_takes_full_windows_only() -> None:
+    x = np.array([-10.0, -5.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    # edge padding gave [-10, -5, ...]: two glitched samples out of three at the start
+    assert running_median(x, 5).tolist() == [0.0] * 8
+    ramp = np.arange(10.0)
+    assert running_median(ramp, 5).tolist() == [2, 2, 2, 3, 4, 5, 6, 7, 7, 7]
+    assert running_median(np.array([1.0, 5.0, 2.0]), 5).tolist() == [2.0] * 3  # one window
+
+
+def test_packaged_real_traces_are_flagged_only_where_they_brake_too_hard() -> None:
+    """ngsim:2 (lane 2's head) starts with its speed falling 3.3 -> 0.6 m/s in 0.3 s: 5.2
+    m/s^2 over the median window, beyond wet and snowy roads; the old edge padding turned
+    the first sample's -12 m/s^2 into a dry-road violation at t = 0."""
+    from raccon.world.traces import load_ngsim
+
+    lead = load_ngsim(None, 2, dt_s=DT)
+    peak, at, _ = peak_deceleration(lead)
+    assert peak == pytest.approx(5.21, abs=0.05) and 0.0 < at < 0.5
+    flagged = {r["env"] for r in check_lead_physics(lead, list(ENVIRONMENTS.values()),
+                                                    warn=False)}
+    assert flagged == {e.name for e in ENVIRONMENTS.values()
+                       if e.weather in ("rainy", "snowy")}
+
+
 def test_run_campaign_reports_the_impossible_trace(tmp_path: Path) -> None:
     lead = _stop_trace(DRY.d_max_mps2)
     with pytest.warns(PhysicsWarning, match="highway-day-rainy") as caught:

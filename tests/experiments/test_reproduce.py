@@ -42,6 +42,15 @@ def test_report_with_impact_and_validation_on_the_packaged_data(inputs, tmp_path
     assert (out / "impact" / "impact.png").is_file()
     html = (out / "index.html").read_text()
     assert "<table>" in html and "impact/impact.png" in html
+    # the sub-report and the tables are links that resolve, not names in the text
+    from raccon.reports.links import broken_links, check_report, references
+
+    links = {r.target for r in references(out / "index.md") if r.kind == "link"}
+    assert {"validation/validation.md", "tables/"} <= links
+    assert "[validation/validation.md](validation/validation.md)" in validation
+    assert 'href="validation/validation.md"' in html and 'href="tables/"' in html
+    assert check_report(out) == []
+    assert broken_links(out / "validation" / "validation.md", root=out) == []
 
 
 def test_only_rejects_unknown_experiments() -> None:
@@ -49,6 +58,18 @@ def test_only_rejects_unknown_experiments() -> None:
     assert parse_only("impact, thresholds") == ["impact", "thresholds"]
     with pytest.raises(ValueError, match="unknown experiment"):
         parse_only("impact,nope")
+
+
+@pytest.mark.parametrize(("only", "message"), [
+    ("", "--only: got ''; an empty experiment name"),  # not "every experiment"
+    (" ", "--only: got ' '; an empty experiment name"),
+    ("impact,", "(item 2 of 2); an empty experiment name"),
+    ("impact,,validation", "(item 2 of 3); an empty experiment name"),
+])
+def test_only_refuses_empty_names(only: str, message: str) -> None:
+    with pytest.raises(ValueError) as exc:
+        parse_only(only)
+    assert message in str(exc.value) and "choose from validation" in str(exc.value)
 
 
 def test_markdown_to_html_renders_tables_images_and_escapes() -> None:
@@ -95,6 +116,10 @@ def test_resiliency_over_seeds_and_lags(inputs, tmp_path: Path) -> None:
     assert all(m in nday.title for m in mechanisms)
     raccon_jam = [r for r in nday.rows if r["strategy"] == "raccon" and r["mechanism"] == "jamming"]
     assert raccon_jam and raccon_jam[0]["runs"] == 2 and raccon_jam[0]["recall"] is not None
+    # the full evaluation report is linked from index.md
+    (label, target), = res.links
+    assert "evaluation report" in label and target == tmp_path / "evaluate" / "report.md"
+    assert target.is_file()
 
 
 @pytest.mark.parametrize("style", ["relative", "absolute", "nested"])

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import math
+import re
 from typing import Any
 
+import numpy as np
 import pytest
 from pydantic import ValidationError
 
@@ -119,6 +121,11 @@ def test_model_validate_errors_format_too() -> None:
     (" , ", ["environment list: got ' , '; no environment given"]),
     ("all,city-day-clear", ["environment list: got 'all,city-day-clear'; 'all' cannot be "
                             "combined with other names"]),
+    # an empty item is a slip, not a shorter list: refused, naming its position
+    ("highway-day-clear,,", ["environment list: got 'highway-day-clear,,' (item 2 of 3); an "
+                             "empty name"]),
+    ("city-day-clear, ,highway-day-rainy", ["(item 2 of 3); an empty name"]),
+    (",city-day-clear", ["(item 1 of 2); an empty name"]),
     (["city-day-clear", 5], ["environment list: got ['city-day-clear', 5] (item 2 of 2); "
                              "unknown environment 5"]),
     (7, ["environment list: got 7; expected a name, a comma-separated list of names, or "
@@ -151,3 +158,51 @@ def test_environment_errors_name_field_and_value() -> None:
     with pytest.raises(ValueError, match=r"friction_mu: got 2\.0; expected less than or equal "
                                          r"to 1\.2"):
         Environment(**{**base, "friction_mu": 2.0})
+
+
+# --------------------------------------------------------------------------- bounds
+
+
+@pytest.mark.parametrize(("value", "why"), [
+    (10**400, "out of range: must be within [2, 16]"),  # an int too large for a float
+    (-(10**400), "out of range: must be within [2, 16]"),
+    (1, "out of range: must be within [2, 16]"),
+])
+def test_huge_integers_are_out_of_range_not_an_overflow(value: int, why: str) -> None:
+    with pytest.raises(ValueError) as exc:
+        WorldConfig(platoon_size=value)
+    text = str(exc.value)
+    assert "platoon_size: got " in text and why in text
+    assert len(text.split("got ")[1].split(";")[0]) <= 80  # the value, cut to 80 characters
+
+
+def test_range_takes_any_int_and_states_exact_int_bounds() -> None:
+    from raccon.validation_errors import Range
+
+    seeds = Range(0, 2**63, hi_open=True)
+    assert 2**63 - 1 in seeds and 2**63 not in seeds and 10**400 not in seeds
+    assert seeds.problem(10**400) == ("out of range: must be within "
+                                      "[0, 9223372036854775808)")
+    assert seeds.problem(float("nan")) == ("not a finite number: must be within "
+                                           "[0, 9223372036854775808)")
+    assert Range(1, 1_000_000).text == "[1, 1e6]"  # small bounds keep their short form
+    with pytest.raises(ValueError, match=r"^seed: got -1; out of range"):
+        seeds.require(-1, "seed")
+
+
+@pytest.mark.parametrize(("duration", "why"), [
+    (math.inf, "not a finite number"), (math.nan, "not a finite number"),
+    (1e9, "out of range"), (0.0, "out of range"), (-1.0, "out of range"),
+])
+def test_drive_durations_are_bounded_at_24_hours(duration: float, why: str) -> None:
+    from raccon.world.leader import generate_leader
+    from raccon.world.simulation import Scenario, simulate
+    from raccon.world.strategies import make_strategy
+
+    env = ENVIRONMENTS["highway-day-clear"]
+    expected = "^" + re.escape(f"duration_s: got {duration!r}; {why}: must be within "
+                               "(0, 86400] s (at most 24 h)") + "$"
+    with pytest.raises(ValueError, match=expected):
+        simulate([Scenario(env)], make_strategy("naive_cacc"), duration_s=duration)
+    with pytest.raises(ValueError, match=expected):
+        generate_leader(env, duration, np.random.default_rng(0))

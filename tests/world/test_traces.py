@@ -129,6 +129,69 @@ def test_csv_errors_name_the_problem(
     assert str(path) in str(info.value)
 
 
+def test_csv_time_error_shows_plain_numbers(tmp_path: Path) -> None:
+    path = write_csv(tmp_path / "t.csv", "time_s,speed_mps", ["0,1", "0.1,1", "0.1,2"])
+    with pytest.raises(ValueError) as info:
+        load_csv_trace(path)
+    assert str(info.value) == (f"{path}: time_s must be strictly increasing, but line 4 has "
+                               "0.1 after 0.1")  # not np.float64(0.1)
+
+
+def test_csv_with_a_byte_order_mark_loads(tmp_path: Path) -> None:
+    """Spreadsheet programs save "UTF-8 CSV" with a BOM before the header."""
+    path = tmp_path / "bom.csv"
+    path.write_bytes(b"\xef\xbb\xbftime_s,speed_mps\r\n0,10\r\n1,11\r\n")
+    traj = load_csv_trace(path, dt_s=0.5)
+    np.testing.assert_allclose(traj.speed_mps, [10, 10.5, 11])
+
+
+def test_csv_that_is_not_utf8_or_not_csv_names_the_file(tmp_path: Path) -> None:
+    path = tmp_path / "latin1.csv"
+    path.write_bytes("time_s,speed_mps\n0,1\n1,2\n# \xe9\n".encode("latin-1"))
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: not UTF-8 text"):
+        load_csv_trace(path)
+    huge = tmp_path / "huge.csv"  # a quoted cell beyond the csv module's field limit
+    huge.write_text('time_s,speed_mps\n0,"' + "1" * 200_000 + '"\n1,2\n')
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(huge))}: not a readable CSV file"):
+        load_csv_trace(huge)
+
+
+def test_csv_longer_than_24_hours_is_refused_before_allocating(tmp_path: Path) -> None:
+    """Two rows, 0 and 1e9 s: resampled at 0.01 s that would be 1e11 samples (745 GiB)."""
+    path = write_csv(tmp_path / "long.csv", "time_s,speed_mps", ["0,10", "1e9,10"])
+    with pytest.raises(ValueError, match=r"the trace lasts 1e\+09 s; at most 86400 s \(24 h\)"):
+        load_csv_trace(path)
+    day = write_csv(tmp_path / "day.csv", "time_s,speed_mps", ["0,10", "86400,10"])
+    assert load_csv_trace(day, dt_s=0.1).n_steps == 864_001  # 24 h exactly is fine
+    with pytest.raises(ValueError, match=rf"would be 86400001 samples; at most "
+                                         rf"{traces.MAX_TRACE_SAMPLES} are supported"):
+        load_csv_trace(day, dt_s=0.001)
+
+
+def test_csv_with_too_many_rows_is_refused_while_reading(tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch
+                                                         ) -> None:
+    monkeypatch.setattr(traces, "MAX_TRACE_SAMPLES", 5)
+    path = write_csv(tmp_path / "rows.csv", "time_s,speed_mps",
+                     [f"{i},1" for i in range(10)])
+    with pytest.raises(ValueError, match=r"more than 5 data rows \(line 7\)"):
+        load_csv_trace(path)
+
+
+def test_corrupt_ngsim_file_is_named(tmp_path: Path) -> None:
+    folder = tmp_path / "ngsim-i80"
+    folder.mkdir()
+    path = folder / "ngsim_i80_platoons.npz"
+    path.write_bytes(b"\x80\x04 pickled?")  # numpy would say only "pickled data"
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: not a readable NGSIM "
+                                         r"\.npz file"):
+        load_ngsim(tmp_path, 1)
+    np.savez(path, lane1_v=np.zeros((5, 50)))
+    path.write_bytes(path.read_bytes()[:120])  # truncated
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))}: not a readable NGSIM"):
+        load_ngsim(RealData(tmp_path), 1)
+
+
 def test_csv_missing_file(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="does not exist"):
         load_csv_trace(tmp_path / "nope.csv")

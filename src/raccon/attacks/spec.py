@@ -292,10 +292,23 @@ def load_campaign(path: str | Path) -> Campaign:
             data = json.loads(text)
         else:
             raise CampaignError(f"campaign file {p} must end in .yaml, .yml or .json")
-    except (yaml.YAMLError, json.JSONDecodeError) as err:
-        raise CampaignError(f"campaign file {p} is not valid {p.suffix[1:].upper()}: {err}"
-                            ) from None
+    except yaml.YAMLError as err:
+        raise CampaignError(_yaml_error(p, err)) from None
+    except json.JSONDecodeError as err:
+        raise CampaignError(f"campaign file {p} is not valid JSON: line {err.lineno}, column "
+                            f"{err.colno}: {err.msg}") from None
     return parse_campaign(data, str(p))
+
+
+def _yaml_error(path: Path, err: yaml.YAMLError) -> str:
+    """A YAML syntax error: file, line and column (1-based) and the problem on the first line,
+    then PyYAML's account (with the context and a caret under the spot)."""
+    mark = getattr(err, "problem_mark", None)
+    where = f": line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    problem = getattr(err, "problem", None)
+    head = f"campaign file {path} is not valid YAML{where}" + (f": {problem}" if problem else "")
+    detail = str(err).replace('"<unicode string>"', f'"{path}"')
+    return f"{head}\n{detail}"
 
 
 def builtin_campaign(name: str) -> Campaign:

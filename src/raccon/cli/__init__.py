@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import sys
 import warnings
@@ -20,6 +21,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, Ti
 from rich.table import Table
 
 from raccon.attacks.spec import Campaign, CampaignError, builtin_campaign, load_campaign
+from raccon.cli import options as opt
 from raccon.evaluation.campaign import PhysicsWarning
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
@@ -33,6 +35,32 @@ err_console = Console(stderr=True, soft_wrap=True)
 
 class UserError(Exception):
     """An error caused by the user's input; printed without a traceback."""
+
+
+#: the optional dependencies by import name -> the extras of pyproject.toml that provide them
+#: (the first is named, unless the command belongs to another one of them)
+EXTRA_MODULES: dict[str, tuple[str, ...]] = {
+    "torch": ("train",), "sklearn": ("train",),
+    "fastapi": ("fleet",), "uvicorn": ("fleet",), "sqlalchemy": ("fleet",),
+    "psycopg": ("fleet",),
+    "httpx": ("vehicle", "fleet"), "cryptography": ("vehicle", "fleet"),
+}
+
+
+def installed(module: str) -> bool:
+    """Whether ``module`` can be imported (found on the path; not blocked in sys.modules)."""
+    try:
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):  # a parent that fails, or a module without a spec
+        return module in sys.modules and sys.modules[module] is not None
+
+
+def require(*modules: str) -> None:
+    """Fail now, before any work, when an optional dependency is missing: the
+    ``ModuleNotFoundError`` that :func:`main` turns into ``this command needs the ... extra``."""
+    for module in modules:
+        if not installed(module):
+            raise ModuleNotFoundError(f"No module named {module!r}", name=module)
 
 
 @contextmanager
@@ -67,6 +95,26 @@ def _world(lag_s: float | None, platoon: int, ego_index: int | None) -> Any:
 
 
 EnvOpt = Annotated[str, typer.Option("--env", help="one name, a comma-separated list, or 'all'")]
+SeedOpt = Annotated[int, typer.Option("--seed", parser=opt.SEED, help="0 <= seed < 2^63")]
+
+LEAD_MARGIN_S = 1.0
+"""A drive behind a recorded lead trace stops this long before the trace ends."""
+MIN_DRIVE_S = 0.6
+"""The shortest drive (0.01 min, the smallest --minutes of simulate and evaluate)."""
+
+
+def _drive_seconds(minutes: float, lead: Any) -> float:
+    """The drive length: ``minutes``, cut to the lead trace (which must be long enough)."""
+    duration = minutes * 60.0
+    if lead is None:
+        return duration
+    shortest = LEAD_MARGIN_S + MIN_DRIVE_S
+    if not lead.duration_s >= shortest:
+        raise UserError(
+            f"lead trace {lead.source}: too short, it lasts {lead.duration_s:.2f} s; it must "
+            f"last at least {shortest:g} s (a drive of at least {MIN_DRIVE_S:g} s, stopping "
+            f"{LEAD_MARGIN_S:g} s before the trace ends)")
+    return min(duration, lead.duration_s - LEAD_MARGIN_S)
 
 
 @app.command()
@@ -157,13 +205,16 @@ def simulate(
     attacks: Annotated[str | None, typer.Option(
         "--attacks", help="campaign file (YAML/JSON) or builtin:NAME")] = None,
     strategy: Annotated[str, typer.Option("--strategy")] = "naive_cacc",
-    seed: Annotated[int, typer.Option("--seed")] = 0,
-    replicates: Annotated[int, typer.Option("--replicates", min=1,
+    seed: SeedOpt = 0,
+    replicates: Annotated[int, typer.Option("--replicates", parser=opt.REPLICATES,
                                             help="seeds seed..seed+R-1")] = 1,
-    lag_s: Annotated[float | None, typer.Option("--lag-s", help="actuator lag (s)")] = None,
-    platoon: Annotated[int, typer.Option("--platoon", min=2, help="vehicles in the string")] = 2,
-    ego_index: Annotated[int | None, typer.Option("--ego-index", min=1)] = None,
-    minutes: Annotated[float, typer.Option("--minutes", min=0.01)] = 15.0,
+    lag_s: Annotated[float | None, typer.Option("--lag-s", parser=opt.ANY_FLOAT,
+                                                help="actuator lag (s)")] = None,
+    platoon: Annotated[int, typer.Option("--platoon", parser=opt.PLATOON,
+                                         help="vehicles in the string")] = 2,
+    ego_index: Annotated[int | None, typer.Option("--ego-index", parser=opt.EGO_INDEX)] = None,
+    minutes: Annotated[float, typer.Option("--minutes", parser=opt.minutes(0.01),
+                                           help="0.01 to 1440 (24 h)")] = 15.0,
     lead_trace: Annotated[str | None, typer.Option(
         "--lead-trace", help="CSV path, carma:RUN[:VEHICLE] or ngsim:LANE[:ROW]")] = None,
     real: Annotated[Path | None, typer.Option("--real", help="real data directory")] = None,
@@ -176,23 +227,20 @@ def simulate(
     """Run every attack of a campaign (and a benign run) in each environment."""
     from raccon.evaluation.campaign import run_campaign
     from raccon.world.environments import parse_env_list
+    from raccon.world.strategies import make_strategy
 
+    seeds = opt.check_seeds(seed, replicates)
     env_list = parse_env_list(env)
     campaign = resolve_campaign(attacks) if attacks else None
     world = _world(lag_s, platoon, ego_index)
     lead = _lead(lead_trace, real)
-    duration = minutes * 60.0
-    if lead is not None:
-        duration = min(duration, lead.duration_s - 1.0)
+    duration = _drive_seconds(minutes, lead)
+    make_strategy(strategy, model=model, predictor=predictor)  # fail early on bad options
     with progress_bar("simulate") as update:
-        from raccon.world.strategies import make_strategy
-
-        make_strategy(strategy, model=model, predictor=predictor)  # fail early on bad options
-
         def factory() -> Any:
             return make_strategy(strategy, model=model, predictor=predictor)
 
-        result = run_campaign(campaign, env_list, factory, seeds=range(seed, seed + replicates),
+        result = run_campaign(campaign, env_list, factory, seeds=seeds,
                               world=world, duration_s=duration, lead=lead, out_dir=out,
                               traces=not no_traces, progress=update)
     print_runs(result["runs"], f"{len(result['runs'])} runs, {duration:.0f} s each")
@@ -209,12 +257,14 @@ def evaluate(
         "--attacks", help="campaign files or builtin:NAME, comma-separated (default: all "
         "built-in suites)")] = None,
     env: EnvOpt = "all",
-    seed: Annotated[int, typer.Option("--seed", help="default 1: not the data set's seed")] = 1,
-    replicates: Annotated[int, typer.Option("--replicates", min=1)] = 1,
-    lag_s: Annotated[float | None, typer.Option("--lag-s")] = None,
-    platoon: Annotated[int, typer.Option("--platoon", min=2)] = 2,
-    ego_index: Annotated[int | None, typer.Option("--ego-index", min=1)] = None,
-    minutes: Annotated[float, typer.Option("--minutes", min=0.01)] = 15.0,
+    seed: Annotated[int, typer.Option("--seed", parser=opt.SEED,
+                                      help="default 1: not the data set's seed")] = 1,
+    replicates: Annotated[int, typer.Option("--replicates", parser=opt.REPLICATES)] = 1,
+    lag_s: Annotated[float | None, typer.Option("--lag-s", parser=opt.ANY_FLOAT)] = None,
+    platoon: Annotated[int, typer.Option("--platoon", parser=opt.PLATOON)] = 2,
+    ego_index: Annotated[int | None, typer.Option("--ego-index", parser=opt.EGO_INDEX)] = None,
+    minutes: Annotated[float, typer.Option("--minutes", parser=opt.minutes(0.01),
+                                           help="0.01 to 1440 (24 h)")] = 15.0,
     lead_trace: Annotated[str | None, typer.Option("--lead-trace")] = None,
     real: Annotated[Path | None, typer.Option("--real")] = None,
     no_traces: Annotated[bool, typer.Option("--no-traces", help="no example figures")] = False,
@@ -225,16 +275,16 @@ def evaluate(
     from raccon.onboard.bundle import load_bundle
     from raccon.world.environments import parse_env_list
 
-    bundle = load_bundle(model)
+    seeds = opt.check_seeds(seed, replicates)
+    env_list = parse_env_list(env)
+    world = _world(lag_s, platoon, ego_index)
     suites = resolve_suites(attacks)
     lead = _lead(lead_trace, real)
-    duration = minutes * 60.0
-    if lead is not None:
-        duration = min(duration, lead.duration_s - 1.0)
+    duration = _drive_seconds(minutes, lead)
+    bundle = load_bundle(model)
     with progress_bar("evaluate") as update:
-        result = run_evaluation(bundle, suites, parse_env_list(env),
-                                seeds=range(seed, seed + replicates),
-                                world=_world(lag_s, platoon, ego_index), duration_s=duration,
+        result = run_evaluation(bundle, suites, env_list, seeds=seeds,
+                                world=world, duration_s=duration,
                                 lead=lead, out_dir=out, progress=update,
                                 examples=not no_traces)
     from raccon.reports.evaluation import goals_markdown
@@ -263,8 +313,9 @@ def reproduce(
     from raccon.experiments.reproduce import reproduce as run_reproduce
     from raccon.world.environments import parse_env_list
 
+    require("torch", "sklearn")  # it trains models (and compares with scikit-learn's)
     names = parse_only(only)
-    envs_ = parse_env_list(env) if env else None
+    envs_ = parse_env_list(env) if env is not None else None  # --env "" is refused
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                   TextColumn("{task.percentage:>5.1f}%"), TimeElapsedColumn(),
                   console=err_console) as prog:
@@ -284,18 +335,20 @@ def reproduce(
 @data_app.command("build")
 def data_build(
     out: Annotated[Path, typer.Option("--out")],
-    minutes: Annotated[float, typer.Option("--minutes", min=0.1)] = 15.0,
+    minutes: Annotated[float, typer.Option("--minutes", parser=opt.minutes(0.1),
+                                           help="per environment, 0.1 to 1440 (24 h)")] = 15.0,
     env: EnvOpt = "all",
-    seed: Annotated[int, typer.Option("--seed")] = 0,
-    lag_s: Annotated[float | None, typer.Option("--lag-s")] = None,
+    seed: SeedOpt = 0,
+    lag_s: Annotated[float | None, typer.Option("--lag-s", parser=opt.ANY_FLOAT)] = None,
 ) -> int:
     """Simulate benign CACC in each environment and write the Parquet data set."""
     from raccon.data.dataset import build_dataset
     from raccon.world.environments import parse_env_list
 
+    env_list = parse_env_list(env)
+    world = _world(lag_s, 2, None)
     with progress_bar("data build") as update:
-        manifest = build_dataset(out, parse_env_list(env), minutes, seed, _world(lag_s, 2, None),
-                                 progress=update)
+        manifest = build_dataset(out, env_list, minutes, seed, world, progress=update)
     rows = sum(f["rows"] for f in manifest["files"].values())
     console.print(f"{len(manifest['files'])} environments, {rows} rows -> {out} "
                   f"(content {manifest['content_sha256'][:12]})")
@@ -309,15 +362,17 @@ def data_validate(
         "--real", help="directory with carma/ and ngsim-i80/ (default: the subsets shipped "
         "with raccon)")] = None,
     env: EnvOpt = "all",
-    minutes: Annotated[float, typer.Option("--minutes", min=0.1)] = 15.0,
-    seed: Annotated[int, typer.Option("--seed")] = 0,
+    minutes: Annotated[float, typer.Option("--minutes", parser=opt.minutes(0.1),
+                                           help="per environment, 0.1 to 1440 (24 h)")] = 15.0,
+    seed: SeedOpt = 0,
 ) -> int:
     """Compare the generator's leaders with real recorded driving; write a report."""
     from raccon.data.validation import run_validation
     from raccon.world.environments import parse_env_list
 
+    env_list = parse_env_list(env)
     with console.status("validating the generator against real driving"):
-        path = run_validation(real, out, envs=parse_env_list(env), minutes=minutes, seed=seed)
+        path = run_validation(real, out, envs=env_list, minutes=minutes, seed=seed)
     console.print(f"report: {path}")
     return 0
 
@@ -325,7 +380,8 @@ def data_validate(
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out")] = Path("demo-out"),
-    minutes: Annotated[float, typer.Option("--minutes", min=0.1)] = 3.0,
+    minutes: Annotated[float, typer.Option("--minutes", parser=opt.minutes(0.1),
+                                           help="0.1 to 1440 (24 h)")] = 3.0,
 ) -> int:
     """A light tour: quick data set, a few attacks on CACC and ACC, then RACCON on them."""
     from raccon.data.dataset import build_dataset
@@ -350,16 +406,16 @@ def demo(
     for e in envs_:
         print_runs([r for r in runs if r["env"] == e.name], f"{e.name}, {minutes:g} min")
     console.print(f"plots: {out / 'simulate'}/*/plots, results: {out / 'simulate'}/*/results.json")
-    try:
-        from raccon.training.train import train_bundle
-    except ImportError:
-        console.print("torch is not installed (pip install -e '.[train]'): skipping RACCON")
+    if not installed("torch"):  # raccon.training imports torch only once it trains: ask
+        console.print('torch is not installed (pip install -e ".[train]"): skipping RACCON',
+                      markup=False, highlight=False)
         return 0
     import shutil
 
     from raccon.evaluation.evaluate import evaluate as run_evaluation
     from raccon.evaluation.evaluate import resolve_suites
     from raccon.reports.evaluation import goals_markdown
+    from raccon.training.train import train_bundle
 
     shutil.rmtree(out / "model", ignore_errors=True)  # the demo's own scratch bundle
     with progress_bar("train RACCON's models (quick)") as update:
@@ -377,6 +433,31 @@ def demo(
 from raccon.cli import fleet_cmd, train_cmd  # noqa: E402,F401,I001  (register their commands)
 
 
+def _extra_of(err: ImportError, argv: Sequence[str]) -> tuple[str, str] | None:
+    """(module, extra) when ``err`` is about an optional dependency, else None."""
+    name = err.name or ""
+    root = name.split(".")[0]
+    extras = EXTRA_MODULES.get(root)
+    if not extras:
+        return None
+    command = next((a for a in argv if not a.startswith("-")), "")
+    return root, command if command in extras else extras[0]
+
+
+def _missing_extra_line(err: ImportError, argv: Sequence[str]) -> str | None:
+    """The one-line error for an optional dependency that is missing or broken."""
+    found = _extra_of(err, argv)
+    if found is None:
+        return None
+    module, extra = found
+    install = f'pip install -e ".[{extra}]"'
+    if isinstance(err, ModuleNotFoundError):
+        return f"error: this command needs the '{extra}' extra: {install}"
+    # present but failing to import (a broken or mismatched installation)
+    return (f"error: this command needs the '{extra}' extra, but importing {module} failed "
+            f"({err}); reinstall it: {install}")
+
+
 def _usage_line(err: typer.TyperException) -> str:
     """One line for a usage error: the command, the problem, where to find help."""
     ctx = getattr(err, "ctx", None)
@@ -388,15 +469,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI; returns the exit status instead of exiting.
 
     A usage error (unknown option, missing or malformed value) prints one line and returns 2;
-    an error in the user's input files or values prints one line and returns 2 as well;
-    nothing prints a traceback.
+    an error in the user's input files or values prints one line and returns 2 as well, and
+    so does a command whose optional dependencies are not installed (``this command needs the
+    'train' extra: pip install -e ".[train]"``, see :data:`EXTRA_MODULES`); nothing prints a
+    traceback.
     """
+    args = list(argv) if argv is not None else sys.argv[1:]
     try:
         with warnings.catch_warnings():
             # said once, in the console's words, by print_physics_warnings
             warnings.simplefilter("ignore", PhysicsWarning)
-            rv = app(args=list(argv) if argv is not None else None, prog_name="raccon",
-                     standalone_mode=False)
+            rv = app(args=args, prog_name="raccon", standalone_mode=False)
     except typer.Exit as e:
         return int(e.exit_code)
     except typer.Abort:
@@ -408,6 +491,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             err_console.print(_usage_line(e), markup=False, highlight=False)
         return int(getattr(e, "exit_code", 2))
+    except ImportError as e:  # ModuleNotFoundError included
+        line = _missing_extra_line(e, args)
+        if line is None:
+            raise  # not an optional dependency: a bug, with its traceback
+        err_console.print(line, highlight=False, markup=False)
+        return 2
     except (UserError, CampaignError, ValueError, FileNotFoundError, pydantic.ValidationError,
             OSError) as e:
         err_console.print(f"error: {e}", highlight=False, markup=False)

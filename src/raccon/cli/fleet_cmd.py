@@ -9,7 +9,8 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from raccon.cli import UserError, app, console, err_console, progress_bar, resolve_campaign
+from raccon.cli import UserError, app, console, err_console, progress_bar, require, resolve_campaign
+from raccon.cli import options as opt
 
 fleet_app = typer.Typer(no_args_is_help=True,
                         help="The fleet service: logs in, retrained and signed models out.")
@@ -17,6 +18,10 @@ vehicle_app = typer.Typer(no_args_is_help=True,
                           help="One vehicle: drive with the Data Collector, upload, sync models.")
 app.add_typer(fleet_app, name="fleet")
 app.add_typer(vehicle_app, name="vehicle")
+
+# Each command first checks the optional modules it needs (raccon.cli.require), so a missing
+# extra is one line, "this command needs the 'fleet' extra: ...", before any work is done.
+VEHICLE_MODULES = ("httpx", "cryptography")  # the 'vehicle' extra: no database, no server
 
 DbOpt = Annotated[str | None, typer.Option(
     "--db", help="database URL: sqlite:///PATH (default STORE/fleet.db) or "
@@ -28,6 +33,7 @@ CaOpt = Annotated[Path | None, typer.Option(
 
 
 def _fleet(db: str | None, store: Path, recover: bool = False) -> Any:
+    require("sqlalchemy", "cryptography")
     from raccon.fleet.service import Fleet
     from raccon.fleet.store import StoreMismatch
 
@@ -41,10 +47,13 @@ def _fleet(db: str | None, store: Path, recover: bool = False) -> Any:
 def fleet_serve(
     db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
     host: Annotated[str, typer.Option("--host")] = "127.0.0.1",
-    port: Annotated[int, typer.Option("--port", min=1, max=65535)] = 8750,
-    max_batch_mb: Annotated[float, typer.Option("--max-batch-mb", min=0.01)] = 8.0,
+    port: Annotated[int, typer.Option("--port", parser=opt.int_in(1, 65535))] = 8750,
+    max_batch_mb: Annotated[float, typer.Option(
+        "--max-batch-mb", parser=opt.float_in(0.01, 1024, "MB"),
+        help="largest upload body, 0.01 to 1024 MB")] = 8.0,
     max_uploads: Annotated[int, typer.Option(
-        "--max-uploads", min=1, help="upload bodies held at once")] = 16,
+        "--max-uploads", parser=opt.int_in(1, 1024),
+        help="upload bodies held at once, 1 to 1024")] = 16,
     tls_cert: Annotated[Path | None, typer.Option(
         "--tls-cert", help="PEM certificate: serve HTTPS (with --tls-key)")] = None,
     tls_key: Annotated[Path | None, typer.Option("--tls-key", help="PEM private key")] = None,
@@ -53,6 +62,7 @@ def fleet_serve(
 
     Plain HTTP sends tokens in the clear: use it on loopback or behind a TLS proxy, or give
     --tls-cert and --tls-key."""
+    require("fastapi", "uvicorn", "sqlalchemy", "cryptography")
     if (tls_cert is None) != (tls_key is None):
         raise UserError("--tls-cert and --tls-key go together")
     for f in (tls_cert, tls_key):
@@ -85,6 +95,7 @@ def fleet_keygen(out: Annotated[Path, typer.Option(
         "--out", help="directory for signing.key (0600) and signing.pub; keep it outside the "
                       "repository and the store")]) -> int:
     """Create the fleet's Ed25519 signing key pair."""
+    require("cryptography")
     from raccon.fleet.signing import generate_keypair, key_id, load_public_key
 
     key, pub = generate_keypair(out)
@@ -133,7 +144,8 @@ def fleet_publish(
     model: Annotated[Path, typer.Option("--model", help="bundle made by raccon train")],
     key: Annotated[Path, typer.Option("--key", help="signing.key from raccon fleet keygen")],
     db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
-    expiry_days: Annotated[float, typer.Option("--expiry-days", min=0.001)] = 30.0,
+    expiry_days: Annotated[float, typer.Option("--expiry-days", parser=opt.EXPIRY_DAYS,
+                                               help="0.001 to 3650 days")] = 30.0,
 ) -> int:
     """Publish a bundle as the next version, with signed metadata."""
     fleet = _fleet(db, store)
@@ -153,21 +165,29 @@ def fleet_retrain(
                                                       "val split is the reference for the gate")],
     key: Annotated[Path, typer.Option("--key", help="signing.key")],
     db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
-    epochs: Annotated[int, typer.Option("--epochs", min=1)] = 30,
-    seed: Annotated[int, typer.Option("--seed")] = 0,
-    guard_s: Annotated[float, typer.Option("--guard-s", min=0.0)] = 5.0,
+    epochs: Annotated[int, typer.Option("--epochs", parser=opt.EPOCHS)] = 30,
+    seed: Annotated[int, typer.Option("--seed", parser=opt.SEED)] = 0,
+    guard_s: Annotated[float, typer.Option("--guard-s", parser=opt.float_in(0, 3600, "s"),
+                                           help="0 to 3600 s")] = 5.0,
     vehicle_cap: Annotated[float, typer.Option(
-        "--vehicle-cap", min=0.0, help="most rows per vehicle, x the base training rows")] = 0.25,
+        "--vehicle-cap", parser=opt.float_in(0, 1000),
+        help="most rows per vehicle, x the base training rows (0 to 1000)")] = 0.25,
     quarantine_pct: Annotated[float, typer.Option(
-        "--quarantine-pct", min=0.0, help="drop a batch whole above this % flagged")] = 2.0,
-    mae_tolerance: Annotated[float, typer.Option("--mae-tolerance", min=0.0)] = 0.02,
-    fp_tolerance: Annotated[float, typer.Option("--fp-tolerance", min=0.0)] = 0.1,
-    expiry_days: Annotated[float, typer.Option("--expiry-days", min=0.001)] = 30.0,
+        "--quarantine-pct", parser=opt.float_in(0, 100, "%"),
+        help="drop a batch whole above this % flagged")] = 2.0,
+    mae_tolerance: Annotated[float, typer.Option(
+        "--mae-tolerance", parser=opt.float_in(0, 1000),
+        help="relative MAE increase allowed, 0 to 1000")] = 0.02,
+    fp_tolerance: Annotated[float, typer.Option(
+        "--fp-tolerance", parser=opt.float_in(0, 100, "points"),
+        help="false-positive increase allowed, 0 to 100 percentage points")] = 0.1,
+    expiry_days: Annotated[float, typer.Option("--expiry-days", parser=opt.EXPIRY_DAYS)] = 30.0,
 ) -> int:
     """Retrain on the stored logs plus DATA; publish only if no worse than the current version.
 
     Exit status 0 when a version was published, 3 when the candidate was kept back.
     """
+    require("torch")  # retraining trains (the train extra)
     from raccon.fleet.retrain import retrain
 
     fleet = _fleet(db, store)
@@ -229,16 +249,19 @@ def vehicle_drive(
     env: Annotated[str, typer.Option("--env")],
     logs: Annotated[Path, typer.Option("--logs", help="where the Data Collector writes")],
     vehicle_id: Annotated[str, typer.Option("--vehicle-id", help="this vehicle's id")],
-    minutes: Annotated[float, typer.Option("--minutes", min=0.05)] = 5.0,
+    minutes: Annotated[float, typer.Option("--minutes", parser=opt.minutes(0.05),
+                                           help="per trip, 0.05 to 1440 (24 h)")] = 5.0,
     attacks: Annotated[str | None, typer.Option(
         "--attacks", help="campaign file or builtin:NAME: one trip per attack")] = None,
-    seed: Annotated[int, typer.Option("--seed")] = 0,
+    seed: Annotated[int, typer.Option("--seed", parser=opt.SEED)] = 0,
 ) -> int:
     """A simulated drive of a RACCON vehicle, logging with its Data Collector."""
+    require(*VEHICLE_MODULES)
     from raccon.vehicle.drive import drive
     from raccon.vehicle.sync import SyncError
 
     campaign = resolve_campaign(attacks) if attacks else None
+    opt.check_seeds(seed, len(campaign.attacks) if campaign is not None else 1)  # seed + trip
     try:
         with console.status("driving"):
             res = drive(models, env, logs, vehicle_id, minutes=minutes, campaign=campaign,
@@ -266,6 +289,7 @@ def vehicle_upload(
     ca_cert: CaOpt = None,
 ) -> int:
     """Send pending batches; each is marked sent only once the service acknowledges it."""
+    require(*VEHICLE_MODULES)
     from raccon.vehicle.upload import UploadError, upload
 
     try:
@@ -290,6 +314,7 @@ def vehicle_sync(
     ca_cert: CaOpt = None,
 ) -> int:
     """Download, verify and atomically install the latest model version."""
+    require(*VEHICLE_MODULES)
     from raccon.vehicle.sync import SyncError, sync
 
     try:

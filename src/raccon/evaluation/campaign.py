@@ -91,29 +91,41 @@ def peak_deceleration(lead: Any, duration_s: float | None = None,
             continue
         smooth = running_median(x, window)
         smooth = np.where(np.isfinite(smooth), smooth, np.inf)
-        k = int(np.argmin(smooth))
+        # the first and last window // 2 samples repeat the nearest full window's median: say
+        # when that window's centre is, not the trace's first (or last) sample
+        lo = (window | 1) // 2 if x.size > (window | 1) else 0
+        k = lo + int(np.argmin(smooth[lo:x.size - lo]))
         if -smooth[k] > best.decel_mps2:
             best = PeakDeceleration(float(-smooth[k]), k * dt, basis)
     return best
 
 
 def running_median(x: np.ndarray, window: int, chunk: int = 65536) -> np.ndarray:
-    """Centred running median over ``window`` samples (forced odd; edges repeat the end
-    values), same length as ``x``; NaN samples are ignored (all-NaN windows give NaN)."""
+    """Centred running median over ``window`` samples (forced odd), same length as ``x``;
+    NaN samples are ignored (all-NaN windows give NaN).
+
+    Only full windows are taken: the first and last ``window // 2`` samples repeat the median
+    of the nearest full window. Padding the series instead (repeating its end values, or
+    shrinking the window) lets the end samples outvote the rest, so a single glitch in the
+    first or last sample would pass as sustained braking (speed 11, 10, 10, ... m/s at 10 Hz
+    differentiates to -10 m/s^2 at t = 0). A series shorter than ``window`` is one window: its
+    median, everywhere.
+    """
     x = np.asarray(x, dtype=float)
     window = max(1, int(window)) | 1
     if window == 1 or x.size < 2:
         return x.copy()
-    half = window // 2
-    padded = np.pad(x, half, mode="edge")
-    view = np.lib.stride_tricks.sliding_window_view(padded, window)
     median = np.nanmedian if not np.isfinite(x).all() else np.median
-    out = np.empty(x.size)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows
-        for i in range(0, x.size, chunk):
-            out[i:i + chunk] = median(view[i:i + chunk], axis=1)
-    return out
+        if x.size <= window:
+            return np.full(x.size, float(median(x)))
+        half = window // 2
+        view = np.lib.stride_tricks.sliding_window_view(x, window)  # x.size - 2 half windows
+        full = np.empty(view.shape[0])
+        for i in range(0, view.shape[0], chunk):
+            full[i:i + chunk] = median(view[i:i + chunk], axis=1)
+    return np.concatenate((np.full(half, full[0]), full, np.full(half, full[-1])))
 
 
 def check_lead_physics(lead: LeaderTrajectory | None, envs: Sequence[Environment],

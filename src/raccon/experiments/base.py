@@ -63,3 +63,6 @@ class ExperimentResult:
     figures: list[Path] = field(default_factory=list)  # PNGs under ctx.out_dir
     skipped: str | None = None  # why the experiment did not run (e.g. no --real)
     extra: dict[str, Any] = field(default_factory=dict)
+    #: sub-reports the report links to, as (label, file): e.g. ("full report",
+    #: ctx.out_dir / "validation.md"); written as Markdown links relative to index.md
+    links: list[tuple[str, Path]] = field(default_factory=list)

@@ -58,8 +58,8 @@ def run_validation(ctx: ExperimentContext) -> ExperimentResult:
     res.figures = sorted(ctx.out_dir.glob("validation_*.png"))
     source = data.get("real_source") or (str(ctx.real_dir) if ctx.real_dir else "?")
     res.summary = (f"Leaders from the generator in {len(envs)} environments against the real "
-                   f"CARMA and NGSIM I-80 leaders, read from {source}; full report: "
-                   f"{path.name}.")
+                   f"CARMA and NGSIM I-80 leaders, read from {source}.")
+    res.links.append(("full data validation report", path))
     res.extra["real_source"] = source
     return res
 
@@ -213,6 +213,8 @@ def run_resiliency(ctx: ExperimentContext, lags: tuple[float, ...] | None = None
                                                       if k != "collision_runs"}}
                                    for s, g in goals.items()]))
     res.figures = sorted((ctx.out_dir / "evaluate" / "figures").glob("*.png"))
+    res.links.append(("full evaluation report (every suite, run and detection score)",
+                      ctx.out_dir / "evaluate" / "report.md"))
     lags = lags or ((0.1, 0.3, 0.6) if ctx.quick else (0.1, 0.2, 0.3, 0.4, 0.5, 0.6))
     rows = []
     envs = ctx.envs[: 2 if ctx.quick else len(ctx.envs)]

@@ -17,7 +17,7 @@ from typing import Any
 
 from raccon.evaluation.tables import records_csv
 from raccon.experiments.base import ExperimentContext, ExperimentResult
-from raccon.reports.markdown import figure_markdown, markdown_to_html
+from raccon.reports.markdown import figure_markdown, markdown_to_html, relative_link
 from raccon.world.config import WorldConfig
 from raccon.world.environments import ENVIRONMENTS, Environment, parse_env_list
 
@@ -49,9 +49,17 @@ def _stage_progress(note: Callable[[str, float], None], name: str
 
 
 def parse_only(only: str | None) -> list[str]:
-    if not only:
+    """``--only``: None is every experiment; else comma-separated names, none of them empty
+    (``--only ""`` or ``a,,b`` is refused, naming the position, not read as "all")."""
+    if only is None:
         return list(EXPERIMENTS)
-    names = [n.strip() for n in only.split(",") if n.strip()]
+    choose = f"choose from {', '.join(EXPERIMENTS)}"
+    items = [n.strip() for n in only.split(",")]
+    for i, name in enumerate(items):
+        if not name:
+            where = f" (item {i + 1} of {len(items)})" if len(items) > 1 else ""
+            raise ValueError(f"--only: got {only!r}{where}; an empty experiment name; {choose}")
+    names = list(dict.fromkeys(items))
     bad = [n for n in names if n not in EXPERIMENTS]
     if bad:
         raise ValueError(f"unknown experiment(s) {', '.join(bad)}; choose from "
@@ -147,7 +155,8 @@ def write_report(out_dir: Path, results: list[ExperimentResult], timings: dict[s
                   "`--quick` for the full report.", ""]
     parts += [f"Model {bundle_version}, data set {data_hash[:12]}, environments: "
               f"{', '.join(e.name for e in envs)}.", "",
-              "Every table also lies beside this page as CSV and JSON (`tables/`). Where our "
+              "Every table also lies beside this page as CSV and JSON, in "
+              f"[tables/]({relative_link(out_dir / 'tables', out_dir)}/). Where our "
               "numbers differ from the paper's, the table says why; nothing was tuned to "
               "match.", ""]
     (out_dir / "tables").mkdir(exist_ok=True)
@@ -158,6 +167,9 @@ def write_report(out_dir: Path, results: list[ExperimentResult], timings: dict[s
             parts += [f"*Skipped: {res.skipped}.*", ""]
             continue
         parts += [res.summary, ""]
+        for label, target in res.links:
+            link = relative_link(Path(target), out_dir)
+            parts += [f"{label[:1].upper()}{label[1:]}: [{link}]({link})", ""]
         for t in res.tables:
             stem = out_dir / "tables" / f"{res.name}--{t.name}"
             stem.with_suffix(".csv").write_text(records_csv(t.rows))

@@ -16,7 +16,6 @@ force), and lookup by hash needs no per-token salt. A revoked token stays in the
 from __future__ import annotations
 
 import hashlib
-import re
 import secrets
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -27,10 +26,11 @@ from typing import Any
 import sqlalchemy as sa
 from sqlalchemy.engine import Connection, Engine
 
+from raccon.ids import ID_RE  # noqa: F401  (re-exported: the rule lives in raccon.ids)
+from raccon.ids import check_id as _check_id
+
 ROLE_VEHICLE = "vehicle"
 ROLE_ADMIN = "admin"
-#: vehicle ids appear in paths of the log store: a conservative character set
-ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 
 metadata = sa.MetaData()
 principals = sa.Table(
@@ -90,10 +90,8 @@ def token_sha256(token: str) -> str:
 
 
 def check_id(kind: str, value: str) -> str:
-    if not ID_RE.match(value):
-        raise FleetDBError(f"invalid {kind} id {value!r}: 1-64 characters of letters, digits, "
-                           "'.', '_' and '-', starting with a letter or digit")
-    return value
+    """:func:`raccon.ids.check_id`, failing as a :class:`FleetDBError`."""
+    return _check_id(kind, value, FleetDBError)
 
 
 def make_engine(url: str) -> Engine:

@@ -169,10 +169,18 @@ def parse_env_list(value: str | Iterable[str]) -> list[Environment]:
     """Parse ``all``, one name, or a comma-separated list of names (or an iterable of names).
 
     Raises ``ValueError`` as ``environment list: got VALUE; reason`` (the whole value, then
-    the item at fault): empty, an unknown or non-string name, or ``all`` mixed with names.
+    the item at fault): empty, an empty item (``a,,b``, ``a,``), an unknown or non-string
+    name, or ``all`` mixed with names.
     """
     if isinstance(value, str):
-        items: list[Any] = [v.strip() for v in value.split(",") if v.strip()]
+        items: list[Any] = [v.strip() for v in value.split(",")]
+        if not any(items):
+            items = []  # "" or " , ": nothing given (below)
+        blank = [i for i, v in enumerate(items) if not v]
+        if blank:  # "a,,b" or "a,": a slip, not a shorter list
+            raise ValueError(f"environment list: got {short_repr(value)} (item {blank[0] + 1} "
+                             f"of {len(items)}); an empty name; use a name, a comma-separated "
+                             "list, or 'all'")
     else:
         try:
             items = list(value)

@@ -25,7 +25,16 @@ from dataclasses import dataclass
 import numba as nb
 import numpy as np
 
+from raccon.validation_errors import Range
 from raccon.world.environments import Environment
+
+MAX_DURATION_S = 24 * 3600.0
+"""Longest drive (and lead trace) raccon simulates: 24 h. Every array of a run grows with
+its length (the leader, the traces, the message log), so an unbounded one (``--minutes
+1e9``) would try to allocate hundreds of TiB instead of failing with a clear message."""
+
+DURATION_RANGE = Range(0.0, MAX_DURATION_S, "s", lo_open=True, note="at most 24 h")
+"""What ``duration_s`` of a drive may be; :meth:`Range.require` states it when it is not."""
 
 AIR_DENSITY = 1.225
 LEAD_CDA_M2 = 0.66
@@ -240,8 +249,7 @@ def generate_leader(
     dt_s: float = 0.01,
 ) -> LeaderTrajectory:
     """Generate ``duration_s`` seconds of the preceding vehicle's driving in ``env``."""
-    if not np.isfinite(duration_s) or duration_s <= 0:
-        raise ValueError(f"duration_s must be positive and finite, got {duration_s!r}")
+    DURATION_RANGE.require(duration_s, "duration_s")
     if not 0 < dt_s <= 0.1:
         raise ValueError(f"dt_s must be in (0, 0.1], got {dt_s!r}")
     n = int(round(duration_s / dt_s))

@@ -37,6 +37,9 @@ import functools
 import io
 import math
 import re
+import zipfile
+import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -44,7 +47,7 @@ from typing import Literal
 
 import numpy as np
 
-from raccon.world.leader import LeaderTrajectory
+from raccon.world.leader import MAX_DURATION_S, LeaderTrajectory
 
 AccelSource = Literal["recorded", "speed"]
 
@@ -63,6 +66,14 @@ ACCEL_SMOOTHING_S = 0.5
 
 MAX_GAP_S = 1.0
 """Longest run of missing samples (s) that the CARMA loader fills by interpolation."""
+
+MAX_TRACE_S = MAX_DURATION_S
+"""Longest trace (s) a loader accepts: 24 h, the longest drive raccon simulates."""
+
+MAX_TRACE_SAMPLES = 10_000_000
+"""Most samples a trace may hold, as recorded (CSV data rows) and once resampled to ``dt_s``
+(24 h at the default 0.01 s is 8.64 million): three float64 arrays of this length take
+240 MB, and a two-row CSV spanning 1e9 s must fail here rather than allocate 745 GiB."""
 
 
 # --------------------------------------------------------------------------- shared helpers
@@ -106,8 +117,20 @@ def accel_from_speed(
     return moving_average(on_grid, int(round(smoothing_s / dt_s)))
 
 
-def _grid(duration_s: float, dt_s: float) -> np.ndarray:
+def _grid(duration_s: float, dt_s: float, what: str = "trace") -> np.ndarray:
+    """``k * dt_s`` for k = 0 .. duration_s / dt_s; refuses traces beyond 24 h (or beyond
+    :data:`MAX_TRACE_SAMPLES` samples) instead of allocating them."""
+    if not duration_s <= MAX_TRACE_S:
+        raise ValueError(
+            f"{what}: the trace lasts {float(duration_s):g} s; at most {MAX_TRACE_S:g} s "
+            "(24 h) is supported"
+        )
     n = int(math.floor(duration_s / dt_s + 1e-9)) + 1
+    if n > MAX_TRACE_SAMPLES:
+        raise ValueError(
+            f"{what}: {float(duration_s):g} s at dt_s = {dt_s:g} s would be {n} samples; at "
+            f"most {MAX_TRACE_SAMPLES} are supported (use a larger dt_s or a shorter trace)"
+        )
     return np.arange(n) * dt_s
 
 
@@ -131,7 +154,7 @@ def _build(
 ) -> LeaderTrajectory:
     """Resample validated samples (time strictly increasing, finite) to ``k * dt_s``."""
     t = time_s - time_s[0]
-    grid_s = _grid(float(t[-1]), dt_s)
+    grid_s = _grid(float(t[-1]), dt_s, source)
     if grid_s.size < 2:
         raise ValueError(
             f"{source}: trace lasts {t[-1]:.4f} s, shorter than one step dt_s = {dt_s} s"
@@ -175,6 +198,21 @@ def _longest_run(mask: np.ndarray) -> int:
 # --------------------------------------------------------------------------- CSV traces
 
 
+def _csv_rows(path: Path) -> Iterator[list[str]]:
+    """The rows of a CSV file read as UTF-8 (a byte-order mark, as spreadsheet programs
+    write, is dropped); undecodable bytes and malformed CSV raise ``ValueError`` naming the
+    file."""
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as fh:
+            yield from csv.reader(fh)
+    except UnicodeDecodeError as err:
+        raise ValueError(
+            f"{path}: not UTF-8 text ({err.reason} at byte {err.start}); save it as UTF-8 CSV"
+        ) from None
+    except csv.Error as err:
+        raise ValueError(f"{path}: not a readable CSV file: {err}") from None
+
+
 def _parse_float(text: str, path: Path, line: int, column: str) -> float:
     try:
         return float(text)
@@ -214,34 +252,38 @@ def load_csv_trace(path: str | Path, dt_s: float = 0.01) -> LeaderTrajectory:
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"trace file {path} does not exist")
-    with path.open(newline="") as fh:
-        reader = csv.reader(fh)
-        header = next(reader, None)
-        if header is None:
-            raise ValueError(f"{path}: empty file, expected a header 'time_s,speed_mps'")
-        names = [h.strip() for h in header]
-        for required in ("time_s", "speed_mps"):
-            if required not in names:
+    reader = _csv_rows(path)
+    header = next(reader, None)
+    if header is None:
+        raise ValueError(f"{path}: empty file, expected a header 'time_s,speed_mps'")
+    names = [h.strip() for h in header]
+    for required in ("time_s", "speed_mps"):
+        if required not in names:
+            raise ValueError(
+                f"{path}: missing column {required!r} (header: {','.join(names)}); "
+                "expected 'time_s,speed_mps' and optionally 'accel_mps2'"
+            )
+    wanted = ["time_s", "speed_mps"] + (["accel_mps2"] if "accel_mps2" in names else [])
+    idx = {name: names.index(name) for name in wanted}
+    columns: dict[str, list[float]] = {name: [] for name in wanted}
+    lines: list[int] = []
+    for line, row in enumerate(reader, start=2):
+        if not row or all(not cell.strip() for cell in row):
+            continue
+        if len(lines) >= MAX_TRACE_SAMPLES:
+            raise ValueError(
+                f"{path}: more than {MAX_TRACE_SAMPLES} data rows (line {line}); at most "
+                f"{MAX_TRACE_SAMPLES} samples are supported"
+            )
+        lines.append(line)
+        for name in wanted:
+            cell = row[idx[name]].strip() if idx[name] < len(row) else ""
+            value = _parse_float(cell, path, line, name)
+            if not math.isfinite(value):
                 raise ValueError(
-                    f"{path}: missing column {required!r} (header: {','.join(names)}); "
-                    "expected 'time_s,speed_mps' and optionally 'accel_mps2'"
+                    f"{path}: line {line}, column {name!r}: value {cell!r} is not finite"
                 )
-        wanted = ["time_s", "speed_mps"] + (["accel_mps2"] if "accel_mps2" in names else [])
-        idx = {name: names.index(name) for name in wanted}
-        columns: dict[str, list[float]] = {name: [] for name in wanted}
-        lines: list[int] = []
-        for line, row in enumerate(reader, start=2):
-            if not row or all(not cell.strip() for cell in row):
-                continue
-            lines.append(line)
-            for name in wanted:
-                cell = row[idx[name]].strip() if idx[name] < len(row) else ""
-                value = _parse_float(cell, path, line, name)
-                if not math.isfinite(value):
-                    raise ValueError(
-                        f"{path}: line {line}, column {name!r}: value {cell!r} is not finite"
-                    )
-                columns[name].append(value)
+            columns[name].append(value)
     time_s = np.asarray(columns["time_s"], dtype=float)
     if time_s.size < 2:
         raise ValueError(f"{path}: {time_s.size} data row(s), at least 2 are needed")
@@ -250,7 +292,7 @@ def load_csv_trace(path: str | Path, dt_s: float = 0.01) -> LeaderTrajectory:
         k = int(np.flatnonzero(steps <= 0)[0])
         raise ValueError(
             f"{path}: time_s must be strictly increasing, but line {lines[k + 1]} has "
-            f"{time_s[k + 1]!r} after {time_s[k]!r}"
+            f"{float(time_s[k + 1])!r} after {float(time_s[k])!r}"
         )
     speed = _clip_speed(np.asarray(columns["speed_mps"], dtype=float), time_s, str(path))
     accel = np.asarray(columns["accel_mps2"], dtype=float) if "accel_mps2" in columns else None
@@ -337,24 +379,23 @@ def _frozen(x: np.ndarray, dtype: type = np.float64) -> np.ndarray:
 
 def _read_columns(path: Path, wanted: list[str]) -> dict[str, np.ndarray]:
     """Numeric columns of a CSV; empty or non-numeric cells become NaN."""
-    with path.open(newline="") as fh:
-        reader = csv.reader(fh)
-        header = [h.strip() for h in next(reader, [])]
-        missing = [w for w in wanted if w not in header]
-        if missing:
-            raise ValueError(f"{path}: missing column(s) {', '.join(map(repr, missing))}")
-        idx = [header.index(w) for w in wanted]
-        rows: list[list[float]] = []
-        for row in reader:
-            if not row:
-                continue
-            values = []
-            for i in idx:
-                try:
-                    values.append(float(row[i]))
-                except (ValueError, IndexError):
-                    values.append(math.nan)
-            rows.append(values)
+    reader = _csv_rows(path)
+    header = [h.strip() for h in next(reader, [])]
+    missing = [w for w in wanted if w not in header]
+    if missing:
+        raise ValueError(f"{path}: missing column(s) {', '.join(map(repr, missing))}")
+    idx = [header.index(w) for w in wanted]
+    rows: list[list[float]] = []
+    for row in reader:
+        if not row:
+            continue
+        values = []
+        for i in idx:
+            try:
+                values.append(float(row[i]))
+            except (ValueError, IndexError):
+                values.append(math.nan)
+        rows.append(values)
     data = np.asarray(rows, dtype=float).reshape(-1, len(wanted))
     return {w: data[:, j] for j, w in enumerate(wanted)}
 
@@ -416,6 +457,18 @@ def _platoon(
 def read_ngsim_npz(path: str | Path) -> dict[int, NgsimPlatoon]:
     """Decode the NGSIM file of the full set (``ngsim_i80_platoons.npz``), by lane."""
     path = Path(path)
+    try:
+        return _read_ngsim_npz(path)
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error, ValueError) as err:
+        if isinstance(err, ValueError) and str(err).startswith(f"{path}:"):
+            raise  # ours, already naming the file
+        raise ValueError(
+            f"{path}: not a readable NGSIM .npz file (expected the arrays lane{{i}}_v, "
+            f"lane{{i}}_a, ... written by numpy.savez): {err}"
+        ) from None
+
+
+def _read_ngsim_npz(path: Path) -> dict[int, NgsimPlatoon]:
     out: dict[int, NgsimPlatoon] = {}
     with np.load(path) as z:
         for lane in _lanes_in(list(z.files), "v"):
