@@ -38,7 +38,6 @@ from raccon.fleet.service import Fleet
 from raccon.onboard.bundle import load_bundle
 from raccon.training.train import dataset_features, train_bundle
 from raccon.vehicle.drive import drive
-from raccon.world.config import WorldConfig
 from raccon.world.environments import parse_env_list
 
 ENVS = "highway-day-clear,city-day-clear,suburban-night-rainy"
@@ -75,7 +74,7 @@ def main() -> None:
                     fleet.store_batch(vid, p.stem, p.read_bytes())
                     truth[p.stem] = res.forgery_mps2[p.name] > FORGED_MPS2
         # how many attacked rows each screening would train on (per-row ground truth)
-        world = WorldConfig.model_validate(bundle.meta["world"])
+        world = bundle.world
         base = dataset_features(root / "data")
         sustained = sustained_thresholds(signed_residuals(bundle, base), base, world.dt_s)
         for q, sus in ((100.0, None), (2.0, None), (100.0, sustained), (5.0, sustained),

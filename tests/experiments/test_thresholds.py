@@ -48,9 +48,9 @@ def test_run_thresholds(setup: tuple[ExperimentContext, dict[str, str]]) -> None
     # the new bundle
     new = load_bundle(res.extra["bundle"])
     orig = load_bundle(ctx.model_dir)
-    assert new.meta["thresholds"]["method"] == METHOD
+    assert new.meta.thresholds.method == METHOD
     assert new.version != orig.version and new.version.endswith("+paper-thr")
-    pred = orig.meta["default_predictor"]
+    pred = orig.default_predictor
     for env, thr in res.extra["thresholds"].items():
         assert new.thresholds(pred)[env] == pytest.approx(thr)
         assert 0.05 <= thr <= 0.5

@@ -397,7 +397,6 @@ def test_offline_replay_of_a_log_reproduces_the_on_board_predictions(
     from raccon.onboard.bundle import load_bundle
     from raccon.training.train import drive_features, predicted_comp
     from raccon.vehicle.drive import drive
-    from raccon.world.config import WorldConfig
 
     res = drive(tiny_bundle, "highway-day-clear", tmp_path / "logs", "car-1", minutes=0.5,
                 seed=4)
@@ -406,8 +405,7 @@ def test_offline_replay_of_a_log_reproduces_the_on_board_predictions(
     cols = {c: t[c].to_numpy(zero_copy_only=False) for c in t.column_names}
     cols["split"] = np.full(len(cols["time_s"]), "train")
     bundle = load_bundle(tiny_bundle)
-    (f,) = drive_features([cols], ["highway-day-clear"],
-                          WorldConfig.model_validate(bundle.meta["world"]))
+    (f,) = drive_features([cols], ["highway-day-clear"], bundle.world)
     pred = predicted_comp(bundle.models["trusted"], f, "trusted", bundle.target("trusted"))
     logged = cols["pred_accel_mps2"][len(cols["time_s"]) - len(pred):]
     assert np.max(np.abs(pred - logged)) < 1e-4
@@ -547,7 +545,6 @@ def test_the_screens_do_not_trust_what_a_vehicle_reports(tmp_path: Path,
     from raccon.fleet.retrain import screen_fleet
     from raccon.onboard.bundle import load_bundle
     from raccon.vehicle.drive import drive
-    from raccon.world.config import WorldConfig
 
     camp = Campaign.model_validate({"attacks": [
         {"name": "bias", "operation": "mutation", "frequency": "continuous", "start_s": 5,
@@ -560,7 +557,7 @@ def test_the_screens_do_not_trust_what_a_vehicle_reports(tmp_path: Path,
         fleet.store_batch("car-1", p.stem, _lie(p.read_bytes()))
         forged.append(res.forgery_mps2[p.name] > 0.1)
     bundle = load_bundle(tiny_bundle)
-    (trip,) = screen_fleet(fleet, bundle, WorldConfig.model_validate(bundle.meta["world"]),
+    (trip,) = screen_fleet(fleet, bundle, bundle.world,
                            quarantine_pct=100.0)  # two batches, one trip
     assert len(trip.batch_ids) == 2 and trip.keep.shape == (6000,)
     truth = np.concatenate(forged)

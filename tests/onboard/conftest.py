@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -8,6 +9,7 @@ import pytest
 from raccon.onboard.bundle import load_bundle, save_bundle
 from raccon.onboard.features import PAPER_FEATURES, TRUSTED_FEATURES
 from raccon.onboard.mlp import MLP
+from raccon.world.config import WorldConfig
 from raccon.world.environments import ENVIRONMENTS
 
 
@@ -18,19 +20,31 @@ def random_mlp(n_in: int, seed: int, hidden: int = 16) -> MLP:
                0.0, 1.0)
 
 
-def write_bundle(path: Path, thr: float = 0.8, target: str = "v2v_accel") -> Path:
-    trusted = random_mlp(len(TRUSTED_FEATURES), 1)
-    meta = {
+def bundle_meta(thr: float = 0.8, target: str = "v2v_accel") -> dict[str, Any]:
+    """The least a bundle's metadata holds (save_bundle adds each model's features,
+    activation and hidden sizes from its network)."""
+    return {
         "model_version": "test-1",
+        "created_utc": "2024-05-01T12:00:00Z",
         "default_predictor": "trusted",
         "thresholds": {"method": "test", "persistence_steps": 3,
                        "per_env": {p: {e: thr for e in ENVIRONMENTS} for p in ("paper",
                                                                             "trusted")}},
-        "models": {"trusted": {"target": target}, "response_estimator": {"target": target}},
+        "models": {"paper": {"target": "comp_accel"}, "trusted": {"target": target},
+                   "response_estimator": {"target": target, "same_as": "trusted"}},
+        "world": WorldConfig().model_dump(),
         "kalman": {"jerk_psd": 0.5},
     }
-    return save_bundle(path, meta, {"paper": random_mlp(len(PAPER_FEATURES), 2),
-                                    "trusted": trusted, "response_estimator": trusted})
+
+
+def bundle_models() -> dict[str, MLP]:
+    trusted = random_mlp(len(TRUSTED_FEATURES), 1)
+    return {"paper": random_mlp(len(PAPER_FEATURES), 2), "trusted": trusted,
+            "response_estimator": trusted}
+
+
+def write_bundle(path: Path, thr: float = 0.8, target: str = "v2v_accel") -> Path:
+    return save_bundle(path, bundle_meta(thr, target), bundle_models())
 
 
 @pytest.fixture(scope="session")

@@ -115,44 +115,50 @@ def test_train_bundle_reproduces_bit_for_bit(data_dir: Path, bundle_dir: Path,
             np.testing.assert_array_equal(z1[k], z2[k])
     m1, m2 = load_bundle(bundle_dir), load_bundle(again)
     assert m1.version == m2.version
-    assert m1.meta["thresholds"]["per_env"] == m2.meta["thresholds"]["per_env"]
+    assert m1.meta.thresholds.per_env == m2.meta.thresholds.per_env
 
 
 def test_bundle_contents(bundle_dir: Path, features: dict, data_dir: Path) -> None:
     b = load_bundle(bundle_dir)
     meta = b.meta
-    assert b.version.startswith("1-") and meta["default_predictor"] == "trusted"
-    th = meta["thresholds"]
-    assert th["method"] == METHOD and th["persistence_steps"] == 5
+    assert meta.schema_version == "raccon.bundle/2" and b.migrated_from is None
+    assert b.version.startswith("1-") and b.default_predictor == "trusted"
+    th = meta.thresholds
+    assert th.method == METHOD and th.persistence_steps == 5 == b.persistence_steps
     for pred in ("paper", "trusted"):
         table = b.thresholds(pred)
         assert set(table) == set(ENVS)
         assert all(np.isfinite(v) and v > 0 for v in table.values())
-    assert meta["models"]["response_estimator"]["same_as"] == "trusted"
+    assert meta.models["response_estimator"].same_as == "trusted"
     assert b.target("paper") == "comp_accel"  # the paper's design
     assert b.target("trusted") == b.target("response_estimator") == "v2v_accel"
     for w1, w2 in zip(b.models["trusted"].weights, b.models["response_estimator"].weights,
                       strict=True):
         np.testing.assert_array_equal(w1, w2)
     manifest = json.loads((data_dir / "manifest.json").read_text())
-    assert meta["data"]["manifest_sha256"] == manifest["content_sha256"]
-    assert meta["world"] == manifest["world"]
-    assert meta["kalman"]["jerk_psd"] == 0.5
-    assert set(meta["versions"]) >= {"raccon", "numpy", "torch", "python"}
-    assert meta["training"]["epochs"] == EPOCHS
-    assert 1 <= meta["training"]["best_epoch"]["trusted"] <= EPOCHS
+    assert meta.data is not None and meta.data.manifest_sha256 == manifest["content_sha256"]
+    assert meta.data.environments == list(ENVS) and meta.data.fleet is None
+    assert b.world.model_dump() == manifest["world"]  # the nominal world the data came from
+    assert b.kalman_jerk_psd == 0.5
+    assert set(meta.versions) >= {"raccon", "numpy", "torch", "python"}
+    assert meta.training is not None and meta.training.epochs == EPOCHS
+    assert 1 <= meta.training.best_epoch["trusted"] <= EPOCHS
+    # the file is exactly the validated model
+    raw = json.loads((bundle_dir / "bundle.json").read_text())
+    assert raw["schema_version"] == "raccon.bundle/2"
+    assert raw["created_utc"].endswith("Z") and raw["world"] == manifest["world"]
     for env, f in features.items():
         test = f.split == "test"
         pred = predicted_comp(b.models["trusted"], f, "trusted", b.target("trusted"))
         mae = float(np.mean(np.abs(pred[test] - f.y[test])))
-        assert mae == pytest.approx(meta["metrics"]["mae_test"]["trusted"][env])
+        assert mae == pytest.approx(meta.metrics["mae_test"]["trusted"][env])
         assert mae < MAX_TEST_MAE[env], env
         # the recorded thresholds meet the target on the val rows
         for pred in ("paper", "trusted"):
             resid = np.abs(f.y - predicted_comp(b.models[pred], f, pred, b.target(pred)))
             fp = message_fp_pct(resid, f.v2v_seq, b.thresholds(pred)[env], 5,
                                 mask=f.split == "val")
-            assert fp <= th["target_fp_pct"]
+            assert th.target_fp_pct is not None and fp <= th.target_fp_pct
 
 
 def test_cli_train_and_model_info(data_dir: Path, tmp_path: Path, capsys) -> None:
@@ -248,8 +254,8 @@ def test_v2v_accel_target(data_dir: Path, bundle_dir: Path, tmp_path: Path) -> N
         assert all(np.isfinite(v) and v > 0 for v in b.thresholds(pred).values())
     # the default bundle already trains the trusted predictor on v2v_accel: same networks
     for env in ENVS:
-        assert (b.meta["metrics"]["mae_test"]["trusted"][env]
-                == ref.meta["metrics"]["mae_test"]["trusted"][env])
+        assert (b.meta.metrics["mae_test"]["trusted"][env]
+                == ref.meta.metrics["mae_test"]["trusted"][env])
     # the paper-faithful predictor on v2v_accel repeats the previous V2V value: a threshold
     # far below the comp_accel one (the design trap)
     for env in ENVS:

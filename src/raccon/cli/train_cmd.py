@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import zipfile
+from datetime import UTC
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.table import Table
 
-from raccon.cli import app, console, progress_bar
+from raccon.cli import app, console, progress_bar, require
+from raccon.cli import options as opt
+
+if TYPE_CHECKING:
+    from raccon.onboard.bundle import BundleMeta, ModelBundle
 
 model_app = typer.Typer(no_args_is_help=True, help="Inspect model bundles.")
 app.add_typer(model_app, name="model")
@@ -19,10 +24,16 @@ def _num(x: Any, nd: int = 3) -> str:
     return f"{x:.{nd}f}" if isinstance(x, int | float) else "-"
 
 
-def _env_table(meta: dict[str, Any], title: str) -> Table:
+def _opt(x: Any) -> str:
+    return "-" if x is None else str(x)
+
+
+def _env_table(meta: BundleMeta, title: str) -> Table:
     """Per environment: test MAE and threshold of each predictor (m/s^2)."""
-    per_env = meta.get("thresholds", {}).get("per_env", {})
-    mae = meta.get("metrics", {}).get("mae_test", {})
+    per_env: dict[str, dict[str, float]] = {p: dict(t) for p, t in
+                                            meta.thresholds.per_env.items()}
+    mae_test = meta.metrics.get("mae_test")
+    mae: dict[str, Any] = mae_test if isinstance(mae_test, dict) else {}
     preds = [p for p in ("paper", "trusted") if p in per_env or p in mae]
     envs: list[str] = []
     for table in (*per_env.values(), *mae.values()):
@@ -39,7 +50,7 @@ def _env_table(meta: dict[str, Any], title: str) -> Table:
     return t
 
 
-def _load(directory: Path) -> Any:
+def _load(directory: Path) -> ModelBundle:
     """:func:`load_bundle`, with a truncated ``weights.npz`` reported as a :class:`BundleError`.
 
     (``load_bundle`` lets ``zipfile.BadZipFile`` and ``EOFError`` through; until it catches
@@ -57,24 +68,27 @@ def _load(directory: Path) -> Any:
 def train(
     data: Annotated[Path, typer.Option("--data", help="data set directory (raccon data build)")],
     out: Annotated[Path, typer.Option("--out", help="new model bundle directory")],
-    epochs: Annotated[int, typer.Option("--epochs", min=1)] = 30,
-    hidden: Annotated[int, typer.Option("--hidden", min=1, help="hidden tanh units")] = 32,
-    seed: Annotated[int, typer.Option("--seed")] = 0,
+    epochs: Annotated[int, typer.Option("--epochs", parser=opt.EPOCHS, help="1 to 10000")] = 30,
+    hidden: Annotated[int, typer.Option("--hidden", parser=opt.int_in(1, 4096),
+                                        help="hidden tanh units, 1 to 4096")] = 32,
+    seed: Annotated[int, typer.Option("--seed", parser=opt.SEED)] = 0,
     target: Annotated[str, typer.Option(
         "--target", help="default (paper: a_E^C, trusted: a_P), comp_accel or v2v_accel")
     ] = "default",
 ) -> int:
     """Train the paper and trusted Predictors and write a model bundle."""
+    require("torch")
     from raccon.training.train import train_bundle
 
     with progress_bar("train") as update:
         path = train_bundle(data, out, epochs=epochs, hidden=hidden, seed=seed,
                             target=target, progress=update)
     bundle = _load(path)
-    th = bundle.meta["thresholds"]
-    console.print(_env_table(bundle.meta, f"test MAE and thresholds ({th['method']}, "
-                                          f"FP <= {th['target_fp_pct']} % of messages, "
-                                          f"{th['persistence_steps']} steps)"))
+    th = bundle.meta.thresholds
+    fp = "-" if th.target_fp_pct is None else f"{th.target_fp_pct:g}"
+    console.print(_env_table(bundle.meta, f"test MAE and thresholds ({th.method}, "
+                                          f"FP <= {fp} % of messages, "
+                                          f"{th.persistence_steps} steps)"))
     console.print(f"model {bundle.version} -> {path}")
     return 0
 
@@ -86,40 +100,42 @@ def model_info(
     """Print a bundle's version, data, world, thresholds, metrics and library versions."""
     bundle = _load(directory)  # BundleError -> exit 2 with its message
     meta = bundle.meta
-    data = meta.get("data", {})
-    world = meta.get("world", {})
-    sensors, vehicle, v2v = (world.get(k, {}) for k in ("sensors", "vehicle", "v2v"))
-    th = meta.get("thresholds", {})
+    data, world, th = meta.data, meta.world, meta.thresholds
+    sensors, vehicle, v2v = world.sensors, world.vehicle, world.v2v
+    schema: str = meta.schema_version
+    if bundle.migrated_from is not None:
+        schema += (f" (migrated in memory from {bundle.migrated_from}; retrain to write the "
+                   f"new format)")
     head = Table(title=f"model bundle {bundle.path}", show_header=False)
     head.add_column("field")
     head.add_column("value")
     rows = [
         ("model version", bundle.version),
-        ("created (UTC)", str(meta.get("created_utc", "-"))),
-        ("default predictor", str(meta.get("default_predictor"))),
-        ("data set hash", str(data.get("manifest_sha256", "-"))),
-        ("data seed / minutes", f"{data.get('seed', '-')} / {data.get('minutes', '-')}"),
-        ("actuator lag s", _num(vehicle.get("lag_s"), 2)),
-        ("radar noise gap m / speed m/s", f"{_num(sensors.get('gap_noise_m'))} / "
-                                          f"{_num(sensors.get('speed_noise_mps'))} "
-                                          f"({sensors.get('noise', '-')})"),
-        ("radar Hz normal / max", f"{_num(sensors.get('radar_hz'), 0)} / "
-                                  f"{_num(sensors.get('radar_max_hz'), 0)}"),
-        ("V2V Hz / loss", f"{_num(v2v.get('rate_hz'), 0)} / {_num(v2v.get('loss_prob'), 2)}"),
-        ("control step s", _num(world.get("dt_s"), 3)),
-        ("Kalman jerk PSD", _num(meta.get("kalman", {}).get("jerk_psd"), 2)),
-        ("threshold method", str(th.get("method", "-"))),
-        ("target FP % / persistence", f"{th.get('target_fp_pct', '-')} / "
-                                      f"{th.get('persistence_steps', '-')} steps"),
+        ("bundle schema", schema),
+        ("created (UTC)", meta.created_utc.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")),
+        ("default predictor", meta.default_predictor),
+        ("data set hash", data.manifest_sha256 if data is not None else "-"),
+        ("data seed / minutes", f"{_opt(data and data.seed)} / {_opt(data and data.minutes)}"),
+        ("actuator lag s", _num(vehicle.lag_s, 2)),
+        ("radar noise gap m / speed m/s", f"{_num(sensors.gap_noise_m)} / "
+                                          f"{_num(sensors.speed_noise_mps)} "
+                                          f"({sensors.noise})"),
+        ("radar Hz normal / max", f"{_num(sensors.radar_hz, 0)} / "
+                                  f"{_num(sensors.radar_max_hz, 0)}"),
+        ("V2V Hz / loss", f"{_num(v2v.rate_hz, 0)} / {_num(v2v.loss_prob, 2)}"),
+        ("control step s", _num(world.dt_s, 3)),
+        ("Kalman jerk PSD", _num(meta.kalman.jerk_psd, 2)),
+        ("threshold method", th.method),
+        ("target FP % / persistence", f"{_opt(th.target_fp_pct)} / "
+                                      f"{th.persistence_steps} steps"),
     ]
-    for name, spec in meta.get("models", {}).items():
-        desc = (f"{len(spec.get('features', []))} inputs, hidden {spec.get('hidden')}, "
-                f"{spec.get('activation')}, target {spec.get('target', 'comp_accel')}")
-        if "same_as" in spec:
-            desc += f" (same as {spec['same_as']})"
+    for name, spec in meta.models.items():
+        desc = (f"{len(spec.features)} inputs, hidden {spec.hidden}, {spec.activation}, "
+                f"target {spec.target}")
+        if spec.same_as is not None:
+            desc += f" (same as {spec.same_as})"
         rows.append((f"model {name}", desc))
-    versions = meta.get("versions", {})
-    rows.append(("made with", ", ".join(f"{k} {v}" for k, v in versions.items()) or "-"))
+    rows.append(("made with", ", ".join(f"{k} {v}" for k, v in meta.versions.items()) or "-"))
     for k, v in rows:
         head.add_row(k, v)
     console.print(head)

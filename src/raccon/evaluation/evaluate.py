@@ -52,7 +52,7 @@ def paper_tables_path() -> Path:
 
 
 def strategy_factories(bundle: ModelBundle) -> list[Callable[[], Strategy]]:
-    default = str(bundle.meta["default_predictor"])
+    default = bundle.default_predictor
     other = "paper" if default == "trusted" else "trusted"
     return [
         lambda: make_strategy("naive_cacc"),
@@ -130,7 +130,7 @@ def evaluate(
         "world": world.model_dump(),
         "suites": [name for name, _ in suites],
         "seeds": list(seeds),
-        "data_seed": bundle.meta.get("data", {}).get("seed"),
+        "data_seed": bundle.meta.data.seed if bundle.meta.data is not None else None,
         "physics_warnings": physics,
         "runs": runs,
         "goals": goals(runs),

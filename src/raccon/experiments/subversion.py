@@ -55,7 +55,7 @@ def detectability(detected: dict[float, bool]) -> tuple[float | None, float | No
 
 def run_subversion(ctx: ExperimentContext) -> ExperimentResult:
     bundle = load_bundle(ctx.model_dir)
-    predictor = str(bundle.meta["default_predictor"])
+    predictor = bundle.default_predictor
     m = bundle.persistence_steps
     paper = paper_facts(ctx).get("tables", {}).get("VIII", {})
     rows_order = paper.get("row_order") or [str(t) for t in DEFAULT_THRESHOLDS]

@@ -116,7 +116,7 @@ def rolling_mean(x: np.ndarray, steps: int) -> np.ndarray:
 def signed_residuals(bundle: ModelBundle,
                      feats: dict[str, EnvFeatures]) -> dict[str, np.ndarray]:
     """Per environment, ``a_E^C - a_E^pred`` of the bundle's default Predictor on every row."""
-    name = str(bundle.meta["default_predictor"])
+    name = bundle.default_predictor
     model, target = bundle.models[name], bundle.target(name)
     return {env: f.y - predicted_comp(model, f, name, target) for env, f in feats.items()}
 
@@ -229,7 +229,7 @@ def screen_fleet(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
     flags only remove more rows.)
     """
     sustained = sustained or {}
-    name = None if current is None else str(current.meta["default_predictor"])
+    name = None if current is None else current.default_predictor
     thresholds = {} if current is None or name is None else current.thresholds(name)
     groups = _trips(fleet, world.dt_s)
     trips: list[Trip] = []
@@ -300,7 +300,7 @@ def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures],
     calibration, MAE is what mostly decides. ``test`` is reported beside it, for information.
     ``residuals`` (:func:`signed_residuals` of the bundle) are computed when not given.
     """
-    table = bundle.thresholds(str(bundle.meta["default_predictor"]))
+    table = bundle.thresholds(bundle.default_predictor)
     if residuals is None:
         residuals = signed_residuals(bundle, feats)
     errs, fps = [], []

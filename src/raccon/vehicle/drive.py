@@ -20,12 +20,11 @@ import numpy as np
 
 from raccon.attacks.spec import Campaign
 from raccon.evaluation.campaign import summarize_batch
-from raccon.fleet.db import check_id
+from raccon.ids import check_id
 from raccon.onboard.bundle import load_bundle
 from raccon.onboard.collector import MAX_BATCH_ROWS
 from raccon.onboard.strategy import RacconStrategy
 from raccon.vehicle.sync import current_bundle_dir
-from raccon.world.config import WorldConfig
 from raccon.world.environments import get_environment
 from raccon.world.simulation import Scenario, simulate
 
@@ -51,7 +50,7 @@ def drive(models_dir: Path, env: str, logs_dir: Path, vehicle_id: str, *,
         raise ValueError("minutes must be positive")
     bundle_dir = current_bundle_dir(Path(models_dir))
     bundle = load_bundle(bundle_dir)
-    world = WorldConfig.model_validate(bundle.meta["world"])
+    world = bundle.world  # the nominal world it was trained for
     environment = get_environment(env)
     attacks = [None] if campaign is None else list(campaign.attacks)
     scenarios = [Scenario(environment, a, seed + i) for i, a in enumerate(attacks)]
