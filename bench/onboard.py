@@ -1,8 +1,9 @@
 """Latency of one full on-board RACCON step for one vehicle (batch size 1).
 
-Predictor, Comparator, Mitigator (forced into mitigation on part of the steps, so the
-Plausibility Checker and the Response Estimator run), and the Data Collector, fed with the
-observations of a real benign drive. Needs a model bundle; without ``--model`` it builds a
+The compiled step (Predictor, Comparator, Mitigator forced into mitigation on part of the
+steps, so the Plausibility Checker and the Response Estimator run) and the Data Collector,
+called through OnboardRuntime.step as a vehicle would, fed with the observations of a real
+benign drive. Needs a model bundle; without ``--model`` it builds a
 small data set and a quickly trained bundle first (torch needed for that).
 
     python bench/onboard.py [--model DIR] [--steps N]
@@ -68,7 +69,7 @@ def main() -> None:
         simulate([Scenario(env, None, 0)], rec, WorldConfig(), args.steps * 0.01)
         obs = np.array(rec.rows)
         coll = DataCollector(1, args.steps + 10, ["bench-vehicle"], [env.name], bundle.version)
-        rt = OnboardRuntime(bundle, [env.name], WorldConfig(), collector=coll)
+        rt = OnboardRuntime.from_bundle(bundle, collector=coll).reset([env.name])
         # force mitigation on a fifth of the drive: every 10 s, 2 s without V2V
         from raccon.world import layout as lay
 

@@ -1,36 +1,74 @@
-"""Plausibility Checker, GetTGap, COMP in numpy, and the anti-flapping mode rule."""
+"""Plausibility Checker, GetTGap, the stopping guard, the trust rule and the anti-flapping
+mode rule, through the compiled kernels the on-board step uses."""
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from raccon.onboard.kernel import STATE_DTYPE
 from raccon.onboard.mitigator import (
     MODE_MITIGATION,
     MODE_NORMAL,
-    MitigatorConfig,
-    ModeTracker,
-    acc_np,
-    cacc_np,
-    plausibility_check,
-    worst_case_thw,
+    mode_step,
+    smooth_acc,
+    trusted_accel_p,
 )
-from raccon.world.control import acc_accel, cacc_accel
+from raccon.onboard.plausibility import PlausibilityChecker
+from raccon.world.control import K_A, K_G_PER_S2, acc_accel, cacc_accel
+
+CHECK = PlausibilityChecker()
 
 
-def test_numpy_comp_matches_the_compiled_laws() -> None:
+def worst_case_thw(a_e, gap, v_e, v_p, d, h):  # noqa: ANN001, ANN201
+    return PlausibilityChecker(horizon_s=h).worst_case_thw(a_e, gap, v_e, v_p, d)
+
+
+def plausibility_check(cands, gap, v_e, v_p, d):  # noqa: ANN001, ANN201
+    return CHECK.choose(cands, gap, v_e, v_p, d)
+
+
+@nb.njit
+def _modes(S, alarms, msgs, dt, hold_s, clean):  # noqa: ANN001, ANN202
+    out = np.empty(alarms.shape[0], np.int64)
+    for k in range(alarms.shape[0]):
+        out[k] = 1 if mode_step(S[0], alarms[k], msgs[k], dt, hold_s, clean) else 0
+    return out
+
+
+def modes(alarms: np.ndarray, msgs: np.ndarray, hold_s: float, clean: int
+          ) -> tuple[np.ndarray, np.ndarray]:
+    S = np.zeros(1, STATE_DTYPE)
+    return _modes(S, alarms, msgs, 0.01, hold_s, float(clean)), S
+
+
+def test_smooth_fallback_is_cacc_at_zero_and_acc_at_one() -> None:
     rng = np.random.default_rng(1)
-    n = 200
-    a_p, v_p, v_e = rng.normal(0, 1.5, n), rng.uniform(0, 30, n), rng.uniform(0, 30, n)
-    gap, d = rng.uniform(0, 50, n), rng.uniform(2.5, 8.0, n)
-    np.testing.assert_allclose(cacc_np(a_p, v_p, v_e, gap, d),
-                               [cacc_accel(*x) for x in zip(a_p, v_p, v_e, gap, d, d,
-                                                            strict=True)], atol=1e-12)
-    np.testing.assert_allclose(acc_np(v_p, v_e, gap, d),
-                               [acc_accel(0.0, *x) for x in zip(v_p, v_e, gap, d, d,
-                                                                strict=True)], atol=1e-12)
+    for _ in range(200):
+        v_p, v_e, gap, d = rng.uniform(0, 30), rng.uniform(0, 30), rng.uniform(0, 60), 7.9
+        # equal up to rounding (the compiler may fuse a multiply-add differently)
+        assert smooth_acc(v_p, v_e, gap, d, 0.0) == pytest.approx(
+            cacc_accel(0.0, v_p, v_e, gap, d, d), abs=1e-12)
+        assert smooth_acc(v_p, v_e, gap, d, 1.0) == pytest.approx(
+            acc_accel(0.0, v_p, v_e, gap, d, d), abs=1e-12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(a_kf=st.floats(-10, 5), v2v=st.floats(-1e12, 1e12), fresh=st.booleans(),
+       d=st.floats(1.0, 9.0))
+def test_trust_in_reported_braking_is_bounded_by_the_road(a_kf: float, v2v: float,
+                                                          fresh: bool, d: float) -> None:
+    a = trusted_accel_p(a_kf, v2v, fresh, d)
+    assert a <= a_kf
+    assert a >= min(a_kf, -d)  # no message asks for more braking than the road gives
+    if not fresh:
+        assert a == a_kf
+    # bounded, a message moves the corrected CACC's gap by at most K_a (a_kf + d) / K_g
+    # (about 1.3 m on a dry road with the leader cruising)
+    assert K_A * (a_kf - a) / K_G_PER_S2 <= K_A * max(0.0, a_kf + d) / K_G_PER_S2 + 1e-9
 
 
 def test_worst_case_headway_hand_computed() -> None:
@@ -76,29 +114,23 @@ def test_checker_never_applies_an_unsafe_command_when_a_safe_one_exists(
 
 def test_mode_does_not_flap() -> None:
     """One alarm enters mitigation; leaving needs the hold time and clean messages."""
-    dt = 0.01
-    cfg = MitigatorConfig(hold_s=3.0, clean_messages=10)
-    tr = ModeTracker(1, dt, cfg)
-    modes = []
-    for k in range(1000):
-        alarm = np.array([k in (10, 150)])  # two isolated alarms 1.4 s apart
-        msg = np.array([k % 10 == 0])
-        modes.append(int(tr.step(alarm, msg)[0]))
-    modes_arr = np.array(modes)
+    k = np.arange(1000)
+    alarm = np.isin(k, (10, 150))  # two isolated alarms 1.4 s apart
+    msg = k % 10 == 0
+    modes_arr, S = modes(alarm, msg, hold_s=3.0, clean=10)
     assert modes_arr[9] == MODE_NORMAL and modes_arr[10] == MODE_MITIGATION
     # stays in mitigation through the second alarm and 3 s after it, then leaves once
     assert (modes_arr[10:450] == MODE_MITIGATION).all()
     assert modes_arr[-1] == MODE_NORMAL
     assert np.count_nonzero(np.diff(modes_arr) != 0) == 2
-    assert tr.entries_[0] == 1
+    assert S["entries"][0] == 1
 
 
 def test_mode_needs_clean_messages_to_leave() -> None:
-    tr = ModeTracker(1, 0.01, MitigatorConfig(hold_s=0.5, clean_messages=10))
-    tr.step(np.array([True]), np.array([False]))
-    for _ in range(500):  # no messages at all: no evidence the stream is clean
-        mode = tr.step(np.array([False]), np.array([False]))
-    assert mode[0] == MODE_MITIGATION
+    alarm = np.zeros(501, bool)
+    alarm[0] = True
+    out, _ = modes(alarm, np.zeros(501, bool), hold_s=0.5, clean=10)
+    assert out[-1] == MODE_MITIGATION  # no messages at all: no evidence the stream is clean
 
 
 @settings(max_examples=300, deadline=None)
@@ -107,23 +139,22 @@ def test_mode_needs_clean_messages_to_leave() -> None:
 def test_stopping_guard_never_raises_and_restores_the_margin(cmd: float, gap: float,
                                                              v_e: float, v_p: float, d: float,
                                                              lag: float) -> None:
-    from raccon.onboard.mitigator import stop_margin_m, stopping_guard
+    from raccon.onboard.plausibility import stop_margin_m
 
-    c, g, ve, vp, dd = (np.array([x]) for x in (max(cmd, -d), gap, v_e, v_p, d))
-    out = stopping_guard(c, g, ve, vp, dd, lag)
-    assert out[0] <= c[0] + 1e-12 and out[0] >= -d - 1e-12
-    if stop_margin_m(c, g, ve, vp, dd, lag)[0] >= 0:
-        assert out[0] == c[0]  # no intervention while the leader's stop leaves room
-    elif stop_margin_m(-dd, g, ve, vp, dd, lag)[0] >= 0:
-        assert stop_margin_m(out, g, ve, vp, dd, lag)[0] >= -1e-6
+    chk = PlausibilityChecker(guard_extra_s=0.0)
+    c = max(cmd, -d)
+    out, margin = chk.guard(np.array([c]), gap, v_e, v_p, d, lag)
+    assert out[0] <= c + 1e-12 and out[0] >= -d - 1e-12
+    if stop_margin_m(c, gap, v_e, v_p, d, lag) >= 0:
+        assert out[0] == c  # no intervention while the leader's stop leaves room
+    elif stop_margin_m(-d, gap, v_e, v_p, d, lag) >= 0:
+        assert margin[0] >= -1e-6
     else:
         assert out[0] == pytest.approx(-d)  # nothing restores it: full braking
 
 
 def test_stopping_guard_leaves_steady_cacc_alone_at_the_default_lag() -> None:
-    from raccon.onboard.mitigator import stopping_guard
-
     v = np.array([10.0, 25.0, 30.0])
     gap = 1.0 + 0.55 * v
-    out = stopping_guard(np.zeros(3), gap, v, v, np.full(3, 7.9), 0.3 + 0.2)
+    out, _ = PlausibilityChecker().guard(np.zeros(3), gap, v, v, 7.9, lag_s=0.3)
     np.testing.assert_array_equal(out, 0.0)

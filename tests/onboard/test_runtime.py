@@ -18,9 +18,9 @@ from raccon.onboard.collector import COLUMNS, DATA_COLLECTOR_SCHEMA, DataCollect
 from raccon.onboard.runtime import OnboardRuntime
 from raccon.onboard.strategy import RacconStrategy
 from raccon.world import layout as lay
-from raccon.world.config import WorldConfig
 from raccon.world.environments import ENVIRONMENTS, parse_env_list
 from raccon.world.simulation import Scenario, simulate
+from tests.onboard.reference import ReferenceStep
 
 RAMP = AttackSpec(name="ramp", operation="mutation", frequency="continuous", start_s=10,
                   bias={"kind": "linear", "b": 0.3}, mechanism="mitm")
@@ -28,52 +28,112 @@ JAM = AttackSpec(name="jam", operation="delivery_prevention", frequency="cluster
                  period_s=10, duration_s=3, mechanism="jamming")
 
 
+class _Twin(RacconStrategy):
+    """RACCON whose every step is recomputed by the numpy oracle and compared."""
+
+    def start(self, context) -> None:  # type: ignore[no-untyped-def]
+        super().start(context)
+        self.ref = ReferenceStep(self.runtime)
+        self.steps_compared = 0
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        cmd = super().act(obs)
+        ref = self.ref.step(obs)
+        alive = obs[:, lay.O_ALIVE] > 0.5
+        np.testing.assert_allclose(cmd[alive], ref["cmd"][alive], rtol=1e-9, atol=1e-9)
+        np.testing.assert_array_equal(self.runtime.flag_[alive], ref["flag"][alive])
+        np.testing.assert_array_equal(self.runtime.out_["mode"][alive], ref["mode"][alive])
+        np.testing.assert_array_equal(self.runtime.out_["choice"][alive], ref["choice"][alive])
+        self.steps_compared += 1
+        return cmd
+
+
 @pytest.mark.parametrize("mode", ["raccon", "degrade_acc"])
 @pytest.mark.parametrize("predictor", ["trusted", "paper"])
-def test_compiled_step_decides_like_the_numpy_reference(bundle, mode, predictor,
-                                                        monkeypatch) -> None:
+def test_compiled_step_decides_like_the_numpy_oracle(bundle, mode, predictor) -> None:
     sc = [Scenario(e, a, 1) for e in parse_env_list("highway-day-windy,city-night-rainy")
           for a in (None, RAMP, JAM)]
-    results = {}
-    orig = OnboardRuntime.__init__
-    for compiled in (True, False):
-        def init(self, *a, _c=compiled, **k):  # type: ignore[no-untyped-def]
-            k["compiled"] = _c
-            orig(self, *a, **k)
-
-        monkeypatch.setattr(OnboardRuntime, "__init__", init)
-        strat = RacconStrategy(bundle, predictor=predictor, mode=mode)
-        res = simulate(sc, strat, duration_s=40.0)
-        results[compiled] = (res.metrics, strat.flag_.copy(), strat.no_comm_.copy())
-    np.testing.assert_allclose(results[True][0], results[False][0], rtol=1e-9, atol=1e-9)
-    np.testing.assert_array_equal(results[True][1], results[False][1])
-    np.testing.assert_array_equal(results[True][2], results[False][2])
+    strat = _Twin(bundle, predictor=predictor, mode=mode)
+    res = simulate(sc, strat, duration_s=40.0)
+    assert strat.steps_compared == 4000
+    assert res.strategy_results["runs"][0]["model_version"] == bundle.version
+    if mode == "raccon":  # the attacks were met: mitigation ran, so its branch was compared
+        assert strat.runtime.counters()["mitigation_steps"].max() > 100
 
 
 finite_or_not = st.one_of(st.floats(-1e6, 1e6), st.just(np.nan), st.just(np.inf),
-                          st.just(-np.inf))
+                          st.just(-np.inf), st.just(1e308), st.just(-1e308), st.just(5e-324))
+
+
+def _row(i: int, v2v: float, gap: float, vp: float, ve: float, ae: float, radar_new: bool,
+         no_comm: bool, d: float) -> np.ndarray:
+    obs = np.zeros((1, lay.N_O))
+    obs[0, lay.O_T] = i * 0.01
+    obs[0, lay.O_V2V_A], obs[0, lay.O_GAP], obs[0, lay.O_VP] = v2v, gap, vp
+    obs[0, lay.O_VE], obs[0, lay.O_AE] = ve, ae
+    obs[0, lay.O_D_MAX] = d
+    obs[0, lay.O_RADAR_NEW] = float(radar_new)
+    obs[0, lay.O_NO_COMM] = float(no_comm)
+    obs[0, lay.O_MSG_NEW] = 1.0
+    obs[0, lay.O_ALIVE] = 1.0
+    return obs
 
 
 @settings(max_examples=200, deadline=None)
 @given(rows=st.lists(st.tuples(finite_or_not, finite_or_not, finite_or_not, finite_or_not,
                                finite_or_not, st.booleans(), st.booleans()),
-                     min_size=1, max_size=30))
-def test_malformed_inputs_never_give_a_nonfinite_or_out_of_limit_command(bundle, rows) -> None:
+                     min_size=1, max_size=40),
+       mode=st.sampled_from(["raccon", "degrade_acc"]))
+def test_hostile_inputs_compiled_and_oracle_agree_and_stay_in_limits(bundle, rows, mode
+                                                                     ) -> None:
     env = ENVIRONMENTS["highway-day-clear"]
-    for compiled in (True, False):
-        rt = OnboardRuntime(bundle, [env.name], WorldConfig(), compiled=compiled)
-        for i, (v2v, gap, vp, ve, ae, radar_new, no_comm) in enumerate(rows):
-            obs = np.zeros((1, lay.N_O))
-            obs[0, lay.O_T] = i * 0.01
-            obs[0, lay.O_V2V_A], obs[0, lay.O_GAP], obs[0, lay.O_VP] = v2v, gap, vp
-            obs[0, lay.O_VE], obs[0, lay.O_AE] = ve, ae
-            obs[0, lay.O_D_MAX] = env.d_max_mps2
-            obs[0, lay.O_RADAR_NEW] = float(radar_new)
-            obs[0, lay.O_NO_COMM] = float(no_comm)
-            obs[0, lay.O_MSG_NEW] = 1.0
-            cmd = rt.step(obs)
-            assert np.isfinite(cmd).all()
-            assert -env.d_max_mps2 - 1e-9 <= cmd[0] <= 2.5 + 1e-9
+    d = env.d_max_mps2
+    rt = OnboardRuntime.from_bundle(bundle, mode=mode).reset([env.name])
+    ref = ReferenceStep(rt)
+    for i, (v2v, gap, vp, ve, ae, radar_new, no_comm) in enumerate(rows):
+        obs = _row(i, v2v, gap, vp, ve, ae, radar_new, no_comm, d)
+        cmd = rt.step(obs)
+        want = ref.step(obs)
+        assert np.isfinite(cmd).all()
+        assert -d - 1e-9 <= cmd[0] <= 2.5 + 1e-9
+        np.testing.assert_allclose(cmd, want["cmd"], rtol=1e-9, atol=1e-9)
+        assert bool(rt.out_["sensor_fault"][0]) == bool(want["fault"][0])
+        # no non-finite or absurd reading ever reaches the filter state
+        for name in ("gap_kf_m", "speed_p_kf_mps", "accel_p_kf_mps2"):
+            assert np.isfinite(rt.state_[name]).all()
+
+
+def test_a_sensor_fault_is_refused_reported_and_degrades_safely(bundle) -> None:
+    """One radar sample of 1e308 must not poison the filter; a long outage brakes."""
+    env = ENVIRONMENTS["highway-day-clear"]
+    d = env.d_max_mps2
+    rt = OnboardRuntime.from_bundle(bundle).reset([env.name])
+    for i in range(300):  # steady following at 25 m/s
+        rt.step(_row(i, 0.0, 14.75, 25.0, 25.0, 0.0, i % 4 == 0, False, d))
+    before = rt.state_[["gap_kf_m", "speed_p_kf_mps"]].copy()
+    cmd = rt.step(_row(300, 0.0, 1e308, 25.0, 25.0, 0.0, True, False, d))
+    assert rt.out_["sensor_fault"][0] == 1.0 and np.isfinite(cmd).all()
+    assert abs(rt.state_["gap_kf_m"][0] - before["gap_kf_m"][0]) < 0.5  # only predicted
+    assert rt.out_["mode"][0] == 1.0  # a fault is an alarm: mitigation
+    for i in range(301, 400):  # the radar recovers: driving resumes on valid readings
+        cmd = rt.step(_row(i, 0.0, 14.75, 25.0, 25.0, 0.0, i % 4 == 0, False, d))
+    assert rt.out_["sensor_fault"][0] == 0.0 and cmd[0] > -1.0
+    for i in range(400, 460):  # 0.6 s without a valid radar reading: decelerate
+        cmd = rt.step(_row(i, 0.0, np.nan, np.nan, 25.0, 0.0, True, False, d))
+    assert cmd[0] <= -2.0 + 1e-12
+    assert rt.counters()["sensor_fault_steps"][0] == 61
+
+
+def test_absurd_v2v_braking_cannot_pin_the_ego_to_a_standstill(bundle) -> None:
+    """A fresh message reporting -1e6 m/s^2 with the leader far ahead: bounded trust."""
+    env = ENVIRONMENTS["highway-day-clear"]
+    d = env.d_max_mps2
+    rt = OnboardRuntime.from_bundle(bundle).reset([env.name])
+    cmds = []
+    for i in range(1000):  # 10 s: the leader 200 m ahead at 20 m/s, the ego at 20 m/s
+        cmds.append(rt.step(_row(i, -1e6, 200.0, 20.0, 20.0, 0.0, i % 4 == 0, False, d))[0])
+    assert rt.out_["mode"][0] == 1.0  # detected
+    assert np.mean(cmds[-500:]) > 0.0  # and it keeps closing the gap rather than stopping
 
 
 def test_data_collector_writes_documented_batches(tmp_path, bundle) -> None:
@@ -82,7 +142,7 @@ def test_data_collector_writes_documented_batches(tmp_path, bundle) -> None:
     strat = RacconStrategy(bundle)
     res = simulate([Scenario(env, RAMP, 0)], strat, duration_s=5.0)
     assert res.metrics[0, lay.K_STEPS] == 500
-    rt = OnboardRuntime(bundle, [env.name], WorldConfig(), collector=coll)
+    rt = OnboardRuntime.from_bundle(bundle, collector=coll).reset([env.name])
     obs = np.zeros((1, lay.N_O))
     obs[0, lay.O_GAP], obs[0, lay.O_VP], obs[0, lay.O_VE] = 12.0, 20.0, 20.0
     obs[0, lay.O_D_MAX] = env.d_max_mps2
@@ -112,8 +172,8 @@ def test_bundle_mismatches_are_refused(tmp_path, bundle_dir) -> None:
     (bad / "bundle.json").write_text(json.dumps(meta))
     with pytest.raises(BundleError, match="trained on features"):
         load_bundle(bad)
-    meta["models"]["trusted"]["features"] = list(load_bundle(bundle_dir).meta["models"][
-        "trusted"]["features"])
+    meta["models"]["trusted"]["features"] = list(
+        load_bundle(bundle_dir).meta.models["trusted"].features)
     meta["schema_version"] = "raccon.bundle/0"
     (bad / "bundle.json").write_text(json.dumps(meta))
     with pytest.raises(BundleError, match="schema"):
@@ -130,10 +190,9 @@ def test_onboard_runtime_does_not_import_torch(bundle_dir) -> None:
         "import sys, numpy as np\n"
         "from raccon.onboard.bundle import load_bundle\n"
         "from raccon.onboard.runtime import OnboardRuntime\n"
-        "from raccon.world.config import WorldConfig\n"
         "from raccon.world import layout as lay\n"
         f"b = load_bundle({str(bundle_dir)!r})\n"
-        "rt = OnboardRuntime(b, ['highway-day-clear'], WorldConfig())\n"
+        "rt = OnboardRuntime.from_bundle(b).reset(['highway-day-clear'])\n"
         "o = np.zeros((1, lay.N_O)); o[0, lay.O_D_MAX] = 7.9; o[0, lay.O_GAP] = 10\n"
         "rt.step(o)\n"
         "assert 'torch' not in sys.modules, 'torch imported'\n"

@@ -10,8 +10,9 @@
 both predicting the ego's COMP output ``a_E^C``, and calibrates one Comparator threshold per
 environment and model on the ``val`` rows (:func:`calibrate_threshold`: 0.5 % benign
 message-level FP, 5 consecutive exceedances). Each then replaces the bundle's ``paper``
-Predictor inside RACCON's numpy reference step (:class:`OnboardRuntime` with
-``compiled=False``); the bundle's Response Estimator and Mitigator are kept. The four attacks
+Predictor, injected into :class:`OnboardRuntime` with its own Comparator thresholds (the FNN
+runs in the compiled step, the TDNN from Python between the step's two halves); the bundle's
+Response Estimator and Mitigator are kept. The four attacks
 of Table III (falsification, cluster ones 10 s every 30 s, all from 20 s) and a benign run are
 driven in each environment with naive CACC, RACCON-FNN and RACCON-TDNN, and the time in the
 three THW bands (below 0.55 s, 0.55-0.75 s, above 0.75 s) is averaged over environments.
@@ -20,7 +21,7 @@ three THW bands (below 0.55 s, 0.55-0.75 s, above 0.75 s) is averaged over envir
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 from matplotlib.figure import Figure
@@ -38,6 +39,8 @@ from raccon.experiments.models import (
     _windows,
 )
 from raccon.onboard.bundle import ModelBundle, load_bundle
+from raccon.onboard.comparator import Comparator
+from raccon.onboard.predictor import Predictor
 from raccon.onboard.runtime import OnboardRuntime
 from raccon.onboard.strategy import RacconStrategy
 from raccon.training.thresholds import calibrate_threshold
@@ -85,6 +88,9 @@ class TdnnPredictor:
     Before the window is full it is padded with the oldest value seen (edge padding).
     Numpy forward pass of the trained torch net (Flatten -> Linear -> tanh -> Linear)."""
 
+    features = "paper"
+    target = "comp_accel"
+
     def __init__(self, model: _SeqRegressor) -> None:
         net = model.net_
         self.w1 = net[1].weight.detach().numpy().astype(float)  # (hidden, WINDOW_STEPS)
@@ -115,28 +121,26 @@ class TdnnPredictor:
 
 
 class SwappedPredictorStrategy(RacconStrategy):
-    """RACCON with its ``paper`` Predictor replaced by ``make_predictor()`` (a fresh object per
-    run), comp_accel target, the given per-environment thresholds and persistence; numpy
-    reference step (``compiled=False``)."""
+    """RACCON with its Predictor replaced by ``make_predictor()`` (a fresh object per run, on
+    the paper's inputs, predicting a_E^C) and its Comparator by the given per-environment
+    thresholds and persistence: both injected into :class:`OnboardRuntime`; the bundle's
+    Response Estimator, Plausibility Checker and Mitigator are kept."""
 
     def __init__(self, bundle: ModelBundle, name: str, make_predictor: Any,
                  thresholds: dict[str, float], persistence: int = PERSISTENCE_STEPS) -> None:
-        super().__init__(bundle, predictor="paper", record=False)
+        super().__init__(bundle, predictor="paper", record=False,
+                         make_runtime=self._runtime)
         self.name = name
         self.make_predictor = make_predictor
         self.thresholds = thresholds
         self.persistence = persistence
 
-    def start(self, batch_size: int, context: dict[str, Any]) -> None:
-        super().start(batch_size, context)  # recorder arrays (runtime replaced below)
-        envs = [sc.env.name for sc in context["scenarios"]]
-        rt = OnboardRuntime(self.bundle, envs, context["world"], "paper", self.mode,
-                            self.cfg, compiled=False)
-        rt.predictor = cast(Any, self.make_predictor())
-        rt.pred_target = "comp_accel"
-        rt.threshold_ = np.array([self.thresholds[e] for e in envs], float)
-        rt.persistence = self.persistence
-        self.runtime = rt
+    def _runtime(self, bundle: ModelBundle, collector: Any) -> OnboardRuntime:
+        standard = OnboardRuntime.from_bundle(bundle, "paper", collector=collector)
+        return OnboardRuntime(
+            self.make_predictor(), Comparator.from_thresholds(self.thresholds, self.persistence),
+            standard.estimator, standard.checker, standard.mitigator, standard.sensors,
+            collector)
 
 
 # ------------------------------------------------------------------------ training
@@ -275,7 +279,8 @@ def run_fnn_vs_tdnn(ctx: ExperimentContext) -> ExperimentResult:
     strategies: dict[str, Any] = {
         "naive_cacc": lambda: make_strategy("naive_cacc"),
         "raccon_fnn": lambda: SwappedPredictorStrategy(
-            bundle, "raccon_fnn", lambda: fnn.mlp_, _complete(thr_fnn, names)),
+            bundle, "raccon_fnn", lambda: Predictor.from_network(fnn.mlp_, "paper"),
+            _complete(thr_fnn, names)),
         "raccon_tdnn": lambda: SwappedPredictorStrategy(
             bundle, "raccon_tdnn", lambda: TdnnPredictor(tdnn_model), _complete(thr_tdnn, names)),
     }

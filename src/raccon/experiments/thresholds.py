@@ -35,10 +35,10 @@ then on a 0.01 grid):
 
 from __future__ import annotations
 
-import copy
 import json
 import shutil
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -47,13 +47,13 @@ import numpy as np
 from raccon.attacks.spec import AttackSpec, Bias
 from raccon.evaluation.scoring import score_messages
 from raccon.experiments.base import ExperimentContext, ExperimentResult, ResultTable
-from raccon.onboard import kernel as K
 from raccon.onboard.bundle import ModelBundle, load_bundle, save_bundle
 from raccon.onboard.strategy import RacconStrategy
 from raccon.training.thresholds import persistent_residual
 from raccon.world.config import WorldConfig
 from raccon.world.environments import ENVIRONMENTS, Environment
 from raccon.world.simulation import Scenario, simulate
+from raccon.world.strategies import StrategyContext
 
 GRID = tuple(round(0.05 * i, 2) for i in range(1, 11))  # 0.05 .. 0.50
 FINE_STEP = 0.01
@@ -77,16 +77,15 @@ METHOD = "paper-three-stage"
 class ResidualRecorder(RacconStrategy):
     """RacconStrategy that also records the Comparator's residual per control step."""
 
-    def start(self, batch_size: int, context: dict[str, Any]) -> None:
-        super().start(batch_size, context)
-        self.resid_ = np.zeros((int(context["n_steps"]), batch_size))
+    def start(self, context: StrategyContext) -> None:
+        super().start(context)
+        self.resid_ = np.zeros((context.n_steps, context.batch_size))
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         k = self.k_
         cmd = super().act(obs)
         if k < self.resid_.shape[0]:
-            out = self.runtime.OUT_
-            self.resid_[k] = np.abs(out[:, K.OUT_AC] - out[:, K.OUT_PRED])
+            self.resid_[k] = self.runtime.residual_
         return cmd
 
     def finish(self) -> dict[str, Any]:
@@ -97,10 +96,10 @@ class ResidualRecorder(RacconStrategy):
 
 def open_loop_bundle(bundle: ModelBundle) -> ModelBundle:
     """A copy of ``bundle`` (in memory) whose detector never flags."""
-    meta = copy.deepcopy(bundle.meta)
     table = {e: NEVER for e in ENVIRONMENTS}
-    meta["thresholds"]["per_env"] = {"paper": dict(table), "trusted": dict(table)}
-    return ModelBundle(bundle.path, meta, bundle.models)
+    thresholds = bundle.meta.thresholds.model_copy(
+        update={"per_env": {"paper": dict(table), "trusted": dict(table)}})
+    return replace(bundle, meta=bundle.meta.model_copy(update={"thresholds": thresholds}))
 
 
 def record(bundle: ModelBundle, scenarios: Sequence[Scenario], world: WorldConfig,
@@ -215,9 +214,9 @@ def write_bundle(src: Path, dst: Path, predictor: str, table: dict[str, float],
                  selection: dict[str, Any]) -> Path:
     """A new bundle at ``dst``: ``src``'s models, ``predictor``'s thresholds from ``table``."""
     orig = load_bundle(src)
-    meta = copy.deepcopy(orig.meta)
+    meta = orig.meta.model_dump()  # a plain copy; save_bundle validates the result
     thr = meta["thresholds"]
-    old_method = thr.get("method")
+    old_method = thr["method"]
     per_env = dict(thr["per_env"][predictor])
     per_env.update({e: float(v) for e, v in table.items()})
     thr["per_env"][predictor] = per_env
@@ -291,7 +290,7 @@ def _paper_cells(t: float, facts: dict[str, Any]) -> dict[str, Any]:
 
 def run_thresholds(ctx: ExperimentContext) -> ExperimentResult:
     bundle = load_bundle(ctx.model_dir)
-    predictor = str(bundle.meta["default_predictor"])
+    predictor = bundle.default_predictor
     m = bundle.persistence_steps
     envs = pick_envs(ctx, 3)
     dur = drive_s(ctx)

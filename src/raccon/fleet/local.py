@@ -122,7 +122,7 @@ def synthetic_batch(vehicle_id: str, env: str = "highway-day-clear", rows: int =
         "comp_accel_mps2": a_p, "pred_accel_mps2": a_p + rng.normal(0, 0.02, rows),
         "anomaly": np.zeros(rows, bool), "no_comm": np.zeros(rows, bool),
         "mode": np.zeros(rows, np.int8), "choice": np.zeros(rows, np.int8),
-        "applied_accel_mps2": a_p,
+        "sensor_fault": np.zeros(rows, bool), "applied_accel_mps2": a_p,
     }
     table = pa.table({k: np.asarray(cols[k]).astype(COLUMNS[k][0]) for k in COLUMNS},
                      schema=arrow_schema())

@@ -1,4 +1,4 @@
-"""Validation of an uploaded Data Collector batch (schema ``raccon.dc/2``) before it is stored.
+"""Validation of an uploaded Data Collector batch (schema ``raccon.dc/3``) before it is stored.
 
 The service trusts nothing in an upload: the bytes must be one Parquet file no larger than the
 size limit, with exactly the columns of :data:`raccon.onboard.collector.COLUMNS` and their

@@ -9,6 +9,8 @@ and ``raccon.schema_version``. Rows are control steps in time order.
 Version 2 (``raccon.dc/2``) adds what off-board retraining replays through the feature
 pipeline: the ego's own acceleration, whether a new radar sample arrived, and the sequence
 number of the held V2V message (version 1 lacked them, so its logs could not be retrained on).
+Version 3 (``raccon.dc/3``) adds ``sensor_fault``: a radar or own-motion reading the
+runtime refused as non-finite or physically absurd (it then drove on its filter's estimate).
 A drive is cut into batches of at most ``max_rows`` rows (one minute at 100 Hz by default) so
 that an upload is small and a failed one is retried alone.
 
@@ -27,7 +29,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-DATA_COLLECTOR_SCHEMA = "raccon.dc/2"
+DATA_COLLECTOR_SCHEMA = "raccon.dc/3"
 #: rows of one batch file unless the caller asks otherwise (60 s at 100 Hz)
 MAX_BATCH_ROWS = 6000
 #: column -> (dtype, description)
@@ -47,6 +49,7 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "mode": ("int8", "0 normal CACC, 1 mitigation"),
     "choice": ("int8", "0 CACC, 1 corrected CACC, 2 Response Estimator, 3 ACC fallback, "
                        "4 emergency braking"),
+    "sensor_fault": ("bool", "a sensor reading was refused as non-finite or absurd"),
     "applied_accel_mps2": ("float32", "acceleration command sent to the ACM"),
 }
 

@@ -1,74 +1,243 @@
-"""Detector inputs, computed the same way on board and when training.
+"""The Predictor's inputs, computed by one kernel on board and when training.
 
 Two feature sets, for the two Predictors evaluated side by side:
 
 * ``PAPER_FEATURES``: the paper-faithful Predictor takes the COMP inputs of the previous
   control step (held V2V acceleration, radar preceding speed, own speed, radar gap). After the
-  onset of a sustained bias those inputs are biased too, so it flags only onsets (the design
-  trap the issue describes); it is kept for comparison.
+  onset of a sustained bias those inputs are biased too, so it flags only onsets; it is kept
+  for comparison.
 * ``TRUSTED_FEATURES``: the project's Predictor rests on evidence the attacker cannot forge in
   the same message: the radar history, summarised by a Kalman filter (gap, preceding speed and
   acceleration, and the acceleration estimate 0.1 s and 0.2 s ago, since a V2V value is the
   sender's acceleration at its send time), and the ego's own speed and acceleration.
 
-Both predict the COMP output ``a_E^C(t)``; the Comparator flags ``|a_E^C - a_E^pred|``.
+Sensor input is checked before it reaches the filter (:func:`sanitize_sensors`): a reading
+that is not finite or physically absurd (a gap outside the radar's range, a speed below
+-1 m/s or above 100 m/s, an acceleration beyond 30 m/s^2) is a *sensor fault*: the filter
+only predicts, the last valid own speed and acceleration stand in, and the fault is reported
+so that the Mitigator degrades safely. No such value ever enters the filter state.
+
+:func:`features_step` advances one row; :func:`replay_features` runs recorded drives through
+the same function for training, so the features a model was trained on are exactly those it
+sees on board.
 """
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
-
-from raccon.onboard.filters import RadarKalman
 
 PAPER_FEATURES = ("v2v_accel_prev_mps2", "speed_p_prev_mps", "speed_e_prev_mps", "gap_prev_m")
 TRUSTED_FEATURES = (
     "gap_kf_m", "speed_p_kf_mps", "accel_p_kf_mps2", "accel_p_kf_lag10_mps2",
     "accel_p_kf_lag20_mps2", "speed_e_mps", "accel_e_mps2", "rel_speed_kf_mps",
 )
+N_PAPER = len(PAPER_FEATURES)
+N_TRUSTED = len(TRUSTED_FEATURES)
+#: steps of filtered preceding acceleration kept (the lag-10 and lag-20 features)
 HISTORY_STEPS = 21
+#: plausible sensor readings; anything else is a sensor fault
+RADAR_RANGE_M = 1000.0  # beyond any automotive radar (about 250 m): not a reading
+SPEED_MIN_MPS = -1.0
+SPEED_MAX_MPS = 100.0
+ACCEL_ABS_MAX_MPS2 = 30.0
+#: consistency: a radar sample this far from the filter's estimate is an outlier, unless
+#: GATE_RUN samples in a row are (a cut-in: the filter then restarts on the new target)
+GATE_GAP_M = 3.0
+GATE_GAP_FRACTION = 0.2
+GATE_SPEED_MPS = 3.0
+GATE_RUN = 3
+#: consistency: own speed may differ from the last valid one carried on by the measured
+#: acceleration by this much (m/s), plus SPEED_JUMP_GROWTH_MPS per second since it was valid
+SPEED_JUMP_MPS = 1.0
+SPEED_JUMP_GROWTH_MPS = 0.5
+
+#: per-row feature state (a field of the on-board state record; see kernel.STATE_DTYPE)
+FEATURE_FIELDS = (
+    ("gap_kf_m", "f8"), ("speed_p_kf_mps", "f8"), ("accel_p_kf_mps2", "f8"),
+    ("v2v_prev_mps2", "f8"), ("speed_p_prev_mps", "f8"), ("speed_e_prev_mps", "f8"),
+    ("gap_prev_m", "f8"), ("started", "f8"), ("fast", "f8"),
+    ("speed_e_valid_mps", "f8"), ("accel_e_valid_mps2", "f8"),
+    ("gate_run", "f8"), ("radar_gated", "f8"), ("own_fault_s", "f8"),
+)
+FEATURE_DTYPE = np.dtype(list(FEATURE_FIELDS), align=True)
 
 
-class FeatureState:
-    """Per-batch state of the feature pipeline (the Kalman filter and short histories)."""
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def _plausible(x: float, lo: float, hi: float) -> bool:
+    return np.isfinite(x) and lo <= x <= hi
 
-    def __init__(self, kf: RadarKalman, batch_size: int) -> None:
-        self.kf = kf
-        self.batch_size = batch_size
-        self.started_ = False
-        self.hist_ = np.zeros((HISTORY_STEPS, batch_size))
-        self.pos_ = 0
-        self.prev_ = np.zeros((batch_size, len(PAPER_FEATURES)))
-        self.paper_ = np.zeros((batch_size, len(PAPER_FEATURES)))
-        self.trusted_ = np.zeros((batch_size, len(TRUSTED_FEATURES)))
 
-    def step(self, gap_m: np.ndarray, speed_p_mps: np.ndarray, speed_e_mps: np.ndarray,
-             accel_e_mps2: np.ndarray, v2v_accel_mps2: np.ndarray, radar_new: np.ndarray,
-             fast: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Advance one control step; returns (paper features, trusted features)."""
-        if not self.started_:
-            self.kf.reset(gap_m, speed_p_mps)
-            self.prev_[:] = np.stack([v2v_accel_mps2, speed_p_mps, speed_e_mps, gap_m], axis=1)
-            self.started_ = True
-        else:
-            self.kf.predict(speed_e_mps)
-        self.kf.update(gap_m, speed_p_mps, radar_new, fast)
-        x = self.kf.x_
-        self.pos_ = (self.pos_ + 1) % HISTORY_STEPS
-        self.hist_[self.pos_] = x[:, 2]
-        lag10 = self.hist_[(self.pos_ - 10) % HISTORY_STEPS]
-        lag20 = self.hist_[(self.pos_ - 20) % HISTORY_STEPS]
-        self.paper_[:] = self.prev_
-        tr = self.trusted_
-        tr[:, 0] = x[:, 0]
-        tr[:, 1] = x[:, 1]
-        tr[:, 2] = x[:, 2]
-        tr[:, 3] = lag10
-        tr[:, 4] = lag20
-        tr[:, 5] = speed_e_mps
-        tr[:, 6] = accel_e_mps2
-        tr[:, 7] = x[:, 1] - speed_e_mps
-        self.prev_[:, 0] = v2v_accel_mps2
-        self.prev_[:, 1] = speed_p_mps
-        self.prev_[:, 2] = speed_e_mps
-        self.prev_[:, 3] = gap_m
-        return self.paper_, self.trusted_
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def sanitize_sensors(s, gap: float, v_p: float, v_e: float, a_e: float, radar_new: bool,
+                     dt: float) -> tuple[float, float, float, float, bool, bool]:
+    """The readings to use and whether the radar and the own speed are valid.
+
+    Beyond range checks, readings must be consistent with what came before: a new radar
+    sample far from the filter's estimate (:data:`GATE_GAP_M` plus :data:`GATE_GAP_FRACTION`
+    of the gap, or :data:`GATE_SPEED_MPS`) is an outlier, held until the next sample, unless
+    :data:`GATE_RUN` samples in a row are (a cut-in: the filter restarts on the new target);
+    own speed must follow the last valid one carried on by the measured acceleration.
+    An invalid radar reading is replaced by the filter's estimate; an invalid own speed by
+    the carried-on one; an invalid acceleration by the last valid one.
+    """
+    radar_ok = (_plausible(gap, 0.0, RADAR_RANGE_M)
+                and _plausible(v_p, SPEED_MIN_MPS, SPEED_MAX_MPS))
+    if radar_ok and s.started != 0.0:
+        if radar_new:
+            outlier = (abs(gap - s.gap_kf_m) > GATE_GAP_M + GATE_GAP_FRACTION * abs(s.gap_kf_m)
+                       or abs(v_p - s.speed_p_kf_mps) > GATE_SPEED_MPS)
+            if not outlier:
+                s.gate_run = 0.0
+                s.radar_gated = 0.0
+            elif s.gate_run + 1.0 >= GATE_RUN:  # consistent among themselves: a new target
+                s.gate_run = 0.0
+                s.radar_gated = 0.0
+                s.gap_kf_m = gap
+                s.speed_p_kf_mps = v_p
+                s.accel_p_kf_mps2 = 0.0
+            else:
+                s.gate_run += 1.0
+                s.radar_gated = 1.0
+        if s.radar_gated != 0.0:
+            radar_ok = False
+    if not radar_ok:
+        gap = s.gap_kf_m
+        v_p = s.speed_p_kf_mps
+    if _plausible(a_e, -ACCEL_ABS_MAX_MPS2, ACCEL_ABS_MAX_MPS2):
+        s.accel_e_valid_mps2 = a_e
+        accel_ok = True
+    else:
+        a_e = s.accel_e_valid_mps2
+        accel_ok = False
+    speed_ok = _plausible(v_e, SPEED_MIN_MPS, SPEED_MAX_MPS)
+    carried = s.speed_e_valid_mps  # before the first reading: standing still
+    if s.started != 0.0:
+        carried = max(s.speed_e_valid_mps + s.accel_e_valid_mps2 * dt, 0.0)
+        tol = SPEED_JUMP_MPS + SPEED_JUMP_GROWTH_MPS * s.own_fault_s
+        if speed_ok and abs(v_e - carried) > tol:
+            speed_ok = False
+    if not speed_ok:
+        v_e = carried
+    if speed_ok:
+        s.own_fault_s = 0.0
+    else:
+        s.own_fault_s += dt
+    s.speed_e_valid_mps = v_e
+    return gap, v_p, v_e, a_e, radar_ok, speed_ok and accel_ok
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def features_step(s, gains: np.ndarray, hist: np.ndarray, pos: int, b: int,
+                  gap: float, v_p: float, v_e: float, a_e: float, v2v: float,
+                  radar_new: bool, radar_ok: bool, v2v_fresh: bool, d: float, dt: float,
+                  xt: np.ndarray, xp: np.ndarray) -> None:
+    """Advance row ``b``'s Kalman filter and histories by one control step.
+
+    ``s`` is the row's state record (fields of :data:`FEATURE_FIELDS`), ``gains`` its filter
+    gains (normal then fast radar rate, row-major 3x2 each), ``hist`` the (HISTORY_STEPS, B)
+    ring of filtered accelerations at position ``pos``. The inputs must already be sanitized.
+    While the radar gives no valid reading (``radar_ok`` false) the filter dead-reckons, and a
+    fresh message reporting harder braking than it assumes (down to the road's limit ``d``)
+    is taken into the prediction: with the radar blind, P's braking is known only from there.
+    Writes the trusted features into ``xt`` and the paper's into ``xp``.
+    """
+    if not radar_ok and v2v_fresh and s.started != 0.0 and v2v < s.accel_p_kf_mps2:
+        s.accel_p_kf_mps2 = max(v2v, -d)
+    if s.started == 0.0:
+        s.gap_kf_m = gap
+        s.speed_p_kf_mps = v_p
+        s.accel_p_kf_mps2 = 0.0
+        s.v2v_prev_mps2 = v2v
+        s.speed_p_prev_mps = v_p
+        s.speed_e_prev_mps = v_e
+        s.gap_prev_m = gap
+        s.started = 1.0
+    else:
+        s.gap_kf_m += (s.speed_p_kf_mps - v_e) * dt + 0.5 * s.accel_p_kf_mps2 * dt * dt
+        s.speed_p_kf_mps += s.accel_p_kf_mps2 * dt
+    if radar_new:
+        o = 6 if s.fast > 0.5 else 0
+        ig = gap - s.gap_kf_m
+        iv = v_p - s.speed_p_kf_mps
+        s.gap_kf_m += gains[o + 0] * ig + gains[o + 1] * iv
+        s.speed_p_kf_mps += gains[o + 2] * ig + gains[o + 3] * iv
+        s.accel_p_kf_mps2 += gains[o + 4] * ig + gains[o + 5] * iv
+    hist[pos, b] = s.accel_p_kf_mps2
+    xt[0] = s.gap_kf_m
+    xt[1] = s.speed_p_kf_mps
+    xt[2] = s.accel_p_kf_mps2
+    xt[3] = hist[(pos - 10) % HISTORY_STEPS, b]
+    xt[4] = hist[(pos - 20) % HISTORY_STEPS, b]
+    xt[5] = v_e
+    xt[6] = a_e
+    xt[7] = s.speed_p_kf_mps - v_e
+    xp[0] = s.v2v_prev_mps2
+    xp[1] = s.speed_p_prev_mps
+    xp[2] = s.speed_e_prev_mps
+    xp[3] = s.gap_prev_m
+    s.v2v_prev_mps2 = v2v
+    s.speed_p_prev_mps = v_p
+    s.speed_e_prev_mps = v_e
+    s.gap_prev_m = gap
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _replay(S: np.ndarray, G: np.ndarray, gap: np.ndarray, v_p: np.ndarray, v_e: np.ndarray,
+            a_e: np.ndarray, v2v: np.ndarray, radar_new: np.ndarray, fast: np.ndarray,
+            no_comm: np.ndarray, radar_fault: np.ndarray, d_max: np.ndarray, dt: float,
+            paper: np.ndarray, trusted: np.ndarray) -> None:
+    n_steps, batch = gap.shape
+    hist = np.zeros((HISTORY_STEPS, batch))
+    xt = np.empty(N_TRUSTED)
+    xp = np.empty(N_PAPER)
+    for t in range(n_steps):
+        pos = (t + 1) % HISTORY_STEPS
+        for b in range(batch):
+            s = S[b]
+            s.fast = fast[t, b]
+            g, vp, ve, ae, radar_ok, _own_ok = sanitize_sensors(
+                s, gap[t, b], v_p[t, b], v_e[t, b], a_e[t, b], radar_new[t, b], dt)
+            radar_ok = radar_ok and not radar_fault[t, b]
+            v = v2v[t, b] if np.isfinite(v2v[t, b]) else 0.0
+            features_step(s, G[b], hist, pos, b, g, vp, ve, ae, v,
+                          radar_new[t, b] and radar_ok, radar_ok, not no_comm[t, b],
+                          d_max[b], dt, xt, xp)
+            trusted[t, b, :] = xt
+            paper[t, b, :] = xp
+
+
+def replay_features(gains: np.ndarray, dt_s: float, gap_m: np.ndarray,
+                    speed_p_mps: np.ndarray, speed_e_mps: np.ndarray, accel_e_mps2: np.ndarray,
+                    v2v_accel_mps2: np.ndarray, radar_new: np.ndarray,
+                    fast: np.ndarray | None = None, no_comm: np.ndarray | None = None,
+                    radar_fault: np.ndarray | None = None,
+                    d_max_mps2: np.ndarray | float = 8.0) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's and the trusted features of recorded drives, as the vehicle computed them.
+
+    Inputs are (n_steps, B) arrays in time order (B drives side by side); ``gains`` is
+    (B, 12) (see :func:`raccon.onboard.filters.filter_gains`); ``fast`` marks the steps whose
+    radar filter ran at F_max (the step after a mitigation step on board); ``no_comm`` the
+    steps without a fresh message and ``radar_fault`` those whose radar reading the vehicle
+    refused (the filter then dead-reckoned on the messages; ``d_max_mps2`` is each drive's
+    road limit, (B,)). Returns ``(paper (n_steps, B, 4), trusted (n_steps, B, 8))``.
+    """
+    shape = np.shape(gap_m)
+    gap, vp, ve, ae, v2v = (np.ascontiguousarray(np.broadcast_to(np.asarray(x, np.float64),
+                                                                 shape))
+                            for x in (gap_m, speed_p_mps, speed_e_mps, accel_e_mps2,
+                                      v2v_accel_mps2))
+    radar = np.ascontiguousarray(np.broadcast_to(np.asarray(radar_new, bool), shape))
+    fast_ = (np.zeros(shape) if fast is None
+             else np.ascontiguousarray(np.broadcast_to(np.asarray(fast, np.float64), shape)))
+    flags = [np.zeros(shape, bool) if f is None
+             else np.ascontiguousarray(np.broadcast_to(np.asarray(f, bool), shape))
+             for f in (no_comm, radar_fault)]
+    n_steps, batch = shape
+    d = np.ascontiguousarray(np.broadcast_to(np.asarray(d_max_mps2, np.float64), (batch,)))
+    state = np.zeros(batch, FEATURE_DTYPE)
+    paper = np.empty((n_steps, batch, N_PAPER))
+    trusted = np.empty((n_steps, batch, N_TRUSTED))
+    _replay(state, np.ascontiguousarray(gains, np.float64), gap, vp, ve, ae, v2v, radar, fast_,
+            flags[0], flags[1], d, dt_s, paper, trusted)
+    return paper, trusted

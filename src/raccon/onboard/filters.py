@@ -9,13 +9,11 @@ State ``x = [gap_m, speed_p_mps, accel_p_mps2]``; the gap evolves with the ego's
 (trusted) speed, ``gap' = v_P - v_E``; the acceleration is driven by white jerk. The radar
 measures gap and preceding speed every ``radar_period`` steps. Because the sampling pattern is
 periodic, the filter runs with its steady-state gains (one for F_normal, one for F_max),
-computed once from the noise levels: a handful of multiply-adds a step, vectorised over the
-batch, cheap enough for the on-board budget.
+computed once from the noise levels (:func:`filter_gains`); the filter itself is a handful
+of multiply-adds a step inside the feature kernel (:mod:`raccon.onboard.features`).
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import solve_discrete_are
@@ -58,54 +56,21 @@ def steady_state_gain(dt: float, period_steps: int, gap_noise_m: float, speed_no
     return gain
 
 
-@dataclass
-class RadarKalman:
-    """Batch steady-state Kalman filter; learned/derived state ends in ``_``.
-
-    ``gain_normal``/``gain_fast`` have shape (B, 3, 2): one gain per row, since the noise level
-    depends on the row's environment.
-    """
-
-    dt_s: float
-    gain_normal: np.ndarray
-    gain_fast: np.ndarray
-
-    def reset(self, gap_m: np.ndarray, speed_p_mps: np.ndarray) -> None:
-        self.x_ = np.stack([gap_m, speed_p_mps, np.zeros_like(gap_m)], axis=1).astype(float)
-
-    def predict(self, speed_e_mps: np.ndarray) -> None:
-        """Propagate one control step with the ego's own speed."""
-        x = self.x_
-        dt = self.dt_s
-        x[:, 0] += (x[:, 1] - speed_e_mps) * dt + 0.5 * x[:, 2] * dt * dt
-        x[:, 1] += x[:, 2] * dt
-
-    def update(self, gap_m: np.ndarray, speed_p_mps: np.ndarray, radar_new: np.ndarray,
-               fast: np.ndarray) -> None:
-        """Correct the rows with a new radar sample (``radar_new``) using their gain."""
-        rows = np.flatnonzero(radar_new)
-        if rows.size == 0:
-            return
-        x = self.x_
-        innov_g = gap_m[rows] - x[rows, 0]
-        innov_v = speed_p_mps[rows] - x[rows, 1]
-        K = np.where(fast[rows, None, None] > 0.5, self.gain_fast[rows], self.gain_normal[rows])
-        x[rows] += K[:, :, 0] * innov_g[:, None] + K[:, :, 1] * innov_v[:, None]
-
-
-def make_filter(dt_s: float, radar_steps: int, radar_max_steps: int,
-                gap_noise_m: np.ndarray, speed_noise_mps: np.ndarray,
-                jerk_psd: float = 2.0) -> RadarKalman:
-    """A filter for a batch whose rows have the given radar noise levels."""
-    gap_noise_m = np.asarray(gap_noise_m, float)
-    speed_noise_mps = np.asarray(speed_noise_mps, float)
-    cache: dict[tuple[float, float], tuple[np.ndarray, np.ndarray]] = {}
-    gn = np.empty((gap_noise_m.size, 3, 2))
-    gf = np.empty_like(gn)
+def filter_gains(dt_s: float, radar_hz: float, radar_max_hz: float, gap_noise_m: np.ndarray,
+                 speed_noise_mps: np.ndarray, jerk_psd: float) -> np.ndarray:
+    """Steady-state gains for rows with the given radar noise levels: (B, 12), the 3x2 gain at
+    the radar's normal rate then at F_max, each row-major (what the feature kernel reads)."""
+    normal = max(1, round(1.0 / (radar_hz * dt_s)))
+    fast = max(1, round(1.0 / (radar_max_hz * dt_s)))
+    gap_noise_m = np.atleast_1d(np.asarray(gap_noise_m, float))
+    speed_noise_mps = np.atleast_1d(np.asarray(speed_noise_mps, float))
+    cache: dict[tuple[float, float], np.ndarray] = {}
+    out = np.empty((gap_noise_m.size, 12))
     for i, (g, v) in enumerate(zip(gap_noise_m, speed_noise_mps, strict=True)):
         key = (float(g), float(v))
         if key not in cache:
-            cache[key] = (steady_state_gain(dt_s, radar_steps, g, v, jerk_psd),
-                          steady_state_gain(dt_s, radar_max_steps, g, v, jerk_psd))
-        gn[i], gf[i] = cache[key]
-    return RadarKalman(dt_s, gn, gf)
+            cache[key] = np.concatenate([
+                steady_state_gain(dt_s, normal, g, v, jerk_psd).ravel(),
+                steady_state_gain(dt_s, fast, g, v, jerk_psd).ravel()])
+        out[i] = cache[key]
+    return out

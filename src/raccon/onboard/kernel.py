@@ -1,32 +1,49 @@
-"""The compiled on-board step: the same algorithm as :mod:`raccon.onboard.runtime`'s numpy
-reference, in one numba function over the batch, so that one vehicle's step fits the
-control period with a wide margin (numpy's per-call overhead on batch-1 arrays costs more
-than the arithmetic).
+"""The on-board step (Algorithm 1), compiled: the components' kernels, composed once.
 
-Everything is packed into a few arrays to keep the call cheap: the per-row state ``S``
-(columns ``S_*``), the filter gains ``G`` (normal then fast, row-major 3x2 each), the acceleration
-history ``H``, two flat parameter vectors for the single-hidden-layer networks (see
-:func:`pack_mlp`), a configuration vector ``C`` (``C_*``), and the outputs ``OUT``
-(``OUT_*``). Tests check that it decides exactly like the numpy reference.
+Per row and control step: the sensors are checked (:func:`~raccon.onboard.features.
+sanitize_sensors`), the feature kernel advances the radar filter
+(:func:`~raccon.onboard.features.features_step`), COMP computes ``a_E^C`` on the received
+message (:func:`raccon.world.control.comp_law`), the Predictor's network gives ``a_E^pred``
+(:func:`~raccon.onboard.mlp.mlp_forward`), the Comparator flags
+(:func:`~raccon.onboard.comparator.comparator_step`), the Mitigator's mode logic and candidates
+decide (:mod:`raccon.onboard.mitigator`), and the Plausibility Checker chooses and guards
+(:mod:`raccon.onboard.plausibility`).
+
+State has names: one record per row (:data:`STATE_DTYPE`), one configuration record
+(:data:`CONFIG_DTYPE`) and one output record per row (:data:`OUT_DTYPE`), so a reader sees
+``s.gap_kf_m``, not ``S[b, 0]``. :func:`onboard_step` runs the whole step with the Predictor
+and Response Estimator compiled in; :func:`features_kernel` and :func:`decide_kernel` are the
+same step cut in two, for a Predictor the compiler cannot run (an experiment's own model),
+which is then called from Python in between.
 """
 
 from __future__ import annotations
 
-import math
-
 import numba as nb
 import numpy as np
 
-from raccon.onboard.mlp import MLP
-from raccon.world.control import (
-    A_MAX_MPS2,
-    G_MIN_M,
-    K_A,
-    T_GAP_ACC_S,
-    T_GAP_CACC_S,
-    cacc_gap_control,
-    g_safe_m,
+from raccon.onboard.comparator import comparator_step
+from raccon.onboard.features import (
+    ACCEL_ABS_MAX_MPS2,
+    FEATURE_FIELDS,
+    HISTORY_STEPS,
+    N_PAPER,
+    N_TRUSTED,
+    features_step,
+    sanitize_sensors,
 )
+from raccon.onboard.mitigator import (
+    CHOICE_ACC,
+    CHOICE_CACC,
+    limit_estimate,
+    literal_acc,
+    mode_step,
+    smooth_acc,
+    trusted_accel_p,
+)
+from raccon.onboard.mlp import mlp_forward
+from raccon.onboard.plausibility import choose, stopping_guard
+from raccon.world.control import T_GAP_CACC_S, comp_law
 from raccon.world.layout import (
     O_AE,
     O_D_MAX,
@@ -39,261 +56,182 @@ from raccon.world.layout import (
     O_VP,
 )
 
-# per-row state S[b, :]
-S_G, S_V, S_A = 0, 1, 2  # Kalman state
-S_P0, S_P1, S_P2, S_P3 = 3, 4, 5, 6  # previous COMP inputs (paper features)
-S_RUN = 7
-S_MODE = 8
-S_SINCE = 9
-S_CLEAN = 10
-S_ENTRIES = 11
-S_RAMP = 12
-S_PREV_CMD = 13
-S_FAST = 14
-S_THR = 15
-S_STARTED = 16
-S_ANOM_STEPS = 17
-S_MIT_STEPS = 18
-N_S = 19
-# configuration C[:]
-C_DT, C_PERSIST, C_HOLD, C_CLEAN, C_RAMP, C_JERK, C_HORIZON = 0, 1, 2, 3, 4, 5, 6
-C_PRED_TRUSTED, C_PRED_V2V, C_EST_V2V, C_DEGRADE = 7, 8, 9, 10
-C_HIST_POS = 11  # mutable: position in the history ring
-C_REACTION = 12  # the stopping guard's reaction time (s)
-N_C = 13
-# outputs OUT[b, :]
-OUT_CMD, OUT_FLAG, OUT_NO_COMM, OUT_MODE, OUT_CHOICE, OUT_PRED, OUT_AC = 0, 1, 2, 3, 4, 5, 6
-N_OUT = 7
-N_TRUSTED = 8
-N_PAPER = 4
-HIST = 21
+#: one record per row: the feature pipeline's, the Comparator's and the Mitigator's state,
+#: the step's sanitized inputs (``in_*``: what the step used; the split step reads them, the
+#: Data Collector logs them), and counters
+STATE_DTYPE = np.dtype([
+    *FEATURE_FIELDS,
+    ("threshold", "f8"), ("run", "f8"),  # Comparator
+    ("mode", "f8"), ("since_alarm_s", "f8"), ("clean", "f8"), ("entries", "f8"),  # Mitigator
+    ("ramp", "f8"), ("prev_cmd", "f8"), ("radar_fault_s", "f8"), ("d_valid_mps2", "f8"),
+    ("in_gap_m", "f8"), ("in_speed_p_mps", "f8"), ("in_speed_e_mps", "f8"),
+    ("in_accel_e_mps2", "f8"), ("in_v2v_mps2", "f8"), ("in_d_mps2", "f8"),
+    ("in_radar_new", "f8"), ("in_no_comm", "f8"), ("in_fault", "f8"),
+    ("anomaly_steps", "f8"), ("mitigation_steps", "f8"), ("sensor_fault_steps", "f8"),
+], align=True)
+
+#: the runtime's settings, one record
+CONFIG_DTYPE = np.dtype([
+    ("dt_s", "f8"), ("persistence", "f8"), ("hold_s", "f8"), ("clean_messages", "f8"),
+    ("ramp_s", "f8"), ("max_jerk_mps3", "f8"), ("horizon_s", "f8"), ("min_thw_s", "f8"),
+    ("reaction_s", "f8"), ("sensor_fault_s", "f8"), ("sensor_fault_decel_mps2", "f8"),
+    ("pred_trusted", "f8"), ("pred_v2v", "f8"), ("est_v2v", "f8"), ("degrade", "f8"),
+    ("hist_pos", "i8"),
+], align=True)
+
+#: one record per row: what the step decided
+OUT_DTYPE = np.dtype([
+    ("cmd_mps2", "f8"), ("flag", "f8"), ("no_comm", "f8"), ("mode", "f8"), ("choice", "f8"),
+    ("pred_mps2", "f8"), ("comp_mps2", "f8"), ("sensor_fault", "f8"),
+], align=True)
+
+#: the road limit assumed until a valid one is observed (m/s^2)
+D_FALLBACK_MPS2 = 4.0
+_EMPTY = np.zeros(0)
 
 
-def pack_mlp(m: MLP) -> np.ndarray:
-    """[n_in, n_hidden, act, x_mean, x_std, W1 (in x h), b1, W2 (h), b2, y_mean, y_std]."""
-    if len(m.weights) != 2:
-        raise ValueError("the compiled runtime takes single-hidden-layer networks")
-    w1, w2 = m.weights
-    n_in, n_h = w1.shape
-    act = 0.0 if m.activation == "tanh" else 1.0
-    return np.concatenate([[n_in, n_h, act], m.x_mean, m.x_std, w1.ravel(), m.biases[0],
-                           w2[:, 0], m.biases[1], [m.y_mean, m.y_std]]).astype(np.float64)
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def _sense(obs: np.ndarray, b: int, s, c, G: np.ndarray, H: np.ndarray,
+           pos: int, xt: np.ndarray, xp: np.ndarray) -> None:
+    """Inputs checked, features advanced; the sanitized inputs left in ``s.in_*``."""
+    v2v = obs[b, O_V2V_A]
+    # a payload no vehicle can produce is no message: like a non-finite one, it raises no_comm
+    bad_v2v = not (np.isfinite(v2v) and abs(v2v) <= ACCEL_ABS_MAX_MPS2)
+    if bad_v2v:
+        v2v = 0.0
+    d = obs[b, O_D_MAX]
+    if np.isfinite(d) and 0.5 <= d <= 15.0:
+        s.d_valid_mps2 = d
+    elif s.d_valid_mps2 > 0.0:
+        d = s.d_valid_mps2
+    else:
+        d = D_FALLBACK_MPS2
+    radar_new = obs[b, O_RADAR_NEW] > 0.5
+    gap, v_p, v_e, a_e, radar_ok, own_ok = sanitize_sensors(
+        s, obs[b, O_GAP], obs[b, O_VP], obs[b, O_VE], obs[b, O_AE], radar_new, c.dt_s)
+    radar_new = radar_new and radar_ok
+    no_comm = obs[b, O_NO_COMM] > 0.5 or bad_v2v
+    s.radar_fault_s = 0.0 if radar_ok else s.radar_fault_s + c.dt_s
+    features_step(s, G[b], H, pos, b, gap, v_p, v_e, a_e, v2v, radar_new, radar_ok,
+                  not no_comm, d, c.dt_s, xt, xp)
+    s.in_gap_m = gap
+    s.in_speed_p_mps = v_p
+    s.in_speed_e_mps = v_e
+    s.in_accel_e_mps2 = a_e
+    s.in_radar_new = 1.0 if radar_new else 0.0
+    s.in_v2v_mps2 = v2v
+    s.in_d_mps2 = d
+    s.in_no_comm = 1.0 if no_comm else 0.0
+    s.in_fault = 0.0 if (radar_ok and own_ok) else 1.0
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
+            em: np.ndarray, est_given: float, have_est: bool) -> None:
+    """Comparator, Mitigator and Plausibility Checker for row ``b``; writes ``o``."""
+    gap = s.in_gap_m
+    v_p = s.in_speed_p_mps
+    v_e = s.in_speed_e_mps
+    v2v = s.in_v2v_mps2
+    d = s.in_d_mps2
+    no_comm = s.in_no_comm > 0.5
+    fault = s.in_fault > 0.5
+    a_c = comp_law(v2v, v_p, v_e, gap, d, d, T_GAP_CACC_S, 0.0)
+    if c.pred_v2v != 0.0:
+        pred = comp_law(pred, v_p, v_e, gap, d, d, T_GAP_CACC_S, 0.0)
+    flag = comparator_step(s, a_c, pred, c.persistence) and not no_comm
+    alarm = flag or no_comm or fault
+    mit = mode_step(s, alarm, obs[b, O_MSG_NEW] > 0.5, c.dt_s, c.hold_s, c.clean_messages)
+    cmd = a_c
+    choice = CHOICE_CACC
+    if c.degrade != 0.0:
+        if mit:
+            cmd = literal_acc(v_p, v_e, gap, d)
+            choice = CHOICE_ACC
+    else:
+        step = c.dt_s / c.ramp_s
+        s.ramp = min(1.0, s.ramp + step) if mit else max(0.0, s.ramp - step)
+        if mit:
+            g_kf = s.gap_kf_m
+            vp_kf = s.speed_p_kf_mps
+            a_p = trusted_accel_p(s.accel_p_kf_mps2, v2v, not no_comm, d)
+            c0 = comp_law(a_p, vp_kf, v_e, g_kf, d, d, T_GAP_CACC_S, 0.0)
+            est = est_given if have_est else mlp_forward(em, xt)
+            if c.est_v2v != 0.0:
+                est = comp_law(est, vp_kf, v_e, g_kf, d, d, T_GAP_CACC_S, 0.0)
+            c1 = limit_estimate(est, d)
+            c2 = smooth_acc(vp_kf, v_e, g_kf, d, s.ramp)
+            chosen, col = choose(c0, c1, c2, g_kf, v_e, vp_kf, d, c.horizon_s, c.min_thw_s)
+            cmd = min(chosen, s.prev_cmd + c.max_jerk_mps3 * c.dt_s)
+            choice = col + 1
+        cmd = stopping_guard(cmd, min(gap, s.gap_kf_m), v_e, min(v_p, s.speed_p_kf_mps), d,
+                             c.reaction_s)
+    if s.radar_fault_s >= c.sensor_fault_s or s.own_fault_s >= c.sensor_fault_s:
+        cmd = min(cmd, -min(c.sensor_fault_decel_mps2, d))
+    if not np.isfinite(cmd):
+        cmd = -d
+    s.fast = 1.0 if mit else 0.0
+    s.prev_cmd = cmd
+    if flag:
+        s.anomaly_steps += 1.0
+    if mit:
+        s.mitigation_steps += 1.0
+    if fault:
+        s.sensor_fault_steps += 1.0
+    o.cmd_mps2 = cmd
+    o.flag = 1.0 if flag else 0.0
+    o.no_comm = 1.0 if no_comm else 0.0
+    o.mode = s.mode
+    o.choice = choice
+    o.pred_mps2 = pred
+    o.comp_mps2 = a_c
+    o.sensor_fault = 1.0 if fault else 0.0
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def _next_pos(c) -> int:
+    pos = (c.hist_pos + 1) % HISTORY_STEPS
+    c.hist_pos = pos
+    return pos
 
 
 @nb.njit(cache=True, error_model="numpy")
-def _mlp(p: np.ndarray, x: np.ndarray) -> float:
-    n_in = int(p[0])
-    n_h = int(p[1])
-    relu = p[2] != 0.0
-    o_xm = 3
-    o_xs = o_xm + n_in
-    o_w1 = o_xs + n_in
-    o_b1 = o_w1 + n_in * n_h
-    o_w2 = o_b1 + n_h
-    o_b2 = o_w2 + n_h
-    y = p[o_b2]
-    for j in range(n_h):
-        h = p[o_b1 + j]
-        for i in range(n_in):
-            h += (x[i] - p[o_xm + i]) / p[o_xs + i] * p[o_w1 + i * n_h + j]
-        h = max(h, 0.0) if relu else math.tanh(h)
-        y += h * p[o_w2 + j]
-    return y * p[o_b2 + 2] + p[o_b2 + 1]
+def onboard_step(obs: np.ndarray, S: np.ndarray, C: np.ndarray, G: np.ndarray, H: np.ndarray,
+                 pm: np.ndarray, em: np.ndarray, OUT: np.ndarray) -> None:
+    """One control step for every row, with both networks compiled in.
 
-
-@nb.njit(cache=True, error_model="numpy")
-def _law(a_p: float, v_p: float, v_e: float, gap: float, d: float, t_gap: float,
-         acc_term: float) -> float:
-    """COMP's gap-control law with time gap ``t_gap`` plus ``acc_term``, with collision
-    avoidance and limits (CACC: ``t_gap = T_gap^C``, ``acc_term = 0``)."""
-    if gap <= g_safe_m(v_e, v_p, d, d):
-        return -d
-    a = acc_term + cacc_gap_control(a_p, v_p, v_e, gap, t_gap)
-    return min(max(a, -d), A_MAX_MPS2)
-
-
-@nb.njit(cache=True, error_model="numpy")
-def _worst_thw(a_e: float, gap: float, v_e: float, v_p: float, d_p: float, h: float) -> float:
-    t_p = min(h, v_p / max(d_p, 1e-6))
-    dist_p = v_p * t_p - 0.5 * d_p * t_p * t_p
-    t_e = h if a_e >= 0.0 else min(h, v_e / max(-a_e, 1e-6))
-    dist_e = v_e * t_e + 0.5 * a_e * t_e * t_e
-    v_h = max(v_e + a_e * t_e, 0.0)
-    gap_h = gap + dist_p - dist_e
-    if gap_h >= 0.0:
-        return gap_h / max(v_h, 1.0)
-    return gap_h / max(v_e, 1.0)
-
-
-@nb.njit(cache=True, error_model="numpy")
-def _stop_margin(a_e: float, gap: float, v_e: float, v_p: float, d: float, t: float) -> float:
-    t_e = t if a_e >= 0.0 else min(t, v_e / max(-a_e, 1e-6))
-    dist = v_e * t_e + 0.5 * a_e * t_e * t_e
-    v1 = max(v_e + a_e * t_e, 0.0)
-    return gap + v_p * v_p / (2.0 * d) - dist - v1 * v1 / (2.0 * d) - G_MIN_M
-
-
-@nb.njit(cache=True, error_model="numpy")
-def _guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, t: float) -> float:
-    """The stopping guard of the numpy reference (same bisection)."""
-    if _stop_margin(cmd, gap, v_e, v_p, d, t) >= 0.0:
-        return cmd
-    lo = -d
-    hi = cmd
-    for _ in range(12):
-        mid = 0.5 * (lo + hi)
-        if _stop_margin(mid, gap, v_e, v_p, d, t) >= 0.0:
-            lo = mid
-        else:
-            hi = mid
-    return lo
-
-
-@nb.njit(cache=True, error_model="numpy")
-def onboard_step(obs: np.ndarray, S: np.ndarray, G: np.ndarray, H: np.ndarray,
-                 pm: np.ndarray, em: np.ndarray, C: np.ndarray, OUT: np.ndarray) -> None:
-    """One control step for every row (see the numpy reference for the algorithm)."""
-    dt = C[C_DT]
-    pos = (int(C[C_HIST_POS]) + 1) % HIST
-    C[C_HIST_POS] = pos
+    ``obs`` (B, N_O) observations; ``S`` (B,) state records; ``C`` (1,) configuration; ``G``
+    (B, 12) filter gains; ``H`` (HISTORY_STEPS, B) filtered-acceleration ring; ``pm``/``em``
+    the packed Predictor and Response Estimator; ``OUT`` (B,) output records.
+    """
+    c = C[0]
+    pos = _next_pos(c)
     xt = np.empty(N_TRUSTED)
     xp = np.empty(N_PAPER)
     for b in range(obs.shape[0]):
-        gap = obs[b, O_GAP]
-        v_p = obs[b, O_VP]
-        v_e = obs[b, O_VE]
-        a_e = obs[b, O_AE]
-        d = obs[b, O_D_MAX]
-        v2v = obs[b, O_V2V_A]
-        bad_v2v = not np.isfinite(v2v)
-        if bad_v2v:
-            v2v = 0.0
-        sane = np.isfinite(gap) and np.isfinite(v_p) and np.isfinite(v_e)
-        if not sane:
-            gap = 0.0
-            v_p = 0.0
-            v_e = 0.0
-        if not np.isfinite(a_e):
-            a_e = 0.0
-        no_comm = obs[b, O_NO_COMM] > 0.5 or bad_v2v
-        radar_new = obs[b, O_RADAR_NEW] > 0.5 and sane
-        # ---- features: Kalman filter and histories
-        if S[b, S_STARTED] == 0.0:
-            S[b, S_G] = gap
-            S[b, S_V] = v_p
-            S[b, S_A] = 0.0
-            S[b, S_P0] = v2v
-            S[b, S_P1] = v_p
-            S[b, S_P2] = v_e
-            S[b, S_P3] = gap
-            S[b, S_STARTED] = 1.0
-        else:
-            S[b, S_G] += (S[b, S_V] - v_e) * dt + 0.5 * S[b, S_A] * dt * dt
-            S[b, S_V] += S[b, S_A] * dt
-        if radar_new:
-            o = 6 if S[b, S_FAST] > 0.5 else 0
-            ig = gap - S[b, S_G]
-            iv = v_p - S[b, S_V]
-            S[b, S_G] += G[b, o + 0] * ig + G[b, o + 1] * iv
-            S[b, S_V] += G[b, o + 2] * ig + G[b, o + 3] * iv
-            S[b, S_A] += G[b, o + 4] * ig + G[b, o + 5] * iv
-        H[pos, b] = S[b, S_A]
-        xt[0] = S[b, S_G]
-        xt[1] = S[b, S_V]
-        xt[2] = S[b, S_A]
-        xt[3] = H[(pos - 10) % HIST, b]
-        xt[4] = H[(pos - 20) % HIST, b]
-        xt[5] = v_e
-        xt[6] = a_e
-        xt[7] = S[b, S_V] - v_e
-        xp[0] = S[b, S_P0]
-        xp[1] = S[b, S_P1]
-        xp[2] = S[b, S_P2]
-        xp[3] = S[b, S_P3]
-        S[b, S_P0] = v2v
-        S[b, S_P1] = v_p
-        S[b, S_P2] = v_e
-        S[b, S_P3] = gap
-        # ---- Predictor and Comparator
-        a_c = _law(v2v, v_p, v_e, gap, d, T_GAP_CACC_S, 0.0)
-        pred = _mlp(pm, xt) if C[C_PRED_TRUSTED] != 0.0 else _mlp(pm, xp)
-        if C[C_PRED_V2V] != 0.0:
-            pred = _law(pred, v_p, v_e, gap, d, T_GAP_CACC_S, 0.0)
-        if abs(a_c - pred) > S[b, S_THR]:
-            S[b, S_RUN] += 1.0
-        else:
-            S[b, S_RUN] = 0.0
-        flag = S[b, S_RUN] >= C[C_PERSIST] and not no_comm
-        alarm = flag or no_comm or not sane
-        # ---- mode tracker (enter on alarm; leave after hold and clean messages)
-        if alarm:
-            S[b, S_SINCE] = 0.0
-            S[b, S_CLEAN] = 0.0
-        else:
-            S[b, S_SINCE] += dt
-            if obs[b, O_MSG_NEW] > 0.5:
-                S[b, S_CLEAN] += 1.0
-        if alarm:
-            if S[b, S_MODE] == 0.0:
-                S[b, S_ENTRIES] += 1.0
-            S[b, S_MODE] = 1.0
-        elif (S[b, S_MODE] == 1.0 and S[b, S_SINCE] >= C[C_HOLD]
-              and S[b, S_CLEAN] >= C[C_CLEAN]):
-            S[b, S_MODE] = 0.0
-        mit = S[b, S_MODE] == 1.0
-        cmd = a_c
-        choice = 0
-        if C[C_DEGRADE] != 0.0:
-            if mit:
-                cmd = _law(0.0, v_p, v_e, gap, d, T_GAP_ACC_S, -K_A * d)
-                choice = 3
-        else:
-            step = dt / C[C_RAMP]
-            S[b, S_RAMP] = min(1.0, S[b, S_RAMP] + step) if mit else max(0.0,
-                                                                          S[b, S_RAMP] - step)
-            if mit:
-                g_kf = S[b, S_G]
-                vp_kf = S[b, S_V]
-                a_p_est = S[b, S_A]
-                if not no_comm and v2v < a_p_est:
-                    a_p_est = v2v  # trust a V2V value that reports harder braking
-                c0 = _law(a_p_est, vp_kf, v_e, g_kf, d, T_GAP_CACC_S, 0.0)
-                est = _mlp(em, xt)
-                if C[C_EST_V2V] != 0.0:
-                    est = _law(est, vp_kf, v_e, g_kf, d, T_GAP_CACC_S, 0.0)
-                c1 = min(max(est, -d), 2.5)
-                s = S[b, S_RAMP]
-                c2 = _law(0.0, vp_kf, v_e, g_kf, d,
-                          T_GAP_CACC_S + (T_GAP_ACC_S - T_GAP_CACC_S) * s, -s * K_A * d)
-                h = C[C_HORIZON]
-                w0 = _worst_thw(c0, g_kf, v_e, vp_kf, d, h)
-                w1 = _worst_thw(c1, g_kf, v_e, vp_kf, d, h)
-                w2 = _worst_thw(c2, g_kf, v_e, vp_kf, d, h)
-                if w0 >= T_GAP_CACC_S:
-                    chosen, col = c0, 0
-                elif w1 >= T_GAP_CACC_S:
-                    chosen, col = c1, 1
-                elif w2 >= T_GAP_CACC_S:
-                    chosen, col = c2, 2
-                else:
-                    chosen, col = -d, 3  # nothing is safe: brake at the maximum
-                cmd = min(chosen, S[b, S_PREV_CMD] + C[C_JERK] * dt)
-                choice = col + 1
-        if C[C_DEGRADE] == 0.0:
-            cmd = _guard(cmd, min(gap, S[b, S_G]), v_e, min(v_p, S[b, S_V]), d,
-                         C[C_REACTION])
-        if not np.isfinite(cmd):
-            cmd = -d
-        S[b, S_FAST] = 1.0 if mit else 0.0
-        S[b, S_PREV_CMD] = cmd
-        if flag:
-            S[b, S_ANOM_STEPS] += 1.0
-        if mit:
-            S[b, S_MIT_STEPS] += 1.0
-        OUT[b, OUT_CMD] = cmd
-        OUT[b, OUT_FLAG] = 1.0 if flag else 0.0
-        OUT[b, OUT_NO_COMM] = 1.0 if no_comm else 0.0
-        OUT[b, OUT_MODE] = S[b, S_MODE]
-        OUT[b, OUT_CHOICE] = choice
-        OUT[b, OUT_PRED] = pred
-        OUT[b, OUT_AC] = a_c
+        s = S[b]
+        _sense(obs, b, s, c, G, H, pos, xt, xp)
+        pred = mlp_forward(pm, xt) if c.pred_trusted != 0.0 else mlp_forward(pm, xp)
+        _decide(obs, b, s, c, OUT[b], pred, xt, em, 0.0, False)
+
+
+@nb.njit(cache=True, error_model="numpy")
+def features_kernel(obs: np.ndarray, S: np.ndarray, C: np.ndarray, G: np.ndarray,
+                    H: np.ndarray, XT: np.ndarray, XP: np.ndarray) -> None:
+    """The first half of :func:`onboard_step`: features of every row into ``XT``/``XP``."""
+    c = C[0]
+    pos = _next_pos(c)
+    for b in range(obs.shape[0]):
+        _sense(obs, b, S[b], c, G, H, pos, XT[b], XP[b])
+
+
+@nb.njit(cache=True, error_model="numpy")
+def decide_kernel(obs: np.ndarray, S: np.ndarray, C: np.ndarray, XT: np.ndarray,
+                  pred: np.ndarray, est: np.ndarray, em: np.ndarray, OUT: np.ndarray) -> None:
+    """The second half: ``pred`` (B,) from the Predictor; ``est`` (B,) from the Response
+    Estimator, or empty to run the packed ``em``."""
+    c = C[0]
+    have_est = est.shape[0] == obs.shape[0]
+    for b in range(obs.shape[0]):
+        e = est[b] if have_est else 0.0
+        _decide(obs, b, S[b], c, OUT[b], pred[b], XT[b], em, e, have_est)

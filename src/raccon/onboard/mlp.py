@@ -1,9 +1,16 @@
-"""Feed-forward network inference in plain numpy (the on-board runtime never imports torch)."""
+"""Feed-forward network inference in numpy and numba (the on-board runtime never imports torch).
+
+:class:`MLP` holds exported weights; :meth:`MLP.predict` evaluates a batch in numpy, and
+:func:`mlp_forward` one input vector inside a compiled kernel, from the flat parameter
+vector of :meth:`MLP.pack` (single-hidden-layer networks, the on-board budget's size).
+"""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 ACTIVATIONS = ("tanh", "relu")
@@ -54,6 +61,22 @@ class MLP:
                 h = np.tanh(h) if self.activation == "tanh" else np.maximum(h, 0.0)
         return h[:, 0] * self.y_std + self.y_mean
 
+    @property
+    def compilable(self) -> bool:
+        """Whether :func:`mlp_forward` can run it (one hidden layer)."""
+        return len(self.weights) == 2
+
+    def pack(self) -> np.ndarray:
+        """[n_in, n_hidden, act, x_mean, x_std, W1 (in x h), b1, W2 (h), b2, y_mean, y_std]."""
+        if not self.compilable:
+            raise ValueError("the compiled runtime takes single-hidden-layer networks")
+        w1, w2 = self.weights
+        n_in, n_h = w1.shape
+        act = 0.0 if self.activation == "tanh" else 1.0
+        return np.concatenate([[n_in, n_h, act], self.x_mean, self.x_std, w1.ravel(),
+                               self.biases[0], w2[:, 0], self.biases[1],
+                               [self.y_mean, self.y_std]]).astype(np.float64)
+
     def to_arrays(self, prefix: str) -> dict[str, np.ndarray]:
         out = {f"{prefix}.x_mean": self.x_mean, f"{prefix}.x_std": self.x_std,
                f"{prefix}.y": np.array([self.y_mean, self.y_std])}
@@ -76,3 +99,25 @@ class MLP:
         return cls(tuple(ws), tuple(bs), np.asarray(arrays[f"{prefix}.x_mean"], float),
                    np.asarray(arrays[f"{prefix}.x_std"], float), float(y[0]), float(y[1]),
                    activation)
+
+
+@nb.njit(cache=True, error_model="numpy")
+def mlp_forward(p: np.ndarray, x: np.ndarray) -> float:
+    """The network packed in ``p`` (:meth:`MLP.pack`) on one input vector ``x``."""
+    n_in = int(p[0])
+    n_h = int(p[1])
+    relu = p[2] != 0.0
+    o_xm = 3
+    o_xs = o_xm + n_in
+    o_w1 = o_xs + n_in
+    o_b1 = o_w1 + n_in * n_h
+    o_w2 = o_b1 + n_h
+    o_b2 = o_w2 + n_h
+    y = p[o_b2]
+    for j in range(n_h):
+        h = p[o_b1 + j]
+        for i in range(n_in):
+            h += (x[i] - p[o_xm + i]) / p[o_xs + i] * p[o_w1 + i * n_h + j]
+        h = max(h, 0.0) if relu else math.tanh(h)
+        y += h * p[o_w2 + j]
+    return y * p[o_b2 + 2] + p[o_b2 + 1]

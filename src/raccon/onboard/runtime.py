@@ -1,253 +1,232 @@
-"""The on-board RACCON step (Algorithm 1): Predictor, Comparator, Mitigator, Data Collector.
+"""RACCON on board (Algorithm 1), composed from its components.
 
-A plain numpy step over a batch (batch size 1 on a vehicle, thousands in a campaign); it
-never imports torch. :class:`OnboardRuntime` holds the state; :meth:`OnboardRuntime.step`
-takes the observation rows of :mod:`raccon.world.layout` (``O_*``) and returns the
-acceleration command.
+:class:`OnboardRuntime` takes a Predictor, a Comparator, a Response Estimator, a
+Plausibility Checker and a Mitigator (and optionally a Data Collector) by injection, so an
+experiment swaps one by passing another; :meth:`OnboardRuntime.from_bundle` builds the
+standard composition from a model bundle. It knows only what a vehicle knows: its sensors and
+messages (the observation rows of :mod:`raccon.world.layout`), the environment class it
+drives in, and its bundle, which also gives the nominal vehicle and sensor model (actuator
+lag, radar rates and noise) the filter and the stopping guard are set up for; never the
+simulator's true parameters.
+
+:meth:`reset` allocates the batch state (batch size 1 on a vehicle, thousands in a
+campaign); :meth:`step` runs the compiled step (:mod:`raccon.onboard.kernel`) and returns the
+acceleration command. It never imports torch.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 
 from raccon.onboard import kernel as K
 from raccon.onboard.bundle import ModelBundle
 from raccon.onboard.collector import DataCollector
-from raccon.onboard.features import FeatureState
-from raccon.onboard.filters import make_filter
-from raccon.onboard.mitigator import (
-    CHOICE_ACC,
-    CHOICE_CACC,
-    CHOICE_CORRECTED,
-    MODE_MITIGATION,
-    MitigatorConfig,
-    ModeTracker,
-    acc_np,
-    cacc_np,
-    plausibility_check,
-    smooth_acc_np,
-    stopping_guard,
+from raccon.onboard.comparator import Comparator
+from raccon.onboard.features import HISTORY_STEPS, N_PAPER, N_TRUSTED
+from raccon.onboard.filters import filter_gains
+from raccon.onboard.mitigator import CHOICES, Mitigator
+from raccon.onboard.plausibility import PlausibilityChecker
+from raccon.onboard.predictor import (
+    NotFittedError,
+    Predictor,
+    PredictorLike,
+    ResponseEstimator,
+    compiled_params,
 )
 from raccon.world import layout as lay
-from raccon.world.config import WorldConfig
 from raccon.world.environments import get_environment
 
 STRATEGY_RACCON = "raccon"
 STRATEGY_DEGRADE = "degrade_acc"
 
 
-@dataclass
-class RuntimeCounters:
-    """Totals a strategy reports after a run."""
+@dataclass(frozen=True)
+class SensorModel:
+    """The nominal vehicle and sensor model the runtime is set up for (from the bundle)."""
 
-    anomaly_steps: np.ndarray
-    mitigation_steps: np.ndarray
-    entries: np.ndarray
-    choice_steps: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    dt_s: float  # control period
+    lag_s: float  # nominal actuator lag (the stopping guard's reaction time builds on it)
+    radar_hz: float
+    radar_max_hz: float
+    gap_noise_m: float  # radar gap noise before the environment's factor
+    speed_noise_mps: float
+    jerk_psd: float  # the Kalman filter's white-jerk density
+
+    @classmethod
+    def from_bundle(cls, bundle: ModelBundle) -> SensorModel:
+        w = bundle.world
+        return cls(dt_s=w.dt_s, lag_s=w.vehicle.lag_s, radar_hz=w.sensors.radar_hz,
+                   radar_max_hz=w.sensors.radar_max_hz, gap_noise_m=w.sensors.gap_noise_m,
+                   speed_noise_mps=w.sensors.speed_noise_mps, jerk_psd=bundle.kalman_jerk_psd)
 
 
 class OnboardRuntime:
-    """RACCON (or the degrade-to-ACC baseline) for a batch of ego vehicles."""
+    """RACCON (or, with ``Mitigator(degrade=True)``, degrade-to-ACC) for a batch of egos."""
 
-    def __init__(self, bundle: ModelBundle, envs: Sequence[str], world: WorldConfig,
-                 predictor: str | None = None, mode: str = STRATEGY_RACCON,
-                 cfg: MitigatorConfig | None = None, collector: DataCollector | None = None,
-                 compiled: bool = True) -> None:
-        if mode not in (STRATEGY_RACCON, STRATEGY_DEGRADE):
-            raise ValueError(f"unknown runtime mode {mode!r}")
-        self.bundle = bundle
-        self.predictor_name = predictor or str(bundle.meta["default_predictor"])
-        if self.predictor_name not in ("paper", "trusted"):
-            raise ValueError(f"unknown predictor {self.predictor_name!r}")
-        self.predictor = bundle.models[self.predictor_name]
-        self.estimator = bundle.models["response_estimator"]
-        # a model either predicts the COMP output directly, or the preceding vehicle's
-        # acceleration as its V2V messages would report it, mapped through COMP
-        self.pred_target = bundle.target(self.predictor_name)
-        self.est_target = bundle.target("response_estimator")
-        self.mode = mode
-        self.cfg = cfg or MitigatorConfig()
+    def __init__(self, predictor: PredictorLike, comparator: Comparator,
+                 estimator: PredictorLike, checker: PlausibilityChecker,
+                 mitigator: Mitigator, sensors: SensorModel,
+                 collector: DataCollector | None = None) -> None:
+        self.predictor = predictor
+        self.comparator = comparator
+        self.estimator = estimator
+        self.checker = checker
+        self.mitigator = mitigator
+        self.sensors = sensors
         self.collector = collector
+
+    @classmethod
+    def from_bundle(cls, bundle: ModelBundle, predictor: str | None = None,
+                    mode: str = STRATEGY_RACCON, mitigator: Mitigator | None = None,
+                    checker: PlausibilityChecker | None = None,
+                    collector: DataCollector | None = None) -> OnboardRuntime:
+        """The standard composition: the bundle's Predictor (``paper`` or ``trusted``; by
+        default the bundle's), its Comparator thresholds and Response Estimator."""
+        if mode not in (STRATEGY_RACCON, STRATEGY_DEGRADE):
+            raise ValueError(f"unknown runtime mode {mode!r}; expected {STRATEGY_RACCON!r} "
+                             f"or {STRATEGY_DEGRADE!r}")
+        name = predictor or bundle.default_predictor
+        if name not in ("paper", "trusted"):
+            raise ValueError(f"unknown predictor {name!r}; expected 'paper' or 'trusted'")
+        pred = Predictor.from_network(bundle.models[name], name,  # type: ignore[arg-type]
+                                      bundle.target(name))  # type: ignore[arg-type]
+        est = ResponseEstimator.from_network(bundle.models["response_estimator"], "trusted",
+                                             bundle.target("response_estimator"))  # type: ignore[arg-type]
+        comp = Comparator.from_thresholds(bundle.thresholds(name), bundle.persistence_steps)
+        mit = mitigator or Mitigator()
+        if mode == STRATEGY_DEGRADE and not mit.degrade:
+            mit = Mitigator(**{**vars(mit), "degrade": True})
+        return cls(pred, comp, est, checker or PlausibilityChecker(), mit,
+                   SensorModel.from_bundle(bundle), collector)
+
+    # ------------------------------------------------------------------ batch state
+    def reset(self, envs: Sequence[str]) -> OnboardRuntime:
+        """Allocate the state of a batch whose rows drive in the environments ``envs``."""
         B = len(envs)
-        table = bundle.thresholds(self.predictor_name)
-        missing = sorted({e for e in envs if e not in table})
-        if missing:
-            raise ValueError(f"bundle {bundle.version} has no threshold for {missing}")
-        self.threshold_ = np.array([table[e] for e in envs])
+        sen = self.sensors
         factors = np.array([get_environment(e).radar_noise_factor for e in envs])
-        sen = world.sensors
-        dt = world.dt_s
-        kf = make_filter(dt, max(1, round(1 / (sen.radar_hz * dt))),
-                         max(1, round(1 / (sen.radar_max_hz * dt))),
-                         sen.gap_noise_m * factors, sen.speed_noise_mps * factors,
-                         float(bundle.meta.get("kalman", {}).get("jerk_psd", 0.5)))
-        self.features = FeatureState(kf, B)
-        self.dt_s = dt
-        self.reaction_s = world.vehicle.lag_s + self.cfg.guard_extra_s
-        self.persistence = bundle.persistence_steps
-        self.run_ = np.zeros(B, np.int64)
-        self.tracker = ModeTracker(B, dt, self.cfg)
-        self.ramp_ = np.zeros(B)
-        self.prev_cmd_ = np.zeros(B)
-        self.fast_ = np.zeros(B)
-        self.flag_ = np.zeros(B, bool)
-        self.no_comm_ = np.zeros(B, bool)
-        self.choice_ = np.zeros(B, np.int8)
-        self.anomaly_steps_ = np.zeros(B, np.int64)
-        self.mitigation_steps_ = np.zeros(B, np.int64)
-        self.choice_steps_ = np.zeros((B, 5), np.int64)
-        self.compiled = compiled and all(len(m.weights) == 2 for m in
-                                         (self.predictor, self.estimator))
-        if self.compiled:
-            self._init_compiled(kf)
+        self.state_ = np.zeros(B, K.STATE_DTYPE)
+        self.state_["threshold"] = self.comparator.threshold_for(envs)
+        self.gains_ = filter_gains(sen.dt_s, sen.radar_hz, sen.radar_max_hz,
+                                   sen.gap_noise_m * factors, sen.speed_noise_mps * factors,
+                                   sen.jerk_psd)
+        self.hist_ = np.zeros((HISTORY_STEPS, B))
+        self.out_ = np.zeros(B, K.OUT_DTYPE)
+        self.config_ = self._config()
+        self.choice_steps_ = np.zeros((B, len(CHOICES)), np.int64)
+        self.pm_ = compiled_params(self.predictor)
+        self.em_ = compiled_params(self.estimator)
+        self.fused_ = self.pm_ is not None and self.em_ is not None
+        if not self.fused_:
+            self.xt_ = np.zeros((B, N_TRUSTED))
+            self.xp_ = np.zeros((B, N_PAPER))
+        self.envs_ = list(envs)
+        return self
 
-    # ------------------------------------------------------------------ compiled path
-    def _init_compiled(self, kf: Any) -> None:
-        B = self.threshold_.shape[0]
-        self.S_ = np.zeros((B, K.N_S))
-        self.S_[:, K.S_THR] = self.threshold_
-        self.G_ = np.concatenate([kf.gain_normal.reshape(B, 6), kf.gain_fast.reshape(B, 6)],
-                                 axis=1)
-        self.H_ = np.zeros((K.HIST, B))
-        self.pm_ = K.pack_mlp(self.predictor)
-        self.em_ = K.pack_mlp(self.estimator)
-        c = np.zeros(K.N_C)
-        c[K.C_DT] = self.dt_s
-        c[K.C_PERSIST] = self.persistence
-        c[K.C_HOLD] = self.cfg.hold_s
-        c[K.C_CLEAN] = self.cfg.clean_messages
-        c[K.C_RAMP] = self.cfg.ramp_s
-        c[K.C_JERK] = self.cfg.max_jerk_mps3
-        c[K.C_HORIZON] = self.cfg.horizon_s
-        c[K.C_PRED_TRUSTED] = 1.0 if self.predictor_name == "trusted" else 0.0
-        c[K.C_PRED_V2V] = 1.0 if self.pred_target == "v2v_accel" else 0.0
-        c[K.C_EST_V2V] = 1.0 if self.est_target == "v2v_accel" else 0.0
-        c[K.C_DEGRADE] = 1.0 if self.mode == STRATEGY_DEGRADE else 0.0
-        c[K.C_REACTION] = self.reaction_s
-        self.C_ = c
-        self.OUT_ = np.zeros((B, K.N_OUT))
+    def _config(self) -> np.ndarray:
+        m, chk, sen = self.mitigator, self.checker, self.sensors
+        for name, target in (("predictor", self.predictor.target),
+                             ("estimator", self.estimator.target)):
+            if target not in ("comp_accel", "v2v_accel"):
+                raise ValueError(f"{name} target: got {target!r}; expected 'comp_accel' or "
+                                 "'v2v_accel'")
+        if self.estimator.features != "trusted":
+            raise ValueError("the Response Estimator must use the trusted features")
+        c = np.zeros(1, K.CONFIG_DTYPE)
+        c["dt_s"] = sen.dt_s
+        c["persistence"] = self.comparator.persistence_steps
+        c["hold_s"] = m.hold_s
+        c["clean_messages"] = m.clean_messages
+        c["ramp_s"] = m.ramp_s
+        c["max_jerk_mps3"] = m.max_jerk_mps3
+        c["sensor_fault_s"] = m.sensor_fault_s
+        c["sensor_fault_decel_mps2"] = m.sensor_fault_decel_mps2
+        c["degrade"] = 1.0 if m.degrade else 0.0
+        c["horizon_s"] = chk.horizon_s
+        c["min_thw_s"] = chk.min_thw_s
+        c["reaction_s"] = chk.reaction_s(sen.lag_s)
+        c["pred_trusted"] = 1.0 if self.predictor.features == "trusted" else 0.0
+        c["pred_v2v"] = 1.0 if self.predictor.target == "v2v_accel" else 0.0
+        c["est_v2v"] = 1.0 if self.estimator.target == "v2v_accel" else 0.0
+        return c
 
-    def _step_compiled(self, obs: np.ndarray) -> np.ndarray:
-        K.onboard_step(obs, self.S_, self.G_, self.H_, self.pm_, self.em_, self.C_, self.OUT_)
-        out = self.OUT_
-        cmd = out[:, K.OUT_CMD]
-        self.fast_ = self.S_[:, K.S_FAST]
-        self.flag_ = out[:, K.OUT_FLAG] > 0.5
-        self.no_comm_ = out[:, K.OUT_NO_COMM] > 0.5
-        self.choice_ = out[:, K.OUT_CHOICE].astype(np.int8)
-        if self.collector is not None:
-            self.collector.append(
-                time_s=obs[:, lay.O_T], v2v_accel_mps2=obs[:, lay.O_V2V_A],
-                speed_p_mps=obs[:, lay.O_VP], speed_e_mps=obs[:, lay.O_VE],
-                gap_m=obs[:, lay.O_GAP], accel_e_mps2=obs[:, lay.O_AE],
-                radar_new=obs[:, lay.O_RADAR_NEW] > 0.5, v2v_seq=obs[:, lay.O_V2V_SEQ],
-                comp_accel_mps2=out[:, K.OUT_AC],
-                pred_accel_mps2=out[:, K.OUT_PRED], anomaly=self.flag_, no_comm=self.no_comm_,
-                mode=out[:, K.OUT_MODE], choice=self.choice_, applied_accel_mps2=cmd)
-        return cmd.copy()
+    def _check_reset(self) -> None:
+        if not hasattr(self, "state_"):
+            raise NotFittedError("OnboardRuntime.reset(envs) must be called before step()")
 
-    def counters(self) -> dict[str, np.ndarray]:
-        """Anomaly steps, mitigation steps and mitigation entries per row."""
-        if self.compiled:
-            return {"anomaly_steps": self.S_[:, K.S_ANOM_STEPS].astype(np.int64),
-                    "mitigation_steps": self.S_[:, K.S_MIT_STEPS].astype(np.int64),
-                    "entries": self.S_[:, K.S_ENTRIES].astype(np.int64),
-                    "choice_steps": self.choice_steps_}
-        return {"anomaly_steps": self.anomaly_steps_, "mitigation_steps": self.mitigation_steps_,
-                "entries": self.tracker.entries_, "choice_steps": self.choice_steps_}
-
+    # ------------------------------------------------------------------ the step
     def step(self, obs: np.ndarray) -> np.ndarray:
-        """One control step for every row of ``obs``; returns the acceleration command."""
-        if self.compiled:
-            cmd = self._step_compiled(obs)
-            self.choice_steps_[np.arange(cmd.shape[0]), self.choice_] += 1
-            return cmd
-        return self.step_reference(obs)
-
-    def step_reference(self, obs: np.ndarray) -> np.ndarray:
-        """The numpy reference of the step (the compiled kernel must decide the same)."""
-        gap = obs[:, lay.O_GAP]
-        v_p = obs[:, lay.O_VP]
-        v_e = obs[:, lay.O_VE]
-        a_e = obs[:, lay.O_AE]
-        d = obs[:, lay.O_D_MAX]
-        v2v = obs[:, lay.O_V2V_A]
-        bad_v2v = ~np.isfinite(v2v)
-        if bad_v2v.any():  # never reaches COMP: the receiver rejects these, but be safe
-            v2v = np.where(bad_v2v, 0.0, v2v)
-        sane = np.isfinite(gap) & np.isfinite(v_p) & np.isfinite(v_e)
-        if not sane.all():
-            gap = np.where(sane, gap, 0.0)
-            v_p = np.where(sane, v_p, 0.0)
-            v_e = np.where(sane, v_e, 0.0)
-            a_e = np.where(np.isfinite(a_e), a_e, 0.0)
-        radar_new = obs[:, lay.O_RADAR_NEW] > 0.5
-        no_comm = (obs[:, lay.O_NO_COMM] > 0.5) | bad_v2v
-        paper_x, trusted_x = self.features.step(gap, v_p, v_e, a_e, v2v, radar_new & sane,
-                                                self.fast_)
-        # Predictor and Comparator (persistence: m consecutive steps above the threshold)
-        a_c = cacc_np(v2v, v_p, v_e, gap, d)
-        x = trusted_x if self.predictor_name == "trusted" else paper_x
-        pred = self.predictor.predict(x)
-        if self.pred_target == "v2v_accel":
-            pred = cacc_np(pred, v_p, v_e, gap, d)
-        resid = np.abs(a_c - pred)
-        over = resid > self.threshold_
-        self.run_ = np.where(over, self.run_ + 1, 0)
-        flag = (self.run_ >= self.persistence) & ~no_comm
-        alarm = flag | no_comm | ~sane
-        mode = self.tracker.step(alarm, obs[:, lay.O_MSG_NEW] > 0.5)
-        mit = mode == MODE_MITIGATION
-        cmd = a_c.copy()
-        choice: np.ndarray = np.full(cmd.shape, CHOICE_CACC, np.int8)
-        if self.mode == STRATEGY_DEGRADE:
-            if mit.any():
-                cmd = np.where(mit, acc_np(v_p, v_e, gap, d), cmd)
-                choice = np.where(mit, CHOICE_ACC, choice).astype(np.int8)
+        """One control step for every row of ``obs`` (B, N_O); returns the command (B,)."""
+        self._check_reset()
+        out = self.out_
+        if self.pm_ is not None and self.em_ is not None:
+            K.onboard_step(obs, self.state_, self.config_, self.gains_, self.hist_,
+                           self.pm_, self.em_, out)
         else:
-            self.ramp_ = np.clip(self.ramp_ + np.where(mit, 1.0, -1.0) * self.dt_s
-                                 / self.cfg.ramp_s, 0.0, 1.0)
-            if mit.any():
-                r = np.flatnonzero(mit)
-                kx = self.features.kf.x_
-                a_p_est = kx[r, 2]
-                fresh = ~no_comm[r]
-                a_p_est = np.where(fresh, np.minimum(a_p_est, v2v[r]), a_p_est)
-                g_kf, vp_kf = kx[r, 0], kx[r, 1]
-                corrected = cacc_np(a_p_est, vp_kf, v_e[r], g_kf, d[r])
-                est = self.estimator.predict(trusted_x[r])
-                if self.est_target == "v2v_accel":
-                    est = cacc_np(est, vp_kf, v_e[r], g_kf, d[r])
-                estimated = np.clip(est, -d[r], 2.5)
-                fallback = smooth_acc_np(vp_kf, v_e[r], g_kf, d[r], self.ramp_[r])
-                cands = np.stack([corrected, estimated, fallback], axis=1)
-                chosen, col = plausibility_check(cands, g_kf, v_e[r], vp_kf, d[r],
-                                                 self.cfg.horizon_s)
-                # bounded jerk when the command rises (braking is never delayed)
-                rise = self.prev_cmd_[r] + self.cfg.max_jerk_mps3 * self.dt_s
-                cmd[r] = np.minimum(chosen, rise)
-                choice[r] = (col + CHOICE_CORRECTED).astype(np.int8)
-        if self.mode != STRATEGY_DEGRADE:
-            kx = self.features.kf.x_
-            cmd = stopping_guard(cmd, np.minimum(gap, kx[:, 0]), v_e, np.minimum(v_p, kx[:, 1]),
-                                 d, self.reaction_s)
-        cmd = np.where(np.isfinite(cmd), cmd, -d)
-        self.fast_ = mit.astype(float)
-        self.prev_cmd_ = cmd
-        self.flag_ = flag
-        self.no_comm_ = no_comm
-        self.choice_ = choice
-        self.anomaly_steps_ += flag
-        self.mitigation_steps_ += mit
+            K.features_kernel(obs, self.state_, self.config_, self.gains_, self.hist_,
+                              self.xt_, self.xp_)
+            x = self.xt_ if self.predictor.features == "trusted" else self.xp_
+            pred = np.ascontiguousarray(self.predictor.predict(x), np.float64)
+            est = (np.ascontiguousarray(self.estimator.predict(self.xt_), np.float64)
+                   if self.em_ is None else K._EMPTY)
+            K.decide_kernel(obs, self.state_, self.config_, self.xt_, pred, est,
+                            self.em_ if self.em_ is not None else K._EMPTY, out)
+        cmd = out["cmd_mps2"].copy()
+        choice = out["choice"].astype(np.int64)
         self.choice_steps_[np.arange(cmd.shape[0]), choice] += 1
         if self.collector is not None:
+            s = self.state_  # the inputs as the step used them (a refused reading replaced)
             self.collector.append(
-                time_s=obs[:, lay.O_T], v2v_accel_mps2=v2v, speed_p_mps=v_p, speed_e_mps=v_e,
-                gap_m=gap, accel_e_mps2=a_e, radar_new=radar_new, v2v_seq=obs[:, lay.O_V2V_SEQ],
-                comp_accel_mps2=a_c, pred_accel_mps2=pred, anomaly=flag,
-                no_comm=no_comm, mode=mode, choice=choice, applied_accel_mps2=cmd)
+                time_s=obs[:, lay.O_T], v2v_accel_mps2=s["in_v2v_mps2"],
+                speed_p_mps=s["in_speed_p_mps"], speed_e_mps=s["in_speed_e_mps"],
+                gap_m=s["in_gap_m"], accel_e_mps2=s["in_accel_e_mps2"],
+                radar_new=s["in_radar_new"] > 0.5, v2v_seq=_seq(obs[:, lay.O_V2V_SEQ]),
+                comp_accel_mps2=out["comp_mps2"], pred_accel_mps2=out["pred_mps2"],
+                anomaly=out["flag"] > 0.5, no_comm=out["no_comm"] > 0.5, mode=out["mode"],
+                choice=choice, sensor_fault=out["sensor_fault"] > 0.5,
+                applied_accel_mps2=cmd)
         return cmd
+
+    # ------------------------------------------------------------------ what it decided
+    @property
+    def flag_(self) -> np.ndarray:
+        """The Comparator's flag per row, this step."""
+        return self.out_["flag"] > 0.5
+
+    @property
+    def no_comm_(self) -> np.ndarray:
+        return self.out_["no_comm"] > 0.5
+
+    @property
+    def fast_(self) -> np.ndarray:
+        """Rows that ask the radar for F_max (in mitigation)."""
+        return self.state_["fast"]
+
+    @property
+    def residual_(self) -> np.ndarray:
+        """The Comparator's residual |a_E^C - a_E^pred| per row, this step (m/s^2)."""
+        return np.abs(self.out_["comp_mps2"] - self.out_["pred_mps2"])
+
+    @property
+    def threshold_(self) -> np.ndarray:
+        return self.state_["threshold"]
+
+    def counters(self) -> dict[str, np.ndarray]:
+        """Anomaly, mitigation and sensor-fault steps, mitigation entries, choices per row."""
+        s = self.state_
+        return {"anomaly_steps": s["anomaly_steps"].astype(np.int64),
+                "mitigation_steps": s["mitigation_steps"].astype(np.int64),
+                "sensor_fault_steps": s["sensor_fault_steps"].astype(np.int64),
+                "entries": s["entries"].astype(np.int64),
+                "choice_steps": self.choice_steps_}
+
+
+_SEQ_MAX = float(2**62)
+
+
+def _seq(seq: np.ndarray) -> np.ndarray:
+    """Sequence numbers as int64 without overflow: non-finite or huge values saturate."""
+    return np.nan_to_num(np.clip(seq, -1.0, _SEQ_MAX), nan=-1.0).astype(np.int64)

@@ -1,4 +1,8 @@
-"""RACCON and degrade-to-ACC as engine strategies, recording what the scorer needs."""
+"""RACCON and degrade-to-ACC as engine strategies, recording what the scorer needs.
+
+Importing this module registers the ``raccon`` and ``degrade_acc`` strategies with the world
+(through the ``raccon.strategies`` entry point; the world never imports the on-board code).
+"""
 
 from __future__ import annotations
 
@@ -9,47 +13,63 @@ import numpy as np
 
 from raccon.onboard.bundle import ModelBundle, load_bundle
 from raccon.onboard.collector import DataCollector
-from raccon.onboard.mitigator import MitigatorConfig
-from raccon.onboard.runtime import OnboardRuntime
+from raccon.onboard.mitigator import CHOICES, Mitigator
+from raccon.onboard.plausibility import PlausibilityChecker
+from raccon.onboard.runtime import STRATEGY_DEGRADE, STRATEGY_RACCON, OnboardRuntime, _seq
 from raccon.world import layout as lay
-from raccon.world.strategies import Strategy
+from raccon.world.strategies import STRATEGIES, Strategy, StrategyContext, register_strategy
 
 
 class RacconStrategy(Strategy):
-    """Drives the ego with :class:`OnboardRuntime`; records flags per control step."""
+    """Drives the ego with :class:`OnboardRuntime`; records flags per control step.
+
+    ``make_runtime(bundle, collector)`` replaces the standard composition
+    (:meth:`OnboardRuntime.from_bundle`), so an experiment can inject its own components.
+    """
 
     detects = True
 
     def __init__(self, model: ModelBundle | Path | str, predictor: str | None = None,
-                 mode: str = "raccon", cfg: MitigatorConfig | None = None,
-                 record: bool = True, collect_as: list[str] | None = None,
-                 collect_start_utc: Any = None) -> None:
+                 mode: str = STRATEGY_RACCON, mitigator: Mitigator | None = None,
+                 checker: PlausibilityChecker | None = None, record: bool = True,
+                 collect_as: list[str] | None = None, collect_start_utc: Any = None,
+                 make_runtime: Any = None) -> None:
         self.bundle = model if isinstance(model, ModelBundle) else load_bundle(model)
-        self.predictor = predictor or str(self.bundle.meta["default_predictor"])
+        self.predictor = predictor or self.bundle.default_predictor
         self.mode = mode
         self.name = mode if predictor is None else f"{mode}[{self.predictor}]"
-        self.cfg = cfg
+        self.mitigator = mitigator
+        self.checker = checker
         self.record = record
         # vehicle id of each row: when given, a Data Collector records every control step
         self.collect_as = collect_as
         self.collect_start_utc = collect_start_utc
+        self.make_runtime = make_runtime
         self.collector_: DataCollector | None = None
 
-    def start(self, batch_size: int, context: dict[str, Any]) -> None:
-        envs = [sc.env.name for sc in context["scenarios"]]
+    def start(self, context: StrategyContext) -> None:
+        B = context.batch_size
+        envs = list(context.envs)
         if self.collect_as is not None:
-            if len(self.collect_as) != batch_size:
+            if len(self.collect_as) != B:
                 raise ValueError(f"collect_as names {len(self.collect_as)} vehicles for "
-                                 f"{batch_size} scenarios")
-            self.collector_ = DataCollector(batch_size, int(context["n_steps"]),
-                                            list(self.collect_as), envs, self.bundle.version,
+                                 f"{B} scenarios")
+            self.collector_ = DataCollector(B, context.n_steps, list(self.collect_as), envs,
+                                            self.bundle.version,
                                             start_utc=self.collect_start_utc)
-        self.runtime = OnboardRuntime(self.bundle, envs, context["world"], self.predictor,
-                                      self.mode, self.cfg, collector=self.collector_)
-        n = int(context["n_steps"]) if self.record else 0
-        self.flag_ = np.zeros((n, batch_size), bool)
-        self.no_comm_ = np.zeros((n, batch_size), bool)
-        self.held_seq_ = np.zeros((n, batch_size), np.int64)
+        if self.make_runtime is not None:
+            rt = self.make_runtime(self.bundle, self.collector_)
+        else:
+            rt = OnboardRuntime.from_bundle(self.bundle, self.predictor, self.mode,
+                                            self.mitigator, self.checker, self.collector_)
+        if abs(rt.sensors.dt_s - context.dt_s) > 1e-12:
+            raise ValueError(f"bundle {self.bundle.version} runs at a control period of "
+                             f"{rt.sensors.dt_s} s, this vehicle at {context.dt_s} s")
+        self.runtime = rt.reset(envs)
+        n = context.n_steps if self.record else 0
+        self.flag_ = np.zeros((n, B), bool)
+        self.no_comm_ = np.zeros((n, B), bool)
+        self.held_seq_ = np.zeros((n, B), np.int64)
         self.k_ = 0
 
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -59,7 +79,7 @@ class RacconStrategy(Strategy):
             alive = obs[:, lay.O_ALIVE] > 0.5
             self.flag_[k] = self.runtime.flag_ & alive
             self.no_comm_[k] = self.runtime.no_comm_ & alive
-            self.held_seq_[k] = np.where(alive, obs[:, lay.O_V2V_SEQ], -1).astype(np.int64)
+            self.held_seq_[k] = np.where(alive, _seq(obs[:, lay.O_V2V_SEQ]), -1)
         self.k_ = k + 1
         return cmd
 
@@ -77,12 +97,25 @@ class RacconStrategy(Strategy):
                 "model_version": self.bundle.version,
                 "anomaly_steps_pct": 100.0 * float(cnt["anomaly_steps"][b]) / steps,
                 "mitigation_pct": 100.0 * float(cnt["mitigation_steps"][b]) / steps,
+                "sensor_fault_pct": 100.0 * float(cnt["sensor_fault_steps"][b]) / steps,
                 "mitigation_entries": int(cnt["entries"][b]),
                 "choice_pct": {name: 100.0 * float(cnt["choice_steps"][b, i]) / steps
-                               for i, name in enumerate(("cacc", "corrected_cacc",
-                                                         "response_estimator", "acc",
-                                                         "emergency_brake"))},
+                               for i, name in enumerate(CHOICES)},
             })
         n = self.k_
         return {"runs": runs, "steps": {"flag": self.flag_[:n], "no_comm": self.no_comm_[:n],
                                         "held_seq": self.held_seq_[:n]}}
+
+
+def _factory(mode: str) -> Any:
+    def factory(model: Any = None, predictor: str | None = None, **_: Any) -> Strategy:
+        if model is None:
+            raise ValueError(f"strategy {mode!r} needs a model bundle (--model DIR)")
+        return RacconStrategy(model, predictor=predictor, mode=mode)
+
+    return factory
+
+
+for _mode in (STRATEGY_RACCON, STRATEGY_DEGRADE):
+    if _mode not in STRATEGIES:
+        register_strategy(_mode, _factory(_mode))

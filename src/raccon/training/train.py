@@ -3,9 +3,10 @@
 Pipeline of :func:`train_bundle`:
 
 1. :func:`dataset_features` replays every environment's benign drive through the on-board
-   feature pipeline (:class:`raccon.onboard.features.FeatureState` with the radar Kalman
-   filter), all environments as one batch, so the networks see exactly the inputs the vehicle
-   will compute. The first :data:`WARMUP_S` seconds of each drive (filter warm-up) are dropped.
+   feature kernel (:func:`raccon.onboard.features.replay_features`, the radar Kalman
+   filter and histories the vehicle runs), all environments as one batch, so the networks
+   see exactly the inputs the vehicle will compute. The first :data:`WARMUP_S` seconds of
+   each drive (filter warm-up) are dropped.
 2. :class:`MlpRegressor` trains one single-hidden-layer network per feature set (``paper``,
    ``trusted``) on the ``train`` rows of all environments to predict (by default) the COMP
    output ``comp_accel_mps2``, keeping the epoch with the best ``val`` MAE, and exports it to the
@@ -47,13 +48,22 @@ import pyarrow.parquet as pq
 
 import raccon
 from raccon.data.dataset import load_manifest
-from raccon.onboard.bundle import BundleError, save_bundle
-from raccon.onboard.features import PAPER_FEATURES, TRUSTED_FEATURES, FeatureState
-from raccon.onboard.filters import make_filter
-from raccon.onboard.mitigator import cacc_np
+from raccon.onboard.bundle import (
+    BundleError,
+    BundleMeta,
+    DataSpec,
+    KalmanSpec,
+    ModelSpec,
+    ThresholdSpec,
+    TrainingSpec,
+    save_bundle,
+)
+from raccon.onboard.features import PAPER_FEATURES, TRUSTED_FEATURES, replay_features
+from raccon.onboard.filters import filter_gains
 from raccon.onboard.mlp import MLP
 from raccon.training import thresholds as thr_mod
 from raccon.world.config import WorldConfig
+from raccon.world.control import get_controller
 from raccon.world.environments import get_environment
 
 #: white-jerk power spectral density of the radar Kalman filter (m^2/s^5), recorded in bundles
@@ -102,8 +112,8 @@ class EnvFeatures:
         """The predicted COMP output a_E^pred for a network's ``output`` (m/s^2)."""
         if target == "comp_accel":
             return output
-        return cacc_np(output, self.speed_p_mps, self.speed_e_mps, self.gap_m,
-                       np.full(len(output), self.d_max_mps2))
+        return get_controller("cacc")(output, self.speed_p_mps, self.speed_e_mps, self.gap_m,
+                                      self.d_max_mps2, self.d_max_mps2)
 
 
 def _read_env(path: Path) -> dict[str, np.ndarray]:
@@ -131,7 +141,7 @@ def drive_features(raw: Sequence[dict[str, np.ndarray]], envs: Sequence[str],
     """Replay drives (columns of :data:`_INPUT_COLUMNS` plus ``radar_new``, ``time_s``, the
     target, ``split`` and ``v2v_seq``, in time order) through the on-board feature pipeline.
 
-    All drives run as one batch through one :class:`FeatureState`; a shorter drive is
+    All drives run as one batch through :func:`replay_features`; a shorter drive is
     padded with its last row (rows are independent in the filter) and the padding dropped.
     ``envs[i]`` is drive i's environment (its radar noise and ``D_max``).
     """
@@ -154,25 +164,17 @@ def drive_features(raw: Sequence[dict[str, np.ndarray]], envs: Sequence[str],
     # a vehicle's log says when it was in mitigation: the radar filter then ran with its F_max
     # gain from the next step on (benign data sets never mitigate)
     mode = stacked("mode") if all("mode" in r for r in raw) else np.zeros((n_steps, batch))
+    fast = np.zeros((n_steps, batch))
+    fast[1:] = mode[:-1]
     factor = np.array([get_environment(n).radar_noise_factor for n in envs])
-    kf = make_filter(dt, radar_steps=max(1, round(1.0 / (world.sensors.radar_hz * dt))),
-                     radar_max_steps=max(1, round(1.0 / (world.sensors.radar_max_hz * dt))),
-                     gap_noise_m=world.sensors.gap_noise_m * factor,
-                     speed_noise_mps=world.sensors.speed_noise_mps * factor, jerk_psd=JERK_PSD)
-    state = FeatureState(kf, batch)
-    paper = np.empty((n_steps, batch, len(PAPER_FEATURES)))
-    trusted = np.empty((n_steps, batch, len(TRUSTED_FEATURES)))
-    fast = np.zeros(batch)
-    report_every = max(1, n_steps // 100)
-    for t in range(n_steps):
-        fast = mode[t - 1] if t > 0 else fast
-        p, tr = state.step(inputs["gap_m"][t], inputs["speed_p_mps"][t],
-                           inputs["speed_e_mps"][t], inputs["accel_e_mps2"][t],
-                           inputs["v2v_accel_mps2"][t], radar_new[t], fast)
-        paper[t] = p
-        trusted[t] = tr
-        if progress is not None and t % report_every == 0:
-            progress(t / n_steps)
+    gains = filter_gains(dt, world.sensors.radar_hz, world.sensors.radar_max_hz,
+                         world.sensors.gap_noise_m * factor,
+                         world.sensors.speed_noise_mps * factor, JERK_PSD)
+    if progress is not None:
+        progress(0.0)
+    paper, trusted = replay_features(gains, dt, inputs["gap_m"], inputs["speed_p_mps"],
+                                     inputs["speed_e_mps"], inputs["accel_e_mps2"],
+                                     inputs["v2v_accel_mps2"], radar_new, fast)
     out: list[EnvFeatures] = []
     for b, (name, r) in enumerate(zip(envs, raw, strict=True)):
         n = int(lengths[b])
@@ -414,46 +416,49 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
                 mask=f.split == "val")
     for split in mae:
         mae[split]["response_estimator"] = dict(mae[split]["trusted"])
-    meta: dict[str, Any] = {
-        "model_version": _model_version(models, per_env),
-        "created_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "default_predictor": "trusted",
-        "models": {
-            "paper": {"target": tmap["paper"], "target_column": TARGETS[tmap["paper"]],
-                      "best_epoch": best_epoch["paper"]},
-            "trusted": {"target": tmap["trusted"], "target_column": TARGETS[tmap["trusted"]],
-                        "best_epoch": best_epoch["trusted"]},
-            "response_estimator": {"target": tmap["trusted"],
-                                   "target_column": TARGETS[tmap["trusted"]],
-                                   "same_as": "trusted"},
+    meta = BundleMeta(
+        model_version=_model_version(models, per_env),
+        created_utc=datetime.now(UTC).replace(microsecond=0),
+        default_predictor="trusted",
+        models={
+            "paper": ModelSpec.for_network(
+                "paper", models["paper"], target=tmap["paper"],
+                target_column=TARGETS[tmap["paper"]], best_epoch=best_epoch["paper"]),
+            "trusted": ModelSpec.for_network(
+                "trusted", models["trusted"], target=tmap["trusted"],
+                target_column=TARGETS[tmap["trusted"]], best_epoch=best_epoch["trusted"]),
+            "response_estimator": ModelSpec.for_network(
+                "response_estimator", models["response_estimator"], target=tmap["trusted"],
+                target_column=TARGETS[tmap["trusted"]], same_as="trusted"),
         },
-        "thresholds": {
-            "method": thr_mod.METHOD,
-            "split": "val",
-            "target_fp_pct": target_fp_pct,
-            "persistence_steps": persistence_steps,
-            "safety_margin": thr_mod.SAFETY_MARGIN,
-            "floor_fraction_of_median": THRESHOLD_FLOOR_FRACTION,
-            "per_env": per_env,
-            "val_message_fp_pct": val_fp,
-        },
-        "metrics": {"mae_test": mae["test"], "mae_val": mae["val"]},
-        "data": {
-            "manifest_sha256": manifest["content_sha256"],
-            "seed": manifest.get("seed"),
-            "minutes": manifest.get("minutes"),
-            "path": str(data_dir.resolve()),
-            "environments": list(feats),
-            "warmup_s": WARMUP_S,
-            **({"fleet": provenance} if provenance is not None else {}),
-        },
-        "world": manifest["world"],
-        "kalman": {"jerk_psd": JERK_PSD, "radar_noise": "sensors noise x radar_noise_factor"},
-        "versions": _versions(),
-        "training": {"epochs": epochs, "hidden": hidden, "seed": seed, "lr": lr,
-                     "batch_size": batch_size, "best_epoch": best_epoch,
-                     "loss": "mse", "optimizer": "adam", "selection": "best val MAE"},
-    }
+        thresholds=ThresholdSpec(
+            method=thr_mod.METHOD,
+            split="val",
+            target_fp_pct=target_fp_pct,
+            persistence_steps=persistence_steps,
+            safety_margin=thr_mod.SAFETY_MARGIN,
+            floor_fraction_of_median=THRESHOLD_FLOOR_FRACTION,
+            per_env=per_env,
+            val_message_fp_pct=val_fp,  # NaN (no message held) is recorded as null
+        ),
+        metrics={"mae_test": mae["test"], "mae_val": mae["val"]},
+        data=DataSpec(
+            manifest_sha256=manifest["content_sha256"],
+            seed=manifest.get("seed"),
+            minutes=manifest.get("minutes"),
+            path=str(data_dir.resolve()),
+            environments=list(feats),
+            warmup_s=WARMUP_S,
+            fleet=provenance,
+        ),
+        # the nominal world: what the on-board runtime assumes about its vehicle and sensors
+        world=WorldConfig.model_validate(manifest["world"]),
+        kalman=KalmanSpec(jerk_psd=JERK_PSD, radar_noise="sensors noise x radar_noise_factor"),
+        versions=_versions(),
+        training=TrainingSpec(epochs=epochs, hidden=hidden, seed=seed, lr=lr,
+                              batch_size=batch_size, best_epoch=best_epoch, loss="mse",
+                              optimizer="adam", selection="best val MAE"),
+    )
     path = save_bundle(out_dir, meta, models)
     if progress is not None:
         progress(1.0)

@@ -40,12 +40,9 @@ def g_safe_m(v_e: float, v_p: float, d_e_max: float, d_p_max: float) -> float:
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
 def acc_gap_control(v_p: float, v_e: float, gap: float, d_p_max: float) -> float:
-    """ACC gap-control law a_E(A), unclipped (m/s^2)."""
-    return (
-        -K_A * d_p_max
-        + K_V_PER_S * (v_p - v_e)
-        + K_G_PER_S2 * (gap - v_e * T_GAP_ACC_S - G_MIN_M)
-    )
+    """ACC gap-control law a_E(A), unclipped (m/s^2): the CACC law's form with ``a_P = 0``,
+    ``T_gap^A`` and the ``-K_a D_P^max`` term, as :func:`comp_law` computes it."""
+    return -K_A * d_p_max + cacc_gap_control(0.0, v_p, v_e, gap, T_GAP_ACC_S)
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
@@ -63,14 +60,27 @@ def _limit(a: float, d_max: float) -> float:
     return a
 
 
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def comp_law(a_p: float, v_p: float, v_e: float, gap: float, d_e_max: float, d_p_max: float,
+             t_gap_s: float, extra_mps2: float) -> float:
+    """COMP, the one implementation: the gap-control law with time gap ``t_gap_s`` plus
+    ``extra_mps2``, collision-avoidance mode (``-D_E^max`` when ``g <= g_safe``) and limits.
+
+    CACC is ``(a_P, T_gap^C, 0)``; the paper's ACC is ``(0, T_gap^A, -K_a D_P^max)``; RACCON's
+    smooth fallback ramps between the two. The world's controllers, the on-board Comparator
+    and the Mitigator's candidates all call this function.
+    """
+    if gap <= g_safe_m(v_e, v_p, d_e_max, d_p_max):
+        return -d_e_max
+    return _limit(extra_mps2 + cacc_gap_control(a_p, v_p, v_e, gap, t_gap_s), d_e_max)
+
+
 @nb.njit(cache=True, error_model="numpy")
 def acc_accel(
     a_p: float, v_p: float, v_e: float, gap: float, d_e_max: float, d_p_max: float
 ) -> float:
     """ACC desired acceleration with collision-avoidance mode (m/s^2). ``a_p`` is unused."""
-    if gap <= g_safe_m(v_e, v_p, d_e_max, d_p_max):
-        return -d_e_max
-    return _limit(acc_gap_control(v_p, v_e, gap, d_p_max), d_e_max)
+    return comp_law(0.0, v_p, v_e, gap, d_e_max, d_p_max, T_GAP_ACC_S, -K_A * d_p_max)
 
 
 @nb.njit(cache=True, error_model="numpy")
@@ -78,9 +88,7 @@ def cacc_accel(
     a_p: float, v_p: float, v_e: float, gap: float, d_e_max: float, d_p_max: float
 ) -> float:
     """CACC desired acceleration with collision-avoidance mode (m/s^2)."""
-    if gap <= g_safe_m(v_e, v_p, d_e_max, d_p_max):
-        return -d_e_max
-    return _limit(cacc_gap_control(a_p, v_p, v_e, gap, T_GAP_CACC_S), d_e_max)
+    return comp_law(a_p, v_p, v_e, gap, d_e_max, d_p_max, T_GAP_CACC_S, 0.0)
 
 
 @nb.njit(cache=True, error_model="numpy")

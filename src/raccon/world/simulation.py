@@ -25,8 +25,8 @@ from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
 from raccon.world.control import G_MIN_M, T_GAP_CACC_S
 from raccon.world.environments import Environment
-from raccon.world.leader import LeaderTrajectory, generate_leader
-from raccon.world.strategies import Strategy
+from raccon.world.leader import DURATION_RANGE, LeaderTrajectory, generate_leader
+from raccon.world.strategies import Strategy, StrategyContext
 
 ProgressFn = Callable[[int, int], None]
 
@@ -255,8 +255,7 @@ def simulate(
     world = world or WorldConfig()
     if not scenarios:
         raise ValueError("no scenario to simulate")
-    if not np.isfinite(duration_s) or duration_s <= 0:
-        raise ValueError(f"duration_s must be positive, got {duration_s!r}")
+    DURATION_RANGE.require(duration_s, "duration_s")  # finite, positive, at most 24 h
     dt = world.dt_s
     n_steps = int(round(duration_s / dt))
     arr = build_batch(scenarios, world, duration_s, strategy.equilibrium_gap_m)
@@ -268,8 +267,8 @@ def simulate(
     L = np.zeros((B, cap, lay.N_L))
     P, A, V, Q, R, K, S, keys, lead = (arr[k] for k in ("P", "A", "V", "Q", "R", "K", "S",
                                                           "keys", "lead"))
-    strategy.start(B, {"scenarios": list(scenarios), "world": world, "dt_s": dt,
-                       "n_steps": n_steps})
+    strategy.start(StrategyContext(batch_size=B, n_steps=n_steps, dt_s=dt,
+                                   envs=tuple(sc.env.name for sc in scenarios)))
     OBS = np.zeros((B, lay.N_O))
     a_ext = np.zeros(B)
     fast = np.zeros(B)

@@ -5,12 +5,16 @@ drive in one compiled, disk-cached loop) or implements :meth:`Strategy.act` over
 observations (numpy, batch-first; the engine calls it once per control step).
 :class:`LawStrategy` wraps any registered controller (a user's own numba law included) that
 way. Strategies are registered by name
-in :data:`STRATEGIES`; :func:`register_strategy` adds a user's own.
+in :data:`STRATEGIES`; :func:`register_strategy` adds a user's own, and a package registers
+its strategies through the ``raccon.strategies`` entry points (RACCON's on-board strategies
+do, from :mod:`raccon.onboard.strategy`: the world does not import them).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
+from importlib.metadata import entry_points
 from typing import Any
 
 import numpy as np
@@ -28,6 +32,20 @@ from raccon.world.control import (
 from raccon.world.kernels import LAW_ACC, LAW_CACC
 
 
+@dataclass(frozen=True)
+class StrategyContext:
+    """What a strategy is told before a drive: only what the vehicle itself would know.
+
+    Never the simulator's true parameters (actuator lag, sensor noise): an on-board strategy
+    takes its nominal vehicle and sensor model from its own configuration or model bundle.
+    """
+
+    batch_size: int
+    n_steps: int  # control steps the drive lasts at most
+    dt_s: float  # the control period
+    envs: tuple[str, ...]  # each row's environment class (road, weather, time of day)
+
+
 class Strategy:
     """Base class. Built-ins set ``law_code``; others override :meth:`act`."""
 
@@ -39,8 +57,8 @@ class Strategy:
         """Gap at which the drive starts (steady following at ``speed_mps``): CACC's."""
         return G_MIN_M + T_GAP_CACC_S * speed_mps
 
-    def start(self, batch_size: int, context: dict[str, Any]) -> None:
-        """Called once before the first step with the batch size and scenario context."""
+    def start(self, context: StrategyContext) -> None:
+        """Called once before the first step."""
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Desired ego acceleration (m/s^2) for each row of ``obs`` (columns ``O_*``)."""
@@ -106,7 +124,25 @@ def register_strategy(name: str, factory: StrategyFactory) -> None:
     STRATEGIES[name] = factory
 
 
+#: entry-point group through which packages register strategies (the on-board ones included)
+ENTRY_POINT_GROUP = "raccon.strategies"
+_plugins_loaded = False
+
+
+def load_strategy_plugins() -> None:
+    """Import every module registered under the ``raccon.strategies`` entry points (once);
+    importing it registers its strategies. The world itself knows none of them."""
+    global _plugins_loaded
+    if _plugins_loaded:
+        return
+    _plugins_loaded = True
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        ep.load()
+
+
 def make_strategy(name: str, **options: Any) -> Strategy:
+    if name not in STRATEGIES:
+        load_strategy_plugins()
     try:
         factory = STRATEGIES[name]
     except KeyError:
@@ -119,18 +155,3 @@ def make_strategy(name: str, **options: Any) -> Strategy:
 register_strategy("naive_cacc", lambda **_: NaiveCacc())
 register_strategy("acc", lambda **_: AccOnly())
 register_strategy("law", lambda controller="cacc", **_: LawStrategy(controller))
-
-
-def _onboard(mode: str) -> StrategyFactory:
-    def factory(model: Any = None, predictor: str | None = None, **_: Any) -> Strategy:
-        from raccon.onboard.strategy import RacconStrategy
-
-        if model is None:
-            raise ValueError(f"strategy {mode!r} needs a model bundle (--model DIR)")
-        return RacconStrategy(model, predictor=predictor, mode=mode)
-
-    return factory
-
-
-register_strategy("raccon", _onboard("raccon"))
-register_strategy("degrade_acc", _onboard("degrade_acc"))

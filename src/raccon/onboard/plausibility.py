@@ -1,0 +1,166 @@
+"""The Plausibility Checker (paper Algorithm 2): is a candidate command safe to apply?
+
+``GetTGap`` (:func:`worst_case_thw`) is the time headway after a horizon ``h`` (0.3 s, about
+the actuator lag: the time before the next decision can act) if the preceding vehicle brakes
+at its maximum deceleration from now on and the ego applies the candidate (*definition*: the
+paper leaves ``GetTGap`` unspecified). :func:`choose` applies the first candidate, in order of
+preference (most efficient first), whose worst-case headway is at least ``T_gap^C``, and
+brakes at the maximum when none is (*addition*).
+
+The stopping guard (:func:`stopping_guard`, *addition*, beyond the paper) is RACCON's last
+line in every mode: the largest command not above the chosen one that still leaves room to
+stop if P made an emergency stop now, with a reaction time of the nominal actuator lag plus
+``guard_extra_s``; the paper's CACC law, closing a large gap at full throttle, otherwise
+collides in such a stop once the lag is 0.3 s or more.
+
+The scalar functions are compiled kernels; :class:`PlausibilityChecker` holds the settings
+and evaluates them over a batch (the same functions), for tests and analysis.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from raccon.world.control import G_MIN_M, T_GAP_CACC_S
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def worst_case_thw(a_e: float, gap: float, v_e: float, v_p: float, d_p: float, h: float
+                   ) -> float:
+    """``GetTGap``: headway (s) after ``h`` s if P brakes at ``d_p`` and E applies ``a_e``.
+
+    Both vehicles stop rather than reverse. The headway uses the ego's speed at the horizon,
+    floored at 1 m/s; a negative gap (a collision within the horizon) gives a negative
+    headway over today's speed, so that harder braking always scores better.
+    """
+    t_p = min(h, v_p / max(d_p, 1e-6))
+    dist_p = v_p * t_p - 0.5 * d_p * t_p * t_p
+    t_e = h if a_e >= 0.0 else min(h, v_e / max(-a_e, 1e-6))
+    dist_e = v_e * t_e + 0.5 * a_e * t_e * t_e
+    v_h = max(v_e + a_e * t_e, 0.0)
+    gap_h = gap + dist_p - dist_e
+    if gap_h >= 0.0:
+        return gap_h / max(v_h, 1.0)
+    return gap_h / max(v_e, 1.0)
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def choose(c0: float, c1: float, c2: float, gap: float, v_e: float, v_p: float, d: float,
+           h: float, min_thw: float) -> tuple[float, int]:
+    """The first of three candidates whose worst-case headway is at least ``min_thw``, and
+    its column; ``(-d, 3)`` (brake at the maximum) when none is."""
+    if worst_case_thw(c0, gap, v_e, v_p, d, h) >= min_thw:
+        return c0, 0
+    if worst_case_thw(c1, gap, v_e, v_p, d, h) >= min_thw:
+        return c1, 1
+    if worst_case_thw(c2, gap, v_e, v_p, d, h) >= min_thw:
+        return c2, 2
+    return -d, 3
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def stop_margin_m(a_e: float, gap: float, v_e: float, v_p: float, d: float, t: float
+                  ) -> float:
+    """Distance left (m, beyond G_min) if P brakes at ``d`` now and the ego applies ``a_e``
+    for ``t`` s (its actuator lag plus a decision step) and then brakes at ``d``. With a
+    first-order lag ``tau`` this matches the exact stopping distance to first order when
+    ``t >= tau``."""
+    t_e = t if a_e >= 0.0 else min(t, v_e / max(-a_e, 1e-6))
+    dist = v_e * t_e + 0.5 * a_e * t_e * t_e
+    v1 = max(v_e + a_e * t_e, 0.0)
+    return gap + v_p * v_p / (2.0 * d) - dist - v1 * v1 / (2.0 * d) - G_MIN_M
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, t: float
+                   ) -> float:
+    """The largest command not above ``cmd`` that keeps :func:`stop_margin_m` >= 0 (12 steps
+    of bisection); full braking when even that does not restore the margin."""
+    if stop_margin_m(cmd, gap, v_e, v_p, d, t) >= 0.0:
+        return cmd
+    lo = -d
+    hi = cmd
+    for _ in range(12):
+        mid = 0.5 * (lo + hi)
+        if stop_margin_m(mid, gap, v_e, v_p, d, t) >= 0.0:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _batch_thw(a, gap, v_e, v_p, d, h):
+    out = np.empty(a.shape[0])
+    for i in range(a.shape[0]):
+        out[i] = worst_case_thw(a[i], gap[i], v_e[i], v_p[i], d[i], h)
+    return out
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _batch_choose(c, gap, v_e, v_p, d, h, min_thw):
+    chosen = np.empty(c.shape[0])
+    col = np.empty(c.shape[0], np.int64)
+    for i in range(c.shape[0]):
+        chosen[i], col[i] = choose(c[i, 0], c[i, 1], c[i, 2], gap[i], v_e[i], v_p[i], d[i],
+                                   h, min_thw)
+    return chosen, col
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _batch_guard(cmd, gap, v_e, v_p, d, t):
+    out = np.empty(cmd.shape[0])
+    margin = np.empty(cmd.shape[0])
+    for i in range(cmd.shape[0]):
+        out[i] = stopping_guard(cmd[i], gap[i], v_e[i], v_p[i], d[i], t)
+        margin[i] = stop_margin_m(out[i], gap[i], v_e[i], v_p[i], d[i], t)
+    return out, margin
+
+
+def _arrays(*xs: np.ndarray | float) -> list[np.ndarray]:
+    return [np.ascontiguousarray(x, np.float64) for x in np.broadcast_arrays(
+        *[np.atleast_1d(np.asarray(x, np.float64)) for x in xs])]
+
+
+class PlausibilityChecker:
+    """Settings of the check and the guard; the batch methods run the compiled kernels.
+
+    ``horizon_s``: the ``GetTGap`` horizon; ``min_thw_s``: the headway a candidate must keep;
+    ``guard_extra_s``: the stopping guard's reaction time beyond the nominal actuator lag.
+    """
+
+    def __init__(self, horizon_s: float = 0.3, min_thw_s: float = T_GAP_CACC_S,
+                 guard_extra_s: float = 0.2) -> None:
+        self.horizon_s = horizon_s
+        self.min_thw_s = min_thw_s
+        self.guard_extra_s = guard_extra_s
+
+    def reaction_s(self, lag_s: float) -> float:
+        """The stopping guard's reaction time for a vehicle with nominal lag ``lag_s``."""
+        return lag_s + self.guard_extra_s
+
+    def worst_case_thw(self, a_e: np.ndarray, gap_m: np.ndarray, speed_e_mps: np.ndarray,
+                       speed_p_mps: np.ndarray, d_max_mps2: np.ndarray | float) -> np.ndarray:
+        a, gap, ve, vp, d = _arrays(a_e, gap_m, speed_e_mps, speed_p_mps, d_max_mps2)
+        return np.asarray(_batch_thw(a, gap, ve, vp, d, self.horizon_s))
+
+    def choose(self, candidates: np.ndarray, gap_m: np.ndarray, speed_e_mps: np.ndarray,
+               speed_p_mps: np.ndarray, d_max_mps2: np.ndarray | float
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Per row, the first safe candidate of (B, 3) and its column (3: full braking)."""
+        cands = np.ascontiguousarray(candidates, np.float64)
+        gap, ve, vp, d = _arrays(gap_m, speed_e_mps, speed_p_mps, d_max_mps2)
+        if cands.ndim != 2 or cands.shape[1] != 3 or cands.shape[0] != gap.shape[0]:
+            raise ValueError(f"candidates must be (B, 3) for B = {gap.shape[0]}, "
+                             f"got {cands.shape}")
+        chosen, col = _batch_choose(cands, gap, ve, vp, d, self.horizon_s, self.min_thw_s)
+        return np.asarray(chosen), np.asarray(col)
+
+    def guard(self, cmd: np.ndarray, gap_m: np.ndarray, speed_e_mps: np.ndarray,
+              speed_p_mps: np.ndarray, d_max_mps2: np.ndarray | float, lag_s: float
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """The guarded commands and the stopping margin (m) they leave."""
+        c, gap, ve, vp, d = _arrays(cmd, gap_m, speed_e_mps, speed_p_mps, d_max_mps2)
+        out, margin = _batch_guard(c, gap, ve, vp, d, self.reaction_s(lag_s))
+        return np.asarray(out), np.asarray(margin)

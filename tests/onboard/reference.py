@@ -1,0 +1,234 @@
+"""An independent numpy implementation of the on-board step: the compiled kernel's oracle.
+
+Written from the algorithm's description (see the docstrings of :mod:`raccon.onboard.kernel`
+and its components), vectorised over the batch with numpy, sharing no code with the kernel
+but the constants and the trained networks' numpy ``predict``. Tests drive both with the same
+observations, hostile ones included, and require the same decisions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from raccon.onboard.features import (
+    ACCEL_ABS_MAX_MPS2,
+    GATE_GAP_FRACTION,
+    GATE_GAP_M,
+    GATE_RUN,
+    GATE_SPEED_MPS,
+    HISTORY_STEPS,
+    RADAR_RANGE_M,
+    SPEED_JUMP_GROWTH_MPS,
+    SPEED_JUMP_MPS,
+    SPEED_MAX_MPS,
+    SPEED_MIN_MPS,
+)
+from raccon.onboard.runtime import OnboardRuntime
+from raccon.world import layout as lay
+from raccon.world.control import (
+    A_MAX_MPS2,
+    G_MIN_M,
+    K_A,
+    K_G_PER_S2,
+    K_V_PER_S,
+    T_GAP_ACC_S,
+    T_GAP_CACC_S,
+)
+
+D_FALLBACK = 4.0
+
+
+def law(a_p, v_p, v_e, gap, d, t_gap, extra):  # noqa: ANN001, ANN201
+    """COMP in numpy: gap control + extra, collision avoidance, limits."""
+    a = extra + (K_A * a_p + K_V_PER_S * (v_p - v_e) + K_G_PER_S2 * (gap - v_e * t_gap - G_MIN_M))
+    g_safe = 0.1 * v_e + v_e * v_e / (2.0 * d) - v_p * v_p / (2.0 * d) + G_MIN_M
+    a = np.where(a > A_MAX_MPS2, A_MAX_MPS2, np.where(a < -d, -d, a))
+    return np.where(gap <= g_safe, -d, a)
+
+
+def worst_thw(a_e, gap, v_e, v_p, d, h):  # noqa: ANN001, ANN201
+    t_p = np.minimum(h, v_p / np.maximum(d, 1e-6))
+    dist_p = v_p * t_p - 0.5 * d * t_p * t_p
+    t_e = np.where(a_e >= 0.0, h, np.minimum(h, v_e / np.maximum(-a_e, 1e-6)))
+    dist_e = v_e * t_e + 0.5 * a_e * t_e * t_e
+    v_h = np.maximum(v_e + a_e * t_e, 0.0)
+    gap_h = gap + dist_p - dist_e
+    return np.where(gap_h >= 0.0, gap_h / np.maximum(v_h, 1.0), gap_h / np.maximum(v_e, 1.0))
+
+
+def stop_margin(a_e, gap, v_e, v_p, d, t):  # noqa: ANN001, ANN201
+    t_e = np.where(a_e >= 0.0, t, np.minimum(t, v_e / np.maximum(-a_e, 1e-6)))
+    dist = v_e * t_e + 0.5 * a_e * t_e * t_e
+    v1 = np.maximum(v_e + a_e * t_e, 0.0)
+    return gap + v_p * v_p / (2.0 * d) - dist - v1 * v1 / (2.0 * d) - G_MIN_M
+
+
+def guard(cmd, gap, v_e, v_p, d, t):  # noqa: ANN001, ANN201
+    ok = stop_margin(cmd, gap, v_e, v_p, d, t) >= 0.0
+    lo, hi = -d.astype(float), cmd.astype(float)
+    for _ in range(12):
+        mid = 0.5 * (lo + hi)
+        good = stop_margin(mid, gap, v_e, v_p, d, t) >= 0.0
+        lo, hi = np.where(good, mid, lo), np.where(good, hi, mid)
+    return np.where(ok, cmd, lo)
+
+
+def _plausible(x, lo, hi):  # noqa: ANN001, ANN202
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(x) & (x >= lo) & (x <= hi)
+
+
+class ReferenceStep:
+    """The on-board step of ``runtime`` (after ``reset``), recomputed in numpy."""
+
+    def __init__(self, runtime: OnboardRuntime) -> None:
+        self.rt = runtime
+        B = runtime.state_.shape[0]
+        self.G = runtime.gains_.reshape(B, 2, 3, 2)  # [normal|fast, state, (gap, speed)]
+        self.thr = runtime.threshold_.copy()
+        c = runtime.config_[0]
+        self.c = {k: float(c[k]) for k in runtime.config_.dtype.names if k != "hist_pos"}
+        self.x = np.zeros((B, 3))
+        self.prev = np.zeros((B, 4))
+        self.hist = np.zeros((HISTORY_STEPS, B))
+        self.pos = 0
+        self.started = False
+        self.fast = np.zeros(B)
+        self.ve_ok = np.zeros(B)
+        self.ae_ok = np.zeros(B)
+        self.d_ok = np.zeros(B)
+        self.run = np.zeros(B)
+        self.mode = np.zeros(B)
+        self.since = np.zeros(B)
+        self.clean = np.zeros(B)
+        self.ramp = np.zeros(B)
+        self.prev_cmd = np.zeros(B)
+        self.fault_s = np.zeros(B)
+        self.own_s = np.zeros(B)
+        self.gate_run = np.zeros(B)
+        self.gated = np.zeros(B, bool)
+
+    def step(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        c, x = self.c, self.x
+        dt = c["dt_s"]
+        v2v = obs[:, lay.O_V2V_A].copy()
+        bad_v2v = ~_plausible(v2v, -ACCEL_ABS_MAX_MPS2, ACCEL_ABS_MAX_MPS2)
+        v2v[bad_v2v] = 0.0
+        d = obs[:, lay.O_D_MAX].copy()
+        d_good = _plausible(d, 0.5, 15.0)
+        self.d_ok = np.where(d_good, d, self.d_ok)
+        d = np.where(d_good, d, np.where(self.d_ok > 0, self.d_ok, D_FALLBACK))
+        gap, v_p = obs[:, lay.O_GAP].copy(), obs[:, lay.O_VP].copy()
+        v_e, a_e = obs[:, lay.O_VE].copy(), obs[:, lay.O_AE].copy()
+        sample = obs[:, lay.O_RADAR_NEW] > 0.5
+        radar_ok = _plausible(gap, 0.0, RADAR_RANGE_M) & _plausible(v_p, SPEED_MIN_MPS,
+                                                                    SPEED_MAX_MPS)
+        if self.started:  # consistency of a new radar sample with the filter's estimate
+            with np.errstate(invalid="ignore"):
+                outlier = ((np.abs(gap - x[:, 0]) > GATE_GAP_M + GATE_GAP_FRACTION
+                            * np.abs(x[:, 0])) | (np.abs(v_p - x[:, 1]) > GATE_SPEED_MPS))
+            judged = radar_ok & sample
+            restart = judged & outlier & (self.gate_run + 1 >= GATE_RUN)
+            self.gate_run = np.where(judged, np.where(outlier & ~restart, self.gate_run + 1, 0),
+                                     self.gate_run)
+            self.gated = np.where(judged, outlier & ~restart, self.gated)
+            x[:] = np.where(restart[:, None], np.stack([gap, v_p, np.zeros_like(gap)], axis=1),
+                            x)
+            radar_ok = radar_ok & ~self.gated
+        gap = np.where(radar_ok, gap, x[:, 0])
+        v_p = np.where(radar_ok, v_p, x[:, 1])
+        accel_ok = _plausible(a_e, -ACCEL_ABS_MAX_MPS2, ACCEL_ABS_MAX_MPS2)
+        self.ae_ok = np.where(accel_ok, a_e, self.ae_ok)
+        a_e = self.ae_ok.copy()
+        speed_ok = _plausible(v_e, SPEED_MIN_MPS, SPEED_MAX_MPS)
+        carried = self.ve_ok.copy()
+        if self.started:
+            carried = np.maximum(self.ve_ok + self.ae_ok * dt, 0.0)
+            with np.errstate(invalid="ignore"):
+                jump = np.abs(v_e - carried) > SPEED_JUMP_MPS + SPEED_JUMP_GROWTH_MPS * self.own_s
+            speed_ok = speed_ok & ~jump
+        v_e = np.where(speed_ok, v_e, carried)
+        self.own_s = np.where(speed_ok, 0.0, self.own_s + dt)
+        self.ve_ok = v_e.copy()
+        fault = ~(radar_ok & speed_ok & accel_ok)
+        radar_new = sample & radar_ok
+        self.fault_s = np.where(radar_ok, 0.0, self.fault_s + dt)
+        no_comm = (obs[:, lay.O_NO_COMM] > 0.5) | bad_v2v
+        # features: the radar Kalman filter and histories (dead-reckoning on fresh messages
+        # of harder braking while the radar is blind)
+        if self.started:
+            dr = ~radar_ok & ~no_comm & (v2v < x[:, 2])
+            x[:, 2] = np.where(dr, np.maximum(v2v, -d), x[:, 2])
+        if not self.started:
+            x[:] = np.stack([gap, v_p, np.zeros_like(gap)], axis=1)
+            self.prev[:] = np.stack([v2v, v_p, v_e, gap], axis=1)
+            self.started = True
+        else:
+            x[:, 0] += (x[:, 1] - v_e) * dt + 0.5 * x[:, 2] * dt * dt
+            x[:, 1] += x[:, 2] * dt
+        gain = np.where((self.fast > 0.5)[:, None, None], self.G[:, 1], self.G[:, 0])
+        ig, iv = gap - x[:, 0], v_p - x[:, 1]
+        upd = gain[:, :, 0] * ig[:, None] + gain[:, :, 1] * iv[:, None]
+        x[:] = np.where(radar_new[:, None], x + upd, x)
+        self.pos = (self.pos + 1) % HISTORY_STEPS
+        self.hist[self.pos] = x[:, 2]
+        xt = np.stack([x[:, 0], x[:, 1], x[:, 2], self.hist[(self.pos - 10) % HISTORY_STEPS],
+                       self.hist[(self.pos - 20) % HISTORY_STEPS], v_e, a_e, x[:, 1] - v_e],
+                      axis=1)
+        xp = self.prev.copy()
+        self.prev[:] = np.stack([v2v, v_p, v_e, gap], axis=1)
+        # Predictor and Comparator
+        a_c = law(v2v, v_p, v_e, gap, d, T_GAP_CACC_S, 0.0)
+        pred = self.rt.predictor.predict(xt if c["pred_trusted"] else xp)
+        if c["pred_v2v"]:
+            pred = law(pred, v_p, v_e, gap, d, T_GAP_CACC_S, 0.0)
+        self.run = np.where(np.abs(a_c - pred) > self.thr, self.run + 1, 0)
+        flag = (self.run >= c["persistence"]) & ~no_comm
+        alarm = flag | no_comm | fault
+        # Mitigator: mode
+        entering = alarm & (self.mode == 0)
+        self.since = np.where(alarm, 0.0, self.since + dt)
+        self.clean = np.where(alarm, 0.0, self.clean + (obs[:, lay.O_MSG_NEW] > 0.5))
+        leaving = ((self.mode == 1) & (self.since >= c["hold_s"])
+                   & (self.clean >= c["clean_messages"]) & ~alarm)
+        self.mode = np.where(alarm | entering, 1.0, np.where(leaving, 0.0, self.mode))
+        mit = self.mode == 1.0
+        cmd = a_c.copy()
+        choice = np.zeros(len(cmd), int)
+        if c["degrade"]:
+            acc = law(np.zeros_like(v_p), v_p, v_e, gap, d, T_GAP_ACC_S, -K_A * d)
+            cmd = np.where(mit, acc, cmd)
+            choice = np.where(mit, 3, choice)
+        else:
+            step = dt / c["ramp_s"]
+            self.ramp = np.where(mit, np.minimum(1.0, self.ramp + step),
+                                 np.maximum(0.0, self.ramp - step))
+            g, vp = x[:, 0], x[:, 1]
+            fresh_brake = ~no_comm & (v2v < x[:, 2])
+            a_p = np.where(fresh_brake, np.minimum(x[:, 2], np.maximum(v2v, -d)), x[:, 2])
+            c0 = law(a_p, vp, v_e, g, d, T_GAP_CACC_S, 0.0)
+            est = self.rt.estimator.predict(xt)
+            if c["est_v2v"]:
+                est = law(est, vp, v_e, g, d, T_GAP_CACC_S, 0.0)
+            c1 = np.minimum(np.maximum(est, -d), A_MAX_MPS2)
+            s = self.ramp
+            c2 = law(np.zeros_like(vp), vp, v_e, g, d,
+                     T_GAP_CACC_S + (T_GAP_ACC_S - T_GAP_CACC_S) * s, -s * K_A * d)
+            cands = np.stack([c0, c1, c2], axis=1)
+            safe = np.stack([worst_thw(cands[:, i], g, v_e, vp, d, c["horizon_s"])
+                             >= c["min_thw_s"] for i in range(3)], axis=1)
+            first = np.argmax(safe, axis=1)
+            chosen = np.where(safe.any(axis=1), cands[np.arange(len(cmd)), first], -d)
+            col = np.where(safe.any(axis=1), first, 3)
+            mit_cmd = np.minimum(chosen, self.prev_cmd + c["max_jerk_mps3"] * dt)
+            cmd = np.where(mit, mit_cmd, cmd)
+            choice = np.where(mit, col + 1, choice)
+            cmd = guard(cmd, np.minimum(gap, x[:, 0]), v_e, np.minimum(v_p, x[:, 1]), d,
+                        c["reaction_s"])
+        cmd = np.where((self.fault_s >= c["sensor_fault_s"]) | (self.own_s >= c["sensor_fault_s"]),
+                       np.minimum(cmd, -np.minimum(c["sensor_fault_decel_mps2"], d)), cmd)
+        cmd = np.where(np.isfinite(cmd), cmd, -d)
+        self.fast = mit.astype(float)
+        self.prev_cmd = cmd
+        return {"cmd": cmd, "flag": flag, "no_comm": no_comm, "mode": self.mode.copy(),
+                "choice": choice, "fault": fault}
