@@ -5,8 +5,9 @@ is anomalous when the residual exceeds the environment's threshold, and the Comp
 when that holds for ``persistence_steps`` consecutive control steps (a single noisy step is
 not an attack). Thresholds are learned per environment (:meth:`Comparator.fit`): the smallest
 value whose benign message-level false-positive rate on validation drives is at most
-``target_fp_pct``, times ``margin``, and no lower than ``floor_fraction`` times the median over
-environments. A vehicle loads them from its bundle (:meth:`Comparator.from_thresholds`).
+``target_fp_pct``, times ``margin``, and (with three environments or more) no lower than
+``floor_fraction`` times the median over environments. A vehicle loads them from its bundle
+(:meth:`Comparator.from_thresholds`).
 
 :func:`comparator_step` is the compiled step the runtime calls for each row.
 """
@@ -70,8 +71,10 @@ class Comparator:
                                         mask=None if masks is None else masks[env],
                                         margin=self.margin)
                for env, r in residuals.items()}
-        floor = self.floor_fraction * float(np.median(list(raw.values())))
-        self._set({env: max(v, floor) for env, v in raw.items()})
+        if len(raw) >= 3:  # a median of fewer environments says little
+            floor = self.floor_fraction * float(np.median(list(raw.values())))
+            raw = {env: max(v, floor) for env, v in raw.items()}
+        self._set(raw)
         return self
 
     def threshold_for(self, envs: Sequence[str]) -> np.ndarray:

@@ -58,6 +58,7 @@ from raccon.onboard.bundle import (
     TrainingSpec,
     save_bundle,
 )
+from raccon.onboard.comparator import Comparator
 from raccon.onboard.features import PAPER_FEATURES, TRUSTED_FEATURES, replay_features
 from raccon.onboard.filters import filter_gains
 from raccon.onboard.mlp import MLP
@@ -401,15 +402,16 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
             for split in ("test", "val"):
                 rows = f.split == split
                 mae[split][name][env] = float(residual[rows].mean()) if rows.any() else None
-            val = f.split == "val"
-            per_env[name][env] = thr_mod.calibrate_threshold(residual, f.v2v_seq, target_fp_pct,
-                                                             persistence_steps, mask=val)
             residuals[(name, env)] = residual
-        # a validation slice of a few minutes can miss an environment's rare manoeuvres, so
-        # no environment's threshold goes below a fraction of the median over environments
-        if len(per_env[name]) >= 3:
-            floor = THRESHOLD_FLOOR_FRACTION * float(np.median(list(per_env[name].values())))
-            per_env[name] = {e: max(t, floor) for e, t in per_env[name].items()}
+        # the Comparator's own calibration (val split), with its floor at a fraction of the
+        # median: a validation slice of a few minutes can miss an environment's rare manoeuvres
+        comparator = Comparator(persistence_steps=persistence_steps,
+                                target_fp_pct=target_fp_pct,
+                                floor_fraction=THRESHOLD_FLOOR_FRACTION).fit(
+            {env: residuals[(name, env)] for env in feats},
+            {env: f.v2v_seq for env, f in feats.items()},
+            {env: f.split == "val" for env, f in feats.items()})
+        per_env[name] = dict(comparator.thresholds_)
         for env, f in feats.items():
             val_fp[name][env] = thr_mod.message_fp_pct(
                 residuals[(name, env)], f.v2v_seq, per_env[name][env], persistence_steps,
