@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shutil
 from pathlib import Path
 
 __version__ = "0.1.0"
+_KEEP_CACHES = 4
 
 
 def _numba_cache_dir() -> None:
@@ -28,6 +30,12 @@ def _numba_cache_dir() -> None:
         base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
         cache = base / "raccon" / f"numba-{__version__}-{digest.hexdigest()[:16]}"
         cache.mkdir(parents=True, exist_ok=True)
+        os.utime(cache)
+        # keep the few most recently used caches (each source change makes a new one)
+        old = sorted((p for p in cache.parent.glob("numba-*") if p != cache),
+                     key=lambda p: p.stat().st_mtime, reverse=True)[_KEEP_CACHES - 1:]
+        for stale in old:
+            shutil.rmtree(stale, ignore_errors=True)
     except OSError:
         return  # unreadable sources or no writable cache: numba's own default applies
     os.environ["NUMBA_CACHE_DIR"] = str(cache)

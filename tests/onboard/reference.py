@@ -92,7 +92,9 @@ class ReferenceStep:
         self.prev = np.zeros((B, 4))
         self.hist = np.zeros((HISTORY_STEPS, B))
         self.pos = 0
-        self.started = False
+        self.started = np.zeros(B, bool)
+        self.speed_seen = np.zeros(B, bool)
+        self.cand = np.zeros((B, 2))
         self.fast = np.zeros(B)
         self.ve_ok = np.zeros(B)
         self.ae_ok = np.zeros(B)
@@ -123,30 +125,33 @@ class ReferenceStep:
         sample = obs[:, lay.O_RADAR_NEW] > 0.5
         radar_ok = _plausible(gap, 0.0, RADAR_RANGE_M) & _plausible(v_p, SPEED_MIN_MPS,
                                                                     SPEED_MAX_MPS)
-        if self.started:  # consistency of a new radar sample with the filter's estimate
-            with np.errstate(invalid="ignore"):
-                outlier = ((np.abs(gap - x[:, 0]) > GATE_GAP_M + GATE_GAP_FRACTION
-                            * np.abs(x[:, 0])) | (np.abs(v_p - x[:, 1]) > GATE_SPEED_MPS))
-            judged = radar_ok & sample
-            restart = judged & outlier & (self.gate_run + 1 >= GATE_RUN)
-            self.gate_run = np.where(judged, np.where(outlier & ~restart, self.gate_run + 1, 0),
-                                     self.gate_run)
-            self.gated = np.where(judged, outlier & ~restart, self.gated)
-            x[:] = np.where(restart[:, None], np.stack([gap, v_p, np.zeros_like(gap)], axis=1),
-                            x)
-            radar_ok = radar_ok & ~self.gated
+        # consistency of a new radar sample with the filter's estimate (rows started)
+        with np.errstate(invalid="ignore"):
+            outlier = ((np.abs(gap - x[:, 0]) > GATE_GAP_M + GATE_GAP_FRACTION * np.abs(x[:, 0]))
+                       | (np.abs(v_p - x[:, 1]) > GATE_SPEED_MPS))
+            agree = ((self.gate_run > 0)
+                     & (np.abs(gap - self.cand[:, 0]) <= GATE_GAP_M + GATE_GAP_FRACTION
+                        * np.abs(self.cand[:, 0]))
+                     & (np.abs(v_p - self.cand[:, 1]) <= GATE_SPEED_MPS))
+        judged = radar_ok & sample & self.started
+        run = np.where(agree, self.gate_run + 1, 1)
+        restart = judged & outlier & (run >= GATE_RUN)
+        self.cand = np.where((judged & outlier)[:, None], np.stack([gap, v_p], axis=1), self.cand)
+        self.gate_run = np.where(judged, np.where(outlier & ~restart, run, 0), self.gate_run)
+        self.gated = np.where(judged, outlier & ~restart, self.gated)
+        x[:] = np.where(restart[:, None], np.stack([gap, v_p, np.zeros_like(gap)], axis=1), x)
+        radar_ok = radar_ok & ~(self.gated & self.started)
         gap = np.where(radar_ok, gap, x[:, 0])
         v_p = np.where(radar_ok, v_p, x[:, 1])
         accel_ok = _plausible(a_e, -ACCEL_ABS_MAX_MPS2, ACCEL_ABS_MAX_MPS2)
         self.ae_ok = np.where(accel_ok, a_e, self.ae_ok)
         a_e = self.ae_ok.copy()
         speed_ok = _plausible(v_e, SPEED_MIN_MPS, SPEED_MAX_MPS)
-        carried = self.ve_ok.copy()
-        if self.started:
-            carried = np.maximum(self.ve_ok + self.ae_ok * dt, 0.0)
-            with np.errstate(invalid="ignore"):
-                jump = np.abs(v_e - carried) > SPEED_JUMP_MPS + SPEED_JUMP_GROWTH_MPS * self.own_s
-            speed_ok = speed_ok & ~jump
+        carried = np.where(self.speed_seen, np.maximum(self.ve_ok + self.ae_ok * dt, 0.0), 0.0)
+        with np.errstate(invalid="ignore"):
+            jump = np.abs(v_e - carried) > SPEED_JUMP_MPS + SPEED_JUMP_GROWTH_MPS * self.own_s
+        speed_ok = speed_ok & ~(jump & self.speed_seen)
+        self.speed_seen = self.speed_seen | speed_ok
         v_e = np.where(speed_ok, v_e, carried)
         self.own_s = np.where(speed_ok, 0.0, self.own_s + dt)
         self.ve_ok = v_e.copy()
@@ -156,16 +161,21 @@ class ReferenceStep:
         no_comm = (obs[:, lay.O_NO_COMM] > 0.5) | bad_v2v
         # features: the radar Kalman filter and histories (dead-reckoning on fresh messages
         # of harder braking while the radar is blind)
-        if self.started:
-            dr = ~radar_ok & ~no_comm & (v2v < x[:, 2])
-            x[:, 2] = np.where(dr, np.maximum(v2v, -d), x[:, 2])
-        if not self.started:
-            x[:] = np.stack([gap, v_p, np.zeros_like(gap)], axis=1)
-            self.prev[:] = np.stack([v2v, v_p, v_e, gap], axis=1)
-            self.started = True
-        else:
-            x[:, 0] += (x[:, 1] - v_e) * dt + 0.5 * x[:, 2] * dt * dt
-            x[:, 1] += x[:, 2] * dt
+        was = self.started.copy()
+        dr = was & ~radar_ok & ~no_comm & (v2v < x[:, 2])
+        x[:, 2] = np.where(dr, np.maximum(v2v, -d), x[:, 2])
+        init = ~was & radar_ok
+        x[:] = np.where(init[:, None], np.stack([gap, v_p, np.zeros_like(gap)], axis=1), x)
+        self.prev[:] = np.where(init[:, None], np.stack([v2v, v_p, v_e, gap], axis=1),
+                                self.prev)
+        self.started = was | init
+        pr = x.copy()
+        pr[:, 0] += (x[:, 1] - v_e) * dt + 0.5 * x[:, 2] * dt * dt
+        pr[:, 1] += x[:, 2] * dt
+        stop = ~radar_ok & (pr[:, 1] < 0.0)
+        pr[:, 1] = np.where(stop, 0.0, pr[:, 1])
+        pr[:, 2] = np.where(stop, np.maximum(pr[:, 2], 0.0), pr[:, 2])
+        x[:] = np.where(was[:, None], pr, x)
         gain = np.where((self.fast > 0.5)[:, None, None], self.G[:, 1], self.G[:, 0])
         ig, iv = gap - x[:, 0], v_p - x[:, 1]
         upd = gain[:, :, 0] * ig[:, None] + gain[:, :, 1] * iv[:, None]
@@ -182,9 +192,11 @@ class ReferenceStep:
         pred = self.rt.predictor.predict(xt if c["pred_trusted"] else xp)
         if c["pred_v2v"]:
             pred = law(pred, v_p, v_e, gap, d, T_GAP_CACC_S, 0.0)
-        self.run = np.where(np.abs(a_c - pred) > self.thr, self.run + 1, 0)
-        flag = (self.run >= c["persistence"]) & ~no_comm
-        alarm = flag | no_comm | fault
+        with np.errstate(invalid="ignore"):
+            self.run = np.where(np.abs(a_c - pred) > self.thr, self.run + 1, 0)
+        blind = ~np.isfinite(pred)
+        flag = ((self.run >= c["persistence"]) | blind) & ~no_comm
+        alarm = flag | no_comm | fault | blind
         # Mitigator: mode
         entering = alarm & (self.mode == 0)
         self.since = np.where(alarm, 0.0, self.since + dt)
@@ -210,7 +222,7 @@ class ReferenceStep:
             est = self.rt.estimator.predict(xt)
             if c["est_v2v"]:
                 est = law(est, vp, v_e, g, d, T_GAP_CACC_S, 0.0)
-            c1 = np.minimum(np.maximum(est, -d), A_MAX_MPS2)
+            c1 = np.where(np.isfinite(est), np.minimum(np.maximum(est, -d), A_MAX_MPS2), -d)
             s = self.ramp
             c2 = law(np.zeros_like(vp), vp, v_e, g, d,
                      T_GAP_CACC_S + (T_GAP_ACC_S - T_GAP_CACC_S) * s, -s * K_A * d)

@@ -86,7 +86,10 @@ def test_checker_prefers_the_first_safe_candidate_and_falls_back() -> None:
     gap, v = np.array([14.75, 5.0]), np.array([25.0, 25.0])
     cands = np.array([[2.5, 0.0, -3.0], [2.5, 0.0, -3.0]])
     chosen, col = plausibility_check(cands, gap, v, v, np.array([8.0, 8.0]))
-    assert col[0] == 0 and chosen[0] == 2.5 or col[0] in (1, 2)
+    thw = [worst_case_thw(cands[:1, i], gap[:1], v[:1], v[:1], np.array([8.0]), 0.3)[0]
+           for i in range(3)]
+    first = next(i for i, t in enumerate(thw) if t >= 0.55)  # some candidate is safe here
+    assert col[0] == first and chosen[0] == cands[0, first]
     # in a far too short gap no candidate is safe: the ego brakes at its maximum
     assert col[1] == 3 and chosen[1] == -8.0
 

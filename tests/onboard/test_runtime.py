@@ -199,3 +199,82 @@ def test_onboard_runtime_does_not_import_torch(bundle_dir) -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
+
+
+def test_a_batch_of_the_wrong_shape_is_refused(bundle) -> None:
+    rt = OnboardRuntime.from_bundle(bundle).reset(["highway-day-clear"])
+    with pytest.raises(ValueError, match=r"obs: got shape \(4, "):
+        rt.step(np.zeros((4, lay.N_O)))
+    with pytest.raises(ValueError, match=r"got shape \(1, 5\)"):
+        rt.step(np.zeros((1, 5)))
+
+
+def test_an_invalid_first_reading_does_not_anchor_the_state(bundle) -> None:
+    """A NaN own speed and radar gap on the very first step: once valid readings come, the
+    vehicle follows normally (nothing was anchored at zero)."""
+    env = ENVIRONMENTS["highway-day-clear"]
+    d = env.d_max_mps2
+    rt = OnboardRuntime.from_bundle(bundle).reset([env.name])
+    rt.step(_row(0, 0.0, np.nan, 25.0, np.nan, 0.0, True, False, d))
+    assert rt.out_["sensor_fault"][0] == 1.0
+    for i in range(1, 400):
+        cmd = rt.step(_row(i, 0.0, 14.75, 25.0, 25.0, 0.0, i % 4 == 0, False, d))
+    assert rt.out_["sensor_fault"][0] == 0.0
+    assert rt.counters()["sensor_fault_steps"][0] == 1
+    assert abs(rt.state_["gap_kf_m"][0] - 14.75) < 0.5 and abs(cmd[0]) < 0.5
+
+
+def test_outliers_restart_the_filter_only_when_they_agree(bundle) -> None:
+    """Three wild radar samples (200, 900, 2 m) are outliers; three that agree (a cut-in to
+    7 m) are a new target."""
+    env = ENVIRONMENTS["highway-day-clear"]
+    d = env.d_max_mps2
+    rt = OnboardRuntime.from_bundle(bundle).reset([env.name])
+    k = 0
+    for _ in range(200):
+        rt.step(_row(k, 0.0, 30.0, 25.0, 25.0, 0.0, k % 4 == 0, False, d))
+        k += 1
+    for gap in (200.0, 900.0, 2.0):
+        for j in range(4):
+            rt.step(_row(k, 0.0, gap, 25.0, 25.0, 0.0, j == 0, False, d))
+            k += 1
+    assert abs(rt.state_["gap_kf_m"][0] - 30.0) < 1.0  # none of them adopted
+    for j in range(12):
+        rt.step(_row(k, 0.0, 7.0, 25.0, 25.0, 0.0, j % 4 == 0, False, d))
+        k += 1
+    assert abs(rt.state_["gap_kf_m"][0] - 7.0) < 0.5  # the cut-in was
+
+
+def test_dead_reckoning_never_makes_the_leader_reverse(bundle) -> None:
+    env = ENVIRONMENTS["highway-day-clear"]
+    d = env.d_max_mps2
+    rt = OnboardRuntime.from_bundle(bundle).reset([env.name])
+    for i in range(200):
+        rt.step(_row(i, 0.0, 14.75, 25.0, 25.0, 0.0, i % 4 == 0, False, d))
+    for i in range(200, 900):  # radar blind for 7 s, fresh messages report full braking
+        rt.step(_row(i, -d, np.nan, np.nan, 20.0, -2.0, False, False, d))
+    assert rt.state_["speed_p_kf_mps"][0] >= 0.0
+    assert rt.state_["accel_p_kf_mps2"][0] >= 0.0
+
+
+class _NanPredictor:
+    features = "trusted"
+    target = "comp_accel"
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        return np.full(len(X), np.nan)
+
+
+def test_a_predictor_that_gives_no_number_raises_an_alarm(bundle) -> None:
+    """Detection fails closed: a non-finite prediction cannot vouch for the message."""
+    env = ENVIRONMENTS["highway-day-clear"]
+    std = OnboardRuntime.from_bundle(bundle)
+    rt = OnboardRuntime(_NanPredictor(), std.comparator, std.estimator, std.checker,
+                        std.mitigator, std.sensors).reset([env.name])
+    cmd = rt.step(_row(0, 0.0, 14.75, 25.0, 25.0, 0.0, True, False, env.d_max_mps2))
+    assert rt.flag_[0] and rt.out_["mode"][0] == 1.0 and np.isfinite(cmd).all()
+    with pytest.raises(ValueError, match="normalisation"):
+        from raccon.onboard.mlp import MLP
+
+        net = bundle.models["trusted"]
+        MLP(net.weights, net.biases, net.x_mean, net.x_std * 0.0, net.y_mean, net.y_std)

@@ -431,6 +431,7 @@ def demo(
 
 
 from raccon.cli import fleet_cmd, train_cmd  # noqa: E402,F401,I001  (register their commands)
+import raccon.onboard.strategy  # noqa: E402,F401  (registers raccon and degrade_acc, installed or not)
 
 
 def _extra_of(err: ImportError, argv: Sequence[str]) -> tuple[str, str] | None:

@@ -1,6 +1,7 @@
 """Data Collector: what happened on board, as Parquet batches ready for the fleet service.
 
-Batch format (``DATA_COLLECTOR_SCHEMA`` version ``raccon.dc/1``): one Parquet file per batch,
+Batch format (``DATA_COLLECTOR_SCHEMA``; version 1 described here, then what 2 and 3 added):
+one Parquet file per batch,
 named ``<batch_id>.parquet``, with the columns of :data:`COLUMNS` (float32 unless noted) and
 file metadata ``raccon.batch_id`` (UUID4), ``raccon.vehicle_id``, ``raccon.env``,
 ``raccon.start_utc`` (ISO 8601, UTC, wall-clock start of the batch), ``raccon.model_version``

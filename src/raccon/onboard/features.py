@@ -59,6 +59,7 @@ FEATURE_FIELDS = (
     ("gap_prev_m", "f8"), ("started", "f8"), ("fast", "f8"),
     ("speed_e_valid_mps", "f8"), ("accel_e_valid_mps2", "f8"),
     ("gate_run", "f8"), ("radar_gated", "f8"), ("own_fault_s", "f8"),
+    ("cand_gap_m", "f8"), ("cand_speed_p_mps", "f8"), ("speed_seen", "f8"),
 )
 FEATURE_DTYPE = np.dtype(list(FEATURE_FIELDS), align=True)
 
@@ -90,15 +91,24 @@ def sanitize_sensors(s, gap: float, v_p: float, v_e: float, a_e: float, radar_ne
             if not outlier:
                 s.gate_run = 0.0
                 s.radar_gated = 0.0
-            elif s.gate_run + 1.0 >= GATE_RUN:  # consistent among themselves: a new target
-                s.gate_run = 0.0
-                s.radar_gated = 0.0
-                s.gap_kf_m = gap
-                s.speed_p_kf_mps = v_p
-                s.accel_p_kf_mps2 = 0.0
             else:
-                s.gate_run += 1.0
-                s.radar_gated = 1.0
+                # a run grows only while the outliers agree with each other (a new target)
+                agree = (s.gate_run > 0.0
+                         and abs(gap - s.cand_gap_m) <= GATE_GAP_M + GATE_GAP_FRACTION
+                         * abs(s.cand_gap_m)
+                         and abs(v_p - s.cand_speed_p_mps) <= GATE_SPEED_MPS)
+                run = s.gate_run + 1.0 if agree else 1.0
+                s.cand_gap_m = gap
+                s.cand_speed_p_mps = v_p
+                if run >= GATE_RUN:  # the filter restarts on the new target
+                    s.gate_run = 0.0
+                    s.radar_gated = 0.0
+                    s.gap_kf_m = gap
+                    s.speed_p_kf_mps = v_p
+                    s.accel_p_kf_mps2 = 0.0
+                else:
+                    s.gate_run = run
+                    s.radar_gated = 1.0
         if s.radar_gated != 0.0:
             radar_ok = False
     if not radar_ok:
@@ -111,14 +121,16 @@ def sanitize_sensors(s, gap: float, v_p: float, v_e: float, a_e: float, radar_ne
         a_e = s.accel_e_valid_mps2
         accel_ok = False
     speed_ok = _plausible(v_e, SPEED_MIN_MPS, SPEED_MAX_MPS)
-    carried = s.speed_e_valid_mps  # before the first reading: standing still
-    if s.started != 0.0:
+    carried = 0.0  # before the first valid reading nothing is known: standing still
+    if s.speed_seen != 0.0:
         carried = max(s.speed_e_valid_mps + s.accel_e_valid_mps2 * dt, 0.0)
         tol = SPEED_JUMP_MPS + SPEED_JUMP_GROWTH_MPS * s.own_fault_s
         if speed_ok and abs(v_e - carried) > tol:
             speed_ok = False
     if not speed_ok:
         v_e = carried
+    else:
+        s.speed_seen = 1.0
     if speed_ok:
         s.own_fault_s = 0.0
     else:
@@ -145,17 +157,21 @@ def features_step(s, gains: np.ndarray, hist: np.ndarray, pos: int, b: int,
     if not radar_ok and v2v_fresh and s.started != 0.0 and v2v < s.accel_p_kf_mps2:
         s.accel_p_kf_mps2 = max(v2v, -d)
     if s.started == 0.0:
-        s.gap_kf_m = gap
-        s.speed_p_kf_mps = v_p
-        s.accel_p_kf_mps2 = 0.0
-        s.v2v_prev_mps2 = v2v
-        s.speed_p_prev_mps = v_p
-        s.speed_e_prev_mps = v_e
-        s.gap_prev_m = gap
-        s.started = 1.0
+        if radar_ok:  # the filter starts on the first valid radar reading
+            s.gap_kf_m = gap
+            s.speed_p_kf_mps = v_p
+            s.accel_p_kf_mps2 = 0.0
+            s.v2v_prev_mps2 = v2v
+            s.speed_p_prev_mps = v_p
+            s.speed_e_prev_mps = v_e
+            s.gap_prev_m = gap
+            s.started = 1.0
     else:
         s.gap_kf_m += (s.speed_p_kf_mps - v_e) * dt + 0.5 * s.accel_p_kf_mps2 * dt * dt
         s.speed_p_kf_mps += s.accel_p_kf_mps2 * dt
+        if not radar_ok and s.speed_p_kf_mps < 0.0:  # dead reckoning: P stops, never reverses
+            s.speed_p_kf_mps = 0.0
+            s.accel_p_kf_mps2 = max(s.accel_p_kf_mps2, 0.0)
     if radar_new:
         o = 6 if s.fast > 0.5 else 0
         ig = gap - s.gap_kf_m

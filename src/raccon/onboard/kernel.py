@@ -139,8 +139,10 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
     a_c = comp_law(v2v, v_p, v_e, gap, d, d, T_GAP_CACC_S, 0.0)
     if c.pred_v2v != 0.0:
         pred = comp_law(pred, v_p, v_e, gap, d, d, T_GAP_CACC_S, 0.0)
-    flag = comparator_step(s, a_c, pred, c.persistence) and not no_comm
-    alarm = flag or no_comm or fault
+    # a Predictor that gives no number cannot vouch for the message: an alarm, not a pass
+    blind = not np.isfinite(pred)
+    flag = (comparator_step(s, a_c, pred, c.persistence) or blind) and not no_comm
+    alarm = flag or no_comm or fault or blind
     mit = mode_step(s, alarm, obs[b, O_MSG_NEW] > 0.5, c.dt_s, c.hold_s, c.clean_messages)
     cmd = a_c
     choice = CHOICE_CACC
@@ -159,7 +161,7 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
             est = est_given if have_est else mlp_forward(em, xt)
             if c.est_v2v != 0.0:
                 est = comp_law(est, vp_kf, v_e, g_kf, d, d, T_GAP_CACC_S, 0.0)
-            c1 = limit_estimate(est, d)
+            c1 = limit_estimate(est, d) if np.isfinite(est) else -d
             c2 = smooth_acc(vp_kf, v_e, g_kf, d, s.ramp)
             chosen, col = choose(c0, c1, c2, g_kf, v_e, vp_kf, d, c.horizon_s, c.min_thw_s)
             cmd = min(chosen, s.prev_cmd + c.max_jerk_mps3 * c.dt_s)
@@ -227,11 +229,11 @@ def features_kernel(obs: np.ndarray, S: np.ndarray, C: np.ndarray, G: np.ndarray
 
 @nb.njit(cache=True, error_model="numpy")
 def decide_kernel(obs: np.ndarray, S: np.ndarray, C: np.ndarray, XT: np.ndarray,
-                  pred: np.ndarray, est: np.ndarray, em: np.ndarray, OUT: np.ndarray) -> None:
+                  pred: np.ndarray, est: np.ndarray, em: np.ndarray, have_est: bool,
+                  OUT: np.ndarray) -> None:
     """The second half: ``pred`` (B,) from the Predictor; ``est`` (B,) from the Response
-    Estimator, or empty to run the packed ``em``."""
+    Estimator when ``have_est``, else the packed ``em`` runs."""
     c = C[0]
-    have_est = est.shape[0] == obs.shape[0]
     for b in range(obs.shape[0]):
         e = est[b] if have_est else 0.0
         _decide(obs, b, S[b], c, OUT[b], pred[b], XT[b], em, e, have_est)

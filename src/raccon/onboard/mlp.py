@@ -39,6 +39,10 @@ class MLP:
         n_in = self.weights[0].shape[0]
         if self.x_mean.shape != (n_in,) or self.x_std.shape != (n_in,):
             raise ValueError("normalisation does not match the input width")
+        if not (np.isfinite(self.x_mean).all() and np.isfinite(self.x_std).all()
+                and (self.x_std > 0).all() and np.isfinite(self.y_mean)
+                and np.isfinite(self.y_std) and self.y_std > 0):
+            raise ValueError("normalisation must be finite, with positive standard deviations")
         for w, b in zip(self.weights, self.biases, strict=True):
             if b.shape != (w.shape[1],):
                 raise ValueError("a bias does not match its weight matrix")

@@ -161,6 +161,11 @@ class OnboardRuntime:
     def step(self, obs: np.ndarray) -> np.ndarray:
         """One control step for every row of ``obs`` (B, N_O); returns the command (B,)."""
         self._check_reset()
+        B = self.state_.shape[0]
+        if np.shape(obs) != (B, lay.N_O):
+            raise ValueError(f"obs: got shape {np.shape(obs)}; this runtime was reset for "
+                             f"({B}, {lay.N_O})")
+        obs = np.ascontiguousarray(obs, np.float64)
         out = self.out_
         if self.pm_ is not None and self.em_ is not None:
             K.onboard_step(obs, self.state_, self.config_, self.gains_, self.hist_,
@@ -169,11 +174,14 @@ class OnboardRuntime:
             K.features_kernel(obs, self.state_, self.config_, self.gains_, self.hist_,
                               self.xt_, self.xp_)
             x = self.xt_ if self.predictor.features == "trusted" else self.xp_
-            pred = np.ascontiguousarray(self.predictor.predict(x), np.float64)
-            est = (np.ascontiguousarray(self.estimator.predict(self.xt_), np.float64)
-                   if self.em_ is None else K._EMPTY)
-            K.decide_kernel(obs, self.state_, self.config_, self.xt_, pred, est,
-                            self.em_ if self.em_ is not None else K._EMPTY, out)
+            pred = _column(self.predictor.predict(x), B, "predictor")
+            if self.em_ is None:
+                K.decide_kernel(obs, self.state_, self.config_, self.xt_, pred,
+                                _column(self.estimator.predict(self.xt_), B, "estimator"),
+                                K._EMPTY, True, out)
+            else:
+                K.decide_kernel(obs, self.state_, self.config_, self.xt_, pred, K._EMPTY,
+                                self.em_, False, out)
         cmd = out["cmd_mps2"].copy()
         choice = out["choice"].astype(np.int64)
         self.choice_steps_[np.arange(cmd.shape[0]), choice] += 1
@@ -222,6 +230,13 @@ class OnboardRuntime:
                 "sensor_fault_steps": s["sensor_fault_steps"].astype(np.int64),
                 "entries": s["entries"].astype(np.int64),
                 "choice_steps": self.choice_steps_}
+
+
+def _column(values: np.ndarray, B: int, who: str) -> np.ndarray:
+    out = np.ascontiguousarray(values, np.float64)
+    if out.shape != (B,):
+        raise ValueError(f"{who} returned shape {out.shape}, expected ({B},)")
+    return out
 
 
 _SEQ_MAX = float(2**62)

@@ -12,6 +12,7 @@ do, from :mod:`raccon.onboard.strategy`: the world does not import them).
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from importlib.metadata import entry_points
@@ -137,7 +138,11 @@ def load_strategy_plugins() -> None:
         return
     _plugins_loaded = True
     for ep in entry_points(group=ENTRY_POINT_GROUP):
-        ep.load()
+        try:
+            ep.load()
+        except Exception as err:  # one broken plugin must not hide the others
+            warnings.warn(f"strategy plugin {ep.name!r} ({ep.value}) failed to load: {err}",
+                          RuntimeWarning, stacklevel=2)
 
 
 def make_strategy(name: str, **options: Any) -> Strategy:
@@ -147,7 +152,8 @@ def make_strategy(name: str, **options: Any) -> Strategy:
         factory = STRATEGIES[name]
     except KeyError:
         raise ValueError(
-            f"unknown strategy {name!r}; registered: {', '.join(STRATEGIES)}"
+            f"unknown strategy {name!r}; registered: {', '.join(STRATEGIES)} (packages add "
+            f"theirs through the {ENTRY_POINT_GROUP!r} entry points: is raccon installed?)"
         ) from None
     return factory(**options)
 
