@@ -18,6 +18,7 @@ from raccon.onboard.features import (
     GATE_SPEED_MPS,
     HISTORY_STEPS,
     RADAR_RANGE_M,
+    RADAR_STALE_S,
     SPEED_JUMP_GROWTH_MPS,
     SPEED_JUMP_MPS,
     SPEED_MAX_MPS,
@@ -95,6 +96,7 @@ class ReferenceStep:
         self.started = np.zeros(B, bool)
         self.speed_seen = np.zeros(B, bool)
         self.cand = np.zeros((B, 2))
+        self.radar_age = np.zeros(B)
         self.fast = np.zeros(B)
         self.ve_ok = np.zeros(B)
         self.ae_ok = np.zeros(B)
@@ -123,8 +125,10 @@ class ReferenceStep:
         gap, v_p = obs[:, lay.O_GAP].copy(), obs[:, lay.O_VP].copy()
         v_e, a_e = obs[:, lay.O_VE].copy(), obs[:, lay.O_AE].copy()
         sample = obs[:, lay.O_RADAR_NEW] > 0.5
-        radar_ok = _plausible(gap, 0.0, RADAR_RANGE_M) & _plausible(v_p, SPEED_MIN_MPS,
-                                                                    SPEED_MAX_MPS)
+        self.radar_age = np.where(sample, 0.0, self.radar_age + dt)
+        radar_ok = (_plausible(gap, 0.0, RADAR_RANGE_M)
+                    & _plausible(v_p, SPEED_MIN_MPS, SPEED_MAX_MPS)
+                    & (self.radar_age <= RADAR_STALE_S))
         # consistency of a new radar sample with the filter's estimate (rows started)
         with np.errstate(invalid="ignore"):
             outlier = ((np.abs(gap - x[:, 0]) > GATE_GAP_M + GATE_GAP_FRACTION * np.abs(x[:, 0]))

@@ -278,3 +278,19 @@ def test_a_predictor_that_gives_no_number_raises_an_alarm(bundle) -> None:
 
         net = bundle.models["trusted"]
         MLP(net.weights, net.biases, net.x_mean, net.x_std * 0.0, net.y_mean, net.y_std)
+
+
+def test_a_radar_that_stops_sending_is_stale_not_trusted(bundle) -> None:
+    """A radar that keeps showing its last sample without new ones is a sensor fault after
+    0.25 s; the filter then dead-reckons on the fresh messages of braking."""
+    env = ENVIRONMENTS["city-day-clear"]
+    d = env.d_max_mps2
+    rt = OnboardRuntime.from_bundle(bundle).reset([env.name])
+    for i in range(300):
+        rt.step(_row(i, 0.0, 9.25, 15.0, 15.0, 0.0, i % 4 == 0, False, d))
+    faults = []
+    for i in range(300, 400):  # no new sample: the same reading, held; V2V reports braking
+        rt.step(_row(i, -2.0, 9.25, 15.0, 15.0, 0.0, False, False, d))
+        faults.append(rt.out_["sensor_fault"][0])
+    assert faults[:20] == [0.0] * 20 and all(f == 1.0 for f in faults[30:])
+    assert rt.state_["accel_p_kf_mps2"][0] == pytest.approx(-2.0)

@@ -51,6 +51,8 @@ GATE_RUN = 3
 #: acceleration by this much (m/s), plus SPEED_JUMP_GROWTH_MPS per second since it was valid
 SPEED_JUMP_MPS = 1.0
 SPEED_JUMP_GROWTH_MPS = 0.5
+#: a radar that has sent no new sample for this long (s) is stale: its held reading is not one
+RADAR_STALE_S = 0.25
 
 #: per-row feature state (a field of the on-board state record; see kernel.STATE_DTYPE)
 FEATURE_FIELDS = (
@@ -60,6 +62,7 @@ FEATURE_FIELDS = (
     ("speed_e_valid_mps", "f8"), ("accel_e_valid_mps2", "f8"),
     ("gate_run", "f8"), ("radar_gated", "f8"), ("own_fault_s", "f8"),
     ("cand_gap_m", "f8"), ("cand_speed_p_mps", "f8"), ("speed_seen", "f8"),
+    ("radar_age_s", "f8"),
 )
 FEATURE_DTYPE = np.dtype(list(FEATURE_FIELDS), align=True)
 
@@ -74,7 +77,8 @@ def sanitize_sensors(s, gap: float, v_p: float, v_e: float, a_e: float, radar_ne
                      dt: float) -> tuple[float, float, float, float, bool, bool]:
     """The readings to use and whether the radar and the own speed are valid.
 
-    Beyond range checks, readings must be consistent with what came before: a new radar
+    Beyond range checks, readings must be fresh (a radar silent for more than
+    :data:`RADAR_STALE_S` is stale) and consistent with what came before: a new radar
     sample far from the filter's estimate (:data:`GATE_GAP_M` plus :data:`GATE_GAP_FRACTION`
     of the gap, or :data:`GATE_SPEED_MPS`) is an outlier, held until the next sample, unless
     :data:`GATE_RUN` samples in a row are (a cut-in: the filter restarts on the new target);
@@ -82,8 +86,10 @@ def sanitize_sensors(s, gap: float, v_p: float, v_e: float, a_e: float, radar_ne
     An invalid radar reading is replaced by the filter's estimate; an invalid own speed by
     the carried-on one; an invalid acceleration by the last valid one.
     """
+    s.radar_age_s = 0.0 if radar_new else s.radar_age_s + dt
     radar_ok = (_plausible(gap, 0.0, RADAR_RANGE_M)
-                and _plausible(v_p, SPEED_MIN_MPS, SPEED_MAX_MPS))
+                and _plausible(v_p, SPEED_MIN_MPS, SPEED_MAX_MPS)
+                and s.radar_age_s <= RADAR_STALE_S)
     if radar_ok and s.started != 0.0:
         if radar_new:
             outlier = (abs(gap - s.gap_kf_m) > GATE_GAP_M + GATE_GAP_FRACTION * abs(s.gap_kf_m)
