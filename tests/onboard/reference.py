@@ -24,6 +24,7 @@ from raccon.onboard.features import (
     SPEED_MAX_MPS,
     SPEED_MIN_MPS,
 )
+from raccon.onboard.filters import steady_state_gain
 from raccon.onboard.runtime import OnboardRuntime
 from raccon.world import layout as lay
 from raccon.world.control import (
@@ -35,6 +36,7 @@ from raccon.world.control import (
     T_GAP_ACC_S,
     T_GAP_CACC_S,
 )
+from raccon.world.environments import get_environment
 
 D_FALLBACK = 4.0
 
@@ -83,12 +85,33 @@ class ReferenceStep:
     """The on-board step of ``runtime`` (after ``reset``), recomputed in numpy."""
 
     def __init__(self, runtime: OnboardRuntime) -> None:
+        """Settings from the components themselves and the environments' names, not from the
+        runtime's derived arrays (its gains, thresholds and configuration record), so that a
+        mistake in deriving those shows up as a disagreement."""
         self.rt = runtime
-        B = runtime.state_.shape[0]
-        self.G = runtime.gains_.reshape(B, 2, 3, 2)  # [normal|fast, state, (gap, speed)]
-        self.thr = runtime.threshold_.copy()
-        c = runtime.config_[0]
-        self.c = {k: float(c[k]) for k in runtime.config_.dtype.names if k != "hist_pos"}
+        envs = runtime.envs_
+        B = len(envs)
+        sen, mit, chk = runtime.sensors, runtime.mitigator, runtime.checker
+        gains = []
+        for e in envs:
+            f = get_environment(e).radar_noise_factor
+            g, v = sen.gap_noise_m * f, sen.speed_noise_mps * f
+            gains.append([steady_state_gain(sen.dt_s, max(1, round(1 / (hz * sen.dt_s))), g, v,
+                                            sen.jerk_psd)
+                          for hz in (sen.radar_hz, sen.radar_max_hz)])
+        self.G = np.array(gains)  # [row, normal|fast, state, (gap, speed)]
+        self.thr = np.array([runtime.comparator.thresholds_[e] for e in envs])
+        self.c = {
+            "dt_s": sen.dt_s, "persistence": runtime.comparator.persistence_steps,
+            "hold_s": mit.hold_s, "clean_messages": mit.clean_messages, "ramp_s": mit.ramp_s,
+            "max_jerk_mps3": mit.max_jerk_mps3, "sensor_fault_s": mit.sensor_fault_s,
+            "sensor_fault_decel_mps2": mit.sensor_fault_decel_mps2,
+            "degrade": float(mit.degrade), "horizon_s": chk.horizon_s,
+            "min_thw_s": chk.min_thw_s, "reaction_s": sen.lag_s + chk.guard_extra_s,
+            "pred_trusted": float(runtime.predictor.features == "trusted"),
+            "pred_v2v": float(runtime.predictor.target == "v2v_accel"),
+            "est_v2v": float(runtime.estimator.target == "v2v_accel"),
+        }
         self.x = np.zeros((B, 3))
         self.prev = np.zeros((B, 4))
         self.hist = np.zeros((HISTORY_STEPS, B))

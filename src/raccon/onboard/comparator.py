@@ -19,6 +19,7 @@ from collections.abc import Mapping, Sequence
 import numba as nb
 import numpy as np
 
+from raccon.onboard._params import Params
 from raccon.onboard.predictor import NotFittedError
 
 
@@ -32,7 +33,7 @@ def comparator_step(s, a_c: float, pred: float, persistence: float) -> bool:
     return s.run >= persistence
 
 
-class Comparator:
+class Comparator(Params):
     """Per-environment thresholds on the residual, with a persistence rule."""
 
     def __init__(self, persistence_steps: int = 5, target_fp_pct: float = 0.5,

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import numba as nb
 
+from raccon.onboard._params import Params
 from raccon.world.control import A_MAX_MPS2, K_A, T_GAP_ACC_S, T_GAP_CACC_S, comp_law
 
 MODE_NORMAL = 0
@@ -87,7 +88,7 @@ def limit_estimate(est: float, d: float) -> float:
     return min(max(est, -d), A_MAX_MPS2)
 
 
-class Mitigator:
+class Mitigator(Params):
     """Mode logic and fallback settings (``degrade=True``: the literal switch to ACC)."""
 
     def __init__(self, hold_s: float = 1.0, clean_messages: int = 5, ramp_s: float = 6.0,

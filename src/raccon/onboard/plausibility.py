@@ -22,6 +22,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from raccon.onboard._params import Params
 from raccon.world.control import G_MIN_M, T_GAP_CACC_S
 
 
@@ -123,7 +124,7 @@ def _arrays(*xs: np.ndarray | float) -> list[np.ndarray]:
         *[np.atleast_1d(np.asarray(x, np.float64)) for x in xs])]
 
 
-class PlausibilityChecker:
+class PlausibilityChecker(Params):
     """Settings of the check and the guard; the batch methods run the compiled kernels.
 
     ``horizon_s``: the ``GetTGap`` horizon; ``min_thw_s``: the headway a candidate must keep;

@@ -22,6 +22,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
+from raccon.onboard._params import Params
 from raccon.onboard.features import N_PAPER, N_TRUSTED
 from raccon.onboard.mlp import MLP
 
@@ -46,7 +47,7 @@ class NotFittedError(RuntimeError):
     """A learned component was used before it was fitted (or loaded from a bundle)."""
 
 
-class Predictor:
+class Predictor(Params):
     """A feed-forward network on one of the two feature sets (``features``)."""
 
     def __init__(self, features: FeatureSet = "trusted", target: Target = "comp_accel",

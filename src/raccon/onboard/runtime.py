@@ -98,7 +98,7 @@ class OnboardRuntime:
         comp = Comparator.from_thresholds(bundle.thresholds(name), bundle.persistence_steps)
         mit = mitigator or Mitigator()
         if mode == STRATEGY_DEGRADE and not mit.degrade:
-            mit = Mitigator(**{**vars(mit), "degrade": True})
+            mit = Mitigator(**{**mit.get_params(), "degrade": True})
         return cls(pred, comp, est, checker or PlausibilityChecker(), mit,
                    SensorModel.from_bundle(bundle), collector)
 
