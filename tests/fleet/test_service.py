@@ -59,6 +59,24 @@ def test_a_valid_batch_is_described() -> None:
     assert info.day == "2026-12-01"
 
 
+def test_a_batch_of_the_previous_collector_schema_is_still_stored() -> None:
+    """A vehicle not yet updated uploads raccon.dc/2 (no sensor_fault column): accepted; the
+    same file claiming dc/3, or a dc/2 file with dc/3's column, is refused."""
+    bid, data = synthetic_batch("car-1", rows=300)
+
+    def as_dc2(cols, meta):  # type: ignore[no-untyped-def]
+        cols.pop("sensor_fault")
+        meta["raccon.schema_version"] = "raccon.dc/2"
+
+    info = validate_batch(_rewrite(data, as_dc2), "car-1", bid)
+    assert info.rows == 300
+    with pytest.raises(BatchInvalid, match="missing sensor_fault"):
+        validate_batch(_rewrite(data, lambda c, m: c.pop("sensor_fault")), "car-1", bid)
+    with pytest.raises(BatchInvalid, match="unexpected sensor_fault"):
+        validate_batch(_rewrite(data, lambda c, m: m.__setitem__(
+            "raccon.schema_version", "raccon.dc/2")), "car-1", bid)
+
+
 @pytest.mark.parametrize(("change", "message"), [
     (_set("gap_m", lambda a: a.__setitem__(7, np.nan)), "gap_m has 1 non-finite"),
     (_set("v2v_accel_mps2", lambda a: a.__setitem__(3, np.inf)), "v2v_accel_mps2 has 1 non-finite"),

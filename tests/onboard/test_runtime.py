@@ -294,3 +294,40 @@ def test_a_radar_that_stops_sending_is_stale_not_trusted(bundle) -> None:
         faults.append(rt.out_["sensor_fault"][0])
     assert faults[:20] == [0.0] * 20 and all(f == 1.0 for f in faults[30:])
     assert rt.state_["accel_p_kf_mps2"][0] == pytest.approx(-2.0)
+
+
+class _Opaque:
+    """The bundle's Predictor seen only through predict(): the runtime cannot compile it."""
+
+    def __init__(self, inner) -> None:  # type: ignore[no-untyped-def]
+        self.inner = inner
+        self.features = inner.features
+        self.target = inner.target
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        return self.inner.predict(X)
+
+
+@pytest.mark.parametrize("mode", ["raccon", "degrade_acc"])
+def test_the_split_step_decides_like_the_fused_one(bundle, mode) -> None:
+    """A Predictor called from Python between the two compiled halves gives the same drive."""
+    def opaque(b, collector):  # type: ignore[no-untyped-def]
+        std = OnboardRuntime.from_bundle(b, mode=mode, collector=collector)
+        return OnboardRuntime(_Opaque(std.predictor), std.comparator, _Opaque(std.estimator),
+                              std.checker, std.mitigator, std.sensors, collector)
+
+    sc = [Scenario(e, a, 1) for e in parse_env_list("highway-day-windy,city-night-rainy")
+          for a in (None, RAMP, JAM)]
+    fused = RacconStrategy(bundle, mode=mode)
+    split = RacconStrategy(bundle, mode=mode, make_runtime=opaque)
+    r1 = simulate(sc, fused, duration_s=30.0)
+    r2 = simulate(sc, split, duration_s=30.0)
+    assert not split.runtime.fused_ and fused.runtime.fused_
+    np.testing.assert_allclose(r1.metrics, r2.metrics, rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(fused.flag_, split.flag_)
+
+
+def test_a_collector_for_another_batch_is_refused(bundle) -> None:
+    coll = DataCollector(3, 10, ["a", "b", "c"], ["highway-day-clear"] * 3, bundle.version)
+    with pytest.raises(ValueError, match="records 3 vehicles"):
+        OnboardRuntime.from_bundle(bundle, collector=coll).reset(["highway-day-clear"])

@@ -1,7 +1,8 @@
 """Validation of an uploaded Data Collector batch (schema ``raccon.dc/3``) before it is stored.
 
 The service trusts nothing in an upload: the bytes must be one Parquet file no larger than the
-size limit, with exactly the columns of :data:`raccon.onboard.collector.COLUMNS` and their
+size limit, with exactly the columns of its schema version (:data:`SCHEMA_COLUMNS`: ``raccon.dc/3``,
+whose are :data:`raccon.onboard.collector.COLUMNS`, or the previous ``raccon.dc/2``) and their
 types, the file metadata the collector writes (batch id and vehicle id matching the request,
 a known environment, an ISO 8601 UTC start), a bounded number of rows, finite values inside
 physically plausible ranges (:data:`RANGES`), and time strictly increasing at a plausible
@@ -29,6 +30,14 @@ MAX_BATCH_BYTES = 8 << 20
 MAX_BATCH_ROWS = 90_000
 #: column -> (low, high), inclusive; wide enough for attacked V2V values, narrow enough to
 #: catch unit errors and garbage
+#: the schemas the service stores, with their columns: a vehicle that still runs the previous
+#: Data Collector (raccon.dc/2, no ``sensor_fault``) keeps uploading; retraining reads only
+#: columns both have
+SCHEMA_COLUMNS: dict[str, dict[str, tuple[str, str]]] = {
+    DATA_COLLECTOR_SCHEMA: COLUMNS,
+    "raccon.dc/2": {k: v for k, v in COLUMNS.items() if k != "sensor_fault"},
+}
+
 RANGES: dict[str, tuple[float, float]] = {
     "time_s": (0.0, 1e7),
     "v2v_accel_mps2": (-100.0, 100.0),
@@ -114,9 +123,11 @@ def validate_batch(data: bytes, vehicle_id: str, batch_id: str,
     missing = [k for k in REQUIRED_META if k not in meta]
     if missing:
         raise BatchInvalid(f"file metadata lacks {', '.join(missing)}")
-    if meta["raccon.schema_version"] != DATA_COLLECTOR_SCHEMA:
-        raise BatchInvalid(f"schema {meta['raccon.schema_version']!r} is not "
-                           f"{DATA_COLLECTOR_SCHEMA!r}")
+    version = meta["raccon.schema_version"]
+    if version not in SCHEMA_COLUMNS:
+        raise BatchInvalid(f"schema {version!r} is not one of "
+                           f"{', '.join(repr(v) for v in SCHEMA_COLUMNS)}")
+    columns = SCHEMA_COLUMNS[version]
     if meta["raccon.batch_id"] != batch_id:
         raise BatchInvalid(f"file says batch {meta['raccon.batch_id']!r}, uploaded as "
                            f"{batch_id!r}")
@@ -132,26 +143,26 @@ def validate_batch(data: bytes, vehicle_id: str, batch_id: str,
     start = parse_start(meta["raccon.start_utc"])
     # the schema is checked before any data is decoded (a hostile file may hide a huge column)
     names = schema.names
-    if names != list(COLUMNS):
-        extra = sorted(set(names) - set(COLUMNS))
-        lack = [c for c in COLUMNS if c not in names]
+    if names != list(columns):
+        extra = sorted(set(names) - set(columns))
+        lack = [c for c in columns if c not in names]
         raise BatchInvalid("columns differ from the Data Collector schema"
                            + (f"; missing {', '.join(lack)}" if lack else "")
                            + (f"; unexpected {', '.join(extra)}" if extra else "")
                            + ("; wrong order" if not lack and not extra else ""))
-    for name, (dtype, _) in COLUMNS.items():
+    for name, (dtype, _) in columns.items():
         want = pa.from_numpy_dtype(np.dtype(dtype))
         if schema.field(name).type != want:
             raise BatchInvalid(f"column {name} is {schema.field(name).type}, expected {want}")
     if n_rows == 0:
         raise BatchInvalid("batch has no rows")
     try:
-        table = pf.read(columns=list(COLUMNS))
+        table = pf.read(columns=list(columns))
     except (pa.ArrowException, OSError, ValueError) as err:
         raise BatchInvalid(f"unreadable Parquet file: {err}") from None
     if table.num_rows != n_rows:
         raise BatchInvalid(f"file metadata says {n_rows} rows, its data holds {table.num_rows}")
-    for name in COLUMNS:
+    for name in columns:
         col = table.column(name)
         if col.null_count:
             raise BatchInvalid(f"column {name} has {col.null_count} null values")

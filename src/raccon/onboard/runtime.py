@@ -107,6 +107,10 @@ class OnboardRuntime:
         """Allocate the state of a batch whose rows drive in the environments ``envs``."""
         B = len(envs)
         sen = self.sensors
+        coll = self.collector
+        if coll is not None and (len(coll.vehicle_ids) != B or list(coll.envs) != list(envs)):
+            raise ValueError(f"the Data Collector records {len(coll.vehicle_ids)} vehicles in "
+                             f"{list(coll.envs)}; this batch has {B} rows in {list(envs)}")
         factors = np.array([get_environment(e).radar_noise_factor for e in envs])
         self.state_ = np.zeros(B, K.STATE_DTYPE)
         self.state_["threshold"] = self.comparator.threshold_for(envs)
