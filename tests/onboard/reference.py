@@ -25,6 +25,7 @@ from raccon.onboard.features import (
     SPEED_MIN_MPS,
 )
 from raccon.onboard.filters import steady_state_gain
+from raccon.onboard.plausibility import ACCEL_NOISE_ALLOWANCE_MPS2
 from raccon.onboard.runtime import OnboardRuntime
 from raccon.world import layout as lay
 from raccon.world.control import (
@@ -66,12 +67,13 @@ def stop_margin(a_e, gap, v_e, v_p, d, t):  # noqa: ANN001, ANN201
     return gap + v_p * v_p / (2.0 * d) - dist - v1 * v1 / (2.0 * d) - G_MIN_M
 
 
-def guard(cmd, gap, v_e, v_p, d, t):  # noqa: ANN001, ANN201
-    ok = stop_margin(cmd, gap, v_e, v_p, d, t) >= 0.0
+def guard(cmd, gap, v_e, v_p, d, t, a_now):  # noqa: ANN001, ANN201
+    a_now = a_now - ACCEL_NOISE_ALLOWANCE_MPS2
+    ok = stop_margin(np.maximum(cmd, a_now), gap, v_e, v_p, d, t) >= 0.0
     lo, hi = -d.astype(float), cmd.astype(float)
     for _ in range(12):
         mid = 0.5 * (lo + hi)
-        good = stop_margin(mid, gap, v_e, v_p, d, t) >= 0.0
+        good = stop_margin(np.maximum(mid, a_now), gap, v_e, v_p, d, t) >= 0.0
         lo, hi = np.where(good, mid, lo), np.where(good, hi, mid)
     return np.where(ok, cmd, lo)
 
@@ -263,7 +265,7 @@ class ReferenceStep:
             cmd = np.where(mit, mit_cmd, cmd)
             choice = np.where(mit, col + 1, choice)
             cmd = guard(cmd, np.minimum(gap, x[:, 0]), v_e, np.minimum(v_p, x[:, 1]), d,
-                        c["reaction_s"])
+                        c["reaction_s"], a_e)
         cmd = np.where((self.fault_s >= c["sensor_fault_s"]) | (self.own_s >= c["sensor_fault_s"]),
                        np.minimum(cmd, -np.minimum(c["sensor_fault_decel_mps2"], d)), cmd)
         cmd = np.where(np.isfinite(cmd), cmd, -d)

@@ -75,18 +75,7 @@ def test_open_loop_hostile_rows_give_finite_commands_within_limits(open_loop, mo
     _check(r)
 
 
-#: classes with a known, open failure (the on-board issue's note says why); strict, so a fix
-#: that makes one pass fails the test until the mark is removed
-KNOWN_OPEN = {
-    "radar:subnormal": "radar samples reading 5e-324 m and m/s (inside the valid ranges) in "
-                       "dense runs: the outlier gate adopts repeated outliers as a new target "
-                       "and the ego stops behind a leader that drives on",
-}
-
-
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=pytest.mark.xfail(reason=KNOWN_OPEN[n], strict=True))
-    if n in KNOWN_OPEN else n for n in fuzz.section_classes("closed-sensor")])
+@pytest.mark.parametrize("name", fuzz.section_classes("closed-sensor"))
 def test_closed_loop_hostile_sensor_samples(closed, name) -> None:
     _check(closed["closed-sensor"][(STRATEGY_RACCON, name)])
 

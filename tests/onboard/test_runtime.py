@@ -331,3 +331,26 @@ def test_a_collector_for_another_batch_is_refused(bundle) -> None:
     coll = DataCollector(3, 10, ["a", "b", "c"], ["highway-day-clear"] * 3, bundle.version)
     with pytest.raises(ValueError, match="records 3 vehicles"):
         OnboardRuntime.from_bundle(bundle, collector=coll).reset(["highway-day-clear"])
+
+
+def test_the_stopping_guard_counts_the_acceleration_already_under_way(bundle) -> None:
+    """No hostile input: 40 m behind a 16 m/s leader that brakes at 0.86 D_max at 1 s. The
+    ego closes the gap at full throttle; the guard must brake in time although the actuator
+    still accelerates (it collided when the guard took the command for the acceleration)."""
+    from raccon.world.leader import LeaderTrajectory
+
+    env = ENVIRONMENTS["suburban-night-clear"]
+    dt, d = 0.01, env.d_max_mps2
+    t = np.arange(1202) * dt
+    a = np.where((t >= 1.0) & (t < 1.0 + 16.0 / (0.86 * d)), -0.86 * d, 0.0)
+    v = np.maximum(0.0, 16.0 + np.cumsum(a) * dt)
+    lead = LeaderTrajectory(dt, v, np.r_[np.diff(v) / dt, 0.0],
+                            100 + np.r_[0.0, np.cumsum(v[:-1]) * dt], "test:stop")
+
+    class FarBehind(RacconStrategy):
+        def equilibrium_gap_m(self, speed_mps: float, d_max_mps2: float) -> float:
+            return 40.0
+
+    res = simulate([Scenario(env, None, 0, lead)], FarBehind(bundle, record=False),
+                   duration_s=11.0)
+    assert not res.metrics[0, lay.K_COLLIDED]

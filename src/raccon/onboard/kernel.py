@@ -167,7 +167,7 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
             cmd = min(chosen, s.prev_cmd + c.max_jerk_mps3 * c.dt_s)
             choice = col + 1
         cmd = stopping_guard(cmd, min(gap, s.gap_kf_m), v_e, min(v_p, s.speed_p_kf_mps), d,
-                             c.reaction_s)
+                             c.reaction_s, s.in_accel_e_mps2)
     if s.radar_fault_s >= c.sensor_fault_s or s.own_fault_s >= c.sensor_fault_s:
         cmd = min(cmd, -min(c.sensor_fault_decel_mps2, d))
     if not np.isfinite(cmd):

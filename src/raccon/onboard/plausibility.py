@@ -25,6 +25,9 @@ import numpy as np
 from raccon.onboard._params import Params
 from raccon.world.control import G_MIN_M, T_GAP_CACC_S
 
+#: the part of the measured acceleration the stopping guard takes as noise (m/s^2)
+ACCEL_NOISE_ALLOWANCE_MPS2 = 0.5
+
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
 def worst_case_thw(a_e: float, gap: float, v_e: float, v_p: float, d_p: float, h: float
@@ -74,17 +77,23 @@ def stop_margin_m(a_e: float, gap: float, v_e: float, v_p: float, d: float, t: f
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
-def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, t: float
-                   ) -> float:
+def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, t: float,
+                   a_now: float) -> float:
     """The largest command not above ``cmd`` that keeps :func:`stop_margin_m` >= 0 (12 steps
-    of bisection); full braking when even that does not restore the margin."""
-    if stop_margin_m(cmd, gap, v_e, v_p, d, t) >= 0.0:
+    of bisection); full braking when even that does not restore the margin.
+
+    The actuator lags: during the reaction time the ego keeps at least the acceleration it
+    has now (``a_now``, measured, less :data:`ACCEL_NOISE_ALLOWANCE_MPS2` for its noise),
+    whatever is commanded: a command cannot undo an acceleration already under way.
+    """
+    a_kept = a_now - ACCEL_NOISE_ALLOWANCE_MPS2
+    if stop_margin_m(max(cmd, a_kept), gap, v_e, v_p, d, t) >= 0.0:
         return cmd
     lo = -d
     hi = cmd
     for _ in range(12):
         mid = 0.5 * (lo + hi)
-        if stop_margin_m(mid, gap, v_e, v_p, d, t) >= 0.0:
+        if stop_margin_m(max(mid, a_kept), gap, v_e, v_p, d, t) >= 0.0:
             lo = mid
         else:
             hi = mid
@@ -110,12 +119,13 @@ def _batch_choose(c, gap, v_e, v_p, d, h, min_thw):
 
 
 @nb.njit(cache=True, error_model="numpy")
-def _batch_guard(cmd, gap, v_e, v_p, d, t):
+def _batch_guard(cmd, gap, v_e, v_p, d, t, a_now):
     out = np.empty(cmd.shape[0])
     margin = np.empty(cmd.shape[0])
     for i in range(cmd.shape[0]):
-        out[i] = stopping_guard(cmd[i], gap[i], v_e[i], v_p[i], d[i], t)
-        margin[i] = stop_margin_m(out[i], gap[i], v_e[i], v_p[i], d[i], t)
+        out[i] = stopping_guard(cmd[i], gap[i], v_e[i], v_p[i], d[i], t, a_now[i])
+        margin[i] = stop_margin_m(max(out[i], a_now[i] - ACCEL_NOISE_ALLOWANCE_MPS2), gap[i],
+                                  v_e[i], v_p[i], d[i], t)
     return out, margin
 
 
@@ -159,9 +169,11 @@ class PlausibilityChecker(Params):
         return np.asarray(chosen), np.asarray(col)
 
     def guard(self, cmd: np.ndarray, gap_m: np.ndarray, speed_e_mps: np.ndarray,
-              speed_p_mps: np.ndarray, d_max_mps2: np.ndarray | float, lag_s: float
-              ) -> tuple[np.ndarray, np.ndarray]:
-        """The guarded commands and the stopping margin (m) they leave."""
-        c, gap, ve, vp, d = _arrays(cmd, gap_m, speed_e_mps, speed_p_mps, d_max_mps2)
-        out, margin = _batch_guard(c, gap, ve, vp, d, self.reaction_s(lag_s))
+              speed_p_mps: np.ndarray, d_max_mps2: np.ndarray | float, lag_s: float,
+              accel_e_mps2: np.ndarray | float = -np.inf) -> tuple[np.ndarray, np.ndarray]:
+        """The guarded commands and the stopping margin (m) they leave; ``accel_e_mps2`` is
+        the ego's measured acceleration now (by default none is assumed)."""
+        c, gap, ve, vp, d, a = _arrays(cmd, gap_m, speed_e_mps, speed_p_mps, d_max_mps2,
+                                       accel_e_mps2)
+        out, margin = _batch_guard(c, gap, ve, vp, d, self.reaction_s(lag_s), a)
         return np.asarray(out), np.asarray(margin)
