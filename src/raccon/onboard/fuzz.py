@@ -66,13 +66,12 @@ from raccon.onboard.collector import DataCollector
 from raccon.onboard.kernel import D_FALLBACK_MPS2
 from raccon.onboard.runtime import STRATEGY_DEGRADE, STRATEGY_RACCON, OnboardRuntime
 from raccon.onboard.strategy import RacconStrategy
-from raccon.world import kernels
 from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
 from raccon.world.control import A_MAX_MPS2
 from raccon.world.environments import ENVIRONMENTS, Environment
 from raccon.world.leader import LeaderTrajectory
-from raccon.world.simulation import BatchResult, Scenario, build_batch, simulate
+from raccon.world.simulation import BatchResult, Scenario, StepHook, simulate
 from raccon.world.strategies import Strategy, StrategyContext
 
 NAN = math.nan
@@ -877,64 +876,12 @@ def mechanism_classes() -> list[MechanismClass]:
 
 
 # ------------------------------------------------------------------ kernel-level driver
-class Injector:
-    """Hook of :func:`drive`: called before and after each step's sensing half."""
-
-    def start(self, arrays: dict[str, np.ndarray], world: WorldConfig) -> None:
-        """The engine arrays (``Q``, ``V``, ``K``, ...) of the batch, before the first step."""
-
-    def before_sense(self, k: int, t: float) -> None:
-        """Before step ``k`` senses: messages put in the queue now are judged in this step."""
-
-    def after_sense(self, k: int, t: float) -> None:
-        """After step ``k`` sensed (and the receiver judged what had arrived)."""
-
-
 def drive(scenarios: Sequence[Scenario], strategy: Strategy, world: WorldConfig | None = None,
-          duration_s: float = 60.0, *, injector: Injector | None = None,
+          duration_s: float = 60.0, *, injector: StepHook | None = None,
           trace_dt_s: float = 0.1) -> BatchResult:
-    """:func:`~raccon.world.simulation.simulate`'s step-by-step loop with an injector hook
-    (traces on, no message log); without ``injector`` it gives exactly simulate's result."""
-    world = world or WorldConfig()
-    if strategy.law_code is not None:
-        raise ValueError("drive() runs step-by-step strategies only")
-    dt = world.dt_s
-    n_steps = int(round(duration_s / dt))
-    arr = build_batch(scenarios, world, duration_s, strategy.equilibrium_gap_m)
-    B = len(scenarios)
-    decim = max(1, int(round(trace_dt_s / dt)))
-    T = np.full((B, n_steps // decim + 1, lay.N_T), np.nan)
-    L = np.zeros((B, 0, lay.N_L))
-    P, A, V, Q, R, K, S, keys, lead = (arr[k] for k in ("P", "A", "V", "Q", "R", "K", "S",
-                                                          "keys", "lead"))
-    strategy.start(StrategyContext(batch_size=B, n_steps=n_steps, dt_s=dt,
-                                   envs=tuple(sc.env.name for sc in scenarios)))
-    if injector is not None:
-        injector.start(arr, world)
-    OBS = np.zeros((B, lay.N_O))
-    a_ext = np.zeros(B)
-    fast = np.zeros(B)
-    for k in range(n_steps):
-        t = k * dt
-        if injector is not None:
-            injector.before_sense(k, t)
-        kernels.advance(P, A, V, Q, L, R, K, S, keys, lead, T, OBS, a_ext, fast, k, k + 1,
-                        dt, decim, 0, kernels.PHASE_SENSE)
-        if injector is not None:
-            injector.after_sense(k, t)
-        if not OBS[:, lay.O_ALIVE].any():
-            break
-        a_des = np.asarray(strategy.act(OBS), dtype=np.float64)
-        if a_des.shape != (B,):
-            raise ValueError(f"strategy {strategy.name} returned shape {a_des.shape}")
-        want_fast = strategy.radar_fast()
-        fast[:] = 0.0 if want_fast is None else want_fast
-        kernels.advance(P, A, V, Q, L, R, K, S, keys, lead, T, OBS, a_des, fast, k, k + 1,
-                        dt, decim, 0, kernels.PHASE_ACT)
-    return BatchResult(scenarios=list(scenarios), world=world, strategy=strategy.name,
-                       duration_s=duration_s, metrics=K, string=S, traces=T,
-                       trace_dt_s=decim * dt, messages=None,
-                       strategy_results=strategy.finish(), attack_rows=A)
+    """:func:`~raccon.world.simulation.simulate` with traces and the injector as its hook."""
+    return simulate(scenarios, strategy, world, duration_s, record_traces=True,
+                    trace_dt_s=trace_dt_s, hook=injector)
 
 
 #: message kinds of the kernel-level classes
@@ -961,7 +908,7 @@ _ACCEL_PAL = [np.array(hostile_values(vc, "accel")) for vc in VALUE_CLASSES]
 _SPEED_PAL = [np.array(hostile_values(vc, "speed")) for vc in VALUE_CLASSES]
 
 
-class QueueInjector(Injector):
+class QueueInjector(StepHook):
     """Crafted messages in the ego's receive queue, class by class (row ``b`` has
     ``classes[b]``, one of :data:`QUEUE_CLASSES`, ``schedules[b]`` and ``seeds[b]``).
 

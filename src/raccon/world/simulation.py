@@ -239,6 +239,19 @@ def _log_capacity(A: np.ndarray, world: WorldConfig, duration_s: float) -> int:
     return int(duration_s * (world.v2v.rate_hz + inject) * 1.05) + 64
 
 
+class StepHook:
+    """Called by :func:`simulate` around each step's sensing half (see ``hook``)."""
+
+    def start(self, arrays: dict[str, np.ndarray], world: WorldConfig) -> None:
+        """The engine arrays (``Q``, ``V``, ``K``, ...) of the batch, before the first step."""
+
+    def before_sense(self, k: int, t: float) -> None:
+        """Before step ``k`` senses: messages put in the queue now are judged in this step."""
+
+    def after_sense(self, k: int, t: float) -> None:
+        """After step ``k`` sensed (and the receiver judged what had arrived)."""
+
+
 def simulate(
     scenarios: Sequence[Scenario],
     strategy: Strategy,
@@ -250,8 +263,14 @@ def simulate(
     log_messages: bool = False,
     progress: ProgressFn | None = None,
     chunk_steps: int = 2000,
+    hook: StepHook | None = None,
 ) -> BatchResult:
-    """Run ``scenarios`` for ``duration_s`` seconds with ``strategy`` driving the ego."""
+    """Run ``scenarios`` for ``duration_s`` seconds with ``strategy`` driving the ego.
+
+    ``hook`` (step-by-step strategies only) is called with the engine's arrays before the
+    first step and around each step's sensing half: a test harness uses it to put crafted
+    messages into the ego's receive queue.
+    """
     world = world or WorldConfig()
     if not scenarios:
         raise ValueError("no scenario to simulate")
@@ -272,6 +291,10 @@ def simulate(
     OBS = np.zeros((B, lay.N_O))
     a_ext = np.zeros(B)
     fast = np.zeros(B)
+    if hook is not None:
+        if strategy.law_code is not None:
+            raise ValueError("a step hook needs a step-by-step strategy, not a compiled law")
+        hook.start(arr, world)
     if strategy.law_code is not None:
         for k0 in range(0, n_steps, chunk_steps):
             k1 = min(n_steps, k0 + chunk_steps)
@@ -281,8 +304,12 @@ def simulate(
                 progress(k1, n_steps)
     else:
         for k in range(n_steps):
+            if hook is not None:
+                hook.before_sense(k, k * dt)
             kernels.advance(P, A, V, Q, L, R, K, S, keys, lead, T, OBS, a_ext, fast, k, k + 1,
                             dt, decim, 0, kernels.PHASE_SENSE)
+            if hook is not None:
+                hook.after_sense(k, k * dt)
             if not OBS[:, lay.O_ALIVE].any():
                 break
             a_des = np.asarray(strategy.act(OBS), dtype=np.float64)
