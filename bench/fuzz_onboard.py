@@ -15,8 +15,12 @@ and trains a quick bundle first (torch needed for that), as ``bench/onboard.py``
     python bench/fuzz_onboard.py --model DIR --repro KEY   # rerun one failing row alone
 
 Prints the per-class table (tried, accepted, crashes, non-finite commands, out-of-limit
-commands, collisions, standstills), the totals, each failure's row key (for ``--repro``) and,
-last, the total time. Exits 1 if any failure column is non-zero.
+commands, collisions, standstills, fault stops), the totals, each failure's row key (for
+``--repro``) and, last, the total time. Exits 1 if any failure column is non-zero. A
+standstill (stopped for more than 5 s behind a moving leader 30 m ahead) is a failure, a
+lockout, when the vehicle's sensors were valid (and had been for 1 s); stopping while a
+sensor is in fault is the designed fault response (decelerate until it recovers, as a
+minimal-risk manoeuvre does) and is counted apart, as ``fault_stops``.
 """
 
 from __future__ import annotations
@@ -122,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     failing = [r for r in results if r.failures]
     for col in fuzz.FAILURE_COLUMNS:
         print(f"  {col:13s} {sum(getattr(r, col) or 0 for r in results)}")
+    print(f"  (fault_stops  {sum(r.fault_stops or 0 for r in results)}: stood still during a "
+          "sensor fault, the designed fault response; not a failure)")
     for w in warns:
         print(f"warning seen: {w}")
     if failing:

@@ -33,7 +33,8 @@ def bundle_meta(thr: float = 0.8, target: str = "v2v_accel") -> dict[str, Any]:
         "models": {"paper": {"target": "comp_accel"}, "trusted": {"target": target},
                    "response_estimator": {"target": target, "same_as": "trusted"}},
         "world": WorldConfig().model_dump(),
-        "kalman": {"jerk_psd": 0.5},
+        "kalman": {"jerk_psd": 0.5, "radar_noise_factor": {
+            name: e.radar_noise_factor for name, e in ENVIRONMENTS.items()}},
     }
 
 

@@ -17,14 +17,19 @@ from raccon.onboard.features import (
     GATE_RUN,
     GATE_SPEED_MPS,
     HISTORY_STEPS,
+    ONSET_MAX_S,
+    RADAR_MIN_RANGE_M,
     RADAR_RANGE_M,
     RADAR_STALE_S,
+    SPEED_CONFIRM_RUN,
+    SPEED_DROP_MPS,
     SPEED_JUMP_GROWTH_MPS,
     SPEED_JUMP_MPS,
     SPEED_MAX_MPS,
     SPEED_MIN_MPS,
 )
 from raccon.onboard.filters import steady_state_gain
+from raccon.onboard.kernel import BLIND_S
 from raccon.onboard.plausibility import ACCEL_NOISE_ALLOWANCE_MPS2
 from raccon.onboard.runtime import OnboardRuntime
 from raccon.world import layout as lay
@@ -37,7 +42,6 @@ from raccon.world.control import (
     T_GAP_ACC_S,
     T_GAP_CACC_S,
 )
-from raccon.world.environments import get_environment
 
 D_FALLBACK = 4.0
 
@@ -96,7 +100,7 @@ class ReferenceStep:
         sen, mit, chk = runtime.sensors, runtime.mitigator, runtime.checker
         gains = []
         for e in envs:
-            f = get_environment(e).radar_noise_factor
+            f = sen.radar_noise_factor[e]
             g, v = sen.gap_noise_m * f, sen.speed_noise_mps * f
             gains.append([steady_state_gain(sen.dt_s, max(1, round(1 / (hz * sen.dt_s))), g, v,
                                             sen.jerk_psd)
@@ -120,6 +124,10 @@ class ReferenceStep:
         self.pos = 0
         self.started = np.zeros(B, bool)
         self.speed_seen = np.zeros(B, bool)
+        self.speed_run = np.zeros(B)
+        self.since_msg = np.zeros(B)
+        self.msg_gap = np.zeros(B)
+        self.doubt = np.zeros(B, bool)
         self.cand = np.zeros((B, 2))
         self.radar_age = np.zeros(B)
         self.fast = np.zeros(B)
@@ -151,7 +159,7 @@ class ReferenceStep:
         v_e, a_e = obs[:, lay.O_VE].copy(), obs[:, lay.O_AE].copy()
         sample = obs[:, lay.O_RADAR_NEW] > 0.5
         self.radar_age = np.where(sample, 0.0, self.radar_age + dt)
-        radar_ok = (_plausible(gap, 0.0, RADAR_RANGE_M)
+        radar_ok = (_plausible(gap, RADAR_MIN_RANGE_M, RADAR_RANGE_M)
                     & _plausible(v_p, SPEED_MIN_MPS, SPEED_MAX_MPS)
                     & (self.radar_age <= RADAR_STALE_S))
         # consistency of a new radar sample with the filter's estimate (rows started)
@@ -176,12 +184,30 @@ class ReferenceStep:
         self.ae_ok = np.where(accel_ok, a_e, self.ae_ok)
         a_e = self.ae_ok.copy()
         speed_ok = _plausible(v_e, SPEED_MIN_MPS, SPEED_MAX_MPS)
-        carried = np.where(self.speed_seen, np.maximum(self.ve_ok + self.ae_ok * dt, 0.0), 0.0)
+        cap = np.where(self.own_s >= c["sensor_fault_s"],
+                       -np.minimum(c["sensor_fault_decel_mps2"], d) + ACCEL_NOISE_ALLOWANCE_MPS2,
+                       np.inf)
+        carried = np.maximum(self.ve_ok + np.minimum(self.ae_ok, cap) * dt, 0.0)
+        seen = self.speed_seen
         with np.errstate(invalid="ignore"):
-            jump = np.abs(v_e - carried) > SPEED_JUMP_MPS + SPEED_JUMP_GROWTH_MPS * self.own_s
-        speed_ok = speed_ok & ~(jump & self.speed_seen)
-        self.speed_seen = self.speed_seen | speed_ok
-        v_e = np.where(speed_ok, v_e, carried)
+            grow = SPEED_JUMP_GROWTH_MPS * self.own_s
+            jump = ((v_e - carried > SPEED_JUMP_MPS + grow)
+                    | (carried - v_e > SPEED_DROP_MPS + grow))
+            breaks = (self.speed_run > 0) & (np.abs(v_e - carried) > SPEED_JUMP_MPS)
+        # confirmed: a reading must follow the carried speed
+        ok_seen = speed_ok & ~jump
+        # unconfirmed: a run of SPEED_CONFIRM_RUN agreeing readings confirms; a break (or a
+        # reading that is none) puts the speed in doubt until then
+        plaus = speed_ok
+        self.doubt = np.where(~seen & ((plaus & breaks) | ~plaus), True, self.doubt)
+        self.speed_run = np.where(~seen & plaus, np.where(breaks, 0, self.speed_run) + 1,
+                                  self.speed_run)
+        confirm = ~seen & plaus & (self.speed_run >= SPEED_CONFIRM_RUN)
+        self.speed_seen = seen | confirm
+        self.doubt = self.doubt & ~confirm
+        speed_ok = np.where(seen, ok_seen, plaus & ~self.doubt)
+        use_raw = np.where(seen, ok_seen, plaus)
+        v_e = np.where(use_raw, v_e, carried)
         self.own_s = np.where(speed_ok, 0.0, self.own_s + dt)
         self.ve_ok = v_e.copy()
         fault = ~(radar_ok & speed_ok & accel_ok)
@@ -191,8 +217,16 @@ class ReferenceStep:
         # features: the radar Kalman filter and histories (dead-reckoning on fresh messages
         # of harder braking while the radar is blind)
         was = self.started.copy()
-        dr = was & ~radar_ok & ~no_comm & (v2v < x[:, 2])
-        x[:, 2] = np.where(dr, np.maximum(v2v, -d), x[:, 2])
+        new_msg = obs[:, lay.O_MSG_NEW] > 0.5
+        self.msg_gap = np.where(new_msg, self.since_msg + dt, self.msg_gap)
+        self.since_msg = np.where(new_msg, 0.0, self.since_msg + dt)
+        a_new = np.maximum(v2v, -d)
+        dr = was & ~radar_ok & ~no_comm & (a_new < x[:, 2])
+        w = np.where(new_msg, np.minimum(self.msg_gap, ONSET_MAX_S), 0.0)
+        da = np.where(dr, x[:, 2] - a_new, 0.0)
+        x[:, 1] = np.where(dr, np.maximum(x[:, 1] - da * w, 0.0), x[:, 1])
+        x[:, 0] = np.where(dr, x[:, 0] - 0.5 * da * w * w, x[:, 0])
+        x[:, 2] = np.where(dr, a_new, x[:, 2])
         init = ~was & radar_ok
         x[:] = np.where(init[:, None], np.stack([gap, v_p, np.zeros_like(gap)], axis=1), x)
         self.prev[:] = np.where(init[:, None], np.stack([v2v, v_p, v_e, gap], axis=1),
@@ -268,6 +302,8 @@ class ReferenceStep:
                         c["reaction_s"], a_e)
         cmd = np.where((self.fault_s >= c["sensor_fault_s"]) | (self.own_s >= c["sensor_fault_s"]),
                        np.minimum(cmd, -np.minimum(c["sensor_fault_decel_mps2"], d)), cmd)
+        cmd = np.where(self.doubt, np.minimum(cmd, 0.0), cmd)
+        cmd = np.where((self.fault_s >= BLIND_S) & (self.own_s >= BLIND_S), -d, cmd)
         cmd = np.where(np.isfinite(cmd), cmd, -d)
         self.fast = mit.astype(float)
         self.prev_cmd = cmd

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from datetime import UTC, datetime
 from pathlib import Path
@@ -178,7 +179,8 @@ def test_v1_defaults_of_the_old_reader_are_made_explicit(tmp_path: Path) -> None
         del spec["target"], spec["target_column"], spec["activation"]
     del raw["thresholds"]["persistence_steps"], raw["kalman"]
     original = json.dumps(raw)
-    assert migrate_v1(raw)["kalman"] == {"jerk_psd": 0.5}
+    assert migrate_v1(raw)["kalman"] == {"jerk_psd": 0.5, "radar_noise_factor": {
+        name: e.radar_noise_factor for name, e in ENVIRONMENTS.items()}}
     assert json.dumps(raw) == original  # the input is left alone
     b = load_bundle(write_raw(tmp_path / "old", raw))
     assert all(b.target(m) == "comp_accel" for m in raw["models"])  # v1's default
@@ -340,3 +342,33 @@ def test_threshold_spec_typed_construction() -> None:
     assert spec.val_message_fp_pct == {"paper": {"highway-day-clear": None}}
     with pytest.raises(ValidationError, match="persistence_steps"):
         ThresholdSpec(method="m", persistence_steps=0, per_env=spec.per_env)
+
+
+def test_radar_noise_factors_come_from_the_bundle(tmp_path: Path) -> None:
+    """The runtime's filter assumes the bundle's radar noise factors, not the live
+    environment table; a bundle/2 written before the field existed gets the release's at load
+    (its file untouched); an environment the table lacks is refused by name."""
+    from raccon.onboard.runtime import OnboardRuntime
+
+    raw = v2_raw(tmp_path)
+    assert raw["kalman"]["radar_noise_factor"][ENVS[0]] == ENVIRONMENTS[ENVS[0]].radar_noise_factor
+    older = copy.deepcopy(raw)
+    del older["kalman"]["radar_noise_factor"]
+    path = write_raw(tmp_path / "older", older)
+    before = (path / "bundle.json").read_bytes()
+    b = load_bundle(path)
+    assert b.radar_noise_factor == {n: e.radar_noise_factor for n, e in ENVIRONMENTS.items()}
+    assert (path / "bundle.json").read_bytes() == before
+    gains = OnboardRuntime.from_bundle(b).reset([ENVS[0]]).gains_
+    noisier = copy.deepcopy(raw)
+    noisier["kalman"]["radar_noise_factor"] = {ENVS[0]: 4.0}
+    b4 = load_bundle(write_raw(tmp_path / "noisier", noisier))
+    gains4 = OnboardRuntime.from_bundle(b4).reset([ENVS[0]]).gains_
+    assert gains4[0, 0] < gains[0, 0]  # noisier radar: the filter trusts each sample less
+    with pytest.raises(ValueError,
+                       match=rf"no radar noise factor for environment\(s\) \['{ENVS[1]}'\]"):
+        OnboardRuntime.from_bundle(b4).reset([ENVS[1]])
+    empty = copy.deepcopy(raw)
+    empty["kalman"]["radar_noise_factor"] = {}
+    with pytest.raises(BundleError, match="kalman.radar_noise_factor"):
+        load_bundle(write_raw(tmp_path / "empty", empty))

@@ -212,3 +212,24 @@ def test_corruptor_puts_the_values_where_it_says() -> None:
     out, n = corr(obs)  # held until the next radar sample, counted once
     assert out[0, lay.O_GAP] == -1.0 and n[0] == 2
     assert obs[0, lay.O_GAP] == 20.0  # the world's row is never changed
+
+
+def test_a_stop_in_a_sensor_fault_is_no_lockout() -> None:
+    """The same standstill (a broken strategy braking to a stop behind a cruising leader) is
+    a lockout without a sensor fault, and a fault stop while the sensors are in fault (or
+    recovered less than 1 s ago); a fault that ended well before it excuses nothing."""
+    env = ENVIRONMENTS["highway-day-clear"]
+    strat = fuzz.FuzzedStrategy(_Broken(value=-env.d_max_mps2))
+    res = simulate([Scenario(env, None, 0)], strat, duration_s=30.0, record_traces=True)
+    assert res.traces is not None
+    steps = res.traces.shape[1]
+    dt = res.world.dt_s
+    none = np.zeros((3000, 1), bool)
+    always = np.ones((3000, 1), bool)
+    early = none.copy()
+    early[:200] = True  # 0-2 s, long before the ego has stopped
+    assert steps * res.trace_dt_s >= 29.9
+    for fault, want in ((none, (True, False)), (always, (False, True)),
+                        (early, (True, False))):
+        lock, in_fault = fuzz.standstills(res.traces, res.trace_dt_s, fault, dt)
+        assert (bool(lock[0]), bool(in_fault[0])) == want

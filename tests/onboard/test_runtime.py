@@ -220,7 +220,8 @@ def test_an_invalid_first_reading_does_not_anchor_the_state(bundle) -> None:
     for i in range(1, 400):
         cmd = rt.step(_row(i, 0.0, 14.75, 25.0, 25.0, 0.0, i % 4 == 0, False, d))
     assert rt.out_["sensor_fault"][0] == 0.0
-    assert rt.counters()["sensor_fault_steps"][0] == 1
+    # the NaN, then 9 readings in doubt until 10 agreeing ones confirm the own speed
+    assert rt.counters()["sensor_fault_steps"][0] == 10
     assert abs(rt.state_["gap_kf_m"][0] - 14.75) < 0.5 and abs(cmd[0]) < 0.5
 
 
@@ -354,3 +355,205 @@ def test_the_stopping_guard_counts_the_acceleration_already_under_way(bundle) ->
     res = simulate([Scenario(env, None, 0, lead)], FarBehind(bundle, record=False),
                    duration_s=11.0)
     assert not res.metrics[0, lay.K_COLLIDED]
+
+
+def test_a_plausible_but_false_first_own_speed_is_not_believed(bundle) -> None:
+    """The own-speed sensor reads 0 on the first step while the ego drives at 29 m/s 17 m
+    behind its leader (then intermittently 0 again): the first reading is used for its own
+    step only; from the first disagreement on the vehicle does not accelerate until a run of
+    agreeing readings confirms 29 m/s, and then it refuses the zeros."""
+    env = ENVIRONMENTS["highway-day-clear"]
+    d = env.d_max_mps2
+    rt = OnboardRuntime.from_bundle(bundle).reset([env.name])
+    cmds = []
+    for i in range(200):
+        ve = 5e-324 if i == 0 or (i < 60 and i % 7 == 3) else 29.0
+        cmds.append(rt.step(_row(i, 0.0, 17.0, 29.0, ve, 0.0, i % 10 == 0, False, d))[0])
+    assert max(cmds[1:60]) <= 0.0  # in doubt: no acceleration
+    assert rt.state_["speed_seen"][0] == 1.0 and rt.state_["speed_doubt"][0] == 0.0
+    assert abs(rt.state_["in_speed_e_mps"][0] - 29.0) < 1e-9
+    cmd = rt.step(_row(200, 0.0, 17.0, 29.0, 5e-324, 0.0, False, False, d))
+    assert rt.out_["sensor_fault"][0] == 1.0  # a zero once confirmed: refused
+    assert abs(rt.state_["in_speed_e_mps"][0] - 29.0) < 0.1 and cmd[0] < 1.0
+
+
+def test_a_clean_start_is_unchanged_by_the_confirmation(bundle) -> None:
+    """Agreeing readings from the first step: no doubt, no fault, and bit for bit the commands
+    of an ego whose own speed had been confirmed before the drive began."""
+    env = ENVIRONMENTS["highway-day-clear"]
+    fresh = OnboardRuntime.from_bundle(bundle).reset([env.name])
+    known = OnboardRuntime.from_bundle(bundle).reset([env.name])
+    known.state_["speed_seen"] = 1.0  # confirmed long ago (the only difference)
+    known.state_["speed_e_valid_mps"] = 25.0
+    for i in range(300):
+        obs = _row(i, 0.3 * np.sin(i / 30), 40.0 - 0.01 * i, 25.0, 25.0 + 0.01 * i, 1.0,
+                   i % 10 == 0, False, env.d_max_mps2)
+        a, b = fresh.step(obs), known.step(obs)
+        assert a[0] == b[0], i
+        assert fresh.out_["sensor_fault"][0] == 0.0 and fresh.state_["speed_doubt"][0] == 0.0
+    assert fresh.state_["speed_seen"][0] == 1.0
+
+
+def test_own_speed_is_believed_again_soon_after_a_long_fault(bundle) -> None:
+    """Own speed and accelerometer both hostile for 3 s (the accelerometer reads 0 while the
+    fault braking acts): the carried speed falls with the ego, so the true reading is believed
+    again at once when the fault ends, not after the tolerance has grown for tens of seconds
+    (the ego would brake, and stop, all that time)."""
+    env = ENVIRONMENTS["city-day-clear"]
+    d = env.d_max_mps2
+    rt = OnboardRuntime.from_bundle(bundle).reset([env.name])
+    v = 10.0
+    for i in range(200):
+        rt.step(_row(i, 0.0, 80.0, 10.0, v, 0.0, i % 10 == 0, False, d))
+    faults, cmds = [], []
+    for i in range(200, 1200):
+        hostile = i < 500
+        ve = (5e-324 if i % 2 else np.nan) if hostile else v
+        ae = 5e-324 if hostile else 0.0
+        cmd = rt.step(_row(i, 0.0, 80.0, 10.0, ve, ae, i % 10 == 0, False, d))[0]
+        v = max(0.0, v + min(cmd, 0.0) * 0.01)  # the ego brakes as told (no lag here)
+        faults.append(rt.out_["sensor_fault"][0])
+        cmds.append(cmd)
+    assert v < 7.0  # the fault braking acted
+    assert all(f == 0.0 for f in faults[320:])  # believed again within 0.2 s of the end
+    assert min(cmds[400:]) > -1.0  # and the fault braking stopped with it
+
+
+
+def test_blind_dead_reckoning_back_dates_a_reported_braking(bundle) -> None:
+    """Radar blind; P starts braking at -7 m/s^2 between two messages (10 Hz). The message
+    that reports it arrives 0.05 s after the onset: the dead-reckoned speed must not stay
+    above the truth (the braking is back-dated to the previous message's arrival)."""
+    env = ENVIRONMENTS["highway-day-clear"]
+    d = env.d_max_mps2
+    rt = OnboardRuntime.from_bundle(bundle).reset([env.name])
+
+    def step(i: int, v2v: float, gap: float, vp: float, radar: bool) -> None:
+        obs = _row(i, v2v, gap, vp, 25.0, 0.0, radar, False, d)
+        obs[0, lay.O_MSG_NEW] = float(i % 10 == 0)
+        rt.step(obs)
+
+    for i in range(300):
+        step(i, 0.0, 14.75, 25.0, i % 10 == 0)
+    truth = 25.0
+    for i in range(300, 320):
+        a = -7.0 if i >= 305 else 0.0
+        truth += a * 0.01
+        step(i, -7.0 if i >= 310 else 0.0, np.nan, np.nan, True)
+        if i == 310:
+            vp_kf = rt.state_["speed_p_kf_mps"][0]
+            assert truth - 0.75 <= vp_kf <= truth  # never optimistic, at most 0.1 s early
+            assert rt.state_["accel_p_kf_mps2"][0] == -7.0
+
+
+def test_a_reading_below_the_radars_minimum_range_is_no_target(bundle) -> None:
+    """Five radar samples of a stopped object at 5e-324 m (below any radar's minimum range):
+    refused as a sensor fault, not taken for a cut-in that would stop the ego."""
+    env = ENVIRONMENTS["suburban-night-rainy"]
+    d = env.d_max_mps2
+    rt = OnboardRuntime.from_bundle(bundle).reset([env.name])
+    for i in range(300):
+        rt.step(_row(i, 0.0, 40.0, 14.0, 14.0, 0.0, i % 10 == 0, False, d))
+    cmds = [rt.step(_row(i, 0.0, 5e-324, 0.0, 14.0, 0.0, i % 10 == 0, False, d))[0]
+            for i in range(300, 350)]
+    assert rt.out_["sensor_fault"][0] == 1.0
+    assert abs(rt.state_["gap_kf_m"][0] - 40.0) < 1.0  # the filter only predicted
+    assert min(cmds) > -2.5  # no emergency braking for a phantom
+
+
+def test_an_intermittent_zero_cannot_drag_a_slow_ego_to_a_standstill(bundle) -> None:
+    """Driving off from 0.3 m/s at +2 m/s^2 while two own-speed readings in three are 0 and
+    the accelerometer then reads 0 too (a slow ego is within the 1 m/s jump tolerance of 0):
+    a fall of more than 0.25 m/s in one step is no reading, so the believed speed follows
+    the truth instead of locking at 0 once the truth has left the tolerance."""
+    env = ENVIRONMENTS["city-day-clear"]
+    d = env.d_max_mps2
+    rt = OnboardRuntime.from_bundle(bundle).reset([env.name])
+    v = 0.3
+    for i in range(400):
+        v += 2.0 * 0.01
+        honest = i < 20 or i % 3 == 0
+        rt.step(_row(i, 0.0, 60.0, 10.0, v if honest else 5e-324, 2.0 if honest else 5e-324,
+                     i % 10 == 0, False, d))
+    assert abs(rt.state_["in_speed_e_mps"][0] - v) < 0.1  # 8.3 m/s believed, not ~0
+
+
+def test_radar_and_own_speed_both_in_fault_brake_at_the_limit(bundle) -> None:
+    """The radar and the own speed both give nothing valid: every input of the guard is a
+    guess, so the ego brakes at the road's limit (one of the two alone: the milder fault
+    braking, after 0.5 s)."""
+    env = ENVIRONMENTS["city-day-snowy"]
+    d = env.d_max_mps2
+    rt = OnboardRuntime.from_bundle(bundle).reset([env.name])
+    for i in range(300):
+        rt.step(_row(i, 0.0, 20.0, 6.0, 6.0, 0.0, i % 10 == 0, False, d))
+    only_radar = [rt.step(_row(i, 0.0, np.nan, np.nan, 6.0, 0.0, True, False, d))[0]
+                  for i in range(300, 310)]
+    assert min(only_radar) > -d + 0.5
+    for i in range(310, 400):
+        rt.step(_row(i, 0.0, 20.0, 6.0, 6.0, 0.0, i % 10 == 0, False, d))
+    both = [rt.step(_row(i, 0.0, np.nan, np.nan, np.nan, 0.0, True, False, d))[0]
+            for i in range(400, 410)]
+    assert both[0] > -d + 0.5  # one step of both: not yet
+    assert all(c == -d for c in both[5:])
+
+
+@pytest.mark.parametrize("mode", ["raccon", "degrade_acc"])
+def test_long_sensor_faults_compiled_and_oracle_agree(bundle, mode) -> None:
+    """Long drives (30 s, 16 rows) of scheduled faults, so that the slow paths run too: radar
+    blackouts of up to 3 s during hard braking reported by messages at jittered intervals
+    (back-dated dead reckoning), own-speed and accelerometer faults longer than the fault
+    braking's reaction (the carried speed's cap), zeros within the jump tolerance, readings
+    below the radar's minimum range, and both sensors out at once."""
+    env = ENVIRONMENTS["suburban-day-clear"]
+    d = env.d_max_mps2
+    B, n = 16, 3000
+    rng = np.random.default_rng(7)
+    rt = OnboardRuntime.from_bundle(bundle, mode=mode).reset([env.name] * B)
+    ref = ReferenceStep(rt)
+    gap, vp, ve = np.full(B, 30.0), np.full(B, 20.0), np.full(B, 20.0)
+    ap = np.zeros(B)
+    radar_out = np.zeros(B, int)
+    own_out = np.zeros(B, int)
+    next_msg = rng.integers(0, 10, B)
+    held = np.zeros(B)
+    paths = {"cap": 0, "onset": 0}
+    for i in range(n):
+        ap = np.where(rng.random(B) < 0.01, rng.uniform(-0.9 * d, 1.5, B), ap)
+        ap = np.where(vp <= 0.0, np.maximum(ap, 0.0), ap)
+        radar_out = np.where((radar_out == 0) & (rng.random(B) < 0.003),
+                             rng.integers(5, 300, B), np.maximum(radar_out - 1, 0))
+        own_out = np.where((own_out == 0) & (rng.random(B) < 0.002),
+                           rng.integers(5, 300, B), np.maximum(own_out - 1, 0))
+        new_msg = next_msg <= i
+        held = np.where(new_msg, ap, held)
+        next_msg = np.where(new_msg, i + rng.integers(7, 14, B), next_msg)
+        obs = np.zeros((B, lay.N_O))
+        obs[:, lay.O_T] = i * 0.01
+        obs[:, lay.O_V2V_A] = held
+        obs[:, lay.O_MSG_NEW] = new_msg
+        obs[:, lay.O_ALIVE] = 1.0
+        obs[:, lay.O_D_MAX] = d
+        sample = (i % 4 == 0) | (radar_out > 0)
+        obs[:, lay.O_RADAR_NEW] = sample
+        kind = rng.integers(0, 3, B)
+        obs[:, lay.O_GAP] = np.where(radar_out > 0, np.where(kind == 0, np.nan, np.where(
+            kind == 1, 5e-324, -3.0)), gap + rng.normal(0, 0.05, B))
+        obs[:, lay.O_VP] = np.where(radar_out > 0, np.nan, vp)
+        obs[:, lay.O_VE] = np.where(own_out > 0, np.where(kind == 0, np.nan, 5e-324),
+                                    ve + rng.normal(0, 0.02, B))
+        obs[:, lay.O_AE] = np.where(own_out > 0, 5e-324, 0.0)
+        cmd = rt.step(obs)
+        want = ref.step(obs)
+        np.testing.assert_allclose(cmd, want["cmd"], rtol=1e-9, atol=1e-9, err_msg=str(i))
+        np.testing.assert_array_equal(rt.out_["sensor_fault"] > 0.5, want["fault"],
+                                      err_msg=str(i))
+        np.testing.assert_allclose(rt.state_["speed_p_kf_mps"], ref.x[:, 1], rtol=1e-9,
+                                   atol=1e-9, err_msg=str(i))
+        paths["cap"] += int((rt.state_["own_fault_s"] >= 0.6).sum())
+        paths["onset"] += int(((radar_out > 0) & new_msg & (held < -1.0)).sum())
+        # the world: both follow their commands (no lag), P at ap
+        vp = np.maximum(vp + ap * 0.01, 0.0)
+        ve = np.maximum(ve + np.clip(cmd, -d, 2.5) * 0.01, 0.0)
+        gap = np.maximum(gap + (vp - ve) * 0.01, 0.5)
+    assert paths["cap"] > 100 and paths["onset"] > 5  # the slow paths did run

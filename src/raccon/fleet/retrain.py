@@ -236,7 +236,9 @@ def screen_fleet(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
     for lo in range(0, len(groups), chunk):
         part = groups[lo:lo + chunk]
         raws = [dict(cols, split=np.full(len(cols["time_s"]), "train")) for _, cols in part]
-        feats = drive_features(raws, [recs[0].env for recs, _ in part], world)
+        feats = drive_features(raws, [recs[0].env for recs, _ in part], world,
+                               noise_factor=None if current is None
+                               else current.radar_noise_factor)
         for (recs, cols), f in zip(part, feats, strict=True):
             n, k0 = len(cols["time_s"]), len(cols["time_s"]) - len(f.y)
             residual = None

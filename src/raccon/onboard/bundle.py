@@ -18,7 +18,9 @@ Layout::
 * ``world``: the :class:`~raccon.world.config.WorldConfig` the training data came from. It is
   the vehicle's *nominal* model of itself and its sensors (actuator lag, control step, radar
   rates and noise levels) that the on-board runtime uses, never the live simulation world;
-* ``kalman`` (:class:`KalmanSpec`): the radar filter's settings (``jerk_psd``);
+* ``kalman`` (:class:`KalmanSpec`): the radar filter's settings (``jerk_psd``, and
+  ``radar_noise_factor``: per environment, the factor on the radar noise the filter assumes;
+  a bundle written before it existed gets the release's environment table at load);
 * ``data`` (:class:`DataSpec`): the data set's manifest hash, seed, path and environments, and
   for a fleet retraining which logs went in (``data.fleet``, :class:`FleetProvenance`);
 * ``training`` (:class:`TrainingSpec`): the hyperparameters;
@@ -73,7 +75,7 @@ from raccon.validation_errors import (
     format_validation_error,
 )
 from raccon.world.config import WorldConfig
-from raccon.world.environments import ENVIRONMENTS
+from raccon.world.environments import ENVIRONMENTS, radar_noise_table
 
 BUNDLE_SCHEMA = "raccon.bundle/2"
 #: the previous schema, migrated at load (:func:`migrate_v1`)
@@ -201,6 +203,9 @@ class KalmanSpec(_Section):
 
     jerk_psd: PositiveFinite = Field(description="white-jerk power spectral density (m^2/s^5)")
     radar_noise: str | None = Field(None, description="how the measurement noise is set")
+    radar_noise_factor: dict[EnvName, PositiveFinite] = Field(
+        min_length=1, description="per environment, the factor on the sensors' radar "
+        "noise that the filter assumes (the radar's degradation in that weather and light)")
 
 
 class FleetProvenance(_Section):
@@ -322,7 +327,17 @@ def migrate_v1(raw: Mapping[str, Any]) -> dict[str, Any]:
     kalman = out.setdefault("kalman", {})
     if isinstance(kalman, dict):
         kalman.setdefault("jerk_psd", V1_DEFAULT_JERK_PSD)
-    return out
+    return _fill_noise_factors(out)
+
+
+def _fill_noise_factors(raw: dict[str, Any]) -> dict[str, Any]:
+    """A bundle written before ``kalman.radar_noise_factor`` existed was trained with the
+    factors of the environment table of its release (they have not changed since): they are
+    made explicit here, once at load, so that the runtime reads them from the bundle alone."""
+    kalman = raw.get("kalman")
+    if isinstance(kalman, dict) and "radar_noise_factor" not in kalman:
+        kalman["radar_noise_factor"] = radar_noise_table()
+    return raw
 
 
 def parse_bundle_meta(raw: Any, where: Path | str = "bundle.json"
@@ -334,6 +349,9 @@ def parse_bundle_meta(raw: Any, where: Path | str = "bundle.json"
                           f"{type(raw).__name__}; {RETRAIN_HINT}")
     schema = raw.get("schema_version")
     if schema == BUNDLE_SCHEMA:
+        kalman = raw.get("kalman")
+        if isinstance(kalman, dict) and "radar_noise_factor" not in kalman:
+            raw = _fill_noise_factors(copy.deepcopy(raw))
         data, migrated = raw, None
         header = f"{where}: invalid bundle metadata"
         advice = f"{RETRAIN_HINT} (bundles are never edited in place)"
@@ -403,6 +421,11 @@ class ModelBundle:
     def kalman_jerk_psd(self) -> float:
         """White-jerk PSD of the radar Kalman filter (m^2/s^5)."""
         return self.meta.kalman.jerk_psd
+
+    @property
+    def radar_noise_factor(self) -> dict[str, float]:
+        """Per environment, the factor on the radar noise the filter assumes."""
+        return dict(self.meta.kalman.radar_noise_factor)
 
 
 # ------------------------------------------------------------------ writing and loading

@@ -12,14 +12,15 @@ Two feature sets, for the two Predictors evaluated side by side:
   sender's acceleration at its send time), and the ego's own speed and acceleration.
 
 Sensor input is checked before it reaches the filter (:func:`sanitize_sensors`): a reading
-that is not finite or physically absurd (a gap outside the radar's range, a speed below
--1 m/s or above 100 m/s, an acceleration beyond 30 m/s^2) is a *sensor fault*: the filter
+that is not finite or physically absurd (a gap outside the radar's range of 0.2 m to 1 km,
+a speed below -1 m/s or above 100 m/s, an acceleration beyond 30 m/s^2) is a *sensor fault*
+(so is an own speed that jumps, and one in doubt before agreeing readings confirm it): the filter
 only predicts, the last valid own speed and acceleration stand in, and the fault is reported
 so that the Mitigator degrades safely. No such value ever enters the filter state.
 
 :func:`features_step` advances one row; :func:`replay_features` runs recorded drives through
 the same function for training, so the features a model was trained on are exactly those it
-sees on board.
+sees on board (around a sensor fault, see its caveats).
 """
 
 from __future__ import annotations
@@ -38,6 +39,9 @@ N_TRUSTED = len(TRUSTED_FEATURES)
 HISTORY_STEPS = 21
 #: plausible sensor readings; anything else is a sensor fault
 RADAR_RANGE_M = 1000.0  # beyond any automotive radar (about 250 m): not a reading
+#: below its minimum range (0.2 m for long-range automotive radars) a radar measures nothing:
+#: a "stopped object at 0 m" is not a reading (three in a row would stop the ego as a cut-in)
+RADAR_MIN_RANGE_M = 0.2
 SPEED_MIN_MPS = -1.0
 SPEED_MAX_MPS = 100.0
 ACCEL_ABS_MAX_MPS2 = 30.0
@@ -51,8 +55,19 @@ GATE_RUN = 3
 #: acceleration by this much (m/s), plus SPEED_JUMP_GROWTH_MPS per second since it was valid
 SPEED_JUMP_MPS = 1.0
 SPEED_JUMP_GROWTH_MPS = 0.5
+#: ... and may fall below it by only this much: in one 10 ms step no road lets the ego lose
+#: 0.25 m/s (25 m/s^2), and the speed sensor's noise is 0.02 m/s (a sensor intermittently
+#: reading 0 would otherwise drag a slow ego's speed to 0 while it accelerates)
+SPEED_DROP_MPS = 0.25
+#: own speed is known once this many plausible readings agree, each within SPEED_JUMP_MPS of
+#: the one before carried on by the measured acceleration (implausible readings between them
+#: are skipped); the first reading alone proves nothing (a sensor reading 0 at 29 m/s would
+#: be believed for good)
+SPEED_CONFIRM_RUN = 10
 #: a radar that has sent no new sample for this long (s) is stale: its held reading is not one
 RADAR_STALE_S = 0.25
+#: the longest a message's harder braking is back-dated (s) when the radar is blind
+ONSET_MAX_S = 0.5
 
 #: per-row feature state (a field of the on-board state record; see kernel.STATE_DTYPE)
 FEATURE_FIELDS = (
@@ -62,7 +77,7 @@ FEATURE_FIELDS = (
     ("speed_e_valid_mps", "f8"), ("accel_e_valid_mps2", "f8"),
     ("gate_run", "f8"), ("radar_gated", "f8"), ("own_fault_s", "f8"),
     ("cand_gap_m", "f8"), ("cand_speed_p_mps", "f8"), ("speed_seen", "f8"),
-    ("radar_age_s", "f8"),
+    ("radar_age_s", "f8"), ("speed_run", "f8"), ("speed_doubt", "f8"),
 )
 FEATURE_DTYPE = np.dtype(list(FEATURE_FIELDS), align=True)
 
@@ -74,7 +89,8 @@ def _plausible(x: float, lo: float, hi: float) -> bool:
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
 def sanitize_sensors(s, gap: float, v_p: float, v_e: float, a_e: float, radar_new: bool,
-                     dt: float) -> tuple[float, float, float, float, bool, bool]:
+                     dt: float, accel_cap: float = np.inf
+                     ) -> tuple[float, float, float, float, bool, bool]:
     """The readings to use and whether the radar and the own speed are valid.
 
     Beyond range checks, readings must be fresh (a radar silent for more than
@@ -82,12 +98,20 @@ def sanitize_sensors(s, gap: float, v_p: float, v_e: float, a_e: float, radar_ne
     sample far from the filter's estimate (:data:`GATE_GAP_M` plus :data:`GATE_GAP_FRACTION`
     of the gap, or :data:`GATE_SPEED_MPS`) is an outlier, held until the next sample, unless
     :data:`GATE_RUN` samples in a row are (a cut-in: the filter restarts on the new target);
-    own speed must follow the last valid one carried on by the measured acceleration.
+    own speed must follow the last valid one carried on by the measured acceleration, and is
+    believed only after :data:`SPEED_CONFIRM_RUN` agreeing readings (until then a reading that
+    disagrees, or none, puts it in doubt: ``s.speed_doubt``, and the step does not accelerate;
+    the very first plausible reading is used for its own step, unverified).
     An invalid radar reading is replaced by the filter's estimate; an invalid own speed by
-    the carried-on one; an invalid acceleration by the last valid one.
+    the carried-on one; an invalid acceleration by the last valid one. ``accel_cap`` bounds
+    the acceleration the carried-on speed assumes: once the ego's own fault braking is
+    commanded, an accelerometer showing less braking than that is not believed (the same
+    fault may hold it), so the carried speed falls as the ego does and the true reading is
+    believed again when it returns (else a stopped ego would wait, braking, for the
+    tolerance to grow).
     """
     s.radar_age_s = 0.0 if radar_new else s.radar_age_s + dt
-    radar_ok = (_plausible(gap, 0.0, RADAR_RANGE_M)
+    radar_ok = (_plausible(gap, RADAR_MIN_RANGE_M, RADAR_RANGE_M)
                 and _plausible(v_p, SPEED_MIN_MPS, SPEED_MAX_MPS)
                 and s.radar_age_s <= RADAR_STALE_S)
     if radar_ok and s.started != 0.0:
@@ -127,16 +151,32 @@ def sanitize_sensors(s, gap: float, v_p: float, v_e: float, a_e: float, radar_ne
         a_e = s.accel_e_valid_mps2
         accel_ok = False
     speed_ok = _plausible(v_e, SPEED_MIN_MPS, SPEED_MAX_MPS)
-    carried = 0.0  # before the first valid reading nothing is known: standing still
     if s.speed_seen != 0.0:
-        carried = max(s.speed_e_valid_mps + s.accel_e_valid_mps2 * dt, 0.0)
-        tol = SPEED_JUMP_MPS + SPEED_JUMP_GROWTH_MPS * s.own_fault_s
-        if speed_ok and abs(v_e - carried) > tol:
+        carried = max(s.speed_e_valid_mps + min(s.accel_e_valid_mps2, accel_cap) * dt, 0.0)
+        grow = SPEED_JUMP_GROWTH_MPS * s.own_fault_s
+        if speed_ok and (v_e - carried > SPEED_JUMP_MPS + grow
+                         or carried - v_e > SPEED_DROP_MPS + grow):
             speed_ok = False
-    if not speed_ok:
-        v_e = carried
+        if not speed_ok:
+            v_e = carried
     else:
-        s.speed_seen = 1.0
+        # not yet confirmed: SPEED_CONFIRM_RUN plausible readings, each agreeing with the one
+        # before (implausible ones in between are skipped, not counted), confirm it; a reading
+        # that breaks the run, or one that is no reading, puts it in doubt until then. A
+        # plausible reading is used meanwhile (a clean start behaves as if confirmed).
+        carried = max(s.speed_e_valid_mps + min(s.accel_e_valid_mps2, accel_cap) * dt, 0.0)
+        if speed_ok:
+            if s.speed_run > 0.0 and abs(v_e - carried) > SPEED_JUMP_MPS:
+                s.speed_doubt = 1.0
+                s.speed_run = 0.0
+            s.speed_run += 1.0
+            if s.speed_run >= SPEED_CONFIRM_RUN:
+                s.speed_seen = 1.0
+                s.speed_doubt = 0.0
+            speed_ok = s.speed_doubt == 0.0
+        else:
+            s.speed_doubt = 1.0  # no reading (yet): the carried speed is a guess
+            v_e = carried
     if speed_ok:
         s.own_fault_s = 0.0
     else:
@@ -149,7 +189,7 @@ def sanitize_sensors(s, gap: float, v_p: float, v_e: float, a_e: float, radar_ne
 def features_step(s, gains: np.ndarray, hist: np.ndarray, pos: int, b: int,
                   gap: float, v_p: float, v_e: float, a_e: float, v2v: float,
                   radar_new: bool, radar_ok: bool, v2v_fresh: bool, d: float, dt: float,
-                  xt: np.ndarray, xp: np.ndarray) -> None:
+                  xt: np.ndarray, xp: np.ndarray, onset_s: float = 0.0) -> None:
     """Advance row ``b``'s Kalman filter and histories by one control step.
 
     ``s`` is the row's state record (fields of :data:`FEATURE_FIELDS`), ``gains`` its filter
@@ -158,10 +198,19 @@ def features_step(s, gains: np.ndarray, hist: np.ndarray, pos: int, b: int,
     While the radar gives no valid reading (``radar_ok`` false) the filter dead-reckons, and a
     fresh message reporting harder braking than it assumes (down to the road's limit ``d``)
     is taken into the prediction: with the radar blind, P's braking is known only from there.
+    It is back-dated by ``onset_s``: the message before reported no such braking, so P may
+    have braked so since then (the time since that message arrived, at most
+    :data:`ONSET_MAX_S`), and the dead-reckoned speed and gap are lowered accordingly.
     Writes the trusted features into ``xt`` and the paper's into ``xp``.
     """
     if not radar_ok and v2v_fresh and s.started != 0.0 and v2v < s.accel_p_kf_mps2:
-        s.accel_p_kf_mps2 = max(v2v, -d)
+        a_new = max(v2v, -d)
+        if a_new < s.accel_p_kf_mps2:
+            da = s.accel_p_kf_mps2 - a_new
+            w = min(max(onset_s, 0.0), ONSET_MAX_S)
+            s.speed_p_kf_mps = max(s.speed_p_kf_mps - da * w, 0.0)
+            s.gap_kf_m -= 0.5 * da * w * w
+            s.accel_p_kf_mps2 = a_new
     if s.started == 0.0:
         if radar_ok:  # the filter starts on the first valid radar reading
             s.gap_kf_m = gap
@@ -243,6 +292,13 @@ def replay_features(gains: np.ndarray, dt_s: float, gap_m: np.ndarray,
     steps without a fresh message and ``radar_fault`` those whose radar reading the vehicle
     refused (the filter then dead-reckoned on the messages; ``d_max_mps2`` is each drive's
     road limit, (B,)). Returns ``(paper (n_steps, B, 4), trusted (n_steps, B, 8))``.
+
+    For drives whose sensors never failed (every training drive, and every fleet row that
+    retraining keeps) these are exactly the vehicle's features. Around a refused reading they
+    can differ: the replay knows no message arrival times (no back-dating of a reported
+    braking while the radar is blind) and not the fault braking (no cap on the carried own
+    speed). Such rows are in mitigation on board, and retraining drops them with their
+    surroundings.
     """
     shape = np.shape(gap_m)
     gap, vp, ve, ae, v2v = (np.ascontiguousarray(np.broadcast_to(np.asarray(x, np.float64),

@@ -84,6 +84,10 @@ STANDSTILL_SPEED_MPS = 0.5
 STANDSTILL_S = 5.0
 STANDSTILL_LEADER_MPS = 5.0
 STANDSTILL_GAP_M = 30.0
+#: a standstill is a lockout (a failure) only while the vehicle's sensors have been valid
+#: this long (s); stopping during a sensor fault is the designed fault response (it
+#: decelerates until the sensor recovers, as a minimal-risk manoeuvre would)
+STANDSTILL_RECOVERY_S = 1.0
 #: what the runtime accepts as a road limit (kernel._sense)
 D_VALID_MPS2 = (0.5, 15.0)
 
@@ -154,7 +158,8 @@ class ClassResult:
     nonfinite: int = 0
     out_of_limit: int = 0
     collisions: int | None = None  # None: open loop, no world to collide in
-    standstills: int | None = None
+    standstills: int | None = None  # lockouts: stopped with valid sensors (a failure)
+    fault_stops: int | None = None  # stopped by the fault response in a sensor fault (not one)
     errors: list[str] = field(default_factory=list)
     examples: list[dict[str, Any]] = field(default_factory=list)
 
@@ -171,7 +176,7 @@ def format_table(results: Sequence[ClassResult]) -> str:
     """The per-class table: tried, accepted, and the five failure columns."""
     head = (f"{'loop':15s} {'mode':11s} {'class':26s} {'rows':>5s} {'tried':>9s} "
             f"{'accepted':>8s} {'crashes':>7s} {'nonfinite':>9s} {'out_of_limit':>12s} "
-            f"{'collisions':>10s} {'standstills':>11s}")
+            f"{'collisions':>10s} {'standstills':>11s} {'fault_stops':>11s}")
     lines = [head, "-" * len(head)]
 
     def opt(x: int | None) -> str:
@@ -180,7 +185,8 @@ def format_table(results: Sequence[ClassResult]) -> str:
     for r in results:
         lines.append(f"{r.loop:15s} {r.mode:11s} {r.name:26s} {r.rows:5d} {r.tried:9d} "
                      f"{opt(r.accepted):>8s} {r.crashes:7d} {r.nonfinite:9d} "
-                     f"{r.out_of_limit:12d} {opt(r.collisions):>10s} {opt(r.standstills):>11s}")
+                     f"{r.out_of_limit:12d} {opt(r.collisions):>10s} {opt(r.standstills):>11s} "
+                     f"{opt(r.fault_stops):>11s}")
     return "\n".join(lines)
 
 
@@ -230,19 +236,41 @@ class RoadLimit:
         return self.d_.copy()
 
 
-def standstills(traces: np.ndarray, trace_dt_s: float) -> np.ndarray:
-    """Per scenario (B,): the ego below 0.5 m/s for more than 5 s while its predecessor moves
-    above 5 m/s and the gap exceeds 30 m (from the true state in the traces)."""
+def standstills(traces: np.ndarray, trace_dt_s: float, fault: np.ndarray | None = None,
+                fault_dt_s: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """Per scenario (B,): ``(lockouts, in_fault)``. A standstill is the ego below 0.5 m/s for
+    more than 5 s while its predecessor moves above 5 m/s and the gap exceeds 30 m (from the
+    true state in the traces). With ``fault`` ((steps, B): the runtime's sensor-fault flag
+    per control step of ``fault_dt_s``), time during a sensor fault and for
+    :data:`STANDSTILL_RECOVERY_S` after it does not count towards a lockout; ``in_fault``
+    marks the scenarios that stood still that long only when that time is counted too."""
     with np.errstate(invalid="ignore"):
         cond = ((traces[:, :, lay.T_VE] < STANDSTILL_SPEED_MPS)
                 & (traces[:, :, lay.T_VP_TRUE] > STANDSTILL_LEADER_MPS)
                 & (traces[:, :, lay.T_GAP_TRUE] > STANDSTILL_GAP_M))
-    run = np.zeros(cond.shape[0])
-    longest = np.zeros(cond.shape[0])
-    for i in range(cond.shape[1]):
-        run = np.where(cond[:, i], run + 1.0, 0.0)
-        longest = np.maximum(longest, run)
-    return longest * trace_dt_s > STANDSTILL_S
+    excused = np.zeros(cond.shape, bool)
+    if fault is not None:
+        f = np.asarray(fault, bool)
+        recent = np.zeros(f.shape, bool)  # a fault within the last STANDSTILL_RECOVERY_S
+        w = int(round(STANDSTILL_RECOVERY_S / fault_dt_s))
+        last = np.full(f.shape[1], -10**9)
+        for k in range(f.shape[0]):
+            last = np.where(f[k], k, last)
+            recent[k] = k - last <= w
+        idx = np.minimum(np.round(np.arange(cond.shape[1]) * trace_dt_s / fault_dt_s
+                                  ).astype(int), f.shape[0] - 1)
+        excused = recent[idx].T
+
+    def longest(c: np.ndarray) -> np.ndarray:
+        run = np.zeros(c.shape[0])
+        best = np.zeros(c.shape[0])
+        for i in range(c.shape[1]):
+            run = np.where(c[:, i], run + 1.0, 0.0)
+            best = np.maximum(best, run)
+        return best * trace_dt_s > STANDSTILL_S
+
+    lockout = longest(cond & ~excused)
+    return lockout, longest(cond) & ~lockout
 
 
 # ------------------------------------------------------------------ hostile observation rows
@@ -623,6 +651,7 @@ class FuzzedStrategy(Strategy):
         self.inner.start(context)
         self.check = CommandCheck(context.batch_size)
         self.tried_ = np.zeros(context.batch_size, np.int64)
+        self.fault_ = np.zeros((context.n_steps, context.batch_size), bool)  # sensor faults
         self.k_ = 0
 
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -633,6 +662,9 @@ class FuzzedStrategy(Strategy):
             self.tried_ += np.where(alive, n, 0)
         cmd = np.asarray(self.inner.act(fed), np.float64)
         self.check(self.k_, cmd, obs[:, lay.O_D_MAX], alive, fed)
+        runtime = getattr(self.inner, "runtime", None)
+        if runtime is not None and self.k_ < self.fault_.shape[0]:
+            self.fault_[self.k_] = runtime.out_["sensor_fault"] > 0.5
         self.k_ += 1
         return cmd
 
@@ -1104,13 +1136,16 @@ def _examples(results: dict[str, ClassResult], rows: Sequence[FuzzRow], check: C
         results[row.cls].examples.append({**ex, "row": row.key()})
 
 
-def _world_outcome(res: BatchResult) -> tuple[np.ndarray, np.ndarray]:
+def _world_outcome(res: BatchResult, strat: FuzzedStrategy
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per scenario: collided, locked out at a standstill, stood still in a sensor fault."""
     w = res.world
     coll = np.array([summarize(res.metrics[b], res.string[b], w.dt_s, w.platoon_size,
                                w.ego)["collision"] for b in range(res.metrics.shape[0])],
                     bool)
     assert res.traces is not None
-    return coll, standstills(res.traces, res.trace_dt_s)
+    still, in_fault = standstills(res.traces, res.trace_dt_s, strat.fault_, w.dt_s)
+    return coll, still, in_fault
 
 
 def _world_examples(out: dict[str, ClassResult], rows: Sequence[FuzzRow], res: BatchResult,
@@ -1155,11 +1190,12 @@ def _closed_sensor(bundle: ModelBundle, rows: Sequence[FuzzRow], duration_s: flo
     scenarios = [r.scenario(duration_s) for r in rows]
     strat = FuzzedStrategy(RacconStrategy(bundle, mode=mode, record=False), corr)
     res = simulate(scenarios, strat, duration_s=duration_s, record_traces=True)
-    coll, still = _world_outcome(res)
+    coll, still, fault_stop = _world_outcome(res, strat)
     names = [r.cls for r in rows]
     out = {n: ClassResult("closed-sensor", mode, n) for n in dict.fromkeys(names)}
     _tally(out, names, tried=strat.tried_, nonfinite=strat.check.nonfinite,
-           out_of_limit=strat.check.out_of_limit, collisions=coll, standstills=still)
+           out_of_limit=strat.check.out_of_limit, collisions=coll, standstills=still,
+           fault_stops=fault_stop)
     _examples(out, rows, strat.check)
     _world_examples(out, rows, res, coll, still)
     return {(mode, n): r for n, r in out.items()}, res
@@ -1174,7 +1210,7 @@ def _closed_mech(bundle: ModelBundle, rows: Sequence[FuzzRow], duration_s: float
         strat = FuzzedStrategy(RacconStrategy(bundle, mode=mode, record=False))
         res = simulate(scenarios, strat, duration_s=duration_s, record_traces=True,
                        log_messages=True)
-    coll, still = _world_outcome(res)
+    coll, still, fault_stop = _world_outcome(res, strat)
     tried = np.zeros(len(rows), np.int64)
     took = np.zeros(len(rows), np.int64)
     for b in range(len(rows)):
@@ -1187,7 +1223,8 @@ def _closed_mech(bundle: ModelBundle, rows: Sequence[FuzzRow], duration_s: float
     names = [r.cls for r in rows]
     out = {n: ClassResult("closed-mech", mode, n, accepted=0) for n in dict.fromkeys(names)}
     _tally(out, names, tried=tried, accepted=took, nonfinite=strat.check.nonfinite,
-           out_of_limit=strat.check.out_of_limit, collisions=coll, standstills=still)
+           out_of_limit=strat.check.out_of_limit, collisions=coll, standstills=still,
+           fault_stops=fault_stop)
     _examples(out, rows, strat.check)
     _world_examples(out, rows, res, coll, still)
     return {(mode, n): r for n, r in out.items()}, res
@@ -1201,12 +1238,13 @@ def _closed_queue(bundle: ModelBundle, rows: Sequence[FuzzRow], duration_s: floa
     scenarios = [r.scenario(duration_s) for r in rows]
     strat = FuzzedStrategy(RacconStrategy(bundle, mode=mode, record=False))
     res = drive(scenarios, strat, world, duration_s, injector=inj)
-    coll, still = _world_outcome(res)
+    coll, still, fault_stop = _world_outcome(res, strat)
     names = [r.cls for r in rows]
     out = {n: ClassResult("closed-queue", mode, n, accepted=0) for n in dict.fromkeys(names)}
     _tally(out, names, tried=inj.tried_, accepted=inj.accepted_,
            nonfinite=strat.check.nonfinite, out_of_limit=strat.check.out_of_limit,
-           collisions=coll, standstills=still)
+           collisions=coll, standstills=still,
+           fault_stops=fault_stop)
     _examples(out, rows, strat.check)
     _world_examples(out, rows, res, coll, still)
     return {(mode, n): r for n, r in out.items()}, res

@@ -42,7 +42,7 @@ from raccon.onboard.mitigator import (
     trusted_accel_p,
 )
 from raccon.onboard.mlp import mlp_forward
-from raccon.onboard.plausibility import choose, stopping_guard
+from raccon.onboard.plausibility import ACCEL_NOISE_ALLOWANCE_MPS2, choose, stopping_guard
 from raccon.world.control import T_GAP_CACC_S, comp_law
 from raccon.world.layout import (
     O_AE,
@@ -64,6 +64,7 @@ STATE_DTYPE = np.dtype([
     ("threshold", "f8"), ("run", "f8"),  # Comparator
     ("mode", "f8"), ("since_alarm_s", "f8"), ("clean", "f8"), ("entries", "f8"),  # Mitigator
     ("ramp", "f8"), ("prev_cmd", "f8"), ("radar_fault_s", "f8"), ("d_valid_mps2", "f8"),
+    ("since_msg_s", "f8"), ("msg_gap_s", "f8"),  # message arrivals (local clock)
     ("in_gap_m", "f8"), ("in_speed_p_mps", "f8"), ("in_speed_e_mps", "f8"),
     ("in_accel_e_mps2", "f8"), ("in_v2v_mps2", "f8"), ("in_d_mps2", "f8"),
     ("in_radar_new", "f8"), ("in_no_comm", "f8"), ("in_fault", "f8"),
@@ -87,6 +88,8 @@ OUT_DTYPE = np.dtype([
 
 #: the road limit assumed until a valid one is observed (m/s^2)
 D_FALLBACK_MPS2 = 4.0
+#: the radar and the own speed both in fault this long (s): brake at the road's limit
+BLIND_S = 0.05
 _EMPTY = np.zeros(0)
 
 
@@ -107,13 +110,27 @@ def _sense(obs: np.ndarray, b: int, s, c, G: np.ndarray, H: np.ndarray,
     else:
         d = D_FALLBACK_MPS2
     radar_new = obs[b, O_RADAR_NEW] > 0.5
+    # the ego's own-speed fault braking (below) is commanded: its speed falls at least about
+    # so (0.5 m/s^2 less, for the actuator's lag: a carried speed too high is the safe error)
+    cap = np.inf
+    if s.own_fault_s >= c.sensor_fault_s:
+        cap = -min(c.sensor_fault_decel_mps2, d) + ACCEL_NOISE_ALLOWANCE_MPS2
     gap, v_p, v_e, a_e, radar_ok, own_ok = sanitize_sensors(
-        s, obs[b, O_GAP], obs[b, O_VP], obs[b, O_VE], obs[b, O_AE], radar_new, c.dt_s)
+        s, obs[b, O_GAP], obs[b, O_VP], obs[b, O_VE], obs[b, O_AE], radar_new, c.dt_s, cap)
     radar_new = radar_new and radar_ok
     no_comm = obs[b, O_NO_COMM] > 0.5 or bad_v2v
     s.radar_fault_s = 0.0 if radar_ok else s.radar_fault_s + c.dt_s
+    # message arrivals on the local clock: a new message's braking may have begun as early
+    # as the arrival of the one before (which did not report it)
+    onset = 0.0  # only a new message is new information (a held one was back-dated once)
+    if obs[b, O_MSG_NEW] > 0.5:
+        s.msg_gap_s = s.since_msg_s + c.dt_s
+        s.since_msg_s = 0.0
+        onset = s.msg_gap_s
+    else:
+        s.since_msg_s += c.dt_s
     features_step(s, G[b], H, pos, b, gap, v_p, v_e, a_e, v2v, radar_new, radar_ok,
-                  not no_comm, d, c.dt_s, xt, xp)
+                  not no_comm, d, c.dt_s, xt, xp, onset)
     s.in_gap_m = gap
     s.in_speed_p_mps = v_p
     s.in_speed_e_mps = v_e
@@ -170,6 +187,10 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
                              c.reaction_s, s.in_accel_e_mps2)
     if s.radar_fault_s >= c.sensor_fault_s or s.own_fault_s >= c.sensor_fault_s:
         cmd = min(cmd, -min(c.sensor_fault_decel_mps2, d))
+    if s.speed_doubt != 0.0:  # own speed not known: no acceleration on a guess
+        cmd = min(cmd, 0.0)
+    if s.radar_fault_s >= BLIND_S and s.own_fault_s >= BLIND_S:
+        cmd = -d  # neither the gap nor the own speed is known: every input is a guess
     if not np.isfinite(cmd):
         cmd = -d
     s.fast = 1.0 if mit else 0.0

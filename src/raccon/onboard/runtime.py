@@ -16,7 +16,7 @@ acceleration command. It never imports torch.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +37,6 @@ from raccon.onboard.predictor import (
     compiled_params,
 )
 from raccon.world import layout as lay
-from raccon.world.environments import get_environment
 
 STRATEGY_RACCON = "raccon"
 STRATEGY_DEGRADE = "degrade_acc"
@@ -54,13 +53,24 @@ class SensorModel:
     gap_noise_m: float  # radar gap noise before the environment's factor
     speed_noise_mps: float
     jerk_psd: float  # the Kalman filter's white-jerk density
+    #: per environment, the factor on the radar noise (the radar's datasheet degradation)
+    radar_noise_factor: Mapping[str, float]
 
     @classmethod
     def from_bundle(cls, bundle: ModelBundle) -> SensorModel:
         w = bundle.world
         return cls(dt_s=w.dt_s, lag_s=w.vehicle.lag_s, radar_hz=w.sensors.radar_hz,
                    radar_max_hz=w.sensors.radar_max_hz, gap_noise_m=w.sensors.gap_noise_m,
-                   speed_noise_mps=w.sensors.speed_noise_mps, jerk_psd=bundle.kalman_jerk_psd)
+                   speed_noise_mps=w.sensors.speed_noise_mps, jerk_psd=bundle.kalman_jerk_psd,
+                   radar_noise_factor=bundle.radar_noise_factor)
+
+    def noise_factors(self, envs: Sequence[str]) -> np.ndarray:
+        """The radar noise factors of the rows of a batch, by environment name."""
+        missing = sorted({e for e in envs if e not in self.radar_noise_factor})
+        if missing:
+            raise ValueError(f"the sensor model has no radar noise factor for environment(s) "
+                             f"{missing}; known: {sorted(self.radar_noise_factor)}")
+        return np.array([self.radar_noise_factor[e] for e in envs], float)
 
 
 class OnboardRuntime:
@@ -111,7 +121,7 @@ class OnboardRuntime:
         if coll is not None and (len(coll.vehicle_ids) != B or list(coll.envs) != list(envs)):
             raise ValueError(f"the Data Collector records {len(coll.vehicle_ids)} vehicles in "
                              f"{list(coll.envs)}; this batch has {B} rows in {list(envs)}")
-        factors = np.array([get_environment(e).radar_noise_factor for e in envs])
+        factors = sen.noise_factors(envs)
         self.state_ = np.zeros(B, K.STATE_DTYPE)
         self.state_["threshold"] = self.comparator.threshold_for(envs)
         self.gains_ = filter_gains(sen.dt_s, sen.radar_hz, sen.radar_max_hz,

@@ -37,7 +37,7 @@ import copy
 import hashlib
 import json
 import platform
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -65,7 +65,7 @@ from raccon.onboard.mlp import MLP
 from raccon.training import thresholds as thr_mod
 from raccon.world.config import WorldConfig
 from raccon.world.control import get_controller
-from raccon.world.environments import get_environment
+from raccon.world.environments import get_environment, radar_noise_table
 
 #: white-jerk power spectral density of the radar Kalman filter (m^2/s^5), recorded in bundles
 JERK_PSD = 0.5
@@ -138,13 +138,17 @@ def dataset_features(data_dir: Path, progress: Progress | None = None) -> dict[s
 
 
 def drive_features(raw: Sequence[dict[str, np.ndarray]], envs: Sequence[str],
-                   world: WorldConfig, progress: Progress | None = None) -> list[EnvFeatures]:
+                   world: WorldConfig, progress: Progress | None = None,
+                   noise_factor: Mapping[str, float] | None = None) -> list[EnvFeatures]:
     """Replay drives (columns of :data:`_INPUT_COLUMNS` plus ``radar_new``, ``time_s``, the
     target, ``split`` and ``v2v_seq``, in time order) through the on-board feature pipeline.
 
     All drives run as one batch through :func:`replay_features`; a shorter drive is
     padded with its last row (rows are independent in the filter) and the padding dropped.
-    ``envs[i]`` is drive i's environment (its radar noise and ``D_max``).
+    ``envs[i]`` is drive i's environment (its radar noise and ``D_max``); ``noise_factor``
+    the radar noise factors per environment the vehicle's filter assumed (a bundle's
+    ``radar_noise_factor``; by default the environment table's, which training writes into
+    the bundle it makes).
     """
     dt = world.dt_s
     if not raw:
@@ -167,7 +171,8 @@ def drive_features(raw: Sequence[dict[str, np.ndarray]], envs: Sequence[str],
     mode = stacked("mode") if all("mode" in r for r in raw) else np.zeros((n_steps, batch))
     fast = np.zeros((n_steps, batch))
     fast[1:] = mode[:-1]
-    factor = np.array([get_environment(n).radar_noise_factor for n in envs])
+    table = noise_factor if noise_factor is not None else radar_noise_table()
+    factor = np.array([table[n] for n in envs])
     gains = filter_gains(dt, world.sensors.radar_hz, world.sensors.radar_max_hz,
                          world.sensors.gap_noise_m * factor,
                          world.sensors.speed_noise_mps * factor, JERK_PSD)
@@ -455,7 +460,8 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
         ),
         # the nominal world: what the on-board runtime assumes about its vehicle and sensors
         world=WorldConfig.model_validate(manifest["world"]),
-        kalman=KalmanSpec(jerk_psd=JERK_PSD, radar_noise="sensors noise x radar_noise_factor"),
+        kalman=KalmanSpec(jerk_psd=JERK_PSD, radar_noise="sensors noise x radar_noise_factor",
+                          radar_noise_factor=radar_noise_table()),
         versions=_versions(),
         training=TrainingSpec(epochs=epochs, hidden=hidden, seed=seed, lr=lr,
                               batch_size=batch_size, best_epoch=best_epoch, loss="mse",

@@ -165,6 +165,12 @@ def get_environment(name: str) -> Environment:
                          ) from None
 
 
+def radar_noise_table() -> dict[str, float]:
+    """Per environment, the factor on the radar noise (what a bundle made now records as its
+    sensor model: the vehicle reads it from there, never from this table)."""
+    return {name: env.radar_noise_factor for name, env in ENVIRONMENTS.items()}
+
+
 def parse_env_list(value: str | Iterable[str]) -> list[Environment]:
     """Parse ``all``, one name, or a comma-separated list of names (or an iterable of names).
 
