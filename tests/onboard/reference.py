@@ -117,6 +117,8 @@ class ReferenceStep:
             "pred_trusted": float(runtime.predictor.features == "trusted"),
             "pred_v2v": float(runtime.predictor.target == "v2v_accel"),
             "est_v2v": float(runtime.estimator.target == "v2v_accel"),
+            "msg_on": runtime.messages.enabled, "msg_margin": runtime.messages.accel_margin_mps2,
+            "msg_tau": runtime.messages.tau_s, "msg_limit": runtime.messages.consistency_mps,
         }
         self.x = np.zeros((B, 3))
         self.prev = np.zeros((B, 4))
@@ -135,6 +137,9 @@ class ReferenceStep:
         self.ae_ok = np.zeros(B)
         self.d_ok = np.zeros(B)
         self.run = np.zeros(B)
+        self.msg_e = np.zeros(B)
+        self.msg_vp = np.zeros(B)
+        self.msg_started = np.zeros(B, bool)
         self.mode = np.zeros(B)
         self.since = np.zeros(B)
         self.clean = np.zeros(B)
@@ -258,7 +263,19 @@ class ReferenceStep:
         with np.errstate(invalid="ignore"):
             self.run = np.where(np.abs(a_c - pred) > self.thr, self.run + 1, 0)
         blind = ~np.isfinite(pred)
-        flag = ((self.run >= c["persistence"]) | blind) & ~no_comm
+        # the Message Checker: the friction range and the leaky speed-consistency integral
+        fresh = ~no_comm
+        check = np.zeros(len(v2v), bool)
+        if c["msg_on"]:
+            e = self.msg_e * (1.0 - dt / c["msg_tau"])
+            use = fresh & radar_ok & self.msg_started
+            self.msg_e = np.where(use, e + dt * v2v - (x[:, 1] - self.msg_vp), e)
+            self.msg_vp = x[:, 1].copy()
+            self.msg_started[:] = True
+            check = fresh & ((np.abs(v2v) > d + c["msg_margin"])
+                             | (np.abs(self.msg_e) > c["msg_limit"]))
+        bad_msg = bad_v2v & (obs[:, lay.O_NO_COMM] <= 0.5)  # held, but impossible: dropped
+        flag = (((self.run >= c["persistence"]) | blind | check) & ~no_comm) | bad_msg
         alarm = flag | no_comm | fault | blind
         # Mitigator: mode
         entering = alarm & (self.mode == 0)

@@ -8,13 +8,15 @@ import pytest
 from sklearn.base import clone
 
 from raccon.onboard.comparator import Comparator
+from raccon.onboard.message_checks import MessageChecker
 from raccon.onboard.mitigator import Mitigator
 from raccon.onboard.plausibility import PlausibilityChecker
 from raccon.onboard.predictor import NotFittedError, Predictor, ResponseEstimator
 
 COMPONENTS = [Predictor(features="paper", hidden=8, epochs=2, seed=3),
               ResponseEstimator(hidden=4), Comparator(persistence_steps=3, margin=1.2),
-              PlausibilityChecker(horizon_s=0.4), Mitigator(hold_s=2.0, degrade=True)]
+              PlausibilityChecker(horizon_s=0.4), Mitigator(hold_s=2.0, degrade=True),
+              MessageChecker(tau_s=1.5, enabled=False)]
 
 
 @pytest.mark.parametrize("component", COMPONENTS, ids=lambda c: type(c).__name__)

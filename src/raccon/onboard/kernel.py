@@ -5,7 +5,9 @@ sanitize_sensors`), the feature kernel advances the radar filter
 (:func:`~raccon.onboard.features.features_step`), COMP computes ``a_E^C`` on the received
 message (:func:`raccon.world.control.comp_law`), the Predictor's network gives ``a_E^pred``
 (:func:`~raccon.onboard.mlp.mlp_forward`), the Comparator flags
-(:func:`~raccon.onboard.comparator.comparator_step`), the Mitigator's mode logic and candidates
+(:func:`~raccon.onboard.comparator.comparator_step`), and so does the Message Checker when a
+message is impossible or disagrees with the radar
+(:func:`~raccon.onboard.message_checks.message_check`), the Mitigator's mode logic and candidates
 decide (:mod:`raccon.onboard.mitigator`), and the Plausibility Checker chooses and guards
 (:mod:`raccon.onboard.plausibility`).
 
@@ -32,6 +34,7 @@ from raccon.onboard.features import (
     features_step,
     sanitize_sensors,
 )
+from raccon.onboard.message_checks import CHECK_NONE, CHECK_RANGE, message_check
 from raccon.onboard.mitigator import (
     CHOICE_ACC,
     CHOICE_CACC,
@@ -65,6 +68,8 @@ STATE_DTYPE = np.dtype([
     ("mode", "f8"), ("since_alarm_s", "f8"), ("clean", "f8"), ("entries", "f8"),  # Mitigator
     ("ramp", "f8"), ("prev_cmd", "f8"), ("radar_fault_s", "f8"), ("d_valid_mps2", "f8"),
     ("since_msg_s", "f8"), ("msg_gap_s", "f8"),  # message arrivals (local clock)
+    ("msg_e", "f8"), ("msg_vp_prev", "f8"), ("msg_started", "f8"),  # Message Checker
+    ("in_radar_ok", "f8"), ("in_bad_msg", "f8"),
     ("in_gap_m", "f8"), ("in_speed_p_mps", "f8"), ("in_speed_e_mps", "f8"),
     ("in_accel_e_mps2", "f8"), ("in_v2v_mps2", "f8"), ("in_d_mps2", "f8"),
     ("in_radar_new", "f8"), ("in_no_comm", "f8"), ("in_fault", "f8"),
@@ -77,13 +82,14 @@ CONFIG_DTYPE = np.dtype([
     ("ramp_s", "f8"), ("max_jerk_mps3", "f8"), ("horizon_s", "f8"), ("min_thw_s", "f8"),
     ("reaction_s", "f8"), ("sensor_fault_s", "f8"), ("sensor_fault_decel_mps2", "f8"),
     ("pred_trusted", "f8"), ("pred_v2v", "f8"), ("est_v2v", "f8"), ("degrade", "f8"),
+    ("msg_enabled", "f8"), ("msg_margin", "f8"), ("msg_lam", "f8"), ("msg_limit", "f8"),
     ("hist_pos", "i8"),
 ], align=True)
 
 #: one record per row: what the step decided
 OUT_DTYPE = np.dtype([
     ("cmd_mps2", "f8"), ("flag", "f8"), ("no_comm", "f8"), ("mode", "f8"), ("choice", "f8"),
-    ("pred_mps2", "f8"), ("comp_mps2", "f8"), ("sensor_fault", "f8"),
+    ("pred_mps2", "f8"), ("comp_mps2", "f8"), ("sensor_fault", "f8"), ("msg_check", "f8"),
 ], align=True)
 
 #: the road limit assumed until a valid one is observed (m/s^2)
@@ -119,6 +125,8 @@ def _sense(obs: np.ndarray, b: int, s, c, G: np.ndarray, H: np.ndarray,
         s, obs[b, O_GAP], obs[b, O_VP], obs[b, O_VE], obs[b, O_AE], radar_new, c.dt_s, cap)
     radar_new = radar_new and radar_ok
     no_comm = obs[b, O_NO_COMM] > 0.5 or bad_v2v
+    # a message was held but no vehicle can report what it says: dropped, and an anomaly
+    s.in_bad_msg = 1.0 if (bad_v2v and obs[b, O_NO_COMM] <= 0.5) else 0.0
     s.radar_fault_s = 0.0 if radar_ok else s.radar_fault_s + c.dt_s
     # message arrivals on the local clock: a new message's braking may have begun as early
     # as the arrival of the one before (which did not report it)
@@ -140,6 +148,7 @@ def _sense(obs: np.ndarray, b: int, s, c, G: np.ndarray, H: np.ndarray,
     s.in_d_mps2 = d
     s.in_no_comm = 1.0 if no_comm else 0.0
     s.in_fault = 0.0 if (radar_ok and own_ok) else 1.0
+    s.in_radar_ok = 1.0 if radar_ok else 0.0
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
@@ -158,7 +167,14 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
         pred = comp_law(pred, v_p, v_e, gap, d, d, T_GAP_CACC_S, 0.0)
     # a Predictor that gives no number cannot vouch for the message: an alarm, not a pass
     blind = not np.isfinite(pred)
-    flag = (comparator_step(s, a_c, pred, c.persistence) or blind) and not no_comm
+    anomalous = comparator_step(s, a_c, pred, c.persistence)
+    check = CHECK_NONE
+    if c.msg_enabled != 0.0:  # the message in its own terms: possible, and as the radar saw
+        check = message_check(s, v2v, not no_comm, s.in_radar_ok != 0.0, s.speed_p_kf_mps, d,
+                              c.dt_s, c.msg_margin, c.msg_lam, c.msg_limit)
+    if s.in_bad_msg != 0.0:
+        check = CHECK_RANGE
+    flag = ((anomalous or blind or check != CHECK_NONE) and not no_comm) or s.in_bad_msg != 0.0
     alarm = flag or no_comm or fault or blind
     mit = mode_step(s, alarm, obs[b, O_MSG_NEW] > 0.5, c.dt_s, c.hold_s, c.clean_messages)
     cmd = a_c
@@ -209,6 +225,7 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
     o.pred_mps2 = pred
     o.comp_mps2 = a_c
     o.sensor_fault = 1.0 if fault else 0.0
+    o.msg_check = check
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")

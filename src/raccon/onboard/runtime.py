@@ -27,6 +27,7 @@ from raccon.onboard.collector import DataCollector
 from raccon.onboard.comparator import Comparator
 from raccon.onboard.features import HISTORY_STEPS, N_PAPER, N_TRUSTED
 from raccon.onboard.filters import filter_gains
+from raccon.onboard.message_checks import MessageChecker
 from raccon.onboard.mitigator import CHOICES, Mitigator
 from raccon.onboard.plausibility import PlausibilityChecker
 from raccon.onboard.predictor import (
@@ -79,7 +80,8 @@ class OnboardRuntime:
     def __init__(self, predictor: PredictorLike, comparator: Comparator,
                  estimator: PredictorLike, checker: PlausibilityChecker,
                  mitigator: Mitigator, sensors: SensorModel,
-                 collector: DataCollector | None = None) -> None:
+                 collector: DataCollector | None = None,
+                 messages: MessageChecker | None = None) -> None:
         self.predictor = predictor
         self.comparator = comparator
         self.estimator = estimator
@@ -87,12 +89,14 @@ class OnboardRuntime:
         self.mitigator = mitigator
         self.sensors = sensors
         self.collector = collector
+        self.messages = messages if messages is not None else MessageChecker()
 
     @classmethod
     def from_bundle(cls, bundle: ModelBundle, predictor: str | None = None,
                     mode: str = STRATEGY_RACCON, mitigator: Mitigator | None = None,
                     checker: PlausibilityChecker | None = None,
-                    collector: DataCollector | None = None) -> OnboardRuntime:
+                    collector: DataCollector | None = None,
+                    messages: MessageChecker | None = None) -> OnboardRuntime:
         """The standard composition: the bundle's Predictor (``paper`` or ``trusted``; by
         default the bundle's), its Comparator thresholds and Response Estimator."""
         if mode not in (STRATEGY_RACCON, STRATEGY_DEGRADE):
@@ -110,7 +114,7 @@ class OnboardRuntime:
         if mode == STRATEGY_DEGRADE and not mit.degrade:
             mit = Mitigator(**{**mit.get_params(), "degrade": True})
         return cls(pred, comp, est, checker or PlausibilityChecker(), mit,
-                   SensorModel.from_bundle(bundle), collector)
+                   SensorModel.from_bundle(bundle), collector, messages)
 
     # ------------------------------------------------------------------ batch state
     def reset(self, envs: Sequence[str]) -> OnboardRuntime:
@@ -165,6 +169,20 @@ class OnboardRuntime:
         c["pred_trusted"] = 1.0 if self.predictor.features == "trusted" else 0.0
         c["pred_v2v"] = 1.0 if self.predictor.target == "v2v_accel" else 0.0
         c["est_v2v"] = 1.0 if self.estimator.target == "v2v_accel" else 0.0
+        msg = self.messages
+        for name, value, ok, want in (
+                ("tau_s", msg.tau_s, msg.tau_s > sen.dt_s,
+                 f"more than the control period {sen.dt_s:g} s"),
+                ("consistency_mps", msg.consistency_mps, msg.consistency_mps > 0, "> 0"),
+                ("accel_margin_mps2", msg.accel_margin_mps2, msg.accel_margin_mps2 >= 0,
+                 ">= 0")):
+            if not (np.isfinite(value) and ok) and not (name == "consistency_mps"
+                                                        and value == np.inf):
+                raise ValueError(f"MessageChecker.{name}: got {value!r}; expected {want}")
+        c["msg_enabled"] = 1.0 if msg.enabled else 0.0
+        c["msg_margin"] = msg.accel_margin_mps2
+        c["msg_lam"] = 1.0 - sen.dt_s / msg.tau_s
+        c["msg_limit"] = msg.consistency_mps
         return c
 
     def _check_reset(self) -> None:
