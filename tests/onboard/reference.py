@@ -64,22 +64,40 @@ def worst_thw(a_e, gap, v_e, v_p, d, h):  # noqa: ANN001, ANN201
     return np.where(gap_h >= 0.0, gap_h / np.maximum(v_h, 1.0), gap_h / np.maximum(v_e, 1.0))
 
 
-def stop_margin(a_e, gap, v_e, v_p, d, t):  # noqa: ANN001, ANN201
-    t_e = np.where(a_e >= 0.0, t, np.minimum(t, v_e / np.maximum(-a_e, 1e-6)))
-    dist = v_e * t_e + 0.5 * a_e * t_e * t_e
-    v1 = np.maximum(v_e + a_e * t_e, 0.0)
-    return gap + v_p * v_p / (2.0 * d) - dist - v1 * v1 / (2.0 * d) - G_MIN_M
+def stop_margin(c, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
+    """The lagged stopping model, vectorised (see plausibility.stop_margin_m)."""
+    tau = max(lag, 1e-3)
+    k = np.exp(-hold / tau)
+    v1 = v_e + c * hold + (a_now - c) * tau * (1.0 - k)
+    x1 = np.maximum(v_e * hold + 0.5 * c * hold * hold
+                    + (a_now - c) * tau * (hold - tau * (1.0 - k)), 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_hold = v_e * v_e * hold / (2.0 * np.maximum(v_e - v1, 1e-9))
+    b = c + (a_now - c) * k + d
+    t = np.maximum((v1 + b * tau) / d, 0.0)
+    for _ in range(4):
+        e = np.exp(-t / tau)
+        slope = -d + b * e
+        step = np.where(slope < -1e-9, (v1 - d * t + b * tau * (1.0 - e))
+                        / np.where(slope < -1e-9, slope, -1.0), 0.0)
+        t = np.maximum(t - step, 0.0)
+    x2 = np.maximum(v1 * t - 0.5 * d * t * t + b * tau * (t - tau * (1.0 - np.exp(-t / tau))),
+                    0.0)
+    x = np.where(v1 <= 0.0, x_hold, x1 + x2)
+    return gap + v_p * v_p / (2.0 * d) - x - G_MIN_M
 
 
-def guard(cmd, gap, v_e, v_p, d, t, a_now):  # noqa: ANN001, ANN201
-    a_now = a_now - ACCEL_NOISE_ALLOWANCE_MPS2
-    ok = stop_margin(np.maximum(cmd, a_now), gap, v_e, v_p, d, t) >= 0.0
+def guard(cmd, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
+    a0 = a_now - ACCEL_NOISE_ALLOWANCE_MPS2
+    ok = stop_margin(cmd, gap, v_e, v_p, d, hold, lag, a0) >= 0.0
+    hopeless = stop_margin(-d, gap, v_e, v_p, d, hold, lag, a0) < 0.0
     lo, hi = -d.astype(float), cmd.astype(float)
-    for _ in range(12):
+    for _ in range(16):
         mid = 0.5 * (lo + hi)
-        good = stop_margin(np.maximum(mid, a_now), gap, v_e, v_p, d, t) >= 0.0
-        lo, hi = np.where(good, mid, lo), np.where(good, hi, mid)
-    return np.where(ok, cmd, lo)
+        good = stop_margin(mid, gap, v_e, v_p, d, hold, lag, a0) >= 0.0
+        lo = np.where(good, mid, lo)
+        hi = np.where(good, hi, mid)
+    return np.where(ok, cmd, np.where(hopeless, -d, lo))
 
 
 def _plausible(x, lo, hi):  # noqa: ANN001, ANN202
@@ -113,7 +131,7 @@ class ReferenceStep:
             "max_jerk_mps3": mit.max_jerk_mps3, "sensor_fault_s": mit.sensor_fault_s,
             "sensor_fault_decel_mps2": mit.sensor_fault_decel_mps2,
             "degrade": float(mit.degrade), "horizon_s": chk.horizon_s,
-            "min_thw_s": chk.min_thw_s, "reaction_s": sen.lag_s + chk.guard_extra_s,
+            "min_thw_s": chk.min_thw_s, "lag_s": sen.lag_s, "hold_s_guard": chk.guard_extra_s,
             "pred_trusted": float(runtime.predictor.features == "trusted"),
             "pred_v2v": float(runtime.predictor.target == "v2v_accel"),
             "est_v2v": float(runtime.estimator.target == "v2v_accel"),
@@ -316,7 +334,7 @@ class ReferenceStep:
             cmd = np.where(mit, mit_cmd, cmd)
             choice = np.where(mit, col + 1, choice)
             cmd = guard(cmd, np.minimum(gap, x[:, 0]), v_e, np.minimum(v_p, x[:, 1]), d,
-                        c["reaction_s"], a_e)
+                        c["hold_s_guard"], c["lag_s"], a_e)
         cmd = np.where((self.fault_s >= c["sensor_fault_s"]) | (self.own_s >= c["sensor_fault_s"]),
                        np.minimum(cmd, -np.minimum(c["sensor_fault_decel_mps2"], d)), cmd)
         cmd = np.where(self.doubt, np.minimum(cmd, 0.0), cmd)

@@ -18,7 +18,7 @@ from raccon.onboard.mitigator import (
     trusted_accel_p,
 )
 from raccon.onboard.plausibility import PlausibilityChecker
-from raccon.world.control import K_A, K_G_PER_S2, acc_accel, cacc_accel
+from raccon.world.control import G_MIN_M, K_A, K_G_PER_S2, acc_accel, cacc_accel
 
 CHECK = PlausibilityChecker()
 
@@ -138,22 +138,54 @@ def test_mode_needs_clean_messages_to_leave() -> None:
 
 @settings(max_examples=300, deadline=None)
 @given(cmd=st.floats(-8.0, 2.5), gap=st.floats(0.0, 80.0), v_e=st.floats(0.0, 35.0),
-       v_p=st.floats(0.0, 35.0), d=st.floats(2.0, 8.0), lag=st.floats(0.1, 0.7))
+       v_p=st.floats(0.0, 35.0), d=st.floats(2.0, 8.0), lag=st.floats(0.1, 0.7),
+       a_now=st.floats(-8.0, 2.5))
 def test_stopping_guard_never_raises_and_restores_the_margin(cmd: float, gap: float,
                                                              v_e: float, v_p: float, d: float,
-                                                             lag: float) -> None:
-    from raccon.onboard.plausibility import stop_margin_m
+                                                             lag: float, a_now: float) -> None:
+    from raccon.onboard.plausibility import ACCEL_NOISE_ALLOWANCE_MPS2, stop_margin_m
 
-    chk = PlausibilityChecker(guard_extra_s=0.0)
+    chk = PlausibilityChecker()
     c = max(cmd, -d)
-    out, margin = chk.guard(np.array([c]), gap, v_e, v_p, d, lag)
+    a0 = max(a_now, -d)
+    out, margin = chk.guard(np.array([c]), gap, v_e, v_p, d, lag, a0)
     assert out[0] <= c + 1e-12 and out[0] >= -d - 1e-12
-    if stop_margin_m(c, gap, v_e, v_p, d, lag) >= 0:
+    m = [stop_margin_m(x, gap, v_e, v_p, d, chk.guard_extra_s, lag,
+                       a0 - ACCEL_NOISE_ALLOWANCE_MPS2) for x in (c, -d)]
+    if m[0] >= 0:
         assert out[0] == c  # no intervention while the leader's stop leaves room
-    elif stop_margin_m(-d, gap, v_e, v_p, d, lag) >= 0:
-        assert margin[0] >= -1e-6
+    elif m[1] >= 0:
+        assert margin[0] >= -1e-6  # restored, by the least braking that restores it
+        assert margin[0] < 0.05 or out[0] == c
     else:
         assert out[0] == pytest.approx(-d)  # nothing restores it: full braking
+
+
+@settings(max_examples=300, deadline=None)
+@given(gap=st.floats(0.0, 80.0), v_e=st.floats(0.0, 35.0), v_p=st.floats(0.0, 35.0),
+       d=st.floats(2.0, 8.0), lag=st.floats(0.05, 0.7), a_now=st.floats(-8.0, 2.5),
+       c1=st.floats(-8.0, 2.5), c2=st.floats(-8.0, 2.5))
+def test_stop_margin_is_monotone_and_matches_a_simulated_stop(gap, v_e, v_p, d, lag, a_now,
+                                                              c1, c2) -> None:
+    """Harder braking never leaves less room; and the closed form matches a fine Euler
+    simulation of the lagged ego (hold, then full braking) within 5 cm plus 1 %."""
+    from raccon.onboard.plausibility import stop_margin_m
+
+    lo, hi = sorted((max(c1, -d), max(c2, -d)))
+    a0 = max(a_now, -d)
+    hold = 0.2
+    assert (stop_margin_m(lo, gap, v_e, v_p, d, hold, lag, a0)
+            >= stop_margin_m(hi, gap, v_e, v_p, d, hold, lag, a0) - 1e-9)
+    dt, v, a, x, t = 1e-4, v_e, a0, 0.0, 0.0
+    while (t < hold or v > 0.0) and t < 60.0:  # the ego never reverses
+        u = hi if t < hold else -d
+        a += (u - a) * dt / lag
+        x += v * dt
+        v = max(v + a * dt, 0.0)
+        t += dt
+    want = gap + v_p * v_p / (2 * d) - x - G_MIN_M
+    got = stop_margin_m(hi, gap, v_e, v_p, d, hold, lag, a0)
+    assert abs(got - want) <= 0.05 + 0.01 * x
 
 
 def test_stopping_guard_leaves_steady_cacc_alone_at_the_default_lag() -> None:

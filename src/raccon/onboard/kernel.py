@@ -80,7 +80,8 @@ STATE_DTYPE = np.dtype([
 CONFIG_DTYPE = np.dtype([
     ("dt_s", "f8"), ("persistence", "f8"), ("hold_s", "f8"), ("clean_messages", "f8"),
     ("ramp_s", "f8"), ("max_jerk_mps3", "f8"), ("horizon_s", "f8"), ("min_thw_s", "f8"),
-    ("reaction_s", "f8"), ("sensor_fault_s", "f8"), ("sensor_fault_decel_mps2", "f8"),
+    ("lag_s", "f8"), ("guard_hold_s", "f8"), ("sensor_fault_s", "f8"),
+    ("sensor_fault_decel_mps2", "f8"),
     ("pred_trusted", "f8"), ("pred_v2v", "f8"), ("est_v2v", "f8"), ("degrade", "f8"),
     ("msg_enabled", "f8"), ("msg_margin", "f8"), ("msg_lam", "f8"), ("msg_limit", "f8"),
     ("hist_pos", "i8"),
@@ -200,7 +201,7 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
             cmd = min(chosen, s.prev_cmd + c.max_jerk_mps3 * c.dt_s)
             choice = col + 1
         cmd = stopping_guard(cmd, min(gap, s.gap_kf_m), v_e, min(v_p, s.speed_p_kf_mps), d,
-                             c.reaction_s, s.in_accel_e_mps2)
+                             c.guard_hold_s, c.lag_s, s.in_accel_e_mps2)
     if s.radar_fault_s >= c.sensor_fault_s or s.own_fault_s >= c.sensor_fault_s:
         cmd = min(cmd, -min(c.sensor_fault_decel_mps2, d))
     if s.speed_doubt != 0.0:  # own speed not known: no acceleration on a guess

@@ -9,9 +9,10 @@ brakes at the maximum when none is (*addition*).
 
 The stopping guard (:func:`stopping_guard`, *addition*, beyond the paper) is RACCON's last
 line in every mode: the largest command not above the chosen one that still leaves room to
-stop if P made an emergency stop now, with a reaction time of the nominal actuator lag plus
-``guard_extra_s``; the paper's CACC law, closing a large gap at full throttle, otherwise
-collides in such a stop once the lag is 0.3 s or more.
+stop if P made an emergency stop now, the ego holding the command for ``guard_extra_s`` and
+then braking at its maximum, through its actuator's first-order lag (the bundle's nominal
+one) from the acceleration it has now; the paper's CACC law, closing a large gap at full
+throttle, otherwise collides in such a stop once the lag is 0.3 s or more.
 
 The scalar functions are compiled kernels; :class:`PlausibilityChecker` holds the settings
 and evaluates them over a batch (the same functions), for tests and analysis.
@@ -64,36 +65,58 @@ def choose(c0: float, c1: float, c2: float, gap: float, v_e: float, v_p: float, 
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
-def stop_margin_m(a_e: float, gap: float, v_e: float, v_p: float, d: float, t: float
-                  ) -> float:
-    """Distance left (m, beyond G_min) if P brakes at ``d`` now and the ego applies ``a_e``
-    for ``t`` s (its actuator lag plus a decision step) and then brakes at ``d``. With a
-    first-order lag ``tau`` this matches the exact stopping distance to first order when
-    ``t >= tau``."""
-    t_e = t if a_e >= 0.0 else min(t, v_e / max(-a_e, 1e-6))
-    dist = v_e * t_e + 0.5 * a_e * t_e * t_e
-    v1 = max(v_e + a_e * t_e, 0.0)
-    return gap + v_p * v_p / (2.0 * d) - dist - v1 * v1 / (2.0 * d) - G_MIN_M
+def stop_margin_m(c: float, gap: float, v_e: float, v_p: float, d: float, hold_s: float,
+                  lag_s: float, a_now: float) -> float:
+    """Distance left (m, beyond G_min) if P brakes at ``d`` now, the ego commands ``c`` for
+    ``hold_s`` s (until it can react) and then ``-d``, and its actuator follows the commands
+    with the first-order lag ``lag_s`` from the acceleration ``a_now`` it has now.
+
+    With ``u`` the command, ``a' = (u - a) / lag``: during the hold ``a(t) = c + (a_now - c)
+    e^{-t/lag}``; then ``a`` tends to ``-d`` the same way, and the ego stops when its speed
+    reaches 0 (after about ``(v_1 + (a_1 + d) lag) / d`` s, ``v_1``, ``a_1`` at the end of
+    the hold; a few Newton steps find it). The margin is
+    continuous and decreasing in ``c``, so the guard's answer moves smoothly with the state
+    (an acceleration under way is reckoned with, not assumed to hold)."""
+    tau = max(lag_s, 1e-3)
+    k = np.exp(-hold_s / tau)
+    v1 = v_e + c * hold_s + (a_now - c) * tau * (1.0 - k)
+    x1 = max(v_e * hold_s + 0.5 * c * hold_s * hold_s
+             + (a_now - c) * tau * (hold_s - tau * (1.0 - k)), 0.0)
+    if v1 <= 0.0:  # stopped within the hold: at its mean deceleration
+        x = v_e * v_e * hold_s / (2.0 * max(v_e - v1, 1e-9))
+    else:
+        b = c + (a_now - c) * k + d
+        t = max((v1 + b * tau) / d, 0.0)  # the stop, once the lag has settled
+        for _ in range(4):  # Newton on v(t) = 0, from there (it stops earlier at low speed)
+            e = np.exp(-t / tau)
+            slope = -d + b * e
+            if slope < -1e-9:
+                t = max(t - (v1 - d * t + b * tau * (1.0 - e)) / slope, 0.0)
+        x = x1 + max(v1 * t - 0.5 * d * t * t + b * tau * (t - tau * (1.0 - np.exp(-t / tau))),
+                     0.0)
+    return gap + v_p * v_p / (2.0 * d) - x - G_MIN_M
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
-def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, t: float,
-                   a_now: float) -> float:
-    """The largest command not above ``cmd`` that keeps :func:`stop_margin_m` >= 0 (12 steps
+def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, hold_s: float,
+                   lag_s: float, a_now: float) -> float:
+    """The largest command not above ``cmd`` that keeps :func:`stop_margin_m` >= 0 (16 steps
     of bisection); full braking when even that does not restore the margin.
 
-    The actuator lags: during the reaction time the ego keeps at least the acceleration it
-    has now (``a_now``, measured, less :data:`ACCEL_NOISE_ALLOWANCE_MPS2` for its noise),
-    whatever is commanded: a command cannot undo an acceleration already under way.
+    ``a_now`` is the ego's measured acceleration less :data:`ACCEL_NOISE_ALLOWANCE_MPS2`
+    (its noise): the actuator's lag means a command cannot undo at once an acceleration
+    already under way, and the margin counts with that.
     """
-    a_kept = a_now - ACCEL_NOISE_ALLOWANCE_MPS2
-    if stop_margin_m(max(cmd, a_kept), gap, v_e, v_p, d, t) >= 0.0:
+    a0 = a_now - ACCEL_NOISE_ALLOWANCE_MPS2
+    if stop_margin_m(cmd, gap, v_e, v_p, d, hold_s, lag_s, a0) >= 0.0:
         return cmd
+    if stop_margin_m(-d, gap, v_e, v_p, d, hold_s, lag_s, a0) < 0.0:
+        return -d
     lo = -d
     hi = cmd
-    for _ in range(12):
+    for _ in range(16):
         mid = 0.5 * (lo + hi)
-        if stop_margin_m(max(mid, a_kept), gap, v_e, v_p, d, t) >= 0.0:
+        if stop_margin_m(mid, gap, v_e, v_p, d, hold_s, lag_s, a0) >= 0.0:
             lo = mid
         else:
             hi = mid
@@ -119,13 +142,13 @@ def _batch_choose(c, gap, v_e, v_p, d, h, min_thw):
 
 
 @nb.njit(cache=True, error_model="numpy")
-def _batch_guard(cmd, gap, v_e, v_p, d, t, a_now):
+def _batch_guard(cmd, gap, v_e, v_p, d, hold, lag, a_now):
     out = np.empty(cmd.shape[0])
     margin = np.empty(cmd.shape[0])
     for i in range(cmd.shape[0]):
-        out[i] = stopping_guard(cmd[i], gap[i], v_e[i], v_p[i], d[i], t, a_now[i])
-        margin[i] = stop_margin_m(max(out[i], a_now[i] - ACCEL_NOISE_ALLOWANCE_MPS2), gap[i],
-                                  v_e[i], v_p[i], d[i], t)
+        out[i] = stopping_guard(cmd[i], gap[i], v_e[i], v_p[i], d[i], hold, lag, a_now[i])
+        margin[i] = stop_margin_m(out[i], gap[i], v_e[i], v_p[i], d[i], hold, lag,
+                                  a_now[i] - ACCEL_NOISE_ALLOWANCE_MPS2)
     return out, margin
 
 
@@ -138,7 +161,8 @@ class PlausibilityChecker(Params):
     """Settings of the check and the guard; the batch methods run the compiled kernels.
 
     ``horizon_s``: the ``GetTGap`` horizon; ``min_thw_s``: the headway a candidate must keep;
-    ``guard_extra_s``: the stopping guard's reaction time beyond the nominal actuator lag.
+    ``guard_extra_s``: how long the stopping guard takes a command to hold before the ego
+    can brake (its reaction beyond the actuator lag, which the guard models itself).
     """
 
     def __init__(self, horizon_s: float = 0.3, min_thw_s: float = T_GAP_CACC_S,
@@ -146,10 +170,6 @@ class PlausibilityChecker(Params):
         self.horizon_s = horizon_s
         self.min_thw_s = min_thw_s
         self.guard_extra_s = guard_extra_s
-
-    def reaction_s(self, lag_s: float) -> float:
-        """The stopping guard's reaction time for a vehicle with nominal lag ``lag_s``."""
-        return lag_s + self.guard_extra_s
 
     def worst_case_thw(self, a_e: np.ndarray, gap_m: np.ndarray, speed_e_mps: np.ndarray,
                        speed_p_mps: np.ndarray, d_max_mps2: np.ndarray | float) -> np.ndarray:
@@ -170,10 +190,15 @@ class PlausibilityChecker(Params):
 
     def guard(self, cmd: np.ndarray, gap_m: np.ndarray, speed_e_mps: np.ndarray,
               speed_p_mps: np.ndarray, d_max_mps2: np.ndarray | float, lag_s: float,
-              accel_e_mps2: np.ndarray | float = -np.inf) -> tuple[np.ndarray, np.ndarray]:
+              accel_e_mps2: np.ndarray | float | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
         """The guarded commands and the stopping margin (m) they leave; ``accel_e_mps2`` is
-        the ego's measured acceleration now (by default none is assumed)."""
-        c, gap, ve, vp, d, a = _arrays(cmd, gap_m, speed_e_mps, speed_p_mps, d_max_mps2,
-                                       accel_e_mps2)
-        out, margin = _batch_guard(c, gap, ve, vp, d, self.reaction_s(lag_s), a)
+        the ego's measured acceleration now (by default: the command, as if the actuator
+        were there already, plus the noise allowance)."""
+        c, gap, ve, vp, d = _arrays(cmd, gap_m, speed_e_mps, speed_p_mps, d_max_mps2)
+        if accel_e_mps2 is None:
+            a = c + ACCEL_NOISE_ALLOWANCE_MPS2
+        else:
+            a = _arrays(accel_e_mps2, c)[0]
+        out, margin = _batch_guard(c, gap, ve, vp, d, self.guard_extra_s, lag_s, a)
         return np.asarray(out), np.asarray(margin)

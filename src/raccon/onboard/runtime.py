@@ -165,7 +165,8 @@ class OnboardRuntime:
         c["degrade"] = 1.0 if m.degrade else 0.0
         c["horizon_s"] = chk.horizon_s
         c["min_thw_s"] = chk.min_thw_s
-        c["reaction_s"] = chk.reaction_s(sen.lag_s)
+        c["lag_s"] = sen.lag_s
+        c["guard_hold_s"] = chk.guard_extra_s
         c["pred_trusted"] = 1.0 if self.predictor.features == "trusted" else 0.0
         c["pred_v2v"] = 1.0 if self.predictor.target == "v2v_accel" else 0.0
         c["est_v2v"] = 1.0 if self.estimator.target == "v2v_accel" else 0.0
