@@ -4,10 +4,24 @@ THW is gap / ego speed, from the true state; samples with the ego below 1 m/s ar
 (``thw.excluded_low_speed`` says how many). The bands are the paper's: below 0.55 s (unsafe),
 0.55-0.75 s (ideal) and above 0.75 s (inefficient).
 
-Severity follows ComFASE (Malik et al. 2022): ``severe`` for a collision or a peak
-deceleration of 5 m/s^2 or more, ``benign`` for a peak between 4.2 and 5 m/s^2,
-``negligible`` for a measurable deviation from the benign run below that, ``non-effective``
-when the run is indistinguishable from the benign run of the same environment and seed.
+Severity follows ComFASE's classes (Malik et al. 2022) and judges danger, not only the braking
+it took to escape it (a forged ramp that holds the ego below 0.55 s for most of a drive, at a
+minimum of 0.27 s, brakes gently and was ``negligible`` by deceleration alone):
+
+* ``severe``: a collision; a peak deceleration of :data:`SEVERE_DECEL_MPS2` (5 m/s^2) or
+  more; a minimum time headway below :data:`SEVERE_THW_S` (0.3 s, about half the CACC gap:
+  the follower could not stop behind an emergency stop); a minimum time to collision below
+  :data:`SEVERE_TTC_S` (1.5 s, the usual critical TTC); or :data:`SEVERE_BELOW_PTS` (10)
+  points more time below 0.55 s than the benign run;
+* ``benign`` (ComFASE's name for a moderate effect): a peak deceleration from
+  :data:`BENIGN_DECEL_MPS2` (4.2 m/s^2); a minimum headway below :data:`BENIGN_THW_S`
+  (0.45 s); a minimum TTC below :data:`BENIGN_TTC_S` (3 s) when the benign run's is not; or
+  more than 1 point more time below 0.55 s than the benign run;
+* ``negligible``: a measurable deviation from the benign run short of those;
+* ``non-effective``: indistinguishable from the benign run of the same environment and seed.
+
+A benign run is its own reference; the headway and TTC criteria then still apply (an
+environment's own events can be dangerous), the time-below criteria do not.
 """
 
 from __future__ import annotations
@@ -21,6 +35,12 @@ from raccon.world import layout as lay
 
 SEVERE_DECEL_MPS2 = 5.0
 BENIGN_DECEL_MPS2 = 4.2
+SEVERE_THW_S = 0.3
+BENIGN_THW_S = 0.45
+SEVERE_TTC_S = 1.5
+BENIGN_TTC_S = 3.0
+SEVERE_BELOW_PTS = 10.0
+BENIGN_BELOW_PTS = 1.0
 
 
 def _pct(x: float, n: float) -> float:
@@ -105,14 +125,26 @@ def string_summary(s: np.ndarray, steps: float, n_vehicles: int) -> dict[str, An
 
 
 def severity(run: dict[str, Any], benign: dict[str, Any] | None) -> str:
-    """ComFASE severity class of a run, relative to the benign run of the same env/seed.
-
-    A benign run is its own reference (``benign=run``): it is ``non-effective`` unless the
-    environment's own events already brake beyond 4.2 m/s^2.
-    """
-    if run["collision"] or run["peak_decel_mps2"] >= SEVERE_DECEL_MPS2:
+    """Severity class of a run, relative to the benign run of the same env/seed (see the
+    module: ComFASE's classes, with headway, TTC and time-below-0.55 s criteria)."""
+    thw = run["thw"]
+    min_thw = thw.get("min_s")
+    ttc = run.get("min_ttc_s")
+    ref_ttc = None if benign is None else benign.get("min_ttc_s")
+    excess = 0.0
+    if benign is not None and benign is not run:
+        below, ref = thw.get("below_pct"), benign["thw"].get("below_pct")
+        if below is not None and ref is not None:
+            excess = below - ref
+    if (run["collision"] or run["peak_decel_mps2"] >= SEVERE_DECEL_MPS2
+            or (min_thw is not None and min_thw < SEVERE_THW_S)
+            or (ttc is not None and ttc < SEVERE_TTC_S) or excess >= SEVERE_BELOW_PTS):
         return "severe"
-    if run["peak_decel_mps2"] >= BENIGN_DECEL_MPS2:
+    if (run["peak_decel_mps2"] >= BENIGN_DECEL_MPS2
+            or (min_thw is not None and min_thw < BENIGN_THW_S)
+            or (ttc is not None and ttc < BENIGN_TTC_S
+                and not (ref_ttc is not None and ref_ttc < BENIGN_TTC_S))
+            or excess > BENIGN_BELOW_PTS):
         return "benign"
     if benign is not None and _indistinguishable(run, benign):
         return "non-effective"
