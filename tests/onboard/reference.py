@@ -67,12 +67,19 @@ def worst_thw(a_e, gap, v_e, v_p, d, h):  # noqa: ANN001, ANN201
 def stop_margin(c, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
     """The lagged stopping model, vectorised (see plausibility.stop_margin_m)."""
     tau = max(lag, 1e-3)
+    v0 = np.maximum(v_e, 0.0)
     k = np.exp(-hold / tau)
-    v1 = v_e + c * hold + (a_now - c) * tau * (1.0 - k)
-    x1 = np.maximum(v_e * hold + 0.5 * c * hold * hold
+    v1 = v0 + c * hold + (a_now - c) * tau * (1.0 - k)
+    lo_t, hi_t = np.zeros_like(v1), np.full_like(v1, hold)
+    for _ in range(30):
+        mid = 0.5 * (lo_t + hi_t)
+        up = v0 + c * mid + (a_now - c) * tau * (1.0 - np.exp(-mid / tau)) > 0.0
+        lo_t, hi_t = np.where(up, mid, lo_t), np.where(up, hi_t, mid)
+    th = hi_t
+    x_hold = np.maximum(v0 * th + 0.5 * c * th * th
+                        + (a_now - c) * tau * (th - tau * (1.0 - np.exp(-th / tau))), 0.0)
+    x1 = np.maximum(v0 * hold + 0.5 * c * hold * hold
                     + (a_now - c) * tau * (hold - tau * (1.0 - k)), 0.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x_hold = v_e * v_e * hold / (2.0 * np.maximum(v_e - v1, 1e-9))
     b = c + (a_now - c) * k + d
     t = np.maximum((v1 + b * tau) / d, 0.0)
     for _ in range(4):
@@ -88,7 +95,7 @@ def stop_margin(c, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
 
 
 def guard(cmd, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
-    a0 = a_now - ACCEL_NOISE_ALLOWANCE_MPS2
+    a0 = a_now
     ok = stop_margin(cmd, gap, v_e, v_p, d, hold, lag, a0) >= 0.0
     hopeless = stop_margin(-d, gap, v_e, v_p, d, hold, lag, a0) < 0.0
     lo, hi = -d.astype(float), cmd.astype(float)
@@ -157,7 +164,9 @@ class ReferenceStep:
         self.run = np.zeros(B)
         self.msg_e = np.zeros(B)
         self.msg_vp = np.zeros(B)
-        self.msg_started = np.zeros(B, bool)
+        self.msg_epoch = np.zeros(B)
+        self.msg_radar_prev = np.zeros(B, bool)
+        self.epoch = np.zeros(B)
         self.mode = np.zeros(B)
         self.since = np.zeros(B)
         self.clean = np.zeros(B)
@@ -196,6 +205,7 @@ class ReferenceStep:
         judged = radar_ok & sample & self.started
         run = np.where(agree, self.gate_run + 1, 1)
         restart = judged & outlier & (run >= GATE_RUN)
+        self.epoch = self.epoch + restart
         self.cand = np.where((judged & outlier)[:, None], np.stack([gap, v_p], axis=1), self.cand)
         self.gate_run = np.where(judged, np.where(outlier & ~restart, run, 0), self.gate_run)
         self.gated = np.where(judged, outlier & ~restart, self.gated)
@@ -251,6 +261,7 @@ class ReferenceStep:
         x[:, 0] = np.where(dr, x[:, 0] - 0.5 * da * w * w, x[:, 0])
         x[:, 2] = np.where(dr, a_new, x[:, 2])
         init = ~was & radar_ok
+        self.epoch = self.epoch + init
         x[:] = np.where(init[:, None], np.stack([gap, v_p, np.zeros_like(gap)], axis=1), x)
         self.prev[:] = np.where(init[:, None], np.stack([v2v, v_p, v_e, gap], axis=1),
                                 self.prev)
@@ -284,16 +295,24 @@ class ReferenceStep:
         # the Message Checker: the friction range and the leaky speed-consistency integral
         fresh = ~no_comm
         check = np.zeros(len(v2v), bool)
+        self.msg_check = np.zeros(len(v2v))
         if c["msg_on"]:
             e = self.msg_e * (1.0 - dt / c["msg_tau"])
-            use = fresh & radar_ok & self.msg_started
-            self.msg_e = np.where(use, e + dt * v2v - (x[:, 1] - self.msg_vp), e)
+            new_target = self.epoch != self.msg_epoch
+            use = ~new_target & fresh & radar_ok & self.msg_radar_prev
+            self.msg_e = np.where(new_target, 0.0,
+                                  np.where(use, e + dt * v2v - (x[:, 1] - self.msg_vp), e))
             self.msg_vp = x[:, 1].copy()
-            self.msg_started[:] = True
-            check = fresh & ((np.abs(v2v) > d + c["msg_margin"])
-                             | (np.abs(self.msg_e) > c["msg_limit"]))
-        bad_msg = bad_v2v & (obs[:, lay.O_NO_COMM] <= 0.5)  # held, but impossible: dropped
-        flag = (((self.run >= c["persistence"]) | blind | check) & ~no_comm) | bad_msg
+            self.msg_epoch = self.epoch.copy()
+            self.msg_radar_prev = radar_ok.copy()
+            rng = fresh & (np.abs(v2v) > d + c["msg_margin"])
+            cons = fresh & ~rng & (np.abs(self.msg_e) > c["msg_limit"])
+            bad_msg = bad_v2v & (obs[:, lay.O_NO_COMM] <= 0.5)  # held, but impossible
+            self.msg_check = np.where(rng | bad_msg, 1.0, np.where(cons, 2.0, 0.0))
+            check = rng | cons | bad_msg
+            flag = ((self.run >= c["persistence"]) | blind | check) & (~no_comm | check)
+        else:
+            flag = ((self.run >= c["persistence"]) | blind) & ~no_comm
         alarm = flag | no_comm | fault | blind
         # Mitigator: mode
         entering = alarm & (self.mode == 0)
@@ -343,4 +362,4 @@ class ReferenceStep:
         self.fast = mit.astype(float)
         self.prev_cmd = cmd
         return {"cmd": cmd, "flag": flag, "no_comm": no_comm, "mode": self.mode.copy(),
-                "choice": choice, "fault": fault}
+                "choice": choice, "fault": fault, "msg_check": self.msg_check}

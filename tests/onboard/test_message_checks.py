@@ -103,3 +103,26 @@ def test_bad_settings_are_refused(bundle, settings, message) -> None:
     with pytest.raises(ValueError, match=message):
         OnboardRuntime.from_bundle(bundle, messages=MessageChecker(**settings)).reset(
             [ENV.name])
+
+
+def test_no_false_flag_when_the_filter_starts_late_restarts_or_the_radar_returns(bundle
+                                                                                 ) -> None:
+    """Honest messages throughout: the radar valid only from step 20 (the filter starts
+    then), a cut-in to a target 5 m/s slower (the filter restarts), and a 2 s blackout in
+    which P's braking ends (the filter dead-reckons the braking on for 1 s: its 4 m/s
+    catch-up on the return is no evidence about the messages)."""
+    rt = OnboardRuntime.from_bundle(bundle).reset([ENV.name])
+    flags = []
+    vp, gap, a = 25.0, 40.0, 0.0
+    for i in range(2500):
+        if i == 800:  # cut-in: a new target, 5 m/s slower, 25 m ahead
+            vp, gap = 20.0, 25.0
+        a = -4.0 if 1400 <= i < 1600 else 0.0  # P brakes 2 s; its braking ends in the blackout
+        vp += a * 0.01
+        gap += (vp - 25.0 + (0.0 if i < 800 else 5.0)) * 0.01
+        radar = i >= 20 and not (1500 <= i < 1700)
+        obs = _obs(i, a, gap if radar else np.nan, vp if radar else np.nan,
+                   25.0 if i < 800 else 20.0)
+        rt.step(obs)
+        flags.append(bool(rt.out_["msg_check"][0] != CHECK_NONE))
+    assert not any(flags)

@@ -143,15 +143,14 @@ def test_mode_needs_clean_messages_to_leave() -> None:
 def test_stopping_guard_never_raises_and_restores_the_margin(cmd: float, gap: float,
                                                              v_e: float, v_p: float, d: float,
                                                              lag: float, a_now: float) -> None:
-    from raccon.onboard.plausibility import ACCEL_NOISE_ALLOWANCE_MPS2, stop_margin_m
+    from raccon.onboard.plausibility import stop_margin_m
 
     chk = PlausibilityChecker()
     c = max(cmd, -d)
     a0 = max(a_now, -d)
     out, margin = chk.guard(np.array([c]), gap, v_e, v_p, d, lag, a0)
     assert out[0] <= c + 1e-12 and out[0] >= -d - 1e-12
-    m = [stop_margin_m(x, gap, v_e, v_p, d, chk.guard_extra_s, lag,
-                       a0 - ACCEL_NOISE_ALLOWANCE_MPS2) for x in (c, -d)]
+    m = [stop_margin_m(x, gap, v_e, v_p, d, chk.guard_extra_s, lag, a0) for x in (c, -d)]
     if m[0] >= 0:
         assert out[0] == c  # no intervention while the leader's stop leaves room
     elif m[1] >= 0:
@@ -167,8 +166,9 @@ def test_stopping_guard_never_raises_and_restores_the_margin(cmd: float, gap: fl
        c1=st.floats(-8.0, 2.5), c2=st.floats(-8.0, 2.5))
 def test_stop_margin_is_monotone_and_matches_a_simulated_stop(gap, v_e, v_p, d, lag, a_now,
                                                               c1, c2) -> None:
-    """Harder braking never leaves less room; and the closed form matches a fine Euler
-    simulation of the lagged ego (hold, then full braking) within 5 cm plus 1 %."""
+    """Harder braking never leaves less room; and the closed form never promises more room
+    than a fine simulation of the lagged ego (hold, then full braking) leaves, by more than
+    3 cm, nor less by more than 5 cm plus 1 % of the distance."""
     from raccon.onboard.plausibility import stop_margin_m
 
     lo, hi = sorted((max(c1, -d), max(c2, -d)))
@@ -179,13 +179,15 @@ def test_stop_margin_is_monotone_and_matches_a_simulated_stop(gap, v_e, v_p, d, 
     dt, v, a, x, t = 1e-4, v_e, a0, 0.0, 0.0
     while (t < hold or v > 0.0) and t < 60.0:  # the ego never reverses
         u = hi if t < hold else -d
-        a += (u - a) * dt / lag
-        x += v * dt
-        v = max(v + a * dt, 0.0)
+        a = u + (a - u) * np.exp(-dt / lag)  # the lag, exactly over the step
+        v_next = max(v + a * dt, 0.0)
+        x += 0.5 * (v + v_next) * dt
+        v = v_next
         t += dt
     want = gap + v_p * v_p / (2 * d) - x - G_MIN_M
     got = stop_margin_m(hi, gap, v_e, v_p, d, hold, lag, a0)
-    assert abs(got - want) <= 0.05 + 0.01 * x
+    assert got <= want + 0.03  # never optimistic beyond 3 cm
+    assert got >= want - 0.05 - 0.01 * x
 
 
 def test_stopping_guard_leaves_steady_cacc_alone_at_the_default_lag() -> None:

@@ -548,6 +548,8 @@ def test_long_sensor_faults_compiled_and_oracle_agree(bundle, mode) -> None:
         np.testing.assert_allclose(cmd, want["cmd"], rtol=1e-9, atol=1e-9, err_msg=str(i))
         np.testing.assert_array_equal(rt.out_["sensor_fault"] > 0.5, want["fault"],
                                       err_msg=str(i))
+        np.testing.assert_array_equal(rt.out_["msg_check"], want["msg_check"], err_msg=str(i))
+        np.testing.assert_array_equal(rt.flag_, want["flag"], err_msg=str(i))
         np.testing.assert_allclose(rt.state_["speed_p_kf_mps"], ref.x[:, 1], rtol=1e-9,
                                    atol=1e-9, err_msg=str(i))
         paths["cap"] += int((rt.state_["own_fault_s"] >= 0.6).sum())

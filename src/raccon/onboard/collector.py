@@ -45,7 +45,8 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "v2v_seq": ("int64", "sequence number of the held V2V message (0: none yet)"),
     "comp_accel_mps2": ("float32", "COMP output on the received V2V value"),
     "pred_accel_mps2": ("float32", "Predictor output"),
-    "anomaly": ("bool", "Comparator flag"),
+    "anomaly": ("bool", "anomaly flag: the Comparator's, or the Message Checker's (a message "
+                        "impossible or inconsistent with the radar)"),
     "no_comm": ("bool", "no fresh V2V message"),
     "mode": ("int8", "0 normal CACC, 1 mitigation"),
     "choice": ("int8", "0 CACC, 1 corrected CACC, 2 Response Estimator, 3 ACC fallback, "

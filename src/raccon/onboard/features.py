@@ -78,6 +78,7 @@ FEATURE_FIELDS = (
     ("gate_run", "f8"), ("radar_gated", "f8"), ("own_fault_s", "f8"),
     ("cand_gap_m", "f8"), ("cand_speed_p_mps", "f8"), ("speed_seen", "f8"),
     ("radar_age_s", "f8"), ("speed_run", "f8"), ("speed_doubt", "f8"),
+    ("kf_epoch", "f8"),  # counts the filter's starts and restarts (a new target)
 )
 FEATURE_DTYPE = np.dtype(list(FEATURE_FIELDS), align=True)
 
@@ -133,6 +134,7 @@ def sanitize_sensors(s, gap: float, v_p: float, v_e: float, a_e: float, radar_ne
                 if run >= GATE_RUN:  # the filter restarts on the new target
                     s.gate_run = 0.0
                     s.radar_gated = 0.0
+                    s.kf_epoch += 1.0
                     s.gap_kf_m = gap
                     s.speed_p_kf_mps = v_p
                     s.accel_p_kf_mps2 = 0.0
@@ -221,6 +223,7 @@ def features_step(s, gains: np.ndarray, hist: np.ndarray, pos: int, b: int,
             s.speed_e_prev_mps = v_e
             s.gap_prev_m = gap
             s.started = 1.0
+            s.kf_epoch += 1.0
     else:
         s.gap_kf_m += (s.speed_p_kf_mps - v_e) * dt + 0.5 * s.accel_p_kf_mps2 * dt * dt
         s.speed_p_kf_mps += s.accel_p_kf_mps2 * dt

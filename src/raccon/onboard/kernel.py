@@ -69,6 +69,7 @@ STATE_DTYPE = np.dtype([
     ("ramp", "f8"), ("prev_cmd", "f8"), ("radar_fault_s", "f8"), ("d_valid_mps2", "f8"),
     ("since_msg_s", "f8"), ("msg_gap_s", "f8"),  # message arrivals (local clock)
     ("msg_e", "f8"), ("msg_vp_prev", "f8"), ("msg_started", "f8"),  # Message Checker
+    ("msg_radar_prev", "f8"),
     ("in_radar_ok", "f8"), ("in_bad_msg", "f8"),
     ("in_gap_m", "f8"), ("in_speed_p_mps", "f8"), ("in_speed_e_mps", "f8"),
     ("in_accel_e_mps2", "f8"), ("in_v2v_mps2", "f8"), ("in_d_mps2", "f8"),
@@ -171,11 +172,11 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
     anomalous = comparator_step(s, a_c, pred, c.persistence)
     check = CHECK_NONE
     if c.msg_enabled != 0.0:  # the message in its own terms: possible, and as the radar saw
-        check = message_check(s, v2v, not no_comm, s.in_radar_ok != 0.0, s.speed_p_kf_mps, d,
-                              c.dt_s, c.msg_margin, c.msg_lam, c.msg_limit)
-    if s.in_bad_msg != 0.0:
-        check = CHECK_RANGE
-    flag = ((anomalous or blind or check != CHECK_NONE) and not no_comm) or s.in_bad_msg != 0.0
+        check = message_check(s, v2v, not no_comm, s.in_radar_ok != 0.0, s.speed_p_kf_mps,
+                              s.kf_epoch, d, c.dt_s, c.msg_margin, c.msg_lam, c.msg_limit)
+        if s.in_bad_msg != 0.0:
+            check = CHECK_RANGE
+    flag = (anomalous or blind or check != CHECK_NONE) and (not no_comm or check != CHECK_NONE)
     alarm = flag or no_comm or fault or blind
     mit = mode_step(s, alarm, obs[b, O_MSG_NEW] > 0.5, c.dt_s, c.hold_s, c.clean_messages)
     cmd = a_c

@@ -15,8 +15,11 @@ consistency checks of ETSI TS 103 759 and of F2MD's detectors:
   v_kf,k-1)`` with ``lam = 1 - dt / tau_s``; a constant bias ``b`` drives it towards
   ``b * tau_s``, so the check sees a bias above ``consistency_mps / tau_s`` whether it comes
   in every message or in four of five (it integrates; no persistence rule to dodge). While
-  the radar gives no valid reading the filter dead-reckons on the messages themselves, so the
-  statistic only decays.
+  the radar gives no valid reading the filter dead-reckons on the messages themselves: the
+  statistic takes no evidence then and decays, and it does not count the filter's catch-up
+  when the radar returns (an honest braking that ended in the blackout would look like a
+  forgery); a forgery sent only during a blackout is judged by the range check alone. A new
+  radar target (the filter's restart) starts it afresh.
 
 A message that fails either check raises the Comparator's flag (an anomaly; the Mitigator
 then drives on the trusted estimate). The statistic and the reason are in the step's output
@@ -43,16 +46,24 @@ CHECK_NONE, CHECK_RANGE, CHECK_CONSISTENCY = 0, 1, 2
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
-def message_check(s, v2v: float, fresh: bool, radar_ok: bool, v_p_kf: float, d: float,
-                  dt: float, margin: float, lam: float, limit: float) -> int:
-    """Update row state ``s`` (``msg_e``, ``msg_vp_prev``) with this step; the failed check
-    (:data:`CHECK_RANGE`, :data:`CHECK_CONSISTENCY`) or :data:`CHECK_NONE`."""
+def message_check(s, v2v: float, fresh: bool, radar_ok: bool, v_p_kf: float, epoch: float,
+                  d: float, dt: float, margin: float, lam: float, limit: float) -> int:
+    """Update row state ``s`` (``msg_e``, ``msg_vp_prev``, ``msg_started``: the filter epoch
+    and radar validity of the previous step) with this step; the failed check
+    (:data:`CHECK_RANGE`, :data:`CHECK_CONSISTENCY`) or :data:`CHECK_NONE`.
+
+    ``epoch`` counts the radar filter's starts and restarts: a new target (or the first one)
+    starts the statistic afresh, and so does the radar's return after a blackout (the
+    filter's catch-up then is no evidence about the messages)."""
     e = s.msg_e * lam
-    if fresh and radar_ok and s.msg_started != 0.0:
+    if epoch != s.msg_started:  # a new target: its messages start with a clean slate
+        e = 0.0
+    elif fresh and radar_ok and s.msg_radar_prev != 0.0:
         e += dt * v2v - (v_p_kf - s.msg_vp_prev)
     s.msg_e = e
     s.msg_vp_prev = v_p_kf
-    s.msg_started = 1.0
+    s.msg_started = epoch
+    s.msg_radar_prev = 1.0 if radar_ok else 0.0
     if not fresh:
         return CHECK_NONE
     if abs(v2v) > d + margin:
@@ -67,7 +78,8 @@ class MessageChecker(Params):
 
     ``accel_margin_mps2``: beyond the road's limit ``D_max`` a reported acceleration may go by
     this much (noise); ``tau_s``: the consistency statistic's memory; ``consistency_mps``: its
-    threshold (m/s); ``enabled``: off gives the Comparator alone (the earlier design).
+    threshold (m/s); ``enabled``: off gives the Comparator alone (the earlier design: an
+    absurd payload is then dropped as no message, unflagged).
     """
 
     def __init__(self, accel_margin_mps2: float = 0.5, tau_s: float = 2.0,

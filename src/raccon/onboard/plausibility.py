@@ -26,7 +26,8 @@ import numpy as np
 from raccon.onboard._params import Params
 from raccon.world.control import G_MIN_M, T_GAP_CACC_S
 
-#: the part of the measured acceleration the stopping guard takes as noise (m/s^2)
+#: how much less braking than commanded the ego's fault braking may achieve at first (m/s^2,
+#: for its actuator's lag): the carried own speed falls at least at the command less this
 ACCEL_NOISE_ALLOWANCE_MPS2 = 0.5
 
 
@@ -78,13 +79,23 @@ def stop_margin_m(c: float, gap: float, v_e: float, v_p: float, d: float, hold_s
     continuous and decreasing in ``c``, so the guard's answer moves smoothly with the state
     (an acceleration under way is reckoned with, not assumed to hold)."""
     tau = max(lag_s, 1e-3)
+    v0 = max(v_e, 0.0)  # a reading a little below 0 is a standing ego
     k = np.exp(-hold_s / tau)
-    v1 = v_e + c * hold_s + (a_now - c) * tau * (1.0 - k)
-    x1 = max(v_e * hold_s + 0.5 * c * hold_s * hold_s
-             + (a_now - c) * tau * (hold_s - tau * (1.0 - k)), 0.0)
-    if v1 <= 0.0:  # stopped within the hold: at its mean deceleration
-        x = v_e * v_e * hold_s / (2.0 * max(v_e - v1, 1e-9))
+    v1 = v0 + c * hold_s + (a_now - c) * tau * (1.0 - k)
+    if v1 <= 0.0:  # stopped within the hold: where its speed reaches 0 (bisection)
+        lo_t, hi_t = 0.0, hold_s
+        for _ in range(30):
+            mid = 0.5 * (lo_t + hi_t)
+            if v0 + c * mid + (a_now - c) * tau * (1.0 - np.exp(-mid / tau)) > 0.0:
+                lo_t = mid
+            else:
+                hi_t = mid
+        t = hi_t
+        x = max(v0 * t + 0.5 * c * t * t
+                + (a_now - c) * tau * (t - tau * (1.0 - np.exp(-t / tau))), 0.0)
     else:
+        x1 = max(v0 * hold_s + 0.5 * c * hold_s * hold_s
+                 + (a_now - c) * tau * (hold_s - tau * (1.0 - k)), 0.0)
         b = c + (a_now - c) * k + d
         t = max((v1 + b * tau) / d, 0.0)  # the stop, once the lag has settled
         for _ in range(4):  # Newton on v(t) = 0, from there (it stops earlier at low speed)
@@ -103,11 +114,12 @@ def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, hol
     """The largest command not above ``cmd`` that keeps :func:`stop_margin_m` >= 0 (16 steps
     of bisection); full braking when even that does not restore the margin.
 
-    ``a_now`` is the ego's measured acceleration less :data:`ACCEL_NOISE_ALLOWANCE_MPS2`
-    (its noise): the actuator's lag means a command cannot undo at once an acceleration
-    already under way, and the margin counts with that.
+    ``a_now`` is the ego's measured acceleration (its noise, 0.05 m/s^2 nominal, is left
+    alone: an allowance subtracted from it would shorten the predicted stop): the actuator's
+    lag means a command cannot undo at once an acceleration already under way, and the
+    margin counts with that.
     """
-    a0 = a_now - ACCEL_NOISE_ALLOWANCE_MPS2
+    a0 = a_now
     if stop_margin_m(cmd, gap, v_e, v_p, d, hold_s, lag_s, a0) >= 0.0:
         return cmd
     if stop_margin_m(-d, gap, v_e, v_p, d, hold_s, lag_s, a0) < 0.0:
@@ -147,8 +159,7 @@ def _batch_guard(cmd, gap, v_e, v_p, d, hold, lag, a_now):
     margin = np.empty(cmd.shape[0])
     for i in range(cmd.shape[0]):
         out[i] = stopping_guard(cmd[i], gap[i], v_e[i], v_p[i], d[i], hold, lag, a_now[i])
-        margin[i] = stop_margin_m(out[i], gap[i], v_e[i], v_p[i], d[i], hold, lag,
-                                  a_now[i] - ACCEL_NOISE_ALLOWANCE_MPS2)
+        margin[i] = stop_margin_m(out[i], gap[i], v_e[i], v_p[i], d[i], hold, lag, a_now[i])
     return out, margin
 
 
@@ -194,10 +205,10 @@ class PlausibilityChecker(Params):
               ) -> tuple[np.ndarray, np.ndarray]:
         """The guarded commands and the stopping margin (m) they leave; ``accel_e_mps2`` is
         the ego's measured acceleration now (by default: the command, as if the actuator
-        were there already, plus the noise allowance)."""
+        were there already)."""
         c, gap, ve, vp, d = _arrays(cmd, gap_m, speed_e_mps, speed_p_mps, d_max_mps2)
         if accel_e_mps2 is None:
-            a = c + ACCEL_NOISE_ALLOWANCE_MPS2
+            a = c
         else:
             a = _arrays(accel_e_mps2, c)[0]
         out, margin = _batch_guard(c, gap, ve, vp, d, self.guard_extra_s, lag_s, a)
