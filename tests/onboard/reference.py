@@ -99,7 +99,7 @@ def guard(cmd, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
     ok = stop_margin(cmd, gap, v_e, v_p, d, hold, lag, a0) >= 0.0
     hopeless = stop_margin(-d, gap, v_e, v_p, d, hold, lag, a0) < 0.0
     lo, hi = -d.astype(float), cmd.astype(float)
-    for _ in range(16):
+    for _ in range(12):
         mid = 0.5 * (lo + hi)
         good = stop_margin(mid, gap, v_e, v_p, d, hold, lag, a0) >= 0.0
         lo = np.where(good, mid, lo)

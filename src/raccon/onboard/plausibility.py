@@ -111,7 +111,7 @@ def stop_margin_m(c: float, gap: float, v_e: float, v_p: float, d: float, hold_s
 @nb.njit(cache=True, error_model="numpy", inline="always")
 def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, hold_s: float,
                    lag_s: float, a_now: float) -> float:
-    """The largest command not above ``cmd`` that keeps :func:`stop_margin_m` >= 0 (16 steps
+    """The largest command not above ``cmd`` that keeps :func:`stop_margin_m` >= 0 (12 steps
     of bisection); full braking when even that does not restore the margin.
 
     ``a_now`` is the ego's measured acceleration (its noise, 0.05 m/s^2 nominal, is left
@@ -126,7 +126,7 @@ def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, hol
         return -d
     lo = -d
     hi = cmd
-    for _ in range(16):
+    for _ in range(12):  # to (cmd + d) / 4096, a few mm/s^2
         mid = 0.5 * (lo + hi)
         if stop_margin_m(mid, gap, v_e, v_p, d, hold_s, lag_s, a0) >= 0.0:
             lo = mid
