@@ -240,3 +240,26 @@ def test_scoring_joins_a_simulated_log_and_trace() -> None:
     assert r["tp"] > 0 and r["fp"] == 0 and r["fn"] == 0
     assert r["precision"] == 1.0 and r["recall"] == 1.0
     assert r["windows"] == 2 and r["detected"] == 2 and r["latency_s"] < 0.2
+
+
+def test_goals_pool_every_detected_windows_latency_for_median_and_p95() -> None:
+    """The median and 95th-percentile latency are over attack windows, pooled across runs
+    (a run with many quickly detected windows counts each), not over per-run means."""
+    from raccon.evaluation.evaluate import goals
+
+    def run(attack: str, strategy: str, lat: list[float] | None) -> dict:
+        r = {"attack": attack, "strategy": strategy, "env": "e", "seed": 1, "lead": "g",
+             "suite": "s", "collision": False, "impactful": lat is not None,
+             "thw": {"below_pct": 0.0, "above_pct": 0.0}}
+        if lat is not None:
+            r["detection"] = {"tp": 9, "fp": 0, "fn": 1, "tn": 0, "latency_s":
+                              sum(lat) / len(lat), "latencies_s": lat}
+        return r
+
+    runs = [run("benign", "naive_cacc", None),
+            run("a1", "raccon", [0.1] * 19 + [3.0]), run("a2", "raccon", [5.0])]
+    g = goals(runs)["raccon"]
+    assert g["detected_windows"] == 21
+    assert g["median_latency_s"] == pytest.approx(0.1)
+    assert g["p95_latency_s"] == pytest.approx(3.0)
+    assert g["mean_latency_s"] == pytest.approx((0.245 + 5.0) / 2)  # the per-run mean, kept

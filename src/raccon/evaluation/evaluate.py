@@ -18,6 +18,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from raccon.attacks.spec import Campaign, builtin_campaign
 from raccon.evaluation.campaign import (
     _jsonable,
@@ -208,6 +210,8 @@ def goals(runs: list[dict[str, Any]]) -> dict[str, Any]:
         pooled_b = pooled_detection(det_benign) if det_benign else None
         pooled_i = pooled_detection(det_impact) if det_impact else None
         lat = [d["latency_s"] for d in det_impact if d.get("latency_s") is not None]
+        # every detected attack window's delay, pooled over the runs
+        windows = [x for d in det_impact for x in d.get("latencies_s", [])]
         out[strat] = {
             "runs": len(mine),
             "collisions": len(collisions),
@@ -221,6 +225,9 @@ def goals(runs: list[dict[str, Any]]) -> dict[str, Any]:
             "impactful_precision": pooled_i["precision"] if pooled_i else None,
             "impactful_runs": len(det_impact),
             "mean_latency_s": sum(lat) / len(lat) if lat else None,
+            "median_latency_s": float(np.median(windows)) if windows else None,
+            "p95_latency_s": float(np.percentile(windows, 95)) if windows else None,
+            "detected_windows": len(windows),
         }
     return out
 

@@ -230,7 +230,8 @@ def score_run(log: np.ndarray, held_seq: np.ndarray, flag: np.ndarray, no_comm: 
               window: np.ndarray, dt_s: float, operation: str | None,
               grace_s: float = 0.0) -> dict[str, Any]:
     """The ``detection`` object of a run: precision, recall, f1, false_positive_pct,
-    latency_s, plus the counts they come from.
+    latency_s (and ``latencies_s``, one per detected attack window), plus the counts they
+    come from.
 
     ``operation == "delivery_prevention"`` is scored over attack windows
     (:func:`score_delivery_prevention`; precision ``None``); anything else (mutation,
@@ -247,6 +248,7 @@ def score_run(log: np.ndarray, held_seq: np.ndarray, flag: np.ndarray, no_comm: 
     out.update({
         "latency_s": lat["latency_s"],
         "max_latency_s": lat["max_latency_s"],
+        "latencies_s": lat["latencies_s"],
         "windows": lat["windows"],
         "detected": lat["detected"],
         "missed": lat["missed"],

@@ -45,7 +45,10 @@ def goals_markdown(goals: dict[str, Any]) -> str:
         ("recall over tampered messages of impactful attacks (goal >= 0.95)",
          "impactful_recall"),
         ("precision on impactful attacks", "impactful_precision"),
-        ("mean detection latency, s", "mean_latency_s"),
+        ("mean detection latency, s (mean over runs)", "mean_latency_s"),
+        ("median detection latency over attack windows, s (goal <= 0.2)", "median_latency_s"),
+        ("95th percentile detection latency, s (goal <= 1)", "p95_latency_s"),
+        ("detected attack windows", "detected_windows"),
         ("impactful attack runs scored", "impactful_runs"),
         ("runs", "runs"),
     ]
