@@ -263,3 +263,20 @@ def test_goals_pool_every_detected_windows_latency_for_median_and_p95() -> None:
     assert g["median_latency_s"] == pytest.approx(0.1)
     assert g["p95_latency_s"] == pytest.approx(3.0)
     assert g["mean_latency_s"] == pytest.approx((0.245 + 5.0) / 2)  # the per-run mean, kept
+
+
+def test_goals_also_measure_efficiency_against_the_strategys_own_benign_run() -> None:
+    """Where the guard keeps a longer headway than CACC's (a low-friction road), an attacked
+    run is also compared with the strategy's own benign run."""
+    from raccon.evaluation.evaluate import goals
+
+    def run(attack: str, strategy: str, above: float) -> dict:
+        return {"attack": attack, "strategy": strategy, "env": "snow", "seed": 1,
+                "lead": "g", "suite": "s", "collision": False, "impactful": False,
+                "thw": {"below_pct": 0.0, "above_pct": above}}
+
+    runs = [run("benign", "naive_cacc", 37.0), run("benign", "raccon", 40.0),
+            run("a1", "raccon", 41.0), run("a2", "raccon", 43.5)]
+    g = goals(runs)["raccon"]
+    assert g["runs_above_075_off_by_more_than_2pts"] == 3  # vs benign CACC, benign included
+    assert g["attacked_runs_above_075_own_benign_plus_2pts"] == 1  # only a2

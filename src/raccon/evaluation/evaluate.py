@@ -195,6 +195,14 @@ def goals(runs: list[dict[str, Any]]) -> dict[str, Any]:
     for strat in sorted({r["strategy"] for r in runs if r["strategy"] != "naive_cacc"}):
         mine = [r for r in runs if r["strategy"] == strat]
         collisions = [f"{r['suite']}/{r['attack']}/{r['env']}" for r in mine if r["collision"]]
+        own_benign = {(r["env"], r["seed"], r["lead"]): r for r in mine
+                      if r["attack"] == "benign"}
+        above_own = []  # against the strategy's own benign run: the headway it keeps
+        for r in mine:
+            own = own_benign.get((r["env"], r["seed"], r["lead"]))
+            if (r["attack"] != "benign" and own is not None and r["thw"]["above_pct"]
+                    is not None and own["thw"]["above_pct"] is not None):
+                above_own.append(r["thw"]["above_pct"] - own["thw"]["above_pct"])
         below_worse, above_off = [], []
         for r in mine:
             ref = benign_cacc.get((r["env"], r["seed"], r["lead"]))
@@ -220,6 +228,7 @@ def goals(runs: list[dict[str, Any]]) -> dict[str, Any]:
             "max_excess_below_055_pct": max(below_worse) if below_worse else 0.0,
             "max_abs_diff_above_075_pct": max(above_off) if above_off else None,
             "runs_above_075_off_by_more_than_2pts": sum(x > 2.0 for x in above_off),
+            "attacked_runs_above_075_own_benign_plus_2pts": sum(x > 2.0 for x in above_own),
             "benign_false_positive_pct": pooled_b["false_positive_pct"] if pooled_b else None,
             "impactful_recall": pooled_i["recall"] if pooled_i else None,
             "impactful_precision": pooled_i["precision"] if pooled_i else None,

@@ -41,6 +41,9 @@ def goals_markdown(goals: dict[str, Any]) -> str:
         ("max |time above 0.75 s - benign CACC|, points (goal <= 2)",
          "max_abs_diff_above_075_pct"),
         ("runs off by more than 2 points above 0.75 s", "runs_above_075_off_by_more_than_2pts"),
+        ("attacked runs more than 2 points above its own benign run above 0.75 s (where the "
+         "lag or the road makes 0.55 s too short to stop, the headway it keeps)",
+         "attacked_runs_above_075_own_benign_plus_2pts"),
         ("benign false positives, % of messages (goal <= 1)", "benign_false_positive_pct"),
         ("recall over tampered messages of impactful attacks (goal >= 0.95)",
          "impactful_recall"),
