@@ -30,7 +30,7 @@ from raccon.onboard.features import (
 )
 from raccon.onboard.filters import steady_state_gain
 from raccon.onboard.kernel import BLIND_S
-from raccon.onboard.plausibility import ACCEL_NOISE_ALLOWANCE_MPS2
+from raccon.onboard.mitigator import FAULT_BRAKE_SHORTFALL_MPS2
 from raccon.onboard.runtime import OnboardRuntime
 from raccon.world import layout as lay
 from raccon.world.control import (
@@ -218,7 +218,7 @@ class ReferenceStep:
         a_e = self.ae_ok.copy()
         speed_ok = _plausible(v_e, SPEED_MIN_MPS, SPEED_MAX_MPS)
         cap = np.where(self.own_s >= c["sensor_fault_s"],
-                       -np.minimum(c["sensor_fault_decel_mps2"], d) + ACCEL_NOISE_ALLOWANCE_MPS2,
+                       -np.minimum(c["sensor_fault_decel_mps2"], d) + FAULT_BRAKE_SHORTFALL_MPS2,
                        np.inf)
         carried = np.maximum(self.ve_ok + np.minimum(self.ae_ok, cap) * dt, 0.0)
         seen = self.speed_seen

@@ -1182,6 +1182,26 @@ def _open(bundle: ModelBundle, rows: Sequence[FuzzRow], duration_s: float,
     return out, res
 
 
+def _closed_outcome(loop: str, mode: str, rows: Sequence[FuzzRow], res: BatchResult,
+                    strat: FuzzedStrategy, tried: np.ndarray,
+                    accepted: np.ndarray | None = None) -> Outcome:
+    """A closed-loop section's table rows: per class, what was tried (and, for messages,
+    accepted), the command checks and the world's outcome, with examples."""
+    coll, still, fault_stop = _world_outcome(res, strat)
+    names = [r.cls for r in rows]
+    out = {n: ClassResult(loop, mode, n, accepted=None if accepted is None else 0)
+           for n in dict.fromkeys(names)}
+    cols: dict[str, np.ndarray] = {"tried": tried}
+    if accepted is not None:
+        cols["accepted"] = accepted
+    _tally(out, names, **cols, nonfinite=strat.check.nonfinite,
+           out_of_limit=strat.check.out_of_limit, collisions=coll, standstills=still,
+           fault_stops=fault_stop)
+    _examples(out, rows, strat.check)
+    _world_examples(out, rows, res, coll, still)
+    return {(mode, n): r for n, r in out.items()}
+
+
 def _closed_sensor(bundle: ModelBundle, rows: Sequence[FuzzRow], duration_s: float,
                    mode: str) -> tuple[Outcome, BatchResult]:
     by_name = {c.name: c for c in closed_sensor_classes()}
@@ -1190,15 +1210,7 @@ def _closed_sensor(bundle: ModelBundle, rows: Sequence[FuzzRow], duration_s: flo
     scenarios = [r.scenario(duration_s) for r in rows]
     strat = FuzzedStrategy(RacconStrategy(bundle, mode=mode, record=False), corr)
     res = simulate(scenarios, strat, duration_s=duration_s, record_traces=True)
-    coll, still, fault_stop = _world_outcome(res, strat)
-    names = [r.cls for r in rows]
-    out = {n: ClassResult("closed-sensor", mode, n) for n in dict.fromkeys(names)}
-    _tally(out, names, tried=strat.tried_, nonfinite=strat.check.nonfinite,
-           out_of_limit=strat.check.out_of_limit, collisions=coll, standstills=still,
-           fault_stops=fault_stop)
-    _examples(out, rows, strat.check)
-    _world_examples(out, rows, res, coll, still)
-    return {(mode, n): r for n, r in out.items()}, res
+    return _closed_outcome("closed-sensor", mode, rows, res, strat, strat.tried_), res
 
 
 def _closed_mech(bundle: ModelBundle, rows: Sequence[FuzzRow], duration_s: float,
@@ -1210,7 +1222,6 @@ def _closed_mech(bundle: ModelBundle, rows: Sequence[FuzzRow], duration_s: float
         strat = FuzzedStrategy(RacconStrategy(bundle, mode=mode, record=False))
         res = simulate(scenarios, strat, duration_s=duration_s, record_traces=True,
                        log_messages=True)
-    coll, still, fault_stop = _world_outcome(res, strat)
     tried = np.zeros(len(rows), np.int64)
     took = np.zeros(len(rows), np.int64)
     for b in range(len(rows)):
@@ -1220,14 +1231,7 @@ def _closed_mech(bundle: ModelBundle, rows: Sequence[FuzzRow], duration_s: float
         took[b] = int((hit & (L[:, lay.L_STATUS] == lay.ST_ACCEPTED)
                        & ((L[:, lay.L_FABRICATED] == 1.0) | (L[:, lay.L_TAMPERED] == 1.0))
                        ).sum())
-    names = [r.cls for r in rows]
-    out = {n: ClassResult("closed-mech", mode, n, accepted=0) for n in dict.fromkeys(names)}
-    _tally(out, names, tried=tried, accepted=took, nonfinite=strat.check.nonfinite,
-           out_of_limit=strat.check.out_of_limit, collisions=coll, standstills=still,
-           fault_stops=fault_stop)
-    _examples(out, rows, strat.check)
-    _world_examples(out, rows, res, coll, still)
-    return {(mode, n): r for n, r in out.items()}, res
+    return _closed_outcome("closed-mech", mode, rows, res, strat, tried, took), res
 
 
 def _closed_queue(bundle: ModelBundle, rows: Sequence[FuzzRow], duration_s: float,
@@ -1238,16 +1242,8 @@ def _closed_queue(bundle: ModelBundle, rows: Sequence[FuzzRow], duration_s: floa
     scenarios = [r.scenario(duration_s) for r in rows]
     strat = FuzzedStrategy(RacconStrategy(bundle, mode=mode, record=False))
     res = drive(scenarios, strat, world, duration_s, injector=inj)
-    coll, still, fault_stop = _world_outcome(res, strat)
-    names = [r.cls for r in rows]
-    out = {n: ClassResult("closed-queue", mode, n, accepted=0) for n in dict.fromkeys(names)}
-    _tally(out, names, tried=inj.tried_, accepted=inj.accepted_,
-           nonfinite=strat.check.nonfinite, out_of_limit=strat.check.out_of_limit,
-           collisions=coll, standstills=still,
-           fault_stops=fault_stop)
-    _examples(out, rows, strat.check)
-    _world_examples(out, rows, res, coll, still)
-    return {(mode, n): r for n, r in out.items()}, res
+    return _closed_outcome("closed-queue", mode, rows, res, strat, inj.tried_,
+                           inj.accepted_), res
 
 
 #: the table's sections, in order (also the ``loop`` column)

@@ -38,6 +38,7 @@ from raccon.onboard.message_checks import CHECK_NONE, CHECK_RANGE, message_check
 from raccon.onboard.mitigator import (
     CHOICE_ACC,
     CHOICE_CACC,
+    FAULT_BRAKE_SHORTFALL_MPS2,
     limit_estimate,
     literal_acc,
     mode_step,
@@ -45,7 +46,7 @@ from raccon.onboard.mitigator import (
     trusted_accel_p,
 )
 from raccon.onboard.mlp import mlp_forward
-from raccon.onboard.plausibility import ACCEL_NOISE_ALLOWANCE_MPS2, choose, stopping_guard
+from raccon.onboard.plausibility import choose, stopping_guard
 from raccon.world.control import T_GAP_CACC_S, comp_law
 from raccon.world.layout import (
     O_AE,
@@ -68,9 +69,9 @@ STATE_DTYPE = np.dtype([
     ("mode", "f8"), ("since_alarm_s", "f8"), ("clean", "f8"), ("entries", "f8"),  # Mitigator
     ("ramp", "f8"), ("prev_cmd", "f8"), ("radar_fault_s", "f8"), ("d_valid_mps2", "f8"),
     ("since_msg_s", "f8"), ("msg_gap_s", "f8"),  # message arrivals (local clock)
-    ("msg_e", "f8"), ("msg_vp_prev", "f8"), ("msg_started", "f8"),  # Message Checker
+    ("msg_e", "f8"), ("msg_vp_prev", "f8"), ("msg_epoch", "f8"),  # Message Checker
     ("msg_radar_prev", "f8"),
-    ("in_radar_ok", "f8"), ("in_bad_msg", "f8"),
+    ("in_bad_msg", "f8"),
     ("in_gap_m", "f8"), ("in_speed_p_mps", "f8"), ("in_speed_e_mps", "f8"),
     ("in_accel_e_mps2", "f8"), ("in_v2v_mps2", "f8"), ("in_d_mps2", "f8"),
     ("in_radar_new", "f8"), ("in_no_comm", "f8"), ("in_fault", "f8"),
@@ -122,7 +123,7 @@ def _sense(obs: np.ndarray, b: int, s, c, G: np.ndarray, H: np.ndarray,
     # so (0.5 m/s^2 less, for the actuator's lag: a carried speed too high is the safe error)
     cap = np.inf
     if s.own_fault_s >= c.sensor_fault_s:
-        cap = -min(c.sensor_fault_decel_mps2, d) + ACCEL_NOISE_ALLOWANCE_MPS2
+        cap = -min(c.sensor_fault_decel_mps2, d) + FAULT_BRAKE_SHORTFALL_MPS2
     gap, v_p, v_e, a_e, radar_ok, own_ok = sanitize_sensors(
         s, obs[b, O_GAP], obs[b, O_VP], obs[b, O_VE], obs[b, O_AE], radar_new, c.dt_s, cap)
     radar_new = radar_new and radar_ok
@@ -150,7 +151,6 @@ def _sense(obs: np.ndarray, b: int, s, c, G: np.ndarray, H: np.ndarray,
     s.in_d_mps2 = d
     s.in_no_comm = 1.0 if no_comm else 0.0
     s.in_fault = 0.0 if (radar_ok and own_ok) else 1.0
-    s.in_radar_ok = 1.0 if radar_ok else 0.0
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
@@ -172,7 +172,7 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
     anomalous = comparator_step(s, a_c, pred, c.persistence)
     check = CHECK_NONE
     if c.msg_enabled != 0.0:  # the message in its own terms: possible, and as the radar saw
-        check = message_check(s, v2v, not no_comm, s.in_radar_ok != 0.0, s.speed_p_kf_mps,
+        check = message_check(s, v2v, not no_comm, s.radar_fault_s == 0.0, s.speed_p_kf_mps,
                               s.kf_epoch, d, c.dt_s, c.msg_margin, c.msg_lam, c.msg_limit)
         if s.in_bad_msg != 0.0:
             check = CHECK_RANGE

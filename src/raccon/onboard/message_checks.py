@@ -48,7 +48,7 @@ CHECK_NONE, CHECK_RANGE, CHECK_CONSISTENCY = 0, 1, 2
 @nb.njit(cache=True, error_model="numpy", inline="always")
 def message_check(s, v2v: float, fresh: bool, radar_ok: bool, v_p_kf: float, epoch: float,
                   d: float, dt: float, margin: float, lam: float, limit: float) -> int:
-    """Update row state ``s`` (``msg_e``, ``msg_vp_prev``, ``msg_started``: the filter epoch
+    """Update row state ``s`` (``msg_e``, ``msg_vp_prev``, ``msg_epoch``: the filter epoch
     and radar validity of the previous step) with this step; the failed check
     (:data:`CHECK_RANGE`, :data:`CHECK_CONSISTENCY`) or :data:`CHECK_NONE`.
 
@@ -56,13 +56,13 @@ def message_check(s, v2v: float, fresh: bool, radar_ok: bool, v_p_kf: float, epo
     starts the statistic afresh, and so does the radar's return after a blackout (the
     filter's catch-up then is no evidence about the messages)."""
     e = s.msg_e * lam
-    if epoch != s.msg_started:  # a new target: its messages start with a clean slate
+    if epoch != s.msg_epoch:  # a new target: its messages start with a clean slate
         e = 0.0
     elif fresh and radar_ok and s.msg_radar_prev != 0.0:
         e += dt * v2v - (v_p_kf - s.msg_vp_prev)
     s.msg_e = e
     s.msg_vp_prev = v_p_kf
-    s.msg_started = epoch
+    s.msg_epoch = epoch
     s.msg_radar_prev = 1.0 if radar_ok else 0.0
     if not fresh:
         return CHECK_NONE

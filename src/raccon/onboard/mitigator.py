@@ -33,6 +33,10 @@ import numba as nb
 from raccon.onboard._params import Params
 from raccon.world.control import A_MAX_MPS2, K_A, T_GAP_ACC_S, T_GAP_CACC_S, comp_law
 
+#: how much less braking than commanded the ego's fault braking may achieve at first (m/s^2,
+#: for its actuator's lag): the carried own speed falls at least at the command less this
+FAULT_BRAKE_SHORTFALL_MPS2 = 0.5
+
 MODE_NORMAL = 0
 MODE_MITIGATION = 1
 #: what the command came from (the Data Collector's ``choice`` column)

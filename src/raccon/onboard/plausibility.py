@@ -26,10 +26,6 @@ import numpy as np
 from raccon.onboard._params import Params
 from raccon.world.control import G_MIN_M, T_GAP_CACC_S
 
-#: how much less braking than commanded the ego's fault braking may achieve at first (m/s^2,
-#: for its actuator's lag): the carried own speed falls at least at the command less this
-ACCEL_NOISE_ALLOWANCE_MPS2 = 0.5
-
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
 def worst_case_thw(a_e: float, gap: float, v_e: float, v_p: float, d_p: float, h: float
