@@ -71,7 +71,7 @@ def run_impact(ctx: ExperimentContext) -> ExperimentResult:
                        duration_s=ctx.minutes * 60.0, out_dir=None, traces=False)
     runs = out["runs"]
     benign = {r["env"]: r for r in runs if r["attack"] == "benign"}
-    rows = []
+    rows: list[dict[str, Any]] = []
     for a in camp.attacks:
         mine = [r for r in runs if r["attack"] == a.name]
         d_min = [r["thw"]["min_s"] - benign[r["env"]]["thw"]["min_s"] for r in mine
