@@ -66,7 +66,7 @@ def worst_thw(a_e, gap, v_e, v_p, d, h):  # noqa: ANN001, ANN201
 
 def stop_margin(c, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
     """The lagged stopping model, vectorised (see plausibility.stop_margin_m)."""
-    tau = max(lag, 1e-3)
+    tau = np.maximum(lag, 1e-3)
     v0 = np.maximum(v_e, 0.0)
     k = np.exp(-hold / tau)
     v1 = v0 + c * hold + (a_now - c) * tau * (1.0 - k)
@@ -144,7 +144,15 @@ class ReferenceStep:
             "est_v2v": float(runtime.estimator.target == "v2v_accel"),
             "msg_on": runtime.messages.enabled, "msg_margin": runtime.messages.accel_margin_mps2,
             "msg_tau": runtime.messages.tau_s, "msg_limit": runtime.messages.consistency_mps,
+            "lag_on": runtime.lag_id.enabled, "lag_window": runtime.lag_id.window_s,
+            "lag_min": runtime.lag_id.min_s, "lag_margin": runtime.lag_id.margin_s,
+            "drive": sen.drive_accel_mps2, "power_per_kg": sen.power_per_kg,
         }
+        self.taus = np.arange(1, 17) * 0.05  # the lag bank, written out again
+        self.lag_a = np.zeros((B, len(self.taus)))
+        self.lag_j = np.zeros((B, len(self.taus)))
+        self.lag_n = np.zeros(B)
+        self.lag_started = np.zeros(B, bool)
         self.x = np.zeros((B, 3))
         self.prev = np.zeros((B, 4))
         self.hist = np.zeros((HISTORY_STEPS, B))
@@ -176,6 +184,42 @@ class ReferenceStep:
         self.own_s = np.zeros(B)
         self.gate_run = np.zeros(B)
         self.gated = np.zeros(B, bool)
+
+    def _lag(self, v_e: np.ndarray, a_e: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """The lag bank (see lag_id): output errors of first-order models on last step's
+        command; the parabola-refined minimum, guarded by the nominal lag early on."""
+        c, dt = self.c, self.c["dt_s"]
+        own_ok = self.own_s == 0.0
+        first = ~self.lag_started
+        drive = np.minimum(c["drive"], c["power_per_kg"] / np.maximum(v_e, 1.0))
+        u = np.clip(self.prev_cmd, -d, drive)
+        sample = (own_ok & (v_e > 1.0) & (self.prev_cmd > -d + 0.2)
+                  & (self.prev_cmd < 0.9 * drive) & ~first)
+        a_new = self.lag_a + (1.0 - np.exp(-dt / self.taus)) * (u[:, None] - self.lag_a)
+        err = a_e[:, None] - a_new
+        lam = 1.0 - dt / c["lag_window"]
+        self.lag_j = np.where(sample[:, None], lam * self.lag_j + err * err, self.lag_j)
+        standing = own_ok & (v_e <= 1.0)
+        a_new = np.where(standing[:, None], a_e[:, None], a_new)
+        start = first & own_ok
+        self.lag_a = np.where(start[:, None], a_e[:, None],
+                              np.where(first[:, None], self.lag_a, a_new))
+        self.lag_started |= start
+        self.lag_n += np.where(sample, dt, 0.0)
+        k = np.argmin(self.lag_j, axis=1)
+        rows = np.arange(len(k))
+        inner = (k > 0) & (k < len(self.taus) - 1)
+        km, kp = np.clip(k - 1, 0, None), np.clip(k + 1, None, len(self.taus) - 1)
+        jm, j0, jp = self.lag_j[rows, km], self.lag_j[rows, k], self.lag_j[rows, kp]
+        den = jm - 2 * j0 + jp
+        with np.errstate(divide="ignore", invalid="ignore"):
+            shift = np.where(inner & (den > 0), np.clip(0.5 * (jm - jp) / den, -0.5, 0.5), 0.0)
+        est = self.taus[k] + 0.05 * shift
+        used = np.where(self.lag_n < 1.0, c["lag_s"],
+                        np.where(self.lag_n < c["lag_min"],
+                                 np.maximum(c["lag_s"], est + c["lag_margin"]),
+                                 est + c["lag_margin"]))
+        return np.where(first, c["lag_s"], used)
 
     def step(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         c, x = self.c, self.x
@@ -352,8 +396,9 @@ class ReferenceStep:
             mit_cmd = np.minimum(chosen, self.prev_cmd + c["max_jerk_mps3"] * dt)
             cmd = np.where(mit, mit_cmd, cmd)
             choice = np.where(mit, col + 1, choice)
+            lag = self._lag(v_e, a_e, d) if c["lag_on"] else np.full(len(cmd), c["lag_s"])
             cmd = guard(cmd, np.minimum(gap, x[:, 0]), v_e, np.minimum(v_p, x[:, 1]), d,
-                        c["hold_s_guard"], c["lag_s"], a_e)
+                        c["hold_s_guard"], lag, a_e)
         cmd = np.where((self.fault_s >= c["sensor_fault_s"]) | (self.own_s >= c["sensor_fault_s"]),
                        np.minimum(cmd, -np.minimum(c["sensor_fault_decel_mps2"], d)), cmd)
         cmd = np.where(self.doubt, np.minimum(cmd, 0.0), cmd)

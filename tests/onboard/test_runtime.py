@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from raccon.attacks.spec import AttackSpec
 from raccon.onboard.bundle import BundleError, load_bundle
 from raccon.onboard.collector import COLUMNS, DATA_COLLECTOR_SCHEMA, DataCollector
+from raccon.onboard.lag_id import LagIdentifier
 from raccon.onboard.runtime import OnboardRuntime
 from raccon.onboard.strategy import RacconStrategy
 from raccon.world import layout as lay
@@ -65,6 +66,12 @@ finite_or_not = st.one_of(st.floats(-1e6, 1e6), st.just(np.nan), st.just(np.inf)
                           st.just(-np.inf), st.just(1e308), st.just(-1e308), st.just(5e-324))
 
 
+#: rows written by hand are open loop: the accelerometer does not follow the commands, which
+#: the lag identification reads (rightly) as a very slow actuator; tests of other parts that
+#: feed such rows use the nominal lag (the identification is tested in closed loop)
+OPEN_LOOP = LagIdentifier(enabled=False)
+
+
 def _row(i: int, v2v: float, gap: float, vp: float, ve: float, ae: float, radar_new: bool,
          no_comm: bool, d: float) -> np.ndarray:
     obs = np.zeros((1, lay.N_O))
@@ -107,7 +114,7 @@ def test_a_sensor_fault_is_refused_reported_and_degrades_safely(bundle) -> None:
     """One radar sample of 1e308 must not poison the filter; a long outage brakes."""
     env = ENVIRONMENTS["highway-day-clear"]
     d = env.d_max_mps2
-    rt = OnboardRuntime.from_bundle(bundle).reset([env.name])
+    rt = OnboardRuntime.from_bundle(bundle, lag_id=OPEN_LOOP).reset([env.name])
     for i in range(300):  # steady following at 25 m/s
         rt.step(_row(i, 0.0, 14.75, 25.0, 25.0, 0.0, i % 4 == 0, False, d))
     before = rt.state_[["gap_kf_m", "speed_p_kf_mps"]].copy()
@@ -214,7 +221,7 @@ def test_an_invalid_first_reading_does_not_anchor_the_state(bundle) -> None:
     vehicle follows normally (nothing was anchored at zero)."""
     env = ENVIRONMENTS["highway-day-clear"]
     d = env.d_max_mps2
-    rt = OnboardRuntime.from_bundle(bundle).reset([env.name])
+    rt = OnboardRuntime.from_bundle(bundle, lag_id=OPEN_LOOP).reset([env.name])
     rt.step(_row(0, 0.0, np.nan, 25.0, np.nan, 0.0, True, False, d))
     assert rt.out_["sensor_fault"][0] == 1.0
     for i in range(1, 400):

@@ -34,6 +34,7 @@ from raccon.onboard.features import (
     features_step,
     sanitize_sensors,
 )
+from raccon.onboard.lag_id import N_LAG, lag_identify
 from raccon.onboard.message_checks import CHECK_NONE, CHECK_RANGE, message_check
 from raccon.onboard.mitigator import (
     CHOICE_ACC,
@@ -71,6 +72,8 @@ STATE_DTYPE = np.dtype([
     ("since_msg_s", "f8"), ("msg_gap_s", "f8"),  # message arrivals (local clock)
     ("msg_e", "f8"), ("msg_vp_prev", "f8"), ("msg_epoch", "f8"),  # Message Checker
     ("msg_radar_prev", "f8"),
+    ("lag_a", "f8", (N_LAG,)), ("lag_j", "f8", (N_LAG,)), ("lag_n_s", "f8"),  # lag bank
+    ("lag_est_s", "f8"), ("lag_used_s", "f8"), ("lag_started", "f8"),
     ("in_bad_msg", "f8"),
     ("in_gap_m", "f8"), ("in_speed_p_mps", "f8"), ("in_speed_e_mps", "f8"),
     ("in_accel_e_mps2", "f8"), ("in_v2v_mps2", "f8"), ("in_d_mps2", "f8"),
@@ -86,6 +89,9 @@ CONFIG_DTYPE = np.dtype([
     ("sensor_fault_decel_mps2", "f8"),
     ("pred_trusted", "f8"), ("pred_v2v", "f8"), ("est_v2v", "f8"), ("degrade", "f8"),
     ("msg_enabled", "f8"), ("msg_margin", "f8"), ("msg_lam", "f8"), ("msg_limit", "f8"),
+    ("lag_alpha", "f8", (N_LAG,)), ("lag_enabled", "f8"), ("lag_lam", "f8"),
+    ("lag_min_s", "f8"), ("lag_margin_s", "f8"), ("drive_accel_mps2", "f8"),
+    ("power_per_kg", "f8"),
     ("hist_pos", "i8"),
 ], align=True)
 
@@ -201,8 +207,15 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
             chosen, col = choose(c0, c1, c2, g_kf, v_e, vp_kf, d, c.horizon_s, c.min_thw_s)
             cmd = min(chosen, s.prev_cmd + c.max_jerk_mps3 * c.dt_s)
             choice = col + 1
+        lag = c.lag_s
+        s.lag_used_s = lag
+        if c.lag_enabled != 0.0:  # the own lag, identified from the last command's response
+            drive = min(c.drive_accel_mps2, c.power_per_kg / max(v_e, 1.0))
+            lag = lag_identify(s, c.lag_alpha, s.prev_cmd, s.in_accel_e_mps2, v_e,
+                               s.own_fault_s == 0.0, d, drive, c.lag_lam, c.dt_s, c.lag_s,
+                               c.lag_min_s, c.lag_margin_s)
         cmd = stopping_guard(cmd, min(gap, s.gap_kf_m), v_e, min(v_p, s.speed_p_kf_mps), d,
-                             c.guard_hold_s, c.lag_s, s.in_accel_e_mps2)
+                             c.guard_hold_s, lag, s.in_accel_e_mps2)
     if s.radar_fault_s >= c.sensor_fault_s or s.own_fault_s >= c.sensor_fault_s:
         cmd = min(cmd, -min(c.sensor_fault_decel_mps2, d))
     if s.speed_doubt != 0.0:  # own speed not known: no acceleration on a guess

@@ -27,6 +27,7 @@ from raccon.onboard.collector import DataCollector
 from raccon.onboard.comparator import Comparator
 from raccon.onboard.features import HISTORY_STEPS, N_PAPER, N_TRUSTED
 from raccon.onboard.filters import filter_gains
+from raccon.onboard.lag_id import LagIdentifier, lag_alphas
 from raccon.onboard.message_checks import MessageChecker
 from raccon.onboard.mitigator import CHOICES, Mitigator
 from raccon.onboard.plausibility import PlausibilityChecker
@@ -56,6 +57,9 @@ class SensorModel:
     jerk_psd: float  # the Kalman filter's white-jerk density
     #: per environment, the factor on the radar noise (the radar's datasheet degradation)
     radar_noise_factor: Mapping[str, float]
+    #: the vehicle's nominal drive limits (the lag identification's linear range)
+    drive_accel_mps2: float = 3.5
+    power_per_kg: float = 100_000.0 / 1500.0
 
     @classmethod
     def from_bundle(cls, bundle: ModelBundle) -> SensorModel:
@@ -63,7 +67,9 @@ class SensorModel:
         return cls(dt_s=w.dt_s, lag_s=w.vehicle.lag_s, radar_hz=w.sensors.radar_hz,
                    radar_max_hz=w.sensors.radar_max_hz, gap_noise_m=w.sensors.gap_noise_m,
                    speed_noise_mps=w.sensors.speed_noise_mps, jerk_psd=bundle.kalman_jerk_psd,
-                   radar_noise_factor=bundle.radar_noise_factor)
+                   radar_noise_factor=bundle.radar_noise_factor,
+                   drive_accel_mps2=w.vehicle.max_drive_accel_mps2,
+                   power_per_kg=w.vehicle.power_w / w.vehicle.mass_kg)
 
     def noise_factors(self, envs: Sequence[str]) -> np.ndarray:
         """The radar noise factors of the rows of a batch, by environment name."""
@@ -81,7 +87,8 @@ class OnboardRuntime:
                  estimator: PredictorLike, checker: PlausibilityChecker,
                  mitigator: Mitigator, sensors: SensorModel,
                  collector: DataCollector | None = None,
-                 messages: MessageChecker | None = None) -> None:
+                 messages: MessageChecker | None = None,
+                 lag_id: LagIdentifier | None = None) -> None:
         self.predictor = predictor
         self.comparator = comparator
         self.estimator = estimator
@@ -90,13 +97,15 @@ class OnboardRuntime:
         self.sensors = sensors
         self.collector = collector
         self.messages = messages if messages is not None else MessageChecker()
+        self.lag_id = lag_id if lag_id is not None else LagIdentifier()
 
     @classmethod
     def from_bundle(cls, bundle: ModelBundle, predictor: str | None = None,
                     mode: str = STRATEGY_RACCON, mitigator: Mitigator | None = None,
                     checker: PlausibilityChecker | None = None,
                     collector: DataCollector | None = None,
-                    messages: MessageChecker | None = None) -> OnboardRuntime:
+                    messages: MessageChecker | None = None,
+                    lag_id: LagIdentifier | None = None) -> OnboardRuntime:
         """The standard composition: the bundle's Predictor (``paper`` or ``trusted``; by
         default the bundle's), its Comparator thresholds and Response Estimator."""
         if mode not in (STRATEGY_RACCON, STRATEGY_DEGRADE):
@@ -114,7 +123,7 @@ class OnboardRuntime:
         if mode == STRATEGY_DEGRADE and not mit.degrade:
             mit = Mitigator(**{**mit.get_params(), "degrade": True})
         return cls(pred, comp, est, checker or PlausibilityChecker(), mit,
-                   SensorModel.from_bundle(bundle), collector, messages)
+                   SensorModel.from_bundle(bundle), collector, messages, lag_id)
 
     # ------------------------------------------------------------------ batch state
     def reset(self, envs: Sequence[str]) -> OnboardRuntime:
@@ -184,6 +193,21 @@ class OnboardRuntime:
         c["msg_margin"] = msg.accel_margin_mps2
         c["msg_lam"] = 1.0 - sen.dt_s / msg.tau_s
         c["msg_limit"] = msg.consistency_mps
+        lid = self.lag_id
+        for name, value, ok, want in (
+                ("window_s", lid.window_s, lid.window_s > sen.dt_s,
+                 f"more than the control period {sen.dt_s:g} s"),
+                ("min_s", lid.min_s, lid.min_s >= 0, ">= 0"),
+                ("margin_s", lid.margin_s, 0 <= lid.margin_s <= 1, "within [0, 1] s")):
+            if not (np.isfinite(value) and ok):
+                raise ValueError(f"LagIdentifier.{name}: got {value!r}; expected {want}")
+        c["lag_enabled"] = 1.0 if lid.enabled else 0.0
+        c["lag_alpha"] = lag_alphas(sen.dt_s)
+        c["lag_lam"] = 1.0 - sen.dt_s / lid.window_s
+        c["lag_min_s"] = lid.min_s
+        c["lag_margin_s"] = lid.margin_s
+        c["drive_accel_mps2"] = sen.drive_accel_mps2
+        c["power_per_kg"] = sen.power_per_kg
         return c
 
     def _check_reset(self) -> None:
@@ -254,6 +278,16 @@ class OnboardRuntime:
     @property
     def threshold_(self) -> np.ndarray:
         return self.state_["threshold"]
+
+    @property
+    def lag_s_(self) -> np.ndarray:
+        """Per row, the actuator lag the stopping guard uses now (identified, or nominal)."""
+        return self.state_["lag_used_s"].copy()
+
+    @property
+    def lag_estimate_s_(self) -> np.ndarray:
+        """Per row, the identified actuator lag (0 before any sample)."""
+        return self.state_["lag_est_s"].copy()
 
     def counters(self) -> dict[str, np.ndarray]:
         """Anomaly, mitigation and sensor-fault steps, mitigation entries, choices per row."""

@@ -90,6 +90,7 @@ class RacconStrategy(Strategy):
         rt = self.runtime
         steps = max(self.k_, 1)
         cnt = rt.counters()
+        lag = rt.lag_s_
         runs = []
         for b in range(rt.threshold_.shape[0]):
             runs.append({
@@ -99,6 +100,8 @@ class RacconStrategy(Strategy):
                 "mitigation_pct": 100.0 * float(cnt["mitigation_steps"][b]) / steps,
                 "sensor_fault_pct": 100.0 * float(cnt["sensor_fault_steps"][b]) / steps,
                 "mitigation_entries": int(cnt["entries"][b]),
+                # the lag the stopping guard used at the end (identified on board)
+                "guard_lag_s": float(lag[b]),
                 "choice_pct": {name: 100.0 * float(cnt["choice_steps"][b, i]) / steps
                                for i, name in enumerate(CHOICES)},
             })

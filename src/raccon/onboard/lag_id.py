@@ -1,0 +1,120 @@
+"""Online identification of the ego's own actuator lag (RACCON v2, beyond the paper).
+
+The stopping guard's reaction time builds on the actuator lag (:mod:`raccon.onboard.
+plausibility`). The bundle gives a nominal lag, the one its training world had; a vehicle's
+real lag differs (another car, a worn brake, a heavier load) and a guard built on too short a
+lag promises a margin it does not keep. The ego identifies its own lag from what it alone
+knows: the command it gave last step and the acceleration its accelerometer measures now.
+
+A bank of first-order models, one per candidate lag ``tau_k`` of :data:`LAG_GRID_S` (0.05 to
+0.80 s), runs on the commanded acceleration (clipped to what the vehicle can do: ``-D_max``
+to its drive limit); each model's squared output error against the measured acceleration
+accumulates with a forgetting time of ``window_s``. The estimate is the grid minimum, refined
+by a parabola through its neighbours. It is an output-error estimate: measurement noise
+enters only the error, never a regressor, so it is unbiased (measured on benign drives at
+lags 0.1 to 0.6 s: within 0.025 s after 5 s of driving). A sample counts only while the own
+speed and acceleration are valid, the ego moves (above 1 m/s: at a standstill the road, not
+the actuator, holds it) and the command is within the vehicle's limits.
+
+The guard then uses (``lag_used_s``):
+
+* the nominal lag for the first second of valid samples;
+* the larger of the nominal and the identified lag (plus ``margin_s``) until ``min_s``
+  seconds of valid samples (the identification is not yet sure, and only a longer lag is
+  believed early);
+* the identified lag plus ``margin_s`` after that.
+
+V2V attacks cannot touch it: it reads only the ego's own command and accelerometer.
+:func:`lag_identify` is the compiled step; :class:`LagIdentifier` holds the settings.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from raccon.onboard._params import Params
+
+#: the candidate lags (s): the world's range (0, 0.75] and a step beyond
+LAG_GRID_S = np.round(np.arange(1, 17) * 0.05, 10)
+N_LAG = LAG_GRID_S.shape[0]
+#: below this speed a sample tells nothing about the actuator (m/s)
+LAG_MIN_SPEED_MPS = 1.0
+#: commands this close to the braking limit, or beyond this share of the drive limit, are
+#: not samples
+LAG_LIMIT_MARGIN_MPS2 = 0.2
+LAG_DRIVE_SHARE = 0.9
+#: valid samples (s) before the identified lag is believed at all
+LAG_FIRST_S = 1.0
+
+
+def lag_alphas(dt_s: float) -> np.ndarray:
+    """Per candidate lag, the first-order model's gain per control period."""
+    return 1.0 - np.exp(-dt_s / LAG_GRID_S)
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
+                 own_ok: bool, d: float, drive_max: float, lam: float, dt: float,
+                 nominal: float, min_s: float, margin: float) -> float:
+    """Advance the row's model bank (``s.lag_a``, ``s.lag_j``, ``s.lag_n_s``) by one step;
+    return the lag the guard uses now (also left in ``s.lag_used_s``; the estimate itself in
+    ``s.lag_est_s``)."""
+    u = min(max(u_prev, -d), drive_max)
+    # a command at a limit is not followed as the model says (the resistances are unknown)
+    sample = (own_ok and v_e > LAG_MIN_SPEED_MPS and -d + LAG_LIMIT_MARGIN_MPS2 < u_prev
+              < LAG_DRIVE_SHARE * drive_max)
+    n = alpha.shape[0]
+    if s.lag_started == 0.0:
+        if own_ok:
+            for k in range(n):
+                s.lag_a[k] = a_meas
+            s.lag_started = 1.0
+        s.lag_used_s = nominal
+        return nominal
+    best = 0
+    for k in range(n):
+        ak = s.lag_a[k] + alpha[k] * (u - s.lag_a[k])
+        if sample:
+            e = a_meas - ak
+            s.lag_j[k] = lam * s.lag_j[k] + e * e
+        elif own_ok and v_e <= LAG_MIN_SPEED_MPS:
+            ak = a_meas  # standing: the models restart from what is measured
+        s.lag_a[k] = ak
+        if s.lag_j[k] < s.lag_j[best]:
+            best = k
+    if sample:
+        s.lag_n_s += dt
+    grid = LAG_GRID_S
+    shift = 0.0
+    if 0 < best < n - 1:
+        den = s.lag_j[best - 1] - 2.0 * s.lag_j[best] + s.lag_j[best + 1]
+        if den > 0.0:
+            shift = min(0.5, max(-0.5, 0.5 * (s.lag_j[best - 1] - s.lag_j[best + 1]) / den))
+    est = grid[best] + shift * (grid[1] - grid[0])
+    s.lag_est_s = est
+    if s.lag_n_s < LAG_FIRST_S:
+        used = nominal
+    elif s.lag_n_s < min_s:
+        used = max(nominal, est + margin)
+    else:
+        used = est + margin
+    s.lag_used_s = used
+    return used
+
+
+class LagIdentifier(Params):
+    """Settings of the online lag identification (see the module).
+
+    ``window_s``: the forgetting time of the model errors; ``min_s``: valid samples (s)
+    before the identified lag alone is used; ``margin_s``: added to the estimate (its error
+    on benign drives is within 0.025 s); ``enabled``: off gives the bundle's nominal lag (the
+    earlier design).
+    """
+
+    def __init__(self, window_s: float = 30.0, min_s: float = 5.0, margin_s: float = 0.05,
+                 enabled: bool = True) -> None:
+        self.window_s = window_s
+        self.min_s = min_s
+        self.margin_s = margin_s
+        self.enabled = enabled

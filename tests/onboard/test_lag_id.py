@@ -1,0 +1,99 @@
+"""The online lag identification: the ego's own actuator lag, from its commands and its
+accelerometer, in closed loop (the world's ACM, not hand-written rows)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from raccon.onboard.lag_id import LAG_GRID_S, LagIdentifier
+from raccon.onboard.runtime import OnboardRuntime
+from raccon.onboard.strategy import RacconStrategy
+from raccon.world import layout as lay
+from raccon.world.config import SensorConfig, WorldConfig
+from raccon.world.environments import parse_env_list
+from raccon.world.simulation import Scenario, simulate
+
+
+class _Watch(RacconStrategy):
+    """RACCON that records, each step, the lag its guard uses."""
+
+    def __init__(self, *a, lag_id=None, stuck_accel: bool = False, **k) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(*a, make_runtime=lambda b, c: OnboardRuntime.from_bundle(
+            b, collector=c, lag_id=lag_id), **k)
+        self.stuck_accel = stuck_accel
+        self.used: list[np.ndarray] = []
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        if self.stuck_accel:  # an accelerometer that reads 0 whatever the car does
+            obs = obs.copy()
+            obs[:, lay.O_AE] = 0.0
+        cmd = super().act(obs)
+        self.used.append(self.runtime.lag_s_)
+        return cmd
+
+
+def _drive(bundle, lag_s: float, seconds: float = 30.0, **kw):  # type: ignore[no-untyped-def]
+    envs = parse_env_list("highway-day-clear,city-day-rainy")
+    strat = _Watch(bundle, **kw)
+    simulate([Scenario(e, None, 3) for e in envs], strat, WorldConfig().with_lag(lag_s),
+             seconds)
+    return strat, np.array(strat.used)
+
+
+@pytest.mark.parametrize("lag_s", [0.15, 0.45, 0.6])
+def test_the_lag_is_identified_in_closed_loop(bundle, lag_s) -> None:
+    """A benign drive at a lag the bundle was not made for (its nominal lag is 0.3 s): the
+    estimate is within 0.03 s after 10 s, and the guard uses it plus the 0.05 s margin."""
+    strat, used = _drive(bundle, lag_s)
+    est = strat.runtime.lag_estimate_s_
+    assert np.all(np.abs(est - lag_s) < 0.03), est
+    assert np.allclose(used[-1], est + 0.05)
+    assert np.all(np.abs(used[1000:] - lag_s - 0.05) < 0.03)  # from 10 s on
+
+
+def test_early_on_only_a_longer_lag_than_the_nominal_one_is_believed(bundle) -> None:
+    """The first second: the nominal lag; until 5 s of samples: the larger of the nominal and
+    the identified one (a short lag is not yet believed, a long one is)."""
+    nominal = bundle.world.vehicle.lag_s
+    _, short = _drive(bundle, 0.15, seconds=8.0)
+    _, long = _drive(bundle, 0.6, seconds=8.0)
+    assert np.all(short[:50] == nominal) and np.all(long[:50] == nominal)
+    assert np.all(short[200:400] == nominal)  # 2-4 s: 0.15 s is not believed yet
+    assert np.all(long[300:400] > 0.55)  # 3-4 s: 0.6 s is
+    assert np.all(short[-50:] < 0.25)  # after 5 s of samples the short lag is used
+
+
+def test_a_car_that_does_not_follow_its_commands_is_treated_as_the_slowest(bundle) -> None:
+    """An accelerometer stuck at 0 (plausible, so no sensor fault) while the commands vary:
+    no lag explains it, the bank settles at its slowest model and the guard assumes the
+    longest reaction: the safe error."""
+    _, used = _drive(bundle, 0.3, stuck_accel=True)
+    assert np.all(used[-100:] >= LAG_GRID_S[-2])
+
+
+def test_disabled_it_uses_the_bundles_nominal_lag(bundle) -> None:
+    _, used = _drive(bundle, 0.6, seconds=10.0, lag_id=LagIdentifier(enabled=False))
+    assert np.all(used == bundle.world.vehicle.lag_s)
+
+
+def test_attacks_on_messages_cannot_move_it(bundle) -> None:
+    """It reads only the ego's own command and accelerometer: a forged message changes the
+    commands (so the excitation), not what the lag is identified to be."""
+    from raccon.attacks.spec import AttackSpec
+
+    ramp = AttackSpec(name="ramp", operation="mutation", frequency="continuous", start_s=5,
+                      bias={"kind": "linear", "b": 0.3}, mechanism="mitm")
+    envs = parse_env_list("highway-day-clear,city-day-rainy")
+    strat = _Watch(bundle)
+    simulate([Scenario(e, ramp, 3) for e in envs], strat, WorldConfig().with_lag(0.45), 30.0)
+    assert np.all(np.abs(strat.runtime.lag_estimate_s_ - 0.45) < 0.03)
+
+
+def test_noisier_accelerometer_still_identifies(bundle) -> None:
+    """Four times the accelerometer noise (0.2 m/s^2): still within 0.05 s after 30 s."""
+    world = WorldConfig(sensors=SensorConfig(ego_accel_noise_mps2=0.2)).with_lag(0.5)
+    strat = _Watch(bundle)
+    envs = parse_env_list("highway-day-clear,city-day-rainy")
+    simulate([Scenario(e, None, 3) for e in envs], strat, world, 30.0)
+    assert np.all(np.abs(strat.runtime.lag_estimate_s_ - 0.5) < 0.05)
