@@ -90,3 +90,36 @@ def test_corrupt_manifest_is_reported(tmp_path) -> None:
     (tmp_path / "manifest.json").write_text(json.dumps({"schema_version": "other"}))
     with pytest.raises(ValueError, match="schema"):
         load_manifest(tmp_path)
+
+
+def test_a_world_mix_drives_each_environment_in_several_worlds(tmp_path) -> None:
+    """``worlds=3``: the given world, then two seeded draws (another lag, load, drag,
+    noise, offsets), a whole number of blocks each; after each change 3 s of guard; message
+    numbers stay unique; the manifest says which world drove when; reproducible."""
+    from raccon.data.dataset import SEGMENT_GUARD_S, world_mix
+    from raccon.world.config import WorldConfig
+
+    envs = parse_env_list("highway-day-clear")
+    m = build_dataset(tmp_path / "a", envs, minutes=3.0, seed=4, worlds=3)
+    assert [w["start_s"] for w in m["worlds"]] == [0.0, 60.0, 120.0]
+    assert m["worlds"][0]["world"] == WorldConfig().model_dump()
+    drawn = [WorldConfig.model_validate(w["world"]) for w in m["worlds"][1:]]
+    assert drawn == world_mix(2, 4, WorldConfig())
+    assert all(0.1 <= w.vehicle.lag_s <= 0.6 and w.vehicle.controller_mass == 1500
+               for w in drawn)
+    assert len({w.vehicle.lag_s for w in drawn}) == 2
+    t = pq.read_table(tmp_path / "a" / "data" / "highway-day-clear.parquet")
+    time_s = t["time_s"].to_numpy()
+    split = np.array(t["split"].to_pylist())
+    assert np.all(np.diff(time_s) > 0) and time_s[-1] > 179.0
+    for start in (60.0, 120.0):
+        after = (time_s >= start) & (time_s < start + SEGMENT_GUARD_S)
+        assert after.any() and np.all(split[after] == "guard")
+    seq = t["v2v_seq"].to_numpy()
+    for k in range(3):  # world k's messages are numbered k * 1e9 + its own number
+        mine = seq[(time_s >= 60 * k) & (time_s < 60 * (k + 1)) & (seq > 0)]
+        assert mine.size and np.all(mine // 10**9 == k)
+    again = build_dataset(tmp_path / "b", envs, minutes=3.0, seed=4, worlds=3)
+    assert again["content_sha256"] == m["content_sha256"]
+    with pytest.raises(ValueError, match="worlds: got 0; expected 1 to 64"):
+        build_dataset(tmp_path / "c", envs, minutes=3.0, worlds=0)

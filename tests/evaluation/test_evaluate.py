@@ -80,6 +80,32 @@ def test_raccon_survives_hidden_emergency_braking_that_crashes_naive_cacc(model:
     assert strat.flag_[3000:3400].any()  # the hidden braking is detected
 
 
+def test_at_a_lag_it_was_not_trained_for_the_identified_lag_keeps_the_ego_safe(model: Path
+                                                                             ) -> None:
+    """Issue 11's case: the bundle's world has a 0.3 s lag, the car a 0.6 s one, and the
+    leader's emergency stop (-7.5 m/s^2 on a dry road) is hidden. Naive CACC collides; so
+    does RACCON whose guard believes the nominal lag; RACCON identifying its own lag on
+    board keeps the longer headway that lag needs, and does not."""
+    from raccon.onboard.lag_id import LagIdentifier
+    from raccon.onboard.runtime import OnboardRuntime
+    from raccon.world.config import WorldConfig
+
+    env = ENVIRONMENTS["highway-day-clear"]
+    lead = _emergency_stop_lead(7.5)
+    hide = AttackSpec(name="hide", operation="mutation", frequency="continuous",
+                      bias={"kind": "floor", "b": 0.0}, start_s=20.0, mechanism="mitm")
+    world = WorldConfig().with_lag(0.6)
+    sc = [Scenario(env, hide, 0, lead)]
+    assert simulate(sc, make_strategy("naive_cacc"), world, 59.0).metrics[0, lay.K_COLLIDED]
+    nominal = RacconStrategy(model, make_runtime=lambda b, c: OnboardRuntime.from_bundle(
+        b, collector=c, lag_id=LagIdentifier(enabled=False)))
+    assert simulate(sc, nominal, world, 59.0).metrics[0, lay.K_COLLIDED] == 1
+    strat = RacconStrategy(model)
+    res = simulate(sc, strat, world, 59.0)
+    assert res.metrics[0, lay.K_COLLIDED] == 0
+    assert abs(res.strategy_results["runs"][0]["guard_lag_s"] - 0.65) < 0.03
+
+
 def test_simulate_with_raccon_strategy(model: Path, tmp_path: Path) -> None:
     out = tmp_path / "sim"
     assert main(["simulate", "--strategy", "raccon", "--model", str(model), "--minutes", "0.5",
@@ -87,3 +113,38 @@ def test_simulate_with_raccon_strategy(model: Path, tmp_path: Path) -> None:
     run = json.loads((out / "results.json").read_text())["runs"][0]
     assert run["strategy"] == "raccon" and "mitigation_pct" in run
     assert main(["simulate", "--strategy", "raccon", "--out", str(out)]) == 2  # no --model
+
+
+def test_evaluate_drives_a_campaign_s_worlds_and_real_leaders(model: Path,
+                                                              tmp_path: Path) -> None:
+    """A campaign with two world variants and two real leaders: every attack (and the benign
+    run) in each variant behind the synthetic leader, and behind each real leader in the
+    unchanged world, each drive compared with the same drive's benign CACC; goals per world,
+    and the largest benign false-positive cell named."""
+    camp = tmp_path / "gen.yaml"
+    camp.write_text(
+        "worlds:\n  - {name: slow, vehicle: {lag_s: 0.5}}\n"
+        "  - {name: heavy, vehicle: {mass_kg: 1800, controller_mass_kg: 1500}}\n"
+        "leads: ['carma:5', 'ngsim:1']\n"
+        "attacks:\n  - {name: jam, operation: delivery_prevention, frequency: cluster, "
+        "start_s: 5, period_s: 10, duration_s: 2, mechanism: jamming}\n")
+    out = tmp_path / "ev"
+    assert main(["evaluate", "--model", str(model), "--attacks", str(camp), "--env",
+                 "highway-day-clear", "--minutes", "0.5", "--no-traces", "--out",
+                 str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    cells = {(r["world"], r["lead"]) for r in res["runs"]}
+    assert cells == {("slow", "generator"), ("heavy", "generator"),
+                     ("nominal", "carma:5:leader"), ("nominal", "ngsim:1:4")}
+    assert len(res["runs"]) == 4 * 2 * 4  # cells x (benign + jam) x strategies
+    raccon = [r for r in res["runs"] if r["strategy"] == "raccon"]
+    assert {r["world"]: r["guard_lag_s"] for r in raccon if r["attack"] == "benign"
+            and r["lead"] == "generator"}["slow"] == pytest.approx(0.55, abs=0.03)
+    assert set(res["goals_by_world"]) == {"slow", "heavy", "real leaders"}
+    g = res["goals"]["raccon"]
+    assert g["benign_cells"] == 4 and g["benign_false_positive_max_cell"].count("/") == 2
+    assert g["benign_false_positive_max_pct"] >= g["benign_false_positive_pct"]
+    assert "## Goals per world" in (out / "report.md").read_text()
+    # raccon simulate drives one world: such a campaign is refused, saying what to use
+    assert main(["simulate", "--attacks", str(camp), "--minutes", "0.1", "--out",
+                 str(tmp_path / "sim")]) == 2

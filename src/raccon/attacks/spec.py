@@ -53,6 +53,7 @@ from raccon.validation_errors import (
     format_validation_error,
     range_text,
 )
+from raccon.world.config import WorldVariant
 
 Operation = Literal["mutation", "fabrication", "delivery_prevention"]
 Frequency = Literal["discrete", "cluster", "continuous"]
@@ -238,12 +239,31 @@ class AttackSpec(_Spec):
 
 
 class Campaign(_Spec):
-    """A named list of attacks."""
+    """A named list of attacks; for ``raccon evaluate``, also the worlds and the real leaders
+    the attacks (and a benign run) are driven in.
+
+    ``worlds``: named changes of the world (:class:`~raccon.world.config.WorldVariant`),
+    each driven behind the synthetic leader instead of the unchanged world; ``leads``: real
+    preceding vehicles, each driven in the unchanged world as well (``carma:RUN[:VEHICLE]``,
+    ``ngsim:LANE[:ROW]``, or ``real`` for every real leader and preceding vehicle of the
+    real data sets)."""
 
     error_header = "invalid campaign"
 
     attacks: list[AttackSpec] = Field(min_length=1)
     description: str | None = None
+    worlds: list[WorldVariant] | None = Field(None, min_length=1)
+    leads: list[str] | None = Field(None, min_length=1)
+
+    @field_validator("leads")
+    @classmethod
+    def _lead_forms(cls, value: list[str] | None) -> list[str] | None:
+        for item in value or []:
+            kind = item.partition(":")[0]
+            if item != "real" and kind not in ("carma", "ngsim"):
+                raise ValueError(f"lead {item!r}: expected 'real', carma:RUN[:VEHICLE] or "
+                                 "ngsim:LANE[:ROW]")
+        return value
 
     @model_validator(mode="after")
     def _unique(self) -> Campaign:
@@ -257,6 +277,13 @@ class Campaign(_Spec):
                 raise field_error(("attacks", i, "name"), a.name,
                                   "'benign' is reserved for the run without attack")
             seen[a.name] = i
+        names: dict[str, int] = {}
+        for i, w in enumerate(self.worlds or []):
+            if w.name in names:
+                raise field_error(("worlds", i, "name"), w.name,
+                                  f"world name {w.name!r} appears twice (also worlds"
+                                  f"[{names[w.name]}])")
+            names[w.name] = i
         return self
 
 

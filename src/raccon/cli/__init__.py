@@ -286,7 +286,7 @@ def evaluate(
         result = run_evaluation(bundle, suites, env_list, seeds=seeds,
                                 world=world, duration_s=duration,
                                 lead=lead, out_dir=out, progress=update,
-                                examples=not no_traces)
+                                examples=not no_traces, real_dir=real)
     from raccon.reports.evaluation import goals_markdown
 
     console.print(goals_markdown(result["goals"]), markup=False)
@@ -340,6 +340,10 @@ def data_build(
     env: EnvOpt = "all",
     seed: SeedOpt = 0,
     lag_s: Annotated[float | None, typer.Option("--lag-s", parser=opt.ANY_FLOAT)] = None,
+    worlds: Annotated[int, typer.Option(
+        "--worlds", parser=opt.WORLDS, help="drive each environment in this many worlds "
+        "(the given one, then random lags, loads, drag, noise and offsets), minutes/worlds "
+        "each; 1 to 64")] = 1,
 ) -> int:
     """Simulate benign CACC in each environment and write the Parquet data set."""
     from raccon.data.dataset import build_dataset
@@ -348,7 +352,8 @@ def data_build(
     env_list = parse_env_list(env)
     world = _world(lag_s, 2, None)
     with progress_bar("data build") as update:
-        manifest = build_dataset(out, env_list, minutes, seed, world, progress=update)
+        manifest = build_dataset(out, env_list, minutes, seed, world, progress=update,
+                                 worlds=worlds)
     rows = sum(f["rows"] for f in manifest["files"].values())
     console.print(f"{len(manifest['files'])} environments, {rows} rows -> {out} "
                   f"(content {manifest['content_sha256'][:12]})")

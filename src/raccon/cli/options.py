@@ -103,6 +103,7 @@ ANY_FLOAT = number()
 PLATOON = int_in(2, MAX_PLATOON, note="vehicles in the string, leader included")
 EGO_INDEX = int_in(1, MAX_PLATOON - 1, note="0 is the leader")
 REPLICATES = int_in(1, 1000)
+WORLDS = int_in(1, 64, note="worlds per environment")
 EPOCHS = int_in(1, 10_000)
 EXPIRY_DAYS = float_in(0.001, 3650, "days")
 

@@ -98,6 +98,65 @@ def assign_blocks(n_blocks: int, rng: np.random.Generator, test_frac: float = 0.
     return labels
 
 
+#: most worlds a data set mixes
+MAX_WORLDS = 64
+#: a later world's message numbers start this far on
+SEQ_STRIDE = 10**9
+#: after a change of world, this long is guard (the radar filter restarts and converges)
+SEGMENT_GUARD_S = 3.0
+
+
+def world_mix(n: int, seed: int, base: WorldConfig) -> list[WorldConfig]:
+    """``n`` worlds drawn around ``base`` (seeded): actuator lag uniform in 0.1-0.6 s; a mass
+    and a drag area +-20 % that the ACM's feed-forward does not know (it keeps ``base``'s);
+    every sensor noise times a factor log-uniform in 0.5-2; a radar range bias of +-0.5 m and
+    range-rate bias of +-0.1 m/s; a reported-acceleration bias of +-0.3 m/s^2 (a road grade
+    of 3 %, or a sender's accelerometer off by as much)."""
+    from raccon.world.config import WorldVariant
+
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 11]))
+    veh = base.vehicle
+    out = []
+    for k in range(n):
+        v = WorldVariant(
+            name=f"mix-{k}", noise_factor=float(np.exp(rng.uniform(np.log(0.5), np.log(2.0)))),
+            vehicle={"lag_s": float(rng.uniform(0.1, 0.6)),
+                     "mass_kg": float(veh.mass_kg * rng.uniform(0.8, 1.2)),
+                     "controller_mass_kg": veh.controller_mass,
+                     "cda_m2": float(veh.cda_m2 * rng.uniform(0.8, 1.2)),
+                     "controller_cda_m2": veh.controller_cda},
+            sensors={"gap_offset_m": float(rng.uniform(-0.5, 0.5)),
+                     "speed_offset_mps": float(rng.uniform(-0.1, 0.1)),
+                     "reported_accel_offset_mps2": float(rng.uniform(-0.3, 0.3))})
+        out.append(v.apply(base))
+    return out
+
+
+def _drive_worlds(envs: Sequence[Environment], mix: Sequence[WorldConfig], seed: int,
+                  seg_s: float, progress: Callable[[int, int], None]) -> list[np.ndarray]:
+    """Each environment's trace: one segment of ``seg_s`` per world, times running on."""
+    parts: list[list[np.ndarray]] = [[] for _ in envs]
+    for k, w in enumerate(mix):
+        # world 0 keeps the data set's seed (one world: the data set of before); the others
+        # draw their own leaders (a seed of their own, never a small integer)
+        s = seed
+        if k > 0:
+            s = int(np.random.SeedSequence([seed, k, 7]).generate_state(1, np.uint64)[0] >> 2)
+
+        def _p(done: int, n: int, _k: int = k) -> None:
+            progress(_k * n + done, n * len(mix))
+
+        res = simulate([Scenario(e, None, s) for e in envs], make_strategy("naive_cacc"),
+                       w, seg_s, record_traces=True, trace_dt_s=w.dt_s, progress=_p)
+        for b in range(len(envs)):
+            tr = res.trace(b).copy()
+            tr[:, lay.T_T] += k * seg_s
+            seq = tr[:, lay.T_HELD_SEQ]  # message numbers stay unique in the file
+            tr[:, lay.T_HELD_SEQ] = np.where(seq > 0, seq + k * SEQ_STRIDE, seq)
+            parts[b].append(tr)
+    return [np.concatenate(p) for p in parts]
+
+
 def _file_sha256(path: Path) -> str:
     h = hashlib.sha256()
     with path.open("rb") as f:
@@ -116,13 +175,29 @@ def build_dataset(
     guard_s: float = 2.0,
     progress: Callable[[float], None] | None = None,
     envs_per_batch: int = 6,
+    worlds: int = 1,
 ) -> dict[str, Any]:
-    """Simulate benign CACC in ``envs`` and write the data set; returns the manifest."""
+    """Simulate benign CACC in ``envs`` and write the data set; returns the manifest.
+
+    ``worlds`` > 1 drives each environment in that many worlds, ``minutes / worlds`` each:
+    ``world`` itself, then draws from :func:`world_mix` (other lags, unknown loads and
+    drag, sensor noise and offsets), so that a detector trained on the data meets more than
+    one vehicle. The segments follow each other in one file per environment (time goes on);
+    the first :data:`SEGMENT_GUARD_S` seconds after a change of world are ``guard`` (the
+    radar filter restarts on the jump), and the manifest lists the worlds and their times.
+    """
     world = world or WorldConfig()
     if minutes <= 0:
         raise ValueError("minutes must be positive")
     if block_s <= guard_s or block_s <= 0:
         raise ValueError("block_s must be positive and longer than guard_s")
+    if not 1 <= worlds <= MAX_WORLDS:
+        raise ValueError(f"worlds: got {worlds!r}; expected 1 to {MAX_WORLDS}")
+    mix = [world] + world_mix(worlds - 1, seed, world)
+    # each segment a whole number of blocks, so a block never spans two worlds
+    seg_s = max(block_s, np.floor(minutes * 60.0 / worlds / block_s) * block_s)
+    if worlds == 1:
+        seg_s = minutes * 60.0
     duration_s = minutes * 60.0
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "data").mkdir(exist_ok=True)
@@ -136,11 +211,9 @@ def build_dataset(
             if progress is not None:
                 progress((_s + _c * done / max(n, 1)) / len(envs))
 
-        res = simulate([Scenario(e, None, seed) for e in chunk], make_strategy("naive_cacc"),
-                       world, duration_s, record_traces=True, trace_dt_s=world.dt_s,
-                       progress=_p)
+        traces = _drive_worlds(chunk, mix, seed, seg_s, _p)
         for b, env in enumerate(chunk):
-            tr = res.trace(b)
+            tr = traces[b]
             t = tr[:, lay.T_T].astype(np.float64)
             block = np.floor(t / block_s + 1e-9).astype(np.int32)
             n_blocks = int(block.max()) + 1
@@ -150,6 +223,8 @@ def build_dataset(
             in_block = t - block * block_s
             changed = np.array([i > 0 and labels[i] != labels[i - 1] for i in range(n_blocks)])
             split[(in_block < guard_s) & changed[block]] = "guard"
+            if len(mix) > 1:  # a new world: the filter restarts on the jump
+                split[(np.mod(t + 1e-9, seg_s) < SEGMENT_GUARD_S) & (t >= seg_s - 1e-9)] = "guard"
             cols: dict[str, Any] = {
                 "env": pa.array([env.name] * len(t), pa.string()),
                 "env_index": pa.array(np.full(len(t), env.index, np.int16)),
@@ -180,6 +255,8 @@ def build_dataset(
         "split_fractions": {"test": 0.2, "val": 0.1, "train": 0.7},
         "strategy": "naive_cacc",
         "world": world.model_dump(),
+        "worlds": [{"start_s": k * seg_s, "duration_s": seg_s, "world": w.model_dump()}
+                   for k, w in enumerate(mix)] if len(mix) > 1 else None,
         "environments": [e.describe() for e in envs],
         "files": files,
         "blocks": blocks,

@@ -27,7 +27,7 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
-from raccon.attacks.spec import AttackSpec, Campaign
+from raccon.attacks.spec import AttackSpec, Campaign, CampaignError
 from raccon.metrics.summary import severity, summarize
 from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
@@ -229,6 +229,10 @@ def run_campaign(
     too), and every run has ``lead_exceeds_d_max``. Both are empty/False without ``lead``.
     """
     world = world or WorldConfig()
+    if campaign is not None and (campaign.worlds or campaign.leads):
+        raise CampaignError("this campaign lists 'worlds' or 'leads', which raccon evaluate "
+                            "drives (raccon simulate drives one world and one leader: use "
+                            "--lag-s and --lead-trace, or drop those keys)")
     physics = check_lead_physics(lead, envs, duration_s, stacklevel=2)
     flagged = {r["env"] for r in physics}
     scenarios = build_scenarios(campaign, envs, seeds, lead)

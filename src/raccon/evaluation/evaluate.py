@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -81,6 +82,62 @@ def _run_batch(scenarios: Sequence[Scenario], strategy: Strategy, world: WorldCo
     return runs
 
 
+#: a real trace's drive stops this long before the trace ends (s), as ``--lead-trace``'s
+LEAD_MARGIN_S = 1.0
+#: the shortest drive worth scoring behind a real leader (s)
+MIN_REAL_DRIVE_S = 10.0
+NOMINAL_WORLD = "nominal"
+REAL_GROUP = "real leaders"
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One suite in one world behind one leader: a batch of scenarios of one length."""
+
+    suite: str
+    world_name: str
+    world: WorldConfig
+    duration_s: float
+    scenarios: list[Scenario]
+    group: str  # the report's row: the world's name, or "real leaders"
+
+
+def real_leads(specs: Sequence[str], real_dir: Path | None,
+               dt_s: float) -> list[LeaderTrajectory]:
+    """The trajectories a campaign's ``leads`` name (``real``: every real leader and
+    preceding vehicle of the real data sets)."""
+    from raccon.world.traces import list_real_leaders, parse_lead_trace
+
+    out: list[LeaderTrajectory] = []
+    for spec in specs:
+        if spec == "real":
+            out.extend(t for _, t in list_real_leaders(real_dir, dt_s=dt_s,
+                                                         include_preceding=True))
+        else:
+            out.append(parse_lead_trace(spec, real_dir, dt_s=dt_s))
+    return out
+
+
+def suite_cells(name: str, camp: Campaign, envs: Sequence[Environment], seeds: Sequence[int],
+                world: WorldConfig, duration_s: float, lead: LeaderTrajectory | None,
+                real_dir: Path | None = None) -> list[Cell]:
+    """A suite's cells: the given world (or each of the campaign's world variants instead)
+    behind ``lead``, then each of the campaign's real leaders in the given world, driven
+    for ``duration_s`` or until the trace ends (traces too short to score are skipped)."""
+    cells = []
+    variants = [(NOMINAL_WORLD, world)] if not camp.worlds else [
+        (v.name, v.apply(world)) for v in camp.worlds]
+    for wname, w in variants:
+        cells.append(Cell(name, wname, w, duration_s, build_scenarios(camp, envs, seeds, lead),
+                          wname))
+    for tr in real_leads(camp.leads or [], real_dir, world.dt_s):
+        length = min(duration_s, tr.duration_s - LEAD_MARGIN_S)
+        if length >= MIN_REAL_DRIVE_S:
+            cells.append(Cell(name, NOMINAL_WORLD, world, length,
+                              build_scenarios(camp, envs, seeds, tr), REAL_GROUP))
+    return cells
+
+
 def evaluate(
     model: Path | str | ModelBundle,
     suites: Sequence[tuple[str, Campaign]],
@@ -94,11 +151,14 @@ def evaluate(
     batch_size: int = 96,
     progress: Callable[[float], None] | None = None,
     examples: bool = True,
+    real_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Run the suites against every strategy; return (and write) results, tables, goals.
 
     The default seed (1) differs from ``raccon data build``'s (0), so the benign drives the
-    detector is scored on are not the drives it was trained and calibrated on.
+    detector is scored on are not the drives it was trained and calibrated on. A suite that
+    lists ``worlds`` or ``leads`` (the built-in ``generalization``) is also driven in those
+    (:func:`suite_cells`); every run names its ``world``.
     """
     world = world or WorldConfig()
     bundle = model if isinstance(model, ModelBundle) else load_bundle(model)
@@ -106,19 +166,25 @@ def evaluate(
     physics = check_lead_physics(lead, envs, duration_s, stacklevel=2)
     flagged = {r["env"] for r in physics}
     work = [(name, camp, build_scenarios(camp, envs, seeds, lead)) for name, camp in suites]
-    total = sum(len(sc) for _, _, sc in work) * len(factories)
-    done = 0
+    cells = [c for name, camp in suites
+             for c in suite_cells(name, camp, envs, seeds, world, duration_s, lead, real_dir)]
+    total = sum(len(c.scenarios) * c.duration_s for c in cells) * len(factories)
+    done = 0.0
     runs: list[dict[str, Any]] = []
-    for suite, _camp, scenarios in work:
+    for cell in cells:
         for make in factories:
-            for start in range(0, len(scenarios), batch_size):
-                chunk = scenarios[start:start + batch_size]
-                batch_runs = _run_batch(chunk, make(), world, duration_s)
+            for start in range(0, len(cell.scenarios), batch_size):
+                chunk = cell.scenarios[start:start + batch_size]
+                batch_runs = _run_batch(chunk, make(), cell.world, cell.duration_s)
                 for r in batch_runs:
-                    r["suite"] = suite
-                    r["lead_exceeds_d_max"] = r["env"] in flagged
+                    r["suite"] = cell.suite
+                    r["world"] = cell.world_name
+                    r["group"] = cell.group
+                    r["duration_s"] = cell.duration_s
+                    r["lead_exceeds_d_max"] = r["env"] in flagged and r["lead"] == (
+                        lead.source if lead is not None else "generator")
                 runs.extend(batch_runs)
-                done += len(chunk)
+                done += len(chunk) * cell.duration_s
                 if progress is not None:
                     progress(done / total)
     _mark_impactful(runs)
@@ -130,6 +196,8 @@ def evaluate(
         "model": str(bundle.path),
         "duration_s": duration_s,
         "world": world.model_dump(),
+        "worlds": {f"{name}/{v.name}": v.model_dump() for name, camp in suites
+                   for v in camp.worlds or []},
         "suites": [name for name, _ in suites],
         "seeds": list(seeds),
         "data_seed": bundle.meta.data.seed if bundle.meta.data is not None else None,
@@ -137,6 +205,10 @@ def evaluate(
         "runs": runs,
         "goals": goals(runs),
     }
+    groups = list(dict.fromkeys(r["group"] for r in runs))
+    if len(groups) > 1:  # the worlds and leaders apart: the goals hold in each, not on average
+        result["goals_by_world"] = {g: goals([r for r in runs if r["group"] == g])
+                                    for g in groups}
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "results.json").write_text(json.dumps(_jsonable(result), indent=1))
@@ -172,7 +244,12 @@ def _example_figures(work: Sequence[tuple[str, Campaign, list[Scenario]]],
 
 
 def _key(r: dict[str, Any]) -> tuple[Any, ...]:
-    return (r["suite"], r["env"], r["seed"], r["lead"])
+    return (r["suite"], r.get("world", NOMINAL_WORLD), r["env"], r["seed"], r["lead"])
+
+
+def _drive(r: dict[str, Any]) -> tuple[Any, ...]:
+    """The drive a run shares with the other strategies' runs and the benign run."""
+    return (r.get("world", NOMINAL_WORLD), r["env"], r["seed"], r["lead"])
 
 
 def _mark_impactful(runs: list[dict[str, Any]]) -> None:
@@ -189,23 +266,22 @@ def _mark_impactful(runs: list[dict[str, Any]]) -> None:
 
 def goals(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """The issue's goals, measured: safety and efficiency of RACCON, detection quality."""
-    benign_cacc = {(r["env"], r["seed"], r["lead"]): r for r in runs
+    benign_cacc = {_drive(r): r for r in runs
                    if r["strategy"] == "naive_cacc" and r["attack"] == "benign"}
     out: dict[str, Any] = {}
     for strat in sorted({r["strategy"] for r in runs if r["strategy"] != "naive_cacc"}):
         mine = [r for r in runs if r["strategy"] == strat]
         collisions = [f"{r['suite']}/{r['attack']}/{r['env']}" for r in mine if r["collision"]]
-        own_benign = {(r["env"], r["seed"], r["lead"]): r for r in mine
-                      if r["attack"] == "benign"}
+        own_benign = {_drive(r): r for r in mine if r["attack"] == "benign"}
         above_own = []  # against the strategy's own benign run: the headway it keeps
         for r in mine:
-            own = own_benign.get((r["env"], r["seed"], r["lead"]))
+            own = own_benign.get(_drive(r))
             if (r["attack"] != "benign" and own is not None and r["thw"]["above_pct"]
                     is not None and own["thw"]["above_pct"] is not None):
                 above_own.append(r["thw"]["above_pct"] - own["thw"]["above_pct"])
         below_worse, above_off = [], []
         for r in mine:
-            ref = benign_cacc.get((r["env"], r["seed"], r["lead"]))
+            ref = benign_cacc.get(_drive(r))
             if ref is None or r["thw"]["below_pct"] is None or ref["thw"]["below_pct"] is None:
                 continue
             if r["thw"]["below_pct"] > ref["thw"]["below_pct"] + 1e-9:
@@ -216,6 +292,15 @@ def goals(runs: list[dict[str, Any]]) -> dict[str, Any]:
         det_impact = [r["detection"] for r in mine if r.get("impactful") and "detection" in r
                       and r.get("operation") != "delivery_prevention"]
         pooled_b = pooled_detection(det_benign) if det_benign else None
+        # every environment, world variant and leader on its own (the goal is not an average)
+        cells: dict[str, list[dict[str, Any]]] = {}
+        for r in mine:
+            if r["attack"] == "benign" and "detection" in r:
+                w, env, _seed, lead = _drive(r)
+                cells.setdefault(f"{w}/{env}/{lead}", []).append(r["detection"])
+        cell_fp = {k: pooled_detection(v)["false_positive_pct"] for k, v in cells.items()}
+        cell_fp = {k: v for k, v in cell_fp.items() if v is not None}
+        worst_cell = max(cell_fp, key=lambda k: cell_fp[k]) if cell_fp else None
         pooled_i = pooled_detection(det_impact) if det_impact else None
         lat = [d["latency_s"] for d in det_impact if d.get("latency_s") is not None]
         # every detected attack window's delay, pooled over the runs
@@ -230,6 +315,10 @@ def goals(runs: list[dict[str, Any]]) -> dict[str, Any]:
             "runs_above_075_off_by_more_than_2pts": sum(x > 2.0 for x in above_off),
             "attacked_runs_above_075_own_benign_plus_2pts": sum(x > 2.0 for x in above_own),
             "benign_false_positive_pct": pooled_b["false_positive_pct"] if pooled_b else None,
+            "benign_false_positive_max_pct": cell_fp[worst_cell] if worst_cell else None,
+            "benign_false_positive_max_cell": worst_cell,
+            "benign_cells_above_1pct": sum(v > 1.0 for v in cell_fp.values()),
+            "benign_cells": len(cell_fp),
             "impactful_recall": pooled_i["recall"] if pooled_i else None,
             "impactful_precision": pooled_i["precision"] if pooled_i else None,
             "impactful_runs": len(det_impact),

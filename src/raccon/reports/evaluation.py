@@ -45,6 +45,10 @@ def goals_markdown(goals: dict[str, Any]) -> str:
          "lag or the road makes 0.55 s too short to stop, the headway it keeps)",
          "attacked_runs_above_075_own_benign_plus_2pts"),
         ("benign false positives, % of messages (goal <= 1)", "benign_false_positive_pct"),
+        ("largest benign false positives in one world, environment and leader, %",
+         "benign_false_positive_max_pct"),
+        ("... where (world/environment/leader)", "benign_false_positive_max_cell"),
+        ("benign worlds x environments x leaders above 1 %", "benign_cells_above_1pct"),
         ("recall over tampered messages of impactful attacks (goal >= 0.95)",
          "impactful_recall"),
         ("precision on impactful attacks", "impactful_precision"),
@@ -61,6 +65,43 @@ def goals_markdown(goals: dict[str, Any]) -> str:
     for label, key in rows:
         lines.append(f"| {label} | " + " | ".join(_fmt(goals[s].get(key), 3)
                                                    for s in strategies) + " |")
+    return "\n".join(lines)
+
+
+WORLDS_NOTE = (
+    "Each world variant drives behind the synthetic leader; the real leaders (CARMA, NGSIM "
+    "I-80) drive in the unchanged world. `nominal` is the world of the command (`--lag-s`). "
+    "The goals must hold in every row, not on average. Where a lag makes 0.55 s too short "
+    "to stop, RACCON keeps the headway its identified lag needs: the column against its own "
+    "benign run shows what an attack adds to that.")
+
+_WORLD_COLUMNS = (
+    ("collisions", "collisions"),
+    ("runs below 0.55 s worse than benign CACC", "runs_below_055_worse_than_benign_cacc"),
+    ("runs > 2 pts above benign CACC above 0.75 s", "runs_above_075_off_by_more_than_2pts"),
+    ("attacked runs > 2 pts above own benign", "attacked_runs_above_075_own_benign_plus_2pts"),
+    ("benign FP %", "benign_false_positive_pct"),
+    ("largest benign FP %", "benign_false_positive_max_pct"),
+    ("recall", "impactful_recall"),
+    ("median / p95 latency s", None),
+    ("runs", "runs"),
+)
+
+
+def worlds_markdown(by_world: dict[str, dict[str, Any]]) -> str:
+    """One row per world (and one for the real leaders) and strategy."""
+    head = "| world | strategy | " + " | ".join(c for c, _ in _WORLD_COLUMNS) + " |"
+    lines = [head, "|---|---|" + "---|" * len(_WORLD_COLUMNS)]
+    for world, goals in by_world.items():
+        for strat, g in goals.items():
+            cells = []
+            for _, key in _WORLD_COLUMNS:
+                if key is None:
+                    cells.append(f"{_fmt(g.get('median_latency_s'))} / "
+                                 f"{_fmt(g.get('p95_latency_s'))}")
+                else:
+                    cells.append(_fmt(g.get(key), 3 if key.endswith("pct") else 2))
+            lines.append(f"| {world} | {strat} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -87,6 +128,9 @@ def write_evaluation_report(result: dict[str, Any], out_dir: Path, paper_json: P
         goals_markdown(result["goals"]),
         "",
     ]
+    by_world = result.get("goals_by_world")
+    if by_world:
+        parts += ["## Goals per world", "", WORLDS_NOTE, "", worlds_markdown(by_world), ""]
     for suite, table_id in SUITE_TABLES.items():
         suite_runs = [r for r in runs if r.get("suite") == suite]
         if not suite_runs:

@@ -4,7 +4,11 @@ Defaults and where they come from:
 
 * Vehicle: a 1500 kg mid-size passenger car, C_d A = 0.66 m^2, rolling resistance 0.01, 100 kW
   (Rajamani, *Vehicle Dynamics and Control*, 2nd ed., ch. 4-5; Gillespie, *Fundamentals of
-  Vehicle Dynamics*). The powertrain and brake respond as first-order lags. Identified time
+  Vehicle Dynamics*). The ACM's feed-forward inverts the longitudinal model with the mass and
+  drag area its controller assumes (``controller_mass_kg``, ``controller_cda_m2``; by default
+  the true ones): a load or a roof box the controller does not know makes the car follow its
+  commands with a gain and an offset (the generalization suite's mass and drag variants).
+  The powertrain and brake respond as first-order lags. Identified time
   constants range from 0.1 s (Ploeg et al. 2011, a Toyota Prius with a low-level controller)
   through 0.2-0.4 s (Xiao and Gao 2011; Rajamani ch. 5) to 0.5 s (Plexe's default engine lag,
   Segata et al. 2014; VENTOS's CACC controller delay). The default ``lag_s = 0.3`` sits in the
@@ -32,7 +36,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import ConfigDict, Field, ValidationInfo, field_validator
+from pydantic import ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from raccon.validation_errors import NamedErrorsModel, Range
 from raccon.world.control import K_G_PER_S2, K_V_PER_S, T_GAP_CACC_S
@@ -77,6 +81,20 @@ class VehicleConfig(_Spec):
     brake_lag_s: Annotated[float, _r(0, MAX_LAG_S, "s", lo_open=True, note=_LAG_NOTE)] | None = (
         Field(None, description=f"brake time constant, within (0, {MAX_LAG_S}] s; default "
               "lag_s"))
+    controller_mass_kg: Annotated[float, _r(100, 100_000, "kg")] | None = Field(
+        None, description="the mass the ACM's feed-forward assumes, within [100, 100000] kg; "
+        "default mass_kg (an unmodelled load makes them differ)")
+    controller_cda_m2: Annotated[float, _r(0, 20, "m^2", lo_open=True)] | None = Field(
+        None, description="the drag area the ACM's feed-forward assumes, within (0, 20] m^2; "
+        "default cda_m2 (a roof box makes them differ)")
+
+    @property
+    def controller_mass(self) -> float:
+        return self.mass_kg if self.controller_mass_kg is None else self.controller_mass_kg
+
+    @property
+    def controller_cda(self) -> float:
+        return self.cda_m2 if self.controller_cda_m2 is None else self.controller_cda_m2
 
 
 class SensorConfig(_Spec):
@@ -160,3 +178,57 @@ class WorldConfig(_Spec):
     def with_lag(self, lag_s: float) -> WorldConfig:
         return self.model_copy(update={"vehicle": VehicleConfig(
             **{**self.vehicle.model_dump(), "lag_s": lag_s})})
+
+
+#: the sensor noises a variant's ``noise_factor`` multiplies
+NOISE_FIELDS = ("gap_noise_m", "speed_noise_mps", "ego_speed_noise_mps",
+                "ego_accel_noise_mps2", "reported_accel_noise_mps2")
+
+
+class WorldVariant(_Spec):
+    """A named change of the world a campaign's runs also drive in (the generalization
+    suite): field overrides of ``vehicle``, ``sensors`` and ``v2v``, and ``noise_factor``,
+    which multiplies every sensor noise (radar range and range rate, own speed and
+    acceleration, the reported acceleration) after the overrides. Applied to the world the
+    command runs in (``--lag-s`` and the rest), and validated like it: an override out of
+    range is refused with the field and the value."""
+
+    error_header = "invalid world variant"
+
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9._+-]+$",
+                      description="the variant's name (letters, digits, . _ + -)")
+    noise_factor: Annotated[float, _r(0, 100)] = Field(
+        1.0, description="factor on every sensor noise, within [0, 100]")
+    vehicle: dict[str, float | None] = Field(default_factory=dict)
+    sensors: dict[str, float | str] = Field(default_factory=dict)
+    v2v: dict[str, float] = Field(default_factory=dict)
+
+    @field_validator("vehicle", "sensors", "v2v")
+    @classmethod
+    def _known(cls, value: dict[str, object], info: ValidationInfo) -> dict[str, object]:
+        models: dict[str, type[_Spec]] = {"vehicle": VehicleConfig, "sensors": SensorConfig,
+                                          "v2v": V2VConfig}
+        known = sorted(models[str(info.field_name)].model_fields)
+        unknown = sorted(set(value) - set(known))
+        if unknown:
+            raise ValueError(f"unknown field(s) {unknown}; known: {known}")
+        return value
+
+    def apply(self, base: WorldConfig) -> WorldConfig:
+        """``base`` with this variant's changes (raises the world's own named errors)."""
+        sensors = {**base.sensors.model_dump(), **self.sensors}
+        for f in NOISE_FIELDS:
+            sensors[f] = float(sensors[f]) * self.noise_factor
+        return WorldConfig(**{**base.model_dump(),
+                              "vehicle": {**base.vehicle.model_dump(), **self.vehicle},
+                              "sensors": sensors,
+                              "v2v": {**base.v2v.model_dump(), **self.v2v}})
+
+    @model_validator(mode="after")
+    def _applies(self) -> WorldVariant:
+        try:  # checked against the default world now, against the real base when applied
+            self.apply(WorldConfig())
+        except ValueError as err:
+            detail = "; ".join(x.strip() for x in str(err).splitlines()[1:]) or str(err)
+            raise ValueError(f"does not apply: {detail}") from None
+        return self

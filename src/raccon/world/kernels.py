@@ -141,6 +141,8 @@ from raccon.world.layout import (
     P_EGO_A_NOISE,
     P_EGO_V_NOISE,
     P_ENV,
+    P_FF_CDA,
+    P_FF_MASS,
     P_GAP_NOISE,
     P_GAP_OFFSET,
     P_INV_MASS,
@@ -678,18 +680,23 @@ def thw_band(thw: float) -> int:
 @nb.njit(cache=True, error_model="numpy", fastmath=_FM)
 def acm_accel(v: float, a_des: float, fd: float, fb: float, mass: float, inv_mass: float,
               cda: float, crr: float, power: float, drive_acc: float, d_max: float,
-              alpha_drive: float, alpha_brake: float) -> tuple[float, float, float]:
+              alpha_drive: float, alpha_brake: float, mass_ff: float, cda_ff: float
+              ) -> tuple[float, float, float]:
     """ACM: desired acceleration -> throttle/brake -> lagged forces -> actual acceleration.
 
     The feed-forward inverts the longitudinal model (aerodynamic drag, rolling resistance,
-    power- and traction-limited drive force, friction-limited brake force); the drive and
-    brake forces then follow their commands through first-order lags (``alpha = 1 -
-    exp(-dt / tau)``). Returns the acceleration and the new drive and brake forces (N).
+    power- and traction-limited drive force, friction-limited brake force) with the mass and
+    drag area the controller assumes (``mass_ff``, ``cda_ff``: the true ones unless a load or
+    a roof box makes them differ); the drive and brake forces then follow their commands
+    through first-order lags (``alpha = 1 - exp(-dt / tau)``) and move the true vehicle.
+    Returns the acceleration and the new drive and brake forces (N).
     """
     f_res = 0.5 * AIR_DENSITY * cda * v * v
+    f_res_ff = 0.5 * AIR_DENSITY * cda_ff * v * v
     if v > 0.01:
         f_res += crr * mass * GRAVITY
-    f_req = mass * a_des + f_res
+        f_res_ff += crr * mass_ff * GRAVITY
+    f_req = mass_ff * a_des + f_res_ff
     f_dmax = min(mass * drive_acc, power / max(v, 1.0))
     f_bmax = mass * d_max
     throttle = min(1.0, max(0.0, f_req / f_dmax))
@@ -750,6 +757,8 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
         mass = P[b, P_MASS]
         inv_mass = P[b, P_INV_MASS]
         cda = P[b, P_CDA]
+        mass_ff = P[b, P_FF_MASS]
+        cda_ff = P[b, P_FF_CDA]
         crr = P[b, P_CRR]
         power = P[b, P_POWER]
         drive_acc = P[b, P_DRIVE_ACC]
@@ -900,7 +909,7 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
                 V[b, j, V_A_PREV] = V[b, j, V_A]
                 a_j, fd, fb = acm_accel(V[b, j, V_V], a_des, V[b, j, V_FD], V[b, j, V_FB], mass,
                                         inv_mass, cda, crr, power, drive_acc, d, alpha_d,
-                                        alpha_b)
+                                        alpha_b, mass_ff, cda_ff)
                 V[b, j, V_A] = a_j
                 V[b, j, V_FD] = fd
                 V[b, j, V_FB] = fb

@@ -42,7 +42,9 @@ P_WIND = 30
 P_T_END = 31
 P_INV_MASS = 32
 P_ENV = 33  # environment index
-N_P = 34
+P_FF_MASS = 34  # the mass the ACM's feed-forward assumes
+P_FF_CDA = 35  # the drag area it assumes
+N_P = 36
 
 # ---- attack A[b, :]
 A_ACTION = 0  # ACT_*

@@ -178,6 +178,8 @@ def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: f
         p[lay.P_INV_MASS] = 1.0 / veh.mass_kg
         p[lay.P_ENV] = env.index
         p[lay.P_CDA] = veh.cda_m2
+        p[lay.P_FF_MASS] = veh.controller_mass
+        p[lay.P_FF_CDA] = veh.controller_cda
         p[lay.P_CRR] = veh.rolling_resistance
         p[lay.P_POWER] = veh.power_w
         p[lay.P_DRIVE_ACC] = veh.max_drive_accel_mps2
