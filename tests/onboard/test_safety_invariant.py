@@ -1,0 +1,90 @@
+"""The stopping guard's invariant in closed loop (docs/safety.md), tested with hypothesis:
+whatever the messages say, with the world's sensor noise, an actuator lag the bundle was not
+made for, and a leader that brakes as hard as the road allows, the ego does not collide."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from raccon.attacks.spec import AttackSpec
+from raccon.onboard.strategy import RacconStrategy
+from raccon.world import layout as lay
+from raccon.world.config import WorldConfig
+from raccon.world.control import G_MIN_M, T_GAP_CACC_S
+from raccon.world.environments import ENVIRONMENTS
+from raccon.world.leader import LeaderTrajectory
+from raccon.world.simulation import Scenario, simulate
+
+ENVS = ["highway-day-clear", "suburban-day-rainy", "city-day-snowy", "highway-night-windy"]
+
+
+def _stop_lead(v0: float, t_brake: float, decel: float, cruise_accel: float
+               ) -> LeaderTrajectory:
+    """Cruise at ``v0`` (with a gentle ``cruise_accel`` from 2 s), then brake at ``decel``
+    to a standstill from ``t_brake``, and stand."""
+    dt = 0.01
+    t = np.arange(4500) * dt
+    a = np.where((t >= 2.0) & (t < t_brake), cruise_accel, 0.0)
+    a = np.where(t >= t_brake, -decel, a)
+    v = np.empty_like(t)
+    speed = v0
+    for i in range(t.shape[0]):
+        speed = max(0.0, speed + a[i] * dt)
+        v[i] = speed
+    a = np.r_[np.diff(v) / dt, 0.0]
+    return LeaderTrajectory(dt, v, a, 200.0 + np.cumsum(v) * dt, "test:stop")
+
+
+_FIELD = st.sampled_from(["acceleration", "speed"])
+_BIAS = st.one_of(
+    st.builds(lambda b: {"kind": "constant", "b": b}, st.floats(-10, 10)),
+    st.builds(lambda b: {"kind": "linear", "b": b}, st.floats(-2, 2)),
+    st.builds(lambda b: {"kind": "floor", "b": b}, st.floats(-1, 3)),
+    st.builds(lambda b, f: {"kind": "sinusoidal", "b": b, "f": f}, st.floats(0, 8),
+              st.floats(0.1, 10)),
+    st.builds(lambda lo, w: {"kind": "random", "low": lo, "high": lo + w}, st.floats(-8, 4),
+              st.floats(0.1, 8)),
+)
+
+
+@st.composite
+def _attack(draw) -> AttackSpec | None:  # type: ignore[no-untyped-def]
+    kind = draw(st.sampled_from(["none", "mutation", "replay", "jamming"]))
+    start = draw(st.floats(0.5, 20.0))
+    if kind == "none":
+        return None
+    if kind == "replay":
+        return AttackSpec(name="a", operation="fabrication", frequency="continuous",
+                          start_s=start, mechanism={"kind": "replay",
+                                                    "delay_s": draw(st.floats(0.5, 10))})
+    if kind == "jamming":
+        return AttackSpec(name="a", operation="delivery_prevention", frequency="continuous",
+                          start_s=start, mechanism="jamming")
+    freq = draw(st.sampled_from(["continuous", "discrete"]))
+    extra = {"period_s": draw(st.floats(0.1, 3.0))} if freq == "discrete" else {}
+    return AttackSpec(name="a", operation="mutation", frequency=freq, start_s=start,
+                      bias=draw(_BIAS), field=draw(_FIELD),
+                      mechanism=draw(st.sampled_from(["mitm", "falsification"])), **extra)
+
+
+@settings(max_examples=30, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(env=st.sampled_from(ENVS), lag=st.sampled_from([0.1, 0.2, 0.3, 0.45, 0.6]),
+       v0=st.floats(8.0, 32.0), t_brake=st.floats(8.0, 35.0), share=st.floats(0.5, 1.0),
+       cruise=st.floats(-0.3, 0.5), attack=_attack(), seed=st.integers(0, 2**31 - 1))
+def test_no_message_stream_makes_the_ego_collide(bundle, env, lag, v0, t_brake, share, cruise,
+                                                 attack, seed) -> None:
+    """Any attack (a bias of any kind on acceleration or speed, replay, jamming), any start,
+    a leader stopping at up to the road's limit at any moment, lags 0.1-0.6 s (the bundle's
+    is 0.3 s), the world's sensor noise: no collision, and the ego keeps at least half the
+    standstill distance. The bundle's Predictor is random (conftest): the guard does not
+    lean on the detector."""
+    e = ENVIRONMENTS[env]
+    lead = _stop_lead(v0, t_brake, share * e.d_max_mps2, cruise)
+    res = simulate([Scenario(e, attack, seed, lead)], RacconStrategy(bundle),
+                   WorldConfig().with_lag(lag), 44.0)
+    assert res.metrics[0, lay.K_COLLIDED] == 0
+    assert res.metrics[0, lay.K_MIN_GAP] > 0.5 * G_MIN_M
+    assert T_GAP_CACC_S > 0  # the drive starts at CACC's equilibrium gap (simulate)
