@@ -147,7 +147,11 @@ class ReferenceStep:
             "lag_on": runtime.lag_id.enabled, "lag_window": runtime.lag_id.window_s,
             "lag_min": runtime.lag_id.min_s, "lag_margin": runtime.lag_id.margin_s,
             "drive": sen.drive_accel_mps2, "power_per_kg": sen.power_per_kg,
+            "allow_ve": chk.noise_sigmas * sen.ego_speed_noise_mps,
         }
+        f = np.array([sen.radar_noise_factor[e] for e in envs])
+        self.allow_gap = chk.noise_sigmas * sen.gap_noise_m * f
+        self.allow_vp = chk.noise_sigmas * sen.speed_noise_mps * f
         self.taus = np.arange(1, 17) * 0.05  # the lag bank, written out again
         self.lag_a = np.zeros((B, len(self.taus)))
         self.lag_j = np.zeros((B, len(self.taus)))
@@ -397,7 +401,8 @@ class ReferenceStep:
             cmd = np.where(mit, mit_cmd, cmd)
             choice = np.where(mit, col + 1, choice)
             lag = self._lag(v_e, a_e, d) if c["lag_on"] else np.full(len(cmd), c["lag_s"])
-            cmd = guard(cmd, np.minimum(gap, x[:, 0]), v_e, np.minimum(v_p, x[:, 1]), d,
+            cmd = guard(cmd, np.minimum(gap, x[:, 0]) - self.allow_gap, v_e + c["allow_ve"],
+                        np.maximum(np.minimum(v_p, x[:, 1]) - self.allow_vp, 0.0), d,
                         c["hold_s_guard"], lag, a_e)
         cmd = np.where((self.fault_s >= c["sensor_fault_s"]) | (self.own_s >= c["sensor_fault_s"]),
                        np.minimum(cmd, -np.minimum(c["sensor_fault_decel_mps2"], d)), cmd)

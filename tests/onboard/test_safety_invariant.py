@@ -5,10 +5,14 @@ made for, and a leader that brakes as hard as the road allows, the ego does not 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from raccon.attacks.spec import AttackSpec
+from raccon.onboard.bundle import load_bundle
+from raccon.onboard.message_checks import MessageChecker
+from raccon.onboard.runtime import OnboardRuntime
 from raccon.onboard.strategy import RacconStrategy
 from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
@@ -16,6 +20,7 @@ from raccon.world.control import G_MIN_M, T_GAP_CACC_S
 from raccon.world.environments import ENVIRONMENTS
 from raccon.world.leader import LeaderTrajectory
 from raccon.world.simulation import Scenario, simulate
+from tests.onboard.conftest import write_bundle
 
 ENVS = ["highway-day-clear", "suburban-day-rainy", "city-day-snowy", "highway-night-windy"]
 
@@ -51,10 +56,17 @@ _BIAS = st.one_of(
 
 @st.composite
 def _attack(draw) -> AttackSpec | None:  # type: ignore[no-untyped-def]
-    kind = draw(st.sampled_from(["none", "mutation", "replay", "jamming"]))
+    """Weighted towards what hurts: hiding or offsetting P's braking before it stops."""
+    kind = draw(st.sampled_from(["hide", "hide", "hide", "any", "replay", "jamming", "none"]))
     start = draw(st.floats(0.5, 20.0))
     if kind == "none":
         return None
+    if kind == "hide":
+        bias = draw(st.one_of(
+            st.builds(lambda b: {"kind": "floor", "b": b}, st.floats(-1, 2)),
+            st.builds(lambda b: {"kind": "constant", "b": b}, st.floats(3, 10))))
+        return AttackSpec(name="a", operation="mutation", frequency="continuous",
+                          start_s=draw(st.floats(0.5, 8.0)), bias=bias, mechanism="mitm")
     if kind == "replay":
         return AttackSpec(name="a", operation="fabrication", frequency="continuous",
                           start_s=start, mechanism={"kind": "replay",
@@ -69,22 +81,49 @@ def _attack(draw) -> AttackSpec | None:  # type: ignore[no-untyped-def]
                       mechanism=draw(st.sampled_from(["mitm", "falsification"])), **extra)
 
 
+@pytest.fixture(scope="module")
+def blind(tmp_path_factory):  # type: ignore[no-untyped-def]
+    """A bundle whose Comparator never flags (threshold 1e6 m/s^2): with the Message Checker
+    off too, the detector is blind, CACC follows every forged message, and only the guard
+    stands between a hidden stop and a collision."""
+    return load_bundle(write_bundle(tmp_path_factory.mktemp("blind") / "m", thr=1e6))
+
+
+def _blind_raccon(bundle) -> RacconStrategy:  # type: ignore[no-untyped-def]
+    return RacconStrategy(bundle, make_runtime=lambda b, c: OnboardRuntime.from_bundle(
+        b, collector=c, messages=MessageChecker(enabled=False)))
+
+
 @settings(max_examples=30, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(env=st.sampled_from(ENVS), lag=st.sampled_from([0.1, 0.2, 0.3, 0.45, 0.6]),
        v0=st.floats(8.0, 32.0), t_brake=st.floats(8.0, 35.0), share=st.floats(0.5, 1.0),
        cruise=st.floats(-0.3, 0.5), attack=_attack(), seed=st.integers(0, 2**31 - 1))
-def test_no_message_stream_makes_the_ego_collide(bundle, env, lag, v0, t_brake, share, cruise,
+def test_no_message_stream_makes_the_ego_collide(blind, env, lag, v0, t_brake, share, cruise,
                                                  attack, seed) -> None:
     """Any attack (a bias of any kind on acceleration or speed, replay, jamming), any start,
     a leader stopping at up to the road's limit at any moment, lags 0.1-0.6 s (the bundle's
     is 0.3 s), the world's sensor noise: no collision, and the ego keeps at least half the
-    standstill distance. The bundle's Predictor is random (conftest): the guard does not
-    lean on the detector."""
+    standstill distance, with the detector blind: the guard does not lean on it."""
     e = ENVIRONMENTS[env]
     lead = _stop_lead(v0, t_brake, share * e.d_max_mps2, cruise)
-    res = simulate([Scenario(e, attack, seed, lead)], RacconStrategy(bundle),
+    res = simulate([Scenario(e, attack, seed, lead)], _blind_raccon(blind),
                    WorldConfig().with_lag(lag), 44.0)
     assert res.metrics[0, lay.K_COLLIDED] == 0
     assert res.metrics[0, lay.K_MIN_GAP] > 0.5 * G_MIN_M
-    assert T_GAP_CACC_S > 0  # the drive starts at CACC's equilibrium gap (simulate)
+
+
+def test_without_the_guard_a_blind_detector_lets_the_ego_collide(blind) -> None:
+    """The control: the same blind RACCON with naive CACC's law behind a hidden stop is
+    what the guard saves (naive CACC collides there, at the bundle's own lag)."""
+    from raccon.world.strategies import make_strategy
+
+    e = ENVIRONMENTS["highway-day-clear"]
+    hide = AttackSpec(name="hide", operation="mutation", frequency="continuous",
+                      bias={"kind": "floor", "b": 0.0}, start_s=5.0, mechanism="mitm")
+    lead = _stop_lead(25.0, 20.0, 0.95 * e.d_max_mps2, 0.0)
+    for strat, collides in ((make_strategy("naive_cacc"), 1), (_blind_raccon(blind), 0)):
+        res = simulate([Scenario(e, hide, 0, lead)], strat, WorldConfig().with_lag(0.45),
+                       44.0)
+        assert res.metrics[0, lay.K_COLLIDED] == collides
+    assert T_GAP_CACC_S == 0.55

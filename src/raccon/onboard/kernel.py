@@ -74,6 +74,7 @@ STATE_DTYPE = np.dtype([
     ("msg_radar_prev", "f8"),
     ("lag_a", "f8", (N_LAG,)), ("lag_j", "f8", (N_LAG,)), ("lag_n_s", "f8"),  # lag bank
     ("lag_est_s", "f8"), ("lag_used_s", "f8"), ("lag_started", "f8"),
+    ("allow_gap_m", "f8"), ("allow_vp_mps", "f8"),  # the guard's noise allowances
     ("in_bad_msg", "f8"),
     ("in_gap_m", "f8"), ("in_speed_p_mps", "f8"), ("in_speed_e_mps", "f8"),
     ("in_accel_e_mps2", "f8"), ("in_v2v_mps2", "f8"), ("in_d_mps2", "f8"),
@@ -91,7 +92,7 @@ CONFIG_DTYPE = np.dtype([
     ("msg_enabled", "f8"), ("msg_margin", "f8"), ("msg_lam", "f8"), ("msg_limit", "f8"),
     ("lag_alpha", "f8", (N_LAG,)), ("lag_enabled", "f8"), ("lag_lam", "f8"),
     ("lag_min_s", "f8"), ("lag_margin_s", "f8"), ("drive_accel_mps2", "f8"),
-    ("power_per_kg", "f8"),
+    ("power_per_kg", "f8"), ("allow_ve_mps", "f8"),
     ("hist_pos", "i8"),
 ], align=True)
 
@@ -214,7 +215,8 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
             lag = lag_identify(s, c.lag_alpha, s.prev_cmd, s.in_accel_e_mps2, v_e,
                                s.own_fault_s == 0.0, d, drive, c.lag_lam, c.dt_s, c.lag_s,
                                c.lag_min_s, c.lag_margin_s)
-        cmd = stopping_guard(cmd, min(gap, s.gap_kf_m), v_e, min(v_p, s.speed_p_kf_mps), d,
+        cmd = stopping_guard(cmd, min(gap, s.gap_kf_m) - s.allow_gap_m, v_e + c.allow_ve_mps,
+                             max(min(v_p, s.speed_p_kf_mps) - s.allow_vp_mps, 0.0), d,
                              c.guard_hold_s, lag, s.in_accel_e_mps2)
     if s.radar_fault_s >= c.sensor_fault_s or s.own_fault_s >= c.sensor_fault_s:
         cmd = min(cmd, -min(c.sensor_fault_decel_mps2, d))

@@ -10,9 +10,14 @@ brakes at the maximum when none is (*addition*).
 The stopping guard (:func:`stopping_guard`, *addition*, beyond the paper) is RACCON's last
 line in every mode: the largest command not above the chosen one that still leaves room to
 stop if P made an emergency stop now, the ego holding the command for ``guard_extra_s`` and
-then braking at its maximum, through its actuator's first-order lag (the bundle's nominal
-one) from the acceleration it has now; the paper's CACC law, closing a large gap at full
-throttle, otherwise collides in such a stop once the lag is 0.3 s or more.
+then braking at its maximum, through its actuator's first-order lag (identified on board,
+:mod:`raccon.onboard.lag_id`) from the acceleration it has now; the paper's CACC law,
+closing a large gap at full throttle, otherwise collides in such a stop once the lag is
+0.3 s or more. Its inputs are taken on the unsafe side of the sensors' noise: the gap and
+P's speed the smaller of the reading and the filter's estimate, less ``noise_sigmas`` of
+the radar's nominal noise, the own speed plus as many of its sensor's (the radar's noise is
+correlated over about 0.4 s, which the filter cannot average away: without the allowance a
+blind detector let a hidden full stop on snow at 26 m/s end in a collision; docs/safety.md).
 
 The scalar functions are compiled kernels; :class:`PlausibilityChecker` holds the settings
 and evaluates them over a batch (the same functions), for tests and analysis.
@@ -169,14 +174,17 @@ class PlausibilityChecker(Params):
 
     ``horizon_s``: the ``GetTGap`` horizon; ``min_thw_s``: the headway a candidate must keep;
     ``guard_extra_s``: how long the stopping guard takes a command to hold before the ego
-    can brake (its reaction beyond the actuator lag, which the guard models itself).
+    can brake (its reaction beyond the actuator lag, which the guard models itself);
+    ``noise_sigmas``: the guard's inputs are moved this many nominal noise sigmas to the
+    unsafe side (gap and P's speed down, the own speed up).
     """
 
     def __init__(self, horizon_s: float = 0.3, min_thw_s: float = T_GAP_CACC_S,
-                 guard_extra_s: float = 0.2) -> None:
+                 guard_extra_s: float = 0.2, noise_sigmas: float = 2.0) -> None:
         self.horizon_s = horizon_s
         self.min_thw_s = min_thw_s
         self.guard_extra_s = guard_extra_s
+        self.noise_sigmas = noise_sigmas
 
     def worst_case_thw(self, a_e: np.ndarray, gap_m: np.ndarray, speed_e_mps: np.ndarray,
                        speed_p_mps: np.ndarray, d_max_mps2: np.ndarray | float) -> np.ndarray:

@@ -60,6 +60,7 @@ class SensorModel:
     #: the vehicle's nominal drive limits (the lag identification's linear range)
     drive_accel_mps2: float = 3.5
     power_per_kg: float = 100_000.0 / 1500.0
+    ego_speed_noise_mps: float = 0.02  # the own speed sensor's noise
 
     @classmethod
     def from_bundle(cls, bundle: ModelBundle) -> SensorModel:
@@ -69,7 +70,8 @@ class SensorModel:
                    speed_noise_mps=w.sensors.speed_noise_mps, jerk_psd=bundle.kalman_jerk_psd,
                    radar_noise_factor=bundle.radar_noise_factor,
                    drive_accel_mps2=w.vehicle.max_drive_accel_mps2,
-                   power_per_kg=w.vehicle.power_w / w.vehicle.mass_kg)
+                   power_per_kg=w.vehicle.power_w / w.vehicle.mass_kg,
+                   ego_speed_noise_mps=w.sensors.ego_speed_noise_mps)
 
     def noise_factors(self, envs: Sequence[str]) -> np.ndarray:
         """The radar noise factors of the rows of a batch, by environment name."""
@@ -137,6 +139,9 @@ class OnboardRuntime:
         factors = sen.noise_factors(envs)
         self.state_ = np.zeros(B, K.STATE_DTYPE)
         self.state_["threshold"] = self.comparator.threshold_for(envs)
+        k = self.checker.noise_sigmas
+        self.state_["allow_gap_m"] = k * sen.gap_noise_m * factors
+        self.state_["allow_vp_mps"] = k * sen.speed_noise_mps * factors
         self.gains_ = filter_gains(sen.dt_s, sen.radar_hz, sen.radar_max_hz,
                                    sen.gap_noise_m * factors, sen.speed_noise_mps * factors,
                                    sen.jerk_psd)
@@ -208,6 +213,10 @@ class OnboardRuntime:
         c["lag_margin_s"] = lid.margin_s
         c["drive_accel_mps2"] = sen.drive_accel_mps2
         c["power_per_kg"] = sen.power_per_kg
+        if not (np.isfinite(chk.noise_sigmas) and 0 <= chk.noise_sigmas <= 10):
+            raise ValueError(f"PlausibilityChecker.noise_sigmas: got {chk.noise_sigmas!r}; "
+                             "expected within [0, 10]")
+        c["allow_ve_mps"] = chk.noise_sigmas * sen.ego_speed_noise_mps
         return c
 
     def _check_reset(self) -> None:
