@@ -148,3 +148,45 @@ def test_evaluate_drives_a_campaign_s_worlds_and_real_leaders(model: Path,
     # raccon simulate drives one world: such a campaign is refused, saying what to use
     assert main(["simulate", "--attacks", str(camp), "--minutes", "0.1", "--out",
                  str(tmp_path / "sim")]) == 2
+
+
+def test_a_real_leader_braking_beyond_the_road_is_said_not_counted() -> None:
+    """NGSIM lane 4, row 2 brakes at about 11 m/s^2 (beyond even a dry road's 7.95): its cell
+    carries the physics record, so its runs are marked and their collisions kept apart; a
+    leader listed twice is driven once; a world variant that cannot apply names itself."""
+    from raccon.attacks.spec import parse_campaign
+    from raccon.evaluation.evaluate import suite_cells
+    from raccon.world.config import WorldConfig
+
+    jam = {"name": "j", "operation": "delivery_prevention", "frequency": "continuous",
+           "start_s": 1, "mechanism": "jamming"}
+    camp = parse_campaign({"attacks": [jam], "leads": ["ngsim:4:2", "ngsim:4:2", "carma:5"]})
+    envs = parse_env_list("highway-day-clear")
+    cells = suite_cells("s", camp, envs, [1], WorldConfig(), 60.0, None)
+    leads = [c.scenarios[0].lead.source for c in cells[1:]]
+    assert leads == ["ngsim:4:2", "carma:5:leader"]
+    assert cells[1].physics and cells[1].physics[0]["peak_decel_mps2"] > 7.95
+    assert not cells[2].physics
+    from raccon.world.config import V2VConfig
+
+    fast = parse_campaign({"attacks": [jam], "worlds": [
+        {"name": "fast", "v2v": {"latency_max_s": 0.02}}]})  # fine on the default world
+    slow_base = WorldConfig(v2v=V2VConfig(latency_min_s=0.025, latency_max_s=0.03))
+    with pytest.raises(ValueError, match="suite s: world 'fast' does not apply to this "
+                       "world: .*latency_max_s"):
+        suite_cells("s", fast, envs, [1], slow_base, 60.0, None)
+
+
+@pytest.mark.xfail(strict=True, reason="known failure (docs/safety.md, found by the safety "
+                   "hypothesis test): snow, lag 0.6 s, 32 m/s rising to 34, P's full stop "
+                   "hidden from 1 s: naive CACC and RACCON collide")
+def test_raccon_survives_a_hidden_full_stop_at_speed_on_snow_at_lag_0_6(model: Path) -> None:
+    from raccon.world.config import WorldConfig
+    from tests.onboard.test_safety_invariant import _stop_lead
+
+    e = ENVIRONMENTS["city-day-snowy"]
+    hide = AttackSpec(name="a", operation="mutation", frequency="continuous", start_s=1.0,
+                      bias={"kind": "floor", "b": 0.0}, mechanism="mitm")
+    res = simulate([Scenario(e, hide, 332, _stop_lead(32.0, 12.0, e.d_max_mps2, 0.3))],
+                   RacconStrategy(model), WorldConfig().with_lag(0.6), 44.0)
+    assert res.metrics[0, lay.K_COLLIDED] == 0

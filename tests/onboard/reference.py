@@ -147,6 +147,7 @@ class ReferenceStep:
             "lag_on": runtime.lag_id.enabled, "lag_window": runtime.lag_id.window_s,
             "lag_min": runtime.lag_id.min_s, "lag_margin": runtime.lag_id.margin_s,
             "drive": sen.drive_accel_mps2, "power_per_kg": sen.power_per_kg,
+            "drag_per_kg": sen.drag_per_kg, "rolling": sen.rolling_mps2,
             "allow_ve": chk.noise_sigmas * sen.ego_speed_noise_mps,
         }
         f = np.array([sen.radar_noise_factor[e] for e in envs])
@@ -156,6 +157,9 @@ class ReferenceStep:
         self.lag_a = np.zeros((B, len(self.taus)))
         self.lag_j = np.zeros((B, len(self.taus)))
         self.lag_n = np.zeros(B)
+        self.lag_run = np.zeros(B)
+        self.sums = {k: np.zeros((B, len(self.taus))) for k in ("sxx", "sxy", "sx")}
+        self.sums.update({k: np.zeros(B) for k in ("sy", "syy", "sn")})
         self.lag_started = np.zeros(B, bool)
         self.x = np.zeros((B, 3))
         self.prev = np.zeros((B, 4))
@@ -190,21 +194,39 @@ class ReferenceStep:
         self.gated = np.zeros(B, bool)
 
     def _lag(self, v_e: np.ndarray, a_e: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """The lag bank (see lag_id): output errors of first-order models on last step's
-        command; the parabola-refined minimum, guarded by the nominal lag early on."""
+        """The lag bank (see lag_id): first-order models on last step's command, each fitted
+        to the accelerometer with a gain (0.75-1.35) and an offset by weighted least
+        squares; the parabola-refined best fit, guarded by the nominal lag early on."""
         c, dt = self.c, self.c["dt_s"]
         own_ok = self.own_s == 0.0
         first = ~self.lag_started
-        drive = np.minimum(c["drive"], c["power_per_kg"] / np.maximum(v_e, 1.0))
+        drive = (np.minimum(c["drive"], c["power_per_kg"] / np.maximum(v_e, 1.0))
+                 - c["drag_per_kg"] * v_e * v_e - c["rolling"])
         u = np.clip(self.prev_cmd, -d, drive)
-        sample = (own_ok & (v_e > 1.0) & (self.prev_cmd > -d + 0.2)
-                  & (self.prev_cmd < 0.9 * drive) & ~first)
-        a_new = self.lag_a + (1.0 - np.exp(-dt / self.taus)) * (u[:, None] - self.lag_a)
-        err = a_e[:, None] - a_new
+        inside = (self.prev_cmd > -d + 0.2) & (self.prev_cmd < 0.9 * drive)
+        self.lag_run = np.where(inside, self.lag_run + dt, 0.0)
+        sample = own_ok & (v_e > 1.0) & (self.lag_run >= 0.5) & ~first
         lam = 1.0 - dt / c["lag_window"]
-        self.lag_j = np.where(sample[:, None], lam * self.lag_j + err * err, self.lag_j)
+        a_new = self.lag_a + (1.0 - np.exp(-dt / self.taus)) * (u[:, None] - self.lag_a)
+        sm = sample[:, None]
+        for name, val in (("sxx", a_new * a_new), ("sxy", a_new * a_e[:, None]),
+                          ("sx", a_new)):
+            self.sums[name] = np.where(sm, lam * self.sums[name] + val, self.sums[name])
+        for name, val in (("sy", a_e), ("syy", a_e * a_e), ("sn", np.ones_like(a_e))):
+            self.sums[name] = np.where(sample, lam * self.sums[name] + val, self.sums[name])
+        sxx, sxy, sx = self.sums["sxx"], self.sums["sxy"], self.sums["sx"]
+        sy, syy, sn = (self.sums[k][:, None] for k in ("sy", "syy", "sn"))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            det = sxx * sn - sx * sx
+            g = np.where(det > 1e-12 * np.maximum(sxx * sn, 1e-300),
+                         (sxy * sn - sx * sy) / det, 1.0)
+            g = np.clip(g, 0.75, 1.35)
+            o = np.where(sn > 0, (sy - g * sx) / sn, 0.0)
+        rss = np.maximum(syy - 2 * g * sxy - 2 * o * sy + g * g * sxx + 2 * g * o * sx
+                         + o * o * sn, 0.0)
+        self.lag_j = np.where(sm & (sn > 0), rss, self.lag_j)
         standing = own_ok & (v_e <= 1.0)
-        a_new = np.where(standing[:, None], a_e[:, None], a_new)
+        a_new = np.where(standing[:, None] & ~sm, a_e[:, None], a_new)
         start = first & own_ok
         self.lag_a = np.where(start[:, None], a_e[:, None],
                               np.where(first[:, None], self.lag_a, a_new))
@@ -401,8 +423,12 @@ class ReferenceStep:
             cmd = np.where(mit, mit_cmd, cmd)
             choice = np.where(mit, col + 1, choice)
             lag = self._lag(v_e, a_e, d) if c["lag_on"] else np.full(len(cmd), c["lag_s"])
-            cmd = guard(cmd, np.minimum(gap, x[:, 0]) - self.allow_gap, v_e + c["allow_ve"],
-                        np.maximum(np.minimum(v_p, x[:, 1]) - self.allow_vp, 0.0), d,
+            age = np.minimum(self.radar_age, 0.25)  # P may have braked since the sample
+            vp_now = np.maximum(v_p - d * age, 0.0)
+            gap_now = gap + 0.5 * (v_p + vp_now) * age - v_e * age
+            cmd = guard(cmd, np.minimum(gap_now, x[:, 0]) - self.allow_gap,
+                        v_e + c["allow_ve"],
+                        np.maximum(np.minimum(vp_now, x[:, 1]) - self.allow_vp, 0.0), d,
                         c["hold_s_guard"], lag, a_e)
         cmd = np.where((self.fault_s >= c["sensor_fault_s"]) | (self.own_s >= c["sensor_fault_s"]),
                        np.minimum(cmd, -np.minimum(c["sensor_fault_decel_mps2"], d)), cmd)

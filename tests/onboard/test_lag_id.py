@@ -97,3 +97,19 @@ def test_noisier_accelerometer_still_identifies(bundle) -> None:
     envs = parse_env_list("highway-day-clear,city-day-rainy")
     simulate([Scenario(e, None, 3) for e in envs], strat, world, 30.0)
     assert np.all(np.abs(strat.runtime.lag_estimate_s_ - 0.5) < 0.05)
+
+
+@pytest.mark.parametrize("mass_kg", [1200.0, 1800.0])
+def test_a_load_the_feed_forward_does_not_know_does_not_fool_it(bundle, mass_kg) -> None:
+    """Mass -20 % or +20 % with the feed-forward at 1500 kg: the car follows its commands
+    with a gain of 1.25 or 0.83 (and an offset); the gain is fitted, so a lighter car does
+    not look like a faster actuator (unity-gain models read 0.45 s as 0.32-0.37 s)."""
+    from raccon.world.config import VehicleConfig
+
+    world = WorldConfig(vehicle=VehicleConfig(mass_kg=mass_kg, controller_mass_kg=1500.0,
+                                              lag_s=0.45))
+    strat = _Watch(bundle)
+    envs = parse_env_list("highway-day-clear,city-day-rainy")
+    simulate([Scenario(e, None, 3) for e in envs], strat, world, 30.0)
+    assert np.all(np.abs(strat.runtime.lag_estimate_s_ - 0.45) < 0.04), \
+        strat.runtime.lag_estimate_s_

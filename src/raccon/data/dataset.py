@@ -198,7 +198,6 @@ def build_dataset(
     seg_s = max(block_s, np.floor(minutes * 60.0 / worlds / block_s) * block_s)
     if worlds == 1:
         seg_s = minutes * 60.0
-    duration_s = minutes * 60.0
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "data").mkdir(exist_ok=True)
     files: dict[str, Any] = {}
@@ -250,6 +249,7 @@ def build_dataset(
         "content_sha256": content,
         "seed": seed,
         "minutes": minutes,
+        "driven_s_per_env": seg_s * len(mix),  # whole blocks per world when mixing
         "block_s": block_s,
         "guard_s": guard_s,
         "split_fractions": {"test": 0.2, "val": 0.1, "train": 0.7},

@@ -100,6 +100,8 @@ class Cell:
     duration_s: float
     scenarios: list[Scenario]
     group: str  # the report's row: the world's name, or "real leaders"
+    #: the environments whose road cannot deliver the leader's braking (physics records)
+    physics: tuple[dict[str, Any], ...] = ()
 
 
 def real_leads(specs: Sequence[str], real_dir: Path | None,
@@ -125,16 +127,28 @@ def suite_cells(name: str, camp: Campaign, envs: Sequence[Environment], seeds: S
     behind ``lead``, then each of the campaign's real leaders in the given world, driven
     for ``duration_s`` or until the trace ends (traces too short to score are skipped)."""
     cells = []
-    variants = [(NOMINAL_WORLD, world)] if not camp.worlds else [
-        (v.name, v.apply(world)) for v in camp.worlds]
+    variants = [(NOMINAL_WORLD, world)]
+    for v in camp.worlds or []:
+        try:
+            variants.append((v.name, v.apply(world)))
+        except ValueError as err:
+            detail = "; ".join(x.strip() for x in str(err).splitlines()[1:]) or str(err)
+            raise ValueError(f"suite {name}: world {v.name!r} does not apply to this world: "
+                             f"{detail}") from None
+    if camp.worlds:
+        variants = variants[1:]
+    outer = tuple(check_lead_physics(lead, envs, duration_s, warn=False))
     for wname, w in variants:
         cells.append(Cell(name, wname, w, duration_s, build_scenarios(camp, envs, seeds, lead),
-                          wname))
+                          wname, outer))
+    seen = {lead.source} if lead is not None else set()
     for tr in real_leads(camp.leads or [], real_dir, world.dt_s):
         length = min(duration_s, tr.duration_s - LEAD_MARGIN_S)
-        if length >= MIN_REAL_DRIVE_S:
+        if length >= MIN_REAL_DRIVE_S and tr.source not in seen:
+            seen.add(tr.source)
             cells.append(Cell(name, NOMINAL_WORLD, world, length,
-                              build_scenarios(camp, envs, seeds, tr), REAL_GROUP))
+                              build_scenarios(camp, envs, seeds, tr), REAL_GROUP,
+                              tuple(check_lead_physics(tr, envs, length, warn=False))))
     return cells
 
 
@@ -164,10 +178,15 @@ def evaluate(
     bundle = model if isinstance(model, ModelBundle) else load_bundle(model)
     factories = strategy_factories(bundle)
     physics = check_lead_physics(lead, envs, duration_s, stacklevel=2)
-    flagged = {r["env"] for r in physics}
     work = [(name, camp, build_scenarios(camp, envs, seeds, lead)) for name, camp in suites]
     cells = [c for name, camp in suites
              for c in suite_cells(name, camp, envs, seeds, world, duration_s, lead, real_dir)]
+    known = {(r["trace"], r["env"]) for r in physics}
+    for c in cells:  # a real leader braking beyond a road's limit: said, not silently counted
+        for rec in c.physics:
+            if (rec["trace"], rec["env"]) not in known:
+                known.add((rec["trace"], rec["env"]))
+                physics.append(rec)
     total = sum(len(c.scenarios) * c.duration_s for c in cells) * len(factories)
     done = 0.0
     runs: list[dict[str, Any]] = []
@@ -181,8 +200,7 @@ def evaluate(
                     r["world"] = cell.world_name
                     r["group"] = cell.group
                     r["duration_s"] = cell.duration_s
-                    r["lead_exceeds_d_max"] = r["env"] in flagged and r["lead"] == (
-                        lead.source if lead is not None else "generator")
+                    r["lead_exceeds_d_max"] = r["env"] in {p["env"] for p in cell.physics}
                 runs.extend(batch_runs)
                 done += len(chunk) * cell.duration_s
                 if progress is not None:
@@ -248,8 +266,9 @@ def _key(r: dict[str, Any]) -> tuple[Any, ...]:
 
 
 def _drive(r: dict[str, Any]) -> tuple[Any, ...]:
-    """The drive a run shares with the other strategies' runs and the benign run."""
-    return (r.get("world", NOMINAL_WORLD), r["env"], r["seed"], r["lead"])
+    """The drive a run shares with the other strategies' runs and the benign run (world
+    names are a suite's own: two suites may name different worlds alike)."""
+    return (r.get("suite"), r.get("world", NOMINAL_WORLD), r["env"], r["seed"], r["lead"])
 
 
 def _mark_impactful(runs: list[dict[str, Any]]) -> None:
@@ -271,7 +290,11 @@ def goals(runs: list[dict[str, Any]]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for strat in sorted({r["strategy"] for r in runs if r["strategy"] != "naive_cacc"}):
         mine = [r for r in runs if r["strategy"] == strat]
-        collisions = [f"{r['suite']}/{r['attack']}/{r['env']}" for r in mine if r["collision"]]
+        # a leader braking harder than the road allows defeats every controller: apart
+        beyond = [r for r in mine if r["collision"] and r.get("lead_exceeds_d_max")]
+        collisions = [f"{r['suite']}/{r.get('world', NOMINAL_WORLD)}/{r['attack']}/{r['env']}"
+                      f"/{r['lead']}" for r in mine
+                      if r["collision"] and not r.get("lead_exceeds_d_max")]
         own_benign = {_drive(r): r for r in mine if r["attack"] == "benign"}
         above_own = []  # against the strategy's own benign run: the headway it keeps
         for r in mine:
@@ -296,7 +319,7 @@ def goals(runs: list[dict[str, Any]]) -> dict[str, Any]:
         cells: dict[str, list[dict[str, Any]]] = {}
         for r in mine:
             if r["attack"] == "benign" and "detection" in r:
-                w, env, _seed, lead = _drive(r)
+                suite, w, env, _seed, lead = _drive(r)
                 cells.setdefault(f"{w}/{env}/{lead}", []).append(r["detection"])
         cell_fp = {k: pooled_detection(v)["false_positive_pct"] for k, v in cells.items()}
         cell_fp = {k: v for k, v in cell_fp.items() if v is not None}
@@ -309,6 +332,7 @@ def goals(runs: list[dict[str, Any]]) -> dict[str, Any]:
             "runs": len(mine),
             "collisions": len(collisions),
             "collision_runs": collisions[:20],
+            "collisions_behind_leaders_beyond_the_road_limit": len(beyond),
             "runs_below_055_worse_than_benign_cacc": len(below_worse),
             "max_excess_below_055_pct": max(below_worse) if below_worse else 0.0,
             "max_abs_diff_above_075_pct": max(above_off) if above_off else None,

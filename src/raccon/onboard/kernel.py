@@ -73,7 +73,9 @@ STATE_DTYPE = np.dtype([
     ("msg_e", "f8"), ("msg_vp_prev", "f8"), ("msg_epoch", "f8"),  # Message Checker
     ("msg_radar_prev", "f8"),
     ("lag_a", "f8", (N_LAG,)), ("lag_j", "f8", (N_LAG,)), ("lag_n_s", "f8"),  # lag bank
-    ("lag_est_s", "f8"), ("lag_used_s", "f8"), ("lag_started", "f8"),
+    ("lag_est_s", "f8"), ("lag_used_s", "f8"), ("lag_started", "f8"), ("lag_run", "f8"),
+    ("lag_sxx", "f8", (N_LAG,)), ("lag_sxy", "f8", (N_LAG,)), ("lag_sx", "f8", (N_LAG,)),
+    ("lag_sy", "f8"), ("lag_syy", "f8"), ("lag_sn", "f8"),
     ("allow_gap_m", "f8"), ("allow_vp_mps", "f8"),  # the guard's noise allowances
     ("in_bad_msg", "f8"),
     ("in_gap_m", "f8"), ("in_speed_p_mps", "f8"), ("in_speed_e_mps", "f8"),
@@ -92,7 +94,8 @@ CONFIG_DTYPE = np.dtype([
     ("msg_enabled", "f8"), ("msg_margin", "f8"), ("msg_lam", "f8"), ("msg_limit", "f8"),
     ("lag_alpha", "f8", (N_LAG,)), ("lag_enabled", "f8"), ("lag_lam", "f8"),
     ("lag_min_s", "f8"), ("lag_margin_s", "f8"), ("drive_accel_mps2", "f8"),
-    ("power_per_kg", "f8"), ("allow_ve_mps", "f8"),
+    ("power_per_kg", "f8"), ("drag_per_kg", "f8"), ("rolling_mps2", "f8"),
+    ("allow_ve_mps", "f8"),
     ("hist_pos", "i8"),
 ], align=True)
 
@@ -106,6 +109,9 @@ OUT_DTYPE = np.dtype([
 D_FALLBACK_MPS2 = 4.0
 #: the radar and the own speed both in fault this long (s): brake at the road's limit
 BLIND_S = 0.05
+#: the guard ages a radar sample by at most this much (s; beyond it the reading is stale,
+#: a sensor fault that the fault braking answers)
+RADAR_AGE_CAP_S = 0.25
 _EMPTY = np.zeros(0)
 
 
@@ -211,12 +217,18 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
         lag = c.lag_s
         s.lag_used_s = lag
         if c.lag_enabled != 0.0:  # the own lag, identified from the last command's response
-            drive = min(c.drive_accel_mps2, c.power_per_kg / max(v_e, 1.0))
+            drive = (min(c.drive_accel_mps2, c.power_per_kg / max(v_e, 1.0))
+                     - c.drag_per_kg * v_e * v_e - c.rolling_mps2)
             lag = lag_identify(s, c.lag_alpha, s.prev_cmd, s.in_accel_e_mps2, v_e,
                                s.own_fault_s == 0.0, d, drive, c.lag_lam, c.dt_s, c.lag_s,
                                c.lag_min_s, c.lag_margin_s)
-        cmd = stopping_guard(cmd, min(gap, s.gap_kf_m) - s.allow_gap_m, v_e + c.allow_ve_mps,
-                             max(min(v_p, s.speed_p_kf_mps) - s.allow_vp_mps, 0.0), d,
+        # the radar's last sample is up to a period old: P may have braked at d since
+        age = min(s.radar_age_s, RADAR_AGE_CAP_S)
+        vp_now = max(v_p - d * age, 0.0)
+        gap_now = gap + (v_p + vp_now) * 0.5 * age - v_e * age
+        cmd = stopping_guard(cmd, min(gap_now, s.gap_kf_m) - s.allow_gap_m,
+                             v_e + c.allow_ve_mps,
+                             max(min(vp_now, s.speed_p_kf_mps) - s.allow_vp_mps, 0.0), d,
                              c.guard_hold_s, lag, s.in_accel_e_mps2)
     if s.radar_fault_s >= c.sensor_fault_s or s.own_fault_s >= c.sensor_fault_s:
         cmd = min(cmd, -min(c.sensor_fault_decel_mps2, d))

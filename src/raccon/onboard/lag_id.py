@@ -8,13 +8,15 @@ knows: the command it gave last step and the acceleration its accelerometer meas
 
 A bank of first-order models, one per candidate lag ``tau_k`` of :data:`LAG_GRID_S` (0.05 to
 0.80 s), runs on the commanded acceleration (clipped to what the vehicle can do: ``-D_max``
-to its drive limit); each model's squared output error against the measured acceleration
-accumulates with a forgetting time of ``window_s``. The estimate is the grid minimum, refined
+to its drive limit); each model's output is fitted to the measured acceleration with a gain
+(0.75 to 1.35: a load or a lighter car the feed-forward does not know) and an offset (drag,
+grade), by least squares over weighted sums that forget with a time of ``window_s``; the
+fitted squared error ranks the models. The estimate is the grid minimum, refined
 by a parabola through its neighbours. It is an output-error estimate: measurement noise
 enters only the error, never a regressor, so it is unbiased (measured on benign drives at
 lags 0.1 to 0.6 s: within 0.025 s after 5 s of driving). A sample counts only while the own
 speed and acceleration are valid, the ego moves (above 1 m/s: at a standstill the road, not
-the actuator, holds it) and the command is within the vehicle's limits.
+the actuator, holds it) and the commands have been within the vehicle's limits for 0.5 s.
 
 The guard then uses (``lag_used_s``):
 
@@ -44,6 +46,12 @@ LAG_MIN_SPEED_MPS = 1.0
 #: not samples
 LAG_LIMIT_MARGIN_MPS2 = 0.2
 LAG_DRIVE_SHARE = 0.9
+#: the commands must have stayed inside the limits this long before a sample counts (s)
+LAG_SETTLE_S = 0.5
+#: the response's gain may differ from 1 this much: a load or a lighter car that the
+#: feed-forward does not know (mass +-20 %: 0.83-1.25), fitted with an offset (drag, grade)
+LAG_GAIN_MIN = 0.75
+LAG_GAIN_MAX = 1.35
 #: valid samples (s) before the identified lag is believed at all
 LAG_FIRST_S = 1.0
 
@@ -54,16 +62,32 @@ def lag_alphas(dt_s: float) -> np.ndarray:
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
+def _fit_rss(sxx: float, sxy: float, sx: float, sy: float, syy: float, sn: float) -> float:
+    """The least squared error of ``a ~ g * model + o`` over the weighted sums, the gain
+    ``g`` held within [:data:`LAG_GAIN_MIN`, :data:`LAG_GAIN_MAX`]."""
+    if sn <= 0.0:
+        return 0.0
+    det = sxx * sn - sx * sx
+    g = (sxy * sn - sx * sy) / det if det > 1e-12 * max(sxx * sn, 1e-300) else 1.0
+    g = min(max(g, LAG_GAIN_MIN), LAG_GAIN_MAX)
+    o = (sy - g * sx) / sn
+    rss = syy - 2.0 * g * sxy - 2.0 * o * sy + g * g * sxx + 2.0 * g * o * sx + o * o * sn
+    return max(rss, 0.0)
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
 def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
                  own_ok: bool, d: float, drive_max: float, lam: float, dt: float,
                  nominal: float, min_s: float, margin: float) -> float:
-    """Advance the row's model bank (``s.lag_a``, ``s.lag_j``, ``s.lag_n_s``) by one step;
-    return the lag the guard uses now (also left in ``s.lag_used_s``; the estimate itself in
-    ``s.lag_est_s``)."""
+    """Advance the row's model bank (``s.lag_a`` and the weighted sums of the fits) by one
+    step; return the lag the guard uses now (also left in ``s.lag_used_s``; the estimate
+    itself in ``s.lag_est_s``, each model's fitted error in ``s.lag_j``)."""
     u = min(max(u_prev, -d), drive_max)
-    # a command at a limit is not followed as the model says (the resistances are unknown)
-    sample = (own_ok and v_e > LAG_MIN_SPEED_MPS and -d + LAG_LIMIT_MARGIN_MPS2 < u_prev
-              < LAG_DRIVE_SHARE * drive_max)
+    # a command at a limit is not followed as the model says (the resistances are only
+    # nominal), and the models need a while to forget one
+    inside = -d + LAG_LIMIT_MARGIN_MPS2 < u_prev < LAG_DRIVE_SHARE * drive_max
+    s.lag_run = s.lag_run + dt if inside else 0.0
+    sample = own_ok and v_e > LAG_MIN_SPEED_MPS and s.lag_run >= LAG_SETTLE_S
     n = alpha.shape[0]
     if s.lag_started == 0.0:
         if own_ok:
@@ -72,12 +96,19 @@ def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
             s.lag_started = 1.0
         s.lag_used_s = nominal
         return nominal
+    if sample:
+        s.lag_sy = lam * s.lag_sy + a_meas
+        s.lag_syy = lam * s.lag_syy + a_meas * a_meas
+        s.lag_sn = lam * s.lag_sn + 1.0
     best = 0
     for k in range(n):
         ak = s.lag_a[k] + alpha[k] * (u - s.lag_a[k])
         if sample:
-            e = a_meas - ak
-            s.lag_j[k] = lam * s.lag_j[k] + e * e
+            s.lag_sxx[k] = lam * s.lag_sxx[k] + ak * ak
+            s.lag_sxy[k] = lam * s.lag_sxy[k] + ak * a_meas
+            s.lag_sx[k] = lam * s.lag_sx[k] + ak
+            s.lag_j[k] = _fit_rss(s.lag_sxx[k], s.lag_sxy[k], s.lag_sx[k], s.lag_sy,
+                                  s.lag_syy, s.lag_sn)
         elif own_ok and v_e <= LAG_MIN_SPEED_MPS:
             ak = a_meas  # standing: the models restart from what is measured
         s.lag_a[k] = ak

@@ -13,11 +13,11 @@ stop if P made an emergency stop now, the ego holding the command for ``guard_ex
 then braking at its maximum, through its actuator's first-order lag (identified on board,
 :mod:`raccon.onboard.lag_id`) from the acceleration it has now; the paper's CACC law,
 closing a large gap at full throttle, otherwise collides in such a stop once the lag is
-0.3 s or more. Its inputs are taken on the unsafe side of the sensors' noise: the gap and
-P's speed the smaller of the reading and the filter's estimate, less ``noise_sigmas`` of
-the radar's nominal noise, the own speed plus as many of its sensor's (the radar's noise is
-correlated over about 0.4 s, which the filter cannot average away: without the allowance a
-blind detector let a hidden full stop on snow at 26 m/s end in a collision; docs/safety.md).
+0.3 s or more. Its inputs are the smaller of the reading (aged to now as if P had braked
+since the sample) and the filter's estimate; ``noise_sigmas`` moves them that many nominal
+noise sigmas further to the unsafe side. The default is 0: an allowance makes the cap bind
+at CACC's own headway and chatter with the radar noise (docs/safety.md, with the collisions
+found without it).
 
 The scalar functions are compiled kernels; :class:`PlausibilityChecker` holds the settings
 and evaluates them over a batch (the same functions), for tests and analysis.
@@ -180,7 +180,7 @@ class PlausibilityChecker(Params):
     """
 
     def __init__(self, horizon_s: float = 0.3, min_thw_s: float = T_GAP_CACC_S,
-                 guard_extra_s: float = 0.2, noise_sigmas: float = 2.0) -> None:
+                 guard_extra_s: float = 0.2, noise_sigmas: float = 0.0) -> None:
         self.horizon_s = horizon_s
         self.min_thw_s = min_thw_s
         self.guard_extra_s = guard_extra_s

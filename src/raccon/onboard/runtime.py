@@ -39,6 +39,7 @@ from raccon.onboard.predictor import (
     compiled_params,
 )
 from raccon.world import layout as lay
+from raccon.world.kernels import AIR_DENSITY, GRAVITY
 
 STRATEGY_RACCON = "raccon"
 STRATEGY_DEGRADE = "degrade_acc"
@@ -61,6 +62,8 @@ class SensorModel:
     drive_accel_mps2: float = 3.5
     power_per_kg: float = 100_000.0 / 1500.0
     ego_speed_noise_mps: float = 0.02  # the own speed sensor's noise
+    drag_per_kg: float = 0.5 * 1.225 * 0.66 / 1500.0  # 0.5 rho C_d A / m (1/m)
+    rolling_mps2: float = 0.01 * 9.81  # rolling resistance x g
 
     @classmethod
     def from_bundle(cls, bundle: ModelBundle) -> SensorModel:
@@ -71,7 +74,9 @@ class SensorModel:
                    radar_noise_factor=bundle.radar_noise_factor,
                    drive_accel_mps2=w.vehicle.max_drive_accel_mps2,
                    power_per_kg=w.vehicle.power_w / w.vehicle.mass_kg,
-                   ego_speed_noise_mps=w.sensors.ego_speed_noise_mps)
+                   ego_speed_noise_mps=w.sensors.ego_speed_noise_mps,
+                   drag_per_kg=0.5 * AIR_DENSITY * w.vehicle.cda_m2 / w.vehicle.mass_kg,
+                   rolling_mps2=w.vehicle.rolling_resistance * GRAVITY)
 
     def noise_factors(self, envs: Sequence[str]) -> np.ndarray:
         """The radar noise factors of the rows of a batch, by environment name."""
@@ -213,6 +218,8 @@ class OnboardRuntime:
         c["lag_margin_s"] = lid.margin_s
         c["drive_accel_mps2"] = sen.drive_accel_mps2
         c["power_per_kg"] = sen.power_per_kg
+        c["drag_per_kg"] = sen.drag_per_kg
+        c["rolling_mps2"] = sen.rolling_mps2
         if not (np.isfinite(chk.noise_sigmas) and 0 <= chk.noise_sigmas <= 10):
             raise ValueError(f"PlausibilityChecker.noise_sigmas: got {chk.noise_sigmas!r}; "
                              "expected within [0, 10]")
@@ -295,7 +302,7 @@ class OnboardRuntime:
 
     @property
     def lag_estimate_s_(self) -> np.ndarray:
-        """Per row, the identified actuator lag (0 before any sample)."""
+        """Per row, the identified actuator lag (0 before the first step)."""
         return self.state_["lag_est_s"].copy()
 
     def counters(self) -> dict[str, np.ndarray]:

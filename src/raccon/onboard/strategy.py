@@ -101,7 +101,7 @@ class RacconStrategy(Strategy):
                 "sensor_fault_pct": 100.0 * float(cnt["sensor_fault_steps"][b]) / steps,
                 "mitigation_entries": int(cnt["entries"][b]),
                 # the lag the stopping guard used at the end (identified on board)
-                "guard_lag_s": float(lag[b]),
+                "guard_lag_s": float(lag[b]) if self.mode == STRATEGY_RACCON else None,
                 "choice_pct": {name: 100.0 * float(cnt["choice_steps"][b, i]) / steps
                                for i, name in enumerate(CHOICES)},
             })

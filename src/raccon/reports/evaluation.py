@@ -35,6 +35,8 @@ def _fmt(x: Any, nd: int = 2) -> str:
 def goals_markdown(goals: dict[str, Any]) -> str:
     rows = [
         ("collisions (goal 0)", "collisions"),
+        ("collisions behind a leader braking harder than the road allows (no controller "
+         "can match it)", "collisions_behind_leaders_beyond_the_road_limit"),
         ("runs with more time below 0.55 s than benign CACC (goal 0)",
          "runs_below_055_worse_than_benign_cacc"),
         ("max excess time below 0.55 s, points", "max_excess_below_055_pct"),

@@ -196,7 +196,8 @@ class WorldVariant(_Spec):
     error_header = "invalid world variant"
 
     name: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9._+-]+$",
-                      description="the variant's name (letters, digits, . _ + -)")
+                      description="the variant's name (letters, digits, . _ + -); "
+                      "'nominal' only for no change")
     noise_factor: Annotated[float, _r(0, 100)] = Field(
         1.0, description="factor on every sensor noise, within [0, 100]")
     vehicle: dict[str, float | None] = Field(default_factory=dict)
@@ -218,6 +219,8 @@ class WorldVariant(_Spec):
         """``base`` with this variant's changes (raises the world's own named errors)."""
         sensors = {**base.sensors.model_dump(), **self.sensors}
         for f in NOISE_FIELDS:
+            if not isinstance(sensors[f], (int, float)):
+                raise ValueError(f"sensors.{f}: got {sensors[f]!r}; expected a number")
             sensors[f] = float(sensors[f]) * self.noise_factor
         return WorldConfig(**{**base.model_dump(),
                               "vehicle": {**base.vehicle.model_dump(), **self.vehicle},
@@ -226,6 +229,9 @@ class WorldVariant(_Spec):
 
     @model_validator(mode="after")
     def _applies(self) -> WorldVariant:
+        if self.name == "nominal" and (self.vehicle or self.sensors or self.v2v
+                                       or self.noise_factor != 1.0):
+            raise ValueError("the name 'nominal' is reserved for the unchanged world")
         try:  # checked against the default world now, against the real base when applied
             self.apply(WorldConfig())
         except ValueError as err:
