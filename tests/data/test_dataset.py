@@ -121,5 +121,7 @@ def test_a_world_mix_drives_each_environment_in_several_worlds(tmp_path) -> None
         assert mine.size and np.all(mine // 10**9 == k)
     again = build_dataset(tmp_path / "b", envs, minutes=3.0, seed=4, worlds=3)
     assert again["content_sha256"] == m["content_sha256"]
+    short = build_dataset(tmp_path / "d", envs, minutes=1.0, seed=4, worlds=8)
+    assert len(short["worlds"]) == 2 and short["driven_s_per_env"] == 60.0  # a block each
     with pytest.raises(ValueError, match="worlds: got 0; expected 1 to 64"):
         build_dataset(tmp_path / "c", envs, minutes=3.0, worlds=0)

@@ -113,3 +113,22 @@ def test_a_load_the_feed_forward_does_not_know_does_not_fool_it(bundle, mass_kg)
     simulate([Scenario(e, None, 3) for e in envs], strat, world, 30.0)
     assert np.all(np.abs(strat.runtime.lag_estimate_s_ - 0.45) < 0.04), \
         strat.runtime.lag_estimate_s_
+
+
+@pytest.mark.parametrize(("kw", "needle"), [
+    ({"window_s": 0.0}, r"LagIdentifier.window_s: got 0.0; expected more than the control"),
+    ({"min_s": np.nan}, r"LagIdentifier.min_s: got nan; expected >= 0"),
+    ({"margin_s": 2.0}, r"LagIdentifier.margin_s: got 2.0; expected within \[0, 1\] s"),
+])
+def test_bad_settings_are_refused_by_name(bundle, kw, needle) -> None:
+    with pytest.raises(ValueError, match=needle):
+        OnboardRuntime.from_bundle(bundle, lag_id=LagIdentifier(**kw)).reset(
+            ["highway-day-clear"])
+
+
+def test_a_bad_noise_allowance_is_refused_by_name(bundle) -> None:
+    from raccon.onboard.plausibility import PlausibilityChecker
+
+    with pytest.raises(ValueError, match=r"PlausibilityChecker.noise_sigmas: got -1.0"):
+        OnboardRuntime.from_bundle(bundle, checker=PlausibilityChecker(
+            noise_sigmas=-1.0)).reset(["highway-day-clear"])

@@ -332,6 +332,10 @@ def reproduce(
     return 0
 
 
+#: worlds ``raccon data build`` mixes by default (15 minutes: 150 s in each of 6 worlds)
+DEFAULT_WORLDS = 6
+
+
 @data_app.command("build")
 def data_build(
     out: Annotated[Path, typer.Option("--out")],
@@ -343,7 +347,8 @@ def data_build(
     worlds: Annotated[int, typer.Option(
         "--worlds", parser=opt.WORLDS, help="drive each environment in this many worlds "
         "(the given one, then random lags, loads, drag, noise and offsets), minutes/worlds "
-        "each; 1 to 64")] = 1,
+        "each, so that the detector trained on it holds in worlds it was not trained in; "
+        "1 (the given world only) to 64")] = DEFAULT_WORLDS,
 ) -> int:
     """Simulate benign CACC in each environment and write the Parquet data set."""
     from raccon.data.dataset import build_dataset

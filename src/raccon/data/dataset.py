@@ -179,7 +179,8 @@ def build_dataset(
 ) -> dict[str, Any]:
     """Simulate benign CACC in ``envs`` and write the data set; returns the manifest.
 
-    ``worlds`` > 1 drives each environment in that many worlds, ``minutes / worlds`` each:
+    ``worlds`` > 1 drives each environment in that many worlds, ``minutes / worlds`` each
+    (floored to whole blocks; fewer worlds if the drive is too short for a block each):
     ``world`` itself, then draws from :func:`world_mix` (other lags, unknown loads and
     drag, sensor noise and offsets), so that a detector trained on the data meets more than
     one vehicle. The segments follow each other in one file per environment (time goes on);
@@ -193,10 +194,12 @@ def build_dataset(
         raise ValueError("block_s must be positive and longer than guard_s")
     if not 1 <= worlds <= MAX_WORLDS:
         raise ValueError(f"worlds: got {worlds!r}; expected 1 to {MAX_WORLDS}")
-    mix = [world] + world_mix(worlds - 1, seed, world)
-    # each segment a whole number of blocks, so a block never spans two worlds
-    seg_s = max(block_s, np.floor(minutes * 60.0 / worlds / block_s) * block_s)
-    if worlds == 1:
+    # each segment a whole number of blocks, so a block never spans two worlds; a drive too
+    # short for that many worlds mixes fewer (one block each, at least one world)
+    used = min(worlds, max(1, int(np.floor(minutes * 60.0 / block_s + 1e-9))))
+    mix = [world] + world_mix(used - 1, seed, world)
+    seg_s = np.floor(minutes * 60.0 / used / block_s + 1e-9) * block_s
+    if used == 1:
         seg_s = minutes * 60.0
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "data").mkdir(exist_ok=True)
@@ -250,6 +253,7 @@ def build_dataset(
         "seed": seed,
         "minutes": minutes,
         "driven_s_per_env": seg_s * len(mix),  # whole blocks per world when mixing
+        "worlds_requested": worlds,
         "block_s": block_s,
         "guard_s": guard_s,
         "split_fractions": {"test": 0.2, "val": 0.1, "train": 0.7},

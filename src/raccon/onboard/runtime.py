@@ -190,27 +190,21 @@ class OnboardRuntime:
         c["pred_v2v"] = 1.0 if self.predictor.target == "v2v_accel" else 0.0
         c["est_v2v"] = 1.0 if self.estimator.target == "v2v_accel" else 0.0
         msg = self.messages
-        for name, value, ok, want in (
-                ("tau_s", msg.tau_s, msg.tau_s > sen.dt_s,
-                 f"more than the control period {sen.dt_s:g} s"),
-                ("consistency_mps", msg.consistency_mps, msg.consistency_mps > 0, "> 0"),
-                ("accel_margin_mps2", msg.accel_margin_mps2, msg.accel_margin_mps2 >= 0,
-                 ">= 0")):
-            if not (np.isfinite(value) and ok) and not (name == "consistency_mps"
-                                                        and value == np.inf):
-                raise ValueError(f"MessageChecker.{name}: got {value!r}; expected {want}")
+        period = f"more than the control period {sen.dt_s:g} s"
+        _require("MessageChecker", (
+            ("tau_s", msg.tau_s, msg.tau_s > sen.dt_s, period),
+            ("consistency_mps", msg.consistency_mps, msg.consistency_mps > 0, "> 0"),
+            ("accel_margin_mps2", msg.accel_margin_mps2, msg.accel_margin_mps2 >= 0, ">= 0")),
+            infinite_ok=("consistency_mps",))
         c["msg_enabled"] = 1.0 if msg.enabled else 0.0
         c["msg_margin"] = msg.accel_margin_mps2
         c["msg_lam"] = 1.0 - sen.dt_s / msg.tau_s
         c["msg_limit"] = msg.consistency_mps
         lid = self.lag_id
-        for name, value, ok, want in (
-                ("window_s", lid.window_s, lid.window_s > sen.dt_s,
-                 f"more than the control period {sen.dt_s:g} s"),
-                ("min_s", lid.min_s, lid.min_s >= 0, ">= 0"),
-                ("margin_s", lid.margin_s, 0 <= lid.margin_s <= 1, "within [0, 1] s")):
-            if not (np.isfinite(value) and ok):
-                raise ValueError(f"LagIdentifier.{name}: got {value!r}; expected {want}")
+        _require("LagIdentifier", (
+            ("window_s", lid.window_s, lid.window_s > sen.dt_s, period),
+            ("min_s", lid.min_s, lid.min_s >= 0, ">= 0"),
+            ("margin_s", lid.margin_s, 0 <= lid.margin_s <= 1, "within [0, 1] s")))
         c["lag_enabled"] = 1.0 if lid.enabled else 0.0
         c["lag_alpha"] = lag_alphas(sen.dt_s)
         c["lag_lam"] = 1.0 - sen.dt_s / lid.window_s
@@ -220,9 +214,8 @@ class OnboardRuntime:
         c["power_per_kg"] = sen.power_per_kg
         c["drag_per_kg"] = sen.drag_per_kg
         c["rolling_mps2"] = sen.rolling_mps2
-        if not (np.isfinite(chk.noise_sigmas) and 0 <= chk.noise_sigmas <= 10):
-            raise ValueError(f"PlausibilityChecker.noise_sigmas: got {chk.noise_sigmas!r}; "
-                             "expected within [0, 10]")
+        _require("PlausibilityChecker", (("noise_sigmas", chk.noise_sigmas,
+                                          0 <= chk.noise_sigmas <= 10, "within [0, 10]"),))
         c["allow_ve_mps"] = chk.noise_sigmas * sen.ego_speed_noise_mps
         return c
 
@@ -313,6 +306,15 @@ class OnboardRuntime:
                 "sensor_fault_steps": s["sensor_fault_steps"].astype(np.int64),
                 "entries": s["entries"].astype(np.int64),
                 "choice_steps": self.choice_steps_}
+
+
+def _require(owner: str, checks: Sequence[tuple[str, float, bool, str]],
+             infinite_ok: Sequence[str] = ()) -> None:
+    """Refuse a component's setting that is not a finite number meeting its condition, naming
+    the setting and the value (``infinite_ok``: settings that may be +inf, meaning "never")."""
+    for name, value, ok, want in checks:
+        if not (np.isfinite(value) and ok) and not (name in infinite_ok and value == np.inf):
+            raise ValueError(f"{owner}.{name}: got {value!r}; expected {want}")
 
 
 def _column(values: np.ndarray, B: int, who: str) -> np.ndarray:
