@@ -89,10 +89,13 @@ def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
     s.lag_run = s.lag_run + dt if inside else 0.0
     sample = own_ok and v_e > LAG_MIN_SPEED_MPS and s.lag_run >= LAG_SETTLE_S
     n = alpha.shape[0]
+    # the record's arrays bound once (each field access would make a new view)
+    am, jm = s.lag_a, s.lag_j
+    sxx, sxy, sx = s.lag_sxx, s.lag_sxy, s.lag_sx
     if s.lag_started == 0.0:
         if own_ok:
             for k in range(n):
-                s.lag_a[k] = a_meas
+                am[k] = a_meas
             s.lag_started = 1.0
         s.lag_used_s = nominal
         return nominal
@@ -100,28 +103,29 @@ def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
         s.lag_sy = lam * s.lag_sy + a_meas
         s.lag_syy = lam * s.lag_syy + a_meas * a_meas
         s.lag_sn = lam * s.lag_sn + 1.0
+    sy, syy, sn = s.lag_sy, s.lag_syy, s.lag_sn
+    standing = own_ok and v_e <= LAG_MIN_SPEED_MPS
     best = 0
     for k in range(n):
-        ak = s.lag_a[k] + alpha[k] * (u - s.lag_a[k])
+        ak = am[k] + alpha[k] * (u - am[k])
         if sample:
-            s.lag_sxx[k] = lam * s.lag_sxx[k] + ak * ak
-            s.lag_sxy[k] = lam * s.lag_sxy[k] + ak * a_meas
-            s.lag_sx[k] = lam * s.lag_sx[k] + ak
-            s.lag_j[k] = _fit_rss(s.lag_sxx[k], s.lag_sxy[k], s.lag_sx[k], s.lag_sy,
-                                  s.lag_syy, s.lag_sn)
-        elif own_ok and v_e <= LAG_MIN_SPEED_MPS:
+            sxx[k] = lam * sxx[k] + ak * ak
+            sxy[k] = lam * sxy[k] + ak * a_meas
+            sx[k] = lam * sx[k] + ak
+            jm[k] = _fit_rss(sxx[k], sxy[k], sx[k], sy, syy, sn)
+        elif standing:
             ak = a_meas  # standing: the models restart from what is measured
-        s.lag_a[k] = ak
-        if s.lag_j[k] < s.lag_j[best]:
+        am[k] = ak
+        if jm[k] < jm[best]:
             best = k
     if sample:
         s.lag_n_s += dt
     grid = LAG_GRID_S
     shift = 0.0
     if 0 < best < n - 1:
-        den = s.lag_j[best - 1] - 2.0 * s.lag_j[best] + s.lag_j[best + 1]
+        den = jm[best - 1] - 2.0 * jm[best] + jm[best + 1]
         if den > 0.0:
-            shift = min(0.5, max(-0.5, 0.5 * (s.lag_j[best - 1] - s.lag_j[best + 1]) / den))
+            shift = min(0.5, max(-0.5, 0.5 * (jm[best - 1] - jm[best + 1]) / den))
     est = grid[best] + shift * (grid[1] - grid[0])
     s.lag_est_s = est
     if s.lag_n_s < LAG_FIRST_S:
