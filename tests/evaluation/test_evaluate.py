@@ -142,7 +142,7 @@ def test_evaluate_drives_a_campaign_s_worlds_and_real_leaders(model: Path,
             and r["lead"] == "generator"}["slow"] == pytest.approx(0.55, abs=0.03)
     assert set(res["goals_by_world"]) == {"slow", "heavy", "real leaders"}
     g = res["goals"]["raccon"]
-    assert g["benign_cells"] == 4 and g["benign_false_positive_max_cell"].count("/") == 2
+    assert g["benign_cells"] == 4 and g["benign_false_positive_max_cell"].count("/") == 3
     assert g["benign_false_positive_max_pct"] >= g["benign_false_positive_pct"]
     assert "## Goals per world" in (out / "report.md").read_text()
     # raccon simulate drives one world: such a campaign is refused, saying what to use
@@ -177,14 +177,19 @@ def test_a_real_leader_braking_beyond_the_road_is_said_not_counted() -> None:
         suite_cells("s", fast, envs, [1], slow_base, 60.0, None)
 
 
-@pytest.mark.xfail(strict=True, reason="known failure (docs/safety.md, found by the safety "
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known failure (docs/safety.md, found by the safety "
                    "hypothesis test): snow, lag 0.6 s, 32 m/s rising to 34, P's full stop "
-                   "hidden from 1 s: naive CACC and RACCON collide")
-def test_raccon_survives_a_hidden_full_stop_at_speed_on_snow_at_lag_0_6(model: Path) -> None:
+                   "hidden from 1 s: naive CACC and a bundle trained on snow alone "
+                   "collide (the default six-world bundle keeps 0.10 m)")
+def test_raccon_survives_a_hidden_full_stop_at_speed_on_snow_at_lag_0_6(tmp_path: Path
+                                                                      ) -> None:
     from raccon.world.config import WorldConfig
     from tests.onboard.test_safety_invariant import _stop_lead
 
     e = ENVIRONMENTS["city-day-snowy"]
+    build_dataset(tmp_path / "ds", [e], minutes=3.0)  # a bundle that knows the snow
+    model = train_bundle(tmp_path / "ds", tmp_path / "model", epochs=6, batch_size=256)
     hide = AttackSpec(name="a", operation="mutation", frequency="continuous", start_s=1.0,
                       bias={"kind": "floor", "b": 0.0}, mechanism="mitm")
     res = simulate([Scenario(e, hide, 332, _stop_lead(32.0, 12.0, e.d_max_mps2, 0.3))],

@@ -423,7 +423,8 @@ class ReferenceStep:
             cmd = np.where(mit, mit_cmd, cmd)
             choice = np.where(mit, col + 1, choice)
             lag = self._lag(v_e, a_e, d) if c["lag_on"] else np.full(len(cmd), c["lag_s"])
-            age = np.minimum(self.radar_age, 0.25)  # P may have braked since the sample
+            # P may have braked since the sample (a refused reading is the filter's: not aged)
+            age = np.where(self.fault_s == 0.0, np.minimum(self.radar_age, 0.25), 0.0)
             vp_now = np.maximum(v_p - d * age, 0.0)
             gap_now = gap + 0.5 * (v_p + vp_now) * age - v_e * age
             cmd = guard(cmd, np.minimum(gap_now, x[:, 0]) - self.allow_gap,

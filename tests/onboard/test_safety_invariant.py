@@ -116,15 +116,15 @@ def test_no_message_stream_makes_the_ego_collide(blind, env, lag, v0, t_brake, s
     """Any attack (a bias of any kind on acceleration or speed, replay, jamming), any start,
     a leader stopping at up to the road's limit at any moment, lags 0.1-0.6 s (the bundle's
     is 0.3 s), the world's sensor noise: no collision, and the ego keeps at least half the
-    standstill distance's quarter (0.5 m; the guard's model aims at the whole 2 m, and is
-    optimistic by up to about 1.5 m at 34 m/s on snow: docs/safety.md), with the detector
+    standstill distance's half (0.5 m; the guard's model aims at the whole 1 m, and noise
+    beyond its allowance takes some at 34 m/s on snow: docs/safety.md), with the detector
     blind: the guard does not lean on it."""
     e = ENVIRONMENTS[env]
     lead = _stop_lead(v0, t_brake, share * e.d_max_mps2, cruise)
     res = simulate([Scenario(e, attack, seed, lead)], _blind_raccon(blind),
                    WorldConfig().with_lag(lag), 44.0)
     assert res.metrics[0, lay.K_COLLIDED] == 0
-    assert res.metrics[0, lay.K_MIN_GAP] > 0.25 * G_MIN_M
+    assert res.metrics[0, lay.K_MIN_GAP] > 0.5 * G_MIN_M
 
 
 def test_without_the_guard_a_blind_detector_lets_the_ego_collide(blind) -> None:
@@ -143,7 +143,8 @@ def test_without_the_guard_a_blind_detector_lets_the_ego_collide(blind) -> None:
         assert res.metrics[0, lay.K_COLLIDED] == collides
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (docs/safety.md): without the noise "
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known gap (docs/safety.md): without the noise "
                    "allowance, which the default leaves off because it costs CACC its "
                    "headway, the guard alone lets the ego collide at the edge on snow")
 def test_the_default_guard_alone_holds_at_the_edge_on_snow(blind) -> None:

@@ -360,8 +360,10 @@ def data_build(
         manifest = build_dataset(out, env_list, minutes, seed, world, progress=update,
                                  worlds=worlds)
     rows = sum(f["rows"] for f in manifest["files"].values())
+    mixed = len(manifest["worlds"] or [None])
     console.print(f"{len(manifest['files'])} environments, {rows} rows -> {out} "
-                  f"(content {manifest['content_sha256'][:12]})")
+                  f"(content {manifest['content_sha256'][:12]}); {mixed} world(s), "
+                  f"{manifest['driven_s_per_env']:.0f} s per environment")
     return 0
 
 

@@ -200,7 +200,13 @@ def evaluate(
                     r["world"] = cell.world_name
                     r["group"] = cell.group
                     r["duration_s"] = cell.duration_s
-                    r["lead_exceeds_d_max"] = r["env"] in {p["env"] for p in cell.physics}
+                    beyond = [p for p in cell.physics if p["env"] == r["env"]]
+                    r["lead_exceeds_d_max"] = bool(beyond)
+                    # a collision counts as the road's only from the leader's impossible
+                    # braking on (one second before its peak); before it, the controller's
+                    r["collision_beyond_road"] = bool(
+                        beyond and r["collision"] and r.get("collision_time_s") is not None
+                        and r["collision_time_s"] >= beyond[0]["at_s"] - 1.0)
                 runs.extend(batch_runs)
                 done += len(chunk) * cell.duration_s
                 if progress is not None:
@@ -291,10 +297,10 @@ def goals(runs: list[dict[str, Any]]) -> dict[str, Any]:
     for strat in sorted({r["strategy"] for r in runs if r["strategy"] != "naive_cacc"}):
         mine = [r for r in runs if r["strategy"] == strat]
         # a leader braking harder than the road allows defeats every controller: apart
-        beyond = [r for r in mine if r["collision"] and r.get("lead_exceeds_d_max")]
+        beyond = [r for r in mine if r.get("collision_beyond_road")]
         collisions = [f"{r['suite']}/{r.get('world', NOMINAL_WORLD)}/{r['attack']}/{r['env']}"
                       f"/{r['lead']}" for r in mine
-                      if r["collision"] and not r.get("lead_exceeds_d_max")]
+                      if r["collision"] and not r.get("collision_beyond_road")]
         own_benign = {_drive(r): r for r in mine if r["attack"] == "benign"}
         above_own = []  # against the strategy's own benign run: the headway it keeps
         for r in mine:
@@ -320,7 +326,7 @@ def goals(runs: list[dict[str, Any]]) -> dict[str, Any]:
         for r in mine:
             if r["attack"] == "benign" and "detection" in r:
                 suite, w, env, _seed, lead = _drive(r)
-                cells.setdefault(f"{w}/{env}/{lead}", []).append(r["detection"])
+                cells.setdefault(f"{suite}/{w}/{env}/{lead}", []).append(r["detection"])
         cell_fp = {k: pooled_detection(v)["false_positive_pct"] for k, v in cells.items()}
         cell_fp = {k: v for k, v in cell_fp.items() if v is not None}
         worst_cell = max(cell_fp, key=lambda k: cell_fp[k]) if cell_fp else None

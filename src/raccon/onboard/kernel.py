@@ -222,8 +222,9 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
             lag = lag_identify(s, c.lag_alpha, s.prev_cmd, s.in_accel_e_mps2, v_e,
                                s.own_fault_s == 0.0, d, drive, c.lag_lam, c.dt_s, c.lag_s,
                                c.lag_min_s, c.lag_margin_s)
-        # the radar's last sample is up to a period old: P may have braked at d since
-        age = min(s.radar_age_s, RADAR_AGE_CAP_S)
+        # the radar's last sample is up to a period old: P may have braked at d since (a
+        # refused reading is already the filter's estimate of now: not aged again)
+        age = min(s.radar_age_s, RADAR_AGE_CAP_S) if s.radar_fault_s == 0.0 else 0.0
         vp_now = max(v_p - d * age, 0.0)
         gap_now = gap + (v_p + vp_now) * 0.5 * age - v_e * age
         cmd = stopping_guard(cmd, min(gap_now, s.gap_kf_m) - s.allow_gap_m,

@@ -49,7 +49,7 @@ def goals_markdown(goals: dict[str, Any]) -> str:
         ("benign false positives, % of messages (goal <= 1)", "benign_false_positive_pct"),
         ("largest benign false positives in one world, environment and leader, %",
          "benign_false_positive_max_pct"),
-        ("... where (world/environment/leader)", "benign_false_positive_max_cell"),
+        ("... where (suite/world/environment/leader)", "benign_false_positive_max_cell"),
         ("benign worlds x environments x leaders above 1 %", "benign_cells_above_1pct"),
         ("recall over tampered messages of impactful attacks (goal >= 0.95)",
          "impactful_recall"),
