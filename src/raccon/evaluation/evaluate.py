@@ -32,7 +32,7 @@ from raccon.evaluation.campaign import (
 from raccon.evaluation.scoring import is_impactful, pooled_detection, score_run
 from raccon.onboard.bundle import ModelBundle, load_bundle
 from raccon.onboard.strategy import RacconStrategy
-from raccon.world.config import WorldConfig
+from raccon.world.config import WorldConfig, WorldVariant
 from raccon.world.environments import Environment
 from raccon.world.leader import LeaderTrajectory
 from raccon.world.simulation import Scenario, simulate
@@ -127,16 +127,8 @@ def suite_cells(name: str, camp: Campaign, envs: Sequence[Environment], seeds: S
     behind ``lead``, then each of the campaign's real leaders in the given world, driven
     for ``duration_s`` or until the trace ends (traces too short to score are skipped)."""
     cells = []
-    variants = [(NOMINAL_WORLD, world)]
-    for v in camp.worlds or []:
-        try:
-            variants.append((v.name, v.apply(world)))
-        except ValueError as err:
-            detail = "; ".join(x.strip() for x in str(err).splitlines()[1:]) or str(err)
-            raise ValueError(f"suite {name}: world {v.name!r} does not apply to this world: "
-                             f"{detail}") from None
-    if camp.worlds:
-        variants = variants[1:]
+    variants = ([(v.name, _apply(name, v, world)) for v in camp.worlds] if camp.worlds
+                else [(NOMINAL_WORLD, world)])
     outer = tuple(check_lead_physics(lead, envs, duration_s, warn=False))
     for wname, w in variants:
         cells.append(Cell(name, wname, w, duration_s, build_scenarios(camp, envs, seeds, lead),
@@ -150,6 +142,15 @@ def suite_cells(name: str, camp: Campaign, envs: Sequence[Environment], seeds: S
                               build_scenarios(camp, envs, seeds, tr), REAL_GROUP,
                               tuple(check_lead_physics(tr, envs, length, warn=False))))
     return cells
+
+
+def _apply(suite: str, variant: WorldVariant, world: WorldConfig) -> WorldConfig:
+    try:
+        return variant.apply(world)
+    except ValueError as err:
+        detail = "; ".join(x.strip() for x in str(err).splitlines()[1:]) or str(err)
+        raise ValueError(f"suite {suite}: world {variant.name!r} does not apply to this "
+                         f"world: {detail}") from None
 
 
 def evaluate(
@@ -178,7 +179,6 @@ def evaluate(
     bundle = model if isinstance(model, ModelBundle) else load_bundle(model)
     factories = strategy_factories(bundle)
     physics = check_lead_physics(lead, envs, duration_s, stacklevel=2)
-    work = [(name, camp, build_scenarios(camp, envs, seeds, lead)) for name, camp in suites]
     cells = [c for name, camp in suites
              for c in suite_cells(name, camp, envs, seeds, world, duration_s, lead, real_dir)]
     known = {(r["trace"], r["env"]) for r in physics}
@@ -212,7 +212,7 @@ def evaluate(
                 if progress is not None:
                     progress(done / total)
     _mark_impactful(runs)
-    for suite, _, _ in work:
+    for suite, _ in suites:
         add_severity([r for r in runs if r["suite"] == suite])
     result: dict[str, Any] = {
         "schema": "raccon.results/1",
@@ -239,27 +239,30 @@ def evaluate(
         from raccon.reports.evaluation import write_evaluation_report
 
         if examples:
-            result["figures"] = _example_figures(work, factories, world, duration_s, out_dir)
+            firsts = {c.suite: c for c in reversed(cells)}  # each suite's first cell
+            result["figures"] = _example_figures([firsts[n] for n, _ in suites if n in firsts],
+                                                 factories, out_dir)
         write_evaluation_report(result, out_dir, paper_tables_path())
     return result
 
 
-def _example_figures(work: Sequence[tuple[str, Campaign, list[Scenario]]],
-                     factories: Sequence[Callable[[], Strategy]], world: WorldConfig,
-                     duration_s: float, out_dir: Path) -> dict[str, str]:
-    """One figure per suite: its first attack in the first environment, every strategy."""
+def _example_figures(cells: Sequence[Cell], factories: Sequence[Callable[[], Strategy]],
+                     out_dir: Path) -> dict[str, str]:
+    """One figure per suite: its first attack in its first cell's first environment (in
+    that cell's world), every strategy."""
     from raccon.reports.graphics import plot_strategies
 
     figs: dict[str, str] = {}
     (out_dir / "figures").mkdir(parents=True, exist_ok=True)
-    for suite, _camp, scenarios in work:
-        example = next((sc for sc in scenarios if sc.attack is not None), None)
+    for cell in cells:
+        suite = cell.suite
+        example = next((sc for sc in cell.scenarios if sc.attack is not None), None)
         if example is None:
             continue
         traces = {}
         for make in factories:
             strat = make()
-            res = simulate([example], strat, world, duration_s, record_traces=True)
+            res = simulate([example], strat, cell.world, cell.duration_s, record_traces=True)
             traces[res.strategy] = res.trace(0)
         path = out_dir / "figures" / f"{suite}.png"
         plot_strategies(traces, f"{suite}: {example.attack_name} in {example.env.name}", path)
