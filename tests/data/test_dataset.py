@@ -108,6 +108,10 @@ def test_a_world_mix_drives_each_environment_in_several_worlds(tmp_path) -> None
     assert all(0.1 <= w.vehicle.lag_s <= 0.6 and w.vehicle.controller_mass == 1500
                for w in drawn)
     assert len({w.vehicle.lag_s for w in drawn}) == 2
+    # every second draw: the ego third in a string of three, behind a naive-CACC follower
+    assert [(w.platoon_size, w.ego) for w in drawn] == [(2, 1), (3, 2)]
+    mix = world_mix(4, 4, WorldConfig(platoon_size=5))
+    assert [(w.platoon_size, w.ego) for w in mix] == [(5, 1), (3, 2), (5, 1), (3, 2)]
     t = pq.read_table(tmp_path / "a" / "data" / "highway-day-clear.parquet")
     time_s = t["time_s"].to_numpy()
     split = np.array(t["split"].to_pylist())

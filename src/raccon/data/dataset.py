@@ -111,7 +111,11 @@ def world_mix(n: int, seed: int, base: WorldConfig) -> list[WorldConfig]:
     and a drag area +-20 % that the ACM's feed-forward does not know (it keeps ``base``'s);
     every sensor noise times a factor log-uniform in 0.5-2; a radar range bias of +-0.5 m and
     range-rate bias of +-0.1 m/s; a reported-acceleration bias of +-0.3 m/s^2 (a road grade
-    of 3 %, or a sender's accelerometer off by as much)."""
+    of 3 %, or a sender's accelerometer off by as much). Every second draw puts the ego
+    third in a string of three, behind a naive-CACC follower instead of the leader: in a
+    platoon the vehicle ahead is itself a CACC car, whose acceleration (lagged, following
+    its own predecessor) a detector trained behind leaders alone takes for an attack more
+    often."""
     from raccon.world.config import WorldVariant
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, 11]))
@@ -128,7 +132,11 @@ def world_mix(n: int, seed: int, base: WorldConfig) -> list[WorldConfig]:
             sensors={"gap_offset_m": float(rng.uniform(-0.5, 0.5)),
                      "speed_offset_mps": float(rng.uniform(-0.1, 0.1)),
                      "reported_accel_offset_mps2": float(rng.uniform(-0.3, 0.3))})
-        out.append(v.apply(base))
+        w = v.apply(base)
+        if k % 2 == 1:  # the ego third in a string of three
+            w = WorldConfig.model_validate({**w.model_dump(), "platoon_size": 3,
+                                            "ego_index": 2})
+        out.append(w)
     return out
 
 
