@@ -59,22 +59,34 @@ def test_a_valid_batch_is_described() -> None:
     assert info.day == "2026-12-01"
 
 
-def test_a_batch_of_the_previous_collector_schema_is_still_stored() -> None:
-    """A vehicle not yet updated uploads raccon.dc/2 (no sensor_fault column): accepted; the
-    same file claiming dc/3, or a dc/2 file with dc/3's column, is refused."""
+def test_batches_of_earlier_collector_schemas_are_still_stored() -> None:
+    """A vehicle not yet updated uploads raccon.dc/3 (no msg_check, guard_lag_s) or
+    raccon.dc/2 (no sensor_fault either): accepted; a file that lacks a column its schema
+    has, or has one it lacks, is refused."""
     bid, data = synthetic_batch("car-1", rows=300)
 
+    def as_dc3(cols, meta):  # type: ignore[no-untyped-def]
+        cols.pop("msg_check")
+        cols.pop("guard_lag_s")
+        meta["raccon.schema_version"] = "raccon.dc/3"
+
     def as_dc2(cols, meta):  # type: ignore[no-untyped-def]
+        as_dc3(cols, meta)
         cols.pop("sensor_fault")
         meta["raccon.schema_version"] = "raccon.dc/2"
 
-    info = validate_batch(_rewrite(data, as_dc2), "car-1", bid)
-    assert info.rows == 300
+    assert validate_batch(_rewrite(data, as_dc3), "car-1", bid).rows == 300
+    assert validate_batch(_rewrite(data, as_dc2), "car-1", bid).rows == 300
     with pytest.raises(BatchInvalid, match="missing sensor_fault"):
         validate_batch(_rewrite(data, lambda c, m: c.pop("sensor_fault")), "car-1", bid)
-    with pytest.raises(BatchInvalid, match="unexpected sensor_fault"):
+    with pytest.raises(BatchInvalid, match="missing msg_check"):
+        validate_batch(_rewrite(data, lambda c, m: c.pop("msg_check")), "car-1", bid)
+    with pytest.raises(BatchInvalid, match="unexpected"):
         validate_batch(_rewrite(data, lambda c, m: m.__setitem__(
-            "raccon.schema_version", "raccon.dc/2")), "car-1", bid)
+            "raccon.schema_version", "raccon.dc/3")), "car-1", bid)
+    with pytest.raises(BatchInvalid, match="guard_lag_s has 1 values outside"):
+        validate_batch(_rewrite(data, _set("guard_lag_s", lambda a: a.__setitem__(2, 9.0))),
+                       "car-1", bid)
 
 
 @pytest.mark.parametrize(("change", "message"), [

@@ -123,6 +123,7 @@ def synthetic_batch(vehicle_id: str, env: str = "highway-day-clear", rows: int =
         "anomaly": np.zeros(rows, bool), "no_comm": np.zeros(rows, bool),
         "mode": np.zeros(rows, np.int8), "choice": np.zeros(rows, np.int8),
         "sensor_fault": np.zeros(rows, bool), "applied_accel_mps2": a_p,
+        "msg_check": np.zeros(rows, np.int8), "guard_lag_s": np.full(rows, 0.3),
     }
     table = pa.table({k: np.asarray(cols[k]).astype(COLUMNS[k][0]) for k in COLUMNS},
                      schema=arrow_schema())

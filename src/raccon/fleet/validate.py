@@ -1,8 +1,9 @@
-"""Validation of an uploaded Data Collector batch (schema ``raccon.dc/3``) before it is stored.
+"""Validation of an uploaded Data Collector batch (schema ``raccon.dc/4``) before it is stored.
 
 The service trusts nothing in an upload: the bytes must be one Parquet file no larger than the
-size limit, with exactly the columns of its schema version (:data:`SCHEMA_COLUMNS`: ``raccon.dc/3``,
-whose are :data:`raccon.onboard.collector.COLUMNS`, or the previous ``raccon.dc/2``) and their
+size limit, with exactly the columns of its schema version (:data:`SCHEMA_COLUMNS`: ``raccon.dc/4``,
+whose are :data:`raccon.onboard.collector.COLUMNS`, or the earlier ``raccon.dc/3`` and
+``raccon.dc/2``) and their
 types, the file metadata the collector writes (batch id and vehicle id matching the request,
 a known environment, an ISO 8601 UTC start), a bounded number of rows, finite values inside
 physically plausible ranges (:data:`RANGES`), and time strictly increasing at a plausible
@@ -21,7 +22,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from raccon.onboard.collector import COLUMNS, DATA_COLLECTOR_SCHEMA
+from raccon.onboard.collector import COLUMNS, DATA_COLLECTOR_SCHEMA, DC4_COLUMNS
 from raccon.world.environments import ENVIRONMENTS
 
 #: default upload size limit (a one-minute batch at 100 Hz is about 0.3 MB)
@@ -30,12 +31,14 @@ MAX_BATCH_BYTES = 8 << 20
 MAX_BATCH_ROWS = 90_000
 #: column -> (low, high), inclusive; wide enough for attacked V2V values, narrow enough to
 #: catch unit errors and garbage
-#: the schemas the service stores, with their columns: a vehicle that still runs the previous
-#: Data Collector (raccon.dc/2, no ``sensor_fault``) keeps uploading; retraining reads only
-#: columns both have
+#: the schemas the service stores, with their columns: a vehicle that still runs an earlier
+#: Data Collector (raccon.dc/3, without ``msg_check`` and ``guard_lag_s``; raccon.dc/2, also
+#: without ``sensor_fault``) keeps uploading; retraining reads only columns all have
+_DC3 = {k: v for k, v in COLUMNS.items() if k not in DC4_COLUMNS}
 SCHEMA_COLUMNS: dict[str, dict[str, tuple[str, str]]] = {
     DATA_COLLECTOR_SCHEMA: COLUMNS,
-    "raccon.dc/2": {k: v for k, v in COLUMNS.items() if k != "sensor_fault"},
+    "raccon.dc/3": _DC3,
+    "raccon.dc/2": {k: v for k, v in _DC3.items() if k != "sensor_fault"},
 }
 
 RANGES: dict[str, tuple[float, float]] = {
@@ -50,6 +53,8 @@ RANGES: dict[str, tuple[float, float]] = {
     "pred_accel_mps2": (-100.0, 100.0),
     "mode": (0, 1),
     "choice": (0, 4),
+    "msg_check": (0, 2),
+    "guard_lag_s": (0.0, 5.0),
     "applied_accel_mps2": (-30.0, 30.0),
 }
 #: plausible years of a batch's start

@@ -1,6 +1,6 @@
 """Data Collector: what happened on board, as Parquet batches ready for the fleet service.
 
-Batch format (``DATA_COLLECTOR_SCHEMA``; version 1 described here, then what 2 and 3 added):
+Batch format (``DATA_COLLECTOR_SCHEMA``; version 1 described here, then what 2 to 4 added):
 one Parquet file per batch,
 named ``<batch_id>.parquet``, with the columns of :data:`COLUMNS` (float32 unless noted) and
 file metadata ``raccon.batch_id`` (UUID4), ``raccon.vehicle_id``, ``raccon.env``,
@@ -12,6 +12,9 @@ pipeline: the ego's own acceleration, whether a new radar sample arrived, and th
 number of the held V2V message (version 1 lacked them, so its logs could not be retrained on).
 Version 3 (``raccon.dc/3``) adds ``sensor_fault``: a radar or own-motion reading the
 runtime refused as non-finite or physically absurd (it then drove on its filter's estimate).
+Version 4 (``raccon.dc/4``) adds what RACCON v2 decides beyond the Comparator: ``msg_check``
+(which Message Checker test, if any, judged the message) and ``guard_lag_s`` (the actuator
+lag the stopping guard used: the ego's own, identified on board).
 A drive is cut into batches of at most ``max_rows`` rows (one minute at 100 Hz by default) so
 that an upload is small and a failed one is retried alone.
 
@@ -30,7 +33,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-DATA_COLLECTOR_SCHEMA = "raccon.dc/3"
+DATA_COLLECTOR_SCHEMA = "raccon.dc/4"
 #: rows of one batch file unless the caller asks otherwise (60 s at 100 Hz)
 MAX_BATCH_ROWS = 6000
 #: column -> (dtype, description)
@@ -53,7 +56,13 @@ COLUMNS: dict[str, tuple[str, str]] = {
                        "4 emergency braking"),
     "sensor_fault": ("bool", "a sensor reading was refused as non-finite or absurd"),
     "applied_accel_mps2": ("float32", "acceleration command sent to the ACM"),
+    "msg_check": ("int8", "the Message Checker's verdict: 0 none, 1 impossible (beyond the "
+                          "road's friction, or no number), 2 inconsistent with the radar"),
+    "guard_lag_s": ("float32", "the actuator lag the stopping guard used (s; identified on "
+                               "board)"),
 }
+#: the columns version 4 added (a ``raccon.dc/3`` batch lacks them)
+DC4_COLUMNS = ("msg_check", "guard_lag_s")
 
 
 def arrow_schema() -> pa.Schema:
