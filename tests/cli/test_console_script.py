@@ -48,6 +48,8 @@ def _one_line(err: str) -> str:
      ["'--platoon'", "got 1;", "out of range: must be within [2, 16]"]),
     (["simulate", "--out", "o", "--platoon", "9" * 400],
      ["'--platoon'", "got " + "9" * 77 + "...;", "must be within [2, 16]"]),
+    (["simulate", "--out", "o", "--platoon", "3", "--drive", "every"],
+     ["'--drive'", "got 'every'; expected one of 'ego', 'all'"]),
     (["simulate", "--out", "o", "--seed", "-1"],
      ["'--seed'", "got -1;", "must be within [0, 9223372036854775808)"]),
     (["nosuchcommand"], ["No such command 'nosuchcommand'"]),

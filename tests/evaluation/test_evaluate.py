@@ -100,10 +100,42 @@ def test_at_a_lag_it_was_not_trained_for_the_identified_lag_keeps_the_ego_safe(m
     nominal = RacconStrategy(model, make_runtime=lambda b, c: OnboardRuntime.from_bundle(
         b, collector=c, lag_id=LagIdentifier(enabled=False)))
     assert simulate(sc, nominal, world, 59.0).metrics[0, lay.K_COLLIDED] == 1
+    # the paper's design as published (no guard at all) collides too
+    paper = RacconStrategy(model, mode="raccon_paper")
+    assert paper.name == "raccon_paper" and paper.predictor == "paper"
+    assert simulate(sc, paper, world, 59.0).metrics[0, lay.K_COLLIDED] == 1
     strat = RacconStrategy(model)
     res = simulate(sc, strat, world, 59.0)
     assert res.metrics[0, lay.K_COLLIDED] == 0
     assert abs(res.strategy_results["runs"][0]["guard_lag_s"] - 0.65) < 0.03
+
+
+def test_raccon_on_every_follower_of_a_string_under_a_hidden_emergency_stop(model: Path
+                                                                         ) -> None:
+    """A string of four behind the leader; the attacker hides the leader's emergency stop
+    from the first follower. Naive CACC collides; RACCON on every follower does not, and
+    each follower's run says what its own RACCON did."""
+    from raccon.evaluation.campaign import summarize_batch
+    from raccon.world.config import WorldConfig
+
+    env = ENVIRONMENTS["highway-day-clear"]
+    lead = _emergency_stop_lead(env.d_max_mps2)
+    hide = AttackSpec(name="hide", operation="mutation", frequency="continuous",
+                      bias={"kind": "floor", "b": 0.0}, start_s=20.0, mechanism="mitm")
+    world = WorldConfig(platoon_size=5, strategy_drives="all")
+    sc = [Scenario(env, hide, 0, lead), Scenario(env, None, 0, lead)]
+    naive = summarize_batch(simulate(sc, make_strategy("naive_cacc"), world, 59.0))
+    assert naive[0]["collision"]
+    strat = RacconStrategy(model)
+    runs = summarize_batch(simulate(sc, strat, world, 59.0))
+    assert not any(r["collision"] for r in runs)
+    assert strat.runtime.state_.shape == (2 * 4,)  # a detector on every follower
+    assert strat.flag_.shape[1] == 2  # the flags scored: each scenario's ego
+    for r in runs:
+        assert len(r["followers"]["mitigation_pct"]) == 4
+        assert r["mitigation_pct"] == r["followers"]["mitigation_pct"][0]  # the ego's own
+        assert min(r["string"]["thw_min_s"]) > 0.0
+    assert strat.flag_[3000:3400, 0].any()  # the ego saw the hidden braking
 
 
 def test_simulate_with_raccon_strategy(model: Path, tmp_path: Path) -> None:
@@ -112,6 +144,12 @@ def test_simulate_with_raccon_strategy(model: Path, tmp_path: Path) -> None:
                  "--no-traces", "--out", str(out)]) == 0
     run = json.loads((out / "results.json").read_text())["runs"][0]
     assert run["strategy"] == "raccon" and "mitigation_pct" in run
+    assert "followers" not in run
+    assert main(["simulate", "--strategy", "raccon", "--model", str(model), "--minutes", "0.2",
+                 "--platoon", "3", "--drive", "all", "--no-traces", "--out", str(out)]) == 0
+    run = json.loads((out / "results.json").read_text())["runs"][0]
+    assert len(run["followers"]["mitigation_pct"]) == 2
+    assert len(run["string"]["thw_min_s"]) == 2
     assert main(["simulate", "--strategy", "raccon", "--out", str(out)]) == 2  # no --model
 
 

@@ -106,9 +106,16 @@ def test_resiliency_over_seeds_and_lags(inputs, tmp_path: Path) -> None:
     assert names[:3] == ["table-V", "table-VI", "table-VII"]
     lags = next(t for t in res.tables if t.name == "lags").rows
     assert sorted({r["lag_s"] for r in lags}) == [0.1, 0.4]
-    assert {r["strategy"] for r in lags} == {"raccon", "degrade_acc", "raccon[paper]"}
+    assert {r["strategy"] for r in lags} == {"raccon", "degrade_acc", "raccon[paper]",
+                                             "raccon_paper"}
     table_v = next(t for t in res.tables if t.name == "table-V")
     assert "84.54" in (table_v.markdown or "")  # the paper's cell stands beside ours
+    # the paper's RACCON column is the paper's design; RACCON v2 stands beside it, with no
+    # paper values
+    cols = {(r["strategy"], r["column"]) for r in table_v.rows}
+    assert {("raccon_paper", "RACCON"), ("raccon", "RACCON v2")} <= cols
+    assert all(r["paper"] is None for r in table_v.rows if r["column"] == "RACCON v2")
+    assert "RACCON v2" in (table_v.markdown or "")
     assert all(p.is_file() for p in res.figures)
     nday = next(t for t in res.tables if t.name == "nday")
     mechanisms = {"mitm", "jamming", "flooding", "masquerade", "replay", "misdirection"}
@@ -144,3 +151,63 @@ def test_written_reports_resolve_from_their_own_folder(inputs, tmp_path: Path, m
     images = [r for r in references(root / "index.html") if r.kind == "<img> src"]
     assert images and all(not r.target.startswith(("/", "rep", "a/")) for r in images)
     assert any(r.kind == "image" for r in references(root / "ev" / "report.md"))
+
+
+def test_platoon_strings_of_five_under_attack(inputs, tmp_path: Path) -> None:
+    from raccon.experiments.base import ExperimentContext
+    from raccon.experiments.platoon import CONFIGS, run_platoon
+
+    data, model = inputs
+    ctx = ExperimentContext(out_dir=tmp_path, data_dir=data, model_dir=model,
+                            envs=parse_env_list("highway-day-clear"), quick=True, minutes=0.5)
+    res = run_platoon(ctx, lags=(0.3,))
+    rows = res.tables[0].rows
+    assert [r["strategy"] for r in rows] == [c[0] for c in CONFIGS]
+    by = {r["strategy"]: r for r in rows}
+    for r in rows:
+        assert r["runs"] == 7  # six paper-collision attacks and a benign run
+        assert r["string_gain_median"] is not None and r["string_gain_median"] > 0
+    # a detector runs behind the ego only where RACCON drives every follower
+    assert by["raccon, every follower"]["followers_behind_mitigation_pct_benign"] is not None
+    assert by["raccon, ego only"]["followers_behind_mitigation_pct_benign"] is None
+    assert by["raccon, every follower"]["collisions"] == 0
+    assert by["raccon, every follower"]["worst_follower_below_0.55_pct_max"] <= (
+        by["naive_cacc"]["worst_follower_below_0.55_pct_max"])
+    assert res.figures[0].is_file()
+
+
+def test_tradeoff_scales_the_thresholds_and_recall_follows(inputs, tmp_path: Path) -> None:
+    from raccon.experiments.base import ExperimentContext
+    from raccon.experiments.tradeoff import efficiency, run_tradeoff, scaled_raccon
+    from raccon.onboard.bundle import load_bundle
+
+    data, model = inputs
+    bundle = load_bundle(model)
+    strat = scaled_raccon(bundle, 0.5)()
+    assert strat.name == "raccon@x0.5"
+    from raccon.world.strategies import StrategyContext
+
+    strat.start(StrategyContext(batch_size=1, n_steps=1, dt_s=0.01,
+                                envs=("highway-day-clear",)))
+    assert strat.runtime.threshold_[0] == pytest.approx(
+        0.5 * bundle.thresholds(bundle.default_predictor)["highway-day-clear"])
+    ctx = ExperimentContext(out_dir=tmp_path, data_dir=data, model_dir=model,
+                            envs=parse_env_list("highway-day-clear"), quick=True, minutes=1.5)
+    res = run_tradeoff(ctx, scales=(0.5, 4.0))
+    low, high = res.tables[0].rows
+    assert (low["threshold_scale"], high["threshold_scale"]) == (0.5, 4.0)
+    # a lower threshold flags at least as much: more false positives, no less recall
+    assert low["benign_fp_pct"] >= high["benign_fp_pct"]
+    assert low["impactful_recall"] >= high["impactful_recall"]
+    assert low["attacked_runs"] == high["attacked_runs"] > 0
+    assert res.figures[0].is_file()
+    # the efficiency counts, on hand-made runs
+    def run(strategy: str, attack: str, above: float) -> dict[str, object]:
+        return {"strategy": strategy, "attack": attack, "thw": {"above_pct": above},
+                "suite": "s", "env": "e", "seed": 1, "lead": "generator", "world": "nominal"}
+
+    runs = [run("naive_cacc", "benign", 10.0), run("naive_cacc", "a", 11.0),
+            run("x", "benign", 20.0), run("x", "a", 23.0)]
+    assert efficiency(runs, "x") == {"attacked_runs": 1, "within_2pts_of_benign_cacc_pct": 0.0,
+                                     "worse_than_naive_by_2pts": 1,
+                                     "worse_than_own_benign_by_2pts": 1}

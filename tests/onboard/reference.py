@@ -144,6 +144,7 @@ class ReferenceStep:
             "est_v2v": float(runtime.estimator.target == "v2v_accel"),
             "msg_on": runtime.messages.enabled, "msg_margin": runtime.messages.accel_margin_mps2,
             "msg_tau": runtime.messages.tau_s, "msg_limit": runtime.messages.consistency_mps,
+            "guard_on": runtime.checker.guard_enabled,
             "lag_on": runtime.lag_id.enabled, "lag_window": runtime.lag_id.window_s,
             "lag_min": runtime.lag_id.min_s, "lag_margin": runtime.lag_id.margin_s,
             "drive": sen.drive_accel_mps2, "power_per_kg": sen.power_per_kg,
@@ -427,10 +428,11 @@ class ReferenceStep:
             age = np.where(self.fault_s == 0.0, np.minimum(self.radar_age, 0.25), 0.0)
             vp_now = np.maximum(v_p - d * age, 0.0)
             gap_now = gap + 0.5 * (v_p + vp_now) * age - v_e * age
-            cmd = guard(cmd, np.minimum(gap_now, x[:, 0]) - self.allow_gap,
-                        v_e + c["allow_ve"],
-                        np.maximum(np.minimum(vp_now, x[:, 1]) - self.allow_vp, 0.0), d,
-                        c["hold_s_guard"], lag, a_e)
+            if c["guard_on"]:
+                cmd = guard(cmd, np.minimum(gap_now, x[:, 0]) - self.allow_gap,
+                            v_e + c["allow_ve"],
+                            np.maximum(np.minimum(vp_now, x[:, 1]) - self.allow_vp, 0.0), d,
+                            c["hold_s_guard"], lag, a_e)
         cmd = np.where((self.fault_s >= c["sensor_fault_s"]) | (self.own_s >= c["sensor_fault_s"]),
                        np.minimum(cmd, -np.minimum(c["sensor_fault_decel_mps2"], d)), cmd)
         cmd = np.where(self.doubt, np.minimum(cmd, 0.0), cmd)

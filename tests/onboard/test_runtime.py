@@ -49,7 +49,7 @@ class _Twin(RacconStrategy):
         return cmd
 
 
-@pytest.mark.parametrize("mode", ["raccon", "degrade_acc"])
+@pytest.mark.parametrize("mode", ["raccon", "degrade_acc", "raccon_paper"])
 @pytest.mark.parametrize("predictor", ["trusted", "paper"])
 def test_compiled_step_decides_like_the_numpy_oracle(bundle, mode, predictor) -> None:
     sc = [Scenario(e, a, 1) for e in parse_env_list("highway-day-windy,city-night-rainy")
@@ -58,7 +58,7 @@ def test_compiled_step_decides_like_the_numpy_oracle(bundle, mode, predictor) ->
     res = simulate(sc, strat, duration_s=40.0)
     assert strat.steps_compared == 4000
     assert res.strategy_results["runs"][0]["model_version"] == bundle.version
-    if mode == "raccon":  # the attacks were met: mitigation ran, so its branch was compared
+    if mode != "degrade_acc":  # the attacks were met: mitigation ran, its branch compared
         assert strat.runtime.counters()["mitigation_steps"].max() > 100
 
 
@@ -155,12 +155,19 @@ def test_data_collector_writes_documented_batches(tmp_path, bundle) -> None:
     obs[0, lay.O_D_MAX] = env.d_max_mps2
     for k in range(300):
         obs[0, lay.O_T] = k * 0.01
+        obs[0, lay.O_MSG_NEW] = 1.0 if k % 10 == 0 else 0.0
+        # from 2 s on the messages report 20 m/s^2, beyond any road's friction
+        obs[0, lay.O_V2V_A] = 20.0 if k >= 200 else 0.0
         rt.step(obs)
     paths = coll.flush(tmp_path)
     assert len(paths) == 1
     table = pq.read_table(paths[0])
     assert table.num_rows == 300
     assert table.column_names == list(COLUMNS)
+    check = table.column("msg_check").to_numpy()
+    assert not check[:200].any() and (check[200:] == 1).any()  # raccon.dc/4: the verdict
+    lag = table.column("guard_lag_s").to_numpy()
+    assert lag[-1] == np.float32(rt.lag_s_[0]) and 0.1 <= lag[-1] <= 0.9
     meta = {k.decode(): v.decode() for k, v in table.schema.metadata.items()}
     assert meta["raccon.vehicle_id"] == "veh-7"
     assert meta["raccon.schema_version"] == DATA_COLLECTOR_SCHEMA

@@ -85,16 +85,21 @@ def resolve_campaign(spec: str) -> Campaign:
     return load_campaign(spec)
 
 
-def _world(lag_s: float | None, platoon: int, ego_index: int | None) -> Any:
+def _world(lag_s: float | None, platoon: int, ego_index: int | None,
+           drive: str = "ego") -> Any:
     from raccon.world.config import VehicleConfig, WorldConfig
 
-    kwargs: dict[str, Any] = {"platoon_size": platoon, "ego_index": ego_index}
+    kwargs: dict[str, Any] = {"platoon_size": platoon, "ego_index": ego_index,
+                              "strategy_drives": drive}
     if lag_s is not None:
         kwargs["vehicle"] = VehicleConfig(lag_s=lag_s)
     return WorldConfig(**kwargs)
 
 
 EnvOpt = Annotated[str, typer.Option("--env", help="one name, a comma-separated list, or 'all'")]
+DriveOpt = Annotated[str, typer.Option(
+    "--drive", parser=opt.DRIVE, help="ego: the strategy drives the ego, the other "
+    "followers run naive CACC; all: it drives every follower of the string")]
 SeedOpt = Annotated[int, typer.Option("--seed", parser=opt.SEED, help="0 <= seed < 2^63")]
 
 LEAD_MARGIN_S = 1.0
@@ -213,6 +218,7 @@ def simulate(
     platoon: Annotated[int, typer.Option("--platoon", parser=opt.PLATOON,
                                          help="vehicles in the string")] = 2,
     ego_index: Annotated[int | None, typer.Option("--ego-index", parser=opt.EGO_INDEX)] = None,
+    drive: DriveOpt = "ego",
     minutes: Annotated[float, typer.Option("--minutes", parser=opt.minutes(0.01),
                                            help="0.01 to 1440 (24 h)")] = 15.0,
     lead_trace: Annotated[str | None, typer.Option(
@@ -232,7 +238,7 @@ def simulate(
     seeds = opt.check_seeds(seed, replicates)
     env_list = parse_env_list(env)
     campaign = resolve_campaign(attacks) if attacks else None
-    world = _world(lag_s, platoon, ego_index)
+    world = _world(lag_s, platoon, ego_index, drive)
     lead = _lead(lead_trace, real)
     duration = _drive_seconds(minutes, lead)
     make_strategy(strategy, model=model, predictor=predictor)  # fail early on bad options
@@ -263,11 +269,16 @@ def evaluate(
     lag_s: Annotated[float | None, typer.Option("--lag-s", parser=opt.ANY_FLOAT)] = None,
     platoon: Annotated[int, typer.Option("--platoon", parser=opt.PLATOON)] = 2,
     ego_index: Annotated[int | None, typer.Option("--ego-index", parser=opt.EGO_INDEX)] = None,
+    drive: DriveOpt = "ego",
     minutes: Annotated[float, typer.Option("--minutes", parser=opt.minutes(0.01),
                                            help="0.01 to 1440 (24 h)")] = 15.0,
     lead_trace: Annotated[str | None, typer.Option("--lead-trace")] = None,
     real: Annotated[Path | None, typer.Option("--real")] = None,
     no_traces: Annotated[bool, typer.Option("--no-traces", help="no example figures")] = False,
+    paper_design: Annotated[bool, typer.Option(
+        "--paper-design", help="also drive raccon_paper: the paper's design, without v2's "
+        "Message Checker, stopping guard and lag identification")
+    ] = False,
 ) -> int:
     """RACCON, degrade-to-ACC and naive CACC against attack suites, with detection scores."""
     from raccon.evaluation.evaluate import evaluate as run_evaluation
@@ -277,7 +288,7 @@ def evaluate(
 
     seeds = opt.check_seeds(seed, replicates)
     env_list = parse_env_list(env)
-    world = _world(lag_s, platoon, ego_index)
+    world = _world(lag_s, platoon, ego_index, drive)
     suites = resolve_suites(attacks)
     lead = _lead(lead_trace, real)
     duration = _drive_seconds(minutes, lead)
@@ -286,7 +297,8 @@ def evaluate(
         result = run_evaluation(bundle, suites, env_list, seeds=seeds,
                                 world=world, duration_s=duration,
                                 lead=lead, out_dir=out, progress=update,
-                                examples=not no_traces, real_dir=real)
+                                examples=not no_traces, real_dir=real,
+                                paper_design=paper_design)
     from raccon.reports.evaluation import goals_markdown
 
     console.print(goals_markdown(result["goals"]), markup=False)
@@ -346,9 +358,10 @@ def data_build(
     lag_s: Annotated[float | None, typer.Option("--lag-s", parser=opt.ANY_FLOAT)] = None,
     worlds: Annotated[int, typer.Option(
         "--worlds", parser=opt.WORLDS, help="drive each environment in this many worlds "
-        "(the given one, then random lags, loads, drag, noise and offsets), minutes/worlds "
-        "each, so that the detector trained on it holds in worlds it was not trained in; "
-        "1 (the given world only) to 64")] = DEFAULT_WORLDS,
+        "(the given one, then random lags, loads, drag, noise and offsets, every second one "
+        "with the ego third in a string of three), minutes/worlds each, so that the "
+        "detector trained on it holds in worlds it was not trained in; 1 (the given world "
+        "only) to 64")] = DEFAULT_WORLDS,
 ) -> int:
     """Simulate benign CACC in each environment and write the Parquet data set."""
     from raccon.data.dataset import build_dataset
@@ -443,7 +456,7 @@ def demo(
 
 
 from raccon.cli import fleet_cmd, train_cmd  # noqa: E402,F401,I001  (register their commands)
-import raccon.onboard.strategy  # noqa: E402,F401  (registers raccon and degrade_acc, installed or not)
+import raccon.onboard.strategy  # noqa: E402,F401  (registers the on-board strategies, installed or not)
 
 
 def _extra_of(err: ImportError, argv: Sequence[str]) -> tuple[str, str] | None:

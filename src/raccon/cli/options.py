@@ -96,6 +96,19 @@ def minutes(lo: float) -> Parser:
     return number(rng=minutes_range(lo))
 
 
+def one_of(*choices: str) -> Parser:
+    """A ``parser=`` for a text option that takes one of ``choices``."""
+
+    def parse(value: Any) -> Any:
+        if value not in choices:
+            raise _bad(value, f"expected one of {', '.join(map(repr, choices))}")
+        return value
+
+    return parse
+
+
+DRIVE = one_of("ego", "all")
+"""``--drive``: the strategy drives the ego alone, or every follower."""
 SEED = number(integer=True, rng=SEED_RANGE)
 """``--seed``: ``0 <= seed < 2^63``."""
 ANY_FLOAT = number()

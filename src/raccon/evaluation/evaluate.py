@@ -54,15 +54,21 @@ def paper_tables_path() -> Path:
     return Path(str(resources.files("raccon") / "reference" / "paper-tables.json"))
 
 
-def strategy_factories(bundle: ModelBundle) -> list[Callable[[], Strategy]]:
+def strategy_factories(bundle: ModelBundle, paper_design: bool = False
+                       ) -> list[Callable[[], Strategy]]:
+    """The strategies ``evaluate`` drives; ``paper_design`` adds ``raccon_paper`` (the
+    paper's design, beside the present one)."""
     default = bundle.default_predictor
     other = "paper" if default == "trusted" else "trusted"
-    return [
+    out: list[Callable[[], Strategy]] = [
         lambda: make_strategy("naive_cacc"),
         lambda: RacconStrategy(bundle, mode="degrade_acc"),
         lambda: RacconStrategy(bundle, mode="raccon"),
         lambda: RacconStrategy(bundle, predictor=other, mode="raccon"),
     ]
+    if paper_design:
+        out.append(lambda: RacconStrategy(bundle, mode="raccon_paper"))
+    return out
 
 
 def _run_batch(scenarios: Sequence[Scenario], strategy: Strategy, world: WorldConfig,
@@ -167,8 +173,16 @@ def evaluate(
     progress: Callable[[float], None] | None = None,
     examples: bool = True,
     real_dir: Path | None = None,
+    paper_design: bool = False,
+    strategies: Sequence[Callable[[], Strategy]] | None = None,
 ) -> dict[str, Any]:
     """Run the suites against every strategy; return (and write) results, tables, goals.
+
+    ``paper_design`` also drives ``raccon_paper``, the paper's design (its Predictor,
+    Comparator and Mitigator without v2's Message Checker, stopping guard and lag
+    identification; see :data:`raccon.onboard.runtime.STRATEGY_PAPER`). ``strategies``
+    (factories) replaces the default set; ``naive_cacc`` must be among them, since an
+    attack's impact is judged under it.
 
     The default seed (1) differs from ``raccon data build``'s (0), so the benign drives the
     detector is scored on are not the drives it was trained and calibrated on. A suite that
@@ -177,7 +191,14 @@ def evaluate(
     """
     world = world or WorldConfig()
     bundle = model if isinstance(model, ModelBundle) else load_bundle(model)
-    factories = strategy_factories(bundle)
+    if strategies is not None and paper_design:
+        raise ValueError("evaluate: give strategies or paper_design, not both (add "
+                         "raccon_paper to the strategies instead)")
+    factories = (list(strategies) if strategies is not None
+                 else strategy_factories(bundle, paper_design))
+    if not any(make().name == "naive_cacc" for make in factories):
+        raise ValueError("evaluate: the strategies must include naive_cacc (an attack's "
+                         "impact is judged under it)")
     physics = check_lead_physics(lead, envs, duration_s, stacklevel=2)
     cells = [c for name, camp in suites
              for c in suite_cells(name, camp, envs, seeds, world, duration_s, lead, real_dir)]

@@ -34,6 +34,21 @@ STRATEGY_COLUMNS: dict[str, str] = {
     "degrade_acc": "Degrade ACC",
     "naive_cacc": "Naive CACC",
 }
+#: when the paper's design ran too (``raccon_paper``): it fills the paper's RACCON column,
+#: and RACCON v2 (``raccon``, the present defence) stands beside it with no paper values
+PAPER_DESIGN_COLUMNS: dict[str, str] = {
+    "raccon_paper": "RACCON",
+    "degrade_acc": "Degrade ACC",
+    "naive_cacc": "Naive CACC",
+    "raccon": "RACCON v2",
+}
+
+
+def strategy_columns(runs: Iterable[Mapping[str, Any]]) -> dict[str, str]:
+    """The columns for ``runs``: :data:`PAPER_DESIGN_COLUMNS` when the paper's design ran,
+    else :data:`STRATEGY_COLUMNS`."""
+    ran = any(r.get("strategy") == "raccon_paper" for r in runs)
+    return PAPER_DESIGN_COLUMNS if ran else STRATEGY_COLUMNS
 
 #: the paper's row key -> (field of the run's THW summary or "collision", label, unit)
 ROW_SOURCES: dict[str, tuple[str, str, str]] = {
@@ -254,7 +269,8 @@ def resiliency_table(
 
     ``attack_map`` maps our attack names to the paper's attack keys; by default every run
     whose attack name is one of the table's keys maps to itself (the ``paper-*`` suites use the
-    keys as names). ``strategies`` maps our strategy names to the paper's columns. Each of the
+    keys as names). ``strategies`` maps our strategy names to the paper's columns (a column
+    the paper does not have is added after its own, with no paper values). Each of the
     paper's groups becomes one block: a header row with the attack headings, sub-header rows
     with the strategies and ``ours`` / ``paper``, then one row per metric; every row has
     ``1 + 6 * attacks`` cells. ``thw_key="thw_attack"`` scores the attack windows only
@@ -277,6 +293,7 @@ def resiliency_table(
     paper_cells = spec["cells"]
     row_keys = [r["key"] for r in spec["rows"]]
     columns = list(spec["columns"])
+    columns += [c for c in strategies.values() if c not in columns]
     col_to_strategy = {v: k for k, v in strategies.items()}
 
     records: list[dict[str, Any]] = []

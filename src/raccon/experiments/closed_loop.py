@@ -15,7 +15,12 @@ from raccon.attacks.spec import Campaign, builtin_campaign
 from raccon.evaluation.campaign import run_campaign
 from raccon.evaluation.evaluate import evaluate, resolve_suites
 from raccon.evaluation.scoring import pooled_detection
-from raccon.evaluation.tables import Table, render_markdown, resiliency_table
+from raccon.evaluation.tables import (
+    Table,
+    render_markdown,
+    resiliency_table,
+    strategy_columns,
+)
 from raccon.experiments.base import ExperimentContext, ExperimentResult, ResultTable
 from raccon.world.config import VehicleConfig
 
@@ -193,17 +198,23 @@ def run_resiliency(ctx: ExperimentContext, lags: tuple[float, ...] | None = None
     result = evaluate(ctx.model_dir, suites, ctx.envs,
                       seeds=list(range(ctx.seed, ctx.seed + n_seeds)), world=ctx.world,
                       duration_s=ctx.minutes * 60.0, out_dir=ctx.out_dir / "evaluate",
-                      progress=lambda f: ctx.report(0.6 * f), examples=True)
+                      progress=lambda f: ctx.report(0.6 * f), examples=True,
+                      paper_design=True)
     res = ExperimentResult(
         "resiliency", "Resiliency (section X)",
-        f"RACCON, degrade-to-ACC and naive CACC over {n_seeds} seeds per environment "
-        f"(spread shown as [min-max]); then the headline numbers across actuator lags.")
+        f"The paper's design (`raccon_paper`: its Predictor, Comparator and Mitigator, "
+        f"without v2's additions; it keeps the deviations the paper's text needs to run, "
+        f"such as the radar Kalman filter and the smooth ACC fallback), degrade-to-ACC and "
+        f"naive CACC, each beside the paper's numbers, and RACCON v2 (`raccon`: the present "
+        f"defence, with the Message Checker, the stopping guard and its own lag identified "
+        f"on board) beside them, over {n_seeds} seeds per environment (spread shown as "
+        f"[min-max]); then the headline numbers across actuator lags.")
     paper = ctx.paper_tables
     for suite, tid in (("paper-collision", "V"), ("paper-efficiency", "VI"),
                        ("paper-random-dp", "VII")):
         runs = [r for r in result["runs"] if r["suite"] == suite]
         if paper is not None and runs:
-            t = resiliency_table(runs, tid, paper)
+            t = resiliency_table(runs, tid, paper, strategies=strategy_columns(runs))
             res.tables.append(ResultTable(f"table-{tid}", t.title, _table_rows(t), WHY_LOOP,
                                           markdown=render_markdown(t)))
     res.tables.append(nday_table(result["runs"], suites))
@@ -223,7 +234,8 @@ def run_resiliency(ctx: ExperimentContext, lags: tuple[float, ...] | None = None
         world = ctx.world.model_copy(update={"vehicle": VehicleConfig(
             **{**ctx.world.vehicle.model_dump(), "lag_s": lag})})
         r = evaluate(ctx.model_dir, lag_suite, envs, seeds=[ctx.seed], world=world,
-                     duration_s=ctx.minutes * 60.0, out_dir=None, examples=False)
+                     duration_s=ctx.minutes * 60.0, out_dir=None, examples=False,
+                     paper_design=True)
         naive = [x for x in r["runs"] if x["strategy"] == "naive_cacc" and x["attack"] != "benign"]
         for s, g in r["goals"].items():
             rows.append({"lag_s": lag, "strategy": s, "collisions": g["collisions"],

@@ -31,6 +31,8 @@ EXPERIMENTS: dict[str, str] = {
     "thresholds": "raccon.experiments.thresholds:run_thresholds",
     "resiliency": "raccon.experiments.closed_loop:run_resiliency",
     "subversion": "raccon.experiments.subversion:run_subversion",
+    "platoon": "raccon.experiments.platoon:run_platoon",  # beyond the paper
+    "tradeoff": "raccon.experiments.tradeoff:run_tradeoff",  # beyond the paper
 }
 QUICK_ENVS = ("highway-day-windy,highway-night-rainy,suburban-day-clear,suburban-night-snowy,"
               "city-day-rainy,city-night-snowy")

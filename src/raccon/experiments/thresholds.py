@@ -79,13 +79,13 @@ class ResidualRecorder(RacconStrategy):
 
     def start(self, context: StrategyContext) -> None:
         super().start(context)
-        self.resid_ = np.zeros((context.n_steps, context.batch_size))
+        self.resid_ = np.zeros((context.n_steps, self.ego_rows_.shape[0]))
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         k = self.k_
         cmd = super().act(obs)
         if k < self.resid_.shape[0]:
-            self.resid_[k] = self.runtime.residual_
+            self.resid_[k] = self.runtime.residual_[self.ego_rows_]
         return cmd
 
     def finish(self) -> dict[str, Any]:

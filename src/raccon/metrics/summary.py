@@ -114,10 +114,19 @@ def string_summary(s: np.ndarray, steps: float, n_vehicles: int) -> dict[str, An
     spacing = [math.sqrt(s[j, lay.S_SPACING_ERR_SQ] / steps) for j in range(1, n_vehicles)]
     accel = [math.sqrt(s[j, lay.S_ACC_SQ] / steps) for j in range(1, n_vehicles)]
     ratios = [speed[i + 1] / speed[i] for i in range(len(speed) - 1) if speed[i] > 0]
+    thw_min = [float(s[j, lay.S_THW_MIN]) if math.isfinite(s[j, lay.S_THW_MIN]) else None
+               for j in range(1, n_vehicles)]
+    below = [100.0 * float(s[j, lay.S_BELOW]) / float(s[j, lay.S_N_THW])
+             if s[j, lay.S_N_THW] > 0 else None for j in range(1, n_vehicles)]
+    above = [100.0 * float(s[j, lay.S_ABOVE]) / float(s[j, lay.S_N_THW])
+             if s[j, lay.S_N_THW] > 0 else None for j in range(1, n_vehicles)]
     return {
         "speed_error_rms_mps": speed,
         "spacing_error_rms_m": spacing,
         "accel_rms_mps2": accel,
+        "thw_min_s": thw_min,  # each follower's lowest time headway while moving
+        "below_0.55_pct": below,  # and its time below 0.55 s
+        "above_0.75_pct": above,  # and above 0.75 s
         "speed_error_gain": speed[-1] / speed[0] if speed[0] > 0 else None,
         "max_successive_gain": max(ratios) if ratios else None,
         "string_stable": all(r <= 1.0 + 1e-9 for r in ratios),

@@ -95,7 +95,7 @@ CONFIG_DTYPE = np.dtype([
     ("lag_alpha", "f8", (N_LAG,)), ("lag_enabled", "f8"), ("lag_lam", "f8"),
     ("lag_min_s", "f8"), ("lag_margin_s", "f8"), ("drive_accel_mps2", "f8"),
     ("power_per_kg", "f8"), ("drag_per_kg", "f8"), ("rolling_mps2", "f8"),
-    ("allow_ve_mps", "f8"),
+    ("allow_ve_mps", "f8"), ("guard_enabled", "f8"),
     ("hist_pos", "i8"),
 ], align=True)
 
@@ -215,7 +215,7 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
             cmd = min(chosen, s.prev_cmd + c.max_jerk_mps3 * c.dt_s)
             choice = col + 1
         lag = c.lag_s
-        s.lag_used_s = lag
+        s.lag_used_s = lag if c.guard_enabled != 0.0 else 0.0  # 0: no guard ran
         if c.lag_enabled != 0.0:  # the own lag, identified from the last command's response
             drive = (min(c.drive_accel_mps2, c.power_per_kg / max(v_e, 1.0))
                      - c.drag_per_kg * v_e * v_e - c.rolling_mps2)
@@ -227,10 +227,11 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
         age = min(s.radar_age_s, RADAR_AGE_CAP_S) if s.radar_fault_s == 0.0 else 0.0
         vp_now = max(v_p - d * age, 0.0)
         gap_now = gap + (v_p + vp_now) * 0.5 * age - v_e * age
-        cmd = stopping_guard(cmd, min(gap_now, s.gap_kf_m) - s.allow_gap_m,
-                             v_e + c.allow_ve_mps,
-                             max(min(vp_now, s.speed_p_kf_mps) - s.allow_vp_mps, 0.0), d,
-                             c.guard_hold_s, lag, s.in_accel_e_mps2)
+        if c.guard_enabled != 0.0:
+            cmd = stopping_guard(cmd, min(gap_now, s.gap_kf_m) - s.allow_gap_m,
+                                 v_e + c.allow_ve_mps,
+                                 max(min(vp_now, s.speed_p_kf_mps) - s.allow_vp_mps, 0.0),
+                                 d, c.guard_hold_s, lag, s.in_accel_e_mps2)
     if s.radar_fault_s >= c.sensor_fault_s or s.own_fault_s >= c.sensor_fault_s:
         cmd = min(cmd, -min(c.sensor_fault_decel_mps2, d))
     if s.speed_doubt != 0.0:  # own speed not known: no acceleration on a guess

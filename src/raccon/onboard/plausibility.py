@@ -176,15 +176,18 @@ class PlausibilityChecker(Params):
     ``guard_extra_s``: how long the stopping guard takes a command to hold before the ego
     can brake (its reaction beyond the actuator lag, which the guard models itself);
     ``noise_sigmas``: the guard's inputs are moved this many nominal noise sigmas to the
-    unsafe side (gap and P's speed down, the own speed up).
+    unsafe side (gap and P's speed down, the own speed up); ``guard_enabled``: off leaves the
+    candidate check alone (the paper's design, which has no stopping guard).
     """
 
     def __init__(self, horizon_s: float = 0.3, min_thw_s: float = T_GAP_CACC_S,
-                 guard_extra_s: float = 0.2, noise_sigmas: float = 0.0) -> None:
+                 guard_extra_s: float = 0.2, noise_sigmas: float = 0.0,
+                 guard_enabled: bool = True) -> None:
         self.horizon_s = horizon_s
         self.min_thw_s = min_thw_s
         self.guard_extra_s = guard_extra_s
         self.noise_sigmas = noise_sigmas
+        self.guard_enabled = guard_enabled
 
     def worst_case_thw(self, a_e: np.ndarray, gap_m: np.ndarray, speed_e_mps: np.ndarray,
                        speed_p_mps: np.ndarray, d_max_mps2: np.ndarray | float) -> np.ndarray:

@@ -43,6 +43,14 @@ from raccon.world.kernels import AIR_DENSITY, GRAVITY
 
 STRATEGY_RACCON = "raccon"
 STRATEGY_DEGRADE = "degrade_acc"
+#: the paper's design: its Predictor (the previous step's COMP inputs), the Comparator and
+#: the Mitigator with the Plausibility Checker's candidates, and none of v2's additions (no
+#: Message Checker, no stopping guard, the bundle's nominal lag). It keeps the deviations the
+#: paper's text needs to run at all, listed in :mod:`raccon.onboard.mitigator` (a Kalman
+#: filter for ``a_P``, a smooth ACC fallback, the bound on a message's braking) and the
+#: sensor checks (a non-finite or absurd reading is refused, a long outage brakes)
+STRATEGY_PAPER = "raccon_paper"
+MODES = (STRATEGY_RACCON, STRATEGY_DEGRADE, STRATEGY_PAPER)
 
 
 @dataclass(frozen=True)
@@ -115,9 +123,14 @@ class OnboardRuntime:
                     lag_id: LagIdentifier | None = None) -> OnboardRuntime:
         """The standard composition: the bundle's Predictor (``paper`` or ``trusted``; by
         default the bundle's), its Comparator thresholds and Response Estimator."""
-        if mode not in (STRATEGY_RACCON, STRATEGY_DEGRADE):
-            raise ValueError(f"unknown runtime mode {mode!r}; expected {STRATEGY_RACCON!r} "
-                             f"or {STRATEGY_DEGRADE!r}")
+        if mode not in MODES:
+            raise ValueError(f"unknown runtime mode {mode!r}; expected one of "
+                             f"{', '.join(map(repr, MODES))}")
+        if mode == STRATEGY_PAPER:
+            predictor = predictor or "paper"
+            messages = messages or MessageChecker(enabled=False)
+            lag_id = lag_id or LagIdentifier(enabled=False)
+            checker = checker or PlausibilityChecker(guard_enabled=False)
         name = predictor or bundle.default_predictor
         if name not in ("paper", "trusted"):
             raise ValueError(f"unknown predictor {name!r}; expected 'paper' or 'trusted'")
@@ -217,6 +230,7 @@ class OnboardRuntime:
         _require("PlausibilityChecker", (("noise_sigmas", chk.noise_sigmas,
                                           0 <= chk.noise_sigmas <= 10, "within [0, 10]"),))
         c["allow_ve_mps"] = chk.noise_sigmas * sen.ego_speed_noise_mps
+        c["guard_enabled"] = 1.0 if chk.guard_enabled else 0.0
         return c
 
     def _check_reset(self) -> None:
@@ -261,7 +275,8 @@ class OnboardRuntime:
                 comp_accel_mps2=out["comp_mps2"], pred_accel_mps2=out["pred_mps2"],
                 anomaly=out["flag"] > 0.5, no_comm=out["no_comm"] > 0.5, mode=out["mode"],
                 choice=choice, sensor_fault=out["sensor_fault"] > 0.5,
-                applied_accel_mps2=cmd)
+                applied_accel_mps2=cmd, msg_check=out["msg_check"],
+                guard_lag_s=s["lag_used_s"])
         return cmd
 
     # ------------------------------------------------------------------ what it decided

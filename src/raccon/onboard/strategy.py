@@ -1,6 +1,8 @@
-"""RACCON and degrade-to-ACC as engine strategies, recording what the scorer needs.
+"""RACCON, degrade-to-ACC and the paper's design as engine strategies, recording what the
+scorer needs.
 
-Importing this module registers the ``raccon`` and ``degrade_acc`` strategies with the world
+Importing this module registers the ``raccon``, ``degrade_acc`` and ``raccon_paper``
+strategies with the world
 (through the ``raccon.strategies`` entry point; the world never imports the on-board code).
 """
 
@@ -15,7 +17,13 @@ from raccon.onboard.bundle import ModelBundle, load_bundle
 from raccon.onboard.collector import DataCollector
 from raccon.onboard.mitigator import CHOICES, Mitigator
 from raccon.onboard.plausibility import PlausibilityChecker
-from raccon.onboard.runtime import STRATEGY_DEGRADE, STRATEGY_RACCON, OnboardRuntime, _seq
+from raccon.onboard.runtime import (
+    STRATEGY_DEGRADE,
+    STRATEGY_PAPER,
+    STRATEGY_RACCON,
+    OnboardRuntime,
+    _seq,
+)
 from raccon.world import layout as lay
 from raccon.world.strategies import STRATEGIES, Strategy, StrategyContext, register_strategy
 
@@ -35,7 +43,8 @@ class RacconStrategy(Strategy):
                  collect_as: list[str] | None = None, collect_start_utc: Any = None,
                  make_runtime: Any = None) -> None:
         self.bundle = model if isinstance(model, ModelBundle) else load_bundle(model)
-        self.predictor = predictor or self.bundle.default_predictor
+        self.predictor = predictor or ("paper" if mode == STRATEGY_PAPER
+                                       else self.bundle.default_predictor)
         self.mode = mode
         self.name = mode if predictor is None else f"{mode}[{self.predictor}]"
         self.mitigator = mitigator
@@ -50,6 +59,11 @@ class RacconStrategy(Strategy):
     def start(self, context: StrategyContext) -> None:
         B = context.batch_size
         envs = list(context.envs)
+        self.context_ = context
+        if self.collect_as is not None and context.rows_per_scenario > 1:
+            raise ValueError("the Data Collector records one vehicle per scenario; this "
+                             f"world drives all {context.rows_per_scenario} followers of each "
+                             "string (strategy_drives = 'all')")
         if self.collect_as is not None:
             if len(self.collect_as) != B:
                 raise ValueError(f"collect_as names {len(self.collect_as)} vehicles for "
@@ -67,19 +81,23 @@ class RacconStrategy(Strategy):
                              f"{rt.sensors.dt_s} s, this vehicle at {context.dt_s} s")
         self.runtime = rt.reset(envs)
         n = context.n_steps if self.record else 0
-        self.flag_ = np.zeros((n, B), bool)
-        self.no_comm_ = np.zeros((n, B), bool)
-        self.held_seq_ = np.zeros((n, B), np.int64)
+        # recorded for the scoring: the scenarios' egos only (one row each)
+        self.ego_rows_ = context.ego_rows()
+        E = self.ego_rows_.shape[0]
+        self.flag_ = np.zeros((n, E), bool)
+        self.no_comm_ = np.zeros((n, E), bool)
+        self.held_seq_ = np.zeros((n, E), np.int64)
         self.k_ = 0
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         cmd = self.runtime.step(obs)
         k = self.k_
         if k < self.flag_.shape[0]:
-            alive = obs[:, lay.O_ALIVE] > 0.5
-            self.flag_[k] = self.runtime.flag_ & alive
-            self.no_comm_[k] = self.runtime.no_comm_ & alive
-            self.held_seq_[k] = np.where(alive, _seq(obs[:, lay.O_V2V_SEQ]), -1)
+            ego = self.ego_rows_
+            alive = obs[ego, lay.O_ALIVE] > 0.5
+            self.flag_[k] = self.runtime.flag_[ego] & alive
+            self.no_comm_[k] = self.runtime.no_comm_[ego] & alive
+            self.held_seq_[k] = np.where(alive, _seq(obs[ego, lay.O_V2V_SEQ]), -1)
         self.k_ = k + 1
         return cmd
 
@@ -91,9 +109,9 @@ class RacconStrategy(Strategy):
         steps = max(self.k_, 1)
         cnt = rt.counters()
         lag = rt.lag_s_
-        runs = []
+        rows = []
         for b in range(rt.threshold_.shape[0]):
-            runs.append({
+            rows.append({
                 "predictor": self.predictor,
                 "model_version": self.bundle.version,
                 "anomaly_steps_pct": 100.0 * float(cnt["anomaly_steps"][b]) / steps,
@@ -106,6 +124,16 @@ class RacconStrategy(Strategy):
                                for i, name in enumerate(CHOICES)},
             })
         n = self.k_
+        ctx = self.context_
+        ego = ctx.ego_rows()
+        runs = [rows[r] for r in ego]
+        m = ctx.rows_per_scenario
+        if m > 1:  # every follower drove with RACCON: what each of them did, in string order
+            for i, run in enumerate(runs):
+                mine = rows[i * m:(i + 1) * m]
+                run["followers"] = {key: [x[key] for x in mine] for key in (
+                    "anomaly_steps_pct", "mitigation_pct", "mitigation_entries",
+                    "guard_lag_s")}
         return {"runs": runs, "steps": {"flag": self.flag_[:n], "no_comm": self.no_comm_[:n],
                                         "held_seq": self.held_seq_[:n]}}
 
@@ -119,6 +147,6 @@ def _factory(mode: str) -> Any:
     return factory
 
 
-for _mode in (STRATEGY_RACCON, STRATEGY_DEGRADE):
+for _mode in (STRATEGY_RACCON, STRATEGY_DEGRADE, STRATEGY_PAPER):
     if _mode not in STRATEGIES:
         register_strategy(_mode, _factory(_mode))

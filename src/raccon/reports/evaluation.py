@@ -9,6 +9,7 @@ from raccon.evaluation.tables import (
     detection_table,
     render_markdown,
     resiliency_table,
+    strategy_columns,
     write_table,
 )
 from raccon.reports.markdown import figure_markdown
@@ -137,7 +138,8 @@ def write_evaluation_report(result: dict[str, Any], out_dir: Path, paper_json: P
         suite_runs = [r for r in runs if r.get("suite") == suite]
         if not suite_runs:
             continue
-        table = resiliency_table(suite_runs, table_id, paper_json)
+        table = resiliency_table(suite_runs, table_id, paper_json,
+                                 strategies=strategy_columns(suite_runs))
         write_table(table, tables_dir / f"table-{table_id}")
         parts += [f"## Table {table_id} ({suite})", "", render_markdown(table), "", WHY, ""]
     det_runs = [r for r in runs if "detection" in r]

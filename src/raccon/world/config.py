@@ -34,9 +34,17 @@ loses stability ...)``.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import ConfigDict, Field, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    ConfigDict,
+    Field,
+    SerializerFunctionWrapHandler,
+    ValidationInfo,
+    field_validator,
+    model_serializer,
+    model_validator,
+)
 
 from raccon.validation_errors import NamedErrorsModel, Range
 from raccon.world.control import K_G_PER_S2, K_V_PER_S, T_GAP_CACC_S
@@ -157,6 +165,9 @@ class WorldConfig(_Spec):
         2, description=f"vehicles in the string, leader included, within [2, {MAX_PLATOON}]")
     ego_index: Annotated[int, _r(1, MAX_PLATOON - 1)] | None = Field(
         None, description="index of the ego (0 is the leader), below platoon_size; default 1")
+    strategy_drives: Literal["ego", "all"] = Field(
+        "ego", description="the followers the strategy drives: 'ego' (the others run naive "
+        "CACC) or 'all' (every follower, each on its own sensors and messages)")
     vehicle: VehicleConfig = VehicleConfig()
     sensors: SensorConfig = SensorConfig()
     v2v: V2VConfig = V2VConfig()
@@ -169,6 +180,15 @@ class WorldConfig(_Spec):
             raise ValueError(f"must be below platoon_size = {size} (the ego is one of "
                              f"vehicles 1..{size - 1}; 0 is the leader)")
         return value
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        # a world saved in a bundle or a data set drives the ego alone: written without
+        # ``strategy_drives``, so that a reader that predates it still loads the file
+        out: dict[str, Any] = handler(self)
+        if out.get("strategy_drives") == "ego":
+            del out["strategy_drives"]
+        return out
 
     @property
     def ego(self) -> int:

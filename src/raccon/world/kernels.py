@@ -5,7 +5,9 @@ scenario. A step has two halves: :func:`sense_one` (the leader moves along its t
 vehicles send and receive V2V messages, the attacker acts on the ego's link, the radar
 samples, metrics are updated from the true state) and :func:`actuate_one` (COMP of the
 non-ego followers, the ACM of every follower, integration). The ego's desired acceleration
-comes in between, either from a numba law (fused runs) or from a Python strategy.
+comes in between, either from a numba law (fused runs) or from a Python strategy; with
+``P_DRIVE_ALL`` every follower's does, each from its own observation row
+(``OBS[b * (n - 1) + j - 1]``; otherwise ``OBS[b]`` is the ego's).
 
 Random numbers come from a counter-based generator (a SplitMix64 hash of the scenario's key,
 a stream id, the vehicle and a counter), so every draw is a pure function of the run's seed
@@ -137,6 +139,7 @@ from raccon.world.layout import (
     P_CRR,
     P_D_MAX,
     P_DRIVE_ACC,
+    P_DRIVE_ALL,
     P_EGO,
     P_EGO_A_NOISE,
     P_EGO_V_NOISE,
@@ -170,9 +173,13 @@ from raccon.world.layout import (
     R_SEND,
     R_SPEED,
     REPLAY_SLOTS,
+    S_ABOVE,
     S_ACC_SQ,
+    S_BELOW,
+    S_N_THW,
     S_SPACING_ERR_SQ,
     S_SPEED_ERR_SQ,
+    S_THW_MIN,
     ST_ACCEPTED,
     ST_CROWDED_OUT,
     ST_LOST,
@@ -722,7 +729,8 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
     built-in ``law`` (fused runs: each scenario runs its whole span before the next, which
     is cache friendly and gives the same result as stepping them side by side);
     ``PHASE_SENSE`` runs the first half of step ``k0`` and fills ``OBS``; ``PHASE_ACT``
-    runs the second half with the ego commanded by ``a_ext`` (Python strategies).
+    runs the second half with the ego commanded by ``a_ext`` (Python strategies). With
+    ``P_DRIVE_ALL`` the law or ``a_ext`` drives every follower, one row each.
 
     The step's first half: the leader moves along its trace, collisions are checked,
     vehicles send and receive V2V messages, the attacker acts on the ego's link, radars
@@ -734,6 +742,10 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
     for b in range(P.shape[0]):
         n = int(P[b, P_N_VEH])
         ego = int(P[b, P_EGO])
+        # observation rows: one per scenario (the ego's), or one per follower
+        drive_all = P[b, P_DRIVE_ALL] != 0.0
+        m = n - 1 if drive_all else 1
+        r0 = b * m
         length = P[b, P_LENGTH]
         tr = int(P[b, P_TRACE])
         d = P[b, P_D_MAX]
@@ -784,7 +796,8 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
                             break
                 if not alive:
                     if phase == PHASE_SENSE:
-                        OBS[b, O_ALIVE] = 0.0
+                        for r in range(r0, r0 + m):
+                            OBS[r, O_ALIVE] = 0.0
                     break
                 for j in range(n - 1):
                     if k >= V[b, j, V_NEXT_SEND]:
@@ -862,46 +875,65 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
                     es = gj - (G_MIN_M + T_GAP_CACC_S * V[b, j, V_V])
                     S[b, j, S_SPEED_ERR_SQ] += ev * ev
                     S[b, j, S_SPACING_ERR_SQ] += es * es
-            # ---------------------------------------------------------- the ego's inputs
-            zv, za = rand_n2(wkey, S_EGO_V, ego, k)
-            a_p_in = V[b, ego, V_HELD_A]
-            v_p_in = V[b, ego, V_VP_MEAS]
-            gap_in = V[b, ego, V_GAP_MEAS]
-            v_e_in = V[b, ego, V_V] + P[b, P_EGO_V_NOISE] * zv
+                # each follower's headway (a loop of its own: fast-math must not regroup
+                # the sums above, which stay as they were before these metrics)
+                for j in range(1, n):
+                    if V[b, j, V_V] >= MIN_SPEED_FOR_THW_MPS:
+                        gj = V[b, j - 1, V_X] - V[b, j, V_X] - length
+                        thw_j = gj / V[b, j, V_V]
+                        S[b, j, S_N_THW] += 1.0
+                        if thw_j < THW_LOW_S:
+                            S[b, j, S_BELOW] += 1.0
+                        elif thw_j > THW_HIGH_S:
+                            S[b, j, S_ABOVE] += 1.0
+                        if thw_j < S[b, j, S_THW_MIN]:
+                            S[b, j, S_THW_MIN] = thw_j
             if phase == PHASE_SENSE:
-                OBS[b, O_T] = t
-                OBS[b, O_GAP] = gap_in
-                OBS[b, O_VP] = v_p_in
-                OBS[b, O_VE] = v_e_in
-                OBS[b, O_AE] = V[b, ego, V_A] + P[b, P_EGO_A_NOISE] * za
-                OBS[b, O_V2V_A] = a_p_in
-                OBS[b, O_V2V_V] = V[b, ego, V_HELD_V]
-                OBS[b, O_V2V_SEND_T] = V[b, ego, V_HELD_SEND_T]
-                age = t - V[b, ego, V_HELD_SEND_T]
-                OBS[b, O_V2V_AGE] = age
-                OBS[b, O_NO_COMM] = 1.0 if (V[b, ego, V_HELD_SEQ] == 0.0 or age > stale) else 0.0
-                OBS[b, O_D_MAX] = d
-                OBS[b, O_RADAR_NEW] = V[b, ego, V_RADAR_NEW]
-                OBS[b, O_MSG_NEW] = V[b, ego, V_MSG_NEW]
-                OBS[b, O_V2V_SEQ] = V[b, ego, V_HELD_SEQ]
-                OBS[b, O_ENV] = P[b, P_ENV]
-                OBS[b, O_ALIVE] = 1.0
+                # ------------------------------------------- the driven followers' inputs
+                for r in range(m):
+                    j = r + 1 if drive_all else ego
+                    o = r0 + r
+                    zv, za = rand_n2(wkey, S_EGO_V, j, k)
+                    OBS[o, O_T] = t
+                    OBS[o, O_GAP] = V[b, j, V_GAP_MEAS]
+                    OBS[o, O_VP] = V[b, j, V_VP_MEAS]
+                    OBS[o, O_VE] = V[b, j, V_V] + P[b, P_EGO_V_NOISE] * zv
+                    OBS[o, O_AE] = V[b, j, V_A] + P[b, P_EGO_A_NOISE] * za
+                    OBS[o, O_V2V_A] = V[b, j, V_HELD_A]
+                    OBS[o, O_V2V_V] = V[b, j, V_HELD_V]
+                    OBS[o, O_V2V_SEND_T] = V[b, j, V_HELD_SEND_T]
+                    age = t - V[b, j, V_HELD_SEND_T]
+                    OBS[o, O_V2V_AGE] = age
+                    OBS[o, O_NO_COMM] = (1.0 if (V[b, j, V_HELD_SEQ] == 0.0 or age > stale)
+                                         else 0.0)
+                    OBS[o, O_D_MAX] = d
+                    OBS[o, O_RADAR_NEW] = V[b, j, V_RADAR_NEW]
+                    OBS[o, O_MSG_NEW] = V[b, j, V_MSG_NEW]
+                    OBS[o, O_V2V_SEQ] = V[b, j, V_HELD_SEQ]
+                    OBS[o, O_ENV] = P[b, P_ENV]
+                    OBS[o, O_ALIVE] = 1.0
                 continue
-            if phase == PHASE_ACT:
-                if OBS[b, O_ALIVE] == 0.0:
-                    break
-                V[b, ego, V_RADAR_FAST] = radar_fast[b]
-                a_des_ego = a_ext[b]
-            elif law == LAW_ACC:
-                a_des_ego = acc_accel(a_p_in, v_p_in, v_e_in, gap_in, d, d)
-            else:
-                a_des_ego = cacc_accel(a_p_in, v_p_in, v_e_in, gap_in, d, d)
+            if phase == PHASE_ACT and OBS[r0, O_ALIVE] == 0.0:
+                break
             # ---------------------------------------------------------- actuate
-            if not np.isfinite(a_des_ego):
-                a_des_ego = -d  # fail safe: a non-finite command brakes
             for j in range(1, n):
-                if j == ego:
-                    a_des = min(max(a_des_ego, -d), 10.0)
+                if j == ego or drive_all:  # driven: by the strategy, or by the fused law
+                    if phase == PHASE_ACT:
+                        o = r0 + (j - 1 if drive_all else 0)
+                        V[b, j, V_RADAR_FAST] = radar_fast[o]
+                        a_des = a_ext[o]
+                    else:
+                        zv, za = rand_n2(wkey, S_EGO_V, j, k)
+                        v_in = V[b, j, V_V] + P[b, P_EGO_V_NOISE] * zv
+                        if law == LAW_ACC:
+                            a_des = acc_accel(V[b, j, V_HELD_A], V[b, j, V_VP_MEAS], v_in,
+                                              V[b, j, V_GAP_MEAS], d, d)
+                        else:
+                            a_des = cacc_accel(V[b, j, V_HELD_A], V[b, j, V_VP_MEAS], v_in,
+                                               V[b, j, V_GAP_MEAS], d, d)
+                    if not np.isfinite(a_des):
+                        a_des = -d  # fail safe: a non-finite command brakes
+                    a_des = min(max(a_des, -d), 10.0)
                 else:
                     a_des = cacc_accel(V[b, j, V_HELD_A], V[b, j, V_VP_MEAS], V[b, j, V_V],
                                        V[b, j, V_GAP_MEAS], d, d)

@@ -44,7 +44,8 @@ P_INV_MASS = 32
 P_ENV = 33  # environment index
 P_FF_MASS = 34  # the mass the ACM's feed-forward assumes
 P_FF_CDA = 35  # the drag area it assumes
-N_P = 36
+P_DRIVE_ALL = 36  # 1: the strategy drives every follower (one observation row each)
+N_P = 37
 
 # ---- attack A[b, :]
 A_ACTION = 0  # ACT_*
@@ -227,7 +228,11 @@ N_K = 38
 S_SPEED_ERR_SQ = 0
 S_SPACING_ERR_SQ = 1
 S_ACC_SQ = 2
-N_S = 3
+S_THW_MIN = 3  # the follower's lowest time headway (moving)
+S_BELOW = 4  # its control steps with a time headway below 0.55 s (moving)
+S_N_THW = 5  # its control steps moving (time headway defined)
+S_ABOVE = 6  # its control steps with a time headway above 0.75 s (moving)
+N_S = 7
 
 # ---- observation O[b, :] handed to Python strategies
 O_T = 0

@@ -187,6 +187,7 @@ def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: f
         p[lay.P_TRACE] = trace_idx[b]
         p[lay.P_N_VEH] = n
         p[lay.P_EGO] = world.ego
+        p[lay.P_DRIVE_ALL] = 1.0 if world.strategy_drives == "all" else 0.0
         p[lay.P_T_END] = duration_s - 1e-9
         A[b] = compile_attack(sc.attack)
         keys[b, 0] = world_key(sc.seed, env)
@@ -199,7 +200,7 @@ def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: f
         V[b, 0, lay.V_V] = v0
         for j in range(1, n):
             gap0 = G_MIN_M + T_GAP_CACC_S * v0
-            if j == world.ego and ego_gap is not None:
+            if ego_gap is not None and (j == world.ego or world.strategy_drives == "all"):
                 gap0 = ego_gap(v0, env.d_max_mps2)
             x = x - veh.length_m - gap0
             V[b, j, lay.V_X] = x
@@ -220,12 +221,14 @@ def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: f
         K[:, c] = -np.inf
     K[:, lay.K_DISC_IDX] = -1.0
     K[:, lay.K_INJ_IDX] = -1.0
+    S = np.zeros((B, n, lay.N_S))
+    S[:, :, lay.S_THW_MIN] = np.inf
     return dict(
         P=P, A=A, V=V, keys=keys, lead=lead,
         Q=np.zeros((B, n, lay.QUEUE_SLOTS, lay.N_M)),
         R=np.zeros((B, lay.REPLAY_SLOTS, lay.N_R)),
         K=K,
-        S=np.zeros((B, n, lay.N_S)),
+        S=S,
     )
 
 
@@ -267,7 +270,9 @@ def simulate(
     chunk_steps: int = 2000,
     hook: StepHook | None = None,
 ) -> BatchResult:
-    """Run ``scenarios`` for ``duration_s`` seconds with ``strategy`` driving the ego.
+    """Run ``scenarios`` for ``duration_s`` seconds with ``strategy`` driving the ego (or,
+    with ``world.strategy_drives == "all"``, every follower: the strategy then sees
+    ``len(scenarios) * (platoon_size - 1)`` observation rows, see :class:`StrategyContext`).
 
     ``hook`` (step-by-step strategies only) is called with the engine's arrays before the
     first step and around each step's sensing half: a test harness uses it to put crafted
@@ -288,11 +293,16 @@ def simulate(
     L = np.zeros((B, cap, lay.N_L))
     P, A, V, Q, R, K, S, keys, lead = (arr[k] for k in ("P", "A", "V", "Q", "R", "K", "S",
                                                           "keys", "lead"))
-    strategy.start(StrategyContext(batch_size=B, n_steps=n_steps, dt_s=dt,
-                                   envs=tuple(sc.env.name for sc in scenarios)))
-    OBS = np.zeros((B, lay.N_O))
-    a_ext = np.zeros(B)
-    fast = np.zeros(B)
+    # one observation row per scenario (its ego), or one per follower of its string
+    m = world.platoon_size - 1 if world.strategy_drives == "all" else 1
+    rows = B * m
+    strategy.start(StrategyContext(
+        batch_size=rows, n_steps=n_steps, dt_s=dt,
+        envs=tuple(sc.env.name for sc in scenarios for _ in range(m)),
+        rows_per_scenario=m, ego_row=world.ego - 1 if m > 1 else 0))
+    OBS = np.zeros((rows, lay.N_O))
+    a_ext = np.zeros(rows)
+    fast = np.zeros(rows)
     if hook is not None:
         if strategy.law_code is not None:
             raise ValueError("a step hook needs a step-by-step strategy, not a compiled law")
@@ -315,9 +325,9 @@ def simulate(
             if not OBS[:, lay.O_ALIVE].any():
                 break
             a_des = np.asarray(strategy.act(OBS), dtype=np.float64)
-            if a_des.shape != (B,):
+            if a_des.shape != (rows,):
                 raise ValueError(f"strategy {strategy.name} returned shape {a_des.shape}, "
-                                 f"expected ({B},)")
+                                 f"expected ({rows},)")
             want_fast = strategy.radar_fast()
             fast[:] = 0.0 if want_fast is None else want_fast
             kernels.advance(P, A, V, Q, L, R, K, S, keys, lead, T, OBS, a_des, fast, k, k + 1,

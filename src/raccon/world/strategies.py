@@ -1,4 +1,5 @@
-"""Ego strategies: what decides the ego's desired acceleration each control step.
+"""Ego strategies: what decides the ego's desired acceleration each control step (or, with
+``WorldConfig.strategy_drives = "all"``, every follower's: one observation row each).
 
 A strategy either names a built-in COMP law (``law_code``; the engine then runs the whole
 drive in one compiled, disk-cached loop) or implements :meth:`Strategy.act` over a batch of
@@ -45,6 +46,15 @@ class StrategyContext:
     n_steps: int  # control steps the drive lasts at most
     dt_s: float  # the control period
     envs: tuple[str, ...]  # each row's environment class (road, weather, time of day)
+    #: observation rows per scenario: 1 (its ego), or every follower of the string
+    #: (``WorldConfig.strategy_drives = "all"``: rows ``b * rows_per_scenario + j - 1``)
+    rows_per_scenario: int = 1
+    #: the row, within a scenario's rows, of the vehicle the scenario's metrics are about
+    ego_row: int = 0
+
+    def ego_rows(self) -> np.ndarray:
+        """Each scenario's ego row in the batch."""
+        return np.arange(0, self.batch_size, self.rows_per_scenario) + self.ego_row
 
 
 class Strategy:
@@ -62,7 +72,8 @@ class Strategy:
         """Called once before the first step."""
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        """Desired ego acceleration (m/s^2) for each row of ``obs`` (columns ``O_*``)."""
+        """Desired acceleration (m/s^2) for each row of ``obs`` (columns ``O_*``): one row
+        per scenario (its ego), or one per follower (``StrategyContext.rows_per_scenario``)."""
         raise NotImplementedError
 
     def radar_fast(self) -> np.ndarray | None:
