@@ -122,6 +122,14 @@ def run_platoon(ctx: ExperimentContext, lags: tuple[float, ...] = (0.3, 0.6)
     path = ctx.out_dir / "platoon.png"
     fig.savefig(path)
     n = len(scen)
+    from raccon.data.dataset import load_manifest
+
+    behind = [w for w in load_manifest(ctx.data_dir).get("worlds") or []
+              if w["world"].get("ego_index") not in (None, 1)]
+    note = ("" if behind else " The bundle here was trained behind leaders only (its data "
+            "set drove one world, as the paper's): the detectors behind the ego meet a CACC "
+            "car ahead for the first time, and their time in mitigation shows it; `raccon "
+            "data build`'s default mix also drives behind CACC followers.")
     return ExperimentResult(
         "platoon", "A string of five under attack (beyond the paper)",
         f"The leader and four followers in {len(envs)} environment(s); the "
@@ -132,7 +140,7 @@ def run_platoon(ctx: ExperimentContext, lags: tuple[float, ...] = (0.3, 0.6)
         "manoeuvres count too, so compare with `benign_string_gain_median`, the same drives "
         "without the attack). Every follower runs on its own noisy sensors in every row "
         "(naive CACC too); the mitigation columns are the median time the followers behind "
-        "the ego spent in mitigation, where they run a detector.",
+        "the ego spent in mitigation, where they run a detector." + note,
         [ResultTable("platoon", "Strings of five: collisions, headways, string gain", rows,
                      "the paper has one ego behind one leader")],
         [path])
