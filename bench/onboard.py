@@ -8,8 +8,11 @@ small data set and a quickly trained bundle first (torch needed for that).
 
     python bench/onboard.py [--model DIR] [--steps N]
 
-Prints p50/p99 for the normal path, the mitigation path and both, then, last,
-``p99 step latency us: N``.
+The baseline, timed in the same loop (each RACCON step followed by it, so that both meet
+the same state of the machine, whose timing here changes by 2x from minute to minute): the
+naive CACC law on the same observation row, as a vehicle without RACCON computes it, called
+from Python the same way. Prints p50/p99 for the normal path, the mitigation path and both,
+the baseline's and the ratios, then, last, ``p99 step latency us: N``.
 """
 
 from __future__ import annotations
@@ -77,17 +80,29 @@ def main() -> None:
         forced = (t % 10.0) < 2.0
         obs[forced, lay.O_NO_COMM] = 1.0
         lat = np.empty(len(obs))
+        base = np.empty(len(obs))
+        law = rec.law
         for i in range(len(obs)):
             row = obs[i : i + 1]
             t0 = time.perf_counter_ns()
             rt.step(row)
-            lat[i] = (time.perf_counter_ns() - t0) / 1000.0
+            t1 = time.perf_counter_ns()
+            law(row[:, lay.O_V2V_A], row[:, lay.O_VP], row[:, lay.O_VE], row[:, lay.O_GAP],
+                row[:, lay.O_D_MAX], row[:, lay.O_D_MAX])
+            t2 = time.perf_counter_ns()
+            lat[i] = (t1 - t0) / 1000.0
+            base[i] = (t2 - t1) / 1000.0
         lat = lat[200:]
+        base = base[200:]
         mit = forced[200:]
         for name, sel in (("normal", ~mit), ("mitigation", mit), ("all", np.ones_like(mit))):
             x = lat[sel]
             print(f"{name:10s} steps {x.size:6d}  p50 {np.percentile(x, 50):6.1f} us  "
                   f"p99 {np.percentile(x, 99):6.1f} us")
+        b50, b99 = np.percentile(base, 50), np.percentile(base, 99)
+        print(f"naive CACC law (baseline, same loop)  p50 {b50:6.1f} us  p99 {b99:6.1f} us")
+        print(f"ratio RACCON / naive CACC: p50 {np.percentile(lat, 50) / b50:.1f}x  "
+              f"p99 {np.percentile(lat, 99) / b99:.1f}x")
         print(f"p99 step latency us: {np.percentile(lat, 99):.1f}")
 
 

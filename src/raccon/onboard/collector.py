@@ -59,7 +59,7 @@ COLUMNS: dict[str, tuple[str, str]] = {
     "msg_check": ("int8", "the Message Checker's verdict: 0 none, 1 impossible (beyond the "
                           "road's friction, or no number), 2 inconsistent with the radar"),
     "guard_lag_s": ("float32", "the actuator lag the stopping guard used (s; identified on "
-                               "board)"),
+                               "board; 0 where no guard ran: degrade-to-ACC, raccon_paper)"),
 }
 #: the columns version 4 added (a ``raccon.dc/3`` batch lacks them)
 DC4_COLUMNS = ("msg_check", "guard_lag_s")
