@@ -54,6 +54,35 @@ def test_evaluate_writes_results_tables_and_report(model: Path, tmp_path: Path) 
     assert set(res["goals"]) == {"degrade_acc", "raccon", "raccon[paper]"}
 
 
+def test_evaluate_refuses_strategy_sets_it_cannot_score(model: Path) -> None:
+    from raccon.evaluation.evaluate import evaluate, resolve_suites
+
+    suites = resolve_suites("builtin:paper-collision")
+    envs = parse_env_list("highway-day-clear")
+    with pytest.raises(ValueError, match="must include naive_cacc"):
+        evaluate(model, suites, envs, duration_s=10.0,
+                 strategies=[lambda: RacconStrategy(model)])
+    with pytest.raises(ValueError, match="share a name"):
+        evaluate(model, suites, envs, duration_s=10.0,
+                 strategies=[lambda: make_strategy("naive_cacc"),
+                             lambda: RacconStrategy(model), lambda: RacconStrategy(model)])
+    with pytest.raises(ValueError, match="not both"):
+        evaluate(model, suites, envs, duration_s=10.0, paper_design=True,
+                 strategies=[lambda: make_strategy("naive_cacc")])
+
+
+def test_the_paper_s_design_refuses_v2_s_parts(model: Path) -> None:
+    from raccon.onboard.bundle import load_bundle
+    from raccon.onboard.plausibility import PlausibilityChecker
+    from raccon.onboard.runtime import OnboardRuntime
+
+    bundle = load_bundle(model)
+    with pytest.raises(ValueError, match="PlausibilityChecker.guard_enabled"):
+        OnboardRuntime.from_bundle(bundle, mode="raccon_paper", checker=PlausibilityChecker())
+    rt = OnboardRuntime.from_bundle(bundle, mode="raccon_paper")
+    assert not (rt.messages.enabled or rt.lag_id.enabled or rt.checker.guard_enabled)
+
+
 def _emergency_stop_lead(d_max: float):  # type: ignore[no-untyped-def]
     from raccon.world.leader import LeaderTrajectory
 

@@ -196,9 +196,12 @@ def test_tradeoff_scales_the_thresholds_and_recall_follows(inputs, tmp_path: Pat
     res = run_tradeoff(ctx, scales=(0.5, 4.0))
     low, high = res.tables[0].rows
     assert (low["threshold_scale"], high["threshold_scale"]) == (0.5, 4.0)
-    # a lower threshold flags at least as much: more false positives, no less recall
+    # a lower threshold flags at least as much: more false positives, no less recall, and
+    # at a quarter of the calibrated threshold, noise alone raises alarms
     assert low["benign_fp_pct"] >= high["benign_fp_pct"]
     assert low["impactful_recall"] >= high["impactful_recall"]
+    quarter = run_tradeoff(ctx, scales=(0.25,)).tables[0].rows[0]
+    assert quarter["benign_fp_pct"] > high["benign_fp_pct"]
     assert low["attacked_runs"] == high["attacked_runs"] > 0
     assert res.figures[0].is_file()
     # the efficiency counts, on hand-made runs

@@ -168,6 +168,15 @@ def test_data_collector_writes_documented_batches(tmp_path, bundle) -> None:
     assert not check[:200].any() and (check[200:] == 1).any()  # raccon.dc/4: the verdict
     lag = table.column("guard_lag_s").to_numpy()
     assert lag[-1] == np.float32(rt.lag_s_[0]) and 0.1 <= lag[-1] <= 0.9
+    # where no guard runs (degrade-to-ACC, the paper's design) the column says 0
+    for mode in ("degrade_acc", "raccon_paper"):
+        other = DataCollector(1, 10, ["veh-8"], [env.name], bundle.version)
+        rt2 = OnboardRuntime.from_bundle(bundle, mode=mode, collector=other).reset([env.name])
+        for k in range(5):
+            obs[0, lay.O_T] = k * 0.01
+            rt2.step(obs)
+        got = pq.read_table(other.flush(tmp_path / mode)[0]).column("guard_lag_s").to_numpy()
+        assert (got == 0.0).all()
     meta = {k.decode(): v.decode() for k, v in table.schema.metadata.items()}
     assert meta["raccon.vehicle_id"] == "veh-7"
     assert meta["raccon.schema_version"] == DATA_COLLECTOR_SCHEMA

@@ -85,6 +85,30 @@ def test_the_ego_alone_is_the_default_and_the_others_run_naive_cacc() -> None:
         assert max(r["string"]["thw_min_s"][1:]) < 0.7
 
 
+def test_with_every_follower_driven_the_scenario_s_ego_row_is_its_ego() -> None:
+    """Ego third in a string of five: its row is 2 of each scenario's 4, and the scenario's
+    metrics are about it."""
+    world = WorldConfig(platoon_size=5, ego_index=3, strategy_drives="all")
+    rec = _Recorder(2)  # row 2: the ego brakes
+    res = simulate(_scen(), rec, world, 30.0)
+    assert rec.context.ego_row == 2 and list(rec.context.ego_rows()) == [2, 6]
+    runs = summarize_batch(res)
+    base = summarize_batch(simulate(_scen(), _Recorder(None), world, 30.0))
+    for r, b in zip(runs, base, strict=True):
+        # the ego (follower 3) fell back, and the scenario's own THW summary says so
+        assert r["thw"]["above_pct"] > b["thw"]["above_pct"]
+        assert r["thw"]["min_s"] == pytest.approx(r["string"]["thw_min_s"][2])
+
+
+def test_a_saved_world_drives_the_ego_alone_unless_it_says_otherwise() -> None:
+    """Worlds in bundles and data sets are written without strategy_drives when it is 'ego'
+    (a reader that predates the field still loads them); 'all' survives a JSON round trip."""
+    assert "strategy_drives" not in WorldConfig().model_dump()
+    assert "strategy_drives" not in WorldConfig().model_dump_json()
+    w = WorldConfig.model_validate_json(ALL.model_dump_json())
+    assert w.strategy_drives == "all" and w == ALL
+
+
 def test_a_bad_strategies_value_is_refused_by_name() -> None:
     with pytest.raises(ValueError, match="strategy_drives"):
         WorldConfig(platoon_size=3, strategy_drives="every")  # type: ignore[arg-type]

@@ -314,7 +314,8 @@ def reproduce(
                      ] = False,
     only: Annotated[str | None, typer.Option(
         "--only", help="comma-separated experiments: validation, architectures, "
-        "fnn-vs-tdnn, global-vs-env, impact, thresholds, resiliency, subversion")] = None,
+        "fnn-vs-tdnn, global-vs-env, impact, thresholds, resiliency, subversion, and beyond "
+        "the paper platoon, tradeoff")] = None,
     data: Annotated[Path | None, typer.Option("--data", help="reuse a data set")] = None,
     model: Annotated[Path | None, typer.Option("--model", help="reuse a model bundle")] = None,
     real: Annotated[Path | None, typer.Option("--real", help="real data sets")] = None,

@@ -196,9 +196,13 @@ def evaluate(
                          "raccon_paper to the strategies instead)")
     factories = (list(strategies) if strategies is not None
                  else strategy_factories(bundle, paper_design))
-    if not any(make().name == "naive_cacc" for make in factories):
+    names = [make().name for make in factories]
+    if "naive_cacc" not in names:
         raise ValueError("evaluate: the strategies must include naive_cacc (an attack's "
                          "impact is judged under it)")
+    if len(set(names)) != len(names):
+        raise ValueError(f"evaluate: two strategies share a name in {names} (their runs "
+                         "would be pooled)")
     physics = check_lead_physics(lead, envs, duration_s, stacklevel=2)
     cells = [c for name, camp in suites
              for c in suite_cells(name, camp, envs, seeds, world, duration_s, lead, real_dir)]

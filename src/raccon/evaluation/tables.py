@@ -364,8 +364,10 @@ def detection_rows(runs: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """Pooled detection scores per (attack, strategy) of runs with a ``detection`` object.
 
     Attacks keep the order of their first run; strategies go RACCON, Degrade ACC, Naive CACC,
-    then any other. Each row has the pooled rates of :func:`pooled_detection` and its counts.
+    then any other (with the paper's design: as in :data:`PAPER_DESIGN_COLUMNS`). Each row
+    has the pooled rates of :func:`pooled_detection` and its counts.
     """
+    runs = list(runs)
     groups: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
     order: list[str] = []
     for r in runs:
@@ -376,7 +378,7 @@ def detection_rows(runs: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
         if attack not in order:
             order.append(attack)
         groups.setdefault((attack, str(r.get("strategy"))), []).append(det)
-    rank = {s: i for i, s in enumerate(STRATEGY_COLUMNS)}
+    rank = {s: i for i, s in enumerate(strategy_columns(runs))}
     rows: list[dict[str, Any]] = []
     for attack, strategy in sorted(groups, key=lambda k: (order.index(k[0]),
                                                           rank.get(k[1], len(rank)), k[1])):
@@ -389,11 +391,13 @@ def detection_rows(runs: Iterable[Mapping[str, Any]]) -> list[dict[str, Any]]:
 
 def detection_table(runs: Iterable[Mapping[str, Any]], title: str = "Detection") -> Table:
     """Precision, recall, F1, false positive % and latency per attack and strategy."""
+    runs = list(runs)
     rows = detection_rows(runs)
+    columns = strategy_columns(runs)  # labelled as in Tables V-VII of the same report
     body = []
     for r in rows:
         body.append([
-            r["attack"], STRATEGY_COLUMNS.get(r["strategy"], r["strategy"]), str(r["n_runs"]),
+            r["attack"], columns.get(r["strategy"], r["strategy"]), str(r["n_runs"]),
             r["unit"], fmt_num(r["precision"]), fmt_num(r["recall"]), fmt_num(r["f1"]),
             fmt_num(r["false_positive_pct"]), fmt_num(r["latency_s"]),
         ])

@@ -126,10 +126,10 @@ def run_platoon(ctx: ExperimentContext, lags: tuple[float, ...] = (0.3, 0.6)
 
     behind = [w for w in load_manifest(ctx.data_dir).get("worlds") or []
               if w["world"].get("ego_index") not in (None, 1)]
-    note = ("" if behind else " The bundle here was trained behind leaders only (its data "
-            "set drove one world, as the paper's): the detectors behind the ego meet a CACC "
-            "car ahead for the first time, and their time in mitigation shows it; `raccon "
-            "data build`'s default mix also drives behind CACC followers.")
+    note = ("" if behind else " The bundle here was trained behind leaders only: the "
+            "detectors behind the ego meet a CACC car ahead for the first time, and their "
+            "time in mitigation shows it; `raccon data build`'s default mix now also drives "
+            "behind CACC followers.")
     return ExperimentResult(
         "platoon", "A string of five under attack (beyond the paper)",
         f"The leader and four followers in {len(envs)} environment(s); the "

@@ -24,7 +24,7 @@ from raccon.world.strategies import Strategy
 
 SUITES = ("builtin:paper-collision,builtin:paper-efficiency,builtin:paper-random-dp,"
           "builtin:paper-nday,builtin:closed-loop")
-SCALES = (0.5, 0.75, 1.0, 1.5, 2.0)
+SCALES = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0)
 QUICK_SCALES = (0.5, 1.0, 2.0)
 
 
@@ -44,7 +44,7 @@ def scaled_raccon(bundle: Any, scale: float) -> Callable[[], Strategy]:
 
     def make() -> Strategy:
         st = RacconStrategy(bundle, make_runtime=runtime)
-        st.name = f"raccon@x{scale:g}"
+        st.name = f"raccon@x{scale:g}"  # evaluate refuses two factories of one name
         return st
 
     return make

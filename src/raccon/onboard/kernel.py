@@ -216,7 +216,8 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
             choice = col + 1
         lag = c.lag_s
         s.lag_used_s = lag if c.guard_enabled != 0.0 else 0.0  # 0: no guard ran
-        if c.lag_enabled != 0.0:  # the own lag, identified from the last command's response
+        if c.lag_enabled != 0.0 and c.guard_enabled != 0.0:  # the own lag, identified from
+            # the last command's response (for the guard: without one, nothing uses it)
             drive = (min(c.drive_accel_mps2, c.power_per_kg / max(v_e, 1.0))
                      - c.drag_per_kg * v_e * v_e - c.rolling_mps2)
             lag = lag_identify(s, c.lag_alpha, s.prev_cmd, s.in_accel_e_mps2, v_e,

@@ -131,6 +131,14 @@ class OnboardRuntime:
             messages = messages or MessageChecker(enabled=False)
             lag_id = lag_id or LagIdentifier(enabled=False)
             checker = checker or PlausibilityChecker(guard_enabled=False)
+            on = [name for name, part in (("MessageChecker", messages.enabled),
+                                          ("LagIdentifier", lag_id.enabled),
+                                          ("PlausibilityChecker.guard_enabled",
+                                           checker.guard_enabled)) if part]
+            if on:
+                raise ValueError(f"mode {STRATEGY_PAPER!r} is the paper's design, without "
+                                 f"v2's additions; got {', '.join(on)} enabled (use mode "
+                                 f"{STRATEGY_RACCON!r} for them)")
         name = predictor or bundle.default_predictor
         if name not in ("paper", "trusted"):
             raise ValueError(f"unknown predictor {name!r}; expected 'paper' or 'trusted'")
@@ -305,7 +313,8 @@ class OnboardRuntime:
 
     @property
     def lag_s_(self) -> np.ndarray:
-        """Per row, the actuator lag the stopping guard uses now (identified, or nominal)."""
+        """Per row, the actuator lag the stopping guard uses now (identified, or nominal; 0
+        where no guard runs: degrade-to-ACC, the paper's design)."""
         return self.state_["lag_used_s"].copy()
 
     @property
