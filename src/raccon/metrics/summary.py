@@ -116,10 +116,12 @@ def string_summary(s: np.ndarray, steps: float, n_vehicles: int) -> dict[str, An
     ratios = [speed[i + 1] / speed[i] for i in range(len(speed) - 1) if speed[i] > 0]
     thw_min = [float(s[j, lay.S_THW_MIN]) if math.isfinite(s[j, lay.S_THW_MIN]) else None
                for j in range(1, n_vehicles)]
-    below = [100.0 * float(s[j, lay.S_BELOW]) / float(s[j, lay.S_N_THW])
-             if s[j, lay.S_N_THW] > 0 else None for j in range(1, n_vehicles)]
-    above = [100.0 * float(s[j, lay.S_ABOVE]) / float(s[j, lay.S_N_THW])
-             if s[j, lay.S_N_THW] > 0 else None for j in range(1, n_vehicles)]
+
+    def share(col: int) -> list[float | None]:  # % of each follower's moving steps
+        return [100.0 * float(s[j, col]) / float(s[j, lay.S_N_THW])
+                if s[j, lay.S_N_THW] > 0 else None for j in range(1, n_vehicles)]
+
+    below, above = share(lay.S_BELOW), share(lay.S_ABOVE)
     return {
         "speed_error_rms_mps": speed,
         "spacing_error_rms_m": spacing,

@@ -124,10 +124,8 @@ class RacconStrategy(Strategy):
                                for i, name in enumerate(CHOICES)},
             })
         n = self.k_
-        ctx = self.context_
-        ego = ctx.ego_rows()
-        runs = [rows[r] for r in ego]
-        m = ctx.rows_per_scenario
+        runs = [rows[r] for r in self.ego_rows_]
+        m = self.context_.rows_per_scenario
         if m > 1:  # every follower drove with RACCON: what each of them did, in string order
             for i, run in enumerate(runs):
                 mine = rows[i * m:(i + 1) * m]

@@ -195,6 +195,20 @@ class WorldConfig(_Spec):
         """Index of the ego in the string (0 is the leader); default the first follower."""
         return self.ego_index if self.ego_index is not None else 1
 
+    @property
+    def rows_per_scenario(self) -> int:
+        """The strategy's observation rows per scenario: 1 (the ego) or every follower."""
+        return self.platoon_size - 1 if self.strategy_drives == "all" else 1
+
+    @property
+    def ego_row(self) -> int:
+        """The ego's row among a scenario's rows."""
+        return self.ego - 1 if self.strategy_drives == "all" else 0
+
+    def drives(self, j: int) -> bool:
+        """Does the strategy drive vehicle ``j`` of the string?"""
+        return j == self.ego or (self.strategy_drives == "all" and j >= 1)
+
     def with_lag(self, lag_s: float) -> WorldConfig:
         return self.model_copy(update={"vehicle": VehicleConfig(
             **{**self.vehicle.model_dump(), "lag_s": lag_s})})

@@ -881,10 +881,11 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
                     if V[b, j, V_V] >= MIN_SPEED_FOR_THW_MPS:
                         gj = V[b, j - 1, V_X] - V[b, j, V_X] - length
                         thw_j = gj / V[b, j, V_V]
+                        band_j = thw_band(thw_j)
                         S[b, j, S_N_THW] += 1.0
-                        if thw_j < THW_LOW_S:
+                        if band_j == 0:
                             S[b, j, S_BELOW] += 1.0
-                        elif thw_j > THW_HIGH_S:
+                        elif band_j == 2:
                             S[b, j, S_ABOVE] += 1.0
                         if thw_j < S[b, j, S_THW_MIN]:
                             S[b, j, S_THW_MIN] = thw_j

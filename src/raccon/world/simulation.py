@@ -187,7 +187,7 @@ def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: f
         p[lay.P_TRACE] = trace_idx[b]
         p[lay.P_N_VEH] = n
         p[lay.P_EGO] = world.ego
-        p[lay.P_DRIVE_ALL] = 1.0 if world.strategy_drives == "all" else 0.0
+        p[lay.P_DRIVE_ALL] = 1.0 if world.rows_per_scenario > 1 else 0.0
         p[lay.P_T_END] = duration_s - 1e-9
         A[b] = compile_attack(sc.attack)
         keys[b, 0] = world_key(sc.seed, env)
@@ -200,7 +200,7 @@ def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: f
         V[b, 0, lay.V_V] = v0
         for j in range(1, n):
             gap0 = G_MIN_M + T_GAP_CACC_S * v0
-            if ego_gap is not None and (j == world.ego or world.strategy_drives == "all"):
+            if ego_gap is not None and world.drives(j):
                 gap0 = ego_gap(v0, env.d_max_mps2)
             x = x - veh.length_m - gap0
             V[b, j, lay.V_X] = x
@@ -294,12 +294,12 @@ def simulate(
     P, A, V, Q, R, K, S, keys, lead = (arr[k] for k in ("P", "A", "V", "Q", "R", "K", "S",
                                                           "keys", "lead"))
     # one observation row per scenario (its ego), or one per follower of its string
-    m = world.platoon_size - 1 if world.strategy_drives == "all" else 1
+    m = world.rows_per_scenario
     rows = B * m
     strategy.start(StrategyContext(
         batch_size=rows, n_steps=n_steps, dt_s=dt,
         envs=tuple(sc.env.name for sc in scenarios for _ in range(m)),
-        rows_per_scenario=m, ego_row=world.ego - 1 if m > 1 else 0))
+        rows_per_scenario=m, ego_row=world.ego_row))
     OBS = np.zeros((rows, lay.N_O))
     a_ext = np.zeros(rows)
     fast = np.zeros(rows)
