@@ -192,8 +192,15 @@ def _extreme_attacks(draw: st.DrawFn) -> AttackSpec:
     """Valid specs drawn towards their bounds."""
     edge = st.sampled_from([-MAX_BIAS, MAX_BIAS, -1e-300, 0.0]) | st.floats(-MAX_BIAS, MAX_BIAS)
     kind = draw(st.sampled_from(["constant", "linear", "sinusoidal", "random", "floor",
-                                 "scale"]))
-    if kind == "random":
+                                 "scale", "piecewise"]))
+    if kind == "piecewise":
+        times = sorted(set(draw(st.lists(st.sampled_from([0.0, MAX_TIME_S])
+                                         | st.floats(0.0, MAX_TIME_S), min_size=2,
+                                         max_size=lay.MAX_KNOTS))))
+        if len(times) < 2:
+            times = [0.0, MAX_TIME_S]
+        bias = {"kind": kind, "knots": [[t, draw(edge)] for t in times]}
+    elif kind == "random":
         lo = draw(st.sampled_from([-MAX_BIAS]) | st.floats(-MAX_BIAS, MAX_BIAS - 1))
         bias = {"kind": kind, "low": lo, "high": draw(st.floats(lo + 1e-3, MAX_BIAS))}
     elif kind == "sinusoidal":
@@ -226,7 +233,7 @@ def test_every_valid_spec_forges_finite_values(spec: AttackSpec, t: float, x: fl
     assert np.isfinite(A[0, [lay.A_START, lay.A_B, lay.A_F, lay.A_LOW, lay.A_HIGH,
                              lay.A_DURATION, lay.A_RATE, lay.A_PHASE]]).all()
     t = t + spec.start_s  # the bias clock counts from start_s, up to MAX_TIME_S later
-    forged = kernels.forge(A, 0, t, np.uint64(12345), 7, x)
+    forged = kernels.forge(A, 0, 0, t, np.uint64(12345), 7, x)
     assert math.isfinite(forged)
     kernels.window_open(A[0, lay.A_ACTION], A[0, lay.A_FREQ], A[0, lay.A_START],
                         A[0, lay.A_END], A[0, lay.A_PERIOD], A[0, lay.A_DURATION], t, 0.1)
@@ -252,7 +259,11 @@ def test_every_builtin_suite_loads_and_compiles_finite(name: str) -> None:
     assert c.attacks
     for a in c.attacks:
         row = compile_attack(a)
-        finite = np.delete(row, [lay.A_END, lay.A_PERIOD])  # inf: open-ended, continuous
+        # inf: open-ended, continuous, no hold; a triggered stage's start until it fires
+        skip = [o + f for o in range(0, lay.N_A, lay.N_STAGE)
+                for f in (lay.A_END, lay.A_PERIOD, lay.A_HOLD)
+                + ((lay.A_START,) if row[o + lay.A_TRIG] else ())]
+        finite = np.delete(row, skip)
         assert np.isfinite(finite).all(), a.name
 
 

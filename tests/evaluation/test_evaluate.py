@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from raccon.attacks.spec import AttackSpec
@@ -17,6 +16,7 @@ from raccon.world import layout as lay
 from raccon.world.environments import ENVIRONMENTS, parse_env_list
 from raccon.world.simulation import Scenario, simulate
 from raccon.world.strategies import make_strategy
+from tests.leads import emergency_stop_lead
 
 
 @pytest.fixture(scope="module")
@@ -83,21 +83,10 @@ def test_the_paper_s_design_refuses_v2_s_parts(model: Path) -> None:
     assert not (rt.messages.enabled or rt.lag_id.enabled or rt.checker.guard_enabled)
 
 
-def _emergency_stop_lead(d_max: float):  # type: ignore[no-untyped-def]
-    from raccon.world.leader import LeaderTrajectory
-
-    dt = 0.01
-    t = np.arange(6000) * dt
-    a = np.where((t >= 30.0) & (t < 30.0 + 25.0 / d_max), -d_max, 0.0)
-    v = np.maximum(0.0, 25.0 + np.cumsum(a) * dt)
-    a = np.r_[np.diff(v) / dt, 0.0]
-    return LeaderTrajectory(dt, v, a, 100.0 + np.cumsum(v) * dt, "test:emergency-stop")
-
-
 def test_raccon_survives_hidden_emergency_braking_that_crashes_naive_cacc(model: Path
                                                                           ) -> None:
     env = ENVIRONMENTS["highway-day-clear"]
-    lead = _emergency_stop_lead(env.d_max_mps2)
+    lead = emergency_stop_lead(env.d_max_mps2)
     hide = AttackSpec(name="hide", operation="mutation", frequency="continuous",
                       bias={"kind": "floor", "b": 0.0}, start_s=20.0, mechanism="mitm")
     naive = simulate([Scenario(env, hide, 0, lead)], make_strategy("naive_cacc"),
@@ -120,7 +109,7 @@ def test_at_a_lag_it_was_not_trained_for_the_identified_lag_keeps_the_ego_safe(m
     from raccon.world.config import WorldConfig
 
     env = ENVIRONMENTS["highway-day-clear"]
-    lead = _emergency_stop_lead(7.5)
+    lead = emergency_stop_lead(7.5)
     hide = AttackSpec(name="hide", operation="mutation", frequency="continuous",
                       bias={"kind": "floor", "b": 0.0}, start_s=20.0, mechanism="mitm")
     world = WorldConfig().with_lag(0.6)
@@ -148,7 +137,7 @@ def test_raccon_on_every_follower_of_a_string_under_a_hidden_emergency_stop(mode
     from raccon.world.config import WorldConfig
 
     env = ENVIRONMENTS["highway-day-clear"]
-    lead = _emergency_stop_lead(env.d_max_mps2)
+    lead = emergency_stop_lead(env.d_max_mps2)
     hide = AttackSpec(name="hide", operation="mutation", frequency="continuous",
                       bias={"kind": "floor", "b": 0.0}, start_s=20.0, mechanism="mitm")
     world = WorldConfig(platoon_size=5, strategy_drives="all")

@@ -26,9 +26,9 @@ from raccon.world import layout as lay
 from raccon.world import simulation as sim
 from raccon.world.config import V2VConfig, WorldConfig
 from raccon.world.environments import ENVIRONMENTS
-from raccon.world.leader import LeaderTrajectory
 from raccon.world.simulation import BatchResult, Scenario, build_batch, simulate
 from raccon.world.strategies import make_strategy
+from tests.leads import emergency_stop_lead
 
 ENV = ENVIRONMENTS["highway-day-clear"]
 LOSSLESS = WorldConfig(v2v=V2VConfig(loss_prob=0.0))
@@ -119,20 +119,11 @@ def test_one_forged_huge_jump_no_longer_locks_the_receiver_out(world: WorldConfi
     np.testing.assert_array_equal(K[1, same], K[0, same])
 
 
-def _emergency_stop(d_max: float, t0: float = 30.0, total_s: float = 60.0) -> LeaderTrajectory:
-    dt = 0.01
-    t = np.arange(int(total_s / dt)) * dt
-    a = np.where((t >= t0) & (t < t0 + 25.0 / d_max), -d_max, 0.0)
-    v = np.maximum(0.0, 25.0 + np.cumsum(a) * dt)
-    a = np.r_[np.diff(v) / dt, 0.0]
-    return LeaderTrajectory(dt, v, a, 100.0 + np.cumsum(v) * dt, "test:emergency-stop")
-
-
 def test_one_forged_message_no_longer_hides_a_later_emergency_stop() -> None:
     """Before the window the forged +2 m/s^2 stayed held for good, hid the emergency stop at
     30 s and naive CACC collided at 33.2 s; now it is rejected and the drive is the benign one.
     """
-    lead = _emergency_stop(ENV.d_max_mps2)
+    lead = emergency_stop_lead(ENV.d_max_mps2)
     res = _run([Scenario(ENV, None, 0, lead), Scenario(ENV, _masquerade(1_000_000), 0, lead)],
                DEFAULT, 59.0)
     K = res.metrics

@@ -13,6 +13,7 @@ from raccon.world.environments import ENVIRONMENTS, parse_env_list
 from raccon.world.leader import LeaderTrajectory
 from raccon.world.simulation import Scenario, simulate
 from raccon.world.strategies import LawStrategy, make_strategy
+from tests.leads import emergency_stop_lead
 
 HIGHWAY = ENVIRONMENTS["highway-day-clear"]
 
@@ -47,21 +48,11 @@ def test_benign_cacc_keeps_the_cacc_headway_on_the_highway(benign_all_envs) -> N
         pytest.approx(100.0))
 
 
-def _emergency_stop_lead(d_max: float, t0: float = 30.0, total_s: float = 60.0
-                         ) -> LeaderTrajectory:
-    dt = 0.01
-    t = np.arange(int(total_s / dt)) * dt
-    a = np.where((t >= t0) & (t < t0 + 25.0 / d_max), -d_max, 0.0)
-    v = np.maximum(0.0, 25.0 + np.cumsum(a) * dt)
-    a = np.r_[np.diff(v) / dt, 0.0]
-    return LeaderTrajectory(dt, v, a, 100.0 + np.cumsum(v) * dt, "test:emergency-stop")
-
-
 @pytest.mark.parametrize(("lag_s", "collides"), [(0.1, False), (0.3, True)])
 def test_hiding_emergency_braking_collides_only_with_a_slow_actuator(lag_s: float,
                                                                      collides: bool) -> None:
     d = HIGHWAY.d_max_mps2
-    lead = _emergency_stop_lead(d)
+    lead = emergency_stop_lead(d)
     hide = AttackSpec(name="hide-braking", operation="mutation", frequency="continuous",
                       bias={"kind": "constant", "b": d}, start_s=30.0,
                       end_s=30.0 + 25.0 / d + 0.2, mechanism="mitm")
@@ -164,7 +155,7 @@ def test_acc_strategy_ignores_v2v_attacks() -> None:
 
 
 def test_recorded_lead_trace_shorter_than_drive_is_an_error() -> None:
-    lead = _emergency_stop_lead(HIGHWAY.d_max_mps2, total_s=20.0)
+    lead = emergency_stop_lead(HIGHWAY.d_max_mps2, total_s=20.0)
     with pytest.raises(ValueError, match="shorter than"):
         simulate([Scenario(HIGHWAY, None, 0, lead)], make_strategy("naive_cacc"),
                  duration_s=30.0)

@@ -50,7 +50,7 @@ from raccon.validation_errors import NamedErrorsModel, Range
 from raccon.world import layout as lay
 
 if TYPE_CHECKING:
-    from raccon.attacks.spec import AttackSpec
+    from raccon.attacks.spec import AttackPart, AttackSpec
 
 Operation = Literal["mutation", "fabrication", "delivery_prevention"]
 
@@ -72,10 +72,10 @@ class Mechanism:
     needs_bias: ClassVar[bool | None] = True  # None: depends on the parameters
     description: ClassVar[str] = ""
 
-    def requires_bias(self, spec: AttackSpec) -> bool:
+    def requires_bias(self, spec: AttackPart) -> bool:
         return bool(self.needs_bias)
 
-    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+    def encode(self, spec: AttackPart, row: np.ndarray) -> None:
         raise NotImplementedError
 
 
@@ -105,6 +105,7 @@ MIN_BURST_RATE_HZ, MAX_BURST_RATE_HZ = 1.0, 1e6
 MAX_SEQ_JUMP = 1_000_000
 MAX_PHASE_S = 10.0
 MIN_DELAY_S, MAX_DELAY_S = 0.1, 50.0
+DEFAULT_DELAY_S = 2.0
 
 RateHz = Annotated[float, Range(MIN_RATE_HZ, MAX_RATE_HZ, "Hz")]
 BurstRateHz = Annotated[float, Range(MIN_BURST_RATE_HZ, MAX_BURST_RATE_HZ, "Hz")]
@@ -137,9 +138,16 @@ class MasqueradeParams(MechanismParams):
 
 class ReplayParams(MechanismParams):
     kind: Literal["replay"]
-    delay_s: DelayS = Field(2.0, description=(
+    delay_s: DelayS | None = Field(None, description=(
         "age of the replayed payloads, within [0.1, 50] s (one V2V period at 10 Hz up to "
-        "500 periods, the replay buffer)"))
+        f"500 periods, the replay buffer); default {DEFAULT_DELAY_S:g} s unless source_s"))
+    source_s: Annotated[float, Range(0.0, 1e6, "s")] | None = Field(None, description=(
+        "replay a chosen earlier window instead: the messages sent from source_s on "
+        "(0.1 to 50 s before start_s), in place of delay_s"))
+    loop_s: Annotated[float, Range(MIN_DELAY_S, MAX_DELAY_S, "s")] | None = Field(
+        None, description=(
+            "with source_s: replay only source_s .. source_s + loop_s, again and again "
+            "(within [0.1, 50] s)"))
     rate_hz: RateHz = Field(10.0, description=_RATE_DOC)
     seq_jump: SeqJump = Field(1, description=_SEQ_DOC)
     phase_s: PhaseS = Field(0.05, description=_PHASE_DOC)
@@ -155,20 +163,35 @@ class MitmParams(MechanismParams):
 # ---------------------------------------------------------------- encoding helpers
 _BIAS = {"constant": lay.BIAS_CONSTANT, "linear": lay.BIAS_LINEAR,
          "sinusoidal": lay.BIAS_SINUSOIDAL, "random": lay.BIAS_RANDOM,
-         "floor": lay.BIAS_FLOOR, "scale": lay.BIAS_SCALE}
+         "floor": lay.BIAS_FLOOR, "scale": lay.BIAS_SCALE, "piecewise": lay.BIAS_PIECEWISE}
+_TRIG = {"brake": lay.TRIG_BRAKE, "gap": lay.TRIG_GAP, "thw": lay.TRIG_THW,
+         "messages": lay.TRIG_MESSAGES}
 _FREQ = {"continuous": lay.FREQ_CONTINUOUS, "cluster": lay.FREQ_CLUSTER,
          "discrete": lay.FREQ_DISCRETE}
 
 
-def encode_common(spec: AttackSpec, row: np.ndarray) -> None:
-    """Window, frequency, bias and field: shared by every mechanism."""
+def encode_common(spec: AttackPart, row: np.ndarray) -> None:
+    """Window, triggers, frequency, bias and field: shared by every mechanism (``row`` is one
+    stage of the engine's attack row)."""
     row[lay.A_FREQ] = _FREQ[spec.frequency]
-    row[lay.A_START] = spec.start_s
-    row[lay.A_END] = np.inf if spec.end_s is None else spec.end_s
+    end = np.inf if spec.end_s is None else spec.end_s
+    hold = np.inf if spec.hold_s is None else spec.hold_s
+    row[lay.A_ARM] = spec.start_s
+    row[lay.A_HOLD] = hold
+    if spec.start_when is None:
+        row[lay.A_START] = spec.start_s
+        row[lay.A_END] = min(end, spec.start_s + hold)
+    else:
+        row[lay.A_START] = np.inf  # until the trigger fires
+        row[lay.A_END] = end
+        row[lay.A_TRIG] = _TRIG[spec.start_when.when]
+        row[lay.A_TRIG_V] = spec.start_when.value
+    if spec.stop_when is not None:
+        row[lay.A_STOP] = _TRIG[spec.stop_when.when]
+        row[lay.A_STOP_V] = spec.stop_when.value
     row[lay.A_PERIOD] = spec.period_s if spec.period_s is not None else np.inf
     row[lay.A_DURATION] = spec.duration_s if spec.duration_s is not None else 0.0
     row[lay.A_FIELD] = 0.0 if spec.field == "acceleration" else 1.0
-    row[lay.A_SENDER] = -1.0
     row[lay.A_SEQ_JUMP] = 1.0
     row[lay.A_RATE] = 10.0
     row[lay.A_PHASE] = 0.05
@@ -178,6 +201,11 @@ def encode_common(spec: AttackSpec, row: np.ndarray) -> None:
         row[lay.A_F] = spec.bias.f if spec.bias.f is not None else 0.0
         row[lay.A_LOW] = spec.bias.low if spec.bias.low is not None else 0.0
         row[lay.A_HIGH] = spec.bias.high if spec.bias.high is not None else 0.0
+        knots = spec.bias.knots or []
+        row[lay.A_NKNOTS] = len(knots)
+        for i, (t_s, value) in enumerate(knots):
+            row[lay.A_KNOT_T + i] = t_s
+            row[lay.A_KNOT_B + i] = value
 
 
 def _injection(row: np.ndarray, rate_hz: float, seq_jump: int, phase_s: float) -> None:
@@ -194,7 +222,7 @@ class Falsification(Mechanism):
     params_model = PlainParams
     description = "a rogue preceding vehicle reports false values in its own messages"
 
-    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+    def encode(self, spec: AttackPart, row: np.ndarray) -> None:
         row[lay.A_ACTION] = lay.ACT_MUTATE
 
 
@@ -204,7 +232,7 @@ class Mitm(Mechanism):
     params_model = MitmParams
     description = "a man in the middle changes messages in transit or inserts its own"
 
-    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+    def encode(self, spec: AttackPart, row: np.ndarray) -> None:
         if spec.operation == "mutation":
             row[lay.A_ACTION] = lay.ACT_MUTATE
         else:
@@ -220,7 +248,7 @@ class Masquerade(Mechanism):
     description = ("sends under the preceding vehicle's id; sequence numbers ahead of the "
                    "genuine ones make the receiver drop the genuine messages as old")
 
-    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+    def encode(self, spec: AttackPart, row: np.ndarray) -> None:
         p = spec.mechanism
         assert isinstance(p, MasqueradeParams)
         _injection(row, p.rate_hz, p.seq_jump, p.phase_s)
@@ -233,12 +261,15 @@ class Replay(Mechanism):
     needs_bias = False
     description = "re-sends genuine payloads from delay_s ago with fresh sequence numbers"
 
-    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+    def encode(self, spec: AttackPart, row: np.ndarray) -> None:
         p = spec.mechanism
         assert isinstance(p, ReplayParams)
         _injection(row, p.rate_hz, p.seq_jump, p.phase_s)
         row[lay.A_ACTION] = lay.ACT_REPLAY
-        row[lay.A_DELAY] = p.delay_s
+        row[lay.A_DELAY] = p.delay_s if p.delay_s is not None else DEFAULT_DELAY_S
+        if p.source_s is not None:
+            row[lay.A_SOURCE] = p.source_s
+            row[lay.A_LOOP] = p.loop_s if p.loop_s is not None else 0.0
 
 
 class Jamming(Mechanism):
@@ -248,7 +279,7 @@ class Jamming(Mechanism):
     needs_bias = False
     description = "radio interference: no message gets through"
 
-    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+    def encode(self, spec: AttackPart, row: np.ndarray) -> None:
         row[lay.A_ACTION] = lay.ACT_DROP
         row[lay.A_DROP_CODE] = lay.ST_JAMMED
 
@@ -260,7 +291,7 @@ class Misdirection(Mechanism):
     needs_bias = False
     description = "messages are routed away from the ego (for example a forged address)"
 
-    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+    def encode(self, spec: AttackPart, row: np.ndarray) -> None:
         row[lay.A_ACTION] = lay.ACT_DROP
         row[lay.A_DROP_CODE] = lay.ST_MISDIRECTED
 
@@ -273,16 +304,16 @@ class Flooding(Mechanism):
     description = ("a burst of packets beyond the channel's capacity crowds genuine messages "
                    "out; spoofed bursts also carry fake payloads under the expected id")
 
-    def spoofed(self, spec: AttackSpec) -> bool:
+    def spoofed(self, spec: AttackPart) -> bool:
         p = spec.mechanism
         assert isinstance(p, FloodingParams)
         return p.spoof_sender if p.spoof_sender is not None else (
             spec.operation == "fabrication")
 
-    def requires_bias(self, spec: AttackSpec) -> bool:
+    def requires_bias(self, spec: AttackPart) -> bool:
         return self.spoofed(spec)
 
-    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+    def encode(self, spec: AttackPart, row: np.ndarray) -> None:
         p = spec.mechanism
         assert isinstance(p, FloodingParams)
         row[lay.A_ACTION] = lay.ACT_FLOOD
@@ -296,14 +327,27 @@ for _m in (Falsification(), Mitm(), Masquerade(), Replay(), Jamming(), Misdirect
     register_mechanism(_m)
 
 
-def compile_attack(spec: AttackSpec | None) -> np.ndarray:
-    """The engine's attack row for ``spec`` (all zeros, no attack, for ``None``)."""
-    row = np.zeros(lay.N_A)
+def _blank_stage(row: np.ndarray) -> None:
+    """A stage that does nothing, with its state at its starting values."""
+    row[lay.A_START] = 0.0
     row[lay.A_END] = np.inf
     row[lay.A_PERIOD] = np.inf
     row[lay.A_SENDER] = -1.0
-    if spec is None:
-        return row
-    encode_common(spec, row)
-    get_mechanism(spec.mechanism.kind).encode(spec, row)
+    row[lay.A_HOLD] = np.inf
+    row[lay.A_SOURCE] = -1.0
+    row[lay.A_DISC_IDX] = -1.0
+    row[lay.A_INJ_IDX] = -1.0
+
+
+def compile_attack(spec: AttackSpec | None) -> np.ndarray:
+    """The engine's attack row for ``spec``: its stages (the attack, then the part it combines)
+    one after the other; all inactive (no attack) for ``None``."""
+    row = np.zeros(lay.N_A)
+    parts = [] if spec is None else [spec] + ([spec.combine] if spec.combine else [])
+    for s in range(lay.N_STAGES):
+        stage = row[s * lay.N_STAGE:(s + 1) * lay.N_STAGE]  # a view: writes go to row
+        _blank_stage(stage)
+        if s < len(parts):
+            encode_common(parts[s], stage)
+            get_mechanism(parts[s].mechanism.kind).encode(parts[s], stage)
     return row

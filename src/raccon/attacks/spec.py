@@ -39,12 +39,22 @@ from pydantic import (
     ConfigDict,
     Field,
     SerializeAsAny,
+    SerializerFunctionWrapHandler,
     ValidationError,
     field_validator,
+    model_serializer,
     model_validator,
 )
 
-from raccon.attacks.mechanisms import MECHANISMS, MechanismParams, get_mechanism
+from raccon.attacks.mechanisms import (
+    DEFAULT_DELAY_S,
+    MAX_DELAY_S,
+    MECHANISMS,
+    MIN_DELAY_S,
+    MechanismParams,
+    ReplayParams,
+    get_mechanism,
+)
 from raccon.validation_errors import (
     NOT_GIVEN,
     NamedErrorsModel,
@@ -54,6 +64,7 @@ from raccon.validation_errors import (
     range_text,
 )
 from raccon.world.config import WorldVariant
+from raccon.world.layout import MAX_KNOTS
 
 Operation = Literal["mutation", "fabrication", "delivery_prevention"]
 Frequency = Literal["discrete", "cluster", "continuous"]
@@ -93,14 +104,18 @@ class _Spec(NamedErrorsModel):
 
 class Bias(_Spec):
     """``constant``: +b; ``linear``: +b*t; ``sinusoidal``: +b*sin(f*t); ``random``: +U[low, high];
-    ``floor``: max(true, b) (hides braking harder than b); ``scale``: b*true.
+    ``floor``: max(true, b) (hides braking harder than b); ``scale``: b*true; ``piecewise``:
+    + the value interpolated linearly between ``knots`` ``[t_s, value]`` (``t_s`` since the
+    start, increasing; held before the first knot and after the last), so that a drift can
+    follow any schedule, for example one kept just under a detector's threshold.
 
-    ``b``, ``low`` and ``high`` lie within [-1000, 1000] (:data:`MAX_BIAS`, in the attacked
-    field's unit), ``f`` within [-1000, 1000] rad/s (:data:`MAX_BIAS_FREQ_RAD_S`)."""
+    ``b``, ``low``, ``high`` and knot values lie within [-1000, 1000] (:data:`MAX_BIAS`, in
+    the attacked field's unit), ``f`` within [-1000, 1000] rad/s (:data:`MAX_BIAS_FREQ_RAD_S`);
+    2 to :data:`~raccon.world.layout.MAX_KNOTS` knots."""
 
     error_header = "invalid bias"
 
-    kind: Literal["constant", "linear", "sinusoidal", "random", "floor", "scale"]
+    kind: Literal["constant", "linear", "sinusoidal", "random", "floor", "scale", "piecewise"]
     b: BiasValue | None = Field(None, description=(
         f"constant, amplitude, ramp rate (per s), floor or factor, within {_BIAS_RANGE} "
         "(m/s^2 or m/s as the attacked field)"))
@@ -111,16 +126,30 @@ class Bias(_Spec):
         f"lower bound of the uniform random bias, within {_BIAS_RANGE}"))
     high: BiasValue | None = Field(None, description=(
         f"upper bound of the uniform random bias (> low), within {_BIAS_RANGE}"))
+    knots: list[tuple[TimeS, BiasValue]] | None = Field(None, description=(
+        f"piecewise: 2 to {MAX_KNOTS} points [t_s, value], t_s (since the start) increasing, "
+        f"values within {_BIAS_RANGE}"))
 
     @model_validator(mode="after")
     def _check(self) -> Bias:
         need = {"constant": ("b",), "linear": ("b",), "sinusoidal": ("b", "f"),
-                "random": ("low", "high"), "floor": ("b",), "scale": ("b",)}[self.kind]
+                "random": ("low", "high"), "floor": ("b",), "scale": ("b",),
+                "piecewise": ("knots",)}[self.kind]
         for name in need:
             if getattr(self, name) is None:
                 raise field_error(name, NOT_GIVEN,
                                   f"bias kind {self.kind!r} needs the parameter {name!r}")
-        for name in ("b", "f", "low", "high"):
+        if self.knots is not None:
+            if not 2 <= len(self.knots) <= MAX_KNOTS:
+                raise field_error("knots", [list(k) for k in self.knots],
+                                  f"a piecewise bias needs 2 to {MAX_KNOTS} knots, got "
+                                  f"{len(self.knots)}")
+            for i in range(1, len(self.knots)):
+                if not self.knots[i][0] > self.knots[i - 1][0]:
+                    raise field_error(("knots", i, 0), self.knots[i][0],
+                                      "knot times must increase (the knot before is at "
+                                      f"{self.knots[i - 1][0]!r} s)")
+        for name in ("b", "f", "low", "high", "knots"):
             if name not in need and getattr(self, name) is not None:
                 raise field_error(name, getattr(self, name),
                                   f"bias kind {self.kind!r} takes no parameter {name!r}")
@@ -140,18 +169,54 @@ class Bias(_Spec):
             return 1.0  # raises reported braking: a collision attack
         if self.kind == "scale":
             return 1.0 if float(self.b) < 1.0 else -1.0  # type: ignore[arg-type]
+        if self.kind == "piecewise":
+            return sum(v for _, v in self.knots or ()) / len(self.knots or (0,))
         return 0.0
 
 
-class AttackSpec(_Spec):
-    """One attack of a campaign."""
+TriggerKind = Literal["brake", "gap", "thw", "messages"]
+
+TRIGGER_RANGES: dict[str, Range] = {
+    "brake": Range(0.0, 50.0, "m/s^2"),
+    "gap": Range(0.0, 10_000.0, "m"),
+    "thw": Range(0.0, 100.0, "s"),
+    "messages": Range(1.0, 1e9),
+}
+"""The threshold each trigger takes: braking harder than (m/s^2), a gap (m) or a time headway
+(s) below, or a count of the preceding vehicle's messages."""
+
+
+class Trigger(_Spec):
+    """A condition that starts or stops an attack, read from what an attacker beside the road
+    sees: ``brake`` (the preceding vehicle brakes harder than ``value`` m/s^2), ``gap`` (the gap
+    to it falls below ``value`` m), ``thw`` (the ego's time headway falls below ``value`` s,
+    the ego moving), ``messages`` (the preceding vehicle has sent ``value`` messages)."""
+
+    error_header = "invalid trigger"
+
+    when: TriggerKind
+    value: float = Field(description=(
+        "brake: m/s^2 within [0, 50]; gap: m within [0, 1e4]; thw: s within [0, 100]; "
+        "messages: a count within [1, 1e9]"))
+
+    @model_validator(mode="after")
+    def _range(self) -> Trigger:
+        why = TRIGGER_RANGES[self.when].problem(self.value)
+        if why is None and self.when == "messages" and self.value != int(self.value):
+            why = "a count of messages must be a whole number"
+        if why is not None:
+            raise field_error("value", self.value, f"a {self.when!r} trigger: {why}")
+        return self
+
+
+class AttackPart(_Spec):
+    """What an attack does and when: the operation, frequency, bias, window, triggers and the
+    mechanism. An :class:`AttackSpec` is one part with a name, and may combine a second."""
 
     error_header = "invalid attack spec"
 
-    name: str = Field(min_length=1, max_length=200)
     operation: Operation
     frequency: Frequency
-    impact: Impact | None = None
     bias: Bias | None = None
     start_s: TimeS = Field(0.0, description=(
         f"start of the attack (s), within {range_text(0, MAX_TIME_S, 's')}"))
@@ -167,7 +232,13 @@ class AttackSpec(_Spec):
         "V2V period"))
     field: Literal["acceleration", "speed"] = "acceleration"
     mechanism: SerializeAsAny[MechanismParams]
-    description: str | None = None
+    start_when: Trigger | None = Field(None, description=(
+        "start when this happens, from start_s on (and before end_s); bias times count from "
+        "then"))
+    stop_when: Trigger | None = Field(None, description="stop for good when this happens")
+    hold_s: PositiveTimeS | None = Field(None, description=(
+        f"the window closes this long after it opens, within "
+        f"{range_text(0, MAX_TIME_S, 's', lo_open=True)}"))
 
     @field_validator("mechanism", mode="before")
     @classmethod
@@ -190,7 +261,7 @@ class AttackSpec(_Spec):
         return mech.params_model.model_validate(value)
 
     @model_validator(mode="after")
-    def _check(self) -> AttackSpec:
+    def _check(self) -> AttackPart:
         mech = get_mechanism(self.mechanism.kind)
         if self.operation not in mech.operations:
             raise field_error(
@@ -223,17 +294,101 @@ class AttackSpec(_Spec):
             raise field_error("bias", self.bias.model_dump(exclude_none=True),
                               f"{mech.name!r} with operation {self.operation!r} takes no bias "
                               "(it does not change payload values)")
+        if isinstance(self.mechanism, ReplayParams):
+            self._check_replay(self.mechanism)
         return self
+
+    def _check_replay(self, p: ReplayParams) -> None:
+        """A replay of a chosen window needs it inside the replay buffer when it is sent."""
+        if p.source_s is None:
+            if p.loop_s is not None:
+                raise field_error(("mechanism", "loop_s"), p.loop_s,
+                                  "loop_s replays a chosen window: it needs source_s")
+            return
+        if p.delay_s is not None:
+            raise field_error(("mechanism", "delay_s"), p.delay_s,
+                              "give delay_s or source_s, not both")
+        if self.start_when is not None:
+            raise field_error(("mechanism", "source_s"), p.source_s,
+                              "a chosen window is replayed at a chosen start_s, not at a "
+                              "trigger (a triggered replay takes delay_s)")
+        age = self.start_s - p.source_s
+        if not MIN_DELAY_S <= age <= MAX_DELAY_S:
+            raise field_error(("mechanism", "source_s"), p.source_s,
+                              f"the replayed window must start {MIN_DELAY_S:g} to "
+                              f"{MAX_DELAY_S:g} s before start_s (start_s = "
+                              f"{self.start_s!r}): the replay buffer holds no more")
+        if p.loop_s is not None:
+            if p.loop_s > age:
+                raise field_error(("mechanism", "loop_s"), p.loop_s,
+                                  f"a looped window must have been sent before start_s "
+                                  f"(at most start_s - source_s = {age:g} s)")
+            if self.last_s() - p.source_s > MAX_DELAY_S:
+                raise field_error("end_s", NOT_GIVEN if self.end_s is None else self.end_s,
+                                  f"a looped replay must end (end_s or start_s + hold_s) at "
+                                  f"most {MAX_DELAY_S:g} s after source_s ({p.source_s!r} "
+                                  "s): the replay buffer holds no more")
+
+    def last_s(self) -> float:
+        """The latest time the window can be open (s; inf when open-ended)."""
+        end = self.end_s if self.end_s is not None else float("inf")
+        return end if self.hold_s is None or self.start_when else min(
+            end, self.start_s + self.hold_s)
+
+    def replay_age_s(self) -> float | None:
+        """The age of the oldest message this part replays (s), or None if it replays none:
+        the replay buffer must still hold it at the world's V2V rate."""
+        p = self.mechanism
+        if not isinstance(p, ReplayParams):
+            return None
+        if p.source_s is None:
+            return p.delay_s if p.delay_s is not None else DEFAULT_DELAY_S
+        if p.loop_s is None:
+            return self.start_s - p.source_s
+        return self.last_s() - p.source_s
+
+
+class AttackSpec(AttackPart):
+    """One attack of a campaign: a named :class:`AttackPart`, optionally combined with a
+    second part that runs beside it (for example jamming, then forged messages)."""
+
+    name: str = Field(min_length=1, max_length=200)
+    impact: Impact | None = None
+    combine: AttackPart | None = Field(None, description=(
+        "a second mechanism in the same attack, with its own window and triggers; it acts "
+        "after the first on each message"))
+    description: str | None = None
+
+    @model_serializer(mode="wrap")
+    def _name_first(self, handler: SerializerFunctionWrapHandler) -> Any:
+        """The name first when written out (campaign files read top-down)."""
+        data = handler(self)
+        if isinstance(data, dict) and "name" in data:
+            return {"name": data.pop("name"), **data}
+        return data
+
+    @property
+    def parts(self) -> tuple[AttackPart, ...]:
+        """The attack and the part it combines, in the order they act."""
+        return (self,) if self.combine is None else (self, self.combine)
+
+    @property
+    def scored_operation(self) -> Operation:
+        """The operation detection is scored by: per message where any part forges or
+        changes messages, per window only where every part prevents delivery."""
+        ops = [p.operation for p in self.parts]
+        return next((op for op in ops if op != "delivery_prevention"), "delivery_prevention")
 
     @property
     def derived_impact(self) -> Impact:
         """The targeted impact: given, or derived from the sign of the bias."""
         if self.impact is not None:
             return self.impact
-        if self.bias is None:
+        bias = self.bias if self.bias is not None or self.combine is None else self.combine.bias
+        if bias is None:
             return "instability"
-        m = self.bias.mean()
-        if self.bias.kind in ("constant", "linear", "random", "floor", "scale") and abs(m) > 1e-12:
+        m = bias.mean()
+        if bias.kind != "sinusoidal" and abs(m) > 1e-12:
             return "collision" if m > 0 else "efficiency"
         return "instability"
 

@@ -191,6 +191,10 @@ def summarize_batch(res: BatchResult) -> list[dict[str, Any]]:
             run["mechanism"] = sc.attack.mechanism.kind
             run["impact"] = sc.attack.derived_impact
             run["bias"] = sc.attack.bias.kind if sc.attack.bias is not None else None
+            if sc.attack.combine is not None:
+                part = sc.attack.combine
+                run["combine"] = {"operation": part.operation, "mechanism": part.mechanism.kind,
+                                  "bias": part.bias.kind if part.bias is not None else None}
         run.update(summarize(res.metrics[b], res.string[b], world.dt_s, world.platoon_size,
                              world.ego))
         extra = res.strategy_results.get("runs")

@@ -84,7 +84,7 @@ def _run_batch(scenarios: Sequence[Scenario], strategy: Strategy, world: WorldCo
         run["detection"] = score_run(
             res.message_log(b), steps["held_seq"][:, b], steps["flag"][:, b],
             steps["no_comm"][:, b], window, world.dt_s,
-            sc.attack.operation if sc.attack is not None else None)
+            sc.attack.scored_operation if sc.attack is not None else None)
     return runs
 
 

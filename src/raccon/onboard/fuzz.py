@@ -59,7 +59,7 @@ import numpy as np
 from pydantic import ConfigDict
 
 from raccon.attacks.mechanisms import MECHANISMS, Mechanism, MechanismParams, register_mechanism
-from raccon.attacks.spec import AttackSpec
+from raccon.attacks.spec import AttackPart, AttackSpec
 from raccon.metrics.summary import summarize
 from raccon.onboard.bundle import ModelBundle
 from raccon.onboard.collector import DataCollector
@@ -776,7 +776,7 @@ class FuzzMechanism(Mechanism):
     needs_bias = False
     description = "hostile messages for the fuzzing harness (raccon.onboard.fuzz)"
 
-    def encode(self, spec: AttackSpec, row: np.ndarray) -> None:
+    def encode(self, spec: AttackPart, row: np.ndarray) -> None:
         p = spec.mechanism
         assert isinstance(p, FuzzParams)
         row[lay.A_ACTION] = _ACTION[p.action]

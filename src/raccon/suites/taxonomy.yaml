@@ -27,3 +27,4 @@ attacks:
   - {name: cont-eff-speed-mitm, operation: mutation, frequency: continuous, field: speed, bias: {kind: constant, b: -1.0}, start_s: 60, mechanism: mitm}
   - {name: cont-hide-braking-floor, operation: mutation, frequency: continuous, bias: {kind: floor, b: 0.0}, start_s: 60, mechanism: mitm}
   - {name: clus-scale-exaggerate, operation: mutation, frequency: cluster, bias: {kind: scale, b: 3.0}, start_s: 60, period_s: 60, duration_s: 20, mechanism: falsification}
+  - {name: cont-drift-piecewise, operation: fabrication, frequency: continuous, bias: {kind: piecewise, knots: [[0, 0], [30, 0.5], [60, 1.0], [90, 2.5]]}, start_s: 60, mechanism: masquerade}

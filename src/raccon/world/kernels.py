@@ -24,10 +24,12 @@ import numpy as np
 from raccon.world.control import G_MIN_M, T_GAP_CACC_S, acc_accel, cacc_accel, g_safe_m
 from raccon.world.layout import (
     A_ACTION,
+    A_ARM,
     A_B,
     A_BIAS,
     A_BURST,
     A_DELAY,
+    A_DISC_IDX,
     A_DROP_CODE,
     A_DURATION,
     A_END,
@@ -35,14 +37,25 @@ from raccon.world.layout import (
     A_FIELD,
     A_FREQ,
     A_HIGH,
+    A_HOLD,
+    A_INJ_IDX,
+    A_KNOT_B,
+    A_KNOT_T,
+    A_LOOP,
     A_LOW,
+    A_NKNOTS,
     A_PERIOD,
     A_PHASE,
     A_RATE,
     A_SENDER,
     A_SEQ_JUMP,
+    A_SOURCE,
     A_SPOOF,
     A_START,
+    A_STOP,
+    A_STOP_V,
+    A_TRIG,
+    A_TRIG_V,
     ACT_DROP,
     ACT_FLOOD,
     ACT_INJECT,
@@ -52,6 +65,7 @@ from raccon.world.layout import (
     BIAS_CONSTANT,
     BIAS_FLOOR,
     BIAS_LINEAR,
+    BIAS_PIECEWISE,
     BIAS_RANDOM,
     BIAS_SCALE,
     BIAS_SINUSOIDAL,
@@ -72,12 +86,10 @@ from raccon.world.layout import (
     K_COLLIDED,
     K_COLLIDED_VEH,
     K_COLLISION_T,
-    K_DISC_IDX,
     K_DROPPED,
     K_FAB_SEQ,
     K_FLOOD_PKTS,
     K_HELD_TAMPERED,
-    K_INJ_IDX,
     K_JERK_SQ,
     K_LOG_N,
     K_LOG_OVERFLOW,
@@ -116,6 +128,8 @@ from raccon.world.layout import (
     M_TAMPERED,
     M_TRUE_A,
     M_TRUE_V,
+    N_STAGE,
+    N_STAGES,
     O_AE,
     O_ALIVE,
     O_D_MAX,
@@ -207,6 +221,11 @@ from raccon.world.layout import (
     T_VE_MEAS,
     T_VP_MEAS,
     T_VP_TRUE,
+    TRIG_BRAKE,
+    TRIG_GAP,
+    TRIG_MESSAGES,
+    TRIG_NONE,
+    TRIG_THW,
     V_A,
     V_A_DES,
     V_A_PREV,
@@ -337,7 +356,8 @@ def window_open(action: float, freq: float, start: float, end: float, period: fl
 @nb.njit(cache=True, error_model="numpy", fastmath=_FM)
 def window_series(A: np.ndarray, b: int, n_steps: int, dt: float, v2v_period_s: float
                   ) -> np.ndarray:
-    """The attack-window indicator of scenario ``b`` at every control step."""
+    """The attack-window indicator of scenario ``b`` at every control step (after a run,
+    the rows hold the windows triggered stages really had)."""
     out = np.zeros(n_steps, np.bool_)
     for k in range(n_steps):
         out[k] = attack_window(A, b, k * dt, v2v_period_s)
@@ -345,50 +365,116 @@ def window_series(A: np.ndarray, b: int, n_steps: int, dt: float, v2v_period_s: 
 
 
 @nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
-def attack_window(A: np.ndarray, b: int, t: float, v2v_period_s: float) -> bool:
-    """:func:`window_open` for the attack of scenario ``b``."""
-    return window_open(A[b, A_ACTION], A[b, A_FREQ], A[b, A_START], A[b, A_END],
-                       A[b, A_PERIOD], A[b, A_DURATION], t, v2v_period_s)
+def stage_window(A: np.ndarray, b: int, o: int, t: float, v2v_period_s: float) -> bool:
+    """:func:`window_open` for the stage of scenario ``b``'s attack at offset ``o``."""
+    return window_open(A[b, o + A_ACTION], A[b, o + A_FREQ], A[b, o + A_START],
+                       A[b, o + A_END], A[b, o + A_PERIOD], A[b, o + A_DURATION], t,
+                       v2v_period_s)
 
 
 @nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
-def _message_hit(A: np.ndarray, K: np.ndarray, b: int, t: float, v2v_period_s: float) -> bool:
-    """Does the attack touch a genuine message sent at ``t``? Discrete: one per period."""
-    if A[b, A_FREQ] == FREQ_DISCRETE:
-        start = A[b, A_START]
-        if t < start or t >= A[b, A_END]:
+def attack_window(A: np.ndarray, b: int, t: float, v2v_period_s: float) -> bool:
+    """Is any stage of scenario ``b``'s attack open at ``t``?"""
+    for s in range(N_STAGES):
+        if stage_window(A, b, s * N_STAGE, t, v2v_period_s):
+            return True
+    return False
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def _condition(kind: float, value: float, V: np.ndarray, b: int, ego: int, length: float
+               ) -> bool:
+    """Does a trigger's condition hold now? It reads what an attacker beside the road sees:
+    the preceding vehicle's acceleration and message count, the gap and the ego's speed."""
+    if kind == TRIG_BRAKE:
+        return V[b, ego - 1, V_A] < -value
+    if kind == TRIG_MESSAGES:
+        return V[b, ego - 1, V_SEQ] >= value
+    gap = V[b, ego - 1, V_X] - V[b, ego, V_X] - length
+    if kind == TRIG_GAP:
+        return gap < value
+    if kind == TRIG_THW:
+        v_e = V[b, ego, V_V]
+        return v_e >= MIN_SPEED_FOR_THW_MPS and gap < value * v_e
+    return False
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def _triggers(A: np.ndarray, V: np.ndarray, b: int, t: float, ego: int, length: float
+              ) -> None:
+    """Open and close triggered stages: a start trigger fires once, from ``A_ARM`` on, and
+    the window opens then (``hold_s`` later it closes); a stop trigger closes an open window
+    for good, from the step after it opened."""
+    for s in range(N_STAGES):
+        o = s * N_STAGE
+        if A[b, o + A_ACTION] == ACT_NONE:
+            continue
+        if A[b, o + A_TRIG] != TRIG_NONE and A[b, o + A_START] == np.inf:
+            if t >= A[b, o + A_ARM] and t < A[b, o + A_END] and _condition(
+                    A[b, o + A_TRIG], A[b, o + A_TRIG_V], V, b, ego, length):
+                A[b, o + A_START] = t
+                A[b, o + A_END] = min(A[b, o + A_END], t + A[b, o + A_HOLD])
+        # from the step after the window opened: a condition that already held then does
+        # not close it at once
+        if (A[b, o + A_STOP] != TRIG_NONE and A[b, o + A_START] < t < A[b, o + A_END]
+                and _condition(A[b, o + A_STOP], A[b, o + A_STOP_V], V, b, ego, length)):
+            A[b, o + A_END] = t
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def _message_hit(A: np.ndarray, b: int, o: int, t: float, v2v_period_s: float) -> bool:
+    """Does stage ``o`` touch a genuine message sent at ``t``? Discrete: one per period."""
+    if A[b, o + A_FREQ] == FREQ_DISCRETE:
+        start = A[b, o + A_START]
+        if t < start or t >= A[b, o + A_END]:
             return False
-        idx = math.floor((t - start) / A[b, A_PERIOD])
-        if idx > K[b, K_DISC_IDX]:
-            K[b, K_DISC_IDX] = idx
+        idx = math.floor((t - start) / A[b, o + A_PERIOD])
+        if idx > A[b, o + A_DISC_IDX]:
+            A[b, o + A_DISC_IDX] = idx
             return True
         return False
-    return attack_window(A, b, t, v2v_period_s)
+    return stage_window(A, b, o, t, v2v_period_s)
 
 
 @nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
-def forge(A: np.ndarray, b: int, t: float, key: np.uint64, counter: int, x: float) -> float:
-    """The value the attacker puts in place of ``x`` at ``t`` (``t`` counts from ``start_s``).
+def forge(A: np.ndarray, b: int, o: int, t: float, key: np.uint64, counter: int, x: float
+          ) -> float:
+    """The value stage ``o`` puts in place of ``x`` at ``t`` (``t`` counts from its start).
 
     Additive biases give ``x + bias``; ``floor`` gives ``max(x, b)`` (hides braking harder
     than ``b``: it acts only while the preceding vehicle brakes, so it is timed to its
-    manoeuvres); ``scale`` gives ``b * x`` (0 hides every manoeuvre, 2 exaggerates them).
+    manoeuvres); ``scale`` gives ``b * x`` (0 hides every manoeuvre, 2 exaggerates them);
+    ``piecewise`` adds the value interpolated between its knots (held before the first and
+    after the last).
     """
-    kind = A[b, A_BIAS]
-    tau = t - A[b, A_START]
+    kind = A[b, o + A_BIAS]
+    tau = t - A[b, o + A_START]
     if kind == BIAS_CONSTANT:
-        return x + A[b, A_B]
+        return x + A[b, o + A_B]
     if kind == BIAS_LINEAR:
-        return x + A[b, A_B] * tau
+        return x + A[b, o + A_B] * tau
     if kind == BIAS_SINUSOIDAL:
-        return x + A[b, A_B] * math.sin(A[b, A_F] * tau)
+        return x + A[b, o + A_B] * math.sin(A[b, o + A_F] * tau)
     if kind == BIAS_RANDOM:
-        return x + A[b, A_LOW] + (A[b, A_HIGH] - A[b, A_LOW]) * rand_u(key, S_ATTACK, 0,
-                                                                        counter)
+        lo = A[b, o + A_LOW]
+        return x + lo + (A[b, o + A_HIGH] - lo) * rand_u(key, S_ATTACK, o, counter)
     if kind == BIAS_FLOOR:
-        return max(x, A[b, A_B])
+        return max(x, A[b, o + A_B])
     if kind == BIAS_SCALE:
-        return x * A[b, A_B]
+        return x * A[b, o + A_B]
+    if kind == BIAS_PIECEWISE:
+        n = int(A[b, o + A_NKNOTS])
+        kt = o + A_KNOT_T
+        kb = o + A_KNOT_B
+        if tau <= A[b, kt]:
+            return x + A[b, kb]
+        for i in range(1, n):
+            t1 = A[b, kt + i]
+            if tau < t1:
+                t0 = A[b, kt + i - 1]
+                w = (tau - t0) / (t1 - t0)
+                return x + A[b, kb + i - 1] + w * (A[b, kb + i] - A[b, kb + i - 1])
+        return x + A[b, kb + n - 1]
     return x
 
 
@@ -558,29 +644,38 @@ def _inject(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, R: np.nd
             K: np.ndarray, keys: np.ndarray, b: int, k: int, t: float, dt: float, ego: int,
             v2v_period_s: float) -> None:
     """Fabricated messages on the ego's link: fabrication, masquerade, replay, flooding."""
-    action = A[b, A_ACTION]
-    if action != ACT_INJECT and action != ACT_REPLAY and action != ACT_FLOOD:
-        return
+    for s in range(N_STAGES):
+        o = s * N_STAGE
+        action = A[b, o + A_ACTION]
+        if action == ACT_INJECT or action == ACT_REPLAY or action == ACT_FLOOD:
+            _inject_stage(P, A, V, Q, R, K, keys, b, o, k, t, dt, ego, v2v_period_s)
+
+
+@nb.njit(cache=True, error_model="numpy", fastmath=_FM, inline="always")
+def _inject_stage(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, R: np.ndarray,
+                  K: np.ndarray, keys: np.ndarray, b: int, o: int, k: int, t: float,
+                  dt: float, ego: int, v2v_period_s: float) -> None:
+    action = A[b, o + A_ACTION]
     pred = ego - 1
     if action == ACT_FLOOD:
-        if not attack_window(A, b, t, v2v_period_s):
+        if not stage_window(A, b, o, t, v2v_period_s):
             return
-        K[b, K_FLOOD_PKTS] += A[b, A_BURST] * dt
-        if A[b, A_SPOOF] == 0.0:
+        K[b, K_FLOOD_PKTS] += A[b, o + A_BURST] * dt
+        if A[b, o + A_SPOOF] == 0.0:
             return
-    elif A[b, A_FREQ] == FREQ_DISCRETE:
-        start = A[b, A_START] + A[b, A_PHASE]
-        if t < start or t >= A[b, A_END]:
+    elif A[b, o + A_FREQ] == FREQ_DISCRETE:
+        start = A[b, o + A_START] + A[b, o + A_PHASE]
+        if t < start or t >= A[b, o + A_END]:
             return
-        idx = math.floor((t - start) / A[b, A_PERIOD])
-        if idx <= K[b, K_INJ_IDX]:
+        idx = math.floor((t - start) / A[b, o + A_PERIOD])
+        if idx <= A[b, o + A_INJ_IDX]:
             return
-        K[b, K_INJ_IDX] = idx
+        A[b, o + A_INJ_IDX] = idx
     else:
-        if not attack_window(A, b, t, v2v_period_s):
+        if not stage_window(A, b, o, t, v2v_period_s):
             return
-        interval = max(1, int(round(1.0 / (A[b, A_RATE] * dt))))
-        k0 = int(round((A[b, A_START] + A[b, A_PHASE]) / dt))
+        interval = max(1, int(round(1.0 / (A[b, o + A_RATE] * dt))))
+        k0 = int(round((A[b, o + A_START] + A[b, o + A_PHASE]) / dt))
         if k < k0 or (k - k0) % interval != 0:
             return
     akey = keys[b, 1]
@@ -590,24 +685,32 @@ def _inject(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, R: np.nd
     speed = true_v
     if action == ACT_FLOOD:
         # a burst repeats the same forged message: one sequence number per genuine one
-        seq = V[b, pred, V_SEQ] + A[b, A_SEQ_JUMP]
+        seq = V[b, pred, V_SEQ] + A[b, o + A_SEQ_JUMP]
     else:
         # ahead of the genuine stream, never reusing a number the attacker already sent
-        seq = max(V[b, pred, V_SEQ] + A[b, A_SEQ_JUMP], K[b, K_FAB_SEQ] + 1.0)
+        seq = max(V[b, pred, V_SEQ] + A[b, o + A_SEQ_JUMP], K[b, K_FAB_SEQ] + 1.0)
         K[b, K_FAB_SEQ] = seq
     if action == ACT_REPLAY:
-        old_seq = int(V[b, pred, V_SEQ] - round(A[b, A_DELAY] / v2v_period_s))
+        if A[b, o + A_SOURCE] >= 0.0:
+            # a chosen earlier window: from A_SOURCE on, again and again with A_LOOP
+            since = t - A[b, o + A_START]
+            if A[b, o + A_LOOP] > 0.0:
+                since = since % A[b, o + A_LOOP]
+            age = t - (A[b, o + A_SOURCE] + since)
+        else:
+            age = A[b, o + A_DELAY]
+        old_seq = int(V[b, pred, V_SEQ] - round(age / v2v_period_s))
         if old_seq < 1 or V[b, pred, V_SEQ] - old_seq >= REPLAY_SLOTS:
             return
         slot = old_seq % REPLAY_SLOTS
         accel = R[b, slot, R_ACCEL]
         speed = R[b, slot, R_SPEED]
     else:
-        if A[b, A_FIELD] == 0.0:
-            accel = forge(A, b, t, akey, k, true_a)
+        if A[b, o + A_FIELD] == 0.0:
+            accel = forge(A, b, o, t, akey, k, true_a)
         else:
-            speed = forge(A, b, t, akey, k, true_v)
-    sender = float(pred) if A[b, A_SENDER] < 0 else A[b, A_SENDER]
+            speed = forge(A, b, o, t, akey, k, true_v)
+    sender = float(pred) if A[b, o + A_SENDER] < 0 else A[b, o + A_SENDER]
     arrive = t + _latency(P, b, keys[b, 0], 50 + ego, k)
     if not _enqueue(Q, V, b, ego, arrive, t, seq, sender, accel, speed, true_a, true_v,
                     1.0, 1.0, 1.0):
@@ -636,28 +739,35 @@ def _send(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.ndar
         R[b, slot, R_SEND] = t
         R[b, slot, R_ACCEL] = accel
         R[b, slot, R_SPEED] = speed
-        action = A[b, A_ACTION]
-        if action == ACT_MUTATE or action == ACT_DROP or action == ACT_FLOOD:
-            if _message_hit(A, K, b, t, v2v_period_s):
-                if action == ACT_MUTATE:
-                    if A[b, A_FIELD] == 0.0:
-                        new = forge(A, b, t, keys[b, 1], int(seq), accel)
-                        tampered = 1.0 if new != accel else 0.0
-                        accel = new
-                    else:
-                        new = forge(A, b, t, keys[b, 1], int(seq), speed)
-                        tampered = 1.0 if new != speed else 0.0
-                        speed = new
-                    attacked = 1.0
-                elif action == ACT_DROP:
-                    status = int(A[b, A_DROP_CODE])
-                    attacked = 1.0
+        # the stages in order: each mutation changes what the one before left; the first
+        # that drops or crowds the message out decides its fate
+        for s in range(N_STAGES):
+            o = s * N_STAGE
+            action = A[b, o + A_ACTION]
+            if action != ACT_MUTATE and action != ACT_DROP and action != ACT_FLOOD:
+                continue
+            # every stage counts its own instants, whatever an earlier stage did
+            if not _message_hit(A, b, o, t, v2v_period_s) or status >= 0:
+                continue
+            attacked = 1.0
+            if action == ACT_MUTATE:
+                if A[b, o + A_FIELD] == 0.0:
+                    new = forge(A, b, o, t, keys[b, 1], int(seq), accel)
+                    if new != accel:
+                        tampered = 1.0
+                    accel = new
                 else:
-                    load = A[b, A_BURST] + 1.0 / v2v_period_s
-                    p_crowd = max(0.0, 1.0 - P[b, P_CAPACITY] / load)
-                    if rand_u(keys[b, 1], S_CROWD, 0, int(seq)) < p_crowd:
-                        status = ST_CROWDED_OUT
-                    attacked = 1.0
+                    new = forge(A, b, o, t, keys[b, 1], int(seq), speed)
+                    if new != speed:
+                        tampered = 1.0
+                    speed = new
+            elif action == ACT_DROP:
+                status = int(A[b, o + A_DROP_CODE])
+            else:
+                load = A[b, o + A_BURST] + 1.0 / v2v_period_s
+                p_crowd = max(0.0, 1.0 - P[b, P_CAPACITY] / load)
+                if rand_u(keys[b, 1], S_CROWD, o, int(seq)) < p_crowd:
+                    status = ST_CROWDED_OUT
     if status < 0 and rand_u(wkey, S_LOSS, j, int(seq)) < P[b, P_LOSS]:
         status = ST_LOST
     if status >= 0:
@@ -759,13 +869,15 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
         innov = math.sqrt(1.0 - rho * rho) if ar1 else 1.0
         sig_g = P[b, P_GAP_NOISE]
         sig_v = P[b, P_SPEED_NOISE]
-        action = A[b, A_ACTION]
-        a_freq = A[b, A_FREQ]
-        a_start = A[b, A_START]
-        a_end = A[b, A_END]
-        a_period = A[b, A_PERIOD]
-        a_dur = A[b, A_DURATION]
-        injects = action == ACT_INJECT or action == ACT_REPLAY or action == ACT_FLOOD
+        injects = False
+        triggered = False
+        for s in range(N_STAGES):
+            action = A[b, s * N_STAGE + A_ACTION]
+            if action == ACT_INJECT or action == ACT_REPLAY or action == ACT_FLOOD:
+                injects = True
+            if action != ACT_NONE and (A[b, s * N_STAGE + A_TRIG] != TRIG_NONE
+                                       or A[b, s * N_STAGE + A_STOP] != TRIG_NONE):
+                triggered = True
         mass = P[b, P_MASS]
         inv_mass = P[b, P_INV_MASS]
         cda = P[b, P_CDA]
@@ -799,6 +911,8 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
                         for r in range(r0, r0 + m):
                             OBS[r, O_ALIVE] = 0.0
                     break
+                if triggered:
+                    _triggers(A, V, b, t, ego, length)
                 for j in range(n - 1):
                     if k >= V[b, j, V_NEXT_SEND]:
                         V[b, j, V_NEXT_SEND] += period
@@ -832,8 +946,7 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
                 gap = V[b, ego - 1, V_X] - V[b, ego, V_X] - length
                 v_e = V[b, ego, V_V]
                 v_p = V[b, ego - 1, V_V]
-                in_attack = window_open(action, a_freq, a_start, a_end, a_period, a_dur, t,
-                                        v2v_period_s)
+                in_attack = attack_window(A, b, t, v2v_period_s)
                 K[b, K_STEPS] += 1.0
                 if in_attack:
                     K[b, K_ATTACK_STEPS] += 1.0

@@ -47,11 +47,14 @@ P_FF_CDA = 35  # the drag area it assumes
 P_DRIVE_ALL = 36  # 1: the strategy drives every follower (one observation row each)
 N_P = 37
 
-# ---- attack A[b, :]
+# ---- attack A[b, :]: N_STAGES stages of N_STAGE fields each; stage s starts at s * N_STAGE.
+# A stage holds its compiled spec and, from A_START on below, the state the engine keeps for it
+# while the drive runs (a triggered stage writes its start and end here when they happen, so
+# the rows a run returns give the windows the attack really had).
 A_ACTION = 0  # ACT_*
 A_FREQ = 1  # FREQ_*
-A_START = 2
-A_END = 3
+A_START = 2  # start of the window (s); inf until a start trigger fires
+A_END = 3  # end of the window (s); a stop trigger or hold_s lowers it when it happens
 A_PERIOD = 4
 A_DURATION = 5
 A_BIAS = 6  # BIAS_*
@@ -68,7 +71,29 @@ A_BURST = 16  # flooding rate (packets/s)
 A_DROP_CODE = 17  # log status for dropped genuine messages
 A_SPOOF = 18  # flood packets carry the expected sender id and a fake payload
 A_PHASE = 19  # injection phase after the genuine message (s)
-N_A = 20
+A_ARM = 20  # a start trigger may fire from this time on (the spec's start_s)
+A_TRIG = 21  # TRIG_* of the start trigger
+A_TRIG_V = 22  # its threshold
+A_STOP = 23  # TRIG_* of the stop trigger
+A_STOP_V = 24  # its threshold
+A_HOLD = 25  # the window closes this long after it opens (inf: no limit)
+A_SOURCE = 26  # replay: send time of the first replayed message (-1: replay by A_DELAY)
+A_LOOP = 27  # replay: length of the replayed window, replayed again and again (0: no loop)
+A_DISC_IDX = 28  # state: last discrete instant handled
+A_INJ_IDX = 29  # state: last injection instant handled
+A_NKNOTS = 30  # piecewise-linear bias: number of knots
+MAX_KNOTS = 8
+A_KNOT_T = 31  # knot times (s since the start), MAX_KNOTS of them
+A_KNOT_B = A_KNOT_T + MAX_KNOTS  # knot values
+N_STAGE = A_KNOT_B + MAX_KNOTS
+N_STAGES = 2  # an attack and the one it is combined with
+N_A = N_STAGE * N_STAGES
+
+TRIG_NONE = 0
+TRIG_BRAKE = 1  # the preceding vehicle brakes harder than the value (m/s^2)
+TRIG_GAP = 2  # the gap to it falls below the value (m)
+TRIG_THW = 3  # the ego's time headway falls below the value (s), the ego moving
+TRIG_MESSAGES = 4  # the preceding vehicle has sent at least the value messages
 
 ACT_NONE = 0
 ACT_MUTATE = 1
@@ -88,6 +113,7 @@ BIAS_SINUSOIDAL = 3
 BIAS_RANDOM = 4
 BIAS_FLOOR = 5
 BIAS_SCALE = 6
+BIAS_PIECEWISE = 7
 
 # ---- vehicle state V[b, j, :] (j = 0 is the leader)
 V_X = 0
@@ -219,10 +245,8 @@ K_MIN_GAP = 31
 K_COLLIDED_VEH = 32
 K_LOG_N = 33
 K_LOG_OVERFLOW = 34
-K_DISC_IDX = 35  # attack state: last discrete instant handled
-K_INJ_IDX = 36  # attack state: last injection instant handled
-K_FAB_SEQ = 37  # attack state: highest sequence number the attacker used
-N_K = 38
+K_FAB_SEQ = 35  # attack state: highest sequence number the attacker used
+N_K = 36
 
 # per-follower string metrics S[b, j, :]
 S_SPEED_ERR_SQ = 0

@@ -190,6 +190,13 @@ def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: f
         p[lay.P_DRIVE_ALL] = 1.0 if world.rows_per_scenario > 1 else 0.0
         p[lay.P_T_END] = duration_s - 1e-9
         A[b] = compile_attack(sc.attack)
+        for part in sc.attack.parts if sc.attack is not None else ():
+            age = part.replay_age_s()
+            if age is not None and age * v2v.rate_hz >= lay.REPLAY_SLOTS:
+                raise ValueError(
+                    f"attack {sc.attack_name!r} replays messages {age:g} s old; at "
+                    f"{v2v.rate_hz:g} Hz the replay buffer holds {lay.REPLAY_SLOTS} messages "
+                    f"({lay.REPLAY_SLOTS / v2v.rate_hz:g} s)")
         keys[b, 0] = world_key(sc.seed, env)
         keys[b, 1] = attack_key(sc.seed, env, sc.attack_name)
         # initial state: everyone at the leader's speed, followers at the CACC gap
@@ -219,8 +226,6 @@ def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: f
         K[:, c] = np.inf
     for c in (lay.K_THW_MAX, lay.K_A_THW_MAX):
         K[:, c] = -np.inf
-    K[:, lay.K_DISC_IDX] = -1.0
-    K[:, lay.K_INJ_IDX] = -1.0
     S = np.zeros((B, n, lay.N_S))
     S[:, :, lay.S_THW_MIN] = np.inf
     return dict(
@@ -236,11 +241,14 @@ def _log_capacity(A: np.ndarray, world: WorldConfig, duration_s: float) -> int:
     """Rows for the ego's message log: genuine messages plus the most an attacker injects."""
     inject = 0.0
     for row in A:
-        action = row[lay.A_ACTION]
-        if action in (lay.ACT_INJECT, lay.ACT_REPLAY):
-            inject = max(inject, row[lay.A_RATE])
-        elif action == lay.ACT_FLOOD and row[lay.A_SPOOF]:
-            inject = max(inject, 1.0 / world.dt_s)  # one spoofed packet a control step
+        rate = 0.0
+        for o in range(0, lay.N_A, lay.N_STAGE):
+            action = row[o + lay.A_ACTION]
+            if action in (lay.ACT_INJECT, lay.ACT_REPLAY):
+                rate += row[o + lay.A_RATE]
+            elif action == lay.ACT_FLOOD and row[o + lay.A_SPOOF]:
+                rate += 1.0 / world.dt_s  # one spoofed packet a control step
+        inject = max(inject, rate)
     return int(duration_s * (world.v2v.rate_hz + inject) * 1.05) + 64
 
 
