@@ -44,6 +44,7 @@ EXTRA_MODULES: dict[str, tuple[str, ...]] = {
     "fastapi": ("fleet",), "uvicorn": ("fleet",), "sqlalchemy": ("fleet",),
     "psycopg": ("fleet",),
     "httpx": ("vehicle", "fleet"), "cryptography": ("vehicle", "fleet"),
+    "nevergrad": ("redteam",),
 }
 
 
@@ -101,6 +102,10 @@ DriveOpt = Annotated[str, typer.Option(
     "--drive", parser=opt.DRIVE, help="ego: the strategy drives the ego, the other "
     "followers run naive CACC; all: it drives every follower of the string")]
 SeedOpt = Annotated[int, typer.Option("--seed", parser=opt.SEED, help="0 <= seed < 2^63")]
+
+REDTEAM_ENVS = ("highway-day-clear,highway-night-rainy,suburban-day-windy,suburban-night-snowy,"
+                "city-day-rainy,city-night-clear")
+"""Six environments for ``raccon redteam``: each road type, day and night, four weathers."""
 
 LEAD_MARGIN_S = 1.0
 """A drive behind a recorded lead trace stops this long before the trace ends."""
@@ -342,6 +347,86 @@ def reproduce(
         path = run_reproduce(out, quick=quick, only=names, data_dir=data, model_dir=model,
                              real_dir=real, envs=envs_, progress=update)
     console.print(f"report: {path} and {path.with_suffix('.html')}")
+    return 0
+
+
+@app.command()
+def redteam(
+    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    defence: Annotated[str, typer.Option(
+        "--defence", help="strategies, comma-separated: naive_cacc, acc, degrade_acc, raccon, "
+        "raccon_paper (the paper's design), raccon[paper] (v2 with the paper's predictor)")
+    ] = "raccon",
+    model: Annotated[Path | None, typer.Option(
+        "--model", help="model bundle, for raccon, raccon_paper and degrade_acc")] = None,
+    env: EnvOpt = REDTEAM_ENVS,
+    objective: Annotated[str, typer.Option(
+        "--objective", parser=opt.OBJECTIVE, help="safety or efficiency")] = "safety",
+    stealth: Annotated[bool, typer.Option(
+        "--stealth", help="penalise the defence's detections; biases in units of its "
+        "thresholds (white box)")] = False,
+    budget: Annotated[int, typer.Option("--budget", parser=opt.BUDGET,
+                                        help="drives per environment and method")] = 200,
+    optimizer: Annotated[str, typer.Option(
+        "--optimizer", help="a nevergrad optimizer (default TwoPointsDE)")] = "TwoPointsDE",
+    population: Annotated[int, typer.Option(
+        "--population", parser=opt.POPULATION, help="attacks per generation")] = 50,
+    seed: SeedOpt = 0,
+    lag_s: Annotated[float | None, typer.Option("--lag-s", parser=opt.ANY_FLOAT,
+                                                help="actuator lag (s)")] = None,
+    minutes: Annotated[float, typer.Option("--minutes", parser=opt.minutes(0.1),
+                                           help="drive length, 0.1 to 1440")] = 5.0,
+) -> int:
+    """Search for the worst attack against each defence, beside random search (same budget)."""
+    from raccon.onboard.bundle import load_bundle
+    from raccon.redteam.report import write_outputs
+    from raccon.redteam.search import (
+        RedTeamConfig,
+        check_optimizer,
+        parse_defence,
+        run_redteam,
+        thresholds,
+    )
+    from raccon.world.environments import parse_env_list
+    from raccon.world.strategies import make_strategy
+
+    require("nevergrad")
+    names = tuple(d.strip() for d in defence.split(","))
+    bundle = load_bundle(model) if model is not None else None  # loaded once, shared
+
+    def factory(name: str) -> Any:  # NAME or NAME[PREDICTOR], as evaluate's columns
+        base, predictor = parse_defence(name)
+        return make_strategy(base, model=bundle, predictor=predictor)
+
+    for name in names:  # fail early: an unknown strategy, predictor or optimizer, no bundle
+        strat = factory(name)
+        thresholds(strat, parse_env_list(env), True)
+    check_optimizer(optimizer, budget, population)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / ".write-check").write_text("")
+        (out / ".write-check").unlink()
+    except OSError as err:
+        raise UserError(f"--out {out}: cannot write there ({err.strerror or err})") from None
+    cfg = RedTeamConfig(defences=names, envs=tuple(parse_env_list(env)),
+                        objective=objective,  # type: ignore[arg-type]  # checked by its parser
+                        stealth=stealth, budget=budget, optimizer=optimizer, seed=seed,
+                        world=_world(lag_s, 2, None), duration_s=minutes * 60.0,
+                        population=population, model=model)
+
+    with progress_bar("redteam") as update:
+        result = run_redteam(cfg, factory, progress=update)
+    summary = write_outputs(result, out, factory)
+    table = Table(title=f"worst {objective} attack found{' (stealth)' if stealth else ''}")
+    for col in ("defence", "collisions found", "worst THW min (s)", "worst above 0.75 s (%)",
+                "search beat random (where harm possible)"):
+        table.add_column(col)
+    for name, d in summary["defences"].items():
+        table.add_row(name, f"{d['collisions_found']}/{len(cfg.envs)}",
+                      _f(d["worst_thw_min_s"], 2), _f(d["worst_above_0.75_pct"], 1),
+                      f"{d['search_beats_random_envs']}/{d['harm_possible_envs']}")
+    console.print(table)
+    console.print(f"report: {out / 'report.md'}; worst attacks: {out / 'worst.yaml'}")
     return 0
 
 

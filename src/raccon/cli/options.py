@@ -109,6 +109,10 @@ def one_of(*choices: str) -> Parser:
 
 DRIVE = one_of("ego", "all")
 """``--drive``: the strategy drives the ego alone, or every follower."""
+OBJECTIVE = one_of("safety", "efficiency")
+"""``raccon redteam --objective``: the harm the search maximises."""
+BUDGET = int_in(1, 1_000_000, note="drives per environment and method")
+POPULATION = int_in(1, 10_000, note="attacks per generation")
 SEED = number(integer=True, rng=SEED_RANGE)
 """``--seed``: ``0 <= seed < 2^63``."""
 ANY_FLOAT = number()

@@ -20,12 +20,15 @@ def _shade(ax: Any, t: np.ndarray, active: np.ndarray) -> None:
         ax.axvspan(t[s], t[min(e, len(t)) - 1], color="tab:red", alpha=0.15, lw=0)
 
 
-def plot_run(trace: np.ndarray, run: dict[str, Any], path: Path) -> None:
-    """THW, gap and accelerations over time with attack windows shaded."""
+def plot_run(trace: np.ndarray, run: dict[str, Any], path: Path,
+             flags: np.ndarray | None = None) -> None:
+    """THW, gap and accelerations over time with attack windows shaded; with ``flags`` (one
+    per trace sample: did the defence flag the step?) a fourth panel shows the detection."""
     t = trace[:, lay.T_T]
     active = trace[:, lay.T_ATTACK] > 0.5
-    fig = Figure(figsize=(9, 7), dpi=90)
-    axes = fig.subplots(3, 1, sharex=True)
+    fig = Figure(figsize=(9, 8.5 if flags is not None else 7), dpi=90)
+    axes = fig.subplots(4 if flags is not None else 3, 1, sharex=True,
+                        height_ratios=[3, 3, 3, 1] if flags is not None else None)
     ax = axes[0]
     ax.plot(t, trace[:, lay.T_THW], lw=0.8, color="tab:blue", label="THW")
     ax.axhline(0.55, color="k", ls="--", lw=0.7, label="0.55 s")
@@ -46,8 +49,13 @@ def plot_run(trace: np.ndarray, run: dict[str, Any], path: Path) -> None:
     ax.plot(t, trace[:, lay.T_V2V_A], lw=0.8, alpha=0.8, label="a_P held (V2V)")
     ax.plot(t, trace[:, lay.T_AE], lw=0.8, label="a_E actual")
     ax.set_ylabel("acceleration (m/s²)")
-    ax.set_xlabel("time (s)")
     ax.legend(loc="upper right", fontsize=7, ncol=3)
+    if flags is not None:
+        ax = axes[3]
+        ax.step(t, flags[: len(t)].astype(float), where="post", lw=0.8, color="tab:purple")
+        ax.set_yticks([0, 1], ["ok", "flag"])
+        ax.set_ylabel("defence")
+    axes[-1].set_xlabel("time (s)")
     for a in axes:
         _shade(a, t, active)
         a.grid(alpha=0.3)

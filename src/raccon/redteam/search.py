@@ -1,0 +1,314 @@
+"""The adaptive attacker: a search for the worst attack against a defence, beside random
+sampling of the same budget.
+
+For each defence and each environment two optimisers draw attacks from the space of
+:mod:`raccon.redteam.space`: the search (nevergrad's ``TwoPointsDE``, differential evolution,
+by default) and nevergrad's ``RandomSearch`` (the baseline). Every generation, each asks for
+a population of attacks, and all of them (every environment, both methods) are driven as
+**one** :func:`simulate` call, in the same world, behind the same leader (one seed), for
+``minutes``; each attack's harm is then told back to the optimiser that asked for it.
+
+Why nevergrad: its ask/tell interface takes a whole population at once (``num_workers``), so a
+generation is one batch in the world; it holds many maintained algorithms behind one interface
+(``--optimizer`` takes any name of its registry), and its mixed spaces (the choices of
+:mod:`raccon.redteam.space` as weights, the numbers as coordinates) suit differential evolution.
+Optuna's CMA-ES sampler handles only continuous parameters and falls back to independent
+sampling for the rest. Why ``TwoPointsDE``: against naive CACC at a 0.6 s lag, in three
+environments (highway-day-clear, city-day-snowy, suburban-night-rainy), 1,000 two-minute drives
+each, its best scores were 2.03, 12.43 (a collision) and 2.36 against random sampling's 1.83,
+2.64 and 2.40; ``NGOpt`` (which picks CMA-ES for this space) stayed below random sampling
+(1.49, 1.43, 1.45). Random sampling draws uniformly in the box (full-range sampling).
+
+Harm (higher is worse for the defence):
+
+* ``safety``: 10 for a collision, plus ``2 - min(thw_min_s, 2)`` (the lowest time headway
+  while moving, s) plus twice the share of moving time below 0.55 s;
+* ``efficiency``: 10 times the share of the drive's time spent above 0.75 s or crawling
+  (below the 1 m/s where a time headway is defined), so an attack that stops the ego counts.
+
+With ``stealth`` the score is the harm less 10 times the share of the attack window's steps
+that the defence flagged (a defence without a detector flags nothing): the search then looks
+for harm that raises no alarm. The white-box attacker also reads the bundle: the search may
+express its acceleration biases in units of the defence's threshold for the environment
+(:mod:`raccon.redteam.space`). The Comparator's persistence (5 steps in the default bundles)
+is shorter than one V2V period (10 steps at 10 Hz), so no message-level attack can slip
+under it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from raccon.attacks.spec import AttackSpec
+from raccon.world import layout as lay
+from raccon.world.config import WorldConfig
+from raccon.world.environments import Environment
+from raccon.world.simulation import BatchResult, Scenario, simulate
+
+Objective = Literal["safety", "efficiency"]
+METHODS = ("search", "random")
+RANDOM_OPTIMIZER = "RandomSearch"
+
+COLLISION_HARM = 10.0
+"""Harm of a collision: above any headway harm (at most 2 + 2)."""
+THW_CAP_S = 2.0
+"""Time headways above this add no safety harm (s)."""
+STEALTH_PENALTY = 10.0
+"""Score lost per unit share of flagged steps, with ``stealth``."""
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What one drive under one attack did (from the world's metrics and the defence's flags).
+
+    ``below_pct``: share of the moving time below 0.55 s; ``slow_pct``: share of all steps
+    below the speed where a time headway is defined (a crawl or a stop); ``above_pct``: share
+    of the moving time above 0.75 s; ``flagged_pct``: share of the attack window's steps the
+    defence flagged (0 without a detector or an attack)."""
+
+    collided: bool
+    collision_time_s: float | None
+    thw_min_s: float | None
+    below_pct: float
+    above_pct: float
+    slow_pct: float
+    flagged_pct: float
+    attack_start_s: float | None
+
+    def harm(self, objective: Objective) -> float:
+        if objective == "efficiency":  # time not in or below the CACC band: above, or crawling
+            moving = 1.0 - self.slow_pct / 100.0
+            return 0.1 * (self.above_pct * moving + self.slow_pct)
+        thw = THW_CAP_S if self.thw_min_s is None else min(self.thw_min_s, THW_CAP_S)
+        if self.collided:
+            thw = 0.0
+        return COLLISION_HARM * self.collided + (THW_CAP_S - thw) + 0.02 * self.below_pct
+
+    def score(self, objective: Objective, stealth: bool) -> float:
+        harm = self.harm(objective)
+        return harm - STEALTH_PENALTY * self.flagged_pct / 100.0 if stealth else harm
+
+
+def outcomes(res: BatchResult) -> list[Outcome]:
+    """One :class:`Outcome` per scenario of a batch."""
+    K = res.metrics
+    flags = res.strategy_results.get("steps", {}).get("flag")
+    out = []
+    for b in range(K.shape[0]):
+        k = K[b]
+        n_thw, n_low = k[lay.K_N_THW], k[lay.K_N_LOW]
+        flagged = 0.0
+        start: float | None = None
+        if res.attack_rows is not None and k[lay.K_ATTACK_STEPS] > 0:
+            n = int(k[lay.K_STEPS])
+            window = res.attack_window(b, n)
+            start = float(np.argmax(window)) * res.world.dt_s
+            if flags is not None:
+                sel = flags[:n, b][window[: flags.shape[0]]]
+                flagged = 100.0 * float(sel.mean()) if sel.size else 0.0
+        collided = bool(k[lay.K_COLLIDED])
+        out.append(Outcome(
+            collided=collided,
+            collision_time_s=float(k[lay.K_COLLISION_T]) if collided else None,
+            thw_min_s=float(k[lay.K_THW_MIN]) if math.isfinite(k[lay.K_THW_MIN]) else None,
+            below_pct=100.0 * k[lay.K_BELOW] / n_thw if n_thw else 0.0,
+            above_pct=100.0 * k[lay.K_ABOVE] / n_thw if n_thw else 0.0,
+            slow_pct=100.0 * n_low / (n_thw + n_low) if n_thw + n_low else 0.0,
+            flagged_pct=flagged, attack_start_s=start))
+    return out
+
+
+@dataclass(frozen=True)
+class RedTeamConfig:
+    """One red-team campaign: which defences, where, what harm, and how much search."""
+
+    defences: tuple[str, ...]
+    envs: tuple[Environment, ...]
+    objective: Objective = "safety"
+    stealth: bool = False
+    budget: int = 200  # drives per environment, defence and method
+    optimizer: str = "TwoPointsDE"
+    seed: int = 0
+    world: WorldConfig = field(default_factory=WorldConfig)
+    duration_s: float = 300.0
+    population: int = 50
+    model: Path | None = None
+    lead: Any = None  # a recorded LeaderTrajectory to drive behind instead of each env's own
+
+    def __post_init__(self) -> None:
+        if self.objective not in ("safety", "efficiency"):
+            raise ValueError(f"objective: got {self.objective!r}; expected safety or efficiency")
+        if not self.defences:
+            raise ValueError("defences: give at least one strategy")
+        if len(set(self.defences)) != len(self.defences):
+            raise ValueError(f"defences: got {list(self.defences)}; each at most once")
+        if not self.envs:
+            raise ValueError("envs: give at least one environment")
+        if self.budget < 1:
+            raise ValueError(f"budget: got {self.budget}; must be at least 1")
+        if self.population < 1:
+            raise ValueError(f"population: got {self.population}; must be at least 1")
+
+
+def _optimizer(name: str, seed: int, budget: int, workers: int) -> Any:
+    import nevergrad as ng
+
+    from raccon.redteam.space import parametrization
+
+    try:
+        cls = ng.optimizers.registry[name]
+    except KeyError:
+        close = [n for n in ng.optimizers.registry if n.lower() == name.lower()]
+        hint = f" (did you mean {close[0]}?)" if close else ""
+        raise ValueError(f"optimizer: got {name!r}; not a nevergrad optimizer{hint}; for "
+                         "example TwoPointsDE, NGOpt, CMA, PortfolioDiscreteOnePlusOne, "
+                         "RandomSearch") from None
+    try:
+        return cls(parametrization=parametrization(seed), budget=budget, num_workers=workers)
+    except Exception as err:  # a missing optional package, a space it cannot take, ...
+        raise ValueError(f"optimizer: {name!r} cannot run this search "
+                         f"({type(err).__name__}: {err})") from None
+
+
+def check_optimizer(name: str, budget: int, workers: int) -> None:
+    """Refuse, before any drive, an optimizer that cannot run this search: one the registry
+    lacks, or one that fails to build or to take a first ask and tell (some of nevergrad's
+    need packages it does not install, some refuse a space or a budget)."""
+    opt = _optimizer(name, 0, budget, workers)
+    try:
+        cand = opt.ask()
+        opt.tell(cand, 0.0)
+    except Exception as err:  # the library's own exceptions vary by algorithm
+        raise ValueError(f"optimizer: {name!r} cannot run this search "
+                         f"({type(err).__name__}: {err})") from None
+
+
+def attack_name(defence: str, env: str, method: str, index: int) -> str:
+    """The name an evaluated attack has in the world, ``search.parquet`` and ``worst.yaml``
+    (the world seeds an attack's random draws with its name, so a replay keeps it)."""
+    return f"redteam {defence} {env} {method} {index:05d}"
+
+
+def parse_defence(name: str) -> tuple[str, str | None]:
+    """``NAME`` or ``NAME[PREDICTOR]`` (as evaluate's columns): the strategy and predictor."""
+    base, bracket, rest = name.partition("[")
+    if bracket and not rest.endswith("]"):
+        raise ValueError(f"defence {name!r}: expected NAME or NAME[PREDICTOR]")
+    return base, rest[:-1] if bracket else None
+
+
+def thresholds(strategy: Any, envs: Sequence[Environment], stealth: bool
+               ) -> dict[str, float | None]:
+    """Per environment, the defence's Comparator threshold (m/s^2) that a white-box stealthy
+    attacker reads from the bundle; None for a black-box attacker or a defence without one."""
+    bundle = getattr(strategy, "bundle", None)
+    if not stealth or bundle is None:
+        return {e.name: None for e in envs}
+    try:
+        table = bundle.thresholds(strategy.predictor)
+    except KeyError:
+        raise ValueError(f"bundle {bundle.version} has no predictor "
+                         f"{strategy.predictor!r}") from None
+    missing = [e.name for e in envs if e.name not in table]
+    if missing:
+        raise ValueError(f"bundle {bundle.version} has no {strategy.predictor} threshold for "
+                         f"environment(s) {', '.join(missing)}")
+    return {e.name: float(table[e.name]) for e in envs}
+
+
+@dataclass
+class _Track:
+    """One optimiser's search in one environment."""
+
+    env: Environment
+    method: str
+    optimizer: Any
+    asked: int = 0
+    best: float = -math.inf
+
+
+def run_redteam(cfg: RedTeamConfig, make_strategy: Callable[[str], Any],
+                progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+    """Search every defence of ``cfg``; ``make_strategy(name)`` builds a fresh strategy.
+
+    Returns ``{"config": ..., "rows": [one dict per evaluated attack], "benign": {defence:
+    {env: Outcome}}, "timing": {defence: {method: seconds}}}``: a method's seconds are its
+    optimiser's own (ask, decode, tell) plus its share of each batch's simulation, by steps.
+    """
+    from raccon.redteam.space import decode, to_point
+
+    rows: list[dict[str, Any]] = []
+    benign: dict[str, dict[str, Outcome]] = {}
+    timing: dict[str, dict[str, float]] = {}
+    gens = math.ceil(cfg.budget / cfg.population)
+    total = gens * len(cfg.defences)
+    done = 0
+    for defence in cfg.defences:
+        probe = make_strategy(defence)
+        units = thresholds(probe, cfg.envs, cfg.stealth)
+        tracks = [_Track(env, method, _optimizer(
+            cfg.optimizer if method == "search" else RANDOM_OPTIMIZER,
+            _track_seed(cfg.seed, env, method), cfg.budget, cfg.population))
+            for env in cfg.envs for method in METHODS]
+        res = simulate([Scenario(env, None, cfg.seed, cfg.lead) for env in cfg.envs],
+                       make_strategy(defence), cfg.world, cfg.duration_s)
+        benign[defence] = dict(zip((e.name for e in cfg.envs), outcomes(res), strict=True))
+        timing[defence] = {m: 0.0 for m in METHODS}
+        for gen in range(gens):
+            batch: list[tuple[_Track, Any, dict[str, Any], AttackSpec]] = []
+            for tr in tracks:
+                t_ask = time.perf_counter()
+                for _ in range(min(cfg.population, cfg.budget - tr.asked)):
+                    cand = tr.optimizer.ask()
+                    name = attack_name(defence, tr.env.name, tr.method, tr.asked)
+                    point = to_point(cand.value)
+                    spec = decode(point, name, cfg.duration_s, units[tr.env.name])
+                    batch.append((tr, cand, point, spec))
+                    tr.asked += 1
+                timing[defence][tr.method] += time.perf_counter() - t_ask
+            # both methods' populations in one batch: time each method by its share of steps
+            t0 = time.perf_counter()
+            res = simulate([Scenario(tr.env, spec, cfg.seed, cfg.lead) for tr, _, _, spec in batch],
+                           make_strategy(defence), cfg.world, cfg.duration_s)
+            elapsed = time.perf_counter() - t0
+            steps = res.metrics[:, lay.K_STEPS]
+            for (tr, cand, point, spec), out, n in zip(batch, outcomes(res), steps, strict=True):
+                score = out.score(cfg.objective, cfg.stealth)
+                t_tell = time.perf_counter()
+                tr.optimizer.tell(cand, -score)  # nevergrad minimises
+                timing[defence][tr.method] += time.perf_counter() - t_tell
+                tr.best = max(tr.best, score)
+                timing[defence][tr.method] += elapsed * float(n) / max(float(steps.sum()), 1.0)
+                rows.append({
+                    "defence": defence, "env": tr.env.name, "method": tr.method,
+                    "generation": gen, "index": int(spec.name.rsplit(" ", 1)[1]),
+                    "name": spec.name, "score": score, "harm": out.harm(cfg.objective),
+                    "collided": out.collided, "collision_time_s": out.collision_time_s,
+                    "thw_min_s": out.thw_min_s, "below_0.55_pct": out.below_pct,
+                    "above_0.75_pct": out.above_pct, "slow_pct": out.slow_pct,
+                    "flagged_pct": out.flagged_pct,
+                    "attack_start_s": out.attack_start_s,
+                    "point": json.dumps(point, sort_keys=True),
+                    "attack": json.dumps(spec.model_dump(mode="json", exclude_none=True)),
+                })
+            done += 1
+            if progress is not None:
+                progress(done / total)
+    return {"config": cfg, "rows": rows, "benign": benign, "timing": timing}
+
+
+def _track_seed(seed: int, env: Environment, method: str) -> int:
+    """Each optimiser's own seed, the same for every defence: random search draws the same
+    points against each of them, and the search starts from the same first population (the
+    same attacks, unless a stealthy attacker reads different thresholds)."""
+    ss = np.random.SeedSequence([seed, env.index, METHODS.index(method), 7])
+    return int(ss.generate_state(1)[0])
+

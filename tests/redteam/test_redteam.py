@@ -1,0 +1,178 @@
+"""``raccon redteam``: the search space, the search beside random sampling, and its outputs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from raccon.attacks.spec import AttackSpec, load_campaign
+from raccon.cli import main
+from raccon.evaluation.campaign import run_campaign
+from raccon.redteam.search import RedTeamConfig, run_redteam
+from raccon.redteam.space import decode, dimension, parametrization, to_point
+from raccon.world.config import WorldConfig
+from raccon.world.environments import ENVIRONMENTS, parse_env_list
+from raccon.world.strategies import make_strategy
+from tests.leads import emergency_stop_lead
+
+pytest.importorskip("nevergrad")
+
+
+def test_every_point_of_the_space_is_a_valid_attack_that_survives_json() -> None:
+    rng = np.random.default_rng(3)
+    d = dimension()
+    # uniform draws, and the corners and centre of the box (the edges are where full-scale
+    # biases and extreme times live)
+    vectors = [rng.uniform(size=d) for _ in range(3000)]
+    vectors += [np.zeros(d), np.ones(d), np.full(d, 0.5)]
+    vectors += [rng.integers(0, 2, size=d).astype(float) for _ in range(300)]
+    families = set()
+    for i, u in enumerate(vectors):
+        x = to_point(u)
+        for threshold in (None, 0.4):
+            spec = decode(x, f"a{i}", 300.0, threshold)
+            families.add(x["family"])
+            assert 2.0 <= spec.start_s <= 295.0
+            # search.parquet and worst.yaml keep the attack as JSON: it must come back the same
+            for dump in (spec.model_dump(mode="json"),
+                         spec.model_dump(mode="json", exclude_none=True)):
+                assert AttackSpec.model_validate(json.loads(json.dumps(dump))) == spec
+    assert len(families) == 8  # every mechanism family is reachable
+    with pytest.raises(ValueError, match="coordinates"):
+        to_point(np.zeros(d - 1))
+    with pytest.raises(ValueError, match="family"):
+        decode({**to_point(np.zeros(d)), "family": "telepathy"}, "a", 300.0)
+
+
+def test_random_search_samples_the_whole_box_uniformly() -> None:
+    """The baseline must be sampling, not a normal around the centre that hardly reaches the
+    edges (where a full-scale hidden braking lives)."""
+    from raccon.redteam.search import RANDOM_OPTIMIZER, _optimizer
+
+    opt = _optimizer(RANDOM_OPTIMIZER, 1, 2000, 50)
+    x = np.array([opt.ask().value for _ in range(2000)])
+    assert 0.0 <= x.min() and x.max() <= 1.0
+    for edge in (x < 0.05, x > 0.95):
+        assert 0.04 < edge.mean() < 0.06  # 5 % for uniform draws
+
+
+def test_a_stealthy_attacker_reads_the_thresholds_and_searches_in_their_units() -> None:
+    x = to_point(np.full(dimension(), 0.5))
+    x |= {"family": "falsification", "field": "acceleration", "bias": "constant", "b": 0.5}
+    absolute = decode({**x, "unit": "absolute"}, "a", 300.0, threshold=0.4)
+    relative = decode({**x, "unit": "threshold"}, "a", 300.0, threshold=0.4)
+    blind = decode({**x, "unit": "threshold"}, "a", 300.0, threshold=None)
+    assert absolute.bias.b == pytest.approx(4.0)  # half of 8 m/s^2
+    assert relative.bias.b == pytest.approx(0.4)  # half of two thresholds
+    assert blind.bias.b == pytest.approx(4.0)  # no threshold known: absolute
+
+
+def test_the_search_finds_the_collision_a_hidden_emergency_stop_causes() -> None:
+    """At a 0.6 s lag, hiding the leader's emergency stop makes naive CACC collide; a search
+    of 40 drives (two generations of 20) finds such an attack, and the benign drive does not
+    collide."""
+    cfg = RedTeamConfig(defences=("naive_cacc",), envs=(ENVIRONMENTS["highway-day-clear"],),
+                        budget=40, population=20, duration_s=59.0,
+                        world=WorldConfig().with_lag(0.6), lead=emergency_stop_lead(), seed=0)
+    res = run_redteam(cfg, lambda name: make_strategy(name))
+    assert not res["benign"]["naive_cacc"]["highway-day-clear"].collided
+    search = [r for r in res["rows"] if r["method"] == "search"]
+    assert len(search) == 40 and any(r["collided"] for r in search)
+    assert max(r["score"] for r in search) > 10.0
+
+
+def test_a_red_team_run_reproduces_from_its_seed() -> None:
+    cfg = RedTeamConfig(defences=("naive_cacc",), envs=(ENVIRONMENTS["city-day-snowy"],),
+                        budget=12, population=6, duration_s=30.0, seed=5)
+    a = run_redteam(cfg, lambda name: make_strategy(name))["rows"]
+    b = run_redteam(cfg, lambda name: make_strategy(name))["rows"]
+    assert [r["attack"] for r in a] == [r["attack"] for r in b]
+    assert [r["score"] for r in a] == [r["score"] for r in b]
+    other = RedTeamConfig(**{**cfg.__dict__, "seed": 6})
+    c = run_redteam(other, lambda name: make_strategy(name))["rows"]
+    assert [r["attack"] for r in a] != [r["attack"] for r in c]
+
+
+@pytest.fixture(scope="module")
+def two_env_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A bundle with thresholds for the two environments below (1 minute each, 2 epochs)."""
+    from raccon.data.dataset import build_dataset
+    from raccon.training.train import train_bundle
+
+    root = tmp_path_factory.mktemp("rt-model")
+    build_dataset(root / "ds", parse_env_list(ENVS), minutes=1.0, block_s=10.0)
+    return train_bundle(root / "ds", root / "m", epochs=2, batch_size=256)
+
+
+ENVS = "highway-day-clear,city-day-snowy"
+
+
+def test_redteam_command_writes_every_output_and_the_worst_attacks_replay_exactly(
+        two_env_bundle: Path, tmp_path: Path) -> None:
+    out = tmp_path / "rt"
+    rc = main(["redteam", "--defence", "naive_cacc,raccon", "--model", str(two_env_bundle),
+               "--env", ENVS, "--budget", "8", "--population",
+               "4", "--minutes", "0.5", "--lag-s", "0.6", "--stealth", "--out", str(out)])
+    assert rc == 0
+    for name in ("search.parquet", "worst.yaml", "report.md", "report.html",
+                 "convergence.png", "worst-naive_cacc.png", "worst-raccon.png",
+                 "summary.json"):
+        assert (out / name).is_file(), name
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(out / "search.parquet").to_pylist()
+    assert len(table) == 2 * 2 * 2 * 8  # defences x envs x methods x budget
+    assert {r["method"] for r in table} == {"search", "random"}
+    assert all(r["stealth"] and r["lag_s"] == 0.6 for r in table)
+    summary = json.loads((out / "summary.json").read_text())
+    for d in ("naive_cacc", "raccon"):
+        for env in ("highway-day-clear", "city-day-snowy"):
+            assert summary["defences"][d]["envs"][env]["replayed_exactly"]
+    md = (out / "report.md").read_text()
+    assert "## naive_cacc" in md and "## raccon" in md
+    # worst.yaml is a campaign: raccon simulate's path drives it to the same outcome
+    campaign = load_campaign(out / "worst.yaml")
+    assert len(campaign.attacks) == 4
+    raw = yaml.safe_load((out / "worst.yaml").read_text())
+    assert all("worst safety stealth attack" in a["description"] for a in raw["attacks"])
+    worst = {r["name"]: r for r in table}
+    res = run_campaign(campaign, parse_env_list("city-day-snowy"),
+                       lambda: make_strategy("naive_cacc"), seeds=range(0, 1),
+                       world=WorldConfig().with_lag(0.6), duration_s=30.0, out_dir=None,
+                       traces=False)
+    name = next(a.name for a in campaign.attacks
+                if a.name.startswith("redteam naive_cacc city-day-snowy"))
+    run = next(r for r in res["runs"] if r["attack"] == name)
+    assert run["collision"] == worst[name]["collided"]
+    assert run["thw"]["min_s"] == worst[name]["thw_min_s"]  # bit for bit
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--optimizer", "Telepathy"], "optimizer: got 'Telepathy'"),
+    (["--optimizer", "DiscreteDoerrOnePlusOne"], "cannot run this search"),
+    (["--objective", "comfort"], "comfort"),
+    (["--budget", "0"], "--budget"),
+    (["--defence", "nobody"], "nobody"),
+    (["--out", "/proc/raccon-cannot-write-here"], "cannot write there"),
+])
+def test_redteam_refuses_bad_options_with_a_clear_message(
+        args: list[str], message: str, tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["redteam", "--defence", "naive_cacc", "--out", str(tmp_path / "o"), *args])
+    assert rc != 0
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+    assert not (tmp_path / "o" / "search.parquet").exists()
+
+
+def test_redteam_refuses_an_unknown_predictor_before_any_drive(
+        two_env_bundle: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["redteam", "--defence", "raccon[bogus]", "--model", str(two_env_bundle),
+               "--env", ENVS, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc != 0 and "bogus" in err and "Traceback" not in err
+    assert "redteam" not in err  # no progress bar: refused before the search started
