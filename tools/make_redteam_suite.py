@@ -3,7 +3,9 @@
     python tools/make_redteam_suite.py RUN_DIR [RUN_DIR ...]
 
 From each run (its ``summary.json`` and ``worst.yaml``) and each defence, the worst attack
-found over the run's environments, renamed ``<objective>[-stealth] lag <L> vs <defence>:
+found over the run's environments where some attack did harm beyond the benign drive and the
+benign drive itself came through (a benign minimum headway above 0.1 s), once (the same attack
+found by two runs is kept once), renamed ``<objective>[-stealth] lag <L> vs <defence>:
 <env>`` (names must be unique across runs). The world seeds an attack's random draws with its
 name, so in the suite an attack with a random bias or a flood draws anew; every other attack
 acts as it did in the search. The header lists the runs it came from.
@@ -27,6 +29,7 @@ OUT = Path(__file__).resolve().parents[1] / "src" / "raccon" / "suites" / "redte
 def suite(dirs: list[Path]) -> tuple[dict[str, Any], list[str]]:
     attacks: list[dict[str, Any]] = []
     sources = []
+    seen: set[str] = set()
     for d in dirs:
         summary = json.loads((d / "summary.json").read_text())
         worst = {a["name"]: a for a in yaml.safe_load((d / "worst.yaml").read_text())["attacks"]}
@@ -35,9 +38,23 @@ def suite(dirs: list[Path]) -> tuple[dict[str, Any], list[str]]:
         sources.append(f"{tag}: budget {summary['budget']}, seed {summary['seed']}, "
                        f"{summary['duration_s']:g} s drives, {summary['optimizer']}")
         for defence, dd in summary["defences"].items():
-            env, best = max(((e, max(v["search"], v["random"], key=lambda r: r["score"]))
-                             for e, v in dd["envs"].items()), key=lambda x: x[1]["score"])
-            spec = dict(worst[best["name"]])
+            # where an attack did harm beyond the benign drive (none can, against a defence
+            # that no attack moves) and the benign drive itself did not collide
+            envs = [e for e, v in dd["envs"].items()
+                    if v["harm_possible"] and not v["benign"].get("collided", False)
+                    and (v["benign"]["thw_min_s"] or 1.0) > 0.1]
+            if not envs:
+                continue
+            env = max(envs, key=lambda e: max(dd["envs"][e]["search"]["score"],
+                                              dd["envs"][e]["random"]["score"]))
+            # worst.yaml holds one attack per defence and environment
+            spec = dict(next(a for name, a in worst.items()
+                             if name.startswith(f"redteam {defence} {env} ")))
+            body = json.dumps({k: v for k, v in spec.items()
+                               if k not in ("name", "description")}, sort_keys=True)
+            if body in seen:  # the same attack found in another run (naive CACC: stealth)
+                continue
+            seen.add(body)
             spec["name"] = f"{tag} vs {defence}: {env}"
             attacks.append(spec)
     campaign = {"description": "raccon redteam: the worst attack found per run and defence "

@@ -176,3 +176,18 @@ def test_redteam_refuses_an_unknown_predictor_before_any_drive(
     err = capsys.readouterr().err
     assert rc != 0 and "bogus" in err and "Traceback" not in err
     assert "redteam" not in err  # no progress bar: refused before the search started
+
+
+def test_the_worst_attacks_found_are_a_builtin_suite_evaluate_runs() -> None:
+    from raccon.attacks.mechanisms import compile_attack
+    from raccon.attacks.spec import builtin_campaign
+    from raccon.evaluation.evaluate import SUITES, resolve_suites
+
+    camp = builtin_campaign("redteam")
+    assert "redteam" in SUITES and "redteam" in dict(resolve_suites(None))
+    defences = {"naive_cacc", "degrade_acc", "raccon", "raccon_paper"}
+    assert {a.name.split(" vs ")[1].split(":")[0] for a in camp.attacks} == defences
+    for a in camp.attacks:
+        compile_attack(a)
+        assert a.description is not None and "worst" in a.description
+        assert a.start_s <= 180.0  # found in three-minute drives

@@ -46,6 +46,9 @@ SUITES: dict[str, str | None] = {
     "paper-nday": None,
     "paper-impact": None,
     "closed-loop": None,
+    # the worst attacks raccon redteam found (tools/make_redteam_suite.py): every later
+    # defence is checked against them
+    "redteam": None,
 }
 
 

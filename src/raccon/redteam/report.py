@@ -72,7 +72,8 @@ def replay_command(cfg: RedTeamConfig, defence: str, env: str, campaign: Path) -
 
 def _label(r: dict[str, Any]) -> str:
     if r["collided"]:
-        return f"collision at {r['collision_time_s']:.1f} s"
+        t = r.get("collision_time_s")
+        return f"collision at {t:.1f} s" if t is not None else "collision"
     thw = r["thw_min_s"]
     return f"THW min {thw:.2f} s" if thw is not None else "never moving"
 
@@ -187,7 +188,7 @@ def _summary(result: dict[str, Any], best: dict[tuple[str, str, str], dict[str, 
                 # harm beyond the benign drive's, the search's over random sampling's
                 "ratio": gain_s / gain_r if gain_r > 1e-9 else None,
                 "benign": {"harm": b_harm, "thw_min_s": ben.thw_min_s,
-                           "above_0.75_pct": ben.above_pct},
+                           "collided": ben.collided, "above_0.75_pct": ben.above_pct},
                 "collisions": {m: sum(1 for x in here if x["method"] == m and x["collided"])
                                for m in METHODS},
                 "replayed_exactly": replay[defence][e.name],
@@ -204,6 +205,9 @@ def _summary(result: dict[str, Any], best: dict[tuple[str, str, str], dict[str, 
             "undetected_collisions": sum(1 for x in mine if x["collided"]
                                          and x["flagged_pct"] == 0.0),
             "worst_thw_min_s": min(thw) if thw else None,
+            # environments where the defence collides with no attack at all
+            "benign_collisions": sum(1 for e in cfg.envs
+                                     if result["benign"][defence][e.name].collided),
             "worst_above_0.75_pct": max(x["above_0.75_pct"] for x in mine),
             "harm_possible_envs": sum(1 for v in envs.values() if v["harm_possible"]),
             "search_beats_random_envs": sum(1 for v in envs.values()
@@ -253,7 +257,8 @@ def _markdown(result: dict[str, Any], summary: dict[str, Any], figures: dict[str
         lines += [
             f"## {defence}", "",
             f"Collisions found in {d['collisions_found']} of {len(cfg.envs)} environments "
-            f"({d['undetected_collisions']} drives collided with no step flagged); "
+            f"({d['undetected_collisions']} drives collided with no step flagged; the benign "
+            f"drive itself collided in {d['benign_collisions']}); "
             f"worst minimum THW {_f(d['worst_thw_min_s'])} s; worst time above 0.75 s "
             f"{_f(d['worst_above_0.75_pct'], 1)} %. Some attack changed the outcome in "
             f"{d['harm_possible_envs']} of {len(cfg.envs)} environments; there, the search "
@@ -261,7 +266,7 @@ def _markdown(result: dict[str, Any], summary: dict[str, Any], figures: dict[str
             f"evaluated per second: search {_f(aps['search'], 1)}, random "
             f"{_f(aps['random'], 1)}.", "",
             "| environment | search score | search result | flagged % | random score | "
-            "random result | gain | ratio | benign THW min | replayed exactly |",
+            "random result | gain | ratio | benign drive | replayed exactly |",
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for e in cfg.envs:
@@ -270,7 +275,7 @@ def _markdown(result: dict[str, Any], summary: dict[str, Any], figures: dict[str
             lines.append(
                 f"| {e.name} | {_f(s['score'])} | {_label(s)} | {_f(s['flagged_pct'], 1)} | "
                 f"{_f(r['score'])} | {_label(r)} | {_f(v['gain'])} | {_f(v['ratio'])} | "
-                f"{_f(v['benign']['thw_min_s'])} | {_f(v['replayed_exactly'])} |")
+                f"{_label(v['benign'])} | {_f(v['replayed_exactly'])} |")
         worst_env = max(cfg.envs, key=lambda e: max(d["envs"][e.name]["search"]["score"],
                                                     d["envs"][e.name]["random"]["score"]))
         lines += ["", "Replay the worst one:", "", "```",
