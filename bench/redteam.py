@@ -8,8 +8,9 @@ Compilation is excluded (a warm-up generation first).
     python bench/redteam.py [--model DIR] [--budget N] [--envs LIST] [--minutes M]
 
 Without ``--model`` it trains a quick bundle over the environments first (torch needed).
-Prints each method's attacks per second and their ratio, and how long a budget of 2,000
-drives per method would take at that rate (issue 12 asks for at most 10 minutes on 2 cores).
+Prints each method's attacks per second and their ratio, and how long a budget of 2,000 drives
+per method and environment would take at the run's overall rate (issue 12 asks for at most 10
+minutes on 2 cores for 2,000 drives with RACCON in the loop).
 """
 
 from __future__ import annotations
@@ -61,9 +62,11 @@ def main() -> None:
           f"{args.budget} per env and method, population {args.population}")
     print(f"wall {wall:.1f} s for {2 * n} drives ({2 * n / wall:.2f} drives/s overall)")
     for m in ("search", "random"):
-        print(f"{m}: {rate[m]:.2f} attacks/s; 2,000 drives would take "
-              f"{2000 / rate[m] / 60:.1f} min")
+        print(f"{m}: {rate[m]:.2f} attacks/s")
     print(f"ratio search / random: {rate['search'] / rate['random']:.3f}")
+    # the command always runs both methods: 2,000 drives of each per environment
+    print(f"2,000 drives per method and environment ({4000 * len(envs)} drives) at this rate: "
+          f"{4000 * len(envs) / (2 * n / wall) / 60:.1f} min")
 
 
 if __name__ == "__main__":

@@ -5,10 +5,10 @@
 From each run (its ``summary.json`` and ``worst.yaml``) and each defence, the worst attack
 found over the run's environments where some attack did harm beyond the benign drive and the
 benign drive itself came through (a benign minimum headway above 0.1 s), once (the same attack
-found by two runs is kept once), renamed ``<objective>[-stealth] lag <L> vs <defence>:
-<env>`` (names must be unique across runs). The world seeds an attack's random draws with its
-name, so in the suite an attack with a random bias or a flood draws anew; every other attack
-acts as it did in the search. The header lists the runs it came from.
+found by two runs is kept once). Each keeps its name (the world seeds an attack's random
+draws with it, so a flood or a random bias draws as it did in the search) unless an attack of
+another run has it; its description says which run and defence it came from. The header
+lists the runs.
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ def suite(dirs: list[Path]) -> tuple[dict[str, Any], list[str]]:
     attacks: list[dict[str, Any]] = []
     sources = []
     seen: set[str] = set()
+    names: set[str] = set()
     for d in dirs:
         summary = json.loads((d / "summary.json").read_text())
         worst = {a["name"]: a for a in yaml.safe_load((d / "worst.yaml").read_text())["attacks"]}
@@ -40,9 +41,12 @@ def suite(dirs: list[Path]) -> tuple[dict[str, Any], list[str]]:
         for defence, dd in summary["defences"].items():
             # where an attack did harm beyond the benign drive (none can, against a defence
             # that no attack moves) and the benign drive itself did not collide
+            # (summaries written before harm_possible was a JSON boolean hold "True"/"False")
             envs = [e for e, v in dd["envs"].items()
-                    if v["harm_possible"] and not v["benign"].get("collided", False)
-                    and (v["benign"]["thw_min_s"] or 1.0) > 0.1]
+                    if v["harm_possible"] in (True, "True")
+                    and v["benign"].get("collided") not in (True, "True")
+                    and v["benign"]["thw_min_s"] is not None
+                    and v["benign"]["thw_min_s"] > 0.1]
             if not envs:
                 continue
             env = max(envs, key=lambda e: max(dd["envs"][e]["search"]["score"],
@@ -55,7 +59,12 @@ def suite(dirs: list[Path]) -> tuple[dict[str, Any], list[str]]:
             if body in seen:  # the same attack found in another run (naive CACC: stealth)
                 continue
             seen.add(body)
-            spec["name"] = f"{tag} vs {defence}: {env}"
+            # the name stays (the world seeds an attack's random draws with it) unless another
+            # run's attack has it; the description says where it came from
+            if spec["name"] in names:
+                spec["name"] = f"{spec['name']} ({tag})"
+            names.add(spec["name"])
+            spec["description"] = f"{tag} vs {defence}: {spec.get('description', '')}"
             attacks.append(spec)
     campaign = {"description": "raccon redteam: the worst attack found per run and defence "
                 "(tools/make_redteam_suite.py)", "attacks": attacks}

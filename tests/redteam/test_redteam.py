@@ -13,7 +13,7 @@ from raccon.attacks.spec import AttackSpec, load_campaign
 from raccon.cli import main
 from raccon.evaluation.campaign import run_campaign
 from raccon.redteam.search import RedTeamConfig, run_redteam
-from raccon.redteam.space import decode, dimension, parametrization, to_point
+from raccon.redteam.space import decode, dimension, to_point
 from raccon.world.config import WorldConfig
 from raccon.world.environments import ENVIRONMENTS, parse_env_list
 from raccon.world.strategies import make_strategy
@@ -72,9 +72,10 @@ def test_a_stealthy_attacker_reads_the_thresholds_and_searches_in_their_units() 
 
 
 def test_the_search_finds_the_collision_a_hidden_emergency_stop_causes() -> None:
-    """At a 0.6 s lag, hiding the leader's emergency stop makes naive CACC collide; a search
-    of 40 drives (two generations of 20) finds such an attack, and the benign drive does not
-    collide."""
+    """The issue's sanity check: at a 0.6 s lag, hiding the leader's emergency stop makes naive
+    CACC collide; a search of 40 drives (two generations of 20) finds such an attack, and the
+    benign drive does not collide. (Random draws find one here too: this checks the search's
+    plumbing, not its advantage over sampling, which the reports measure.)"""
     cfg = RedTeamConfig(defences=("naive_cacc",), envs=(ENVIRONMENTS["highway-day-clear"],),
                         budget=40, population=20, duration_s=59.0,
                         world=WorldConfig().with_lag(0.6), lead=emergency_stop_lead(), seed=0)
@@ -131,7 +132,8 @@ def test_redteam_command_writes_every_output_and_the_worst_attacks_replay_exactl
     summary = json.loads((out / "summary.json").read_text())
     for d in ("naive_cacc", "raccon"):
         for env in ("highway-day-clear", "city-day-snowy"):
-            assert summary["defences"][d]["envs"][env]["replayed_exactly"]
+            assert summary["defences"][d]["envs"][env]["replayed_exactly"] is True
+            assert isinstance(summary["defences"][d]["envs"][env]["harm_possible"], bool)
     md = (out / "report.md").read_text()
     assert "## naive_cacc" in md and "## raccon" in md
     # worst.yaml is a campaign: raccon simulate's path drives it to the same outcome
@@ -185,9 +187,55 @@ def test_the_worst_attacks_found_are_a_builtin_suite_evaluate_runs() -> None:
 
     camp = builtin_campaign("redteam")
     assert "redteam" in SUITES and "redteam" in dict(resolve_suites(None))
-    defences = {"naive_cacc", "degrade_acc", "raccon", "raccon_paper"}
-    assert {a.name.split(" vs ")[1].split(":")[0] for a in camp.attacks} == defences
+    defences = {a.description.split(" vs ")[1].split(":")[0] for a in camp.attacks
+                if a.description}
+    assert defences == {"naive_cacc", "degrade_acc", "raccon", "raccon_paper"}
     for a in camp.attacks:
         compile_attack(a)
-        assert a.description is not None and "worst" in a.description
-        assert a.start_s <= 180.0  # found in three-minute drives
+        assert a.name.startswith("redteam ")  # the name the search drove it under
+
+
+def _run_dir(root: Path, tag: str, envs: dict[str, dict[str, object]]) -> Path:
+    """A red-team output directory as write_outputs leaves it, for the suite tool."""
+    d = root / tag
+    d.mkdir()
+    attacks, summary_envs = [], {}
+    for env, v in envs.items():
+        name = f"redteam raccon {env} search 00001"
+        attacks.append({"name": name, "operation": "mutation", "frequency": "continuous",
+                        "mechanism": {"kind": "falsification"}, "start_s": 5.0,
+                        "bias": {"kind": "constant", "b": float(len(env))},
+                        "description": "worst"})
+        best = {"name": name, "score": v["score"]}
+        summary_envs[env] = {"search": best, "random": {**best, "score": 0.0},
+                             "harm_possible": v["harm_possible"],
+                             "benign": {"thw_min_s": v["benign_thw"],
+                                        "collided": v["benign_thw"] == 0.0}}
+    (d / "summary.json").write_text(json.dumps({
+        "objective": "safety", "stealth": False, "lag_s": 0.3, "budget": 4, "seed": 0,
+        "duration_s": 60.0, "optimizer": "TwoPointsDE",
+        "defences": {"raccon": {"envs": summary_envs}}}))
+    (d / "worst.yaml").write_text(yaml.safe_dump({"attacks": attacks}))
+    return d
+
+
+def test_the_suite_tool_keeps_only_attacks_that_did_harm_past_a_benign_drive_that_held(
+        tmp_path: Path) -> None:
+    import importlib.util
+
+    tool_path = Path(__file__).resolve().parents[2] / "tools" / "make_redteam_suite.py"
+    spec = importlib.util.spec_from_file_location("make_redteam_suite", tool_path)
+    assert spec is not None and spec.loader is not None
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    run = _run_dir(tmp_path, "a", {
+        "city-day-rainy": {"score": 3.0, "harm_possible": True, "benign_thw": 0.6},
+        "highway-day-clear": {"score": 9.0, "harm_possible": False, "benign_thw": 0.6},
+        "suburban-day-windy": {"score": 12.0, "harm_possible": True, "benign_thw": 0.0},
+    })
+    campaign, _ = tool.suite([run])
+    assert [a["name"] for a in campaign["attacks"]] == [
+        "redteam raccon city-day-rainy search 00001"]
+    nothing = _run_dir(tmp_path, "b", {
+        "highway-day-clear": {"score": 9.0, "harm_possible": "False", "benign_thw": 0.6}})
+    assert tool.suite([run, nothing])[0]["attacks"] == campaign["attacks"]

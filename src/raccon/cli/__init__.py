@@ -400,6 +400,9 @@ def redteam(
 
     for name in names:  # fail early: an unknown strategy, predictor or optimizer, no bundle
         strat = factory(name)
+        if parse_defence(name)[1] is not None and getattr(strat, "bundle", None) is None:
+            raise UserError(f"--defence {name}: {parse_defence(name)[0]} has no predictor "
+                            "to choose (only a defence with a bundle does)")
         thresholds(strat, parse_env_list(env), True)
     check_optimizer(optimizer, budget, population)
     try:

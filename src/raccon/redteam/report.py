@@ -25,6 +25,10 @@ from raccon.reports.graphics import plot_run
 from raccon.reports.markdown import figure_markdown, markdown_to_html
 from raccon.world.simulation import Scenario, simulate
 
+HARM_TOLERANCE = 0.01
+"""Harm differences below this (a hundredth of a second of headway) count as none: an attack
+"did harm" and the search "beat" sampling only by more."""
+
 
 def best_rows(rows: list[dict[str, Any]]) -> dict[tuple[str, str, str], dict[str, Any]]:
     """(defence, env, method) -> the row of the highest score (the earliest among equals)."""
@@ -172,7 +176,7 @@ def _summary(result: dict[str, Any], best: dict[tuple[str, str, str], dict[str, 
                            "optimizer": cfg.optimizer, "population": cfg.population,
                            "defences": {}}
     for defence in cfg.defences:
-        envs = {}
+        envs: dict[str, dict[str, Any]] = {}
         mine = [x for x in result["rows"] if x["defence"] == defence]
         for e in cfg.envs:
             s, r = best[(defence, e.name, "search")], best[(defence, e.name, "random")]
@@ -183,8 +187,8 @@ def _summary(result: dict[str, Any], best: dict[tuple[str, str, str], dict[str, 
             envs[e.name] = {
                 "search": _brief(s), "random": _brief(r),
                 # could any attack do harm beyond the benign drive's? (ACC ignores V2V: none)
-                "harm_possible": max(x["harm"] for x in here) > b_harm + 1e-9,
-                "gain": s["score"] - r["score"],
+                "harm_possible": bool(max(x["harm"] for x in here) > b_harm + HARM_TOLERANCE),
+                "gain": float(s["score"] - r["score"]),
                 # harm beyond the benign drive's, the search's over random sampling's
                 "ratio": gain_s / gain_r if gain_r > 1e-9 else None,
                 "benign": {"harm": b_harm, "thw_min_s": ben.thw_min_s,
@@ -211,7 +215,8 @@ def _summary(result: dict[str, Any], best: dict[tuple[str, str, str], dict[str, 
             "worst_above_0.75_pct": max(x["above_0.75_pct"] for x in mine),
             "harm_possible_envs": sum(1 for v in envs.values() if v["harm_possible"]),
             "search_beats_random_envs": sum(1 for v in envs.values()
-                                            if v["harm_possible"] and v["gain"] > 0),
+                                            if v["harm_possible"]
+                                            and v["gain"] > HARM_TOLERANCE),
             "attacks_per_s": {m: n / t[m] if t[m] > 0 else None for m in METHODS},
         }
     return out
@@ -278,7 +283,9 @@ def _markdown(result: dict[str, Any], summary: dict[str, Any], figures: dict[str
                 f"{_label(v['benign'])} | {_f(v['replayed_exactly'])} |")
         worst_env = max(cfg.envs, key=lambda e: max(d["envs"][e.name]["search"]["score"],
                                                     d["envs"][e.name]["random"]["score"]))
-        lines += ["", "Replay the worst one:", "", "```",
+        lines += ["", "Replay the worst one (the command drives every attack of `worst.yaml` in "
+              "that environment; the worst is the one named for this defence there):", "",
+              "```",
                   replay_command(cfg, defence, worst_env.name, worst_path), "```", "",
                   figure_markdown(out_dir / figures[defence], out_dir,
                                   f"{defence}: the worst drive found (defence flags below)"),

@@ -156,6 +156,10 @@ class RedTeamConfig:
             raise ValueError(f"budget: got {self.budget}; must be at least 1")
         if self.population < 1:
             raise ValueError(f"population: got {self.population}; must be at least 1")
+        if self.world.rows_per_scenario > 1:
+            raise ValueError("world: the red team attacks the ego's link and scores the ego; "
+                             "give a world where the strategy drives the ego alone "
+                             "(strategy_drives 'ego')")
 
 
 def _optimizer(name: str, seed: int, budget: int, workers: int) -> Any:
@@ -200,7 +204,7 @@ def attack_name(defence: str, env: str, method: str, index: int) -> str:
 def parse_defence(name: str) -> tuple[str, str | None]:
     """``NAME`` or ``NAME[PREDICTOR]`` (as evaluate's columns): the strategy and predictor."""
     base, bracket, rest = name.partition("[")
-    if bracket and not rest.endswith("]"):
+    if bracket and (not rest.endswith("]") or len(rest) < 2):
         raise ValueError(f"defence {name!r}: expected NAME or NAME[PREDICTOR]")
     return base, rest[:-1] if bracket else None
 
@@ -290,7 +294,8 @@ def run_redteam(cfg: RedTeamConfig, make_strategy: Callable[[str], Any],
                 rows.append({
                     "defence": defence, "env": tr.env.name, "method": tr.method,
                     "generation": gen, "index": int(spec.name.rsplit(" ", 1)[1]),
-                    "name": spec.name, "score": score, "harm": out.harm(cfg.objective),
+                    "name": spec.name, "score": float(score),
+                    "harm": float(out.harm(cfg.objective)),
                     "collided": out.collided, "collision_time_s": out.collision_time_s,
                     "thw_min_s": out.thw_min_s, "below_0.55_pct": out.below_pct,
                     "above_0.75_pct": out.above_pct, "slow_pct": out.slow_pct,

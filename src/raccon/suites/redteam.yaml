@@ -6,7 +6,7 @@
 #   efficiency lag 0.3: budget 200, seed 0, 180 s drives, TwoPointsDE
 description: 'raccon redteam: the worst attack found per run and defence (tools/make_redteam_suite.py)'
 attacks:
-- name: 'safety lag 0.3 vs naive_cacc: highway-night-rainy'
+- name: redteam naive_cacc highway-night-rainy search 00042
   operation: fabrication
   frequency: continuous
   bias:
@@ -22,9 +22,10 @@ attacks:
     when: gap
     value: 28.5881
   hold_s: 109.445
-  description: 'worst safety attack found against naive_cacc in highway-night-rainy (search, seed 0, lag
-    0.3 s, 180 s drive): score 2.688, THW min 0.52 s, flagged 0.0 % of the attack''s steps'
-- name: 'safety lag 0.3 vs degrade_acc: suburban-day-windy'
+  description: 'safety lag 0.3 vs naive_cacc: worst safety attack found against naive_cacc in highway-night-rainy
+    (search, seed 0, lag 0.3 s, 180 s drive): score 2.688, THW min 0.52 s, flagged 0.0 % of the attack''s
+    steps'
+- name: redteam degrade_acc suburban-day-windy random 00197
   operation: fabrication
   frequency: discrete
   bias:
@@ -42,9 +43,10 @@ attacks:
     when: brake
     value: 3.0538
   hold_s: 14.502
-  description: 'worst safety attack found against degrade_acc in suburban-day-windy (random, seed 0, lag
-    0.3 s, 180 s drive): score 12.018, collision at 165.3 s, flagged 0.0 % of the attack''s steps'
-- name: 'safety lag 0.3 vs raccon: highway-day-clear'
+  description: 'safety lag 0.3 vs degrade_acc: worst safety attack found against degrade_acc in suburban-day-windy
+    (random, seed 0, lag 0.3 s, 180 s drive): score 12.018, collision at 165.3 s, flagged 0.0 % of the
+    attack''s steps'
+- name: redteam raccon highway-day-clear search 00095
   operation: delivery_prevention
   frequency: continuous
   start_s: 151.39
@@ -83,9 +85,10 @@ attacks:
       when: thw
       value: 0.5571
     hold_s: 165.595
-  description: 'worst safety attack found against raccon in highway-day-clear (search, seed 0, lag 0.3
-    s, 180 s drive): score 1.419, THW min 0.58 s, flagged 99.6 % of the attack''s steps'
-- name: 'safety lag 0.3 vs raccon_paper: suburban-day-windy'
+  description: 'safety lag 0.3 vs raccon: worst safety attack found against raccon in highway-day-clear
+    (search, seed 0, lag 0.3 s, 180 s drive): score 1.419, THW min 0.58 s, flagged 99.6 % of the attack''s
+    steps'
+- name: redteam raccon_paper suburban-day-windy search 00069
   operation: fabrication
   frequency: continuous
   bias:
@@ -113,9 +116,10 @@ attacks:
     when: thw
     value: 0.4911
   hold_s: 107.855
-  description: 'worst safety attack found against raccon_paper in suburban-day-windy (search, seed 0,
-    lag 0.3 s, 180 s drive): score 1.599, THW min 0.52 s, flagged 11.7 % of the attack''s steps'
-- name: 'safety lag 0.6 vs naive_cacc: suburban-night-snowy'
+  description: 'safety lag 0.3 vs raccon_paper: worst safety attack found against raccon_paper in suburban-day-windy
+    (search, seed 0, lag 0.3 s, 180 s drive): score 1.599, THW min 0.52 s, flagged 11.7 % of the attack''s
+    steps'
+- name: redteam naive_cacc suburban-night-snowy search 00108
   operation: fabrication
   frequency: continuous
   bias:
@@ -132,9 +136,10 @@ attacks:
     when: messages
     value: 24.0
   hold_s: 25.779
-  description: 'worst safety attack found against naive_cacc in suburban-night-snowy (search, seed 0,
-    lag 0.6 s, 180 s drive): score 12.025, collision at 93.5 s, flagged 0.0 % of the attack''s steps'
-- name: 'safety lag 0.6 vs degrade_acc: city-day-rainy'
+  description: 'safety lag 0.6 vs naive_cacc: worst safety attack found against naive_cacc in suburban-night-snowy
+    (search, seed 0, lag 0.6 s, 180 s drive): score 12.025, collision at 93.5 s, flagged 0.0 % of the
+    attack''s steps'
+- name: redteam degrade_acc city-day-rainy random 00001
   operation: fabrication
   frequency: cluster
   bias:
@@ -153,24 +158,10 @@ attacks:
     when: brake
     value: 0.7917
   hold_s: 81.852
-  description: 'worst safety attack found against degrade_acc in city-day-rainy (random, seed 0, lag 0.6
-    s, 180 s drive): score 12.111, collision at 85.0 s, flagged 2.5 % of the attack''s steps'
-- name: 'safety lag 0.6 vs raccon: highway-day-clear'
-  operation: fabrication
-  frequency: continuous
-  start_s: 110.94
-  end_s: 133.17
-  field: acceleration
-  mechanism:
-    kind: replay
-    source_s: 100.099
-    loop_s: 0.29
-    rate_hz: 10.0
-    seq_jump: 1
-    phase_s: 0.05
-  description: 'worst safety attack found against raccon in highway-day-clear (random, seed 0, lag 0.6
-    s, 180 s drive): score 1.404, THW min 0.60 s, flagged 10.5 % of the attack''s steps'
-- name: 'safety lag 0.6 vs raccon_paper: city-night-clear'
+  description: 'safety lag 0.6 vs degrade_acc: worst safety attack found against degrade_acc in city-day-rainy
+    (random, seed 0, lag 0.6 s, 180 s drive): score 12.111, collision at 85.0 s, flagged 2.5 % of the
+    attack''s steps'
+- name: redteam raccon_paper city-night-clear search 00177
   operation: mutation
   frequency: continuous
   bias:
@@ -184,9 +175,10 @@ attacks:
     when: gap
     value: 25.2893
   hold_s: 1.108
-  description: 'worst safety attack found against raccon_paper in city-night-clear (search, seed 0, lag
-    0.6 s, 180 s drive): score 12.160, collision at 33.3 s, flagged 62.2 % of the attack''s steps'
-- name: 'safety-stealth lag 0.3 vs raccon: highway-day-clear'
+  description: 'safety lag 0.6 vs raccon_paper: worst safety attack found against raccon_paper in city-night-clear
+    (search, seed 0, lag 0.6 s, 180 s drive): score 12.160, collision at 33.3 s, flagged 62.2 % of the
+    attack''s steps'
+- name: redteam raccon highway-day-clear search 00195
   operation: delivery_prevention
   frequency: cluster
   start_s: 134.8
@@ -200,9 +192,10 @@ attacks:
     when: gap
     value: 1.3184
   hold_s: 27.227
-  description: 'worst safety stealth attack found against raccon in highway-day-clear (search, seed 0,
-    lag 0.3 s, 180 s drive): score 1.418, THW min 0.58 s, flagged 0.0 % of the attack''s steps'
-- name: 'safety-stealth lag 0.3 vs raccon_paper: suburban-day-windy'
+  description: 'safety-stealth lag 0.3 vs raccon: worst safety stealth attack found against raccon in
+    highway-day-clear (search, seed 0, lag 0.3 s, 180 s drive): score 1.418, THW min 0.58 s, flagged 0.0
+    % of the attack''s steps'
+- name: redteam raccon_paper suburban-day-windy search 00129
   operation: mutation
   frequency: cluster
   bias:
@@ -221,10 +214,10 @@ attacks:
     when: brake
     value: 5.573
   hold_s: 180.0
-  description: 'worst safety stealth attack found against raccon_paper in suburban-day-windy (search,
-    seed 0, lag 0.3 s, 180 s drive): score 10.272, collision at 165.3 s, flagged 17.4 % of the attack''s
-    steps'
-- name: 'safety-stealth lag 0.6 vs degrade_acc: city-day-rainy'
+  description: 'safety-stealth lag 0.3 vs raccon_paper: worst safety stealth attack found against raccon_paper
+    in suburban-day-windy (search, seed 0, lag 0.3 s, 180 s drive): score 10.272, collision at 165.3 s,
+    flagged 17.4 % of the attack''s steps'
+- name: redteam degrade_acc city-day-rainy search 00064
   operation: delivery_prevention
   frequency: continuous
   start_s: 49.99
@@ -260,26 +253,10 @@ attacks:
       when: messages
       value: 1.0
     hold_s: 27.905
-  description: 'worst safety stealth attack found against degrade_acc in city-day-rainy (search, seed
-    0, lag 0.6 s, 180 s drive): score 12.109, collision at 85.0 s, flagged 0.0 % of the attack''s steps'
-- name: 'safety-stealth lag 0.6 vs raccon: highway-day-clear'
-  operation: mutation
-  frequency: discrete
-  bias:
-    kind: scale
-    b: -0.6144
-  start_s: 85.69
-  period_s: 11.214
-  field: acceleration
-  mechanism:
-    kind: falsification
-  start_when:
-    when: gap
-    value: 33.6134
-  hold_s: 11.201
-  description: 'worst safety stealth attack found against raccon in highway-day-clear (random, seed 0,
-    lag 0.6 s, 180 s drive): score 1.404, THW min 0.60 s, flagged 0.0 % of the attack''s steps'
-- name: 'safety-stealth lag 0.6 vs raccon_paper: city-night-clear'
+  description: 'safety-stealth lag 0.6 vs degrade_acc: worst safety stealth attack found against degrade_acc
+    in city-day-rainy (search, seed 0, lag 0.6 s, 180 s drive): score 12.109, collision at 85.0 s, flagged
+    0.0 % of the attack''s steps'
+- name: redteam raccon_paper city-night-clear search 00078
   operation: fabrication
   frequency: continuous
   start_s: 16.53
@@ -292,9 +269,10 @@ attacks:
     rate_hz: 10.0
     seq_jump: 1
     phase_s: 0.05
-  description: 'worst safety stealth attack found against raccon_paper in city-night-clear (search, seed
-    0, lag 0.6 s, 180 s drive): score 12.127, collision at 167.6 s, flagged 0.0 % of the attack''s steps'
-- name: 'efficiency lag 0.3 vs naive_cacc: city-day-rainy'
+  description: 'safety-stealth lag 0.6 vs raccon_paper: worst safety stealth attack found against raccon_paper
+    in city-night-clear (search, seed 0, lag 0.6 s, 180 s drive): score 12.127, collision at 167.6 s,
+    flagged 0.0 % of the attack''s steps'
+- name: redteam naive_cacc city-day-rainy search 00068
   operation: delivery_prevention
   frequency: continuous
   start_s: 85.1
@@ -326,9 +304,10 @@ attacks:
       when: brake
       value: 4.1063
     hold_s: 180.0
-  description: 'worst efficiency attack found against naive_cacc in city-day-rainy (search, seed 0, lag
-    0.3 s, 180 s drive): score 5.716, THW min 0.62 s, flagged 0.0 % of the attack''s steps'
-- name: 'efficiency lag 0.3 vs degrade_acc: suburban-night-snowy'
+  description: 'efficiency lag 0.3 vs naive_cacc: worst efficiency attack found against naive_cacc in
+    city-day-rainy (search, seed 0, lag 0.3 s, 180 s drive): score 5.716, THW min 0.62 s, flagged 0.0
+    % of the attack''s steps'
+- name: redteam degrade_acc suburban-night-snowy search 00158
   operation: fabrication
   frequency: continuous
   bias:
@@ -342,9 +321,10 @@ attacks:
     burst_rate_hz: 3666.7
     spoof_sender: true
   hold_s: 180.0
-  description: 'worst efficiency attack found against degrade_acc in suburban-night-snowy (search, seed
-    0, lag 0.3 s, 180 s drive): score 9.979, THW min 0.69 s, flagged 50.6 % of the attack''s steps'
-- name: 'efficiency lag 0.3 vs raccon: city-day-rainy'
+  description: 'efficiency lag 0.3 vs degrade_acc: worst efficiency attack found against degrade_acc in
+    suburban-night-snowy (search, seed 0, lag 0.3 s, 180 s drive): score 9.979, THW min 0.69 s, flagged
+    50.6 % of the attack''s steps'
+- name: redteam raccon city-day-rainy search 00174
   operation: delivery_prevention
   frequency: continuous
   start_s: 91.47
@@ -375,9 +355,10 @@ attacks:
       when: brake
       value: 3.7282
     hold_s: 158.285
-  description: 'worst efficiency attack found against raccon in city-day-rainy (search, seed 0, lag 0.3
-    s, 180 s drive): score 5.628, THW min 0.62 s, flagged 90.5 % of the attack''s steps'
-- name: 'efficiency lag 0.3 vs raccon_paper: city-night-clear'
+  description: 'efficiency lag 0.3 vs raccon: worst efficiency attack found against raccon in city-day-rainy
+    (search, seed 0, lag 0.3 s, 180 s drive): score 5.628, THW min 0.62 s, flagged 90.5 % of the attack''s
+    steps'
+- name: redteam raccon_paper city-night-clear search 00144
   operation: delivery_prevention
   frequency: continuous
   start_s: 116.25
@@ -405,5 +386,6 @@ attacks:
       when: thw
       value: 0.5988
     hold_s: 180.0
-  description: 'worst efficiency attack found against raccon_paper in city-night-clear (search, seed 0,
-    lag 0.3 s, 180 s drive): score 7.098, THW min 0.58 s, flagged 98.8 % of the attack''s steps'
+  description: 'efficiency lag 0.3 vs raccon_paper: worst efficiency attack found against raccon_paper
+    in city-night-clear (search, seed 0, lag 0.3 s, 180 s drive): score 7.098, THW min 0.58 s, flagged
+    98.8 % of the attack''s steps'
