@@ -239,3 +239,22 @@ def test_the_suite_tool_keeps_only_attacks_that_did_harm_past_a_benign_drive_tha
     nothing = _run_dir(tmp_path, "b", {
         "highway-day-clear": {"score": 9.0, "harm_possible": "False", "benign_thw": 0.6}})
     assert tool.suite([run, nothing])[0]["attacks"] == campaign["attacks"]
+
+
+def test_a_red_team_run_is_the_same_bit_for_bit_on_any_number_of_workers(
+        two_env_bundle: Path) -> None:
+    """Each generation's batch split over two processes (round-robin shards, spawned workers
+    that build their own defence and load the bundle) gives the rows one process gives: the
+    world keys every scenario's random draws by its own seed, environment and attack name."""
+    from raccon.redteam.search import Defences
+
+    cfg = RedTeamConfig(defences=("raccon", "naive_cacc"), envs=tuple(parse_env_list(ENVS)),
+                        budget=9, population=5, duration_s=40.0, seed=2,
+                        world=WorldConfig().with_lag(0.6), model=two_env_bundle)
+    one = run_redteam(cfg, Defences(two_env_bundle), workers=1)
+    two = run_redteam(cfg, Defences(two_env_bundle), workers=2)
+    assert len(one["rows"]) == 2 * 2 * 2 * 9
+    assert one["rows"] == two["rows"]
+    assert one["benign"] == two["benign"]
+    # the rows are not all alike: the comparison above could have failed
+    assert len({r["score"] for r in one["rows"]}) > 5

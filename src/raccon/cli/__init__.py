@@ -23,6 +23,7 @@ from rich.table import Table
 from raccon.attacks.spec import Campaign, CampaignError, builtin_campaign, load_campaign
 from raccon.cli import options as opt
 from raccon.evaluation.campaign import PhysicsWarning
+from raccon.world.executor import cores
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="raccon: resilient CACC against V2V attacks.")
@@ -102,6 +103,9 @@ DriveOpt = Annotated[str, typer.Option(
     "--drive", parser=opt.DRIVE, help="ego: the strategy drives the ego, the other "
     "followers run naive CACC; all: it drives every follower of the string")]
 SeedOpt = Annotated[int, typer.Option("--seed", parser=opt.SEED, help="0 <= seed < 2^63")]
+WorkersOpt = Annotated[int | None, typer.Option(
+    "--workers", parser=opt.WORKERS, help="processes on this machine (default: every core); "
+    "results are the same for any number")]
 
 REDTEAM_ENVS = ("highway-day-clear,highway-night-rainy,suburban-day-windy,suburban-night-snowy,"
                 "city-day-rainy,city-night-clear")
@@ -376,11 +380,12 @@ def redteam(
                                                 help="actuator lag (s)")] = None,
     minutes: Annotated[float, typer.Option("--minutes", parser=opt.minutes(0.1),
                                            help="drive length, 0.1 to 1440")] = 5.0,
+    workers: WorkersOpt = None,
 ) -> int:
     """Search for the worst attack against each defence, beside random search (same budget)."""
-    from raccon.onboard.bundle import load_bundle
     from raccon.redteam.report import write_outputs
     from raccon.redteam.search import (
+        Defences,
         RedTeamConfig,
         check_optimizer,
         parse_defence,
@@ -388,15 +393,10 @@ def redteam(
         thresholds,
     )
     from raccon.world.environments import parse_env_list
-    from raccon.world.strategies import make_strategy
 
     require("nevergrad")
     names = tuple(d.strip() for d in defence.split(","))
-    bundle = load_bundle(model) if model is not None else None  # loaded once, shared
-
-    def factory(name: str) -> Any:  # NAME or NAME[PREDICTOR], as evaluate's columns
-        base, predictor = parse_defence(name)
-        return make_strategy(base, model=bundle, predictor=predictor)
+    factory = Defences(model)  # NAME or NAME[PREDICTOR]; each process loads the bundle once
 
     for name in names:  # fail early: an unknown strategy, predictor or optimizer, no bundle
         strat = factory(name)
@@ -418,7 +418,8 @@ def redteam(
                         population=population, model=model)
 
     with progress_bar("redteam") as update:
-        result = run_redteam(cfg, factory, progress=update)
+        result = run_redteam(cfg, factory, progress=update,
+                             workers=workers or cores())
     summary = write_outputs(result, out, factory)
     table = Table(title=f"worst {objective} attack found{' (stealth)' if stealth else ''}")
     for col in ("defence", "collisions found", "worst THW min (s)", "worst above 0.75 s (%)",

@@ -113,6 +113,7 @@ OBJECTIVE = one_of("safety", "efficiency")
 """``raccon redteam --objective``: the harm the search maximises."""
 BUDGET = int_in(1, 1_000_000, note="drives per environment and method")
 POPULATION = int_in(1, 10_000, note="attacks per generation")
+WORKERS = int_in(1, 1024, note="worker processes")
 SEED = number(integer=True, rng=SEED_RANGE)
 """``--seed``: ``0 <= seed < 2^63``."""
 ANY_FLOAT = number()

@@ -37,6 +37,7 @@ under it.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import time
@@ -51,6 +52,7 @@ from raccon.attacks.spec import AttackSpec
 from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
 from raccon.world.environments import Environment
+from raccon.world.executor import Shards
 from raccon.world.simulation import BatchResult, Scenario, simulate
 
 Objective = Literal["safety", "efficiency"]
@@ -239,14 +241,57 @@ class _Track:
     best: float = -math.inf
 
 
+@dataclass(frozen=True)
+class Defences:
+    """Builds a fresh defence by name (``NAME`` or ``NAME[PREDICTOR]``, as evaluate's columns)
+    with the bundle at ``model``. Picklable, so each worker process builds its own (and loads
+    the bundle once)."""
+
+    model: Path | None = None
+
+    def __call__(self, name: str) -> Any:
+        from raccon.world.strategies import make_strategy
+
+        base, predictor = parse_defence(name)
+        bundle = None if self.model is None else _bundle(str(self.model))
+        return make_strategy(base, model=bundle, predictor=predictor)
+
+
+@functools.lru_cache(maxsize=4)
+def _bundle(path: str) -> Any:
+    from raccon.onboard.bundle import load_bundle
+
+    return load_bundle(path)
+
+
+def drive(scenarios: Sequence[Scenario], make_strategy: Callable[[str], Any], defence: str,
+          world: WorldConfig, duration_s: float) -> list[tuple[Outcome, float]]:
+    """Drive ``scenarios`` with a fresh ``defence``: each one's outcome and steps driven (one
+    shard of a generation's batch; results do not depend on the shard, see
+    :mod:`raccon.world.executor`)."""
+    res = simulate(scenarios, make_strategy(defence), world, duration_s)
+    return list(zip(outcomes(res), res.metrics[:, lay.K_STEPS].tolist(), strict=True))
+
+
 def run_redteam(cfg: RedTeamConfig, make_strategy: Callable[[str], Any],
-                progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+                progress: Callable[[float], None] | None = None,
+                workers: int = 1) -> dict[str, Any]:
     """Search every defence of ``cfg``; ``make_strategy(name)`` builds a fresh strategy.
+
+    With ``workers`` above 1 each generation's batch is split over that many processes
+    (``make_strategy`` must then be picklable, a :class:`Defences`); the rows are the same,
+    bit for bit, as with one, apart from the ``timing``.
 
     Returns ``{"config": ..., "rows": [one dict per evaluated attack], "benign": {defence:
     {env: Outcome}}, "timing": {defence: {method: seconds}}}``: a method's seconds are its
     optimiser's own (ask, decode, tell) plus its share of each batch's simulation, by steps.
     """
+    with Shards(workers) as shards:
+        return _search(cfg, make_strategy, progress, shards)
+
+
+def _search(cfg: RedTeamConfig, make_strategy: Callable[[str], Any],
+            progress: Callable[[float], None] | None, shards: Shards) -> dict[str, Any]:
     from raccon.redteam.space import decode, to_point
 
     rows: list[dict[str, Any]] = []
@@ -280,17 +325,18 @@ def run_redteam(cfg: RedTeamConfig, make_strategy: Callable[[str], Any],
                 timing[defence][tr.method] += time.perf_counter() - t_ask
             # both methods' populations in one batch: time each method by its share of steps
             t0 = time.perf_counter()
-            res = simulate([Scenario(tr.env, spec, cfg.seed, cfg.lead) for tr, _, _, spec in batch],
-                           make_strategy(defence), cfg.world, cfg.duration_s)
+            driven = shards.map(drive, [Scenario(tr.env, spec, cfg.seed, cfg.lead)
+                                        for tr, _, _, spec in batch],
+                                make_strategy, defence, cfg.world, cfg.duration_s)
             elapsed = time.perf_counter() - t0
-            steps = res.metrics[:, lay.K_STEPS]
-            for (tr, cand, point, spec), out, n in zip(batch, outcomes(res), steps, strict=True):
+            total_steps = max(sum(n for _, n in driven), 1.0)
+            for (tr, cand, point, spec), (out, n) in zip(batch, driven, strict=True):
                 score = out.score(cfg.objective, cfg.stealth)
                 t_tell = time.perf_counter()
                 tr.optimizer.tell(cand, -score)  # nevergrad minimises
                 timing[defence][tr.method] += time.perf_counter() - t_tell
                 tr.best = max(tr.best, score)
-                timing[defence][tr.method] += elapsed * float(n) / max(float(steps.sum()), 1.0)
+                timing[defence][tr.method] += elapsed * float(n) / total_steps
                 rows.append({
                     "defence": defence, "env": tr.env.name, "method": tr.method,
                     "generation": gen, "index": int(spec.name.rsplit(" ", 1)[1]),
