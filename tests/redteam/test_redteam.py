@@ -86,6 +86,39 @@ def test_the_search_finds_the_collision_a_hidden_emergency_stop_causes() -> None
     assert max(r["score"] for r in search) > 10.0
 
 
+def test_the_search_beats_random_sampling_of_the_same_budget() -> None:
+    """Against naive CACC on the highway (one-minute drives, 1,000 of each method) the
+    search's worst attack cuts the headway far more than random sampling's best: seeds 0 to 5
+    gave 3.10-3.36 against 1.63-2.69 (benign 1.42); seed 0 here."""
+    cfg = RedTeamConfig(defences=("naive_cacc",), envs=(ENVIRONMENTS["highway-day-clear"],),
+                        budget=1000, population=50, duration_s=60.0, seed=0)
+    rows = run_redteam(cfg, lambda name: make_strategy(name))["rows"]
+    best = {m: max(r["score"] for r in rows if r["method"] == m) for m in ("search", "random")}
+    assert best["search"] > best["random"] + 0.5
+    # the search got there by searching: its first generation (random draws) was not there
+    first = max(r["score"] for r in rows if r["method"] == "search" and r["generation"] == 0)
+    assert best["search"] > first + 0.5
+
+
+def test_the_efficiency_search_is_told_a_slope_across_harmless_attacks() -> None:
+    """Attacks that change no share of time are told apart by their mean headway (more is
+    nearer an efficiency loss); the guide never reorders harms, and safety is told its score."""
+    from raccon.redteam.search import GUIDE_WEIGHT, Outcome
+
+    def out(above: float, thw_mean: float | None) -> Outcome:
+        return Outcome(collided=False, collision_time_s=None, thw_min_s=0.5, below_pct=0.0,
+                       above_pct=above, slow_pct=0.0, flagged_pct=0.0, attack_start_s=None,
+                       thw_mean_s=thw_mean)
+
+    still, moved, far = out(0.0, 0.60), out(0.0, 0.70), out(0.0, 5.0)
+    assert still.score("efficiency", False) == moved.score("efficiency", False)
+    assert still.guide("efficiency", False) < moved.guide("efficiency", False)
+    assert far.guide("efficiency", False) - far.score("efficiency", False) == GUIDE_WEIGHT
+    # a real loss of one step in 50,000 outranks any headway: the guide only breaks ties
+    assert out(0.002, 0.55).guide("efficiency", False) > far.guide("efficiency", False)
+    assert moved.guide("safety", True) == moved.score("safety", True)
+
+
 def test_a_red_team_run_reproduces_from_its_seed() -> None:
     cfg = RedTeamConfig(defences=("naive_cacc",), envs=(ENVIRONMENTS["city-day-snowy"],),
                         budget=12, population=6, duration_s=30.0, seed=5)

@@ -33,6 +33,10 @@ express its acceleration biases in units of the defence's threshold for the envi
 (:mod:`raccon.redteam.space`). The Comparator's persistence (5 steps in the default bundles)
 is shorter than one V2V period (10 steps at 10 Hz), so no message-level attack can slip
 under it.
+
+The search is told the score and, on the efficiency objective, a small slope across the
+plateau of attacks that change nothing (:meth:`Outcome.guide`); random sampling is told
+nothing it could use. Every comparison and report uses the score.
 """
 
 from __future__ import annotations
@@ -65,6 +69,10 @@ THW_CAP_S = 2.0
 """Time headways above this add no safety harm (s)."""
 STEALTH_PENALTY = 10.0
 """Score lost per unit share of flagged steps, with ``stealth``."""
+GUIDE_WEIGHT = 1e-4
+"""At most this much is added to the efficiency score the optimiser is told, for the drive's
+mean time headway (see :meth:`Outcome.guide`): less than one step above 0.75 s adds to the
+score in any drive up to 16 minutes, so the guide only breaks ties."""
 
 
 @dataclass(frozen=True)
@@ -84,6 +92,7 @@ class Outcome:
     slow_pct: float
     flagged_pct: float
     attack_start_s: float | None
+    thw_mean_s: float | None = None
 
     def harm(self, objective: Objective) -> float:
         if objective == "efficiency":  # time not in or below the CACC band: above, or crawling
@@ -97,6 +106,27 @@ class Outcome:
     def score(self, objective: Objective, stealth: bool) -> float:
         harm = self.harm(objective)
         return harm - STEALTH_PENALTY * self.flagged_pct / 100.0 if stealth else harm
+
+    def guide(self, objective: Objective, stealth: bool) -> float:
+        """What the search is told: the score, plus, for ``efficiency``, at most
+        :data:`GUIDE_WEIGHT` for the drive's mean time headway (capped at 2 s).
+
+        Most attacks do not change the share of time above 0.75 s at all: their scores are
+        equal (the benign drive's), and differential evolution drifts on such a plateau. The
+        mean headway moves under attacks that do not yet cost efficiency, so it gives the
+        search a slope toward those that will. Against naive CACC at a 0.3 s lag (6
+        environments, 3-minute drives, budget 1,000), seeds 0 and 1: without it the search
+        beat random sampling in 4 of 6 and 5 of 5 environments where an attack did harm (on
+        the highway at night 1,000 drives of it found nothing where 1 in 200 random draws cost
+        50 % of the time), with it in 6 of 6 and 6 of 6. The safety score needs no guide: its
+        minimum headway already moves under most attacks (seed 0, budget 1,000: 6 of 6 with or
+        without). Reports, the comparison with random sampling and ``worst.yaml`` use the
+        score alone."""
+        score = self.score(objective, stealth)
+        if objective != "efficiency":
+            return score
+        m = THW_CAP_S if self.thw_mean_s is None else min(self.thw_mean_s, THW_CAP_S)
+        return score + GUIDE_WEIGHT * m / THW_CAP_S
 
 
 def outcomes(res: BatchResult) -> list[Outcome]:
@@ -124,7 +154,8 @@ def outcomes(res: BatchResult) -> list[Outcome]:
             below_pct=100.0 * k[lay.K_BELOW] / n_thw if n_thw else 0.0,
             above_pct=100.0 * k[lay.K_ABOVE] / n_thw if n_thw else 0.0,
             slow_pct=100.0 * n_low / (n_thw + n_low) if n_thw + n_low else 0.0,
-            flagged_pct=flagged, attack_start_s=start))
+            flagged_pct=flagged, attack_start_s=start,
+            thw_mean_s=float(k[lay.K_THW_SUM] / n_thw) if n_thw else None))
     return out
 
 
@@ -333,17 +364,19 @@ def _search(cfg: RedTeamConfig, make_strategy: Callable[[str], Any],
             for (tr, cand, point, spec), (out, n) in zip(batch, driven, strict=True):
                 score = out.score(cfg.objective, cfg.stealth)
                 t_tell = time.perf_counter()
-                tr.optimizer.tell(cand, -score)  # nevergrad minimises
+                guide = out.guide(cfg.objective, cfg.stealth)
+                tr.optimizer.tell(cand, -guide)  # nevergrad minimises
                 timing[defence][tr.method] += time.perf_counter() - t_tell
                 tr.best = max(tr.best, score)
                 timing[defence][tr.method] += elapsed * float(n) / total_steps
                 rows.append({
                     "defence": defence, "env": tr.env.name, "method": tr.method,
                     "generation": gen, "index": int(spec.name.rsplit(" ", 1)[1]),
-                    "name": spec.name, "score": float(score),
+                    "name": spec.name, "score": float(score), "guide": float(guide),
                     "harm": float(out.harm(cfg.objective)),
                     "collided": out.collided, "collision_time_s": out.collision_time_s,
-                    "thw_min_s": out.thw_min_s, "below_0.55_pct": out.below_pct,
+                    "thw_min_s": out.thw_min_s, "thw_mean_s": out.thw_mean_s,
+                    "below_0.55_pct": out.below_pct,
                     "above_0.75_pct": out.above_pct, "slow_pct": out.slow_pct,
                     "flagged_pct": out.flagged_pct,
                     "attack_start_s": out.attack_start_s,
