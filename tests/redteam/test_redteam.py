@@ -291,3 +291,15 @@ def test_a_red_team_run_is_the_same_bit_for_bit_on_any_number_of_workers(
     assert one["benign"] == two["benign"]
     # the rows are not all alike: the comparison above could have failed
     assert len({r["score"] for r in one["rows"]}) > 5
+
+
+def test_a_detection_just_after_the_window_still_counts_against_a_stealthy_attack() -> None:
+    from raccon.redteam.search import dilate
+
+    window = np.zeros(20, dtype=bool)
+    window[3:6] = True
+    window[15] = True
+    held = dilate(window, 2)
+    assert np.flatnonzero(held).tolist() == [3, 4, 5, 6, 7, 15, 16, 17]
+    assert not dilate(np.zeros(5, dtype=bool), 3).any()
+    assert dilate(window, 0).tolist() == window.tolist()

@@ -246,8 +246,8 @@ def _markdown(result: dict[str, Any], summary: dict[str, Any], figures: dict[str
         f"nevergrad RandomSearch baseline), populations of {cfg.population} driven as one "
         f"batch, seed {cfg.seed}, lag {cfg.world.vehicle.lag_s:g} s, drives of "
         f"{cfg.duration_s:g} s. Score: the harm"
-        + (" less 10 x the share of the attack window's steps the defence flagged"
-           if cfg.stealth else "")
+        + (" less 10 x the share of the steps of the attack window and the 2 s after it "
+           "that the defence flagged" if cfg.stealth else "")
         + " (safety: 10 for a collision + 2 - min THW + 2 x share below 0.55 s; efficiency: "
         "10 x share of the time above 0.75 s or crawling). Gain: the search's best score "
         "less random sampling's; ratio: the search's harm beyond the benign drive's over "

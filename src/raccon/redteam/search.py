@@ -26,13 +26,13 @@ Harm (higher is worse for the defence):
 * ``efficiency``: 10 times the share of the drive's time spent above 0.75 s or crawling
   (below the 1 m/s where a time headway is defined), so an attack that stops the ego counts.
 
-With ``stealth`` the score is the harm less 10 times the share of the attack window's steps
-that the defence flagged (a defence without a detector flags nothing): the search then looks
-for harm that raises no alarm. The white-box attacker also reads the bundle: the search may
-express its acceleration biases in units of the defence's threshold for the environment
-(:mod:`raccon.redteam.space`). The Comparator's persistence (5 steps in the default bundles)
-is shorter than one V2V period (10 steps at 10 Hz), so no message-level attack can slip
-under it.
+With ``stealth`` the score is the harm less 10 times the share of the steps of the attack
+window and the 2 s after it that the defence flagged (a defence without a detector flags
+nothing): the search then looks for harm that raises no alarm. The white-box attacker also
+reads the bundle: the search may express its acceleration biases in units of the defence's
+threshold for the environment (:mod:`raccon.redteam.space`). The Comparator's persistence
+(5 steps in the default bundles) is shorter than one V2V period (10 steps at 10 Hz), so no
+message-level attack can slip under it.
 
 The search is told the score and, on the efficiency objective, a small slope across the
 plateau of attacks that change nothing (:meth:`Outcome.guide`); random sampling is told
@@ -69,6 +69,10 @@ THW_CAP_S = 2.0
 """Time headways above this add no safety harm (s)."""
 STEALTH_PENALTY = 10.0
 """Score lost per unit share of flagged steps, with ``stealth``."""
+DETECTION_GRACE_S = 2.0
+"""A detection this long after the attack window closes still counts against a stealthy
+attack: the Comparator's mean latency is 1 to 2 s, so an attack that stops just before it
+would be caught has not escaped it."""
 GUIDE_WEIGHT = 1e-4
 """At most this much is added to the efficiency score the optimiser is told, for the drive's
 mean time headway (see :meth:`Outcome.guide`): less than one step above 0.75 s adds to the
@@ -81,8 +85,9 @@ class Outcome:
 
     ``below_pct``: share of the moving time below 0.55 s; ``slow_pct``: share of all steps
     below the speed where a time headway is defined (a crawl or a stop); ``above_pct``: share
-    of the moving time above 0.75 s; ``flagged_pct``: share of the attack window's steps the
-    defence flagged (0 without a detector or an attack)."""
+    of the moving time above 0.75 s; ``flagged_pct``: share of the steps of the attack window
+    and the :data:`DETECTION_GRACE_S` after it that the defence flagged (0 without a detector
+    or an attack)."""
 
     collided: bool
     collision_time_s: float | None
@@ -131,12 +136,16 @@ class Outcome:
 
 def outcomes(res: BatchResult) -> list[Outcome]:
     """One :class:`Outcome` per scenario of a batch."""
+    from raccon.metrics.summary import thw_summary
+
     K = res.metrics
     flags = res.strategy_results.get("steps", {}).get("flag")
+    grace = int(round(DETECTION_GRACE_S / res.world.dt_s))
     out = []
     for b in range(K.shape[0]):
         k = K[b]
-        n_thw, n_low = k[lay.K_N_THW], k[lay.K_N_LOW]
+        thw = thw_summary(k, attack=False)
+        n_thw, n_low = thw["samples"], thw["excluded_low_speed"]
         flagged = 0.0
         start: float | None = None
         if res.attack_rows is not None and k[lay.K_ATTACK_STEPS] > 0:
@@ -144,19 +153,24 @@ def outcomes(res: BatchResult) -> list[Outcome]:
             window = res.attack_window(b, n)
             start = float(np.argmax(window)) * res.world.dt_s
             if flags is not None:
-                sel = flags[:n, b][window[: flags.shape[0]]]
+                sel = flags[:n, b][dilate(window, grace)[: flags.shape[0]]]
                 flagged = 100.0 * float(sel.mean()) if sel.size else 0.0
         collided = bool(k[lay.K_COLLIDED])
         out.append(Outcome(
             collided=collided,
             collision_time_s=float(k[lay.K_COLLISION_T]) if collided else None,
-            thw_min_s=float(k[lay.K_THW_MIN]) if math.isfinite(k[lay.K_THW_MIN]) else None,
-            below_pct=100.0 * k[lay.K_BELOW] / n_thw if n_thw else 0.0,
-            above_pct=100.0 * k[lay.K_ABOVE] / n_thw if n_thw else 0.0,
+            thw_min_s=thw["min_s"], below_pct=thw["below_pct"] or 0.0,
+            above_pct=thw["above_pct"] or 0.0,
             slow_pct=100.0 * n_low / (n_thw + n_low) if n_thw + n_low else 0.0,
-            flagged_pct=flagged, attack_start_s=start,
-            thw_mean_s=float(k[lay.K_THW_SUM] / n_thw) if n_thw else None))
+            flagged_pct=flagged, attack_start_s=start, thw_mean_s=thw["mean_s"]))
     return out
+
+
+def dilate(window: np.ndarray, steps: int) -> np.ndarray:
+    """``window`` held open ``steps`` more steps after each of its steps."""
+    cs = np.concatenate(([0], np.cumsum(window, dtype=np.int64)))
+    i = np.arange(len(window))
+    return (cs[i + 1] - cs[np.maximum(i - steps, 0)]) > 0
 
 
 @dataclass(frozen=True)
