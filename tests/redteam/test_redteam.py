@@ -184,6 +184,27 @@ def test_redteam_command_writes_every_output_and_the_worst_attacks_replay_exactl
     run = next(r for r in res["runs"] if r["attack"] == name)
     assert run["collision"] == worst[name]["collided"]
     assert run["thw"]["min_s"] == worst[name]["thw_min_s"]  # bit for bit
+    # the report's replay command drives that one attack (and the benign run) alone
+    cmd = next(line for line in md.splitlines() if line.startswith("raccon simulate"))
+    import shlex
+
+    args = shlex.split(cmd)[1:]
+    args[args.index("--out") + 1] = str(tmp_path / "replay")
+    assert main(args) == 0
+    replayed = json.loads((tmp_path / "replay" / "results.json").read_text())["runs"]
+    only = args[args.index("--only") + 1]
+    assert [r["attack"] for r in replayed] == ["benign", only]
+    assert replayed[1]["thw"]["min_s"] == worst[only]["thw_min_s"]
+
+
+def test_simulate_only_refuses_a_name_the_campaign_lacks(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["simulate", "--attacks", "builtin:demo", "--only", "no such attack",
+               "--minutes", "0.1", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc != 0 and "no such attack" in err and "Traceback" not in err
+    rc = main(["simulate", "--only", "x", "--minutes", "0.1", "--out", str(tmp_path / "o")])
+    assert rc != 0 and "give --attacks" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("args, message", [

@@ -87,6 +87,21 @@ def resolve_campaign(spec: str) -> Campaign:
     return load_campaign(spec)
 
 
+def _only(campaign: Campaign | None, names: Sequence[str]) -> Campaign:
+    """``campaign`` with only the attacks ``names`` (``--only``), in the campaign's order."""
+    if campaign is None:
+        raise UserError("--only: give --attacks, the campaign to choose from")
+    known = {a.name for a in campaign.attacks}
+    missing = [n for n in names if n not in known]
+    if missing:
+        listed = ", ".join(repr(a.name) for a in campaign.attacks[:5])
+        more = f" and {len(campaign.attacks) - 5} more" if len(campaign.attacks) > 5 else ""
+        raise UserError(f"--only: the campaign has no attack {missing[0]!r}; it has "
+                        f"{listed}{more}")
+    return campaign.model_copy(update={"attacks": [a for a in campaign.attacks
+                                                   if a.name in set(names)]})
+
+
 def _world(lag_s: float | None, platoon: int, ego_index: int | None,
            drive: str = "ego") -> Any:
     from raccon.world.config import VehicleConfig, WorldConfig
@@ -238,6 +253,8 @@ def simulate(
         "--model", help="model bundle, for --strategy raccon or degrade_acc")] = None,
     predictor: Annotated[str | None, typer.Option(
         "--predictor", help="paper or trusted (default: the bundle's)")] = None,
+    only: Annotated[list[str] | None, typer.Option(
+        "--only", help="run only the campaign's attack of this name (repeatable)")] = None,
 ) -> int:
     """Run every attack of a campaign (and a benign run) in each environment."""
     from raccon.evaluation.campaign import run_campaign
@@ -247,6 +264,8 @@ def simulate(
     seeds = opt.check_seeds(seed, replicates)
     env_list = parse_env_list(env)
     campaign = resolve_campaign(attacks) if attacks else None
+    if only:
+        campaign = _only(campaign, only)
     world = _world(lag_s, platoon, ego_index, drive)
     lead = _lead(lead_trace, real)
     duration = _drive_seconds(minutes, lead)

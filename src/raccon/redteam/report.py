@@ -62,10 +62,12 @@ def write_parquet(rows: list[dict[str, Any]], cfg: RedTeamConfig, path: Path) ->
     pq.write_table(table, path)
 
 
-def replay_command(cfg: RedTeamConfig, defence: str, env: str, campaign: Path) -> str:
-    """The ``raccon simulate`` call that drives one worst attack again."""
+def replay_command(cfg: RedTeamConfig, defence: str, env: str, campaign: Path,
+                   name: str) -> str:
+    """The ``raccon simulate`` call that drives one worst attack (``name``) again."""
     base, _, pred = defence.partition("[")
-    args = ["raccon", "simulate", "--env", env, "--attacks", str(campaign), "--strategy",
+    args = ["raccon", "simulate", "--env", env, "--attacks", str(campaign), "--only", name,
+            "--strategy",
             base, *(["--predictor", pred.rstrip("]")] if pred else []),
             "--seed", str(cfg.seed), "--lag-s", f"{cfg.world.vehicle.lag_s:g}",
             "--minutes", f"{cfg.duration_s / 60.0:g}", "--out", "replay"]
@@ -283,10 +285,10 @@ def _markdown(result: dict[str, Any], summary: dict[str, Any], figures: dict[str
                 f"{_label(v['benign'])} | {_f(v['replayed_exactly'])} |")
         worst_env = max(cfg.envs, key=lambda e: max(d["envs"][e.name]["search"]["score"],
                                                     d["envs"][e.name]["random"]["score"]))
-        lines += ["", "Replay the worst one (the command drives every attack of `worst.yaml` in "
-              "that environment; the worst is the one named for this defence there):", "",
-              "```",
-                  replay_command(cfg, defence, worst_env.name, worst_path), "```", "",
+        worst = worst_per_env(result["rows"])[(defence, worst_env.name)]  # as in worst.yaml
+        lines += ["", "Replay the worst one:", "", "```",
+                  replay_command(cfg, defence, worst_env.name, worst_path, worst["name"]),
+                  "```", "",
                   figure_markdown(out_dir / figures[defence], out_dir,
                                   f"{defence}: the worst drive found (defence flags below)"),
                   ""]
