@@ -13,3 +13,10 @@ def real_dir() -> Path:
     if not (REAL_DIR / "carma").is_dir():
         pytest.skip("real data sets not present (../shared/data/real)")
     return REAL_DIR
+
+
+@pytest.fixture(autouse=True)
+def _one_worker_by_default(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Commands default to every core; tests drive in-process unless they ask for workers
+    (starting a pool per command would cost each test seconds)."""
+    monkeypatch.setenv("RACCON_WORKERS", "1")

@@ -23,7 +23,7 @@ from rich.table import Table
 from raccon.attacks.spec import Campaign, CampaignError, builtin_campaign, load_campaign
 from raccon.cli import options as opt
 from raccon.evaluation.campaign import PhysicsWarning
-from raccon.world.executor import cores
+from raccon.world.executor import default_workers
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="raccon: resilient CACC against V2V attacks.")
@@ -119,8 +119,8 @@ DriveOpt = Annotated[str, typer.Option(
     "followers run naive CACC; all: it drives every follower of the string")]
 SeedOpt = Annotated[int, typer.Option("--seed", parser=opt.SEED, help="0 <= seed < 2^63")]
 WorkersOpt = Annotated[int | None, typer.Option(
-    "--workers", parser=opt.WORKERS, help="processes on this machine (default: every core); "
-    "results are the same for any number")]
+    "--workers", parser=opt.WORKERS, help="processes on this machine (default: every core, "
+    "or $RACCON_WORKERS); results are the same for any number")]
 
 REDTEAM_ENVS = ("highway-day-clear,highway-night-rainy,suburban-day-windy,suburban-night-snowy,"
                 "city-day-rainy,city-night-clear")
@@ -255,11 +255,12 @@ def simulate(
         "--predictor", help="paper or trusted (default: the bundle's)")] = None,
     only: Annotated[list[str] | None, typer.Option(
         "--only", help="run only the campaign's attack of this name (repeatable)")] = None,
+    workers: WorkersOpt = None,
 ) -> int:
     """Run every attack of a campaign (and a benign run) in each environment."""
     from raccon.evaluation.campaign import run_campaign
     from raccon.world.environments import parse_env_list
-    from raccon.world.strategies import make_strategy
+    from raccon.world.strategies import StrategySpec, make_strategy
 
     seeds = opt.check_seeds(seed, replicates)
     env_list = parse_env_list(env)
@@ -270,13 +271,12 @@ def simulate(
     lead = _lead(lead_trace, real)
     duration = _drive_seconds(minutes, lead)
     make_strategy(strategy, model=model, predictor=predictor)  # fail early on bad options
+    factory = StrategySpec(strategy, (("model", model), ("predictor", predictor)))
+    n_workers = workers or default_workers()
     with progress_bar("simulate") as update:
-        def factory() -> Any:
-            return make_strategy(strategy, model=model, predictor=predictor)
-
         result = run_campaign(campaign, env_list, factory, seeds=seeds,
                               world=world, duration_s=duration, lead=lead, out_dir=out,
-                              traces=not no_traces, progress=update)
+                              traces=not no_traces, progress=update, workers=n_workers)
     print_runs(result["runs"], f"{len(result['runs'])} runs, {duration:.0f} s each")
     print_physics_warnings(result)
     console.print(f"results: {out / 'results.json'}")
@@ -438,7 +438,7 @@ def redteam(
 
     with progress_bar("redteam") as update:
         result = run_redteam(cfg, factory, progress=update,
-                             workers=workers or cores())
+                             workers=workers or default_workers())
     summary = write_outputs(result, out, factory)
     table = Table(title=f"worst {objective} attack found{' (stealth)' if stealth else ''}")
     for col in ("defence", "collisions found", "worst THW min (s)", "worst above 0.75 s (%)",

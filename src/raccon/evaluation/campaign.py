@@ -225,14 +225,22 @@ def run_campaign(
     traces: bool = True,
     batch_size: int | None = None,
     progress: ProgressFn | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Run the campaign and return ``{"runs": [...], ...}``; write files when ``out_dir``.
 
     ``result["physics_warnings"]`` lists the environments whose road cannot deliver the
     braking of ``lead`` (see :func:`check_lead_physics`; a :class:`PhysicsWarning` is emitted
     too), and every run has ``lead_exceeds_d_max``. Both are empty/False without ``lead``.
+
+    With ``workers`` above 1 the batches run in that many processes (``strategy`` must then
+    be a name or a picklable factory, a :class:`~raccon.world.strategies.StrategySpec`); a
+    scenario drives the same in any batch, so the runs are the same, bit for bit.
     """
+    from raccon.world.executor import Shards, check_workers
+
     world = world or WorldConfig()
+    check_workers(workers)
     if campaign is not None and (campaign.worlds or campaign.leads):
         raise CampaignError("this campaign lists 'worlds' or 'leads', which raccon evaluate "
                             "drives (raccon simulate drives one world and one leader: use "
@@ -240,28 +248,36 @@ def run_campaign(
     physics = check_lead_physics(lead, envs, duration_s, stacklevel=2)
     flagged = {r["env"] for r in physics}
     scenarios = build_scenarios(campaign, envs, seeds, lead)
+    total = len(scenarios)
     if batch_size is None:
         batch_size = 24 if traces else 512
-    runs: list[dict[str, Any]] = []
-    total = len(scenarios)
+        if workers > 1:  # at least one batch per worker
+            batch_size = max(1, min(batch_size, math.ceil(total / workers)))
+    if workers > 1:
+        _require_picklable(strategy)
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
-    for start in range(0, total, batch_size):
-        chunk = scenarios[start : start + batch_size]
-        strat = make_strategy(strategy) if isinstance(strategy, str) else strategy()
+    chunks = [scenarios[s : s + batch_size] for s in range(0, total, batch_size)]
+    job = (strategy, world, duration_s, traces and out_dir is not None, out_dir, flagged)
+    runs: list[dict[str, Any]] = []
+    if workers == 1:  # in this process: progress within each batch
+        for start, chunk in zip(range(0, total, batch_size), chunks, strict=True):
+            def _progress(done: int, n: int, _s: int = start, _c: int = len(chunk)) -> None:
+                if progress is not None:
+                    progress((_s + _c * done / max(n, 1)) / total)
 
-        def _progress(done: int, n: int, _s: int = start, _c: int = len(chunk)) -> None:
+            runs.extend(_run_chunk(chunk, *job, progress=_progress))
+    else:
+        finished = [0]
+
+        def _done(i: int) -> None:
+            finished[0] += len(chunks[i])
             if progress is not None:
-                progress((_s + _c * done / max(n, 1)) / total)
+                progress(finished[0] / total)
 
-        res = simulate(chunk, strat, world, duration_s, record_traces=traces and out_dir
-                       is not None, progress=_progress)
-        batch_runs = summarize_batch(res)
-        for r in batch_runs:
-            r["lead_exceeds_d_max"] = r["env"] in flagged
-        if traces and out_dir is not None:
-            _write_traces(res, batch_runs, out_dir)
-        runs.extend(batch_runs)
+        with Shards(workers) as pool:
+            for batch_runs in pool.each(_run_chunk, chunks, *job, done=_done):
+                runs.extend(batch_runs)
     add_severity(runs)
     result = {
         "schema": "raccon.results/1",
@@ -275,6 +291,31 @@ def run_campaign(
     if out_dir is not None:
         (out_dir / "results.json").write_text(json.dumps(_jsonable(result), indent=1))
     return result
+
+
+def _run_chunk(chunk: list[Scenario], strategy: str | Callable[[], Strategy],
+               world: WorldConfig, duration_s: float, traces: bool, out_dir: Path | None,
+               flagged: set[str], progress: Callable[[int, int], None] | None = None
+               ) -> list[dict[str, Any]]:
+    """Drive one batch and summarise its runs (writing their traces when ``traces``)."""
+    strat = make_strategy(strategy) if isinstance(strategy, str) else strategy()
+    res = simulate(chunk, strat, world, duration_s, record_traces=traces, progress=progress)
+    batch_runs = summarize_batch(res)
+    for r in batch_runs:
+        r["lead_exceeds_d_max"] = r["env"] in flagged
+    if traces and out_dir is not None:
+        _write_traces(res, batch_runs, out_dir)
+    return batch_runs
+
+
+def _require_picklable(strategy: Any) -> None:
+    import pickle
+
+    try:
+        pickle.dumps(strategy)
+    except Exception as err:  # pickling raises several types (PicklingError, TypeError, ...)
+        raise ValueError(f"workers: the strategy factory {strategy!r} cannot be sent to a "
+                         "worker process (give a strategy name or a StrategySpec)") from err
 
 
 def _jsonable(x: Any) -> Any:

@@ -17,7 +17,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, TypeVar
 
 T = TypeVar("T")
@@ -32,6 +32,22 @@ def cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+WORKERS_ENV = "RACCON_WORKERS"
+"""An environment variable that sets the default number of workers (the test suite sets 1)."""
+
+
+def default_workers() -> int:
+    """``$RACCON_WORKERS`` when set, else every core (:func:`cores`)."""
+    raw = os.environ.get(WORKERS_ENV)
+    if raw is None or raw.strip() == "":
+        return cores()
+    try:
+        return check_workers(int(raw))
+    except ValueError:
+        raise ValueError(f"{WORKERS_ENV}: got {raw!r}; expected a whole number, at least 1"
+                         ) from None
+
+
 def check_workers(workers: int) -> int:
     """``workers`` itself, or an error that names it: at least 1."""
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
@@ -40,11 +56,11 @@ def check_workers(workers: int) -> int:
 
 
 class Shards:
-    """Run ``fn(items)`` over a list split round-robin into one shard per worker.
+    """Work spread over ``workers`` processes: :meth:`map` splits a list round-robin into one
+    shard per worker, :meth:`each` runs one task per call.
 
-    ``fn`` must return one result per item, in order; :meth:`map` returns them in the order
-    of ``items``. With one worker (or a single item) it runs in this process, with no pool.
-    Use it as a context manager: the pool starts on the first use and stops on exit.
+    With one worker (or a single item or task) it runs in this process, with no pool. Use it
+    as a context manager: the pool starts on the first use and stops on exit.
     """
 
     def __init__(self, workers: int) -> None:
@@ -62,17 +78,41 @@ class Shards:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
-    def map(self, fn: Callable[..., Sequence[R]], items: Sequence[T], *args: Any) -> list[R]:
-        """``fn(shard, *args)`` for each shard (``fn`` and ``args`` picklable), flattened back
-        into the order of ``items``."""
-        n = min(self.workers, len(items))
-        if n <= 1:
-            return _checked(fn(list(items), *args), len(items))
+    def _start(self) -> ProcessPoolExecutor:
         if self._pool is None:
             self._pool = ProcessPoolExecutor(
                 max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
+        return self._pool
+
+    def each(self, fn: Callable[..., R], tasks: Sequence[T], *args: Any,
+             done: Callable[[int], None] | None = None) -> list[R]:
+        """``fn(task, *args)`` for every task (in this process with one worker, else in the
+        pool), in the order of ``tasks``; ``done(i)`` is called as task ``i`` completes."""
+        if self.workers <= 1 or len(tasks) <= 1:
+            out = []
+            for i, task in enumerate(tasks):
+                out.append(fn(task, *args))
+                if done is not None:
+                    done(i)
+            return out
+        pool = self._start()
+        futures = {pool.submit(fn, task, *args): i for i, task in enumerate(tasks)}
+        results: dict[int, R] = {}
+        for fut in as_completed(futures):
+            i = futures[fut]
+            results[i] = fut.result()
+            if done is not None:
+                done(i)
+        return [results[i] for i in range(len(tasks))]
+
+    def map(self, fn: Callable[..., Sequence[R]], items: Sequence[T], *args: Any) -> list[R]:
+        """``fn(shard, *args)`` for each shard (``fn`` and ``args`` picklable; ``fn`` returns
+        one result per item, in order), flattened back into the order of ``items``."""
+        n = min(self.workers, len(items))
+        if n <= 1:
+            return _checked(fn(list(items), *args), len(items))
         shards = [list(items[i::n]) for i in range(n)]
-        futures = [self._pool.submit(fn, shard, *args) for shard in shards]
+        futures = [self._start().submit(fn, shard, *args) for shard in shards]
         out: list[Any] = [None] * len(items)
         for i, (shard, fut) in enumerate(zip(shards, futures, strict=True)):
             out[i::n] = _checked(fut.result(), len(shard))

@@ -169,6 +169,18 @@ def make_strategy(name: str, **options: Any) -> Strategy:
     return factory(**options)
 
 
+@dataclass(frozen=True)
+class StrategySpec:
+    """A strategy by name and options (``model`` as a path, ``predictor``, ...): a factory
+    that pickles, so each worker process builds its own strategy."""
+
+    name: str
+    options: tuple[tuple[str, Any], ...] = ()
+
+    def __call__(self) -> Strategy:
+        return make_strategy(self.name, **dict(self.options))
+
+
 register_strategy("naive_cacc", lambda **_: NaiveCacc())
 register_strategy("acc", lambda **_: AccOnly())
 register_strategy("law", lambda controller="cacc", **_: LawStrategy(controller))

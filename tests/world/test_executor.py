@@ -1,0 +1,77 @@
+"""Campaigns spread over worker processes give the runs one process gives, bit for bit."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from raccon.cli import main
+from raccon.evaluation.campaign import run_campaign
+from raccon.world.environments import parse_env_list
+from raccon.world.executor import Shards, default_workers
+
+
+def _square_each(xs: list[int]) -> list[int]:
+    return [x * x for x in xs]
+
+
+def _tagged(x: int, tag: str) -> str:
+    return f"{tag}{x}"
+
+
+def test_shards_put_results_back_in_order_in_this_process_and_in_a_pool() -> None:
+    items = list(range(11))
+    with Shards(1) as one, Shards(3) as three:
+        assert one.map(_square_each, items) == three.map(_square_each, items) == [
+            x * x for x in items]
+        seen: list[int] = []
+        assert three.each(_tagged, [4, 5, 6], "t", done=seen.append) == ["t4", "t5", "t6"]
+        assert sorted(seen) == [0, 1, 2]
+    with pytest.raises(ValueError, match="workers: got 0"):
+        Shards(0)
+
+
+def test_the_default_number_of_workers_comes_from_the_environment(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("RACCON_WORKERS", "3")
+    assert default_workers() == 3
+    monkeypatch.setenv("RACCON_WORKERS", "many")
+    with pytest.raises(ValueError, match="RACCON_WORKERS: got 'many'"):
+        default_workers()
+
+
+def _runs(out: Path) -> list[dict[str, object]]:
+    runs = json.loads((out / "results.json").read_text())["runs"]
+    for r in runs:  # where the files went differs; what is in them must not
+        r.pop("trace", None)
+        r.pop("plot", None)
+    return runs
+
+
+def test_simulate_on_two_workers_writes_the_runs_one_worker_writes(tmp_path: Path) -> None:
+    args = ["simulate", "--attacks", "builtin:demo", "--env",
+            "highway-day-clear,city-night-clear", "--replicates", "2", "--minutes", "1.5",
+            "--lag-s", "0.6"]
+    assert main([*args, "--workers", "1", "--out", str(tmp_path / "one")]) == 0
+    assert main([*args, "--workers", "2", "--out", str(tmp_path / "two")]) == 0
+    one, two = _runs(tmp_path / "one"), _runs(tmp_path / "two")
+    assert len(one) == 2 * 2 * 6 and one == two
+    assert len({r["thw"]["min_s"] for r in one}) > 4  # the runs differ: equality means much
+    for r in json.loads((tmp_path / "two" / "results.json").read_text())["runs"]:
+        assert (tmp_path / "two" / r["trace"]).is_file()
+
+
+def test_a_factory_that_cannot_reach_a_worker_is_refused_with_a_clear_message() -> None:
+    from raccon.world.strategies import make_strategy
+
+    with pytest.raises(ValueError, match="cannot be sent to a worker process"):
+        run_campaign(None, parse_env_list("highway-day-clear"),
+                     lambda: make_strategy("naive_cacc"), duration_s=5.0, workers=2)
+
+
+def test_a_bad_worker_count_is_a_usage_error(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["simulate", "--workers", "0", "--out", str(tmp_path / "o")])
+    assert rc == 2 and "--workers" in capsys.readouterr().err
