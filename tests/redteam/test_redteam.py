@@ -324,3 +324,18 @@ def test_a_detection_just_after_the_window_still_counts_against_a_stealthy_attac
     assert np.flatnonzero(held).tolist() == [3, 4, 5, 6, 7, 15, 16, 17]
     assert not dilate(np.zeros(5, dtype=bool), 3).any()
     assert dilate(window, 0).tolist() == window.tolist()
+
+
+def test_the_stealth_share_counts_late_alarms_without_diluting_a_caught_short_attack() -> None:
+    from raccon.redteam.search import flagged_share
+
+    window = np.zeros(400, dtype=bool)
+    window[100:200] = True  # a 1 s attack at 100 steps/s
+    flags = np.zeros(400, dtype=bool)
+    flags[120:200] = True  # caught after 0.2 s, cleared when it ended
+    assert flagged_share(flags, window, 200) == 80.0
+    late = np.zeros(400, dtype=bool)
+    late[210:260] = True  # raised 0.1 s after the window closed
+    assert flagged_share(late, window, 200) == 50.0 and flagged_share(late, window, 0) == 0.0
+    assert flagged_share(np.ones(400, dtype=bool), window, 200) == 100.0
+    assert flagged_share(flags, np.zeros(400, dtype=bool), 200) == 0.0

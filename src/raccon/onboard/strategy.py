@@ -88,8 +88,26 @@ class RacconStrategy(Strategy):
         self.no_comm_ = np.zeros((n, E), bool)
         self.held_seq_ = np.zeros((n, E), np.int64)
         self.k_ = 0
+        # per row: the steps it drove alive, and its counters as they stood when it stopped
+        # (a row that collided is still stepped on its last observation until the whole
+        # batch stops: what it did must not depend on who shares its batch)
+        self.live_steps_ = np.zeros(B, np.int64)
+        self.stopped_ = np.zeros(B, bool)
+        self.at_stop_ = self._tally()
+
+    def _tally(self) -> dict[str, np.ndarray]:
+        cnt = self.runtime.counters()
+        return {**{k: v.copy() for k, v in cnt.items()}, "lag_s": self.runtime.lag_s_.copy()}
 
     def act(self, obs: np.ndarray) -> np.ndarray:
+        alive_rows = obs[:, lay.O_ALIVE] > 0.5
+        stopping = ~alive_rows & ~self.stopped_
+        if stopping.any():
+            now = self._tally()
+            for key, v in now.items():
+                self.at_stop_[key][stopping] = v[stopping]
+            self.stopped_ |= stopping
+        self.live_steps_ += alive_rows
         cmd = self.runtime.step(obs)
         k = self.k_
         if k < self.flag_.shape[0]:
@@ -106,11 +124,13 @@ class RacconStrategy(Strategy):
 
     def finish(self) -> dict[str, Any]:
         rt = self.runtime
-        steps = max(self.k_, 1)
-        cnt = rt.counters()
-        lag = rt.lag_s_
+        now = self._tally()
+        cnt = {k: np.where(self.stopped_.reshape((-1,) + (1,) * (v.ndim - 1)),
+                           self.at_stop_[k], v) for k, v in now.items()}
+        lag = cnt["lag_s"]
         rows = []
         for b in range(rt.threshold_.shape[0]):
+            steps = max(int(self.live_steps_[b]), 1)
             rows.append({
                 "predictor": self.predictor,
                 "model_version": self.bundle.version,

@@ -20,7 +20,7 @@ import yaml
 from matplotlib.figure import Figure
 
 from raccon.attacks.spec import AttackSpec, parse_campaign
-from raccon.redteam.search import METHODS, RedTeamConfig, outcomes
+from raccon.redteam.search import DETECTION_GRACE_S, METHODS, RedTeamConfig, outcomes
 from raccon.reports.graphics import plot_run
 from raccon.reports.markdown import figure_markdown, markdown_to_html
 from raccon.world.simulation import Scenario, simulate
@@ -56,6 +56,7 @@ def write_parquet(rows: list[dict[str, Any]], cfg: RedTeamConfig, path: Path) ->
     lag = cfg.world.vehicle.lag_s
     table = pa.Table.from_pylist([{**r, "objective": cfg.objective, "stealth": cfg.stealth,
                                    "lag_s": lag, "seed": cfg.seed,
+                                   "detection_grace_s": DETECTION_GRACE_S,
                                    "duration_s": cfg.duration_s, "optimizer": cfg.optimizer
                                    if r["method"] == "search" else "RandomSearch"}
                                   for r in rows])
@@ -127,7 +128,7 @@ def write_outputs(result: dict[str, Any], out_dir: Path,
             f"{key[0]} in {key[1]} ({r['method']}, seed {cfg.seed}, lag "
             f"{cfg.world.vehicle.lag_s:g} s, {cfg.duration_s:g} s drive): score "
             f"{r['score']:.3f}, {_label(r)}, flagged {r['flagged_pct']:.1f} % of the "
-            "attack's steps")})
+            "attack's steps (alarms up to 2 s late count)")})
     campaign = {"description": (
         f"raccon redteam: the worst {cfg.objective} attacks found"
         f"{' (stealth)' if cfg.stealth else ''}, budget {cfg.budget} per environment, "
@@ -248,8 +249,8 @@ def _markdown(result: dict[str, Any], summary: dict[str, Any], figures: dict[str
         f"nevergrad RandomSearch baseline), populations of {cfg.population} driven as one "
         f"batch, seed {cfg.seed}, lag {cfg.world.vehicle.lag_s:g} s, drives of "
         f"{cfg.duration_s:g} s. Score: the harm"
-        + (" less 10 x the share of the steps of the attack window and the 2 s after it "
-           "that the defence flagged" if cfg.stealth else "")
+        + (" less 10 x the share of the attack window's steps the defence flagged (an "
+           "alarm up to 2 s after the window counts)" if cfg.stealth else "")
         + " (safety: 10 for a collision + 2 - min THW + 2 x share below 0.55 s; efficiency: "
         "10 x share of the time above 0.75 s or crawling). Gain: the search's best score "
         "less random sampling's; ratio: the search's harm beyond the benign drive's over "
@@ -264,7 +265,8 @@ def _markdown(result: dict[str, Any], summary: dict[str, Any], figures: dict[str
         lines += [
             f"## {defence}", "",
             f"Collisions found in {d['collisions_found']} of {len(cfg.envs)} environments "
-            f"({d['undetected_collisions']} drives collided with no step flagged; the benign "
+            f"({d['undetected_collisions']} drives collided with no step flagged in the attack "
+            f"window or the 2 s after it; the benign "
             f"drive itself collided in {d['benign_collisions']}); "
             f"worst minimum THW {_f(d['worst_thw_min_s'])} s; worst time above 0.75 s "
             f"{_f(d['worst_above_0.75_pct'], 1)} %. Some attack changed the outcome in "

@@ -26,8 +26,8 @@ Harm (higher is worse for the defence):
 * ``efficiency``: 10 times the share of the drive's time spent above 0.75 s or crawling
   (below the 1 m/s where a time headway is defined), so an attack that stops the ego counts.
 
-With ``stealth`` the score is the harm less 10 times the share of the steps of the attack
-window and the 2 s after it that the defence flagged (a defence without a detector flags
+With ``stealth`` the score is the harm less 10 times the flagged steps in the attack window
+and the 2 s after it, as a share of the window's steps (a defence without a detector flags
 nothing): the search then looks for harm that raises no alarm. The white-box attacker also
 reads the bundle: the search may express its acceleration biases in units of the defence's
 threshold for the environment (:mod:`raccon.redteam.space`). The Comparator's persistence
@@ -85,9 +85,9 @@ class Outcome:
 
     ``below_pct``: share of the moving time below 0.55 s; ``slow_pct``: share of all steps
     below the speed where a time headway is defined (a crawl or a stop); ``above_pct``: share
-    of the moving time above 0.75 s; ``flagged_pct``: share of the steps of the attack window
-    and the :data:`DETECTION_GRACE_S` after it that the defence flagged (0 without a detector
-    or an attack)."""
+    of the moving time above 0.75 s; ``flagged_pct``: flagged steps in the attack window and
+    the :data:`DETECTION_GRACE_S` after it, as a share of the window's steps (at most 100; 0
+    without a detector or an attack, see :func:`flagged_share`)."""
 
     collided: bool
     collision_time_s: float | None
@@ -153,8 +153,7 @@ def outcomes(res: BatchResult) -> list[Outcome]:
             window = res.attack_window(b, n)
             start = float(np.argmax(window)) * res.world.dt_s
             if flags is not None:
-                sel = flags[:n, b][dilate(window, grace)[: flags.shape[0]]]
-                flagged = 100.0 * float(sel.mean()) if sel.size else 0.0
+                flagged = flagged_share(flags[:n, b], window[: flags.shape[0]], grace)
         collided = bool(k[lay.K_COLLIDED])
         out.append(Outcome(
             collided=collided,
@@ -164,6 +163,17 @@ def outcomes(res: BatchResult) -> list[Outcome]:
             slow_pct=100.0 * n_low / (n_thw + n_low) if n_thw + n_low else 0.0,
             flagged_pct=flagged, attack_start_s=start, thw_mean_s=thw["mean_s"]))
     return out
+
+
+def flagged_share(flags: np.ndarray, window: np.ndarray, grace: int) -> float:
+    """Percent of the attack window's steps matched by a flag raised in the window or up to
+    ``grace`` steps after it (at most 100): an alarm that comes late still counts, and the
+    grace does not dilute the share of a short attack that was caught."""
+    n = int(window.sum())
+    if n == 0:
+        return 0.0
+    caught = int(flags[dilate(window, grace)[: flags.shape[0]]].sum())
+    return 100.0 * min(caught, n) / n
 
 
 def dilate(window: np.ndarray, steps: int) -> np.ndarray:
