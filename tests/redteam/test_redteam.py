@@ -103,20 +103,24 @@ def test_the_search_beats_random_sampling_of_the_same_budget() -> None:
 def test_the_efficiency_search_is_told_a_slope_across_harmless_attacks() -> None:
     """Attacks that change no share of time are told apart by their mean headway (more is
     nearer an efficiency loss); the guide never reorders harms, and safety is told its score."""
-    from raccon.redteam.search import GUIDE_WEIGHT, Outcome
+    from raccon.redteam.search import Outcome
 
-    def out(above: float, thw_mean: float | None) -> Outcome:
+    steps = 30_000  # a five-minute drive
+
+    def out(above_steps: int, thw_mean: float | None) -> Outcome:
         return Outcome(collided=False, collision_time_s=None, thw_min_s=0.5, below_pct=0.0,
-                       above_pct=above, slow_pct=0.0, flagged_pct=0.0, attack_start_s=None,
-                       thw_mean_s=thw_mean)
+                       above_pct=100.0 * above_steps / steps, slow_pct=0.0, flagged_pct=0.0,
+                       attack_start_s=None, thw_mean_s=thw_mean, steps=steps)
 
-    still, moved, far = out(0.0, 0.60), out(0.0, 0.70), out(0.0, 5.0)
+    still, moved, far = out(0, 0.60), out(0, 0.70), out(0, 5.0)
     assert still.score("efficiency", False) == moved.score("efficiency", False)
     assert still.guide("efficiency", False) < moved.guide("efficiency", False)
-    assert far.guide("efficiency", False) - far.score("efficiency", False) == GUIDE_WEIGHT
-    # a real loss of one step in 50,000 outranks any headway: the guide only breaks ties
-    assert out(0.002, 0.55).guide("efficiency", False) > far.guide("efficiency", False)
+    # one more step above 0.75 s outranks any headway: the guide only breaks ties
+    for n in (0, 1, 700):
+        assert out(n + 1, 0.55).guide("efficiency", False) > out(n, 5.0).guide(
+            "efficiency", False)
     assert moved.guide("safety", True) == moved.score("safety", True)
+    assert far.guide("efficiency", False) > far.score("efficiency", False)
 
 
 def test_a_red_team_run_reproduces_from_its_seed() -> None:

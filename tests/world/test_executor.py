@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from raccon.cli import main
@@ -43,11 +44,7 @@ def test_the_default_number_of_workers_comes_from_the_environment(
 
 
 def _runs(out: Path) -> list[dict[str, object]]:
-    runs = json.loads((out / "results.json").read_text())["runs"]
-    for r in runs:  # where the files went differs; what is in them must not
-        r.pop("trace", None)
-        r.pop("plot", None)
-    return runs
+    return json.loads((out / "results.json").read_text())["runs"]
 
 
 def test_simulate_on_two_workers_writes_the_runs_one_worker_writes(tmp_path: Path) -> None:
@@ -59,16 +56,27 @@ def test_simulate_on_two_workers_writes_the_runs_one_worker_writes(tmp_path: Pat
     one, two = _runs(tmp_path / "one"), _runs(tmp_path / "two")
     assert len(one) == 2 * 2 * 6 and one == two
     assert len({r["thw"]["min_s"] for r in one}) > 4  # the runs differ: equality means much
+    import pyarrow.parquet as pq
+
     for r in json.loads((tmp_path / "two" / "results.json").read_text())["runs"]:
-        assert (tmp_path / "two" / r["trace"]).is_file()
+        a = pq.read_table(tmp_path / "one" / r["trace"])
+        b = pq.read_table(tmp_path / "two" / r["trace"])
+        assert a.column_names == b.column_names and a.num_rows == b.num_rows > 100
+        for name in a.column_names:  # the traces too, to the last bit (NaN where undefined)
+            np.testing.assert_array_equal(a[name].to_numpy(), b[name].to_numpy())
 
 
 def test_a_factory_that_cannot_reach_a_worker_is_refused_with_a_clear_message() -> None:
     from raccon.world.strategies import make_strategy
 
+    envs = parse_env_list("highway-day-clear")
     with pytest.raises(ValueError, match="cannot be sent to a worker process"):
-        run_campaign(None, parse_env_list("highway-day-clear"),
-                     lambda: make_strategy("naive_cacc"), duration_s=5.0, workers=2)
+        run_campaign(None, envs, lambda: make_strategy("naive_cacc"), seeds=(0, 1),
+                     duration_s=5.0, workers=2)
+    # one batch runs in this process: nothing to send, nothing refused
+    one = run_campaign(None, envs, lambda: make_strategy("naive_cacc"), duration_s=5.0,
+                       workers=2)
+    assert len(one["runs"]) == 1
 
 
 def test_a_bad_worker_count_is_a_usage_error(

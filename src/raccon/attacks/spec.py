@@ -31,6 +31,7 @@ every quantity the engine derives from it finite (:mod:`raccon.world.kernels`, `
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -409,6 +410,19 @@ class Campaign(_Spec):
     description: str | None = None
     worlds: list[WorldVariant] | None = Field(None, min_length=1)
     leads: list[str] | None = Field(None, min_length=1)
+
+    def only(self, names: Sequence[str]) -> Campaign:
+        """This campaign with only the attacks ``names``, in the campaign's order; a
+        :class:`CampaignError` names the first one it lacks and some it has."""
+        known = {a.name for a in self.attacks}
+        missing = [n for n in names if n not in known]
+        if missing:
+            listed = ", ".join(repr(a.name) for a in self.attacks[:5])
+            more = f" and {len(self.attacks) - 5} more" if len(self.attacks) > 5 else ""
+            raise CampaignError(f"the campaign has no attack {missing[0]!r}; it has "
+                                f"{listed}{more}")
+        keep = set(names)
+        return self.model_copy(update={"attacks": [a for a in self.attacks if a.name in keep]})
 
     @field_validator("leads")
     @classmethod

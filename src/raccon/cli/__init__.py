@@ -23,7 +23,7 @@ from rich.table import Table
 from raccon.attacks.spec import Campaign, CampaignError, builtin_campaign, load_campaign
 from raccon.cli import options as opt
 from raccon.evaluation.campaign import PhysicsWarning
-from raccon.world.executor import default_workers
+from raccon.world.executor import WorkerError, default_workers
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="raccon: resilient CACC against V2V attacks.")
@@ -88,18 +88,13 @@ def resolve_campaign(spec: str) -> Campaign:
 
 
 def _only(campaign: Campaign | None, names: Sequence[str]) -> Campaign:
-    """``campaign`` with only the attacks ``names`` (``--only``), in the campaign's order."""
+    """``campaign`` with only the attacks ``names`` (``--only``)."""
     if campaign is None:
         raise UserError("--only: give --attacks, the campaign to choose from")
-    known = {a.name for a in campaign.attacks}
-    missing = [n for n in names if n not in known]
-    if missing:
-        listed = ", ".join(repr(a.name) for a in campaign.attacks[:5])
-        more = f" and {len(campaign.attacks) - 5} more" if len(campaign.attacks) > 5 else ""
-        raise UserError(f"--only: the campaign has no attack {missing[0]!r}; it has "
-                        f"{listed}{more}")
-    return campaign.model_copy(update={"attacks": [a for a in campaign.attacks
-                                                   if a.name in set(names)]})
+    try:
+        return campaign.only(names)
+    except CampaignError as err:
+        raise UserError(f"--only: {err}") from None
 
 
 def _world(lag_s: float | None, platoon: int, ego_index: int | None,
@@ -633,7 +628,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         err_console.print(line, highlight=False, markup=False)
         return 2
     except (UserError, CampaignError, ValueError, FileNotFoundError, pydantic.ValidationError,
-            OSError) as e:
+            OSError, WorkerError) as e:
         err_console.print(f"error: {e}", highlight=False, markup=False)
         return 2
     return int(rv) if isinstance(rv, int) else 0

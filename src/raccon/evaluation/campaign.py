@@ -253,8 +253,6 @@ def run_campaign(
         batch_size = 24 if traces else 512
         if workers > 1:  # at least one batch per worker
             batch_size = max(1, min(batch_size, math.ceil(total / workers)))
-    if workers > 1:
-        _require_picklable(strategy)
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
     chunks = [scenarios[s : s + batch_size] for s in range(0, total, batch_size)]
@@ -306,16 +304,6 @@ def _run_chunk(chunk: list[Scenario], strategy: str | Callable[[], Strategy],
     if traces and out_dir is not None:
         _write_traces(res, batch_runs, out_dir)
     return batch_runs
-
-
-def _require_picklable(strategy: Any) -> None:
-    import pickle
-
-    try:
-        pickle.dumps(strategy)
-    except Exception as err:  # pickling raises several types (PicklingError, TypeError, ...)
-        raise ValueError(f"workers: the strategy factory {strategy!r} cannot be sent to a "
-                         "worker process (give a strategy name or a StrategySpec)") from err
 
 
 def _jsonable(x: Any) -> Any:

@@ -73,10 +73,10 @@ DETECTION_GRACE_S = 2.0
 """A detection this long after the attack window closes still counts against a stealthy
 attack: the Comparator's mean latency is 1 to 2 s, so an attack that stops just before it
 would be caught has not escaped it."""
-GUIDE_WEIGHT = 1e-4
-"""At most this much is added to the efficiency score the optimiser is told, for the drive's
-mean time headway (see :meth:`Outcome.guide`): less than one step above 0.75 s adds to the
-score in any drive up to 16 minutes, so the guide only breaks ties."""
+GUIDE_STEPS = 0.5
+"""At most this many steps' worth of the efficiency harm (10 / the drive's steps) is added to
+the score the optimiser is told, for the drive's mean time headway (see
+:meth:`Outcome.guide`): less than one more step above 0.75 s adds in the same drive."""
 
 
 @dataclass(frozen=True)
@@ -98,6 +98,7 @@ class Outcome:
     flagged_pct: float
     attack_start_s: float | None
     thw_mean_s: float | None = None
+    steps: int = 0  # steps with a time headway, or crawling (the efficiency harm's base)
 
     def harm(self, objective: Objective) -> float:
         if objective == "efficiency":  # time not in or below the CACC band: above, or crawling
@@ -114,7 +115,8 @@ class Outcome:
 
     def guide(self, objective: Objective, stealth: bool) -> float:
         """What the search is told: the score, plus, for ``efficiency``, at most
-        :data:`GUIDE_WEIGHT` for the drive's mean time headway (capped at 2 s).
+        :data:`GUIDE_STEPS` steps' worth of harm for the drive's mean time headway (capped at
+        2 s).
 
         Most attacks do not change the share of time above 0.75 s at all: their scores are
         equal (the benign drive's), and differential evolution drifts on such a plateau. The
@@ -131,7 +133,8 @@ class Outcome:
         if objective != "efficiency":
             return score
         m = THW_CAP_S if self.thw_mean_s is None else min(self.thw_mean_s, THW_CAP_S)
-        return score + GUIDE_WEIGHT * m / THW_CAP_S
+        per_step = 10.0 / self.steps if self.steps else 0.0
+        return score + GUIDE_STEPS * per_step * m / THW_CAP_S
 
 
 def outcomes(res: BatchResult) -> list[Outcome]:
@@ -161,7 +164,8 @@ def outcomes(res: BatchResult) -> list[Outcome]:
             thw_min_s=thw["min_s"], below_pct=thw["below_pct"] or 0.0,
             above_pct=thw["above_pct"] or 0.0,
             slow_pct=100.0 * n_low / (n_thw + n_low) if n_thw + n_low else 0.0,
-            flagged_pct=flagged, attack_start_s=start, thw_mean_s=thw["mean_s"]))
+            flagged_pct=flagged, attack_start_s=start, thw_mean_s=thw["mean_s"],
+            steps=int(n_thw + n_low)))
     return out
 
 
@@ -312,8 +316,19 @@ class Defences:
         return make_strategy(base, model=bundle, predictor=predictor)
 
 
-@functools.lru_cache(maxsize=4)
 def _bundle(path: str) -> Any:
+    """The bundle at ``path``, loaded once per process while its ``bundle.json`` is unchanged
+    (a bundle rewritten in place is loaded again)."""
+    meta = Path(path) / "bundle.json"
+    try:
+        stamp = meta.stat().st_mtime_ns
+    except OSError:
+        stamp = None  # load_bundle says what is wrong
+    return _load_bundle(str(Path(path).resolve()), stamp)
+
+
+@functools.lru_cache(maxsize=4)
+def _load_bundle(path: str, stamp: int | None) -> Any:
     from raccon.onboard.bundle import load_bundle
 
     return load_bundle(path)

@@ -8,16 +8,22 @@ process: the number of workers changes the time a batch takes, never its results
 holds this).
 
 Workers are started with ``spawn`` (no state inherited from a parent that may hold threads, a
-progress bar's among them). Each loads the compiled kernels from numba's on-disk cache, which
-the parent fills by driving first: create the pool after the parent's first batch.
+progress bar's among them), so what they run must pickle: a function of a module, and
+arguments such as :class:`~raccon.world.strategies.StrategySpec` (a strategy registered at run
+time, not through the entry point, does not exist in a worker). Each worker loads the compiled
+kernels from numba's on-disk cache; on a cold cache (the first run after an install) each
+compiles them once, in parallel. A worker that dies (killed, out of memory) ends the work with
+:class:`WorkerError`.
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
+import pickle
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any, TypeVar
 
 T = TypeVar("T")
@@ -30,6 +36,10 @@ def cores() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
         return max(1, os.cpu_count() or 1)
+
+
+class WorkerError(RuntimeError):
+    """A worker process died before it finished its task."""
 
 
 WORKERS_ENV = "RACCON_WORKERS"
@@ -78,7 +88,13 @@ class Shards:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
-    def _start(self) -> ProcessPoolExecutor:
+    def _start(self, fn: Callable[..., Any], args: tuple[Any, ...]) -> ProcessPoolExecutor:
+        try:
+            pickle.dumps((fn, args))
+        except Exception as err:  # pickling raises several types (PicklingError, TypeError)
+            raise ValueError(f"workers: {getattr(fn, '__name__', fn)} or its arguments cannot "
+                             f"be sent to a worker process ({err}); give a strategy name or a "
+                             "StrategySpec, not a lambda") from None
         if self._pool is None:
             self._pool = ProcessPoolExecutor(
                 max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
@@ -95,12 +111,12 @@ class Shards:
                 if done is not None:
                     done(i)
             return out
-        pool = self._start()
+        pool = self._start(fn, args)
         futures = {pool.submit(fn, task, *args): i for i, task in enumerate(tasks)}
         results: dict[int, R] = {}
         for fut in as_completed(futures):
             i = futures[fut]
-            results[i] = fut.result()
+            results[i] = _result(fut)
             if done is not None:
                 done(i)
         return [results[i] for i in range(len(tasks))]
@@ -112,11 +128,20 @@ class Shards:
         if n <= 1:
             return _checked(fn(list(items), *args), len(items))
         shards = [list(items[i::n]) for i in range(n)]
-        futures = [self._start().submit(fn, shard, *args) for shard in shards]
+        pool = self._start(fn, args)
+        futures = [pool.submit(fn, shard, *args) for shard in shards]
         out: list[Any] = [None] * len(items)
         for i, (shard, fut) in enumerate(zip(shards, futures, strict=True)):
-            out[i::n] = _checked(fut.result(), len(shard))
+            out[i::n] = _checked(_result(fut), len(shard))
         return out
+
+
+def _result(fut: Any) -> Any:
+    try:
+        return fut.result()
+    except BrokenProcessPool:
+        raise WorkerError("a worker process died before it finished (killed, or out of "
+                          "memory?); run again, with fewer --workers") from None
 
 
 def _checked(results: Sequence[R], n: int) -> list[R]:
