@@ -251,3 +251,30 @@ def test_raccon_survives_a_hidden_full_stop_at_speed_on_snow_at_lag_0_6(tmp_path
     res = simulate([Scenario(e, hide, 332, _stop_lead(32.0, 12.0, e.d_max_mps2, 0.3))],
                    RacconStrategy(model), WorldConfig().with_lag(0.6), 44.0)
     assert res.metrics[0, lay.K_COLLIDED] == 0
+
+
+def test_evaluate_on_two_workers_scores_the_runs_one_worker_scores(model: Path,
+                                                                   tmp_path: Path) -> None:
+    """The batches of every strategy (RACCON's with detection scores) driven by two spawned
+    worker processes: the same runs, bit for bit, in the same order."""
+    args = ["evaluate", "--model", str(model), "--attacks",
+            "builtin:paper-collision,builtin:paper-random-dp", "--env",
+            "highway-day-clear,city-day-clear", "--minutes", "0.5", "--paper-design",
+            "--no-traces"]
+    assert main([*args, "--workers", "1", "--out", str(tmp_path / "one")]) == 0
+    assert main([*args, "--workers", "2", "--out", str(tmp_path / "two")]) == 0
+    one = json.loads((tmp_path / "one" / "results.json").read_text())
+    two = json.loads((tmp_path / "two" / "results.json").read_text())
+    assert len(one["runs"]) == 5 * 2 * (6 + 1 + 6 + 1)  # strategies x envs x runs
+    assert any(r["detection"]["recall"] for r in one["runs"] if "detection" in r)
+    assert one["runs"] == two["runs"] and one["goals"] == two["goals"]
+
+
+def test_evaluate_refuses_a_lambda_it_would_send_to_a_worker(model: Path) -> None:
+    from raccon.evaluation.evaluate import evaluate, resolve_suites
+    from raccon.world.strategies import StrategySpec
+
+    with pytest.raises(ValueError, match="cannot be sent to a worker process"):
+        evaluate(model, resolve_suites("builtin:paper-collision"),
+                 parse_env_list("highway-day-clear"), duration_s=5.0, workers=2,
+                 strategies=[StrategySpec("naive_cacc"), lambda: RacconStrategy(model)])

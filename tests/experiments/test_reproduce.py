@@ -178,12 +178,12 @@ def test_platoon_strings_of_five_under_attack(inputs, tmp_path: Path) -> None:
 
 def test_tradeoff_scales_the_thresholds_and_recall_follows(inputs, tmp_path: Path) -> None:
     from raccon.experiments.base import ExperimentContext
-    from raccon.experiments.tradeoff import efficiency, run_tradeoff, scaled_raccon
+    from raccon.experiments.tradeoff import ScaledRaccon, efficiency, run_tradeoff
     from raccon.onboard.bundle import load_bundle
 
     data, model = inputs
     bundle = load_bundle(model)
-    strat = scaled_raccon(bundle, 0.5)()
+    strat = ScaledRaccon(bundle, 0.5)()
     assert strat.name == "raccon@x0.5"
     from raccon.world.strategies import StrategyContext
 

@@ -302,6 +302,7 @@ def evaluate(
         "--paper-design", help="also drive raccon_paper: the paper's design, without v2's "
         "Message Checker, stopping guard and lag identification")
     ] = False,
+    workers: WorkersOpt = None,
 ) -> int:
     """RACCON, degrade-to-ACC and naive CACC against attack suites, with detection scores."""
     from raccon.evaluation.evaluate import evaluate as run_evaluation
@@ -321,7 +322,8 @@ def evaluate(
                                 world=world, duration_s=duration,
                                 lead=lead, out_dir=out, progress=update,
                                 examples=not no_traces, real_dir=real,
-                                paper_design=paper_design)
+                                paper_design=paper_design,
+                                workers=workers or default_workers())
     from raccon.reports.evaluation import goals_markdown
 
     console.print(goals_markdown(result["goals"]), markup=False)
@@ -343,6 +345,7 @@ def reproduce(
     model: Annotated[Path | None, typer.Option("--model", help="reuse a model bundle")] = None,
     real: Annotated[Path | None, typer.Option("--real", help="real data sets")] = None,
     env: Annotated[str | None, typer.Option("--env", help="override the environments")] = None,
+    workers: WorkersOpt = None,
 ) -> int:
     """Every experiment of the paper into one report (index.md, index.html, tables)."""
     from raccon.experiments.reproduce import parse_only
@@ -363,7 +366,8 @@ def reproduce(
             prog.update(tasks[stage], completed=frac)
 
         path = run_reproduce(out, quick=quick, only=names, data_dir=data, model_dir=model,
-                             real_dir=real, envs=envs_, progress=update)
+                             real_dir=real, envs=envs_, progress=update,
+                             workers=workers or default_workers())
     console.print(f"report: {path} and {path.with_suffix('.html')}")
     return 0
 

@@ -31,12 +31,12 @@ from raccon.evaluation.campaign import (
 )
 from raccon.evaluation.scoring import is_impactful, pooled_detection, score_run
 from raccon.onboard.bundle import ModelBundle, load_bundle
-from raccon.onboard.strategy import RacconStrategy
+from raccon.onboard.strategy import RacconFactory
 from raccon.world.config import WorldConfig, WorldVariant
 from raccon.world.environments import Environment
 from raccon.world.leader import LeaderTrajectory
 from raccon.world.simulation import Scenario, simulate
-from raccon.world.strategies import Strategy, make_strategy
+from raccon.world.strategies import Strategy, StrategySpec
 
 #: built-in suites and the paper's table each one reproduces
 SUITES: dict[str, str | None] = {
@@ -60,17 +60,17 @@ def paper_tables_path() -> Path:
 def strategy_factories(bundle: ModelBundle, paper_design: bool = False
                        ) -> list[Callable[[], Strategy]]:
     """The strategies ``evaluate`` drives; ``paper_design`` adds ``raccon_paper`` (the
-    paper's design, beside the present one)."""
+    paper's design, beside the present one). The factories pickle, for worker processes."""
     default = bundle.default_predictor
     other = "paper" if default == "trusted" else "trusted"
     out: list[Callable[[], Strategy]] = [
-        lambda: make_strategy("naive_cacc"),
-        lambda: RacconStrategy(bundle, mode="degrade_acc"),
-        lambda: RacconStrategy(bundle, mode="raccon"),
-        lambda: RacconStrategy(bundle, predictor=other, mode="raccon"),
+        StrategySpec("naive_cacc"),
+        RacconFactory(bundle, mode="degrade_acc"),
+        RacconFactory(bundle, mode="raccon"),
+        RacconFactory(bundle, predictor=other, mode="raccon"),
     ]
     if paper_design:
-        out.append(lambda: RacconStrategy(bundle, mode="raccon_paper"))
+        out.append(RacconFactory(bundle, mode="raccon_paper"))
     return out
 
 
@@ -89,6 +89,13 @@ def _run_batch(scenarios: Sequence[Scenario], strategy: Strategy, world: WorldCo
             steps["no_comm"][:, b], window, world.dt_s,
             sc.attack.scored_operation if sc.attack is not None else None)
     return runs
+
+
+def _run_task(task: tuple[list[Scenario], int, WorldConfig, float],
+              factories: Sequence[Callable[[], Strategy]]) -> list[dict[str, Any]]:
+    """One batch of one cell under one strategy (``factories[task[1]]``): a worker's task."""
+    chunk, which, world, duration_s = task
+    return _run_batch(chunk, factories[which](), world, duration_s)
 
 
 #: a real trace's drive stops this long before the trace ends (s), as ``--lead-trace``'s
@@ -178,6 +185,7 @@ def evaluate(
     real_dir: Path | None = None,
     paper_design: bool = False,
     strategies: Sequence[Callable[[], Strategy]] | None = None,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Run the suites against every strategy; return (and write) results, tables, goals.
 
@@ -191,7 +199,14 @@ def evaluate(
     detector is scored on are not the drives it was trained and calibrated on. A suite that
     lists ``worlds`` or ``leads`` (the built-in ``generalization``) is also driven in those
     (:func:`suite_cells`); every run names its ``world``.
+
+    With ``workers`` above 1 the batches run in that many processes (the factories must
+    then pickle: :func:`strategy_factories`' do, a lambda does not); the runs are the same,
+    bit for bit.
     """
+    from raccon.world.executor import Shards, check_workers
+
+    check_workers(workers)
     world = world or WorldConfig()
     bundle = model if isinstance(model, ModelBundle) else load_bundle(model)
     if strategies is not None and paper_design:
@@ -215,30 +230,37 @@ def evaluate(
             if (rec["trace"], rec["env"]) not in known:
                 known.add((rec["trace"], rec["env"]))
                 physics.append(rec)
-    total = sum(len(c.scenarios) * c.duration_s for c in cells) * len(factories)
-    done = 0.0
+    # one task per batch of a cell under a strategy; the workers drive them in any order,
+    # the runs are put back in this one (a scenario drives the same in any batch or process)
+    tasks = [(cell, k, cell.scenarios[start:start + batch_size])
+             for cell in cells for k in range(len(factories))
+             for start in range(0, len(cell.scenarios), batch_size)]
+    total = sum(len(chunk) * cell.duration_s for cell, _, chunk in tasks)
+    done = [0.0]
+
+    def _done(i: int) -> None:
+        done[0] += len(tasks[i][2]) * tasks[i][0].duration_s
+        if progress is not None:
+            progress(done[0] / total)
+
+    with Shards(workers) as pool:
+        results = pool.each(_run_task, [(chunk, k, cell.world, cell.duration_s)
+                                        for cell, k, chunk in tasks], factories, done=_done)
     runs: list[dict[str, Any]] = []
-    for cell in cells:
-        for make in factories:
-            for start in range(0, len(cell.scenarios), batch_size):
-                chunk = cell.scenarios[start:start + batch_size]
-                batch_runs = _run_batch(chunk, make(), cell.world, cell.duration_s)
-                for r in batch_runs:
-                    r["suite"] = cell.suite
-                    r["world"] = cell.world_name
-                    r["group"] = cell.group
-                    r["duration_s"] = cell.duration_s
-                    beyond = [p for p in cell.physics if p["env"] == r["env"]]
-                    r["lead_exceeds_d_max"] = bool(beyond)
-                    # a collision counts as the road's only from the leader's impossible
-                    # braking on (one second before its peak); before it, the controller's
-                    r["collision_beyond_road"] = bool(
-                        beyond and r["collision"] and r.get("collision_time_s") is not None
-                        and r["collision_time_s"] >= beyond[0]["at_s"] - 1.0)
-                runs.extend(batch_runs)
-                done += len(chunk) * cell.duration_s
-                if progress is not None:
-                    progress(done / total)
+    for (cell, _, _), batch_runs in zip(tasks, results, strict=True):
+        for r in batch_runs:
+            r["suite"] = cell.suite
+            r["world"] = cell.world_name
+            r["group"] = cell.group
+            r["duration_s"] = cell.duration_s
+            beyond = [p for p in cell.physics if p["env"] == r["env"]]
+            r["lead_exceeds_d_max"] = bool(beyond)
+            # a collision counts as the road's only from the leader's impossible
+            # braking on (one second before its peak); before it, the controller's
+            r["collision_beyond_road"] = bool(
+                beyond and r["collision"] and r.get("collision_time_s") is not None
+                and r["collision_time_s"] >= beyond[0]["at_s"] - 1.0)
+        runs.extend(batch_runs)
     _mark_impactful(runs)
     for suite, _ in suites:
         add_severity([r for r in runs if r["suite"] == suite])

@@ -33,6 +33,7 @@ class ExperimentContext:
     real_dir: Path | None = None
     paper_tables: Path | None = None  # the package's copy of paper-tables.json
     progress: Callable[[float], None] | None = None
+    workers: int = 1  # processes for the drives (raccon reproduce --workers)
 
     def report(self, frac: float) -> None:
         if self.progress is not None:

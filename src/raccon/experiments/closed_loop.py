@@ -73,7 +73,8 @@ def run_impact(ctx: ExperimentContext) -> ExperimentResult:
     """Section VIII: the 12 attack instances under naive CACC, impact on THW."""
     camp = builtin_campaign("paper-impact")
     out = run_campaign(camp, ctx.envs, "naive_cacc", seeds=[ctx.seed], world=ctx.world,
-                       duration_s=ctx.minutes * 60.0, out_dir=None, traces=False)
+                       duration_s=ctx.minutes * 60.0, out_dir=None, traces=False,
+                       workers=ctx.workers)
     runs = out["runs"]
     benign = {r["env"]: r for r in runs if r["attack"] == "benign"}
     rows: list[dict[str, Any]] = []
@@ -199,7 +200,7 @@ def run_resiliency(ctx: ExperimentContext, lags: tuple[float, ...] | None = None
                       seeds=list(range(ctx.seed, ctx.seed + n_seeds)), world=ctx.world,
                       duration_s=ctx.minutes * 60.0, out_dir=ctx.out_dir / "evaluate",
                       progress=lambda f: ctx.report(0.6 * f), examples=True,
-                      paper_design=True)
+                      paper_design=True, workers=ctx.workers)
     res = ExperimentResult(
         "resiliency", "Resiliency (section X)",
         f"The paper's design (`raccon_paper`: its Predictor, Comparator and Mitigator, "
@@ -235,7 +236,7 @@ def run_resiliency(ctx: ExperimentContext, lags: tuple[float, ...] | None = None
             **{**ctx.world.vehicle.model_dump(), "lag_s": lag})})
         r = evaluate(ctx.model_dir, lag_suite, envs, seeds=[ctx.seed], world=world,
                      duration_s=ctx.minutes * 60.0, out_dir=None, examples=False,
-                     paper_design=True)
+                     paper_design=True, workers=ctx.workers)
         naive = [x for x in r["runs"] if x["strategy"] == "naive_cacc" and x["attack"] != "benign"]
         for s, g in r["goals"].items():
             rows.append({"lag_s": lag, "strategy": s, "collisions": g["collisions"],

@@ -72,8 +72,12 @@ def parse_only(only: str | None) -> list[str]:
 def reproduce(out_dir: Path, *, quick: bool = False, only: Sequence[str] | None = None,
               data_dir: Path | None = None, model_dir: Path | None = None,
               real_dir: Path | None = None, envs: Sequence[Environment] | None = None,
-              progress: Callable[[str, float], None] | None = None) -> Path:
-    """Run the experiments and write the report; returns the path of ``index.md``."""
+              progress: Callable[[str, float], None] | None = None,
+              workers: int = 1) -> Path:
+    """Run the experiments and write the report; returns the path of ``index.md``.
+
+    ``workers`` processes drive the closed-loop experiments' batches (the results do not
+    depend on it)."""
     from raccon.data.dataset import build_dataset, load_manifest
     from raccon.evaluation.evaluate import paper_tables_path
     from raccon.onboard.bundle import load_bundle
@@ -114,7 +118,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, only: Sequence[str] | None 
             quick=quick, minutes=1.0 if quick else 5.0, epochs=3 if quick else 10,
             world=WorldConfig.model_validate(manifest["world"]), real_dir=real_dir,
             paper_tables=paper_tables_path(),
-            progress=_stage_progress(note, name))
+            progress=_stage_progress(note, name), workers=workers)
         ctx.out_dir.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         results.append(_experiment(name)(ctx))

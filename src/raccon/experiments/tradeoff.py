@@ -13,14 +13,16 @@ not more than 2 points above RACCON's own benign run of the same drive).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from matplotlib.figure import Figure
 
 from raccon.evaluation.evaluate import _drive, evaluate, resolve_suites
 from raccon.experiments.base import ExperimentContext, ExperimentResult, ResultTable
-from raccon.world.strategies import Strategy
+from raccon.world.strategies import Strategy, StrategySpec
 
 SUITES = ("builtin:paper-collision,builtin:paper-efficiency,builtin:paper-random-dp,"
           "builtin:paper-nday,builtin:closed-loop")
@@ -28,26 +30,32 @@ SCALES = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0)
 QUICK_SCALES = (0.5, 1.0, 2.0)
 
 
-def scaled_raccon(bundle: Any, scale: float) -> Callable[[], Strategy]:
-    """A factory of RACCON whose Comparator thresholds are the bundle's times ``scale``."""
-    from raccon.onboard.comparator import Comparator
-    from raccon.onboard.runtime import OnboardRuntime
-    from raccon.onboard.strategy import RacconStrategy
+@dataclass(frozen=True, eq=False)
+class ScaledRaccon:
+    """A factory of RACCON whose Comparator thresholds are the bundle's times ``scale``
+    (it pickles, for worker processes)."""
 
-    name = bundle.default_predictor
-    thresholds = {e: scale * t for e, t in bundle.thresholds(name).items()}
+    bundle: Any
+    scale: float
 
-    def runtime(b: Any, collector: Any) -> OnboardRuntime:
-        rt = OnboardRuntime.from_bundle(b, collector=collector)
-        rt.comparator = Comparator.from_thresholds(thresholds, b.persistence_steps)
-        return rt
+    def __call__(self) -> Strategy:
+        from raccon.onboard.strategy import RacconStrategy
 
-    def make() -> Strategy:
-        st = RacconStrategy(bundle, make_runtime=runtime)
-        st.name = f"raccon@x{scale:g}"  # evaluate refuses two factories of one name
+        name = self.bundle.default_predictor
+        thresholds = {e: self.scale * t for e, t in self.bundle.thresholds(name).items()}
+        st = RacconStrategy(self.bundle,
+                            make_runtime=functools.partial(_scaled_runtime, thresholds))
+        st.name = f"raccon@x{self.scale:g}"  # evaluate refuses two factories of one name
         return st
 
-    return make
+
+def _scaled_runtime(thresholds: dict[str, float], bundle: Any, collector: Any) -> Any:
+    from raccon.onboard.comparator import Comparator
+    from raccon.onboard.runtime import OnboardRuntime
+
+    rt = OnboardRuntime.from_bundle(bundle, collector=collector)
+    rt.comparator = Comparator.from_thresholds(thresholds, bundle.persistence_steps)
+    return rt
 
 
 def efficiency(runs: list[dict[str, Any]], strategy: str) -> dict[str, Any]:
@@ -82,16 +90,14 @@ def run_tradeoff(ctx: ExperimentContext, scales: Sequence[float] | None = None
     """RACCON at several Comparator threshold scales over the paper's suites and the
     closed-loop suite."""
     from raccon.onboard.bundle import load_bundle
-    from raccon.world.strategies import make_strategy
-
     scales = tuple(scales or (QUICK_SCALES if ctx.quick else SCALES))
     bundle = load_bundle(ctx.model_dir)
     envs = ctx.envs[: 2 if ctx.quick else len(ctx.envs)]
-    factories: list[Callable[[], Strategy]] = [lambda: make_strategy("naive_cacc")]
-    factories += [scaled_raccon(bundle, s) for s in scales]
+    factories: list[Callable[[], Strategy]] = [StrategySpec("naive_cacc")]
+    factories += [ScaledRaccon(bundle, s) for s in scales]
     result = evaluate(bundle, resolve_suites(SUITES), envs, seeds=[ctx.seed], world=ctx.world,
                       duration_s=ctx.minutes * 60.0, out_dir=None, examples=False,
-                      strategies=factories, progress=ctx.report)
+                      strategies=factories, progress=ctx.report, workers=ctx.workers)
     rows: list[dict[str, Any]] = []
     for s in scales:
         name = f"raccon@x{s:g}"

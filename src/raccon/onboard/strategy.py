@@ -8,6 +8,7 @@ strategies with the world
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -154,6 +155,19 @@ class RacconStrategy(Strategy):
                     "guard_lag_s")}
         return {"runs": runs, "steps": {"flag": self.flag_[:n], "no_comm": self.no_comm_[:n],
                                         "held_seq": self.held_seq_[:n]}}
+
+
+@dataclass(frozen=True, eq=False)
+class RacconFactory:
+    """A factory of :class:`RacconStrategy` over a loaded bundle that pickles (the bundle
+    with it), so a worker process builds its own strategy: ``raccon evaluate --workers``."""
+
+    bundle: ModelBundle
+    mode: str = STRATEGY_RACCON
+    predictor: str | None = None
+
+    def __call__(self) -> RacconStrategy:
+        return RacconStrategy(self.bundle, predictor=self.predictor, mode=self.mode)
 
 
 def _factory(mode: str) -> Any:
