@@ -214,3 +214,48 @@ def test_tradeoff_scales_the_thresholds_and_recall_follows(inputs, tmp_path: Pat
     assert efficiency(runs, "x") == {"attacked_runs": 1, "within_2pts_of_benign_cacc_pct": 0.0,
                                      "worse_than_naive_by_2pts": 1,
                                      "worse_than_own_benign_by_2pts": 1}
+
+
+def test_experiments_sharing_one_pool_give_what_one_process_gives(inputs, tmp_path: Path
+                                                                  ) -> None:
+    """reproduce's pool of two spawned workers, shared by the experiments: the platoon's
+    strings, the threshold study's open-loop records and the tradeoff's evaluation come out
+    the same, bit for bit, as in this process."""
+    import numpy as np
+
+    from raccon.experiments.base import ExperimentContext
+    from raccon.experiments.platoon import run_platoon
+    from raccon.experiments.thresholds import attack, record
+    from raccon.experiments.tradeoff import run_tradeoff
+    from raccon.onboard.bundle import load_bundle
+    from raccon.world.environments import ENVIRONMENTS
+    from raccon.world.executor import Shards
+    from raccon.world.simulation import Scenario
+
+    data, model = inputs
+    bundle = load_bundle(model)
+    env = ENVIRONMENTS["highway-day-clear"]
+    scen = [Scenario(env, None, 1), *(Scenario(env, attack(f, "sinusoidal", 1.0), 1)
+                                      for f in ("continuous", "cluster", "discrete"))]
+
+    def run(workers: int | Shards, out: Path) -> tuple[object, ...]:
+        ctx = ExperimentContext(out_dir=out, data_dir=data, model_dir=model,
+                                envs=parse_env_list("highway-day-clear"), quick=True,
+                                minutes=0.5, workers=workers)
+        out.mkdir()
+        recs = record(bundle, scen, ctx.world, 30.0, None, workers)
+        return (run_platoon(ctx, lags=(0.3,)).tables[0].rows,
+                run_tradeoff(ctx, scales=(0.5,)).tables[0].rows, recs)
+
+    one = run(1, tmp_path / "one")
+    with Shards(2) as pool:
+        two = run(pool, tmp_path / "two")
+        assert pool._pool is not None  # the pool was used, and left open for the next
+    assert one[0] == two[0] and one[1] == two[1]
+    # the strategies drove differently: there was something to compare
+    assert len({r["string_gain_median"] for r in one[0]}) > 1
+    for a, b in zip(one[2], two[2], strict=True):
+        assert set(a) == set(b)
+        for key in a:
+            assert np.array_equal(np.asarray(a[key]), np.asarray(b[key]), equal_nan=True), key
+    assert any(r["residual"].max() > 0 for r in one[2])

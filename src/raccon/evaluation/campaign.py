@@ -32,6 +32,7 @@ from raccon.metrics.summary import severity, summarize
 from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
 from raccon.world.environments import Environment
+from raccon.world.executor import Shards, check_workers, shards
 from raccon.world.leader import LeaderTrajectory
 from raccon.world.simulation import BatchResult, Scenario, simulate
 from raccon.world.strategies import Strategy, make_strategy
@@ -225,7 +226,7 @@ def run_campaign(
     traces: bool = True,
     batch_size: int | None = None,
     progress: ProgressFn | None = None,
-    workers: int = 1,
+    workers: int | Shards = 1,
 ) -> dict[str, Any]:
     """Run the campaign and return ``{"runs": [...], ...}``; write files when ``out_dir``.
 
@@ -235,12 +236,11 @@ def run_campaign(
 
     With ``workers`` above 1 the batches run in that many processes (``strategy`` must then
     be a name or a picklable factory, a :class:`~raccon.world.strategies.StrategySpec`); a
-    scenario drives the same in any batch, so the runs are the same, bit for bit.
+    scenario drives the same in any batch, so the runs are the same, bit for bit. A
+    :class:`~raccon.world.executor.Shards` given is used and left open.
     """
-    from raccon.world.executor import Shards, check_workers
-
     world = world or WorldConfig()
-    check_workers(workers)
+    n_workers = workers.workers if isinstance(workers, Shards) else check_workers(workers)
     if campaign is not None and (campaign.worlds or campaign.leads):
         raise CampaignError("this campaign lists 'worlds' or 'leads', which raccon evaluate "
                             "drives (raccon simulate drives one world and one leader: use "
@@ -251,14 +251,14 @@ def run_campaign(
     total = len(scenarios)
     if batch_size is None:
         batch_size = 24 if traces else 512
-        if workers > 1:  # at least one batch per worker
-            batch_size = max(1, min(batch_size, math.ceil(total / workers)))
+        if n_workers > 1:  # at least one batch per worker
+            batch_size = max(1, min(batch_size, math.ceil(total / n_workers)))
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
     chunks = [scenarios[s : s + batch_size] for s in range(0, total, batch_size)]
     job = (strategy, world, duration_s, traces and out_dir is not None, out_dir, flagged)
     runs: list[dict[str, Any]] = []
-    if workers == 1:  # in this process: progress within each batch
+    if n_workers == 1:  # in this process: progress within each batch
         for start, chunk in zip(range(0, total, batch_size), chunks, strict=True):
             def _progress(done: int, n: int, _s: int = start, _c: int = len(chunk)) -> None:
                 if progress is not None:
@@ -273,7 +273,7 @@ def run_campaign(
             if progress is not None:
                 progress(finished[0] / total)
 
-        with Shards(workers) as pool:
+        with shards(workers) as pool:
             for batch_runs in pool.each(_run_chunk, chunks, *job, done=_done):
                 runs.extend(batch_runs)
     add_severity(runs)

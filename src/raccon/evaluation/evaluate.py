@@ -34,6 +34,7 @@ from raccon.onboard.bundle import ModelBundle, load_bundle
 from raccon.onboard.strategy import RacconFactory
 from raccon.world.config import WorldConfig, WorldVariant
 from raccon.world.environments import Environment
+from raccon.world.executor import Shards, check_workers, shards
 from raccon.world.leader import LeaderTrajectory
 from raccon.world.simulation import Scenario, simulate
 from raccon.world.strategies import Strategy, StrategySpec
@@ -185,7 +186,7 @@ def evaluate(
     real_dir: Path | None = None,
     paper_design: bool = False,
     strategies: Sequence[Callable[[], Strategy]] | None = None,
-    workers: int = 1,
+    workers: int | Shards = 1,
 ) -> dict[str, Any]:
     """Run the suites against every strategy; return (and write) results, tables, goals.
 
@@ -202,11 +203,10 @@ def evaluate(
 
     With ``workers`` above 1 the batches run in that many processes (the factories must
     then pickle: :func:`strategy_factories`' do, a lambda does not); the runs are the same,
-    bit for bit.
+    bit for bit; a :class:`~raccon.world.executor.Shards` given is used and left open.
     """
-    from raccon.world.executor import Shards, check_workers
-
-    check_workers(workers)
+    if not isinstance(workers, Shards):
+        check_workers(workers)
     world = world or WorldConfig()
     bundle = model if isinstance(model, ModelBundle) else load_bundle(model)
     if strategies is not None and paper_design:
@@ -243,7 +243,7 @@ def evaluate(
         if progress is not None:
             progress(done[0] / total)
 
-    with Shards(workers) as pool:
+    with shards(workers) as pool:
         results = pool.each(_run_task, [(chunk, k, cell.world, cell.duration_s)
                                         for cell, k, chunk in tasks], factories, done=_done)
     runs: list[dict[str, Any]] = []

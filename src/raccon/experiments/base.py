@@ -15,6 +15,7 @@ from typing import Any
 
 from raccon.world.config import WorldConfig
 from raccon.world.environments import Environment
+from raccon.world.executor import Shards
 
 
 @dataclass
@@ -33,7 +34,9 @@ class ExperimentContext:
     real_dir: Path | None = None
     paper_tables: Path | None = None  # the package's copy of paper-tables.json
     progress: Callable[[float], None] | None = None
-    workers: int = 1  # processes for the drives (raccon reproduce --workers)
+    #: the processes that drive the closed-loop batches (raccon reproduce --workers): a
+    #: count, or one pool every experiment shares
+    workers: int | Shards = 1
 
     def report(self, frac: float) -> None:
         if self.progress is not None:

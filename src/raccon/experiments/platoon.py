@@ -80,8 +80,9 @@ def run_platoon(ctx: ExperimentContext, lags: tuple[float, ...] = (0.3, 0.6)
                 ) -> ExperimentResult:
     """The paper-collision attacks on the first follower's link of a string of five."""
     from raccon.onboard.bundle import load_bundle
-    from raccon.onboard.strategy import RacconStrategy
-    from raccon.world.strategies import make_strategy
+    from raccon.onboard.strategy import RacconFactory
+    from raccon.world.executor import shards
+    from raccon.world.strategies import StrategySpec
 
     bundle = load_bundle(ctx.model_dir)
     camp = builtin_campaign("paper-collision")
@@ -89,20 +90,26 @@ def run_platoon(ctx: ExperimentContext, lags: tuple[float, ...] = (0.3, 0.6)
     scen = [Scenario(e, a, ctx.seed) for e in envs for a in [None, *camp.attacks]]
     rows: list[dict[str, Any]] = []
     profiles: dict[tuple[float, str], list[float]] = {}
-    total = len(lags) * len(CONFIGS)
-    for i, lag in enumerate(lags):
-        for c, (label, strategy, drives) in enumerate(CONFIGS):
-            world = ctx.world.with_lag(lag).model_copy(update={
-                "platoon_size": PLATOON_SIZE, "ego_index": 1, "strategy_drives": drives})
-            st = (make_strategy(strategy) if strategy == "naive_cacc"
-                  else RacconStrategy(bundle, mode=strategy))
-            runs = summarize_batch(simulate(scen, st, world, ctx.minutes * 60.0))
-            rows.append(platoon_rows(runs, label, lag))
-            per = [r["string"]["speed_error_rms_mps"] for r in runs
-                   if r["attack"] != "benign" and not r["collision"]]
-            if per:
-                profiles[(lag, label)] = list(np.median(np.array(per), axis=0))
-            ctx.report((i * len(CONFIGS) + c + 1) / total)
+    cases = [(lag, label, drives, StrategySpec(strategy) if strategy == "naive_cacc"
+              else RacconFactory(bundle, mode=strategy))
+             for lag in lags for label, strategy, drives in CONFIGS]
+    tasks = [(ctx.world.with_lag(lag).model_copy(update={
+        "platoon_size": PLATOON_SIZE, "ego_index": 1, "strategy_drives": drives}), make)
+        for lag, _, drives, make in cases]
+    finished = [0]
+
+    def _done(_: int) -> None:
+        finished[0] += 1
+        ctx.report(finished[0] / len(tasks))
+
+    with shards(ctx.workers) as pool:
+        results = pool.each(_drive_string, tasks, scen, ctx.minutes * 60.0, done=_done)
+    for (lag, label, _, _), runs in zip(cases, results, strict=True):
+        rows.append(platoon_rows(runs, label, lag))
+        per = [r["string"]["speed_error_rms_mps"] for r in runs
+               if r["attack"] != "benign" and not r["collision"]]
+        if per:
+            profiles[(lag, label)] = list(np.median(np.array(per), axis=0))
     fig = Figure(figsize=(9, 3.6), dpi=90)
     axes = fig.subplots(1, len(lags), squeeze=False)[0]
     for ax, lag in zip(axes, lags, strict=True):
@@ -144,3 +151,10 @@ def run_platoon(ctx: ExperimentContext, lags: tuple[float, ...] = (0.3, 0.6)
         [ResultTable("platoon", "Strings of five: collisions, headways, string gain", rows,
                      "the paper has one ego behind one leader")],
         [path])
+
+
+def _drive_string(task: tuple[Any, Any], scen: list[Scenario], duration_s: float
+                  ) -> list[dict[str, Any]]:
+    """One (world, strategy factory) over the scenarios: a worker's task."""
+    world, make = task
+    return summarize_batch(simulate(scen, make(), world, duration_s))

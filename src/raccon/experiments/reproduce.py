@@ -20,6 +20,7 @@ from raccon.experiments.base import ExperimentContext, ExperimentResult
 from raccon.reports.markdown import figure_markdown, markdown_to_html, relative_link
 from raccon.world.config import WorldConfig
 from raccon.world.environments import ENVIRONMENTS, Environment, parse_env_list
+from raccon.world.executor import Shards
 
 #: experiment name -> "module:function", in the paper's order
 EXPERIMENTS: dict[str, str] = {
@@ -112,18 +113,19 @@ def reproduce(out_dir: Path, *, quick: bool = False, only: Sequence[str] | None 
     env_list = list(envs) if envs else (parse_env_list(QUICK_ENVS) if quick
                                         else list(ENVIRONMENTS.values()))
     results: list[ExperimentResult] = []
-    for name in names:
-        ctx = ExperimentContext(
-            out_dir=out_dir / name, data_dir=data_dir, model_dir=model_dir, envs=env_list,
-            quick=quick, minutes=1.0 if quick else 5.0, epochs=3 if quick else 10,
-            world=WorldConfig.model_validate(manifest["world"]), real_dir=real_dir,
-            paper_tables=paper_tables_path(),
-            progress=_stage_progress(note, name), workers=workers)
-        ctx.out_dir.mkdir(parents=True, exist_ok=True)
-        t0 = time.perf_counter()
-        results.append(_experiment(name)(ctx))
-        timings[name] = time.perf_counter() - t0
-        note(name, 1.0)
+    with Shards(workers) as pool:  # started on first use, shared by the experiments
+        for name in names:
+            ctx = ExperimentContext(
+                out_dir=out_dir / name, data_dir=data_dir, model_dir=model_dir, envs=env_list,
+                quick=quick, minutes=1.0 if quick else 5.0, epochs=3 if quick else 10,
+                world=WorldConfig.model_validate(manifest["world"]), real_dir=real_dir,
+                paper_tables=paper_tables_path(),
+                progress=_stage_progress(note, name), workers=pool)
+            ctx.out_dir.mkdir(parents=True, exist_ok=True)
+            t0 = time.perf_counter()
+            results.append(_experiment(name)(ctx))
+            timings[name] = time.perf_counter() - t0
+            note(name, 1.0)
     timings["total"] = time.perf_counter() - t_start
     return write_report(out_dir, results, timings, quick=quick, bundle_version=bundle.version,
                         data_hash=manifest["content_sha256"], envs=env_list)

@@ -72,7 +72,7 @@ def run_subversion(ctx: ExperimentContext) -> ExperimentResult:
     for i, env in enumerate(envs):
         scen = [Scenario(env, None, ctx.seed)] + [Scenario(env, attack(*key), ctx.seed)
                                                   for key in keys]
-        recs = record(bundle, scen, ctx.world, dur, predictor)
+        recs = record(bundle, scen, ctx.world, dur, predictor, ctx.workers)
         for t in thresholds:
             s = score_at(recs[0], t, m)
             fp_n[t] += s["fp"]

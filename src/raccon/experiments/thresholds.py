@@ -52,6 +52,7 @@ from raccon.onboard.strategy import RacconStrategy
 from raccon.training.thresholds import persistent_residual
 from raccon.world.config import WorldConfig
 from raccon.world.environments import ENVIRONMENTS, Environment
+from raccon.world.executor import Shards, shards
 from raccon.world.simulation import Scenario, simulate
 from raccon.world.strategies import StrategyContext
 
@@ -103,10 +104,19 @@ def open_loop_bundle(bundle: ModelBundle) -> ModelBundle:
 
 
 def record(bundle: ModelBundle, scenarios: Sequence[Scenario], world: WorldConfig,
-           duration_s: float, predictor: str | None = None) -> list[dict[str, np.ndarray]]:
-    """Drive ``scenarios`` open loop; per scenario the residual, held seq, no_comm, log."""
-    strat = ResidualRecorder(open_loop_bundle(bundle), predictor)
-    res = simulate(list(scenarios), strat, world, duration_s, log_messages=True)
+           duration_s: float, predictor: str | None = None, workers: int | Shards = 1
+           ) -> list[dict[str, np.ndarray]]:
+    """Drive ``scenarios`` open loop; per scenario the residual, held seq, no_comm, log
+    (split over ``workers``: the records do not depend on it)."""
+    with shards(workers) as pool:
+        return pool.map(_record, list(scenarios), open_loop_bundle(bundle), world,
+                        duration_s, predictor)
+
+
+def _record(scenarios: list[Scenario], bundle: ModelBundle, world: WorldConfig,
+            duration_s: float, predictor: str | None) -> list[dict[str, np.ndarray]]:
+    strat = ResidualRecorder(bundle, predictor)
+    res = simulate(scenarios, strat, world, duration_s, log_messages=True)
     steps = res.strategy_results["steps"]
     return [{"residual": steps["residual"][:, b], "held_seq": steps["held_seq"][:, b],
              "no_comm": steps["no_comm"][:, b], "log": res.message_log(b)}
@@ -304,7 +314,7 @@ def run_thresholds(ctx: ExperimentContext) -> ExperimentResult:
     for i, env in enumerate(envs):
         scen = [Scenario(env, study, ctx.seed), Scenario(env, None, ctx.seed)]
         scen += [Scenario(env, a, ctx.seed) for a in subv_specs.values()]
-        recs = record(bundle, scen, ctx.world, dur, predictor)
+        recs = record(bundle, scen, ctx.world, dur, predictor, ctx.workers)
         att, ben = recs[0], recs[1]
         subv = dict(zip(subv_specs, recs[2:], strict=True))
         per_env[env.name] = {t: score_at(att, t, m) for t in GRID}

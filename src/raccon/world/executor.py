@@ -18,6 +18,7 @@ compiles them once, in parallel. A worker that dies (killed, out of memory) ends
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import pickle
@@ -134,6 +135,15 @@ class Shards:
         for i, (shard, fut) in enumerate(zip(shards, futures, strict=True)):
             out[i::n] = _checked(_result(fut), len(shard))
         return out
+
+
+def shards(workers: int | Shards) -> contextlib.AbstractContextManager[Shards]:
+    """A pool for ``with``: ``workers`` itself when it is one (shared by several calls, such
+    as ``raccon reproduce``'s experiments, so its processes start once; left open), else a
+    new one of that many workers (closed on exit)."""
+    if isinstance(workers, Shards):
+        return contextlib.nullcontext(workers)
+    return Shards(workers)
 
 
 def _result(fut: Any) -> Any:
