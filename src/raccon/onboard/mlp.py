@@ -117,11 +117,15 @@ def mlp_forward(p: np.ndarray, x: np.ndarray) -> float:
     o_b1 = o_w1 + n_in * n_h
     o_w2 = o_b1 + n_h
     o_b2 = o_w2 + n_h
+    # each input normalised once; every hidden unit still sums its terms in input order,
+    # so the result is the same, bit for bit, as normalising inside the sum
+    h = p[o_b1:o_b1 + n_h].copy()
+    for i in range(n_in):
+        z = (x[i] - p[o_xm + i]) / p[o_xs + i]
+        row = o_w1 + i * n_h
+        for j in range(n_h):
+            h[j] += z * p[row + j]
     y = p[o_b2]
     for j in range(n_h):
-        h = p[o_b1 + j]
-        for i in range(n_in):
-            h += (x[i] - p[o_xm + i]) / p[o_xs + i] * p[o_w1 + i * n_h + j]
-        h = max(h, 0.0) if relu else math.tanh(h)
-        y += h * p[o_w2 + j]
+        y += (max(h[j], 0.0) if relu else math.tanh(h[j])) * p[o_w2 + j]
     return y * p[o_b2 + 2] + p[o_b2 + 1]
