@@ -219,11 +219,12 @@ def test_tradeoff_scales_the_thresholds_and_recall_follows(inputs, tmp_path: Pat
 def test_experiments_sharing_one_pool_give_what_one_process_gives(inputs, tmp_path: Path
                                                                   ) -> None:
     """reproduce's pool of two spawned workers, shared by the experiments: the platoon's
-    strings, the threshold study's open-loop records and the tradeoff's evaluation come out
-    the same, bit for bit, as in this process."""
+    strings, the threshold study's open-loop records, the tradeoff's evaluation and the
+    impact campaign come out the same, bit for bit, as in this process."""
     import numpy as np
 
     from raccon.experiments.base import ExperimentContext
+    from raccon.experiments.closed_loop import run_impact
     from raccon.experiments.platoon import run_platoon
     from raccon.experiments.thresholds import attack, record
     from raccon.experiments.tradeoff import run_tradeoff
@@ -245,13 +246,15 @@ def test_experiments_sharing_one_pool_give_what_one_process_gives(inputs, tmp_pa
         out.mkdir()
         recs = record(bundle, scen, ctx.world, 30.0, None, workers)
         return (run_platoon(ctx, lags=(0.3,)).tables[0].rows,
-                run_tradeoff(ctx, scales=(0.5,)).tables[0].rows, recs)
+                run_tradeoff(ctx, scales=(0.5,)).tables[0].rows, recs,
+                run_impact(ctx).tables[0].rows)
 
     one = run(1, tmp_path / "one")
     with Shards(2) as pool:
         two = run(pool, tmp_path / "two")
         assert pool._pool is not None  # the pool was used, and left open for the next
-    assert one[0] == two[0] and one[1] == two[1]
+    assert one[0] == two[0] and one[1] == two[1] and one[3] == two[3]
+    assert len(one[3]) == 12 and any(r["mean_min_thw_change_s"] for r in one[3])
     # the strategies drove differently: there was something to compare
     assert len({r["string_gain_median"] for r in one[0]}) > 1
     for a, b in zip(one[2], two[2], strict=True):

@@ -27,9 +27,12 @@ def test_shards_put_results_back_in_order_in_this_process_and_in_a_pool() -> Non
     with Shards(1) as one, Shards(3) as three:
         assert one.map(_square_each, items) == three.map(_square_each, items) == [
             x * x for x in items]
-        seen: list[int] = []
-        assert three.each(_tagged, [4, 5, 6], "t", done=seen.append) == ["t4", "t5", "t6"]
-        assert sorted(seen) == [0, 1, 2]
+        for pool in (one, three):
+            seen: list[float] = []
+            assert pool.each(_tagged, [4, 5, 6], "t", progress=seen.append,
+                             weights=[1, 1, 2]) == ["t4", "t5", "t6"]
+            assert len(seen) == 3 and seen == sorted(seen) and seen[-1] == 1.0
+            assert set(seen) <= {0.25, 0.5, 0.75, 1.0}  # shares of the weights done
     with pytest.raises(ValueError, match="workers: got 0"):
         Shards(0)
 

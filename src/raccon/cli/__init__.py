@@ -117,6 +117,11 @@ WorkersOpt = Annotated[int | None, typer.Option(
     "--workers", parser=opt.WORKERS, help="processes on this machine (default: every core, "
     "or $RACCON_WORKERS); results are the same for any number")]
 
+def _workers(workers: int | None) -> int:
+    """``--workers``, or its default: ``$RACCON_WORKERS``, else every core."""
+    return workers if workers is not None else default_workers()
+
+
 REDTEAM_ENVS = ("highway-day-clear,highway-night-rainy,suburban-day-windy,suburban-night-snowy,"
                 "city-day-rainy,city-night-clear")
 """Six environments for ``raccon redteam``: each road type, day and night, four weathers."""
@@ -267,7 +272,7 @@ def simulate(
     duration = _drive_seconds(minutes, lead)
     make_strategy(strategy, model=model, predictor=predictor)  # fail early on bad options
     factory = StrategySpec(strategy, (("model", model), ("predictor", predictor)))
-    n_workers = workers or default_workers()
+    n_workers = _workers(workers)
     with progress_bar("simulate") as update:
         result = run_campaign(campaign, env_list, factory, seeds=seeds,
                               world=world, duration_s=duration, lead=lead, out_dir=out,
@@ -323,7 +328,7 @@ def evaluate(
                                 lead=lead, out_dir=out, progress=update,
                                 examples=not no_traces, real_dir=real,
                                 paper_design=paper_design,
-                                workers=workers or default_workers())
+                                workers=_workers(workers))
     from raccon.reports.evaluation import goals_markdown
 
     console.print(goals_markdown(result["goals"]), markup=False)
@@ -367,7 +372,7 @@ def reproduce(
 
         path = run_reproduce(out, quick=quick, only=names, data_dir=data, model_dir=model,
                              real_dir=real, envs=envs_, progress=update,
-                             workers=workers or default_workers())
+                             workers=_workers(workers))
     console.print(f"report: {path} and {path.with_suffix('.html')}")
     return 0
 
@@ -437,7 +442,7 @@ def redteam(
 
     with progress_bar("redteam") as update:
         result = run_redteam(cfg, factory, progress=update,
-                             workers=workers or default_workers())
+                             workers=_workers(workers))
     summary = write_outputs(result, out, factory)
     table = Table(title=f"worst {objective} attack found{' (stealth)' if stealth else ''}")
     for col in ("defence", "collisions found", "worst THW min (s)", "worst above 0.75 s (%)",

@@ -32,7 +32,7 @@ from raccon.metrics.summary import severity, summarize
 from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
 from raccon.world.environments import Environment
-from raccon.world.executor import Shards, check_workers, shards
+from raccon.world.executor import Shards, shards, worker_count
 from raccon.world.leader import LeaderTrajectory
 from raccon.world.simulation import BatchResult, Scenario, simulate
 from raccon.world.strategies import Strategy, make_strategy
@@ -240,7 +240,7 @@ def run_campaign(
     :class:`~raccon.world.executor.Shards` given is used and left open.
     """
     world = world or WorldConfig()
-    n_workers = workers.workers if isinstance(workers, Shards) else check_workers(workers)
+    n_workers = worker_count(workers)
     if campaign is not None and (campaign.worlds or campaign.leads):
         raise CampaignError("this campaign lists 'worlds' or 'leads', which raccon evaluate "
                             "drives (raccon simulate drives one world and one leader: use "
@@ -266,15 +266,9 @@ def run_campaign(
 
             runs.extend(_run_chunk(chunk, *job, progress=_progress))
     else:
-        finished = [0]
-
-        def _done(i: int) -> None:
-            finished[0] += len(chunks[i])
-            if progress is not None:
-                progress(finished[0] / total)
-
         with shards(workers) as pool:
-            for batch_runs in pool.each(_run_chunk, chunks, *job, done=_done):
+            for batch_runs in pool.each(_run_chunk, chunks, *job, progress=progress,
+                                        weights=[len(c) for c in chunks]):
                 runs.extend(batch_runs)
     add_severity(runs)
     result = {

@@ -34,7 +34,7 @@ from raccon.onboard.bundle import ModelBundle, load_bundle
 from raccon.onboard.strategy import RacconFactory
 from raccon.world.config import WorldConfig, WorldVariant
 from raccon.world.environments import Environment
-from raccon.world.executor import Shards, check_workers, shards
+from raccon.world.executor import Shards, shards, worker_count
 from raccon.world.leader import LeaderTrajectory
 from raccon.world.simulation import Scenario, simulate
 from raccon.world.strategies import Strategy, StrategySpec
@@ -205,8 +205,7 @@ def evaluate(
     then pickle: :func:`strategy_factories`' do, a lambda does not); the runs are the same,
     bit for bit; a :class:`~raccon.world.executor.Shards` given is used and left open.
     """
-    if not isinstance(workers, Shards):
-        check_workers(workers)
+    worker_count(workers)  # checked before any work
     world = world or WorldConfig()
     bundle = model if isinstance(model, ModelBundle) else load_bundle(model)
     if strategies is not None and paper_design:
@@ -235,17 +234,13 @@ def evaluate(
     tasks = [(cell, k, cell.scenarios[start:start + batch_size])
              for cell in cells for k in range(len(factories))
              for start in range(0, len(cell.scenarios), batch_size)]
-    total = sum(len(chunk) * cell.duration_s for cell, _, chunk in tasks)
-    done = [0.0]
-
-    def _done(i: int) -> None:
-        done[0] += len(tasks[i][2]) * tasks[i][0].duration_s
-        if progress is not None:
-            progress(done[0] / total)
-
+    # (the batches are the same for any number of workers: a batch that stops early, every
+    # row collided, scores its rows' detection over its own steps)
     with shards(workers) as pool:
         results = pool.each(_run_task, [(chunk, k, cell.world, cell.duration_s)
-                                        for cell, k, chunk in tasks], factories, done=_done)
+                                        for cell, k, chunk in tasks], factories,
+                            progress=progress,
+                            weights=[len(chunk) * cell.duration_s for cell, _, chunk in tasks])
     runs: list[dict[str, Any]] = []
     for (cell, _, _), batch_runs in zip(tasks, results, strict=True):
         for r in batch_runs:

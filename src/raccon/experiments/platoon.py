@@ -96,14 +96,9 @@ def run_platoon(ctx: ExperimentContext, lags: tuple[float, ...] = (0.3, 0.6)
     tasks = [(ctx.world.with_lag(lag).model_copy(update={
         "platoon_size": PLATOON_SIZE, "ego_index": 1, "strategy_drives": drives}), make)
         for lag, _, drives, make in cases]
-    finished = [0]
-
-    def _done(_: int) -> None:
-        finished[0] += 1
-        ctx.report(finished[0] / len(tasks))
-
     with shards(ctx.workers) as pool:
-        results = pool.each(_drive_string, tasks, scen, ctx.minutes * 60.0, done=_done)
+        results = pool.each(_drive_string, tasks, scen, ctx.minutes * 60.0,
+                            progress=ctx.report)
     for (lag, label, _, _), runs in zip(cases, results, strict=True):
         rows.append(platoon_rows(runs, label, lag))
         per = [r["string"]["speed_error_rms_mps"] for r in runs

@@ -20,7 +20,7 @@ from raccon.experiments.base import ExperimentContext, ExperimentResult
 from raccon.reports.markdown import figure_markdown, markdown_to_html, relative_link
 from raccon.world.config import WorldConfig
 from raccon.world.environments import ENVIRONMENTS, Environment, parse_env_list
-from raccon.world.executor import Shards
+from raccon.world.executor import Shards, worker_count
 
 #: experiment name -> "module:function", in the paper's order
 EXPERIMENTS: dict[str, str] = {
@@ -84,6 +84,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, only: Sequence[str] | None 
     from raccon.onboard.bundle import load_bundle
     from raccon.training.train import train_bundle
 
+    worker_count(workers)  # a bad value said now, not after the data set and the training
     t_start = time.perf_counter()
     out_dir.mkdir(parents=True, exist_ok=True)
     names = list(only) if only else list(EXPERIMENTS)

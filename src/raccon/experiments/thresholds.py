@@ -106,8 +106,10 @@ def open_loop_bundle(bundle: ModelBundle) -> ModelBundle:
 def record(bundle: ModelBundle, scenarios: Sequence[Scenario], world: WorldConfig,
            duration_s: float, predictor: str | None = None, workers: int | Shards = 1
            ) -> list[dict[str, np.ndarray]]:
-    """Drive ``scenarios`` open loop; per scenario the residual, held seq, no_comm, log
-    (split over ``workers``: the records do not depend on it)."""
+    """Drive ``scenarios`` open loop; per scenario the residual, held seq, no_comm, log,
+    split over ``workers``. What a record scores does not depend on the split; its length
+    may: a shard stops when all its rows have collided, and after a row's own end its
+    record holds no message (``held_seq`` -1)."""
     with shards(workers) as pool:
         return pool.map(_record, list(scenarios), open_loop_bundle(bundle), world,
                         duration_s, predictor)

@@ -89,37 +89,47 @@ class Shards:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
 
-    def _start(self, fn: Callable[..., Any], args: tuple[Any, ...]) -> ProcessPoolExecutor:
-        try:
-            pickle.dumps((fn, args))
+    def _start(self, fn: Callable[..., Any], args: tuple[Any, ...], first: Any
+               ) -> ProcessPoolExecutor:
+        try:  # the function, its arguments and a task (the others are alike)
+            pickle.dumps((fn, args, first))
         except Exception as err:  # pickling raises several types (PicklingError, TypeError)
             raise ValueError(f"workers: {getattr(fn, '__name__', fn)} or its arguments cannot "
-                             f"be sent to a worker process ({err}); give a strategy name or a "
-                             "StrategySpec, not a lambda") from None
+                             f"be sent to a worker process ({err}); give a strategy name, a "
+                             "StrategySpec or another factory that pickles (RacconFactory), "
+                             "not a lambda or a local function") from None
         if self._pool is None:
             self._pool = ProcessPoolExecutor(
                 max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
         return self._pool
 
     def each(self, fn: Callable[..., R], tasks: Sequence[T], *args: Any,
-             done: Callable[[int], None] | None = None) -> list[R]:
+             progress: Callable[[float], None] | None = None,
+             weights: Sequence[float] | None = None) -> list[R]:
         """``fn(task, *args)`` for every task (in this process with one worker, else in the
-        pool), in the order of ``tasks``; ``done(i)`` is called as task ``i`` completes."""
+        pool), in the order of ``tasks``. ``progress`` gets the share of the work done as
+        each task completes, each task weighing its ``weights`` entry (default 1)."""
+        w = [1.0] * len(tasks) if weights is None else [float(x) for x in weights]
+        total, finished = sum(w) or 1.0, [0.0]
+
+        def _done(i: int) -> None:
+            finished[0] += w[i]
+            if progress is not None:
+                progress(finished[0] / total)
+
         if self.workers <= 1 or len(tasks) <= 1:
             out = []
             for i, task in enumerate(tasks):
                 out.append(fn(task, *args))
-                if done is not None:
-                    done(i)
+                _done(i)
             return out
-        pool = self._start(fn, args)
+        pool = self._start(fn, args, tasks[0])
         futures = {pool.submit(fn, task, *args): i for i, task in enumerate(tasks)}
         results: dict[int, R] = {}
         for fut in as_completed(futures):
             i = futures[fut]
             results[i] = _result(fut)
-            if done is not None:
-                done(i)
+            _done(i)
         return [results[i] for i in range(len(tasks))]
 
     def map(self, fn: Callable[..., Sequence[R]], items: Sequence[T], *args: Any) -> list[R]:
@@ -128,13 +138,18 @@ class Shards:
         n = min(self.workers, len(items))
         if n <= 1:
             return _checked(fn(list(items), *args), len(items))
-        shards = [list(items[i::n]) for i in range(n)]
-        pool = self._start(fn, args)
-        futures = [pool.submit(fn, shard, *args) for shard in shards]
+        parts = [list(items[i::n]) for i in range(n)]
+        pool = self._start(fn, args, parts[0])
+        futures = [pool.submit(fn, part, *args) for part in parts]
         out: list[Any] = [None] * len(items)
-        for i, (shard, fut) in enumerate(zip(shards, futures, strict=True)):
+        for i, (shard, fut) in enumerate(zip(parts, futures, strict=True)):
             out[i::n] = _checked(_result(fut), len(shard))
         return out
+
+
+def worker_count(workers: int | Shards) -> int:
+    """How many workers ``workers`` means: a pool's, or the number itself (checked)."""
+    return workers.workers if isinstance(workers, Shards) else check_workers(workers)
 
 
 def shards(workers: int | Shards) -> contextlib.AbstractContextManager[Shards]:
