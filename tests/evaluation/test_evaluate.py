@@ -255,12 +255,12 @@ def test_raccon_survives_a_hidden_full_stop_at_speed_on_snow_at_lag_0_6(tmp_path
 
 def test_evaluate_on_two_workers_scores_the_runs_one_worker_scores(model: Path,
                                                                    tmp_path: Path) -> None:
-    """The batches of every strategy (RACCON's with detection scores) driven by two spawned
-    worker processes: the same runs, bit for bit, in the same order."""
+    """The batches of every strategy (RACCON's with detection scores) and the example
+    figures' drives, by two spawned worker processes: the same runs, bit for bit, in the same
+    order, and the same figures."""
     args = ["evaluate", "--model", str(model), "--attacks",
             "builtin:paper-collision,builtin:paper-random-dp", "--env",
-            "highway-day-clear,city-day-clear", "--minutes", "0.5", "--paper-design",
-            "--no-traces"]
+            "highway-day-clear,city-day-clear", "--minutes", "0.5", "--paper-design"]
     assert main([*args, "--workers", "1", "--out", str(tmp_path / "one")]) == 0
     assert main([*args, "--workers", "2", "--out", str(tmp_path / "two")]) == 0
     one = json.loads((tmp_path / "one" / "results.json").read_text())
@@ -268,6 +268,13 @@ def test_evaluate_on_two_workers_scores_the_runs_one_worker_scores(model: Path,
     assert len(one["runs"]) == 5 * 2 * (6 + 1 + 6 + 1)  # strategies x envs x runs
     assert any(r["detection"]["recall"] for r in one["runs"] if "detection" in r)
     assert one["runs"] == two["runs"] and one["goals"] == two["goals"]
+    # the example figures' drives go through the workers too: the same pictures
+    figs = sorted(p.name for p in (tmp_path / "one" / "figures").glob("*.png"))
+    assert figs == ["paper-collision.png", "paper-random-dp.png"]
+    assert figs == sorted(p.name for p in (tmp_path / "two" / "figures").glob("*.png"))
+    for fig in figs:
+        assert ((tmp_path / "one" / "figures" / fig).read_bytes()
+                == (tmp_path / "two" / "figures" / fig).read_bytes())
 
 
 def test_evaluate_refuses_a_lambda_it_would_send_to_a_worker(model: Path) -> None:

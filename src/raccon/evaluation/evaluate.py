@@ -236,11 +236,15 @@ def evaluate(
              for start in range(0, len(cell.scenarios), batch_size)]
     # (the batches are the same for any number of workers: a batch that stops early, every
     # row collided, scores its rows' detection over its own steps)
+    firsts = {c.suite: c for c in reversed(cells)}  # each suite's first cell
+    shown = ([firsts[n] for n, _ in suites if n in firsts]
+             if out_dir is not None and examples else [])
     with shards(workers) as pool:
         results = pool.each(_run_task, [(chunk, k, cell.world, cell.duration_s)
                                         for cell, k, chunk in tasks], factories,
                             progress=progress,
                             weights=[len(chunk) * cell.duration_s for cell, _, chunk in tasks])
+        example_traces = _example_traces(shown, factories, pool)
     runs: list[dict[str, Any]] = []
     for (cell, _, _), batch_runs in zip(tasks, results, strict=True):
         for r in batch_runs:
@@ -284,33 +288,47 @@ def evaluate(
         from raccon.reports.evaluation import write_evaluation_report
 
         if examples:
-            firsts = {c.suite: c for c in reversed(cells)}  # each suite's first cell
-            result["figures"] = _example_figures([firsts[n] for n, _ in suites if n in firsts],
-                                                 factories, out_dir)
+            result["figures"] = _example_figures(example_traces, out_dir)
         write_evaluation_report(result, out_dir, paper_tables_path())
     return result
 
 
-def _example_figures(cells: Sequence[Cell], factories: Sequence[Callable[[], Strategy]],
+def _example_traces(cells: Sequence[Cell], factories: Sequence[Callable[[], Strategy]],
+                    pool: Shards) -> list[tuple[str, str, dict[str, np.ndarray]]]:
+    """Each cell's first attack in its first environment (in that cell's world), driven by
+    every strategy: (suite, title, strategy -> trace) per cell that has an attack."""
+    shown = [(cell, sc) for cell in cells
+             for sc in [next((x for x in cell.scenarios if x.attack is not None), None)]
+             if sc is not None]
+    tasks = [(sc, k, cell.world, cell.duration_s)
+             for cell, sc in shown for k in range(len(factories))]
+    traces = pool.each(_trace_task, tasks, factories)
+    out = []
+    for i, (cell, sc) in enumerate(shown):
+        mine = traces[i * len(factories):(i + 1) * len(factories)]
+        out.append((cell.suite, f"{cell.suite}: {sc.attack_name} in {sc.env.name}",
+                     dict(mine)))
+    return out
+
+
+def _trace_task(task: tuple[Scenario, int, WorldConfig, float],
+                factories: Sequence[Callable[[], Strategy]]) -> tuple[str, np.ndarray]:
+    """One example drive with its trace: a worker's task."""
+    sc, which, world, duration_s = task
+    res = simulate([sc], factories[which](), world, duration_s, record_traces=True)
+    return res.strategy, res.trace(0)
+
+
+def _example_figures(examples: Sequence[tuple[str, str, dict[str, np.ndarray]]],
                      out_dir: Path) -> dict[str, str]:
-    """One figure per suite: its first attack in its first cell's first environment (in
-    that cell's world), every strategy."""
+    """One figure per suite: its example drive under every strategy."""
     from raccon.reports.graphics import plot_strategies
 
     figs: dict[str, str] = {}
     (out_dir / "figures").mkdir(parents=True, exist_ok=True)
-    for cell in cells:
-        suite = cell.suite
-        example = next((sc for sc in cell.scenarios if sc.attack is not None), None)
-        if example is None:
-            continue
-        traces = {}
-        for make in factories:
-            strat = make()
-            res = simulate([example], strat, cell.world, cell.duration_s, record_traces=True)
-            traces[res.strategy] = res.trace(0)
+    for suite, title, traces in examples:
         path = out_dir / "figures" / f"{suite}.png"
-        plot_strategies(traces, f"{suite}: {example.attack_name} in {example.env.name}", path)
+        plot_strategies(traces, title, path)
         figs[suite] = str(path.relative_to(out_dir))
     return figs
 
