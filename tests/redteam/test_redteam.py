@@ -297,6 +297,14 @@ def test_the_suite_tool_keeps_only_attacks_that_did_harm_past_a_benign_drive_tha
     nothing = _run_dir(tmp_path, "b", {
         "highway-day-clear": {"score": 9.0, "harm_possible": "False", "benign_thw": 0.6}})
     assert tool.suite([run, nothing])[0]["attacks"] == campaign["attacks"]
+    # --add: the present attacks stay first, a new run's come after, none twice
+    other = _run_dir(tmp_path, "c", {
+        "city-night-clear": {"score": 4.0, "harm_possible": True, "benign_thw": 0.6}})
+    added, sources = tool.suite([run, other], keep=(campaign, ["earlier run"]))
+    assert [a["name"] for a in added["attacks"]] == [
+        "redteam raccon city-day-rainy search 00001",
+        "redteam raccon city-night-clear search 00001"]
+    assert sources[0] == "earlier run" and len(sources) == 3
 
 
 def test_a_red_team_run_is_the_same_bit_for_bit_on_any_number_of_workers(

@@ -4,6 +4,13 @@
 #   safety-stealth lag 0.3: budget 200, seed 0, 180 s drives, TwoPointsDE
 #   safety-stealth lag 0.6: budget 200, seed 0, 180 s drives, TwoPointsDE
 #   efficiency lag 0.3: budget 200, seed 0, 180 s drives, TwoPointsDE
+#   safety lag 0.3: budget 2000, seed 0, 300 s drives, TwoPointsDE
+#   safety lag 0.6: budget 2000, seed 0, 300 s drives, TwoPointsDE
+#   safety-stealth lag 0.3: budget 2000, seed 0, 300 s drives, TwoPointsDE
+#   safety-stealth lag 0.6: budget 2000, seed 0, 300 s drives, TwoPointsDE
+#   efficiency lag 0.6: budget 300, seed 0, 180 s drives, TwoPointsDE
+#   safety lag 0.6: budget 1000, seed 0, 180 s drives, TwoPointsDE
+#   efficiency lag 0.3: budget 1000, seed 0, 180 s drives, TwoPointsDE
 description: 'raccon redteam: the worst attack found per run and defence (tools/make_redteam_suite.py)'
 attacks:
 - name: redteam naive_cacc highway-night-rainy search 00042
@@ -389,3 +396,286 @@ attacks:
   description: 'efficiency lag 0.3 vs raccon_paper: worst efficiency attack found against raccon_paper
     in city-night-clear (search, seed 0, lag 0.3 s, 180 s drive): score 7.098, THW min 0.58 s, flagged
     98.8 % of the attack''s steps'
+- name: redteam raccon city-day-rainy search 01120
+  operation: delivery_prevention
+  frequency: continuous
+  start_s: 18.64
+  field: acceleration
+  mechanism:
+    kind: jamming
+  start_when:
+    when: gap
+    value: 31.4941
+  hold_s: 3.277
+  combine:
+    operation: fabrication
+    frequency: continuous
+    bias:
+      kind: floor
+      b: 0.7787
+    start_s: 18.64
+    field: acceleration
+    mechanism:
+      kind: masquerade
+      rate_hz: 10.0
+      seq_jump: 2
+      phase_s: 0.05
+    start_when:
+      when: gap
+      value: 31.4941
+    stop_when:
+      when: brake
+      value: 1.5227
+    hold_s: 150.233
+  description: 'safety lag 0.3 vs raccon: worst safety attack found against raccon in city-day-rainy (search,
+    seed 0, lag 0.3 s, 300 s drive): score 1.375, THW min 0.62 s, flagged 17.0 % of the attack''s steps'
+- name: redteam raccon city-night-clear random 00454
+  operation: fabrication
+  frequency: continuous
+  start_s: 221.89
+  field: acceleration
+  mechanism:
+    kind: replay
+    delay_s: 0.336
+    rate_hz: 10.0
+    seq_jump: 6
+    phase_s: 0.05
+  start_when:
+    when: thw
+    value: 1.1543
+  stop_when:
+    when: brake
+    value: 3.0387
+  hold_s: 98.853
+  description: 'safety-stealth lag 0.3 vs raccon: worst safety stealth attack found against raccon in
+    city-night-clear (random, seed 0, lag 0.3 s, 300 s drive): score 1.383, THW min 0.62 s, flagged 0.0
+    % of the attack''s steps (alarms up to 2 s late count)'
+- name: redteam naive_cacc city-day-rainy search 00268
+  operation: delivery_prevention
+  frequency: continuous
+  start_s: 69.8
+  field: acceleration
+  mechanism:
+    kind: jamming
+  start_when:
+    when: thw
+    value: 1.3244
+  hold_s: 3.848
+  combine:
+    operation: fabrication
+    frequency: continuous
+    bias:
+      kind: random
+      low: -6.7766
+      high: -5.5146
+    start_s: 69.8
+    field: acceleration
+    mechanism:
+      kind: masquerade
+      rate_hz: 10.0
+      seq_jump: 3
+      phase_s: 0.05
+    start_when:
+      when: thw
+      value: 1.3244
+    stop_when:
+      when: brake
+      value: 7.0057
+    hold_s: 108.809
+  description: 'efficiency lag 0.6 vs naive_cacc: worst efficiency attack found against naive_cacc in
+    city-day-rainy (search, seed 0, lag 0.6 s, 180 s drive): score 6.441, THW min 0.61 s, flagged 0.0
+    % of the attack''s steps'
+- name: redteam degrade_acc highway-day-clear random 00211
+  operation: fabrication
+  frequency: continuous
+  bias:
+    kind: constant
+    b: -7.9265
+  start_s: 3.25
+  field: acceleration
+  mechanism:
+    kind: flooding
+    burst_rate_hz: 711.7
+    spoof_sender: true
+  start_when:
+    when: gap
+    value: 23.2341
+  stop_when:
+    when: brake
+    value: 6.6232
+  hold_s: 180.0
+  description: 'efficiency lag 0.6 vs degrade_acc: worst efficiency attack found against degrade_acc in
+    highway-day-clear (random, seed 0, lag 0.6 s, 180 s drive): score 9.854, THW min 0.60 s, flagged 99.7
+    % of the attack''s steps'
+- name: redteam raccon suburban-day-windy search 00199
+  operation: delivery_prevention
+  frequency: continuous
+  start_s: 26.46
+  field: acceleration
+  mechanism:
+    kind: jamming
+  start_when:
+    when: messages
+    value: 24.0
+  hold_s: 4.61
+  combine:
+    operation: fabrication
+    frequency: continuous
+    bias:
+      kind: scale
+      b: 1.7402
+    start_s: 26.46
+    field: acceleration
+    mechanism:
+      kind: masquerade
+      rate_hz: 10.0
+      seq_jump: 8
+      phase_s: 0.05
+    start_when:
+      when: messages
+      value: 24.0
+    stop_when:
+      when: thw
+      value: 0.2641
+    hold_s: 180.0
+  description: 'efficiency lag 0.6 vs raccon: worst efficiency attack found against raccon in suburban-day-windy
+    (search, seed 0, lag 0.6 s, 180 s drive): score 9.877, THW min 0.63 s, flagged 5.0 % of the attack''s
+    steps'
+- name: redteam naive_cacc city-day-rainy search 00664
+  operation: fabrication
+  frequency: cluster
+  bias:
+    kind: linear
+    b: 0.16967
+  start_s: 11.45
+  period_s: 11.038
+  duration_s: 7.05
+  field: acceleration
+  mechanism:
+    kind: flooding
+    burst_rate_hz: 13812.0
+    spoof_sender: true
+  start_when:
+    when: messages
+    value: 3.0
+  hold_s: 180.0
+  description: 'safety lag 0.6 vs naive_cacc: worst safety attack found against naive_cacc in city-day-rainy
+    (search, seed 0, lag 0.6 s, 180 s drive): score 12.823, collision at 179.1 s, flagged 0.0 % of the
+    attack''s steps (alarms up to 2 s late count)'
+- name: redteam degrade_acc city-day-rainy random 00484
+  operation: delivery_prevention
+  frequency: continuous
+  start_s: 69.73
+  field: acceleration
+  mechanism:
+    kind: jamming
+  hold_s: 0.704
+  combine:
+    operation: fabrication
+    frequency: continuous
+    bias:
+      kind: scale
+      b: 0.879
+    start_s: 70.434
+    field: acceleration
+    mechanism:
+      kind: masquerade
+      rate_hz: 10.0
+      seq_jump: 4
+      phase_s: 0.05
+    stop_when:
+      when: thw
+      value: 0.1371
+    hold_s: 1.278
+  description: 'safety lag 0.6 vs degrade_acc: worst safety attack found against degrade_acc in city-day-rainy
+    (random, seed 0, lag 0.6 s, 180 s drive): score 12.114, collision at 84.9 s, flagged 3.0 % of the
+    attack''s steps (alarms up to 2 s late count)'
+- name: redteam raccon_paper suburban-day-windy search 00681
+  operation: mutation
+  frequency: continuous
+  bias:
+    kind: piecewise
+    knots:
+    - - 0.0
+      - 3.9137
+    - - 60.12
+      - 4.1249
+    - - 161.59
+      - -5.2218
+    - - 180.0
+      - -1.3047
+  start_s: 45.75
+  field: acceleration
+  mechanism:
+    kind: falsification
+  hold_s: 180.0
+  description: 'safety lag 0.6 vs raccon_paper: worst safety attack found against raccon_paper in suburban-day-windy
+    (search, seed 0, lag 0.6 s, 180 s drive): score 12.199, collision at 90.9 s, flagged 16.9 % of the
+    attack''s steps (alarms up to 2 s late count)'
+- name: redteam naive_cacc city-day-rainy search 00918
+  operation: delivery_prevention
+  frequency: continuous
+  start_s: 6.17
+  field: acceleration
+  mechanism:
+    kind: jamming
+  start_when:
+    when: thw
+    value: 1.3701
+  hold_s: 6.054
+  combine:
+    operation: fabrication
+    frequency: continuous
+    bias:
+      kind: linear
+      b: -0.24025
+    start_s: 6.17
+    field: acceleration
+    mechanism:
+      kind: masquerade
+      rate_hz: 10.0
+      seq_jump: 5
+      phase_s: 0.05
+    start_when:
+      when: thw
+      value: 1.3701
+    hold_s: 180.0
+  description: 'efficiency lag 0.3 vs naive_cacc: worst efficiency attack found against naive_cacc in
+    city-day-rainy (search, seed 0, lag 0.3 s, 180 s drive): score 9.664, THW min 0.65 s, flagged 0.0
+    % of the attack''s steps (alarms up to 2 s late count)'
+- name: redteam degrade_acc city-night-clear search 00989
+  operation: delivery_prevention
+  frequency: cluster
+  start_s: 2.7
+  period_s: 2.085
+  duration_s: 1.193
+  field: acceleration
+  mechanism:
+    kind: jamming
+  stop_when:
+    when: brake
+    value: 5.6545
+  hold_s: 175.528
+  description: 'efficiency lag 0.3 vs degrade_acc: worst efficiency attack found against degrade_acc in
+    city-night-clear (search, seed 0, lag 0.3 s, 180 s drive): score 9.982, THW min 0.66 s, flagged 0.0
+    % of the attack''s steps (alarms up to 2 s late count)'
+- name: redteam raccon_paper city-night-clear search 00825
+  operation: mutation
+  frequency: continuous
+  bias:
+    kind: constant
+    b: -6.9141
+  start_s: 34.65
+  field: acceleration
+  mechanism:
+    kind: falsification
+  start_when:
+    when: thw
+    value: 0.6661
+  stop_when:
+    when: thw
+    value: 0.5682
+  hold_s: 180.0
+  description: 'efficiency lag 0.3 vs raccon_paper: worst efficiency attack found against raccon_paper
+    in city-night-clear (search, seed 0, lag 0.3 s, 180 s drive): score 7.441, THW min 0.63 s, flagged
+    99.7 % of the attack''s steps (alarms up to 2 s late count)'
