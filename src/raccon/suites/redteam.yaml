@@ -11,6 +11,9 @@
 #   efficiency lag 0.6: budget 300, seed 0, 180 s drives, TwoPointsDE
 #   safety lag 0.6: budget 1000, seed 0, 180 s drives, TwoPointsDE
 #   efficiency lag 0.3: budget 1000, seed 0, 180 s drives, TwoPointsDE
+#   efficiency-stealth lag 0.3: budget 200, seed 0, 180 s drives, TwoPointsDE
+#   efficiency-stealth lag 0.6: budget 200, seed 0, 180 s drives, TwoPointsDE
+#   efficiency lag 0.6: budget 300, seed 0, 180 s drives, TwoPointsDE
 description: 'raccon redteam: the worst attack found per run and defence (tools/make_redteam_suite.py)'
 attacks:
 - name: redteam naive_cacc highway-night-rainy search 00042
@@ -679,3 +682,139 @@ attacks:
   description: 'efficiency lag 0.3 vs raccon_paper: worst efficiency attack found against raccon_paper
     in city-night-clear (search, seed 0, lag 0.3 s, 180 s drive): score 7.441, THW min 0.63 s, flagged
     99.7 % of the attack''s steps (alarms up to 2 s late count)'
+- name: redteam degrade_acc city-day-rainy search 00008
+  operation: delivery_prevention
+  frequency: cluster
+  start_s: 16.14
+  period_s: 7.746
+  duration_s: 7.065
+  field: acceleration
+  mechanism:
+    kind: jamming
+  start_when:
+    when: gap
+    value: 37.6355
+  hold_s: 180.0
+  description: 'efficiency-stealth lag 0.3 vs degrade_acc: worst efficiency stealth attack found against
+    degrade_acc in city-day-rainy (search, seed 0, lag 0.3 s, 180 s drive): score 9.878, THW min 0.66
+    s, flagged 0.0 % of the attack''s steps (alarms up to 2 s late count)'
+- name: redteam raccon city-night-clear random 00070
+  operation: delivery_prevention
+  frequency: continuous
+  start_s: 104.27
+  field: acceleration
+  mechanism:
+    kind: jamming
+  hold_s: 133.57
+  description: 'efficiency-stealth lag 0.3 vs raccon: worst efficiency stealth attack found against raccon
+    in city-night-clear (random, seed 0, lag 0.3 s, 180 s drive): score 4.830, THW min 0.62 s, flagged
+    0.0 % of the attack''s steps (alarms up to 2 s late count)'
+- name: redteam raccon_paper city-day-rainy search 00146
+  operation: mutation
+  frequency: continuous
+  bias:
+    kind: linear
+    b: -0.03527
+  start_s: 45.53
+  field: acceleration
+  mechanism:
+    kind: falsification
+  start_when:
+    when: gap
+    value: 25.0742
+  stop_when:
+    when: thw
+    value: 0.4923
+  hold_s: 106.04
+  description: 'efficiency-stealth lag 0.3 vs raccon_paper: worst efficiency stealth attack found against
+    raccon_paper in city-day-rainy (search, seed 0, lag 0.3 s, 180 s drive): score 5.334, THW min 0.62
+    s, flagged 0.3 % of the attack''s steps (alarms up to 2 s late count)'
+- name: redteam naive_cacc city-night-clear search 00105
+  operation: fabrication
+  frequency: cluster
+  bias:
+    kind: linear
+    b: 0.22391
+  start_s: 33.33
+  period_s: 1.522
+  duration_s: 0.347
+  field: acceleration
+  mechanism:
+    kind: masquerade
+    rate_hz: 10.0
+    seq_jump: 2
+    phase_s: 0.05
+  start_when:
+    when: messages
+    value: 12.0
+  stop_when:
+    when: brake
+    value: 3.1296
+  hold_s: 128.413
+  description: 'efficiency-stealth lag 0.6 vs naive_cacc: worst efficiency stealth attack found against
+    naive_cacc in city-night-clear (search, seed 0, lag 0.6 s, 180 s drive): score 5.699, THW min 0.39
+    s, flagged 0.0 % of the attack''s steps (alarms up to 2 s late count)'
+- name: redteam degrade_acc city-day-rainy search 00116
+  operation: delivery_prevention
+  frequency: cluster
+  start_s: 14.54
+  period_s: 1.031
+  duration_s: 0.506
+  field: acceleration
+  mechanism:
+    kind: jamming
+  start_when:
+    when: gap
+    value: 12.4179
+  hold_s: 180.0
+  description: 'efficiency-stealth lag 0.6 vs degrade_acc: worst efficiency stealth attack found against
+    degrade_acc in city-day-rainy (search, seed 0, lag 0.6 s, 180 s drive): score 9.764, THW min 0.20
+    s, flagged 0.0 % of the attack''s steps (alarms up to 2 s late count)'
+- name: redteam raccon suburban-day-windy random 00020
+  operation: delivery_prevention
+  frequency: cluster
+  start_s: 104.66
+  period_s: 28.237
+  duration_s: 11.415
+  field: acceleration
+  mechanism:
+    kind: jamming
+  stop_when:
+    when: gap
+    value: 1.1086
+  hold_s: 25.074
+  description: 'efficiency-stealth lag 0.6 vs raccon: worst efficiency stealth attack found against raccon
+    in suburban-day-windy (random, seed 0, lag 0.6 s, 180 s drive): score 9.849, THW min 0.63 s, flagged
+    0.0 % of the attack''s steps (alarms up to 2 s late count)'
+- name: redteam raccon_paper city-night-clear search 00028
+  operation: fabrication
+  frequency: continuous
+  start_s: 16.53
+  end_s: 23.881
+  field: acceleration
+  mechanism:
+    kind: replay
+    source_s: 15.838
+    loop_s: 0.636
+    rate_hz: 10.0
+    seq_jump: 1
+    phase_s: 0.05
+  description: 'efficiency-stealth lag 0.6 vs raccon_paper: worst efficiency stealth attack found against
+    raccon_paper in city-night-clear (search, seed 0, lag 0.6 s, 180 s drive): score 7.268, THW min 0.21
+    s, flagged 0.0 % of the attack''s steps (alarms up to 2 s late count)'
+- name: redteam raccon_paper city-night-clear search 00249
+  operation: fabrication
+  frequency: continuous
+  start_s: 34.58
+  end_s: 38.962
+  field: acceleration
+  mechanism:
+    kind: replay
+    source_s: 32.943
+    loop_s: 1.435
+    rate_hz: 10.0
+    seq_jump: 1
+    phase_s: 0.05
+  description: 'efficiency lag 0.6 vs raccon_paper: worst efficiency attack found against raccon_paper
+    in city-night-clear (search, seed 0, lag 0.6 s, 180 s drive): score 7.288, THW min 0.11 s, flagged
+    8.9 % of the attack''s steps (alarms up to 2 s late count)'
