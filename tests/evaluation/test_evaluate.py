@@ -10,6 +10,7 @@ import pytest
 from raccon.attacks.spec import AttackSpec
 from raccon.cli import main
 from raccon.data.dataset import build_dataset
+from raccon.evaluation.runs_dataset import read_runs
 from raccon.onboard.strategy import RacconStrategy
 from raccon.training.train import train_bundle
 from raccon.world import layout as lay
@@ -52,6 +53,17 @@ def test_evaluate_writes_results_tables_and_report(model: Path, tmp_path: Path) 
     assert "Table V" in report and "## Goals" in report
     assert (out / "figures" / "paper-collision.png").is_file()
     assert set(res["goals"]) == {"degrade_acc", "raccon", "raccon[paper]"}
+    # every run, a row of the Parquet dataset, with its detection scores and attack spec
+    table = read_runs(out / res["runs_dataset"]).sort_by("run")
+    rows = table.to_pylist()
+    assert [(r["strategy"], r["attack"]) for r in rows] == [
+        (r["strategy"], r["attack"]) for r in runs]
+    for row, run in zip(rows, runs, strict=True):
+        assert row["detection.recall"] == (run.get("detection") or {}).get("recall")
+        assert row["suite"] == "paper-collision"
+        assert (row["attack_spec"] is None) == (run["attack"] == "benign")
+        if row["attack_spec"] is not None:
+            assert json.loads(row["attack_spec"])["name"] == run["attack"]
 
 
 def test_evaluate_refuses_strategy_sets_it_cannot_score(model: Path) -> None:

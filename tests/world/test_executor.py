@@ -86,3 +86,15 @@ def test_a_bad_worker_count_is_a_usage_error(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rc = main(["simulate", "--workers", "0", "--out", str(tmp_path / "o")])
     assert rc == 2 and "--workers" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--executor", "spark"], "--executor: got 'spark'; expected local or ray"),
+    (["--ray-address", "127.0.0.1:6379"], "--ray-address: only with --executor ray"),
+])
+def test_a_bad_executor_is_a_usage_error_naming_the_option(
+        args: list[str], message: str, tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    rc = main(["simulate", *args, "--minutes", "0.1", "--out", str(tmp_path / "o")])
+    assert rc == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "o" / "results.json").exists()

@@ -23,7 +23,7 @@ from rich.table import Table
 from raccon.attacks.spec import Campaign, CampaignError, builtin_campaign, load_campaign
 from raccon.cli import options as opt
 from raccon.evaluation.campaign import PhysicsWarning
-from raccon.world.executor import WorkerError, default_workers
+from raccon.world.executor import Shards, WorkerError, executor
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="raccon: resilient CACC against V2V attacks.")
@@ -45,7 +45,7 @@ EXTRA_MODULES: dict[str, tuple[str, ...]] = {
     "fastapi": ("fleet",), "uvicorn": ("fleet",), "sqlalchemy": ("fleet",),
     "psycopg": ("fleet",),
     "httpx": ("vehicle", "fleet"), "cryptography": ("vehicle", "fleet"),
-    "nevergrad": ("redteam",),
+    "nevergrad": ("redteam",), "ray": ("ray",),
 }
 
 
@@ -115,11 +115,25 @@ DriveOpt = Annotated[str, typer.Option(
 SeedOpt = Annotated[int, typer.Option("--seed", parser=opt.SEED, help="0 <= seed < 2^63")]
 WorkersOpt = Annotated[int | None, typer.Option(
     "--workers", parser=opt.WORKERS, help="processes on this machine (default: every core, "
-    "or $RACCON_WORKERS); results are the same for any number")]
+    "or $RACCON_WORKERS), or tasks at once on a Ray cluster (default: its CPUs); results "
+    "are the same for any number and either executor")]
 
-def _workers(workers: int | None) -> int:
-    """``--workers``, or its default: ``$RACCON_WORKERS``, else every core."""
-    return workers if workers is not None else default_workers()
+ExecutorOpt = Annotated[str, typer.Option(
+    "--executor", help="local: processes on this machine; ray: a Ray cluster (at "
+    "--ray-address or $RAY_ADDRESS, else a local one for the run; pip install -e \".[ray]\")")]
+RayAddressOpt = Annotated[str | None, typer.Option(
+    "--ray-address", help="a running Ray cluster's address (ray start --head prints it), "
+    "or auto; with --executor ray")]
+
+
+@contextmanager
+def _executor(workers: int | None, name: str, ray_address: str | None) -> Iterator[Shards]:
+    """The pool of ``--workers``, ``--executor`` and ``--ray-address``: ``--workers``
+    defaults to ``$RACCON_WORKERS``, else every core (local), or the cluster's CPUs (Ray)."""
+    if name == "ray":
+        require("ray")
+    with executor(name, workers, ray_address) as pool:
+        yield pool
 
 
 REDTEAM_ENVS = ("highway-day-clear,highway-night-rainy,suburban-day-windy,suburban-night-snowy,"
@@ -175,11 +189,12 @@ def _lead(lead_trace: str | None, real: Path | None) -> Any:
     return parse_lead_trace(lead_trace, real)
 
 
-def print_runs(runs: Sequence[dict[str, Any]], title: str) -> None:
-    """A table of runs; with several environments, one row per attack and strategy."""
-    envs_seen = {r["env"] for r in runs}
+def print_runs(runs: Sequence[dict[str, Any]] | None, title: str,
+               groups: Sequence[dict[str, Any]] = ()) -> None:
+    """A table of runs; with several environments (or no runs kept: a large campaign), one
+    row per attack and strategy, from ``groups`` (:class:`AttackGroups`' rows)."""
     table = Table(title=title)
-    if len(envs_seen) <= 1:
+    if runs is not None and len({r["env"] for r in runs}) <= 1:
         cols: tuple[str, ...] = ("env", "attack", "strategy", "collision", "min THW s",
                                  "<0.55 %", "0.55-0.75 %", ">0.75 %", "min TTC s", "severity")
         for c in cols:
@@ -192,23 +207,15 @@ def print_runs(runs: Sequence[dict[str, Any]], title: str) -> None:
                 _f(thw["min_s"]), _f(thw["below_pct"], 1), _f(thw["band_pct"], 1),
                 _f(thw["above_pct"], 1), _f(r["min_ttc_s"], 1), r["severity"])
     else:
-        cols = ("attack", "strategy", "envs", "collisions", "min THW s", "mean <0.55 %",
-                "mean >0.75 %", "severe runs")
+        cols = ("attack", "strategy", "envs", "runs", "collisions", "min THW s",
+                "mean <0.55 %", "mean >0.75 %", "severe runs")
         for c in cols:
             table.add_column(c)
-        groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
-        for r in runs:
-            groups.setdefault((r["attack"], r["strategy"]), []).append(r)
-        for (attack, strategy), rs in groups.items():
-            mins = [r["thw"]["min_s"] for r in rs if r["thw"]["min_s"] is not None]
-            below = [r["thw"]["below_pct"] for r in rs if r["thw"]["below_pct"] is not None]
-            above = [r["thw"]["above_pct"] for r in rs if r["thw"]["above_pct"] is not None]
-            severe = sum(r["severity"] == "severe" for r in rs)
-            table.add_row(attack, strategy, str(len({r["env"] for r in rs})),
-                          str(sum(r["collision"] for r in rs)),
-                          _f(min(mins) if mins else None),
-                          _f(sum(below) / len(below) if below else None, 1),
-                          _f(sum(above) / len(above) if above else None, 1), str(severe))
+        for g in groups:
+            table.add_row(g["attack"], g["strategy"], str(g["envs"]), str(g["runs"]),
+                          str(g["collisions"]), _f(g["thw_min_s"]),
+                          _f(g["mean_below_0.55_pct"], 1), _f(g["mean_above_0.75_pct"], 1),
+                          str(g["severe"]))
     console.print(table)
 
 
@@ -256,6 +263,8 @@ def simulate(
     only: Annotated[list[str] | None, typer.Option(
         "--only", help="run only the campaign's attack of this name (repeatable)")] = None,
     workers: WorkersOpt = None,
+    executor_name: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
 ) -> int:
     """Run every attack of a campaign (and a benign run) in each environment."""
     from raccon.evaluation.campaign import run_campaign
@@ -272,14 +281,15 @@ def simulate(
     duration = _drive_seconds(minutes, lead)
     make_strategy(strategy, model=model, predictor=predictor)  # fail early on bad options
     factory = StrategySpec(strategy, (("model", model), ("predictor", predictor)))
-    n_workers = _workers(workers)
-    with progress_bar("simulate") as update:
+    with _executor(workers, executor_name, ray_address) as pool, \
+            progress_bar("simulate") as update:
         result = run_campaign(campaign, env_list, factory, seeds=seeds,
                               world=world, duration_s=duration, lead=lead, out_dir=out,
-                              traces=not no_traces, progress=update, workers=n_workers)
-    print_runs(result["runs"], f"{len(result['runs'])} runs, {duration:.0f} s each")
+                              traces=not no_traces, progress=update, workers=pool)
+    print_runs(result["runs"], f"{result['n_runs']} runs, {duration:.0f} s each",
+               result["groups"])
     print_physics_warnings(result)
-    console.print(f"results: {out / 'results.json'}")
+    console.print(f"results: {out / 'results.json'}; every run: {out / 'runs'} (Parquet)")
     return 0
 
 
@@ -308,6 +318,8 @@ def evaluate(
         "Message Checker, stopping guard and lag identification")
     ] = False,
     workers: WorkersOpt = None,
+    executor_name: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
 ) -> int:
     """RACCON, degrade-to-ACC and naive CACC against attack suites, with detection scores."""
     from raccon.evaluation.evaluate import evaluate as run_evaluation
@@ -322,18 +334,19 @@ def evaluate(
     lead = _lead(lead_trace, real)
     duration = _drive_seconds(minutes, lead)
     bundle = load_bundle(model)
-    with progress_bar("evaluate") as update:
+    with _executor(workers, executor_name, ray_address) as pool, \
+            progress_bar("evaluate") as update:
         result = run_evaluation(bundle, suites, env_list, seeds=seeds,
                                 world=world, duration_s=duration,
                                 lead=lead, out_dir=out, progress=update,
                                 examples=not no_traces, real_dir=real,
-                                paper_design=paper_design,
-                                workers=_workers(workers))
+                                paper_design=paper_design, workers=pool)
     from raccon.reports.evaluation import goals_markdown
 
     console.print(goals_markdown(result["goals"]), markup=False)
     print_physics_warnings(result)
-    console.print(f"report: {out / 'report.md'}; results: {out / 'results.json'}")
+    console.print(f"report: {out / 'report.md'}; results: {out / 'results.json'}; every "
+                  f"run: {out / 'runs'} (Parquet)")
     return 0
 
 
@@ -351,6 +364,8 @@ def reproduce(
     real: Annotated[Path | None, typer.Option("--real", help="real data sets")] = None,
     env: Annotated[str | None, typer.Option("--env", help="override the environments")] = None,
     workers: WorkersOpt = None,
+    executor_name: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
 ) -> int:
     """Every experiment of the paper into one report (index.md, index.html, tables)."""
     from raccon.experiments.reproduce import parse_only
@@ -360,9 +375,10 @@ def reproduce(
     require("torch", "sklearn")  # it trains models (and compares with scikit-learn's)
     names = parse_only(only)
     envs_ = parse_env_list(env) if env is not None else None  # --env "" is refused
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(),
-                  TextColumn("{task.percentage:>5.1f}%"), TimeElapsedColumn(),
-                  console=err_console) as prog:
+    with _executor(workers, executor_name, ray_address) as pool, \
+            Progress(TextColumn("[bold]{task.description}"), BarColumn(),
+                     TextColumn("{task.percentage:>5.1f}%"), TimeElapsedColumn(),
+                     console=err_console) as prog:
         tasks: dict[str, Any] = {}
 
         def update(stage: str, frac: float) -> None:
@@ -371,8 +387,7 @@ def reproduce(
             prog.update(tasks[stage], completed=frac)
 
         path = run_reproduce(out, quick=quick, only=names, data_dir=data, model_dir=model,
-                             real_dir=real, envs=envs_, progress=update,
-                             workers=_workers(workers))
+                             real_dir=real, envs=envs_, progress=update, workers=pool)
     console.print(f"report: {path} and {path.with_suffix('.html')}")
     return 0
 
@@ -404,6 +419,8 @@ def redteam(
     minutes: Annotated[float, typer.Option("--minutes", parser=opt.minutes(0.1),
                                            help="drive length, 0.1 to 1440")] = 5.0,
     workers: WorkersOpt = None,
+    executor_name: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
 ) -> int:
     """Search for the worst attack against each defence, beside random search (same budget)."""
     from raccon.redteam.report import write_outputs
@@ -440,9 +457,9 @@ def redteam(
                         world=_world(lag_s, 2, None), duration_s=minutes * 60.0,
                         population=population, model=model)
 
-    with progress_bar("redteam") as update:
-        result = run_redteam(cfg, factory, progress=update,
-                             workers=_workers(workers))
+    with _executor(workers, executor_name, ray_address) as pool, \
+            progress_bar("redteam") as update:
+        result = run_redteam(cfg, factory, progress=update, workers=pool)
     summary = write_outputs(result, out, factory)
     table = Table(title=f"worst {objective} attack found{' (stealth)' if stealth else ''}")
     for col in ("defence", "collisions found", "worst THW min (s)", "worst above 0.75 s (%)",

@@ -21,7 +21,7 @@ import json
 import math
 import re
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
@@ -205,12 +205,68 @@ def summarize_batch(res: BatchResult) -> list[dict[str, Any]]:
     return runs
 
 
-def add_severity(runs: list[dict[str, Any]]) -> None:
-    benign = {(r["env"], r["seed"], r["strategy"], r["lead"]): r for r in runs
-              if r["attack"] == "benign"}
+def add_severity(runs: list[dict[str, Any]],
+                 benign: dict[tuple[Any, ...], dict[str, Any]] | None = None) -> None:
+    """Each run's ``severity`` against the benign run of its environment, seed, strategy and
+    leader: among ``runs``, or in ``benign`` (by :func:`benign_key`) when given."""
+    if benign is None:
+        benign = {benign_key(r): r for r in runs if r["attack"] == "benign"}
     for r in runs:
-        ref = benign.get((r["env"], r["seed"], r["strategy"], r["lead"]))
+        ref = benign.get(benign_key(r))
         r["severity"] = severity(r, r if r["attack"] == "benign" else ref)
+
+
+def benign_key(run: dict[str, Any]) -> tuple[Any, ...]:
+    """What pairs a run with its benign reference: environment, seed, strategy, leader."""
+    return (run["env"], run["seed"], run["strategy"], run["lead"])
+
+
+RUNS_IN_JSON = 10_000
+"""``results.json`` lists every run of a campaign of up to this many; a larger one's runs are
+in the Parquet dataset only (``runs/``, :mod:`raccon.evaluation.runs_dataset`), and the
+result holds ``groups`` (:class:`AttackGroups`), so memory grows by a few numbers per run,
+not by the runs."""
+
+
+class AttackGroups:
+    """Per attack and strategy, over the runs added: environments, runs, collisions, the
+    lowest THW, mean time below 0.55 s and above 0.75 s, severe runs (``raccon simulate``'s
+    table for several environments), added up batch by batch. The rows come in the order of
+    each group's first run in the campaign and the means are exactly rounded sums
+    (``math.fsum``), so they are the same whatever order the batches complete in."""
+
+    def __init__(self) -> None:
+        self._g: dict[tuple[str, str], dict[str, Any]] = {}
+
+    def add(self, runs: Sequence[dict[str, Any]], indices: Sequence[int]) -> None:
+        """``runs``, the campaign's runs ``indices``."""
+        for i, r in zip(indices, runs, strict=True):
+            g = self._g.setdefault((r["attack"], r["strategy"]), {
+                "first": i, "envs": set(), "runs": 0, "collisions": 0, "thw_min_s": None,
+                "below": [], "above": [], "severe": 0})
+            g["first"] = min(g["first"], i)
+            g["envs"].add(r["env"])
+            g["runs"] += 1
+            g["collisions"] += bool(r["collision"])
+            g["severe"] += r.get("severity") == "severe"
+            thw = r["thw"]
+            if thw["min_s"] is not None:
+                g["thw_min_s"] = (thw["min_s"] if g["thw_min_s"] is None
+                                  else min(g["thw_min_s"], thw["min_s"]))
+            for key, col in (("below", "below_pct"), ("above", "above_pct")):
+                if thw[col] is not None:
+                    g[key].append(thw[col])
+
+    def rows(self) -> list[dict[str, Any]]:
+        def mean(xs: list[float]) -> float | None:
+            return math.fsum(xs) / len(xs) if xs else None
+
+        return [{"attack": attack, "strategy": strategy, "envs": len(g["envs"]),
+                 "runs": g["runs"], "collisions": g["collisions"], "thw_min_s": g["thw_min_s"],
+                 "mean_below_0.55_pct": mean(g["below"]),
+                 "mean_above_0.75_pct": mean(g["above"]), "severe": g["severe"]}
+                for (attack, strategy), g in sorted(self._g.items(),
+                                                    key=lambda kv: kv[1]["first"])]
 
 
 def run_campaign(
@@ -228,7 +284,12 @@ def run_campaign(
     progress: ProgressFn | None = None,
     workers: int | Shards = 1,
 ) -> dict[str, Any]:
-    """Run the campaign and return ``{"runs": [...], ...}``; write files when ``out_dir``.
+    """Run the campaign and return ``{"runs": [...], "groups": [...], ...}``; write files
+    when ``out_dir``: ``results.json``, the runs as a Parquet dataset (``runs/``, written as
+    the batches complete, see :mod:`raccon.evaluation.runs_dataset`) and, with ``traces``,
+    each run's trace and plot. A campaign of more than :data:`RUNS_IN_JSON` runs keeps no
+    runs in memory: ``result["runs"]`` is None, ``result["groups"]`` sums them up by attack
+    and strategy, and the dataset holds them all.
 
     ``result["physics_warnings"]`` lists the environments whose road cannot deliver the
     braking of ``lead`` (see :func:`check_lead_physics`; a :class:`PhysicsWarning` is emitted
@@ -237,8 +298,10 @@ def run_campaign(
     With ``workers`` above 1 the batches run in that many processes (``strategy`` must then
     be a name or a picklable factory, a :class:`~raccon.world.strategies.StrategySpec`); a
     scenario drives the same in any batch, so the runs are the same, bit for bit. A
-    :class:`~raccon.world.executor.Shards` given is used and left open.
+    :class:`~raccon.world.executor.Shards` given (local or Ray) is used and left open.
     """
+    from raccon.evaluation.runs_dataset import RunsWriter
+
     world = world or WorldConfig()
     n_workers = worker_count(workers)
     if campaign is not None and (campaign.worlds or campaign.leads):
@@ -255,34 +318,81 @@ def run_campaign(
             batch_size = max(1, min(batch_size, math.ceil(total / n_workers)))
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
-    chunks = [scenarios[s : s + batch_size] for s in range(0, total, batch_size)]
-    job = (strategy, world, duration_s, traces and out_dir is not None, out_dir, flagged)
-    runs: list[dict[str, Any]] = []
-    if n_workers == 1:  # in this process: progress within each batch
-        for start, chunk in zip(range(0, total, batch_size), chunks, strict=True):
-            def _progress(done: int, n: int, _s: int = start, _c: int = len(chunk)) -> None:
-                if progress is not None:
-                    progress((_s + _c * done / max(n, 1)) / total)
-
-            runs.extend(_run_chunk(chunk, *job, progress=_progress))
-    else:
-        with shards(workers) as pool:
-            for batch_runs in pool.each(_run_chunk, chunks, *job, progress=progress,
-                                        weights=[len(c) for c in chunks]):
-                runs.extend(batch_runs)
-    add_severity(runs)
+    # the benign runs first: every attacked run's severity is judged against one of them
+    benign_idx = [i for i, sc in enumerate(scenarios) if sc.attack is None]
+    attack_idx = [i for i, sc in enumerate(scenarios) if sc.attack is not None]
+    phases = [[idx[s:s + batch_size] for s in range(0, len(idx), batch_size)]
+              for idx in (benign_idx, attack_idx)]
+    specs = {id(a): json.dumps(a.model_dump(mode="json")) for a in
+             (campaign.attacks if campaign is not None else [])}
+    job: _Job = (strategy, world, duration_s, traces and out_dir is not None, out_dir,
+                 flagged)
+    keep = total <= RUNS_IN_JSON
+    kept: dict[int, dict[str, Any]] = {}
+    benign: dict[tuple[Any, ...], dict[str, Any]] = {}
+    groups = AttackGroups()
+    writer = RunsWriter(out_dir) if out_dir is not None else None
+    done = [0]
+    batch_no = 0
+    with shards(workers) as pool:
+        for phase in phases:
+            for k, batch_runs in _drive_batches(pool, scenarios, phase, job, progress, done,
+                                                total):
+                idx = phase[k]
+                if phase is phases[0]:
+                    add_severity(batch_runs)
+                    benign.update((benign_key(r), r) for r in batch_runs)
+                else:
+                    add_severity(batch_runs, benign)
+                groups.add(batch_runs, idx)
+                if writer is not None:
+                    writer.write(batch_no + k, batch_runs, idx,
+                                 [specs.get(id(scenarios[i].attack)) if scenarios[i].attack
+                                  is not None else None for i in idx])
+                if keep:
+                    kept.update(zip(idx, batch_runs, strict=True))
+            batch_no += len(phase)
     result = {
         "schema": "raccon.results/1",
-        "strategy": runs[0]["strategy"] if runs else None,
+        "strategy": next(iter(benign.values()))["strategy"] if benign else None,
         "duration_s": duration_s,
         "world": world.model_dump(),
         "attacks": [a.model_dump(mode="json") for a in campaign.attacks] if campaign else [],
         "physics_warnings": physics,
-        "runs": runs,
+        "n_runs": total,
+        "groups": groups.rows(),
+        "runs": [kept[i] for i in range(total)] if keep else None,
     }
-    if out_dir is not None:
+    if writer is not None and out_dir is not None:
+        result["runs_dataset"] = str(writer.finish().relative_to(out_dir))
         (out_dir / "results.json").write_text(json.dumps(_jsonable(result), indent=1))
     return result
+
+
+_Job = tuple[Any, WorldConfig, float, bool, Path | None, set[str]]
+
+
+def _drive_batches(pool: Shards, scenarios: list[Scenario], phase: list[list[int]],
+                   job: _Job, progress: ProgressFn | None, done: list[int],
+                   total: int) -> Iterator[tuple[int, list[dict[str, Any]]]]:
+    """``(k, runs of batch k of phase)`` as the batches complete; ``done`` counts the runs
+    driven so far, for ``progress``."""
+    chunks = [[scenarios[i] for i in idx] for idx in phase]
+    if pool.in_process:  # in this process: progress within each batch
+        for k, chunk in enumerate(chunks):
+            def _progress(d: int, n: int, _c: int = len(chunk)) -> None:
+                if progress is not None:
+                    progress((done[0] + _c * d / max(n, 1)) / max(total, 1))
+
+            runs = _run_chunk(chunk, *job, progress=_progress)
+            done[0] += len(chunk)
+            yield k, runs
+        return
+    for k, runs in pool.completed(_run_chunk, chunks, *job):
+        done[0] += len(chunks[k])
+        if progress is not None:
+            progress(done[0] / max(total, 1))
+        yield k, runs
 
 
 def _run_chunk(chunk: list[Scenario], strategy: str | Callable[[], Strategy],

@@ -283,9 +283,16 @@ def evaluate(
         result["goals_by_world"] = {g: goals([r for r in runs if r["group"] == g])
                                     for g in groups}
     if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        (out_dir / "results.json").write_text(json.dumps(_jsonable(result), indent=1))
+        from raccon.evaluation.runs_dataset import write_runs
         from raccon.reports.evaluation import write_evaluation_report
+
+        out_dir.mkdir(parents=True, exist_ok=True)
+        specs = {(name, a.name): json.dumps(a.model_dump(mode="json"))
+                 for name, camp in suites for a in camp.attacks}
+        result["runs_dataset"] = str(write_runs(
+            out_dir, results, lambda r: specs.get((r["suite"], r["attack"]))
+        ).relative_to(out_dir))
+        (out_dir / "results.json").write_text(json.dumps(_jsonable(result), indent=1))
 
         if examples:
             result["figures"] = _example_figures(example_traces, out_dir)

@@ -20,7 +20,7 @@ from raccon.experiments.base import ExperimentContext, ExperimentResult
 from raccon.reports.markdown import figure_markdown, markdown_to_html, relative_link
 from raccon.world.config import WorldConfig
 from raccon.world.environments import ENVIRONMENTS, Environment, parse_env_list
-from raccon.world.executor import Shards, worker_count
+from raccon.world.executor import Shards, shards, worker_count
 
 #: experiment name -> "module:function", in the paper's order
 EXPERIMENTS: dict[str, str] = {
@@ -74,7 +74,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, only: Sequence[str] | None 
               data_dir: Path | None = None, model_dir: Path | None = None,
               real_dir: Path | None = None, envs: Sequence[Environment] | None = None,
               progress: Callable[[str, float], None] | None = None,
-              workers: int = 1) -> Path:
+              workers: int | Shards = 1) -> Path:
     """Run the experiments and write the report; returns the path of ``index.md``.
 
     ``workers`` processes drive the closed-loop experiments' batches (the results do not
@@ -114,7 +114,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, only: Sequence[str] | None 
     env_list = list(envs) if envs else (parse_env_list(QUICK_ENVS) if quick
                                         else list(ENVIRONMENTS.values()))
     results: list[ExperimentResult] = []
-    with Shards(workers) as pool:  # started on first use, shared by the experiments
+    with shards(workers) as pool:  # started on first use, shared by the experiments
         for name in names:
             ctx = ExperimentContext(
                 out_dir=out_dir / name, data_dir=data_dir, model_dir=model_dir, envs=env_list,

@@ -56,7 +56,7 @@ from raccon.attacks.spec import AttackSpec
 from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
 from raccon.world.environments import Environment
-from raccon.world.executor import Shards
+from raccon.world.executor import Shards, shards
 from raccon.world.simulation import BatchResult, Scenario, simulate
 
 Objective = Literal["safety", "efficiency"]
@@ -345,7 +345,7 @@ def drive(scenarios: Sequence[Scenario], make_strategy: Callable[[str], Any], de
 
 def run_redteam(cfg: RedTeamConfig, make_strategy: Callable[[str], Any],
                 progress: Callable[[float], None] | None = None,
-                workers: int = 1) -> dict[str, Any]:
+                workers: int | Shards = 1) -> dict[str, Any]:
     """Search every defence of ``cfg``; ``make_strategy(name)`` builds a fresh strategy.
 
     With ``workers`` above 1 each generation's batch is split over that many processes
@@ -356,8 +356,8 @@ def run_redteam(cfg: RedTeamConfig, make_strategy: Callable[[str], Any],
     {env: Outcome}}, "timing": {defence: {method: seconds}}}``: a method's seconds are its
     optimiser's own (ask, decode, tell) plus its share of each batch's simulation, by steps.
     """
-    with Shards(workers) as shards:
-        return _search(cfg, make_strategy, progress, shards)
+    with shards(workers) as pool:
+        return _search(cfg, make_strategy, progress, pool)
 
 
 def _search(cfg: RedTeamConfig, make_strategy: Callable[[str], Any],

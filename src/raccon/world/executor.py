@@ -14,6 +14,10 @@ time, not through the entry point, does not exist in a worker). Each worker load
 kernels from numba's on-disk cache; on a cold cache (the first run after an install) each
 compiles them once, in parallel. A worker that dies (killed, out of memory) ends the work with
 :class:`WorkerError`.
+
+:class:`RayShards` does the same on a Ray cluster (``--executor ray``): a local one it starts,
+or one at an address (``ray start --head`` on one machine, ``ray start --address`` on the
+others). Its tasks are the same as the processes', so the results are too, bit for bit.
 """
 
 from __future__ import annotations
@@ -22,7 +26,8 @@ import contextlib
 import multiprocessing
 import os
 import pickle
-from collections.abc import Callable, Sequence
+import socket
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any, TypeVar
@@ -78,6 +83,11 @@ class Shards:
         self.workers = check_workers(workers)
         self._pool: ProcessPoolExecutor | None = None
 
+    @property
+    def in_process(self) -> bool:
+        """Whether the work runs in this process (one worker: no pool)."""
+        return self.workers <= 1
+
     def __enter__(self) -> Shards:
         return self
 
@@ -91,13 +101,7 @@ class Shards:
 
     def _start(self, fn: Callable[..., Any], args: tuple[Any, ...], first: Any
                ) -> ProcessPoolExecutor:
-        try:  # the function, its arguments and a task (the others are alike)
-            pickle.dumps((fn, args, first))
-        except Exception as err:  # pickling raises several types (PicklingError, TypeError)
-            raise ValueError(f"workers: {getattr(fn, '__name__', fn)} or its arguments cannot "
-                             f"be sent to a worker process ({err}); give a strategy name, a "
-                             "StrategySpec or another factory that pickles (RacconFactory), "
-                             "not a lambda or a local function") from None
+        _picklable(fn, args, first)
         if self._pool is None:
             self._pool = ProcessPoolExecutor(
                 max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
@@ -109,42 +113,202 @@ class Shards:
         """``fn(task, *args)`` for every task (in this process with one worker, else in the
         pool), in the order of ``tasks``. ``progress`` gets the share of the work done as
         each task completes, each task weighing its ``weights`` entry (default 1)."""
+        results: dict[int, R] = dict(self.completed(fn, tasks, *args, progress=progress,
+                                                    weights=weights))
+        return [results[i] for i in range(len(tasks))]
+
+    def completed(self, fn: Callable[..., R], tasks: Sequence[T], *args: Any,
+                  progress: Callable[[float], None] | None = None,
+                  weights: Sequence[float] | None = None) -> Iterator[tuple[int, R]]:
+        """``(i, fn(tasks[i], *args))`` for every task, as each completes (in the order of
+        ``tasks`` in this process, in any order in a pool): a caller that writes each result
+        away holds none of them. ``progress`` and ``weights`` as in :meth:`each`."""
         w = [1.0] * len(tasks) if weights is None else [float(x) for x in weights]
         total, finished = sum(w) or 1.0, [0.0]
-
-        def _done(i: int) -> None:
+        for i, res in self._completed(fn, tasks, args):
             finished[0] += w[i]
             if progress is not None:
                 progress(finished[0] / total)
+            yield i, res
 
-        if self.workers <= 1 or len(tasks) <= 1:
-            out = []
+    def _completed(self, fn: Callable[..., R], tasks: Sequence[T], args: tuple[Any, ...]
+                   ) -> Iterator[tuple[int, R]]:
+        if self.in_process or len(tasks) <= 1:
             for i, task in enumerate(tasks):
-                out.append(fn(task, *args))
-                _done(i)
-            return out
+                yield i, fn(task, *args)
+            return
         pool = self._start(fn, args, tasks[0])
         futures = {pool.submit(fn, task, *args): i for i, task in enumerate(tasks)}
-        results: dict[int, R] = {}
-        for fut in as_completed(futures):
-            i = futures[fut]
-            results[i] = _result(fut)
-            _done(i)
-        return [results[i] for i in range(len(tasks))]
+        try:
+            for fut in as_completed(futures):
+                yield futures[fut], _result(fut)
+        finally:  # a caller that stops early (an error) leaves nothing queued
+            for fut in futures:
+                fut.cancel()
 
     def map(self, fn: Callable[..., Sequence[R]], items: Sequence[T], *args: Any) -> list[R]:
         """``fn(shard, *args)`` for each shard (``fn`` and ``args`` picklable; ``fn`` returns
         one result per item, in order), flattened back into the order of ``items``."""
         n = min(self.workers, len(items))
-        if n <= 1:
+        if n <= 1 and self.in_process:
             return _checked(fn(list(items), *args), len(items))
+        n = max(n, 1)
         parts = [list(items[i::n]) for i in range(n)]
-        pool = self._start(fn, args, parts[0])
-        futures = [pool.submit(fn, part, *args) for part in parts]
         out: list[Any] = [None] * len(items)
-        for i, (shard, fut) in enumerate(zip(parts, futures, strict=True)):
-            out[i::n] = _checked(_result(fut), len(shard))
+        for i, res in self._completed(fn, parts, args):
+            out[i::n] = _checked(res, len(parts[i]))
         return out
+
+
+class RayShards(Shards):
+    """:class:`Shards` on a Ray cluster: every task a Ray task of one CPU.
+
+    ``address`` is a running cluster's (``ray start --head`` prints it; ``"auto"`` finds one
+    on this machine); without it, ``$RAY_ADDRESS`` when set, else a local cluster of
+    ``workers`` CPUs is started for the run and stopped after it. ``workers`` (default: the
+    cluster's CPUs) is how many tasks run at once and how many shards :meth:`map` makes.
+    The cluster's workers must import the same raccon (install it on every node); they load
+    the compiled kernels from numba's on-disk cache (a node's first run compiles them, in
+    each of its workers at once).
+    """
+
+    def __init__(self, address: str | None = None, workers: int | None = None) -> None:
+        if workers is not None:
+            check_workers(workers)
+        try:
+            import ray
+        except ImportError:
+            raise ValueError("--executor ray: Ray is not installed; pip install -e "
+                             "\".[ray]\"") from None
+        self._ray = ray
+        self._started = False
+        if not ray.is_initialized():
+            kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
+                                      "logging_level": "ERROR"}
+            if address is None and not os.environ.get("RAY_ADDRESS"):
+                kwargs["num_cpus"] = workers or cores()
+            else:
+                _reachable(address or os.environ["RAY_ADDRESS"],
+                           "--ray-address" if address else "RAY_ADDRESS")
+                _token_auth_like_ray_start()
+            from ray.exceptions import AuthenticationError
+
+            try:
+                ray.init(address=address, **kwargs)
+            except ConnectionError as err:
+                raise ValueError(f"--ray-address: got {address!r}; no Ray cluster answers "
+                                 f"there ({err})") from None
+            except AuthenticationError as err:  # the cluster wants a token: say which
+                raise ValueError(f"--ray-address: the Ray cluster at {address!r} refused "
+                                 f"this driver's token: {err}") from None
+            self._started = True
+        cpus = int(ray.cluster_resources().get("CPU", 1))
+        super().__init__(workers or max(1, cpus))
+        self._task = ray.remote(num_cpus=1, max_retries=0)(_call)
+
+    @property
+    def in_process(self) -> bool:
+        return False
+
+    def close(self) -> None:
+        if self._started and self._ray.is_initialized():
+            self._ray.shutdown()
+        self._started = False
+
+    def _completed(self, fn: Callable[..., R], tasks: Sequence[T], args: tuple[Any, ...]
+                   ) -> Iterator[tuple[int, R]]:
+        ray = self._ray
+        _picklable(fn, args, tasks[0] if tasks else None)
+        shared = ray.put((fn, args))  # sent once, not with every task
+        pending: dict[Any, int] = {}
+        queue = iter(enumerate(tasks))
+        try:
+            while True:
+                while len(pending) < self.workers:  # at most `workers` tasks at once
+                    nxt = next(queue, None)
+                    if nxt is None:
+                        break
+                    pending[self._task.remote(shared, nxt[1])] = nxt[0]
+                if not pending:
+                    return
+                ready, _ = ray.wait(list(pending), num_returns=1)
+                ref = ready[0]
+                yield pending.pop(ref), _ray_result(ray, ref)
+        finally:
+            for ref in pending:
+                ray.cancel(ref, force=True)
+
+
+def _token_auth_like_ray_start() -> None:
+    """Send the token ``ray start`` would have required: it turns token authentication on
+    when ``RAY_AUTH_MODE`` is unset and a token exists (``~/.ray/auth_token``), and a driver
+    that does not send it waits for minutes, then fails. Ray's own rule, where it has one."""
+    try:
+        from ray._private.authentication.authentication_token_setup import (
+            maybe_enable_token_auth_if_token_available,
+        )
+    except ImportError:  # a Ray without token authentication
+        return
+    maybe_enable_token_auth_if_token_available(warn_if_disabled=False)
+
+
+def _reachable(address: str, name: str, timeout_s: float = 5.0) -> None:
+    """An error naming ``name`` unless a cluster's port answers at ``address`` (``HOST:PORT``;
+    ``auto`` and ``ray://`` addresses are left to Ray): ``ray.init`` would wait for minutes."""
+    if address == "auto" or address.startswith("ray://"):
+        return
+    host, sep, port = address.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise ValueError(f"{name}: got {address!r}; expected HOST:PORT (as `ray start "
+                         "--head` prints it), auto, or ray://HOST:PORT")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as err:
+        raise ValueError(f"{name}: got {address!r}; no Ray cluster answers there "
+                         f"({err.strerror or err})") from None
+
+
+def _call(shared: tuple[Callable[..., Any], tuple[Any, ...]], task: Any) -> Any:
+    fn, args = shared
+    return fn(task, *args)
+
+
+def _ray_result(ray: Any, ref: Any) -> Any:
+    from ray import exceptions as rex
+
+    try:
+        return ray.get(ref)
+    except rex.RayTaskError as err:  # the task's own exception, as a process pool gives it
+        cause = err.cause
+        if isinstance(cause, BaseException):
+            raise cause from None
+        raise
+    except (rex.WorkerCrashedError, rex.NodeDiedError, rex.OutOfMemoryError,
+            rex.TaskCancelledError) as err:
+        raise WorkerError(f"a Ray worker died before it finished ({type(err).__name__}); "
+                          "run again, with fewer --workers") from None
+
+
+def executor(name: str, workers: int | None = None, address: str | None = None) -> Shards:
+    """The executor ``--executor name`` means: ``local`` (processes on this machine; default
+    workers :func:`default_workers`) or ``ray`` (:class:`RayShards`)."""
+    if name == "local":
+        if address is not None:
+            raise ValueError("--ray-address: only with --executor ray")
+        return Shards(default_workers() if workers is None else workers)
+    if name == "ray":
+        return RayShards(address, workers)
+    raise ValueError(f"--executor: got {name!r}; expected local or ray")
+
+
+def _picklable(fn: Callable[..., Any], args: tuple[Any, ...], first: Any) -> None:
+    try:  # the function, its arguments and a task (the others are alike)
+        pickle.dumps((fn, args, first))
+    except Exception as err:  # pickling raises several types (PicklingError, TypeError)
+        raise ValueError(f"workers: {getattr(fn, '__name__', fn)} or its arguments cannot "
+                         f"be sent to a worker process ({err}); give a strategy name, a "
+                         "StrategySpec or another factory that pickles (RacconFactory), "
+                         "not a lambda or a local function") from None
 
 
 def worker_count(workers: int | Shards) -> int:
