@@ -45,7 +45,7 @@ EXTRA_MODULES: dict[str, tuple[str, ...]] = {
     "fastapi": ("fleet",), "uvicorn": ("fleet",), "sqlalchemy": ("fleet",),
     "psycopg": ("fleet",),
     "httpx": ("vehicle", "fleet"), "cryptography": ("vehicle", "fleet"),
-    "nevergrad": ("redteam",), "ray": ("ray",),
+    "nevergrad": ("redteam",), "ray": ("ray",), "gymnasium": ("rl",),
 }
 
 

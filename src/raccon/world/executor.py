@@ -140,8 +140,9 @@ class Shards:
         pool = self._start(fn, args, tasks[0])
         futures = {pool.submit(fn, task, *args): i for i, task in enumerate(tasks)}
         try:
-            for fut in as_completed(futures):
-                yield futures[fut], _result(fut)
+            for fut in as_completed(list(futures)):
+                # let go of each result once given: a long campaign holds none of them
+                yield futures.pop(fut), _result(fut)
         finally:  # a caller that stops early (an error) leaves nothing queued
             for fut in futures:
                 fut.cancel()

@@ -1,0 +1,339 @@
+"""Gymnasium environments over the closed-loop world: train an RL defender or attacker.
+
+``view="defender"``: the agent is the ego's controller. Its observation is what the ego's
+sensors and its V2V receiver tell it (radar gap and the predecessor's speed, its own speed
+and acceleration, the predecessor's reported acceleration and speed, the message's age,
+whether V2V is silent, the road's braking limit); its action, in [-1, 1], is the desired
+acceleration in units of ``max_accel_mps2`` (10 m/s^2; the actuator then limits what the
+road and the engine allow), held for ``decision_s``. Each episode draws an environment from
+``envs`` and, with probability ``1 - benign_share``, an attack from ``attacks``, which the
+world's attacker then carries out on the ego's link: the agent must keep the CACC gap
+whatever the messages say.
+
+``view="attacker"``: the agent is on the ego's V2V link. Its action, in [-1, 1], is the bias
+it adds, in units of ``max_bias_mps2`` (10 m/s^2), to the acceleration of every message from
+the predecessor sent in the next ``decision_s`` (changed in flight; 0 lets the message
+through untouched; tampered messages are marked, so the world's detection and tampering
+metrics count them); the ego is driven by ``defender`` (``naive_cacc`` by default, or
+``raccon`` with ``model``). Its observation is what an eavesdropper next to the road sees:
+the gap, both speeds, the predecessor's true acceleration and the bias it last sent.
+
+Rewards are per decision, from the world's own THW metrics over the control steps of the
+decision (time in the CACC band 0.55-0.75 s, below it, above it, and a collision):
+
+- defender: ``band - 2 below - 1 above`` (shares of the decision's steps), ``-100`` on a
+  collision (the episode ends); minus ``comfort * |a - a_prev|``;
+- attacker: the defender's, negated (``2 below + above - band``, ``+100`` on the ego's
+  collision), minus ``cost * |action|`` (a conspicuous forgery costs).
+
+An episode ends on a collision (``terminated``) or after ``episode_s`` (``truncated``).
+:class:`CaccVectorEnv` holds ``num_envs`` such drives, each with its own clock (so one that
+ended is reset on the next step, Gymnasium's ``NEXT_STEP`` autoreset, while the others drive
+on); :class:`CaccEnv` is one. Both are seeded through ``reset(seed=...)``: an episode's
+environment, attack and world seed come from the env's generator, and the drive itself from
+the world's keyed random numbers, so a seed reproduces the episodes bit for bit.
+
+    import gymnasium as gym
+    import raccon.rl  # registers raccon/CACC-v0
+    env = gym.make("raccon/CACC-v0", view="defender", envs="all")
+    vec = gym.make_vec("raccon/CACC-v0", num_envs=16, vectorization_mode="vector_entry_point")
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from raccon.attacks.spec import AttackSpec, Campaign
+from raccon.world import kernels
+from raccon.world import layout as lay
+from raccon.world.config import WorldConfig
+from raccon.world.control import G_MIN_M, T_GAP_CACC_S
+from raccon.world.environments import Environment, parse_env_list
+from raccon.world.simulation import Scenario, build_batch
+from raccon.world.strategies import Strategy, StrategyContext, make_strategy
+
+View = Literal["defender", "attacker"]
+
+#: the defender's observation: (what the ego knows, its bound)
+DEFENDER_OBS = (("gap_m", lay.O_GAP, 0.0, 1000.0), ("pred_speed_mps", lay.O_VP, 0.0, 80.0),
+                ("ego_speed_mps", lay.O_VE, 0.0, 80.0), ("ego_accel_mps2", lay.O_AE, -20.0, 20.0),
+                ("v2v_accel_mps2", lay.O_V2V_A, -100.0, 100.0),
+                ("v2v_speed_mps", lay.O_V2V_V, 0.0, 80.0),
+                ("v2v_age_s", lay.O_V2V_AGE, 0.0, 60.0), ("v2v_silent", lay.O_NO_COMM, 0.0, 1.0),
+                ("d_max_mps2", lay.O_D_MAX, 0.0, 15.0))
+#: the attacker's observation, from the true state and its own last bias
+ATTACKER_OBS = ("gap_m", "pred_speed_mps", "ego_speed_mps", "pred_accel_mps2", "last_bias_mps2")
+_ATT_LOW = np.array([0.0, 0.0, 0.0, -20.0, -100.0])
+_ATT_HIGH = np.array([1000.0, 80.0, 80.0, 20.0, 100.0])
+COLLISION_REWARD = 100.0
+
+
+@dataclass
+class _Drive:
+    """One drive: the engine arrays of a batch of one scenario, its clock and its state."""
+
+    scenario: Scenario
+    arr: dict[str, np.ndarray]
+    n_steps: int
+    k: int = 0
+    a_prev: float = 0.0
+    bias: float = 0.0
+    strategy: Strategy | None = None
+
+
+class _Drives:
+    """``n`` drives of the world stepped side by side, each with its own clock: the one
+    implementation under :class:`CaccEnv` and :class:`CaccVectorEnv`."""
+
+    def __init__(self, n: int, view: View = "defender", envs: str = "highway-day-clear",
+                 attacks: str | Campaign | None = "builtin:taxonomy", benign_share: float = 0.2,
+                 defender: str = "naive_cacc", model: str | None = None,
+                 episode_s: float = 60.0, decision_s: float = 0.1, max_bias_mps2: float = 10.0,
+                 max_accel_mps2: float = 10.0, comfort: float = 0.01, cost: float = 0.05,
+                 world: WorldConfig | None = None) -> None:
+        if view not in ("defender", "attacker"):
+            raise ValueError(f"view: got {view!r}; expected defender or attacker")
+        self.view: View = view
+        self.world = world or WorldConfig()
+        if self.world.strategy_drives == "all":
+            raise ValueError("world.strategy_drives: the RL interface drives the ego alone")
+        self.env_list: list[Environment] = parse_env_list(envs)
+        self.attacks: list[AttackSpec] = (_campaign(attacks).attacks
+                                          if view == "defender" and attacks is not None else [])
+        if not 0.0 <= benign_share <= 1.0:
+            raise ValueError(f"benign_share: got {benign_share!r}; expected 0 to 1")
+        self.benign_share = benign_share if self.attacks else 1.0
+        dt = self.world.dt_s
+        self.every = max(1, int(round(decision_s / dt)))
+        self.decision_s = self.every * dt
+        if not 0.0 < episode_s <= 3600.0:
+            raise ValueError(f"episode_s: got {episode_s!r}; expected 0 to 3600 s")
+        self.episode_s = episode_s
+        for name, value in (("max_bias_mps2", max_bias_mps2),
+                            ("max_accel_mps2", max_accel_mps2)):
+            if not 0.0 < value <= 100.0:
+                raise ValueError(f"{name}: got {value!r}; expected above 0, at most 100")
+        self.max_bias, self.max_accel = max_bias_mps2, max_accel_mps2
+        self.comfort, self.cost = comfort, cost
+        self.defender = defender
+        self.model = model
+        if view == "attacker":  # fail early on a bad defender
+            self._defender()
+        self.drives: list[_Drive | None] = [None] * n
+        self.n = n
+
+    # -- spaces
+    def observation_space(self) -> gym.spaces.Box:
+        if self.view == "defender":
+            low = np.array([b[2] for b in DEFENDER_OBS])
+            high = np.array([b[3] for b in DEFENDER_OBS])
+        else:
+            low, high = _ATT_LOW, _ATT_HIGH
+        return gym.spaces.Box(low, high, dtype=np.float64)
+
+    def action_space(self) -> gym.spaces.Box:
+        return gym.spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float64)
+
+    # -- episodes
+    def _defender(self) -> Strategy:
+        opts = {"model": self.model} if self.model is not None else {}
+        name = "law" if self.defender == "naive_cacc" else self.defender  # step by step
+        strat = make_strategy(name, **opts)
+        if strat.law_code is not None:
+            raise ValueError(f"defender: {self.defender!r} runs as a compiled law only; "
+                             "give naive_cacc, raccon (with model) or another step-by-step "
+                             "strategy")
+        return strat
+
+    def reset(self, i: int, rng: np.random.Generator) -> np.ndarray:
+        env = self.env_list[int(rng.integers(len(self.env_list)))]
+        attack = None
+        if self.attacks and rng.random() >= self.benign_share:
+            attack = self.attacks[int(rng.integers(len(self.attacks)))]
+        scenario = Scenario(env, attack, int(rng.integers(2**31 - 1)))
+        strategy = self._defender() if self.view == "attacker" else None
+        gap = (strategy.equilibrium_gap_m if strategy is not None
+               else lambda v, _d: G_MIN_M + T_GAP_CACC_S * v)
+        arr = build_batch([scenario], self.world, self.episode_s, gap)
+        n_steps = int(round(self.episode_s / self.world.dt_s))
+        d = _Drive(scenario, arr, n_steps, strategy=strategy)
+        arr["OBS"] = np.zeros((1, lay.N_O))
+        arr["T"] = np.zeros((1, 0, lay.N_T))
+        arr["L"] = np.zeros((1, 0, lay.N_L))
+        if strategy is not None:
+            strategy.start(StrategyContext(batch_size=1, n_steps=n_steps, dt_s=self.world.dt_s,
+                                           envs=(env.name,)))
+        self._sense(d)
+        self.drives[i] = d
+        return self._obs(d)
+
+    def step(self, i: int, action: float) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        d = self.drives[i]
+        assert d is not None
+        K = d.arr["K"]
+        before = K[0, [lay.K_BAND, lay.K_BELOW, lay.K_ABOVE]].copy()
+        u = float(np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0))
+        if self.view == "attacker":
+            d.bias = u * self.max_bias
+        a = u * self.max_accel
+        steps = 0
+        for _ in range(self.every):
+            if d.k >= d.n_steps or K[0, lay.K_COLLIDED] != 0.0:
+                break
+            if self.view == "defender":
+                a_des = np.array([a])
+            else:
+                assert d.strategy is not None
+                a_des = np.asarray(d.strategy.act(d.arr["OBS"]), dtype=np.float64)
+            self._act(d, a_des)
+            d.k += 1
+            steps += 1
+            if d.k < d.n_steps:
+                self._sense(d)
+        band, below, above = (K[0, [lay.K_BAND, lay.K_BELOW, lay.K_ABOVE]] - before) / max(
+            steps, 1)
+        collided = bool(K[0, lay.K_COLLIDED] != 0.0)
+        score = band - 2.0 * below - above - (COLLISION_REWARD if collided else 0.0)
+        if self.view == "defender":
+            reward = score - self.comfort * abs(a - d.a_prev)
+        else:
+            reward = -score - self.cost * abs(u)
+        d.a_prev = a
+        truncated = not collided and d.k >= d.n_steps
+        info = {"env": d.scenario.env.name, "attack": d.scenario.attack_name,
+                "seed": d.scenario.seed, "t_s": d.k * self.world.dt_s, "collision": collided}
+        return self._obs(d), float(reward), collided, truncated, info
+
+    # -- the engine, one control step in two halves (the world's step-by-step path)
+    def _sense(self, d: _Drive) -> None:
+        arr = d.arr
+        if self.view == "attacker":
+            self._tamper(d, d.k * self.world.dt_s)
+        kernels.advance(arr["P"], arr["A"], arr["V"], arr["Q"], arr["L"], arr["R"], arr["K"],
+                        arr["S"], arr["keys"], arr["lead"], arr["T"], arr["OBS"],
+                        np.zeros(1), np.zeros(1), d.k, d.k + 1, self.world.dt_s, 0, 0,
+                        kernels.PHASE_SENSE)
+
+    def _act(self, d: _Drive, a_des: np.ndarray) -> None:
+        arr = d.arr
+        kernels.advance(arr["P"], arr["A"], arr["V"], arr["Q"], arr["L"], arr["R"], arr["K"],
+                        arr["S"], arr["keys"], arr["lead"], arr["T"], arr["OBS"], a_des,
+                        np.zeros(1), d.k, d.k + 1, self.world.dt_s, 0, 0, kernels.PHASE_ACT)
+
+    def _tamper(self, d: _Drive, t: float) -> None:
+        """The bias onto each genuine message from the predecessor that has just entered
+        the ego's queue (it is in flight for 10 ms or more, so the first step that sees it
+        comes before its arrival), once: the message is then marked tampered."""
+        if d.bias == 0.0:
+            return
+        ego = self.world.ego
+        q = d.arr["Q"][0, ego]
+        fresh = ((q[:, lay.M_ACTIVE] != 0.0) & (q[:, lay.M_TAMPERED] == 0.0)
+                 & (q[:, lay.M_SENDER] == float(ego - 1)))
+        if fresh.any():
+            q[fresh, lay.M_ACCEL] += d.bias
+            q[fresh, lay.M_TAMPERED] = 1.0
+            q[fresh, lay.M_ATTACK] = 1.0
+
+    def _obs(self, d: _Drive) -> np.ndarray:
+        if self.view == "defender":
+            raw = d.arr["OBS"][0, [c for _, c, _, _ in DEFENDER_OBS]]
+            low = np.array([b[2] for b in DEFENDER_OBS])
+            high = np.array([b[3] for b in DEFENDER_OBS])
+        else:
+            V, ego = d.arr["V"][0], self.world.ego
+            length = d.arr["P"][0, lay.P_LENGTH]
+            raw = np.array([V[ego - 1, lay.V_X] - V[ego, lay.V_X] - length,
+                            V[ego - 1, lay.V_V], V[ego, lay.V_V], V[ego - 1, lay.V_A], d.bias])
+            low, high = _ATT_LOW, _ATT_HIGH
+        # no message yet (NaN) reads as 0; a collision's negative gap as 0
+        return np.clip(np.nan_to_num(raw, nan=0.0, posinf=0.0, neginf=0.0), low, high)
+
+
+def _campaign(attacks: str | Campaign) -> Campaign:
+    if isinstance(attacks, Campaign):
+        return attacks
+    from raccon.attacks.spec import builtin_campaign, load_campaign
+
+    if attacks.startswith("builtin:"):
+        return builtin_campaign(attacks.split(":", 1)[1])
+    return load_campaign(attacks)
+
+
+class CaccEnv(gym.Env[np.ndarray, np.ndarray]):
+    """One drive (see the module): ``gym.make("raccon/CACC-v0", view=..., ...)``."""
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self, **options: Any) -> None:
+        self._d = _Drives(1, **options)
+        self.observation_space = self._d.observation_space()
+        self.action_space = self._d.action_space()
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        obs = self._d.reset(0, self.np_random)
+        d = self._d.drives[0]
+        assert d is not None
+        return obs, {"env": d.scenario.env.name, "attack": d.scenario.attack_name,
+                     "seed": d.scenario.seed}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        if self._d.drives[0] is None:
+            raise RuntimeError("step before reset")
+        return self._d.step(0, float(np.asarray(action, dtype=np.float64).reshape(-1)[0]))
+
+
+class CaccVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
+    """``num_envs`` drives (see the module), each reset on the step after it ends."""
+
+    metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int = 8, **options: Any) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs: got {num_envs!r}; expected a whole number, at least 1")
+        self.num_envs = num_envs
+        self._d = _Drives(num_envs, **options)
+        self.single_observation_space = self._d.observation_space()
+        self.single_action_space = self._d.action_space()
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self._ended = np.zeros(num_envs, dtype=bool)
+        self._rng = np.random.default_rng()
+
+    def reset(self, *, seed: int | list[int] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        obs = np.stack([self._d.reset(i, self._rng) for i in range(self.num_envs)])
+        self._ended[:] = False
+        return obs, self._infos()
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                  np.ndarray, dict[str, Any]]:
+        acts = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, -1)[:, 0]
+        obs = np.zeros((self.num_envs, self._d.observation_space().shape[0]))
+        rew = np.zeros(self.num_envs)
+        term = np.zeros(self.num_envs, dtype=bool)
+        trunc = np.zeros(self.num_envs, dtype=bool)
+        for i in range(self.num_envs):
+            if self._ended[i]:  # NEXT_STEP autoreset: this step starts its next episode
+                obs[i] = self._d.reset(i, self._rng)
+                self._ended[i] = False
+                continue
+            obs[i], rew[i], term[i], trunc[i], _ = self._d.step(i, float(acts[i]))
+            self._ended[i] = term[i] or trunc[i]
+        return obs, rew, term, trunc, self._infos()
+
+    def _infos(self) -> dict[str, Any]:
+        ds = [d for d in self._d.drives if d is not None]
+        return {"env": np.array([d.scenario.env.name for d in ds]),
+                "attack": np.array([d.scenario.attack_name for d in ds]),
+                "t_s": np.array([d.k * self._d.world.dt_s for d in ds])}

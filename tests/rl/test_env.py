@@ -1,0 +1,132 @@
+"""The Gymnasium environments: Gymnasium's own checker, seeded episodes, the world's own
+drive under a silent attacker, an attacker whose forgery makes naive CACC tailgate, and the
+vectorised form's autoreset."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+gym = pytest.importorskip("gymnasium")
+
+import raccon.rl  # noqa: E402  (registers raccon/CACC-v0)
+from raccon.rl.env import CaccEnv, CaccVectorEnv  # noqa: E402
+from raccon.world import layout as lay  # noqa: E402
+from raccon.world.config import WorldConfig  # noqa: E402
+from raccon.world.environments import parse_env_list  # noqa: E402
+from raccon.world.simulation import Scenario, simulate  # noqa: E402
+from raccon.world.strategies import LawStrategy  # noqa: E402
+
+
+@pytest.mark.parametrize("view", ["defender", "attacker"])
+def test_both_views_pass_gymnasiums_env_checker_without_a_warning(view: str) -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    env = gym.make(raccon.rl.ENV_ID, view=view, episode_s=5.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(env.unwrapped)
+
+
+def _episode(env: CaccEnv, seed: int, policy: float) -> tuple[np.ndarray, np.ndarray]:
+    obs, _ = env.reset(seed=seed)
+    seen, rewards = [obs], []
+    while True:
+        obs, r, term, trunc, _ = env.step(np.array([policy]))
+        seen.append(obs)
+        rewards.append(r)
+        if term or trunc:
+            return np.array(seen), np.array(rewards)
+
+
+def test_a_seed_gives_the_same_episode_bit_for_bit_and_another_seed_another() -> None:
+    env = CaccEnv(view="attacker", envs="all", episode_s=8.0)
+    a, ra = _episode(env, 5, 0.3)
+    b, rb = _episode(env, 5, 0.3)
+    c, _ = _episode(env, 6, 0.3)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(ra, rb)
+    assert a.shape != c.shape or not np.array_equal(a, c)
+
+
+def test_a_silent_attacker_leaves_the_worlds_own_drive_bit_for_bit() -> None:
+    """Bias 0 steps the world as simulate() does with the same law, to the last bit."""
+    env = CaccEnv(view="attacker", envs="suburban-day-rainy", episode_s=12.0)
+    env.reset(seed=11)
+    drive = env._d.drives[0]
+    assert drive is not None
+    while True:
+        *_, term, trunc, _ = env.step(np.array([0.0]))
+        if term or trunc:
+            break
+    ref = simulate([Scenario(drive.scenario.env, None, drive.scenario.seed)],
+                   LawStrategy("cacc"), WorldConfig(), 12.0)
+    np.testing.assert_array_equal(drive.arr["K"], ref.metrics)
+    assert drive.arr["K"][0, lay.K_HELD_TAMPERED] == 0.0
+
+
+def test_a_forged_acceleration_draws_naive_cacc_below_the_band_and_is_rewarded() -> None:
+    env = CaccEnv(view="attacker", envs="highway-day-clear", episode_s=30.0)
+    _, quiet = _episode(env, 2, 0.0)
+    # +10 m/s^2: the predecessor seems to speed away, and the gap term holds the ego 1.6 m
+    # closer (a smaller bias moves the CACC equilibrium by a few cm only)
+    _, forged = _episode(env, 2, 1.0)
+    drive = env._d.drives[0]
+    assert drive is not None
+    K = drive.arr["K"][0]
+    assert K[lay.K_BELOW] > 0.3 * K[lay.K_N_THW]  # most of the drive below 0.55 s
+    assert K[lay.K_HELD_TAMPERED] > 0  # the world counts the tampered messages it held
+    assert forged.sum() > quiet.sum() + 100.0
+
+
+def test_the_defender_is_scored_by_the_band_and_a_collision_ends_its_episode() -> None:
+    env = CaccEnv(view="defender", envs="highway-day-clear", attacks=None, episode_s=30.0)
+    _, full_throttle = _episode(env, 0, 1.0)  # +10 m/s^2 asked: into the leader
+    assert full_throttle[-1] < -50.0 and len(full_throttle) < 300  # ended early, penalised
+    obs, info = env.reset(seed=0)
+    assert info["attack"] == "benign"  # attacks=None: benign drives only
+    names = [n for n, *_ in raccon.rl.env.DEFENDER_OBS]
+    assert obs[names.index("v2v_silent")] == 1.0  # no message yet before the first step
+
+
+def test_the_vector_env_is_n_drives_that_reset_on_the_step_after_they_end() -> None:
+    single = CaccEnv(view="attacker", envs="city-day-clear", episode_s=1.0)
+    vec = gym.make_vec(raccon.rl.ENV_ID, num_envs=3, vectorization_mode="vector_entry_point",
+                       view="attacker", envs="city-day-clear", episode_s=1.0)
+    assert isinstance(vec.unwrapped, CaccVectorEnv) and vec.observation_space.shape == (3, 5)
+    obs, _ = vec.reset(seed=4)
+    first, _ = single.reset(seed=4)  # drive 0 draws first from the same generator
+    np.testing.assert_array_equal(obs[0], first)
+    ends = []
+    for _ in range(12):
+        obs, rew, term, trunc, _ = vec.step(np.zeros((3, 1)))
+        ends.append(term | trunc)
+    ends = np.array(ends)
+    assert ends[9].all() and not ends[:9].any()  # 1 s = 10 decisions of 0.1 s, all truncated
+    assert not ends[10].any()  # the next step starts a new episode in each
+    with pytest.raises(ValueError, match="num_envs: got 0"):
+        CaccVectorEnv(num_envs=0)
+
+
+@pytest.mark.parametrize(("option", "value", "message"), [
+    ("view", "referee", "view: got 'referee'"),
+    ("episode_s", 0.0, "episode_s: got 0.0"),
+    ("benign_share", 1.5, "benign_share: got 1.5"),
+    ("max_bias_mps2", float("nan"), "max_bias_mps2: got nan"),
+    ("envs", "moon-base", "moon-base"),
+    ("defender", "acc", "defender: 'acc' runs as a compiled law only"),
+])
+def test_a_bad_option_is_refused_naming_it(option: str, value: object, message: str) -> None:
+    opts = {"view": "attacker", option: value}
+    with pytest.raises(ValueError, match=message):
+        CaccEnv(**opts)
+
+
+def test_the_registered_id_imports_the_package_itself() -> None:
+    env = gym.make("raccon.rl:raccon/CACC-v0", view="defender", envs=",".join(
+        e.name for e in parse_env_list("all")[:2]), episode_s=2.0)
+    obs, info = env.reset(seed=1)
+    assert env.observation_space.contains(obs) and info["env"] in {
+        "highway-day-clear", "highway-day-rainy"} | {e.name for e in parse_env_list("all")}
