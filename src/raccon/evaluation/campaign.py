@@ -318,11 +318,13 @@ def run_campaign(
             batch_size = max(1, min(batch_size, math.ceil(total / n_workers)))
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
-    # the benign runs first: every attacked run's severity is judged against one of them
+    # the benign runs' batches first: every attacked run's severity is judged against one of
+    # them, so an attacked batch that completes before the last benign one waits for it
     benign_idx = [i for i, sc in enumerate(scenarios) if sc.attack is None]
     attack_idx = [i for i, sc in enumerate(scenarios) if sc.attack is not None]
-    phases = [[idx[s:s + batch_size] for s in range(0, len(idx), batch_size)]
-              for idx in (benign_idx, attack_idx)]
+    batches = [idx[s:s + batch_size] for idx in (benign_idx, attack_idx)
+               for s in range(0, len(idx), batch_size)]
+    n_benign = math.ceil(len(benign_idx) / batch_size)
     specs = {id(a): json.dumps(a.model_dump(mode="json")) for a in
              (campaign.attacks if campaign is not None else [])}
     job: _Job = (strategy, world, duration_s, traces and out_dir is not None, out_dir,
@@ -332,26 +334,33 @@ def run_campaign(
     benign: dict[tuple[Any, ...], dict[str, Any]] = {}
     groups = AttackGroups()
     writer = RunsWriter(out_dir) if out_dir is not None else None
-    done = [0]
-    batch_no = 0
+
+    def take(k: int, batch_runs: list[dict[str, Any]]) -> None:
+        idx = batches[k]
+        add_severity(batch_runs, None if k < n_benign else benign)
+        groups.add(batch_runs, idx)
+        if writer is not None:
+            writer.write(k, batch_runs, idx, [specs.get(id(scenarios[i].attack))
+                                              if scenarios[i].attack is not None else None
+                                              for i in idx])
+        if keep:
+            kept.update(zip(idx, batch_runs, strict=True))
+
+    waiting: list[tuple[int, list[dict[str, Any]]]] = []
+    benign_left = n_benign
     with shards(workers) as pool:
-        for phase in phases:
-            for k, batch_runs in _drive_batches(pool, scenarios, phase, job, progress, done,
-                                                total):
-                idx = phase[k]
-                if phase is phases[0]:
-                    add_severity(batch_runs)
-                    benign.update((benign_key(r), r) for r in batch_runs)
-                else:
-                    add_severity(batch_runs, benign)
-                groups.add(batch_runs, idx)
-                if writer is not None:
-                    writer.write(batch_no + k, batch_runs, idx,
-                                 [specs.get(id(scenarios[i].attack)) if scenarios[i].attack
-                                  is not None else None for i in idx])
-                if keep:
-                    kept.update(zip(idx, batch_runs, strict=True))
-            batch_no += len(phase)
+        for k, batch_runs in _drive_batches(pool, scenarios, batches, job, progress, total):
+            if k >= n_benign and benign_left:
+                waiting.append((k, batch_runs))
+                continue
+            take(k, batch_runs)
+            if k < n_benign:
+                benign.update((benign_key(r), r) for r in batch_runs)
+                benign_left -= 1
+                if not benign_left:
+                    for w in waiting:
+                        take(*w)
+                    waiting.clear()
     result = {
         "schema": "raccon.results/1",
         "strategy": next(iter(benign.values()))["strategy"] if benign else None,
@@ -372,26 +381,27 @@ def run_campaign(
 _Job = tuple[Any, WorldConfig, float, bool, Path | None, set[str]]
 
 
-def _drive_batches(pool: Shards, scenarios: list[Scenario], phase: list[list[int]],
-                   job: _Job, progress: ProgressFn | None, done: list[int],
+def _drive_batches(pool: Shards, scenarios: list[Scenario], batches: list[list[int]],
+                   job: _Job, progress: ProgressFn | None,
                    total: int) -> Iterator[tuple[int, list[dict[str, Any]]]]:
-    """``(k, runs of batch k of phase)`` as the batches complete; ``done`` counts the runs
-    driven so far, for ``progress``."""
-    chunks = [[scenarios[i] for i in idx] for idx in phase]
+    """``(k, runs of batch k)`` as the batches complete, with ``progress`` as runs are
+    driven."""
+    chunks = [[scenarios[i] for i in idx] for idx in batches]
+    done = 0
     if pool.in_process:  # in this process: progress within each batch
         for k, chunk in enumerate(chunks):
-            def _progress(d: int, n: int, _c: int = len(chunk)) -> None:
+            def _progress(d: int, n: int, _c: int = len(chunk), _done: int = done) -> None:
                 if progress is not None:
-                    progress((done[0] + _c * d / max(n, 1)) / max(total, 1))
+                    progress((_done + _c * d / max(n, 1)) / max(total, 1))
 
             runs = _run_chunk(chunk, *job, progress=_progress)
-            done[0] += len(chunk)
+            done += len(chunk)
             yield k, runs
         return
     for k, runs in pool.completed(_run_chunk, chunks, *job):
-        done[0] += len(chunks[k])
+        done += len(chunks[k])
         if progress is not None:
-            progress(done[0] / max(total, 1))
+            progress(done / max(total, 1))
         yield k, runs
 
 
