@@ -5,6 +5,7 @@ vectorised form's autoreset."""
 from __future__ import annotations
 
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -130,3 +131,22 @@ def test_the_registered_id_imports_the_package_itself() -> None:
     obs, info = env.reset(seed=1)
     assert env.observation_space.contains(obs) and info["env"] in {
         "highway-day-clear", "highway-day-rainy"} | {e.name for e in parse_env_list("all")}
+
+
+def test_the_attacker_meets_raccon_from_a_bundle_loaded_once(tmp_path: Path) -> None:
+    from tests.onboard.conftest import write_bundle
+
+    bundle = write_bundle(tmp_path / "m")
+    env = CaccEnv(view="attacker", defender="raccon", model=str(bundle), episode_s=3.0)
+    loaded = env._d.model
+    obs, rew = _episode(env, 0, 0.5)
+    _episode(env, 1, 0.5)
+    assert env._d.model is loaded  # one bundle for every episode
+    assert np.isfinite(rew).all() and len(rew) == 30
+    drive = env._d.drives[0]
+    assert drive is not None and drive.strategy is not None
+    assert drive.strategy.name == "raccon"
+    from raccon.onboard.bundle import BundleError
+
+    with pytest.raises(BundleError, match="not a model bundle"):
+        CaccEnv(view="attacker", defender="raccon", model=str(tmp_path / "none"))

@@ -42,6 +42,7 @@ the world's keyed random numbers, so a seed reproduces the episodes bit for bit.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 import gymnasium as gym
@@ -93,7 +94,7 @@ class _Drives:
 
     def __init__(self, n: int, view: View = "defender", envs: str = "highway-day-clear",
                  attacks: str | Campaign | None = "builtin:taxonomy", benign_share: float = 0.2,
-                 defender: str = "naive_cacc", model: str | None = None,
+                 defender: str = "naive_cacc", model: str | Path | None = None,
                  episode_s: float = 60.0, decision_s: float = 0.1, max_bias_mps2: float = 10.0,
                  max_accel_mps2: float = 10.0, comfort: float = 0.01, cost: float = 0.05,
                  world: WorldConfig | None = None) -> None:
@@ -122,7 +123,11 @@ class _Drives:
         self.max_bias, self.max_accel = max_bias_mps2, max_accel_mps2
         self.comfort, self.cost = comfort, cost
         self.defender = defender
-        self.model = model
+        self.model: Any = model
+        if model is not None:  # loaded once, not at every episode
+            from raccon.onboard.bundle import load_bundle
+
+            self.model = load_bundle(model)
         if view == "attacker":  # fail early on a bad defender
             self._defender()
         self.drives: list[_Drive | None] = [None] * n
