@@ -64,8 +64,8 @@ def test_a_silent_attacker_leaves_the_worlds_own_drive_bit_for_bit() -> None:
             break
     ref = simulate([Scenario(drive.scenario.env, None, drive.scenario.seed)],
                    LawStrategy("cacc"), WorldConfig(), 12.0)
-    np.testing.assert_array_equal(drive.arr["K"], ref.metrics)
-    assert drive.arr["K"][0, lay.K_HELD_TAMPERED] == 0.0
+    np.testing.assert_array_equal(env._d.arr["K"], ref.metrics)
+    assert env._d.arr["K"][0, lay.K_HELD_TAMPERED] == 0.0
 
 
 def test_a_forged_acceleration_draws_naive_cacc_below_the_band_and_is_rewarded() -> None:
@@ -76,7 +76,7 @@ def test_a_forged_acceleration_draws_naive_cacc_below_the_band_and_is_rewarded()
     _, forged = _episode(env, 2, 1.0)
     drive = env._d.drives[0]
     assert drive is not None
-    K = drive.arr["K"][0]
+    K = env._d.arr["K"][0]
     assert K[lay.K_BELOW] > 0.3 * K[lay.K_N_THW]  # most of the drive below 0.55 s
     assert K[lay.K_HELD_TAMPERED] > 0  # the world counts the tampered messages it held
     assert forged.sum() > quiet.sum() + 100.0
@@ -150,3 +150,50 @@ def test_the_attacker_meets_raccon_from_a_bundle_loaded_once(tmp_path: Path) -> 
 
     with pytest.raises(BundleError, match="not a model bundle"):
         CaccEnv(view="attacker", defender="raccon", model=str(tmp_path / "none"))
+
+
+def test_drives_stepped_together_give_what_each_gives_alone() -> None:
+    """Drives on one clock share one engine call; one that crashed restarts on its own
+    clock. Each episode is, bit for bit, what the same scenario gives as the only drive."""
+    opts = dict(view="defender", envs="all", attacks="builtin:demo", episode_s=6.0)
+    vec = CaccVectorEnv(num_envs=3, **opts)
+    vec.reset(seed=9)
+    # drive 0 floors it and crashes, then restarts; drives 1 and 2 mostly coast
+    rng = np.random.default_rng(1)
+    actions = np.stack([np.ones(60), rng.uniform(-0.05, 0.05, 60),
+                        rng.uniform(-0.05, 0.05, 60)], axis=1)[:, :, None]
+    episodes: list[list[tuple[dict, list]]] = [[], [], []]
+    for i in range(3):
+        episodes[i].append((vec._d.info(i), []))
+    for act in actions:
+        obs, rew, term, trunc, _ = vec.step(act)
+        for i in range(3):
+            if not vec._d.k[i] and not (term[i] or trunc[i]):  # reset this step
+                episodes[i].append((vec._d.info(i), []))
+            else:
+                episodes[i][-1][1].append((obs[i].copy(), rew[i], act[i]))
+    assert len(episodes[0]) >= 2 and episodes[0][0][0]["collision"] is False
+    assert len(set(vec._d.k.tolist())) > 1  # the clocks parted
+    single = CaccEnv(**opts)
+    compared = 0
+    for drive in episodes:
+        for info, steps in drive:
+            single.reset(options={k: info[k] for k in ("env", "attack", "seed")})
+            for obs, rew, act in steps:
+                o, r, *_ = single.step(act)
+                np.testing.assert_array_equal(o, obs)
+                assert r == rew
+                compared += 1
+    assert compared > 150
+
+
+def test_reset_options_name_a_scenario_or_are_refused() -> None:
+    env = CaccEnv(view="defender", attacks="builtin:demo", episode_s=2.0)
+    _, info = env.reset(options={"env": "city-night-snowy", "attack": "replay-5s", "seed": 4})
+    assert (info["env"], info["attack"], info["seed"]) == ("city-night-snowy", "replay-5s", 4)
+    with pytest.raises(ValueError, match="attack 'nope' is not among the attacks"):
+        env.reset(options={"attack": "nope"})
+    with pytest.raises(ValueError, match=r"reset options: got \['speed'\]"):
+        env.reset(options={"speed": 3})
+    with pytest.raises(ValueError, match="seed -1"):
+        env.reset(options={"seed": -1})

@@ -29,7 +29,8 @@ decision (time in the CACC band 0.55-0.75 s, below it, above it, and a collision
 An episode ends on a collision (``terminated``) or after ``episode_s`` (``truncated``).
 :class:`CaccVectorEnv` holds ``num_envs`` such drives, each with its own clock (so one that
 ended is reset on the next step, Gymnasium's ``NEXT_STEP`` autoreset, while the others drive
-on); :class:`CaccEnv` is one. Both are seeded through ``reset(seed=...)``: an episode's
+on); :class:`CaccEnv` is one, and drives a given scenario with ``reset(options={"env": ...,
+"attack": ..., "seed": ...})``. Both are seeded through ``reset(seed=...)``: an episode's
 environment, attack and world seed come from the env's generator, and the drive itself from
 the world's keyed random numbers, so a seed reproduces the episodes bit for bit.
 
@@ -77,14 +78,10 @@ COLLISION_REWARD = 100.0
 
 @dataclass
 class _Drive:
-    """One drive: the engine arrays of a batch of one scenario, its clock and its state."""
+    """One drive's scenario and state; its engine state is row ``i`` of the shared arrays."""
 
     scenario: Scenario
-    arr: dict[str, np.ndarray]
-    n_steps: int
-    k: int = 0
     a_prev: float = 0.0
-    bias: float = 0.0
     strategy: Strategy | None = None
 
 
@@ -130,8 +127,14 @@ class _Drives:
             self.model = load_bundle(model)
         if view == "attacker":  # fail early on a bad defender
             self._defender()
-        self.drives: list[_Drive | None] = [None] * n
         self.n = n
+        self.n_steps = int(round(episode_s / dt))
+        self.drives: list[_Drive | None] = [None] * n
+        self.arr: dict[str, np.ndarray] = {}  # built at the first reset
+        self.k = np.zeros(n, np.int64)  # each drive's clock: its next control step
+        self.bias = np.zeros(n)  # the attacker's bias, m/s^2
+        self.a_des = np.zeros(n)  # the commanded accelerations of this step
+        self.fast = np.zeros(n)  # radar at F_max asked (never, here)
 
     # -- spaces
     def observation_space(self) -> gym.spaces.Box:
@@ -156,106 +159,143 @@ class _Drives:
                              "strategy")
         return strat
 
-    def reset(self, i: int, rng: np.random.Generator) -> np.ndarray:
-        env = self.env_list[int(rng.integers(len(self.env_list)))]
-        attack = None
-        if self.attacks and rng.random() >= self.benign_share:
-            attack = self.attacks[int(rng.integers(len(self.attacks)))]
-        scenario = Scenario(env, attack, int(rng.integers(2**31 - 1)))
+    def reset(self, i: int, rng: np.random.Generator, scenario: Scenario | None = None
+              ) -> np.ndarray:
+        """A new episode in drive ``i``: its scenario (drawn from ``rng`` unless given), its
+        engine state built as the world builds a batch of one, into row ``i``; its first
+        observation."""
+        if scenario is None:
+            env = self.env_list[int(rng.integers(len(self.env_list)))]
+            attack = None
+            if self.attacks and rng.random() >= self.benign_share:
+                attack = self.attacks[int(rng.integers(len(self.attacks)))]
+            scenario = Scenario(env, attack, int(rng.integers(2**31 - 1)))
+        env = scenario.env
         strategy = self._defender() if self.view == "attacker" else None
         gap = (strategy.equilibrium_gap_m if strategy is not None
                else lambda v, _d: G_MIN_M + T_GAP_CACC_S * v)
-        arr = build_batch([scenario], self.world, self.episode_s, gap)
-        n_steps = int(round(self.episode_s / self.world.dt_s))
-        d = _Drive(scenario, arr, n_steps, strategy=strategy)
-        arr["OBS"] = np.zeros((1, lay.N_O))
-        arr["T"] = np.zeros((1, 0, lay.N_T))
-        arr["L"] = np.zeros((1, 0, lay.N_L))
+        one = build_batch([scenario], self.world, self.episode_s, gap)
+        if not self.arr:  # the shared arrays: row i is drive i, its leader trajectory too
+            self.arr = {k: np.zeros((self.n, *v.shape[1:]), v.dtype) for k, v in one.items()}
+            self.arr["OBS"] = np.zeros((self.n, lay.N_O))
+            self.arr["T"] = np.zeros((self.n, 0, lay.N_T))
+            self.arr["L"] = np.zeros((self.n, 0, lay.N_L))
+        for key, value in one.items():
+            self.arr[key][i] = value[0]
+        self.arr["P"][i, lay.P_TRACE] = i
+        self.arr["OBS"][i] = 0.0
+        self.k[i] = 0
+        self.bias[i] = 0.0
         if strategy is not None:
-            strategy.start(StrategyContext(batch_size=1, n_steps=n_steps, dt_s=self.world.dt_s,
-                                           envs=(env.name,)))
-        self._sense(d)
-        self.drives[i] = d
-        return self._obs(d)
+            strategy.start(StrategyContext(batch_size=1, n_steps=self.n_steps,
+                                           dt_s=self.world.dt_s, envs=(env.name,)))
+        self.drives[i] = _Drive(scenario, strategy=strategy)
+        self._sense(np.array([i]))
+        return self._obs(np.array([i]))[0]
 
-    def step(self, i: int, action: float) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+    def step(self, rows: np.ndarray, actions: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """One decision of drives ``rows`` (ascending; each running), ``actions`` in [-1, 1]:
+        their observations, rewards, terminations (a collision) and truncations (the end of
+        the episode). Drives on the same clock step in one call of the engine."""
+        K = self.arr["K"]
+        cols = np.array([lay.K_BAND, lay.K_BELOW, lay.K_ABOVE])
+        before = K[np.ix_(rows, cols)]
+        u = np.clip(np.nan_to_num(np.asarray(actions, np.float64), nan=0.0), -1.0, 1.0)
+        a = u * self.max_accel
+        if self.view == "attacker":
+            self.bias[rows] = u * self.max_bias
+        self.a_des[rows] = a
+        steps = np.zeros(len(rows))
+        for _ in range(self.every):
+            live = (self.k[rows] < self.n_steps) & (K[rows, lay.K_COLLIDED] == 0.0)
+            if not live.any():
+                break
+            now = rows[live]
+            if self.view == "attacker":  # the defender acts on its own observation
+                for r in now:
+                    d = self.drives[r]
+                    assert d is not None and d.strategy is not None
+                    self.a_des[r] = np.asarray(d.strategy.act(self.arr["OBS"][r:r + 1]),
+                                               dtype=np.float64)[0]
+            for lo, hi in self._groups(now):
+                self._advance(lo, hi, kernels.PHASE_ACT)
+            self.k[now] += 1
+            steps[live] += 1
+            self._sense(now[self.k[now] < self.n_steps])
+        shares = (K[np.ix_(rows, cols)] - before) / np.maximum(steps, 1)[:, None]
+        collided = K[rows, lay.K_COLLIDED] != 0.0
+        score = (shares[:, 0] - 2.0 * shares[:, 1] - shares[:, 2]
+                 - np.where(collided, COLLISION_REWARD, 0.0))
+        prev = np.array([d.a_prev for d in (self.drives[r] for r in rows) if d is not None])
+        if self.view == "defender":
+            reward = score - self.comfort * np.abs(a - prev)
+        else:
+            reward = -score - self.cost * np.abs(u)
+        for r, ar in zip(rows, a, strict=True):
+            d = self.drives[r]
+            assert d is not None
+            d.a_prev = float(ar)
+        truncated = ~collided & (self.k[rows] >= self.n_steps)
+        return self._obs(rows), reward, collided, truncated
+
+    def info(self, i: int) -> dict[str, Any]:
         d = self.drives[i]
         assert d is not None
-        K = d.arr["K"]
-        before = K[0, [lay.K_BAND, lay.K_BELOW, lay.K_ABOVE]].copy()
-        u = float(np.clip(np.nan_to_num(action, nan=0.0), -1.0, 1.0))
-        if self.view == "attacker":
-            d.bias = u * self.max_bias
-        a = u * self.max_accel
-        steps = 0
-        for _ in range(self.every):
-            if d.k >= d.n_steps or K[0, lay.K_COLLIDED] != 0.0:
-                break
-            if self.view == "defender":
-                a_des = np.array([a])
-            else:
-                assert d.strategy is not None
-                a_des = np.asarray(d.strategy.act(d.arr["OBS"]), dtype=np.float64)
-            self._act(d, a_des)
-            d.k += 1
-            steps += 1
-            if d.k < d.n_steps:
-                self._sense(d)
-        band, below, above = (K[0, [lay.K_BAND, lay.K_BELOW, lay.K_ABOVE]] - before) / max(
-            steps, 1)
-        collided = bool(K[0, lay.K_COLLIDED] != 0.0)
-        score = band - 2.0 * below - above - (COLLISION_REWARD if collided else 0.0)
-        if self.view == "defender":
-            reward = score - self.comfort * abs(a - d.a_prev)
-        else:
-            reward = -score - self.cost * abs(u)
-        d.a_prev = a
-        truncated = not collided and d.k >= d.n_steps
-        info = {"env": d.scenario.env.name, "attack": d.scenario.attack_name,
-                "seed": d.scenario.seed, "t_s": d.k * self.world.dt_s, "collision": collided}
-        return self._obs(d), float(reward), collided, truncated, info
+        return {"env": d.scenario.env.name, "attack": d.scenario.attack_name,
+                "seed": d.scenario.seed, "t_s": float(self.k[i] * self.world.dt_s),
+                "collision": bool(self.arr["K"][i, lay.K_COLLIDED] != 0.0)}
 
     # -- the engine, one control step in two halves (the world's step-by-step path)
-    def _sense(self, d: _Drive) -> None:
-        arr = d.arr
+    def _groups(self, rows: np.ndarray) -> list[tuple[int, int]]:
+        """``rows`` (ascending) as runs of consecutive rows on the same clock: ``[lo, hi)``."""
+        if rows.size == 0:
+            return []
+        cut = np.flatnonzero((np.diff(rows) != 1) | (np.diff(self.k[rows]) != 0)) + 1
+        starts = np.concatenate([[0], cut])
+        ends = np.concatenate([cut, [rows.size]])
+        return [(int(rows[s]), int(rows[e - 1]) + 1) for s, e in zip(starts, ends, strict=True)]
+
+    def _advance(self, lo: int, hi: int, phase: int) -> None:
+        arr, sl = self.arr, slice(lo, hi)
+        kernels.advance(arr["P"][sl], arr["A"][sl], arr["V"][sl], arr["Q"][sl], arr["L"][sl],
+                        arr["R"][sl], arr["K"][sl], arr["S"][sl], arr["keys"][sl], arr["lead"],
+                        arr["T"][sl], arr["OBS"][sl], self.a_des[sl], self.fast[sl],
+                        int(self.k[lo]), int(self.k[lo]) + 1, self.world.dt_s, 0, 0, phase)
+
+    def _sense(self, rows: np.ndarray) -> None:
         if self.view == "attacker":
-            self._tamper(d, d.k * self.world.dt_s)
-        kernels.advance(arr["P"], arr["A"], arr["V"], arr["Q"], arr["L"], arr["R"], arr["K"],
-                        arr["S"], arr["keys"], arr["lead"], arr["T"], arr["OBS"],
-                        np.zeros(1), np.zeros(1), d.k, d.k + 1, self.world.dt_s, 0, 0,
-                        kernels.PHASE_SENSE)
+            self._tamper(rows[self.bias[rows] != 0.0])
+        for lo, hi in self._groups(rows):
+            self._advance(lo, hi, kernels.PHASE_SENSE)
 
-    def _act(self, d: _Drive, a_des: np.ndarray) -> None:
-        arr = d.arr
-        kernels.advance(arr["P"], arr["A"], arr["V"], arr["Q"], arr["L"], arr["R"], arr["K"],
-                        arr["S"], arr["keys"], arr["lead"], arr["T"], arr["OBS"], a_des,
-                        np.zeros(1), d.k, d.k + 1, self.world.dt_s, 0, 0, kernels.PHASE_ACT)
-
-    def _tamper(self, d: _Drive, t: float) -> None:
+    def _tamper(self, rows: np.ndarray) -> None:
         """The bias onto each genuine message from the predecessor that has just entered
         the ego's queue (it is in flight for 10 ms or more, so the first step that sees it
         comes before its arrival), once: the message is then marked tampered."""
-        if d.bias == 0.0:
+        if rows.size == 0:
             return
         ego = self.world.ego
-        q = d.arr["Q"][0, ego]
-        fresh = ((q[:, lay.M_ACTIVE] != 0.0) & (q[:, lay.M_TAMPERED] == 0.0)
-                 & (q[:, lay.M_SENDER] == float(ego - 1)))
+        q = self.arr["Q"][rows, ego]  # a copy (rows picked), written back below
+        fresh = ((q[:, :, lay.M_ACTIVE] != 0.0) & (q[:, :, lay.M_TAMPERED] == 0.0)
+                 & (q[:, :, lay.M_SENDER] == float(ego - 1)))
         if fresh.any():
-            q[fresh, lay.M_ACCEL] += d.bias
-            q[fresh, lay.M_TAMPERED] = 1.0
-            q[fresh, lay.M_ATTACK] = 1.0
+            q[:, :, lay.M_ACCEL] += np.where(fresh, self.bias[rows][:, None], 0.0)
+            q[:, :, lay.M_TAMPERED] = np.where(fresh, 1.0, q[:, :, lay.M_TAMPERED])
+            q[:, :, lay.M_ATTACK] = np.where(fresh, 1.0, q[:, :, lay.M_ATTACK])
+            self.arr["Q"][rows, ego] = q
 
-    def _obs(self, d: _Drive) -> np.ndarray:
+    def _obs(self, rows: np.ndarray) -> np.ndarray:
         if self.view == "defender":
-            raw = d.arr["OBS"][0, [c for _, c, _, _ in DEFENDER_OBS]]
+            raw = self.arr["OBS"][np.ix_(rows, np.array([c for _, c, _, _ in DEFENDER_OBS]))]
             low = np.array([b[2] for b in DEFENDER_OBS])
             high = np.array([b[3] for b in DEFENDER_OBS])
         else:
-            V, ego = d.arr["V"][0], self.world.ego
-            length = d.arr["P"][0, lay.P_LENGTH]
-            raw = np.array([V[ego - 1, lay.V_X] - V[ego, lay.V_X] - length,
-                            V[ego - 1, lay.V_V], V[ego, lay.V_V], V[ego - 1, lay.V_A], d.bias])
+            V, ego = self.arr["V"][rows], self.world.ego
+            length = self.arr["P"][rows, lay.P_LENGTH]
+            raw = np.stack([V[:, ego - 1, lay.V_X] - V[:, ego, lay.V_X] - length,
+                            V[:, ego - 1, lay.V_V], V[:, ego, lay.V_V], V[:, ego - 1, lay.V_A],
+                            self.bias[rows]], axis=1)
             low, high = _ATT_LOW, _ATT_HIGH
         # no message yet (NaN) reads as 0; a collision's negative gap as 0
         return np.clip(np.nan_to_num(raw, nan=0.0, posinf=0.0, neginf=0.0), low, high)
@@ -278,22 +318,49 @@ class CaccEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def __init__(self, **options: Any) -> None:
         self._d = _Drives(1, **options)
+        self._running = False
         self.observation_space = self._d.observation_space()
         self.action_space = self._d.action_space()
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[np.ndarray, dict[str, Any]]:
         super().reset(seed=seed)
-        obs = self._d.reset(0, self.np_random)
-        d = self._d.drives[0]
-        assert d is not None
-        return obs, {"env": d.scenario.env.name, "attack": d.scenario.attack_name,
-                     "seed": d.scenario.seed}
+        obs = self._d.reset(0, self.np_random, self._scenario(options))
+        self._running = True
+        return obs, self._d.info(0)
+
+    def _scenario(self, options: dict[str, Any] | None) -> Scenario | None:
+        """``options={"env": NAME, "attack": NAME or None, "seed": N}``: drive that scenario
+        (an attack named from ``attacks``); without options, one is drawn."""
+        if not options:
+            return None
+        unknown = set(options) - {"env", "attack", "seed"}
+        if unknown:
+            raise ValueError(f"reset options: got {sorted(unknown)}; expected env, attack, "
+                             "seed")
+        d = self._d
+        env = parse_env_list(str(options.get("env", d.env_list[0].name)))[0]
+        name = options.get("attack")
+        attack = None
+        if name is not None and name != "benign":
+            found = [a for a in d.attacks if a.name == name]
+            if not found:
+                raise ValueError(f"reset options: attack {name!r} is not among the attacks "
+                                 f"({', '.join(a.name for a in d.attacks) or 'none'})")
+            attack = found[0]
+        seed = options.get("seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+            raise ValueError(f"reset options: seed {seed!r}; expected a whole number >= 0")
+        return Scenario(env, attack, int(seed))
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        if self._d.drives[0] is None:
-            raise RuntimeError("step before reset")
-        return self._d.step(0, float(np.asarray(action, dtype=np.float64).reshape(-1)[0]))
+        if not self._running:
+            raise RuntimeError("step: call reset first (before the first episode and after "
+                               "one ends)")
+        obs, rew, term, trunc = self._d.step(
+            np.array([0]), np.asarray(action, dtype=np.float64).reshape(-1)[:1])
+        self._running = not (term[0] or trunc[0])
+        return obs[0], float(rew[0]), bool(term[0]), bool(trunc[0]), self._d.info(0)
 
 
 class CaccVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
@@ -328,17 +395,14 @@ class CaccVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         rew = np.zeros(self.num_envs)
         term = np.zeros(self.num_envs, dtype=bool)
         trunc = np.zeros(self.num_envs, dtype=bool)
-        for i in range(self.num_envs):
-            if self._ended[i]:  # NEXT_STEP autoreset: this step starts its next episode
-                obs[i] = self._d.reset(i, self._rng)
-                self._ended[i] = False
-                continue
-            obs[i], rew[i], term[i], trunc[i], _ = self._d.step(i, float(acts[i]))
-            self._ended[i] = term[i] or trunc[i]
+        for i in np.flatnonzero(self._ended):  # NEXT_STEP autoreset: a new episode starts
+            obs[i] = self._d.reset(int(i), self._rng)
+        rows = np.flatnonzero(~self._ended)
+        if rows.size:
+            obs[rows], rew[rows], term[rows], trunc[rows] = self._d.step(rows, acts[rows])
+        self._ended = term | trunc
         return obs, rew, term, trunc, self._infos()
 
     def _infos(self) -> dict[str, Any]:
-        ds = [d for d in self._d.drives if d is not None]
-        return {"env": np.array([d.scenario.env.name for d in ds]),
-                "attack": np.array([d.scenario.attack_name for d in ds]),
-                "t_s": np.array([d.k * self._d.world.dt_s for d in ds])}
+        infos = [self._d.info(i) for i in range(self.num_envs)]
+        return {key: np.array([x[key] for x in infos]) for key in infos[0]}
