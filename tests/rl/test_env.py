@@ -18,7 +18,7 @@ from raccon.world import layout as lay  # noqa: E402
 from raccon.world.config import WorldConfig  # noqa: E402
 from raccon.world.environments import parse_env_list  # noqa: E402
 from raccon.world.simulation import Scenario, simulate  # noqa: E402
-from raccon.world.strategies import LawStrategy  # noqa: E402
+from raccon.world.strategies import LawStrategy, make_strategy  # noqa: E402
 
 
 @pytest.mark.parametrize("view", ["defender", "attacker"])
@@ -100,13 +100,21 @@ def test_the_vector_env_is_n_drives_that_reset_on_the_step_after_they_end() -> N
     obs, _ = vec.reset(seed=4)
     first, _ = single.reset(seed=4)  # drive 0 draws first from the same generator
     np.testing.assert_array_equal(obs[0], first)
-    ends = []
+    ends, rewards, clocks = [], [], []
     for _ in range(12):
-        obs, rew, term, trunc, _ = vec.step(np.zeros((3, 1)))
+        obs, rew, term, trunc, info = vec.step(np.full((3, 1), 0.5))
         ends.append(term | trunc)
+        rewards.append(rew)
+        clocks.append(info["t_s"])
+        if len(ends) == 11:
+            restarted = obs
     ends = np.array(ends)
     assert ends[9].all() and not ends[:9].any()  # 1 s = 10 decisions of 0.1 s, all truncated
-    assert not ends[10].any()  # the next step starts a new episode in each
+    # NEXT_STEP: the step after the end is the reset, its reward 0, its clock at 0 and its
+    # observation the new episode's first, whatever the action (SAME_STEP would step on)
+    assert not ends[10].any() and (rewards[10] == 0.0).all() and (clocks[10] == 0.0).all()
+    assert (clocks[11] > 0.0).all()
+    assert restarted[:, -1].tolist() == [0.0, 0.0, 0.0]  # no bias sent yet in the new episode
     with pytest.raises(ValueError, match="num_envs: got 0"):
         CaccVectorEnv(num_envs=0)
 
@@ -116,6 +124,12 @@ def test_the_vector_env_is_n_drives_that_reset_on_the_step_after_they_end() -> N
     ("episode_s", 0.0, "episode_s: got 0.0"),
     ("benign_share", 1.5, "benign_share: got 1.5"),
     ("max_bias_mps2", float("nan"), "max_bias_mps2: got nan"),
+    ("decision_s", float("nan"), "decision_s: got nan"),
+    ("decision_s", -3.0, "decision_s: got -3.0; expected at least the control period"),
+    ("comfort", -1.0, "comfort: got -1.0"),
+    ("cost", float("nan"), "cost: got nan"),
+    ("model", "some/dir", "model: got 'some/dir', but only the attacker's view with a "
+                          "defender that uses a bundle"),
     ("envs", "moon-base", "moon-base"),
     ("defender", "acc", "defender: 'acc' runs as a compiled law only"),
 ])
@@ -128,9 +142,13 @@ def test_a_bad_option_is_refused_naming_it(option: str, value: object, message: 
 def test_the_registered_id_imports_the_package_itself() -> None:
     env = gym.make("raccon.rl:raccon/CACC-v0", view="defender", envs=",".join(
         e.name for e in parse_env_list("all")[:2]), episode_s=2.0)
-    obs, info = env.reset(seed=1)
-    assert env.observation_space.contains(obs) and info["env"] in {
-        "highway-day-clear", "highway-day-rainy"} | {e.name for e in parse_env_list("all")}
+    names = [e.name for e in parse_env_list("all")[:2]]
+    seen = set()
+    for seed in range(12):
+        obs, info = env.reset(seed=seed)
+        assert env.observation_space.contains(obs)
+        seen.add(info["env"])
+    assert seen == set(names)  # drawn from the two given, both drawn
 
 
 def test_the_attacker_meets_raccon_from_a_bundle_loaded_once(tmp_path: Path) -> None:
@@ -148,6 +166,16 @@ def test_the_attacker_meets_raccon_from_a_bundle_loaded_once(tmp_path: Path) -> 
     assert drive.strategy.name == "raccon"
     from raccon.onboard.bundle import BundleError
 
+    # a silent attacker: RACCON drives exactly as simulate() drives it (its radar requests
+    # included), under an attack the world carries out... here none: the agent is silent
+    env.reset(seed=3)
+    scenario = env._d.drives[0].scenario
+    while True:
+        *_, term, trunc, _ = env.step(np.array([0.0]))
+        if term or trunc:
+            break
+    ref = simulate([scenario], make_strategy("raccon", model=bundle), WorldConfig(), 3.0)
+    np.testing.assert_array_equal(env._d.arr["K"], ref.metrics)
     with pytest.raises(BundleError, match="not a model bundle"):
         CaccEnv(view="attacker", defender="raccon", model=str(tmp_path / "none"))
 

@@ -472,6 +472,14 @@ def parse_campaign(data: Any, source: str = "<data>") -> Campaign:
         raise CampaignError(_format_error(err, source)) from None
 
 
+def campaign_from(spec: str) -> Campaign:
+    """A campaign file path, or ``builtin:NAME`` for a suite shipped with raccon (what
+    ``--attacks`` takes)."""
+    if spec.startswith("builtin:"):
+        return builtin_campaign(spec.split(":", 1)[1])
+    return load_campaign(spec)
+
+
 def load_campaign(path: str | Path) -> Campaign:
     """Load a campaign from a ``.yaml``/``.yml`` or ``.json`` file."""
     p = Path(path)

@@ -20,7 +20,12 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from raccon.attacks.spec import Campaign, CampaignError, builtin_campaign, load_campaign
+from raccon.attacks.spec import (
+    Campaign,
+    CampaignError,
+    builtin_campaign,
+    campaign_from,
+)
 from raccon.cli import options as opt
 from raccon.evaluation.campaign import PhysicsWarning
 from raccon.world.executor import Shards, WorkerError, executor
@@ -80,11 +85,8 @@ def progress_bar(description: str) -> Iterator[Callable[[float], None]]:
         prog.update(task, completed=1.0)
 
 
-def resolve_campaign(spec: str) -> Campaign:
-    """A campaign file path, or ``builtin:NAME`` for a suite shipped with raccon."""
-    if spec.startswith("builtin:"):
-        return builtin_campaign(spec.split(":", 1)[1])
-    return load_campaign(spec)
+resolve_campaign = campaign_from
+"""A campaign file path, or ``builtin:NAME`` (:func:`raccon.attacks.spec.campaign_from`)."""
 
 
 def _only(campaign: Campaign | None, names: Sequence[str]) -> Campaign:

@@ -51,14 +51,14 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from raccon.attacks.spec import AttackSpec, Campaign
+from raccon.attacks.spec import AttackSpec, Campaign, campaign_from
 from raccon.world import kernels
 from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
 from raccon.world.control import G_MIN_M, T_GAP_CACC_S
 from raccon.world.environments import Environment, parse_env_list
 from raccon.world.simulation import Scenario, build_batch
-from raccon.world.strategies import Strategy, StrategyContext, make_strategy
+from raccon.world.strategies import LawStrategy, Strategy, StrategyContext, make_strategy
 
 View = Literal["defender", "attacker"]
 
@@ -102,29 +102,32 @@ class _Drives:
         if self.world.strategy_drives == "all":
             raise ValueError("world.strategy_drives: the RL interface drives the ego alone")
         self.env_list: list[Environment] = parse_env_list(envs)
-        self.attacks: list[AttackSpec] = (_campaign(attacks).attacks
+        # attacks and benign_share: the defender's view (the attacker's attack is the agent)
+        self.attacks: list[AttackSpec] = (resolve_campaign(attacks).attacks
                                           if view == "defender" and attacks is not None else [])
-        if not 0.0 <= benign_share <= 1.0:
-            raise ValueError(f"benign_share: got {benign_share!r}; expected 0 to 1")
+        _check("benign_share", benign_share, 0.0, 1.0)
         self.benign_share = benign_share if self.attacks else 1.0
         dt = self.world.dt_s
-        self.every = max(1, int(round(decision_s / dt)))
+        _check("decision_s", decision_s, dt, 60.0, f"at least the control period {dt} s, ")
+        self.every = int(round(decision_s / dt))
         self.decision_s = self.every * dt
-        if not 0.0 < episode_s <= 3600.0:
-            raise ValueError(f"episode_s: got {episode_s!r}; expected 0 to 3600 s")
+        _check("episode_s", episode_s, self.decision_s, 3600.0, "at least decision_s, ")
         self.episode_s = episode_s
-        for name, value in (("max_bias_mps2", max_bias_mps2),
-                            ("max_accel_mps2", max_accel_mps2)):
-            if not 0.0 < value <= 100.0:
-                raise ValueError(f"{name}: got {value!r}; expected above 0, at most 100")
+        _check("max_bias_mps2", max_bias_mps2, 1e-3, 100.0)
+        _check("max_accel_mps2", max_accel_mps2, 1e-3, 100.0)
         self.max_bias, self.max_accel = max_bias_mps2, max_accel_mps2
+        _check("comfort", comfort, 0.0, 1e6)
+        _check("cost", cost, 0.0, 1e6)
         self.comfort, self.cost = comfort, cost
         self.defender = defender
-        self.model: Any = model
-        if model is not None:  # loaded once, not at every episode
+        self.model: Any = None
+        if model is not None:
+            if view != "attacker" or defender == "naive_cacc":
+                raise ValueError(f"model: got {str(model)!r}, but only the attacker's view "
+                                 "with a defender that uses a bundle (raccon) reads one")
             from raccon.onboard.bundle import load_bundle
 
-            self.model = load_bundle(model)
+            self.model = load_bundle(model)  # once, not at every episode
         if view == "attacker":  # fail early on a bad defender
             self._defender()
         self.n = n
@@ -134,7 +137,9 @@ class _Drives:
         self.k = np.zeros(n, np.int64)  # each drive's clock: its next control step
         self.bias = np.zeros(n)  # the attacker's bias, m/s^2
         self.a_des = np.zeros(n)  # the commanded accelerations of this step
-        self.fast = np.zeros(n)  # radar at F_max asked (never, here)
+        self.fast = np.zeros(n)  # the defender's request for the radar at F_max
+        self._law = (LawStrategy("cacc") if view == "attacker" and defender == "naive_cacc"
+                     else None)
 
     # -- spaces
     def observation_space(self) -> gym.spaces.Box:
@@ -171,9 +176,10 @@ class _Drives:
                 attack = self.attacks[int(rng.integers(len(self.attacks)))]
             scenario = Scenario(env, attack, int(rng.integers(2**31 - 1)))
         env = scenario.env
-        strategy = self._defender() if self.view == "attacker" else None
+        strategy = (self._defender() if self.view == "attacker" and self._law is None
+                    else None)
         gap = (strategy.equilibrium_gap_m if strategy is not None
-               else lambda v, _d: G_MIN_M + T_GAP_CACC_S * v)
+               else lambda v, _d: G_MIN_M + T_GAP_CACC_S * v)  # CACC's, the law's too
         one = build_batch([scenario], self.world, self.episode_s, gap)
         if not self.arr:  # the shared arrays: row i is drive i, its leader trajectory too
             self.arr = {k: np.zeros((self.n, *v.shape[1:]), v.dtype) for k, v in one.items()}
@@ -186,6 +192,7 @@ class _Drives:
         self.arr["OBS"][i] = 0.0
         self.k[i] = 0
         self.bias[i] = 0.0
+        self.fast[i] = 0.0
         if strategy is not None:
             strategy.start(StrategyContext(batch_size=1, n_steps=self.n_steps,
                                            dt_s=self.world.dt_s, envs=(env.name,)))
@@ -212,12 +219,17 @@ class _Drives:
             if not live.any():
                 break
             now = rows[live]
-            if self.view == "attacker":  # the defender acts on its own observation
-                for r in now:
+            if self.view == "attacker" and self._law is not None:
+                # naive CACC: a law of each row alone, so one call for every drive
+                self.a_des[now] = self._law.act(self.arr["OBS"][now])
+            elif self.view == "attacker":  # each defender on its own observation, as in
+                for r in now:             # simulate(): its command, its radar request
                     d = self.drives[r]
                     assert d is not None and d.strategy is not None
                     self.a_des[r] = np.asarray(d.strategy.act(self.arr["OBS"][r:r + 1]),
                                                dtype=np.float64)[0]
+                    fast = d.strategy.radar_fast()
+                    self.fast[r] = 0.0 if fast is None else float(np.asarray(fast)[0])
             for lo, hi in self._groups(now):
                 self._advance(lo, hi, kernels.PHASE_ACT)
             self.k[now] += 1
@@ -301,14 +313,18 @@ class _Drives:
         return np.clip(np.nan_to_num(raw, nan=0.0, posinf=0.0, neginf=0.0), low, high)
 
 
-def _campaign(attacks: str | Campaign) -> Campaign:
+def resolve_campaign(attacks: str | Campaign) -> Campaign:
+    """A campaign, or its file or ``builtin:NAME`` (as ``--attacks`` takes it)."""
     if isinstance(attacks, Campaign):
         return attacks
-    from raccon.attacks.spec import builtin_campaign, load_campaign
+    return campaign_from(attacks)
 
-    if attacks.startswith("builtin:"):
-        return builtin_campaign(attacks.split(":", 1)[1])
-    return load_campaign(attacks)
+
+def _check(name: str, value: float, low: float, high: float, what: str = "") -> None:
+    """An error naming the option unless ``low <= value <= high`` (NaN never is)."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not (
+            low <= value <= high):
+        raise ValueError(f"{name}: got {value!r}; expected {what}{low:g} to {high:g}")
 
 
 class CaccEnv(gym.Env[np.ndarray, np.ndarray]):
