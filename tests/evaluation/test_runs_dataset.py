@@ -103,10 +103,40 @@ def test_an_interrupted_campaign_leaves_the_previous_dataset_whole(
         return real(*args, **kw)
 
     monkeypatch.setattr(campaign_mod, "_run_chunk", dies_on_the_third_batch)
+    other = dict(seeds=(7,))  # another campaign: its rows would differ from the earlier's
     with pytest.raises(KeyboardInterrupt):
-        _campaign(tmp_path)
+        run_campaign(resolve_campaign("builtin:demo"), parse_env_list(ENVS), "naive_cacc",
+                     duration_s=45.0, out_dir=tmp_path, batch_size=5, **other)
+    # the batches done were written as they completed, beside the earlier dataset, untouched
+    assert sorted(p.name for p in (tmp_path / "runs.partial").iterdir()) == [
+        "part-00000.parquet", "part-00001.parquet"]
+    parts = sorted((tmp_path / "runs.partial").iterdir())  # (one schema only once finished)
+    assert [s for p in parts for s in pq.read_table(p).column("seed").to_pylist()] == [7] * 7
     assert read_runs(tmp_path / "runs").equals(before)
     monkeypatch.setattr(campaign_mod, "_run_chunk", real)
     _campaign(tmp_path)  # the next run clears the partial one
     assert not (tmp_path / "runs.partial").exists()
     assert read_runs(tmp_path / "runs").sort_by("run").equals(before.sort_by("run"))
+
+
+def test_a_folder_in_the_way_that_is_not_a_dataset_is_never_replaced(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from raccon.cli import main
+
+    mine = tmp_path / "runs" / "tax"  # the README's --out runs/tax, run from one level up
+    mine.mkdir(parents=True)
+    (mine / "results.json").write_text("{}")
+    rc = main(["simulate", "--minutes", "0.1", "--no-traces", "--out", str(tmp_path)])
+    assert rc == 2 and "is not a runs dataset" in capsys.readouterr().err
+    assert (mine / "results.json").read_text() == "{}"
+    assert not (tmp_path / "results.json").exists()  # refused before it drove
+
+
+def test_values_no_one_type_holds_are_kept_as_text_not_refused(tmp_path: Path) -> None:
+    w = RunsWriter(tmp_path)
+    w.write(0, [{"attack": "a", "extra": 1}, {"attack": "b", "extra": True}], [0, 1], [None] * 2)
+    w.write(1, [{"attack": "c", "extra": "high"}], [2], [None])
+    w.write(2, [{"attack": "d", "extra": 2.5}], [3], [None])
+    table = read_runs(w.finish()).sort_by("run")
+    assert table.schema.field("extra").type == "string"
+    assert table.column("extra").to_pylist() == ["1", "true", "high", "2.5"]

@@ -28,6 +28,7 @@ from typing import Any, Literal, NamedTuple
 import numpy as np
 
 from raccon.attacks.spec import AttackSpec, Campaign, CampaignError
+from raccon.evaluation.runs_dataset import RunsWriter, jsonable
 from raccon.metrics.summary import severity, summarize
 from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
@@ -300,8 +301,6 @@ def run_campaign(
     scenario drives the same in any batch, so the runs are the same, bit for bit. A
     :class:`~raccon.world.executor.Shards` given (local or Ray) is used and left open.
     """
-    from raccon.evaluation.runs_dataset import RunsWriter
-
     world = world or WorldConfig()
     n_workers = worker_count(workers)
     if campaign is not None and (campaign.worlds or campaign.leads):
@@ -374,7 +373,7 @@ def run_campaign(
     }
     if writer is not None and out_dir is not None:
         result["runs_dataset"] = str(writer.finish().relative_to(out_dir))
-        (out_dir / "results.json").write_text(json.dumps(_jsonable(result), indent=1))
+        (out_dir / "results.json").write_text(json.dumps(jsonable(result), indent=1))
     return result
 
 
@@ -420,18 +419,6 @@ def _run_chunk(chunk: list[Scenario], strategy: str | Callable[[], Strategy],
     return batch_runs
 
 
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, np.floating | np.integer):
-        return _jsonable(x.item())
-    return x
-
-
 def _write_traces(res: BatchResult, runs: list[dict[str, Any]], out_dir: Path) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -445,7 +432,7 @@ def _write_traces(res: BatchResult, runs: list[dict[str, Any]], out_dir: Path) -
         stem = run_file_stem(run["env"], run["attack"], run["strategy"], run["seed"])
         table = pa.table({name: tr[:, i] for i, name in enumerate(lay.TRACE_COLUMNS)})
         table = table.replace_schema_metadata({
-            "raccon.run": json.dumps(_jsonable({k: v for k, v in run.items()
+            "raccon.run": json.dumps(jsonable({k: v for k, v in run.items()
                                                 if not isinstance(v, dict)}))})
         path = out_dir / "traces" / f"{stem}.parquet"
         pq.write_table(table, path)

@@ -23,12 +23,12 @@ import numpy as np
 
 from raccon.attacks.spec import Campaign, builtin_campaign
 from raccon.evaluation.campaign import (
-    _jsonable,
     add_severity,
     build_scenarios,
     check_lead_physics,
     summarize_batch,
 )
+from raccon.evaluation.runs_dataset import jsonable, write_runs
 from raccon.evaluation.scoring import is_impactful, pooled_detection, score_run
 from raccon.onboard.bundle import ModelBundle, load_bundle
 from raccon.onboard.strategy import RacconFactory
@@ -283,7 +283,6 @@ def evaluate(
         result["goals_by_world"] = {g: goals([r for r in runs if r["group"] == g])
                                     for g in groups}
     if out_dir is not None:
-        from raccon.evaluation.runs_dataset import write_runs
         from raccon.reports.evaluation import write_evaluation_report
 
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -292,7 +291,7 @@ def evaluate(
         result["runs_dataset"] = str(write_runs(
             out_dir, results, lambda r: specs.get((r["suite"], r["attack"]))
         ).relative_to(out_dir))
-        (out_dir / "results.json").write_text(json.dumps(_jsonable(result), indent=1))
+        (out_dir / "results.json").write_text(json.dumps(jsonable(result), indent=1))
 
         if examples:
             result["figures"] = _example_figures(example_traces, out_dir)

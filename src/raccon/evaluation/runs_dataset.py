@@ -1,9 +1,11 @@
 """A campaign's runs as a Parquet dataset: one row per run, written as its batches complete.
 
 ``raccon simulate --out DIR`` writes ``DIR/runs/part-NNNNN.parquet``, one file per batch
-(``NNNNN`` is the batch's place in the campaign, so the files sort in the campaign's order
-whatever order the workers finish them in). A row is one run, its metrics flattened
-(``thw.min_s``, ``messages.rejected``), beside ``run`` (its index in the campaign),
+(``NNNNN`` is the batch's number: the benign runs' batches come first, then the attacked
+runs', whatever order the workers finish them in; how runs fall into batches depends on the
+number of workers, so sort by ``run`` for the campaign's order). A row is one run, its
+metrics flattened (``thw.min_s``, ``messages.rejected``), beside ``run`` (its index in the
+campaign),
 ``seed``, ``env``, ``attack``, ``strategy`` and ``attack_spec`` (the attack's full spec as
 JSON, null for the benign run), so every row says how to drive it again. Every file has the
 same schema, so any Parquet reader takes the folder::
@@ -11,14 +13,16 @@ same schema, so any Parquet reader takes the folder::
     import pyarrow.dataset as ds
     runs = ds.dataset("DIR/runs").to_table().to_pandas()   # or duckdb, polars.scan_parquet
 
-The dataset is written into ``runs.partial`` and moved to ``runs`` once complete, so an
-interrupted campaign leaves the previous complete dataset (if any) in place.
+The dataset is written into ``runs.partial`` and put in place of ``runs`` once complete, so
+an interrupted campaign leaves the previous complete dataset (if any) in place; a ``runs``
+folder that holds anything but part files is never replaced (the campaign is refused first).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
@@ -39,17 +43,19 @@ def flatten_run(run: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
         if isinstance(value, Mapping):
             out.update(flatten_run(value, f"{name}."))
         elif isinstance(value, list | tuple):
-            out[name] = json.dumps(_plain(value))
+            out[name] = json.dumps(jsonable(value))
         else:
-            out[name] = _plain(value)
+            out[name] = jsonable(value)
     return out
 
 
-def _plain(x: Any) -> Any:
+def jsonable(x: Any) -> Any:
+    """``x`` in plain Python for JSON and Arrow: numpy scalars as Python's, non-finite
+    floats as None, mappings and sequences element by element."""
     if isinstance(x, list | tuple):
-        return [_plain(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, Mapping):
-        return {k: _plain(v) for k, v in x.items()}
+        return {str(k): jsonable(v) for k, v in x.items()}
     if isinstance(x, np.generic):
         x = x.item()
     if isinstance(x, float) and not math.isfinite(x):
@@ -57,12 +63,33 @@ def _plain(x: Any) -> Any:
     return x
 
 
+class DatasetError(ValueError):
+    """A folder in the way of a dataset that is not one raccon wrote."""
+
+
+def _is_dataset(path: Path) -> bool:
+    """Whether ``path`` holds nothing but a dataset's part files (so it may be replaced)."""
+    return path.is_dir() and all(p.is_file() and _PART.fullmatch(p.name)
+                                 for p in path.iterdir())
+
+
 class RunsWriter:
-    """Writes a campaign's runs batch by batch into ``out_dir/runs`` (see the module)."""
+    """Writes a campaign's runs batch by batch into ``out_dir/runs`` (see the module).
+
+    A ``runs`` (or ``runs.partial``) folder already there is replaced only if it holds
+    nothing but part files, a dataset of an earlier campaign; anything else there is refused
+    before the campaign drives, so nothing stored is lost.
+    """
 
     def __init__(self, out_dir: Path) -> None:
         self.final = out_dir / DIR_NAME
         self.partial = out_dir / f"{DIR_NAME}.partial"
+        self.old = out_dir / f"{DIR_NAME}.old"
+        for path in (self.final, self.partial, self.old):
+            if path.exists() and not _is_dataset(path):
+                raise DatasetError(f"--out: {path} exists and is not a runs dataset (it holds "
+                                   "other files); a campaign writes its runs there, so give "
+                                   "another --out or move it")
         if self.partial.exists():  # an earlier interrupted campaign's
             shutil.rmtree(self.partial)
         self.partial.mkdir(parents=True)
@@ -71,43 +98,100 @@ class RunsWriter:
     def write(self, batch: int, runs: list[dict[str, Any]], indices: list[int],
               specs: list[str | None]) -> None:
         """The runs of batch ``batch`` (their campaign ``indices`` and attack ``specs``)."""
-        import pyarrow as pa
         import pyarrow.parquet as pq
 
         rows = [{"run": i, **flatten_run(r), "attack_spec": spec}
                 for i, r, spec in zip(indices, runs, specs, strict=True)]
         names = list(dict.fromkeys(k for row in rows for k in row))  # a benign run has fewer
-        table = pa.table({k: pa.array([row.get(k) for row in rows]) for k in names})
+        table = _table({k: [row.get(k) for row in rows] for k in names})
         pq.write_table(table, self.partial / f"part-{batch:05d}.parquet")
         self.rows += len(rows)
 
     def finish(self) -> Path:
-        """Give every file the dataset's one schema, then move it to ``runs``."""
+        """Give every file the dataset's one schema, then put it in place of ``runs``."""
         import pyarrow as pa
         import pyarrow.parquet as pq
 
         files = sorted(self.partial.glob("part-*.parquet"))
         schemas = [pq.read_schema(f) for f in files]
         if schemas:
-            # a column null in one batch (no collision there) takes its type from the others
-            common = pa.unify_schemas(schemas, promote_options="permissive")
-            # a benign run's null ``thw_attack`` is the attacked runs' ``thw_attack.*``
-            parents = {n[:i] for n in common.names for i, c in enumerate(n) if c == "."}
-            common = pa.schema([_typed(f) for f in common if f.name not in parents])
+            common = _common_schema(schemas)
             for path, schema in zip(files, schemas, strict=True):
                 if schema.equals(common):
                     continue
                 table = pq.read_table(path)
-                table = table.drop_columns([n for n in table.column_names if n in parents])
+                table = table.drop_columns([n for n in table.column_names
+                                            if n not in common.names])
                 for field in common:
                     if field.name not in table.column_names:
                         table = table.append_column(field.name,
                                                     pa.nulls(len(table), field.type))
-                pq.write_table(table.select(common.names).cast(common), path)
+                pq.write_table(_cast(table.select(common.names), common), path)
+        # the swap: the earlier dataset aside, the new one in, then the earlier one deleted
+        if self.old.exists():
+            shutil.rmtree(self.old)
         if self.final.exists():
-            shutil.rmtree(self.final)
+            self.final.rename(self.old)
         self.partial.rename(self.final)
+        if self.old.exists():
+            shutil.rmtree(self.old)
         return self.final
+
+
+_PART = re.compile(r"part-\d{5,}\.parquet")
+
+
+def _table(columns: dict[str, list[Any]]) -> Any:
+    """A table of ``columns``; a column whose values no one Arrow type holds (``[1, True]``,
+    a number here and a text there) is stored as JSON text, not refused."""
+    import pyarrow as pa
+
+    arrays = {}
+    for name, values in columns.items():
+        try:
+            arrays[name] = pa.array(values)
+        except (pa.ArrowInvalid, pa.ArrowTypeError):
+            arrays[name] = pa.array([None if v is None else json.dumps(v) for v in values])
+    return pa.table(arrays)
+
+
+def _common_schema(schemas: list[Any]) -> Any:
+    """One schema for every batch: a column null in one batch (no collision there) takes
+    its type from the others, integers meet floats as floats, and a column whose batches
+    disagree otherwise (a number in one, text in another) becomes text; a benign run's null
+    ``thw_attack`` gives way to the attacked runs' ``thw_attack.*``."""
+    import pyarrow as pa
+
+    types: dict[str, list[Any]] = {}
+    for schema in schemas:
+        for field in schema:
+            types.setdefault(field.name, []).append(field.type)
+    parents = {n[:i] for n in types for i, c in enumerate(n) if c == "."}
+    fields = []
+    for name, ts in types.items():
+        if name in parents:
+            continue
+        try:
+            common = pa.unify_schemas([pa.schema([(name, t)]) for t in ts],
+                                      promote_options="permissive").field(name).type
+        except (pa.ArrowInvalid, pa.ArrowTypeError):
+            common = pa.string()
+        fields.append(pa.field(name, pa.float64() if pa.types.is_null(common) else common))
+    return pa.schema(fields)
+
+
+def _cast(table: Any, schema: Any) -> Any:
+    """``table`` cast to ``schema``; a column bound for text that is not text becomes JSON."""
+    import pyarrow as pa
+
+    cols = []
+    for field in schema:
+        col = table.column(field.name)
+        if pa.types.is_string(field.type) and not pa.types.is_string(col.type):
+            col = pa.array([None if v is None else json.dumps(v) for v in col.to_pylist()],
+                           pa.string())
+        cols.append(col.cast(field.type))
+    return pa.table(cols, schema=schema)
 
 
 def write_runs(out_dir: Path, batches: Iterable[list[dict[str, Any]]],
@@ -120,12 +204,6 @@ def write_runs(out_dir: Path, batches: Iterable[list[dict[str, Any]]],
         writer.write(b, runs, list(range(start, start + len(runs))), [spec_of(r) for r in runs])
         start += len(runs)
     return writer.finish()
-
-
-def _typed(field: Any) -> Any:
-    import pyarrow as pa
-
-    return field.with_type(pa.float64()) if pa.types.is_null(field.type) else field
 
 
 def read_runs(path: Path) -> Any:

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from raccon.evaluation.runs_dataset import jsonable
 from raccon.evaluation.scoring import pooled_detection
 
 Spread = Literal["minmax", "std"] | None
@@ -428,18 +429,6 @@ def _plain(v: Any) -> str:
     return str(v)
 
 
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, Mapping):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if hasattr(x, "item") and callable(x.item):  # numpy scalars
-        return _jsonable(x.item())
-    return x
-
-
 def records_csv(records: Sequence[Mapping[str, Any]]) -> str:
     """Records as CSV text: the union of their keys as columns, in order of appearance."""
     cols: list[str] = []
@@ -450,7 +439,7 @@ def records_csv(records: Sequence[Mapping[str, Any]]) -> str:
     w.writeheader()
     for r in records:
         w.writerow({k: ("" if r.get(k) is None else
-                        json.dumps(_jsonable(r[k])) if isinstance(r.get(k), list | tuple | dict)
+                        json.dumps(jsonable(r[k])) if isinstance(r.get(k), list | tuple | dict)
                         else r.get(k)) for k in cols})
     return buf.getvalue()
 
@@ -479,7 +468,7 @@ def write_table(table: Table | Sequence[Mapping[str, Any]], stem: str | Path,
                 "blocks": [{"title": b.title, "header": b.header, "rows": b.rows}
                            for b in table.blocks],
             }
-            path.write_text(json.dumps(_jsonable(doc), indent=1), encoding="utf-8")
+            path.write_text(json.dumps(jsonable(doc), indent=1), encoding="utf-8")
         else:
             raise ValueError(f"unknown table format {fmt!r} (md, csv, json)")
         written[fmt] = path
