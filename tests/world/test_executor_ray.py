@@ -17,7 +17,7 @@ from raccon.cli import main, resolve_campaign
 from raccon.evaluation.campaign import run_campaign
 from raccon.evaluation.runs_dataset import read_runs
 from raccon.world.environments import parse_env_list
-from raccon.world.executor import RayShards, Shards, _reachable
+from raccon.world.executor import RayShards, Shards, WorkerError, _reachable, executor
 
 ray = pytest.importorskip("ray")
 
@@ -28,6 +28,25 @@ ADDRESS = os.environ.get("RACCON_TEST_RAY_ADDRESS") or None
 def cluster() -> Iterator[RayShards]:
     with RayShards(ADDRESS, workers=2) as pool:
         yield pool
+
+
+def test_a_cluster_it_started_it_stops_and_one_it_joined_it_leaves_running() -> None:
+    if ray.is_initialized():
+        pytest.skip("this process already holds a Ray connection")
+    with RayShards(workers=1) as pool:
+        assert ray.is_initialized() and pool.workers == 1
+    assert not ray.is_initialized()  # it started a local one for the run: stopped
+
+
+def _slow_first(x: int) -> int:
+    import time
+
+    time.sleep(0.4 if x == 0 else 0.0)
+    return 10 * x
+
+
+def _dies(x: int) -> int:
+    os._exit(3)
 
 
 def _fails_on_three(x: int) -> int:
@@ -44,11 +63,16 @@ def test_ray_tasks_come_back_in_order_and_a_tasks_own_error_is_raised(
         cluster: RayShards) -> None:
     assert not cluster.in_process and cluster.workers == 2
     assert cluster.map(_square_each, list(range(9))) == [x * x for x in range(9)]
+    # the first task finishes last; the results still come back in the tasks' order
+    assert [i for i, _ in cluster.completed(_slow_first, [0, 1, 2, 3])][-1] == 0
+    assert cluster.each(_slow_first, [0, 1, 2, 3]) == [0, 10, 20, 30]
     done: list[float] = []
     assert cluster.each(_fails_on_three, [0, 1, 2], progress=done.append) == [0, 10, 20]
     assert done[-1] == 1.0
     with pytest.raises(ArithmeticError, match="task 3 refuses"):
         cluster.each(_fails_on_three, [1, 3, 5, 7])
+    with pytest.raises(WorkerError, match="a Ray worker died before it finished"):
+        cluster.each(_dies, [1])
 
 
 def _jsonable(result: dict[str, object]) -> str:
@@ -91,3 +115,7 @@ def test_an_address_where_no_cluster_answers_is_refused_at_once_naming_the_optio
     with pytest.raises(ValueError, match=r"RAY_ADDRESS: got 'nonsense'; expected HOST:PORT"):
         _reachable("nonsense", "RAY_ADDRESS")
     _reachable("auto", "--ray-address")  # left to Ray
+    with pytest.raises(ValueError, match=r"--ray-address: got '\[::1\]:1'; no Ray cluster"):
+        _reachable("[::1]:1", "--ray-address")
+    with pytest.raises(ValueError, match="--ray-address: got ''; expected HOST:PORT"):
+        executor("ray", None, "")

@@ -282,7 +282,9 @@ def simulate(
     lead = _lead(lead_trace, real)
     duration = _drive_seconds(minutes, lead)
     make_strategy(strategy, model=model, predictor=predictor)  # fail early on bad options
-    factory = StrategySpec(strategy, (("model", model), ("predictor", predictor)))
+    # the bundle's absolute path: a worker (a Ray one included) may run from elsewhere
+    factory = StrategySpec(strategy, (("model", model.resolve() if model else None),
+                                      ("predictor", predictor)))
     with _executor(workers, executor_name, ray_address) as pool, \
             progress_bar("simulate") as update:
         result = run_campaign(campaign, env_list, factory, seeds=seeds,

@@ -316,6 +316,8 @@ def run_campaign(
         if n_workers > 1:  # at least one batch per worker
             batch_size = max(1, min(batch_size, math.ceil(total / n_workers)))
     if out_dir is not None:
+        # absolute: the workers write the traces, and a Ray worker's directory is its own
+        out_dir = out_dir.resolve()
         out_dir.mkdir(parents=True, exist_ok=True)
     # the benign runs' batches first: every attacked run's severity is judged against one of
     # them, so an attacked batch that completes before the last benign one waits for it

@@ -186,22 +186,28 @@ class RayShards(Shards):
         if not ray.is_initialized():
             kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
                                       "logging_level": "ERROR"}
-            if address is None and not os.environ.get("RAY_ADDRESS"):
+            source = "--ray-address"
+            if address is None and os.environ.get("RAY_ADDRESS"):
+                source, address = "RAY_ADDRESS", os.environ["RAY_ADDRESS"]
+            if address is None:
                 kwargs["num_cpus"] = workers or cores()
             else:
-                _reachable(address or os.environ["RAY_ADDRESS"],
-                           "--ray-address" if address else "RAY_ADDRESS")
+                _reachable(address, source)
                 _token_auth_like_ray_start()
-            from ray.exceptions import AuthenticationError
+            from ray.exceptions import AuthenticationError, RayError
 
             try:
                 ray.init(address=address, **kwargs)
             except ConnectionError as err:
-                raise ValueError(f"--ray-address: got {address!r}; no Ray cluster answers "
-                                 f"there ({err})") from None
+                raise ValueError(f"{source}: got {address!r}; no Ray cluster answers there "
+                                 f"({err})") from None
             except AuthenticationError as err:  # the cluster wants a token: say which
-                raise ValueError(f"--ray-address: the Ray cluster at {address!r} refused "
-                                 f"this driver's token: {err}") from None
+                raise ValueError(f"{source}: the Ray cluster at {address!r} refused this "
+                                 f"driver's token: {err}") from None
+            except (RayError, RuntimeError) as err:  # versions that differ, among others
+                where = f"at {address!r}" if address else "(a local one)"
+                raise ValueError(f"--executor ray: Ray could not start or join the cluster "
+                                 f"{where}: {err}") from None
             self._started = True
         cpus = int(ray.cluster_resources().get("CPU", 1))
         super().__init__(workers or max(1, cpus))
@@ -259,6 +265,7 @@ def _reachable(address: str, name: str, timeout_s: float = 5.0) -> None:
     if address == "auto" or address.startswith("ray://"):
         return
     host, sep, port = address.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host  # [::1]:6379
     if not sep or not host or not port.isdigit():
         raise ValueError(f"{name}: got {address!r}; expected HOST:PORT (as `ray start "
                          "--head` prints it), auto, or ray://HOST:PORT")
@@ -284,10 +291,9 @@ def _ray_result(ray: Any, ref: Any) -> Any:
         if isinstance(cause, BaseException):
             raise cause from None
         raise
-    except (rex.WorkerCrashedError, rex.NodeDiedError, rex.OutOfMemoryError,
-            rex.TaskCancelledError) as err:
-        raise WorkerError(f"a Ray worker died before it finished ({type(err).__name__}); "
-                          "run again, with fewer --workers") from None
+    except rex.RayError as err:  # a worker, a node or an object lost on the way
+        raise WorkerError(f"a Ray worker died before it finished ({type(err).__name__}: "
+                          f"{err}); run again, with fewer --workers") from None
 
 
 def executor(name: str, workers: int | None = None, address: str | None = None) -> Shards:
@@ -298,6 +304,9 @@ def executor(name: str, workers: int | None = None, address: str | None = None) 
             raise ValueError("--ray-address: only with --executor ray")
         return Shards(default_workers() if workers is None else workers)
     if name == "ray":
+        if address is not None and not address.strip():
+            raise ValueError("--ray-address: got ''; expected HOST:PORT (as `ray start "
+                             "--head` prints it), auto, or ray://HOST:PORT")
         return RayShards(address, workers)
     raise ValueError(f"--executor: got {name!r}; expected local or ray")
 
