@@ -50,6 +50,9 @@ def main() -> None:
 
     with Shards(1) as one:
         base_s, base = _timed(campaign_on(one))
+    if base["runs"] is None:
+        raise SystemExit("the campaign is too large to compare its runs in memory; fewer "
+                         "--envs or --minutes")
     reference = json.dumps(base["runs"], sort_keys=True)
     n = base["n_runs"]
     print(f"campaign: {n} runs ({len(campaign.attacks)} attacks + benign x {len(envs)} "

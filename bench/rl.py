@@ -30,15 +30,7 @@ def main() -> None:
     args = ap.parse_args()
     n, secs = args.envs, args.seconds
     world = WorldConfig()
-    vec = gym.make_vec(raccon.rl.ENV_ID, num_envs=n, vectorization_mode="vector_entry_point",
-                       view="attacker", envs="all", episode_s=secs)
-    vec.reset(seed=0)
-    vec.step(np.zeros((n, 1)))  # kernels loaded
-    decisions = int(round(secs / 0.1))
-    t0 = time.perf_counter()
-    for _ in range(decisions):
-        vec.step(np.zeros((n, 1)))
-    gym_s = time.perf_counter() - t0
+    decisions = int(round(secs / 0.1))  # of 0.1 s, 10 control steps each
     steps = n * decisions * 10
     envs = parse_env_list("all")
     scenarios = [Scenario(envs[i % len(envs)], None, i) for i in range(n)]
@@ -49,10 +41,19 @@ def main() -> None:
     print(f"{n} drives x {secs:g} s at 100 Hz ({steps} ego control steps)")
     print(f"baseline, simulate() stepping the same law from Python: {base_s:.2f} s "
           f"({steps / base_s:.3e} steps/s)")
-    print(f"gymnasium vector env, a decision every 0.1 s: {gym_s:.2f} s "
-          f"({steps / gym_s:.3e} steps/s, {n * decisions / gym_s:.0f} decisions/s)")
-    print(f"ratio gymnasium / baseline: {base_s / gym_s:.2f}")
-
+    for view, opts in (("defender", {"attacks": None}), ("attacker", {})):
+        vec = gym.make_vec(raccon.rl.ENV_ID, num_envs=n,
+                           vectorization_mode="vector_entry_point", view=view, envs="all",
+                           episode_s=secs + 1.0, **opts)  # no reset in the timed steps
+        vec.reset(seed=0)
+        vec.step(np.zeros((n, 1)))  # kernels loaded
+        t0 = time.perf_counter()
+        for _ in range(decisions):
+            vec.step(np.zeros((n, 1)))
+        gym_s = time.perf_counter() - t0
+        print(f"gymnasium vector env, {view}'s view, a decision every 0.1 s: {gym_s:.2f} s "
+              f"({steps / gym_s:.3e} steps/s, {n * decisions / gym_s:.0f} decisions/s), "
+              f"ratio to the baseline {base_s / gym_s:.2f}")
 
 if __name__ == "__main__":
     main()
