@@ -10,10 +10,10 @@ holds this).
 Workers are started with ``spawn`` (no state inherited from a parent that may hold threads, a
 progress bar's among them), so what they run must pickle: a function of a module, and
 arguments such as :class:`~raccon.world.strategies.StrategySpec` (a strategy registered at run
-time, not through the entry point, does not exist in a worker). Each worker loads the compiled
-kernels from numba's on-disk cache; on a cold cache (the first run after an install) each
-compiles them once, in parallel. A worker that dies (killed, out of memory) ends the work with
-:class:`WorkerError`.
+time, not through the entry point, does not exist in a worker). The world's engine is
+compiled (or loaded) in this process before the workers start (:func:`warm_world_kernels`),
+so they load it from numba's on-disk cache rather than each compiling it. A worker that
+dies (killed, out of memory) ends the work with :class:`WorkerError`.
 
 :class:`RayShards` does the same on a Ray cluster (``--executor ray``): a local one it starts,
 or one at an address (``ray start --head`` on one machine, ``ray start --address`` on the
@@ -103,6 +103,7 @@ class Shards:
                ) -> ProcessPoolExecutor:
         _picklable(fn, args, first)
         if self._pool is None:
+            warm_world_kernels()
             self._pool = ProcessPoolExecutor(
                 max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
         return self._pool
@@ -226,6 +227,7 @@ class RayShards(Shards):
                    ) -> Iterator[tuple[int, R]]:
         ray = self._ray
         _picklable(fn, args, tasks[0] if tasks else None)
+        warm_world_kernels()
         shared = ray.put((fn, args))  # sent once, not with every task
         pending: dict[Any, int] = {}
         queue = iter(enumerate(tasks))
@@ -319,6 +321,28 @@ def _picklable(fn: Callable[..., Any], args: tuple[Any, ...], first: Any) -> Non
                          f"be sent to a worker process ({err}); give a strategy name, a "
                          "StrategySpec or another factory that pickles (RacconFactory), "
                          "not a lambda or a local function") from None
+
+
+_warmed = False
+
+
+def warm_world_kernels() -> None:
+    """Compile the world's engine here, once, before workers start: on a cold numba cache
+    (the first run after an install or a change) it compiles in this process and every
+    worker then loads it from the on-disk cache, instead of each worker compiling its own
+    (15 s each here); on a warm cache it loads in well under a second. Workers on other
+    machines of a Ray cluster compile theirs once per node's cache. The on-board step
+    (RACCON's strategies) is compiled by the first worker that needs it."""
+    global _warmed
+    if _warmed:
+        return
+    from raccon.world.environments import ENVIRONMENTS
+    from raccon.world.simulation import Scenario, simulate
+    from raccon.world.strategies import NaiveCacc
+
+    env = next(iter(ENVIRONMENTS.values()))
+    simulate([Scenario(env)], NaiveCacc(), None, 0.05)  # the one kernel, both of its paths
+    _warmed = True
 
 
 def worker_count(workers: int | Shards) -> int:
