@@ -190,7 +190,7 @@ class RayShards(Shards):
             source = "--ray-address"
             if address is None and os.environ.get("RAY_ADDRESS"):
                 source, address = "RAY_ADDRESS", os.environ["RAY_ADDRESS"]
-            if address is None:
+            if address is None:  # a new local cluster, even beside a running one
                 kwargs["num_cpus"] = workers or cores()
             else:
                 _reachable(address, source)
@@ -198,7 +198,7 @@ class RayShards(Shards):
             from ray.exceptions import AuthenticationError, RayError
 
             try:
-                ray.init(address=address, **kwargs)
+                ray.init(address=address or "local", **kwargs)
             except ConnectionError as err:
                 raise ValueError(f"{source}: got {address!r}; no Ray cluster answers there "
                                  f"({err})") from None
