@@ -297,3 +297,20 @@ def test_evaluate_refuses_a_lambda_it_would_send_to_a_worker(model: Path) -> Non
         evaluate(model, resolve_suites("builtin:paper-collision"),
                  parse_env_list("highway-day-clear"), duration_s=5.0, workers=2,
                  strategies=[StrategySpec("naive_cacc"), lambda: RacconStrategy(model)])
+
+
+def test_evaluate_refuses_a_folder_in_the_way_of_its_runs_before_it_drives(
+        model: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    from raccon.evaluation import evaluate as evaluate_mod
+
+    def never(*_: object, **__: object) -> None:
+        raise AssertionError("drove before refusing")
+
+    monkeypatch.setattr(evaluate_mod, "_run_task", never)
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs" / "notes.txt").write_text("mine")
+    rc = main(["evaluate", "--model", str(model), "--attacks", "builtin:paper-collision",
+               "--env", "highway-day-clear", "--minutes", "0.2", "--out", str(tmp_path)])
+    assert rc == 2 and "is not a runs dataset" in capsys.readouterr().err
+    assert (tmp_path / "runs" / "notes.txt").read_text() == "mine"

@@ -137,6 +137,10 @@ def test_values_no_one_type_holds_are_kept_as_text_not_refused(tmp_path: Path) -
     w.write(0, [{"attack": "a", "extra": 1}, {"attack": "b", "extra": True}], [0, 1], [None] * 2)
     w.write(1, [{"attack": "c", "extra": "high"}], [2], [None])
     w.write(2, [{"attack": "d", "extra": 2.5}], [3], [None])
+    w.write(3, [{"attack": "e", "extra": "low"}, {"attack": "f", "extra": 7}], [4, 5],
+            [None] * 2)
     table = read_runs(w.finish()).sort_by("run")
     assert table.schema.field("extra").type == "string"
-    assert table.column("extra").to_pylist() == ["1", "true", "high", "2.5"]
+    # text as it is, whichever batch it came in; anything else as JSON
+    assert table.column("extra").to_pylist() == ["1", "true", "high", "2.5", "low", "7"]
+    assert table.schema.field("attack_spec").type == "string"  # null in every batch here

@@ -117,6 +117,15 @@ def test_the_vector_env_is_n_drives_that_reset_on_the_step_after_they_end() -> N
     assert restarted[:, -1].tolist() == [0.0, 0.0, 0.0]  # no bias sent yet in the new episode
     with pytest.raises(ValueError, match="num_envs: got 0"):
         CaccVectorEnv(num_envs=0)
+    with pytest.raises(ValueError, match=r"reset options: got \['env'\]; the vector env"):
+        vec.reset(options={"env": "city-day-clear"})
+
+
+def test_the_last_decision_of_an_episode_is_scored_like_the_others() -> None:
+    """The episode's last step senses nothing: its decision's shares are of what it saw."""
+    env = CaccEnv(view="attacker", envs="highway-day-clear", episode_s=3.0, cost=0.0)
+    _, rewards = _episode(env, 0, 0.0)  # naive CACC, benign: in the band throughout
+    assert len(rewards) == 30 and np.all(rewards == -1.0)
 
 
 @pytest.mark.parametrize(("option", "value", "message"), [

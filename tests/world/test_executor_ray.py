@@ -117,5 +117,7 @@ def test_an_address_where_no_cluster_answers_is_refused_at_once_naming_the_optio
     _reachable("auto", "--ray-address")  # left to Ray
     with pytest.raises(ValueError, match=r"--ray-address: got '\[::1\]:1'; no Ray cluster"):
         _reachable("[::1]:1", "--ray-address")
+    with pytest.raises(ValueError, match=r"got '::1:6379'; expected HOST:PORT .*\[HOST\]"):
+        _reachable("::1:6379", "--ray-address")  # Ray would refuse it, naming nothing
     with pytest.raises(ValueError, match="--ray-address: got ''; expected HOST:PORT"):
         executor("ray", None, "")

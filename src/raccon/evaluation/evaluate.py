@@ -28,7 +28,7 @@ from raccon.evaluation.campaign import (
     check_lead_physics,
     summarize_batch,
 )
-from raccon.evaluation.runs_dataset import jsonable, write_runs
+from raccon.evaluation.runs_dataset import RunsWriter, jsonable, write_runs
 from raccon.evaluation.scoring import is_impactful, pooled_detection, score_run
 from raccon.onboard.bundle import ModelBundle, load_bundle
 from raccon.onboard.strategy import RacconFactory
@@ -239,6 +239,8 @@ def evaluate(
     firsts = {c.suite: c for c in reversed(cells)}  # each suite's first cell
     shown = ([firsts[n] for n, _ in suites if n in firsts]
              if out_dir is not None and examples else [])
+    if out_dir is not None:  # a folder in the way of the runs dataset: refused now
+        RunsWriter.check(out_dir)
     with shards(workers) as pool:
         results = pool.each(_run_task, [(chunk, k, cell.world, cell.duration_s)
                                         for cell, k, chunk in tasks], factories,

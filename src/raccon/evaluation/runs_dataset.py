@@ -56,6 +56,8 @@ def jsonable(x: Any) -> Any:
         return [jsonable(v) for v in x]
     if isinstance(x, Mapping):
         return {str(k): jsonable(v) for k, v in x.items()}
+    if isinstance(x, np.ndarray):
+        return jsonable(x.tolist())
     if isinstance(x, np.generic):
         x = x.item()
     if isinstance(x, float) and not math.isfinite(x):
@@ -82,18 +84,26 @@ class RunsWriter:
     """
 
     def __init__(self, out_dir: Path) -> None:
+        self.check(out_dir)
         self.final = out_dir / DIR_NAME
         self.partial = out_dir / f"{DIR_NAME}.partial"
         self.old = out_dir / f"{DIR_NAME}.old"
-        for path in (self.final, self.partial, self.old):
-            if path.exists() and not _is_dataset(path):
-                raise DatasetError(f"--out: {path} exists and is not a runs dataset (it holds "
-                                   "other files); a campaign writes its runs there, so give "
-                                   "another --out or move it")
+        if self.old.exists() and not self.final.exists():  # a swap cut short: put it back
+            self.old.rename(self.final)
         if self.partial.exists():  # an earlier interrupted campaign's
             shutil.rmtree(self.partial)
         self.partial.mkdir(parents=True)
         self.rows = 0
+
+    @staticmethod
+    def check(out_dir: Path) -> None:
+        """Refuse ``out_dir`` if a folder the dataset would replace holds anything else."""
+        for name in (DIR_NAME, f"{DIR_NAME}.partial", f"{DIR_NAME}.old"):
+            path = out_dir / name
+            if path.exists() and not _is_dataset(path):
+                raise DatasetError(f"--out: {path} exists and is not a runs dataset (a file, "
+                                   "or a folder of other files); a campaign writes its runs "
+                                   "there, so give another --out or move it")
 
     def write(self, batch: int, runs: list[dict[str, Any]], indices: list[int],
               specs: list[str | None]) -> None:
@@ -151,8 +161,13 @@ def _table(columns: dict[str, list[Any]]) -> Any:
         try:
             arrays[name] = pa.array(values)
         except (pa.ArrowInvalid, pa.ArrowTypeError):
-            arrays[name] = pa.array([None if v is None else json.dumps(v) for v in values])
+            arrays[name] = pa.array([_text(v) for v in values], pa.string())
     return pa.table(arrays)
+
+
+def _text(v: Any) -> str | None:
+    """A value of a text column: text as it is, anything else as JSON."""
+    return v if v is None or isinstance(v, str) else json.dumps(v)
 
 
 def _common_schema(schemas: list[Any]) -> Any:
@@ -176,7 +191,9 @@ def _common_schema(schemas: list[Any]) -> Any:
                                       promote_options="permissive").field(name).type
         except (pa.ArrowInvalid, pa.ArrowTypeError):
             common = pa.string()
-        fields.append(pa.field(name, pa.float64() if pa.types.is_null(common) else common))
+        if pa.types.is_null(common):  # null in every batch: the spec is text, the rest numbers
+            common = pa.string() if name == "attack_spec" else pa.float64()
+        fields.append(pa.field(name, common))
     return pa.schema(fields)
 
 
@@ -188,8 +205,7 @@ def _cast(table: Any, schema: Any) -> Any:
     for field in schema:
         col = table.column(field.name)
         if pa.types.is_string(field.type) and not pa.types.is_string(col.type):
-            col = pa.array([None if v is None else json.dumps(v) for v in col.to_pylist()],
-                           pa.string())
+            col = pa.array([_text(v) for v in col.to_pylist()], pa.string())
         cols.append(col.cast(field.type))
     return pa.table(cols, schema=schema)
 

@@ -42,6 +42,7 @@ the world's keyed random numbers, so a seed reproduces the episodes bit for bit.
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -235,7 +236,9 @@ class _Drives:
             self.k[now] += 1
             steps[live] += 1
             self._sense(now[self.k[now] < self.n_steps])
-        shares = (K[np.ix_(rows, cols)] - before) / np.maximum(steps, 1)[:, None]
+        # shares of the THW samples of the decision (the last step of an episode senses none)
+        counts = K[np.ix_(rows, cols)] - before
+        shares = counts / np.maximum(counts.sum(axis=1), 1.0)[:, None]
         collided = K[rows, lay.K_COLLIDED] != 0.0
         score = (shares[:, 0] - 2.0 * shares[:, 1] - shares[:, 2]
                  - np.where(collided, COLLISION_REWARD, 0.0))
@@ -292,7 +295,9 @@ class _Drives:
         fresh = ((q[:, :, lay.M_ACTIVE] != 0.0) & (q[:, :, lay.M_TAMPERED] == 0.0)
                  & (q[:, :, lay.M_SENDER] == float(ego - 1)))
         if fresh.any():
-            q[:, :, lay.M_ACCEL] += np.where(fresh, self.bias[rows][:, None], 0.0)
+            acc = q[:, :, lay.M_ACCEL]
+            np.add(acc, self.bias[rows][:, None], out=acc, where=fresh)  # the fresh only
+            q[:, :, lay.M_ACCEL] = acc
             q[:, :, lay.M_TAMPERED] = np.where(fresh, 1.0, q[:, :, lay.M_TAMPERED])
             q[:, :, lay.M_ATTACK] = np.where(fresh, 1.0, q[:, :, lay.M_ATTACK])
             self.arr["Q"][rows, ego] = q
@@ -322,7 +327,7 @@ def resolve_campaign(attacks: str | Campaign) -> Campaign:
 
 def _check(name: str, value: float, low: float, high: float, what: str = "") -> None:
     """An error naming the option unless ``low <= value <= high`` (NaN never is)."""
-    if isinstance(value, bool) or not isinstance(value, int | float) or not (
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real) or not (
             low <= value <= high):
         raise ValueError(f"{name}: got {value!r}; expected {what}{low:g} to {high:g}")
 
@@ -398,6 +403,9 @@ class CaccVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
 
     def reset(self, *, seed: int | list[int] | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        if options:
+            raise ValueError(f"reset options: got {sorted(options)}; the vector env draws "
+                             "every drive's scenario (CaccEnv drives a given one)")
         if seed is not None:
             self._rng = np.random.default_rng(seed)
         obs = np.stack([self._d.reset(i, self._rng) for i in range(self.num_envs)])

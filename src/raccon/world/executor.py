@@ -194,14 +194,18 @@ class RayShards(Shards):
                 kwargs["num_cpus"] = workers or cores()
             else:
                 _reachable(address, source)
-                _token_auth_like_ray_start()
             from ray.exceptions import AuthenticationError, RayError
 
             try:
                 ray.init(address=address or "local", **kwargs)
             except ConnectionError as err:
+                if address is None:
+                    raise ValueError(f"--executor ray: a local Ray cluster did not start "
+                                     f"({err})") from None
                 raise ValueError(f"{source}: got {address!r}; no Ray cluster answers there "
-                                 f"({err})") from None
+                                 f"({err}; a cluster with token authentication wants "
+                                 "RAY_AUTH_MODE=token here too, and its token in "
+                                 "RAY_AUTH_TOKEN or ~/.ray/auth_token)") from None
             except AuthenticationError as err:  # the cluster wants a token: say which
                 raise ValueError(f"{source}: the Ray cluster at {address!r} refused this "
                                  f"driver's token: {err}") from None
@@ -248,29 +252,17 @@ class RayShards(Shards):
                 ray.cancel(ref, force=True)
 
 
-def _token_auth_like_ray_start() -> None:
-    """Send the token ``ray start`` would have required: it turns token authentication on
-    when ``RAY_AUTH_MODE`` is unset and a token exists (``~/.ray/auth_token``), and a driver
-    that does not send it waits for minutes, then fails. Ray's own rule, where it has one."""
-    try:
-        from ray._private.authentication.authentication_token_setup import (
-            maybe_enable_token_auth_if_token_available,
-        )
-    except ImportError:  # a Ray without token authentication
-        return
-    maybe_enable_token_auth_if_token_available(warn_if_disabled=False)
-
-
 def _reachable(address: str, name: str, timeout_s: float = 5.0) -> None:
     """An error naming ``name`` unless a cluster's port answers at ``address`` (``HOST:PORT``;
     ``auto`` and ``ray://`` addresses are left to Ray): ``ray.init`` would wait for minutes."""
     if address == "auto" or address.startswith("ray://"):
         return
     host, sep, port = address.rpartition(":")
-    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host  # [::1]:6379
-    if not sep or not host or not port.isdigit():
+    bracketed = host.startswith("[") and host.endswith("]")  # [::1]:6379
+    host = host[1:-1] if bracketed else host
+    if not sep or not host or not port.isdigit() or (":" in host and not bracketed):
         raise ValueError(f"{name}: got {address!r}; expected HOST:PORT (as `ray start "
-                         "--head` prints it), auto, or ray://HOST:PORT")
+                         "--head` prints it; [HOST]:PORT for IPv6), auto, or ray://HOST:PORT")
     try:
         socket.create_connection((host, int(port)), timeout=timeout_s).close()
     except OSError as err:
@@ -307,8 +299,8 @@ def executor(name: str, workers: int | None = None, address: str | None = None) 
         return Shards(default_workers() if workers is None else workers)
     if name == "ray":
         if address is not None and not address.strip():
-            raise ValueError("--ray-address: got ''; expected HOST:PORT (as `ray start "
-                             "--head` prints it), auto, or ray://HOST:PORT")
+            raise ValueError(f"--ray-address: got {address!r}; expected HOST:PORT (as `ray "
+                             "start --head` prints it), auto, or ray://HOST:PORT")
         return RayShards(address, workers)
     raise ValueError(f"--executor: got {name!r}; expected local or ray")
 
