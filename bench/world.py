@@ -3,8 +3,9 @@
 Everything is in the loop: the leader's trajectory, radar and on-board sensors with AR(1)
 noise, the V2V channel (10 Hz messages, latency, loss, receiver checks), every attack
 mechanism of the taxonomy suite, the ACM, and the online metrics. Compilation is excluded
-(a warm-up run first). As a baseline measured in the same run, the bare CACC law stepped in
-numpy over 1000 pairs (no sensors, no channel, no actuator).
+(a warm-up run first). As baselines measured in the same run, the bare CACC law stepped in
+numpy over 1000 pairs (no sensors, no channel, no actuator), and, with the ``sumo`` extra,
+SUMO's own CACC model through libsumo (:func:`sumo_cacc_baseline`).
 
     python bench/world.py [--minutes M] [--envs all]
 
@@ -44,6 +45,56 @@ def numpy_cacc_baseline(pairs: int = 1000, steps: int = 3000) -> float:
     return pairs * steps / (time.perf_counter() - t0)
 
 
+def sumo_cacc_baseline(followers: int = 100, seconds: float = 30.0) -> float | None:
+    """Vehicle-steps/s of SUMO's own CACC model through libsumo (the ``sumo`` extra): a
+    leader whose speed swings 20-30 m/s and ``followers`` CACC vehicles behind it on one
+    lane, at raccon's 100 Hz, each follower's speed, acceleration and position read every
+    step (what a co-simulation reads). None when libsumo is not installed."""
+    try:
+        import libsumo
+        import sumo
+    except ImportError:
+        return None
+    import math
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    tmp = Path(tempfile.mkdtemp())
+    net = tmp / "road.net.xml"
+    subprocess.run([str(Path(sumo.SUMO_HOME) / "bin" / "netgenerate"), "--grid",
+                    "--grid.x-number", "2", "--grid.y-number", "1", "--grid.x-length",
+                    "100000", "--default.lanenumber", "1", "--default.speed", "40", "-o",
+                    str(net)], check=True, capture_output=True)
+    spacing = 25.0 * 0.55 + 5.0 + 2.0  # the CACC gap at 25 m/s, plus a car
+    front = followers * spacing + 100.0
+    lines = ['<vType id="lead" maxSpeed="40" accel="2.5" decel="8" sigma="0"/>',
+             '<vType id="cacc" carFollowModel="CACC" maxSpeed="40" accel="2.5" decel="8" '
+             'tau="0.55"/>', '<route id="r" edges="A0B0"/>',
+             f'<vehicle id="lead" type="lead" route="r" depart="0" departPos="{front:.1f}" '
+             'departSpeed="25"/>']
+    lines += [f'<vehicle id="f{i}" type="cacc" route="r" depart="0" '
+              f'departPos="{front - spacing * (i + 1):.1f}" departSpeed="25"/>'
+              for i in range(followers)]
+    routes = tmp / "cars.rou.xml"
+    routes.write_text("<routes>\n" + "\n".join(lines) + "\n</routes>\n")
+    libsumo.start(["sumo", "-n", str(net), "-r", str(routes), "--step-length", "0.01",
+                   "--no-step-log", "--no-warnings"])
+    ids = [f"f{i}" for i in range(followers)]
+    steps = int(round(seconds / 0.01))
+    libsumo.simulationStep()
+    veh = libsumo.vehicle
+    t0 = time.perf_counter()
+    for k in range(steps):
+        veh.setSpeed("lead", 25.0 + 5.0 * math.sin(2.0 * math.pi * k * 0.01 / 30.0))
+        libsumo.simulationStep()
+        for v in ids:
+            veh.getSpeed(v), veh.getAcceleration(v), veh.getLanePosition(v)
+    wall = time.perf_counter() - t0
+    libsumo.close()
+    return followers * steps / wall
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--minutes", type=float, default=5.0)
@@ -67,6 +118,13 @@ def main() -> None:
     print(f"wall time: {wall:.2f} s for {vehicle_steps:.3e} vehicle-steps")
     print(f"baseline (bare CACC law, numpy over 1000 pairs): {base:.3e} vehicle-steps/s")
     print(f"ratio world / bare-law baseline: {rate / base:.2f}")
+    sumo_rate = sumo_cacc_baseline()
+    if sumo_rate is None:
+        print("SUMO baseline: libsumo not installed (pip install -e \".[sumo]\")")
+    else:
+        print(f"SUMO 1.x CACC through libsumo, 100 followers read every step: "
+              f"{sumo_rate:.3e} vehicle-steps/s")
+        print(f"ratio world / SUMO's CACC: {rate / sumo_rate:.1f}")
     print(f"vehicle-steps/s: {rate:.0f}")
 
 
