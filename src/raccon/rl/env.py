@@ -58,7 +58,7 @@ from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
 from raccon.world.control import G_MIN_M, T_GAP_CACC_S
 from raccon.world.environments import Environment, parse_env_list
-from raccon.world.simulation import Scenario, build_batch
+from raccon.world.simulation import Scenario, advance_rows, build_batch
 from raccon.world.strategies import LawStrategy, Strategy, StrategyContext, make_strategy
 
 View = Literal["defender", "attacker"]
@@ -272,11 +272,8 @@ class _Drives:
         return [(int(rows[s]), int(rows[e - 1]) + 1) for s, e in zip(starts, ends, strict=True)]
 
     def _advance(self, lo: int, hi: int, phase: int) -> None:
-        arr, sl = self.arr, slice(lo, hi)
-        kernels.advance(arr["P"][sl], arr["A"][sl], arr["V"][sl], arr["Q"][sl], arr["L"][sl],
-                        arr["R"][sl], arr["K"][sl], arr["S"][sl], arr["keys"][sl], arr["lead"],
-                        arr["T"][sl], arr["OBS"][sl], self.a_des[sl], self.fast[sl],
-                        int(self.k[lo]), int(self.k[lo]) + 1, self.world.dt_s, 0, 0, phase)
+        advance_rows(self.arr, int(self.k[lo]), int(self.k[lo]) + 1, self.a_des, self.fast,
+                     self.world.dt_s, 0, 0, phase, rows=(lo, hi))
 
     def _sense(self, rows: np.ndarray) -> None:
         if self.view == "attacker":

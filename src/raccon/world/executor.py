@@ -170,8 +170,8 @@ class RayShards(Shards):
     ``workers`` CPUs is started for the run and stopped after it. ``workers`` (default: the
     cluster's CPUs) is how many tasks run at once and how many shards :meth:`map` makes.
     The cluster's workers must import the same raccon (install it on every node); they load
-    the compiled kernels from numba's on-disk cache (a node's first run compiles them, in
-    each of its workers at once).
+    the compiled kernels from numba's on-disk cache (warmed on this machine first, see
+    :func:`warm_world_kernels`; another node's first run compiles them in each worker).
     """
 
     def __init__(self, address: str | None = None, workers: int | None = None) -> None:

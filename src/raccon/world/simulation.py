@@ -265,6 +265,26 @@ class StepHook:
         """After step ``k`` sensed (and the receiver judged what had arrived)."""
 
 
+def advance_rows(arr: dict[str, np.ndarray], k0: int, k1: int, a_ext: np.ndarray,
+                 fast: np.ndarray, dt: float, decim: int, law: int, phase: int,
+                 rows: tuple[int, int] | None = None) -> None:
+    """:func:`kernels.advance` over the engine arrays ``arr`` (:func:`build_batch`'s, with
+    ``T``, ``L`` and ``OBS``): every scenario, or the scenarios ``rows = (lo, hi)`` (their
+    observation rows, ``a_ext`` and ``fast`` with them; the leader table is shared)."""
+    if rows is None:  # every scenario: the arrays themselves (a step's hot path)
+        kernels.advance(arr["P"], arr["A"], arr["V"], arr["Q"], arr["L"], arr["R"], arr["K"],
+                        arr["S"], arr["keys"], arr["lead"], arr["T"], arr["OBS"], a_ext, fast,
+                        k0, k1, dt, decim, law, phase)
+        return
+    lo, hi = rows
+    m = arr["OBS"].shape[0] // max(arr["P"].shape[0], 1)  # observation rows per scenario
+    sl, ol = slice(lo, hi), slice(lo * m, hi * m)
+    kernels.advance(arr["P"][sl], arr["A"][sl], arr["V"][sl], arr["Q"][sl], arr["L"][sl],
+                    arr["R"][sl], arr["K"][sl], arr["S"][sl], arr["keys"][sl], arr["lead"],
+                    arr["T"][sl], arr["OBS"][ol], a_ext[ol], fast[ol], k0, k1, dt, decim,
+                    law, phase)
+
+
 def simulate(
     scenarios: Sequence[Scenario],
     strategy: Strategy,
@@ -299,8 +319,6 @@ def simulate(
          if record_traces else np.zeros((B, 0, lay.N_T)))
     cap = _log_capacity(arr["A"], world, duration_s) if log_messages else 0
     L = np.zeros((B, cap, lay.N_L))
-    P, A, V, Q, R, K, S, keys, lead = (arr[k] for k in ("P", "A", "V", "Q", "R", "K", "S",
-                                                          "keys", "lead"))
     # one observation row per scenario (its ego), or one per follower of its string
     m = world.rows_per_scenario
     rows = B * m
@@ -309,6 +327,8 @@ def simulate(
         envs=tuple(sc.env.name for sc in scenarios for _ in range(m)),
         rows_per_scenario=m, ego_row=world.ego_row))
     OBS = np.zeros((rows, lay.N_O))
+    arr.update(T=T, L=L, OBS=OBS)
+    K = arr["K"]
     a_ext = np.zeros(rows)
     fast = np.zeros(rows)
     if hook is not None:
@@ -318,16 +338,15 @@ def simulate(
     if strategy.law_code is not None:
         for k0 in range(0, n_steps, chunk_steps):
             k1 = min(n_steps, k0 + chunk_steps)
-            kernels.advance(P, A, V, Q, L, R, K, S, keys, lead, T, OBS, a_ext, fast, k0, k1,
-                            dt, decim, strategy.law_code, kernels.PHASE_BOTH)
+            advance_rows(arr, k0, k1, a_ext, fast, dt, decim, strategy.law_code,
+                         kernels.PHASE_BOTH)
             if progress is not None:
                 progress(k1, n_steps)
     else:
         for k in range(n_steps):
             if hook is not None:
                 hook.before_sense(k, k * dt)
-            kernels.advance(P, A, V, Q, L, R, K, S, keys, lead, T, OBS, a_ext, fast, k, k + 1,
-                            dt, decim, 0, kernels.PHASE_SENSE)
+            advance_rows(arr, k, k + 1, a_ext, fast, dt, decim, 0, kernels.PHASE_SENSE)
             if hook is not None:
                 hook.after_sense(k, k * dt)
             if not OBS[:, lay.O_ALIVE].any():
@@ -338,18 +357,17 @@ def simulate(
                                  f"expected ({rows},)")
             want_fast = strategy.radar_fast()
             fast[:] = 0.0 if want_fast is None else want_fast
-            kernels.advance(P, A, V, Q, L, R, K, S, keys, lead, T, OBS, a_des, fast, k, k + 1,
-                            dt, decim, 0, kernels.PHASE_ACT)
+            advance_rows(arr, k, k + 1, a_des, fast, dt, decim, 0, kernels.PHASE_ACT)
             if progress is not None and (k + 1) % chunk_steps == 0:
                 progress(k + 1, n_steps)
     if progress is not None:
         progress(n_steps, n_steps)
     return BatchResult(
         scenarios=list(scenarios), world=world, strategy=strategy.name,
-        duration_s=duration_s, metrics=K, string=S,
+        duration_s=duration_s, metrics=K, string=arr["S"],
         traces=T if record_traces else None,
         trace_dt_s=decim * dt if record_traces else 0.0,
         messages=L if log_messages else None,
         strategy_results=strategy.finish(),
-        attack_rows=A,
+        attack_rows=arr["A"],
     )
