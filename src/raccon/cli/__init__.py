@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import sys
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -51,6 +52,7 @@ EXTRA_MODULES: dict[str, tuple[str, ...]] = {
     "psycopg": ("fleet",),
     "httpx": ("vehicle", "fleet"), "cryptography": ("vehicle", "fleet"),
     "nevergrad": ("redteam",), "ray": ("ray",), "gymnasium": ("rl",),
+    "libsumo": ("sumo",), "sumo": ("sumo",),
 }
 
 
@@ -269,6 +271,19 @@ def simulate(
     ray_address: RayAddressOpt = None,
 ) -> int:
     """Run every attack of a campaign (and a benign run) in each environment."""
+    lead = _lead(lead_trace, real)
+    return _campaign_command(
+        "simulate", out, env, attacks, strategy, seed, replicates, only,
+        _world(lag_s, platoon, ego_index, drive), lead, _drive_seconds(minutes, lead),
+        not no_traces, model, predictor, workers, executor_name, ray_address)
+
+
+def _campaign_command(name: str, out: Path, env: str, attacks: str | None, strategy: str,
+                      seed: int, replicates: int, only: list[str] | None, world: Any,
+                      lead: Any, duration: float, traces: bool, model: Path | None,
+                      predictor: str | None, workers: int | None, executor_name: str,
+                      ray_address: str | None, driver: Any = None) -> int:
+    """``raccon simulate`` and ``raccon sumo``: a campaign, its table and its files."""
     from raccon.evaluation.campaign import run_campaign
     from raccon.world.environments import parse_env_list
     from raccon.world.strategies import StrategySpec, make_strategy
@@ -278,23 +293,87 @@ def simulate(
     campaign = resolve_campaign(attacks) if attacks else None
     if only:
         campaign = _only(campaign, only)
-    world = _world(lag_s, platoon, ego_index, drive)
-    lead = _lead(lead_trace, real)
-    duration = _drive_seconds(minutes, lead)
     make_strategy(strategy, model=model, predictor=predictor)  # fail early on bad options
     # the bundle's absolute path: a worker (a Ray one included) may run from elsewhere
     factory = StrategySpec(strategy, (("model", model.resolve() if model else None),
                                       ("predictor", predictor)))
     with _executor(workers, executor_name, ray_address) as pool, \
-            progress_bar("simulate") as update:
+            progress_bar(name) as update:
         result = run_campaign(campaign, env_list, factory, seeds=seeds,
                               world=world, duration_s=duration, lead=lead, out_dir=out,
-                              traces=not no_traces, progress=update, workers=pool)
+                              traces=traces, progress=update, workers=pool, driver=driver)
     print_runs(result["runs"], f"{result['n_runs']} runs, {duration:.0f} s each",
                result["groups"])
     print_physics_warnings(result)
+    if driver is not None and result["runs"] is not None:  # how the SUMO drives ended
+        ends: dict[str, list[float]] = {}
+        for r in result["runs"]:
+            end_t = r["sumo"]["end_t_s"]
+            ends.setdefault(r["sumo"]["end"], []).append(duration if end_t is None else end_t)
+        for why, ts in ends.items():
+            console.print(f"SUMO: {len(ts)} drive(s) ended after {min(ts):.1f}"
+                          + (f"-{max(ts):.1f}" if max(ts) > min(ts) + 0.05 else "")
+                          + f" s: {'their duration' if why == 'duration' else why}")
     console.print(f"results: {out / 'results.json'}; every run: {out / 'runs'} (Parquet)")
     return 0
+
+
+@app.command()
+def sumo(
+    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    sumocfg: Annotated[str, typer.Option(
+        "--sumocfg", help="a SUMO configuration (*.sumocfg) or builtin:highway-waves")
+    ] = "builtin:highway-waves",
+    leader: Annotated[str, typer.Option(
+        "--leader", help="the SUMO vehicle the string follows")] = "leader",
+    env: EnvOpt = "highway-day-clear",
+    attacks: Annotated[str | None, typer.Option(
+        "--attacks", help="campaign file (YAML/JSON) or builtin:NAME")] = None,
+    strategy: Annotated[str, typer.Option("--strategy")] = "naive_cacc",
+    seed: SeedOpt = 0,
+    replicates: Annotated[int, typer.Option("--replicates", parser=opt.REPLICATES,
+                                            help="seeds seed..seed+R-1")] = 1,
+    lag_s: Annotated[float | None, typer.Option("--lag-s", parser=opt.ANY_FLOAT,
+                                                help="actuator lag (s)")] = None,
+    platoon: Annotated[int, typer.Option("--platoon", parser=opt.PLATOON,
+                                         help="vehicles in the string")] = 2,
+    ego_index: Annotated[int | None, typer.Option("--ego-index", parser=opt.EGO_INDEX)] = None,
+    drive: DriveOpt = "ego",
+    minutes: Annotated[float, typer.Option(
+        "--minutes", parser=opt.minutes(0.01),
+        help="0.01 to 1440; a drive ends sooner if the leader leaves")] = 10.0,
+    warmup_s: Annotated[float, typer.Option(
+        "--warmup-s", parser=opt.ANY_FLOAT,
+        help="the most SUMO seconds to wait for room behind the leader")] = 3600.0,
+    sumo_arg: Annotated[list[str] | None, typer.Option(
+        "--sumo-arg", help="one more SUMO option, e.g. --sumo-arg=--time-to-teleport=-1 "
+        "(repeatable)")] = None,
+    no_traces: Annotated[bool, typer.Option("--no-traces")] = False,
+    model: Annotated[Path | None, typer.Option(
+        "--model", help="model bundle, for --strategy raccon or degrade_acc")] = None,
+    predictor: Annotated[str | None, typer.Option(
+        "--predictor", help="paper or trusted (default: the bundle's)")] = None,
+    only: Annotated[list[str] | None, typer.Option(
+        "--only", help="run only the campaign's attack of this name (repeatable)")] = None,
+    workers: WorkersOpt = None,
+    executor_name: ExecutorOpt = "local",
+    ray_address: RayAddressOpt = None,
+) -> int:
+    """Follow a vehicle of a SUMO scenario: SUMO drives the leader and the traffic, raccon
+    the string behind it (V2V, attacks, sensors, COMP, ACM, the strategy), shown back in
+    SUMO so the traffic behind reacts. Writes what raccon simulate writes, each run with
+    its SUMO side (`sumo`). Needs the sumo extra."""
+    from raccon.sumo.cosim import SumoScenario, libsumo, resolve_sumocfg, sumo_binary
+
+    libsumo(), sumo_binary()  # the sumo extra, here rather than in each worker
+    if not (math.isfinite(warmup_s) and warmup_s > 0):
+        raise UserError(f"--warmup-s: got {warmup_s!r}; expected a positive number of "
+                        "seconds")
+    scenario = SumoScenario(resolve_sumocfg(sumocfg), leader, warmup_s, tuple(sumo_arg or ()))
+    return _campaign_command(
+        "sumo", out, env, attacks, strategy, seed, replicates, only,
+        _world(lag_s, platoon, ego_index, drive), None, minutes * 60.0, not no_traces,
+        model, predictor, workers, executor_name, ray_address, driver=scenario)
 
 
 @app.command()

@@ -23,7 +23,7 @@ import re
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal, NamedTuple, Protocol
 
 import numpy as np
 
@@ -284,6 +284,7 @@ def run_campaign(
     batch_size: int | None = None,
     progress: ProgressFn | None = None,
     workers: int | Shards = 1,
+    driver: Driver | None = None,
 ) -> dict[str, Any]:
     """Run the campaign and return ``{"runs": [...], "groups": [...], ...}``; write files
     when ``out_dir``: ``results.json``, the runs as a Parquet dataset (``runs/``, written as
@@ -300,6 +301,10 @@ def run_campaign(
     be a name or a picklable factory, a :class:`~raccon.world.strategies.StrategySpec`); a
     scenario drives the same in any batch, so the runs are the same, bit for bit. A
     :class:`~raccon.world.executor.Shards` given (local or Ray) is used and left open.
+
+    ``driver`` drives each run instead of :func:`~raccon.world.simulation.simulate` (one run
+    a batch: ``raccon sumo``'s co-simulation, :class:`~raccon.sumo.cosim.SumoScenario`); what
+    it adds to a run (``sumo``) is in the run's summary.
     """
     world = world or WorldConfig()
     n_workers = worker_count(workers)
@@ -311,7 +316,9 @@ def run_campaign(
     flagged = {r["env"] for r in physics}
     scenarios = build_scenarios(campaign, envs, seeds, lead)
     total = len(scenarios)
-    if batch_size is None:
+    if driver is not None:
+        batch_size = 1
+    elif batch_size is None:
         batch_size = 24 if traces else 512
         if n_workers > 1:  # at least one batch per worker
             batch_size = max(1, min(batch_size, math.ceil(total / n_workers)))
@@ -329,7 +336,7 @@ def run_campaign(
     specs = {id(a): json.dumps(a.model_dump(mode="json")) for a in
              (campaign.attacks if campaign is not None else [])}
     job: _Job = (strategy, world, duration_s, traces and out_dir is not None, out_dir,
-                 flagged)
+                 flagged, driver)
     keep = total <= RUNS_IN_JSON
     kept: dict[int, dict[str, Any]] = {}
     benign: dict[tuple[Any, ...], dict[str, Any]] = {}
@@ -379,7 +386,18 @@ def run_campaign(
     return result
 
 
-_Job = tuple[Any, WorldConfig, float, bool, Path | None, set[str]]
+class Driver(Protocol):
+    """Drives a batch in place of :func:`~raccon.world.simulation.simulate` (picklable: it
+    goes to the workers): the batch's result, and per run what the driver adds to its
+    summary."""
+
+    def drive(self, chunk: Sequence[Scenario], strategy: Strategy, world: WorldConfig,
+              duration_s: float, record_traces: bool,
+              progress: Callable[[int, int], None] | None
+              ) -> tuple[BatchResult, list[dict[str, Any]]]: ...
+
+
+_Job = tuple[Any, WorldConfig, float, bool, Path | None, set[str], Driver | None]
 
 
 def _drive_batches(pool: Shards, scenarios: list[Scenario], batches: list[list[int]],
@@ -408,14 +426,20 @@ def _drive_batches(pool: Shards, scenarios: list[Scenario], batches: list[list[i
 
 def _run_chunk(chunk: list[Scenario], strategy: str | Callable[[], Strategy],
                world: WorldConfig, duration_s: float, traces: bool, out_dir: Path | None,
-               flagged: set[str], progress: Callable[[int, int], None] | None = None
-               ) -> list[dict[str, Any]]:
+               flagged: set[str], driver: Driver | None,
+               progress: Callable[[int, int], None] | None = None) -> list[dict[str, Any]]:
     """Drive one batch and summarise its runs (writing their traces when ``traces``)."""
     strat = make_strategy(strategy) if isinstance(strategy, str) else strategy()
-    res = simulate(chunk, strat, world, duration_s, record_traces=traces, progress=progress)
+    extras: list[dict[str, Any]] = [{} for _ in chunk]
+    if driver is None:
+        res = simulate(chunk, strat, world, duration_s, record_traces=traces,
+                       progress=progress)
+    else:
+        res, extras = driver.drive(chunk, strat, world, duration_s, traces, progress)
     batch_runs = summarize_batch(res)
-    for r in batch_runs:
+    for r, extra in zip(batch_runs, extras, strict=True):
         r["lead_exceeds_d_max"] = r["env"] in flagged
+        r.update(extra)
     if traces and out_dir is not None:
         _write_traces(res, batch_runs, out_dir)
     return batch_runs

@@ -136,6 +136,21 @@ def _lead_table(scenarios: Sequence[Scenario], duration_s: float, dt_s: float
     return lead, index
 
 
+def string_positions(world: WorldConfig, x0: float, v0: float, d_max_mps2: float,
+                     ego_gap: Callable[[float, float], float] | None = None) -> np.ndarray:
+    """Where each vehicle of the string starts (m, its front; the leader at ``x0``):
+    everyone at the leader's speed ``v0``, the followers at the CACC gap, a driven one at
+    ``ego_gap(v0, d_max)`` (its strategy's equilibrium) when given."""
+    x = np.empty(world.platoon_size)
+    x[0] = x0
+    for j in range(1, world.platoon_size):
+        gap0 = G_MIN_M + T_GAP_CACC_S * v0
+        if ego_gap is not None and world.drives(j):
+            gap0 = ego_gap(v0, d_max_mps2)
+        x[j] = x[j - 1] - world.vehicle.length_m - gap0
+    return x
+
+
 def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: float,
                 ego_gap: Callable[[float, float], float] | None = None) -> dict[str, np.ndarray]:
     """Allocate and initialise the engine arrays for ``scenarios``."""
@@ -202,15 +217,10 @@ def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: f
         # initial state: everyone at the leader's speed, followers at the CACC gap
         tr = trace_idx[b]
         v0 = lead[tr, 1, 0]
-        x = lead[tr, 0, 0]
-        V[b, 0, lay.V_X] = x
+        V[b, :, lay.V_X] = string_positions(world, lead[tr, 0, 0], v0, env.d_max_mps2,
+                                            ego_gap)
         V[b, 0, lay.V_V] = v0
         for j in range(1, n):
-            gap0 = G_MIN_M + T_GAP_CACC_S * v0
-            if ego_gap is not None and world.drives(j):
-                gap0 = ego_gap(v0, env.d_max_mps2)
-            x = x - veh.length_m - gap0
-            V[b, j, lay.V_X] = x
             V[b, j, lay.V_V] = v0
             f_res = 0.5 * kernels.AIR_DENSITY * veh.cda_m2 * v0 * v0 + (
                 veh.rolling_resistance * veh.mass_kg * kernels.GRAVITY if v0 > 0.01 else 0.0)
@@ -250,6 +260,22 @@ def _log_capacity(A: np.ndarray, world: WorldConfig, duration_s: float) -> int:
                 rate += 1.0 / world.dt_s  # one spoofed packet a control step
         inject = max(inject, rate)
     return int(duration_s * (world.v2v.rate_hz + inject) * 1.05) + 64
+
+
+class CoSimulation:
+    """Another simulator in the loop (``raccon sumo``'s bridge, :mod:`raccon.sumo`): it
+    drives the leader, and sees the followers, step by step. :func:`simulate` calls it with
+    the engine's arrays before the first step and before every step ``k``, when the
+    followers are at their state of time ``k * dt``: it writes the leader's state of that
+    time into ``arrays["lead"][:, :, k]`` (the scenarios' lead table), and returns False to
+    end the drive there (the leader left its simulation)."""
+
+    def start(self, arrays: dict[str, np.ndarray], world: WorldConfig) -> None:
+        """The engine arrays of the batch (its initial state built), before the first step."""
+
+    def before_step(self, k: int, t: float) -> bool:
+        """Bring the leader to step ``k``; False ends every drive of the batch at ``k``."""
+        return True
 
 
 class StepHook:
@@ -297,6 +323,7 @@ def simulate(
     progress: ProgressFn | None = None,
     chunk_steps: int = 2000,
     hook: StepHook | None = None,
+    cosim: CoSimulation | None = None,
 ) -> BatchResult:
     """Run ``scenarios`` for ``duration_s`` seconds with ``strategy`` driving the ego (or,
     with ``world.strategy_drives == "all"``, every follower: the strategy then sees
@@ -304,7 +331,8 @@ def simulate(
 
     ``hook`` (step-by-step strategies only) is called with the engine's arrays before the
     first step and around each step's sensing half: a test harness uses it to put crafted
-    messages into the ego's receive queue.
+    messages into the ego's receive queue. ``cosim`` drives the leader step by step from
+    another simulator (:class:`CoSimulation`); the batch then runs one step at a time.
     """
     world = world or WorldConfig()
     if not scenarios:
@@ -335,15 +363,22 @@ def simulate(
         if strategy.law_code is not None:
             raise ValueError("a step hook needs a step-by-step strategy, not a compiled law")
         hook.start(arr, world)
+    if cosim is not None:
+        cosim.start(arr, world)
     if strategy.law_code is not None:
-        for k0 in range(0, n_steps, chunk_steps):
-            k1 = min(n_steps, k0 + chunk_steps)
+        span = chunk_steps if cosim is None else 1
+        for k0 in range(0, n_steps, span):
+            if cosim is not None and not cosim.before_step(k0, k0 * dt):
+                break
+            k1 = min(n_steps, k0 + span)
             advance_rows(arr, k0, k1, a_ext, fast, dt, decim, strategy.law_code,
                          kernels.PHASE_BOTH)
-            if progress is not None:
+            if progress is not None and (cosim is None or k1 % chunk_steps == 0):
                 progress(k1, n_steps)
     else:
         for k in range(n_steps):
+            if cosim is not None and not cosim.before_step(k, k * dt):
+                break
             if hook is not None:
                 hook.before_sense(k, k * dt)
             advance_rows(arr, k, k + 1, a_ext, fast, dt, decim, 0, kernels.PHASE_SENSE)
