@@ -209,6 +209,75 @@ def test_the_drive_ends_when_the_leader_leaves(small: Path) -> None:
     assert not res.metrics[0, lay.K_COLLIDED]
 
 
+def test_a_collision_of_the_string_ends_its_drive_not_the_campaign(small: Path) -> None:
+    """SUMO's leader stops hard at 15 s (8 m/s^2); messages that hide it (+12 m/s^2 from
+    14 s) drive naive CACC into it. The run says so (a collision, its time, SUMO's record of
+    it), and SUMO is not blamed for the crashed string standing still in raccon."""
+    def emergency_stop(bridge: SumoBridge, k: int) -> None:
+        if k == 1500:
+            veh = bridge.ls.vehicle
+            veh.setDecel("lead", 9.0)
+            veh.setEmergencyDecel("lead", 9.0)
+            veh.slowDown("lead", 0.0, 2.5)
+
+    hide = AttackSpec.model_validate({
+        "name": "hide-braking", "operation": "mutation", "frequency": "continuous",
+        "bias": {"kind": "constant", "b": 12.0}, "start_s": 14, "mechanism": "falsification"})
+    benign, _ = co_drive(small, make_strategy("naive_cacc"), act=emergency_stop)
+    assert benign.metrics[0, lay.K_COLLIDED] == 0.0  # the stop alone is survivable
+    res, bridge = co_drive(small, make_strategy("naive_cacc"), hide, act=emergency_stop)
+    final = bridge.final  # type: ignore[attr-defined]
+    assert res.metrics[0, lay.K_COLLIDED] == 1.0
+    t_hit = res.metrics[0, lay.K_COLLISION_T]
+    assert 15.0 < t_hit < 20.0
+    assert final["end"] == "collision" and final["end_t_s"] == pytest.approx(t_hit + 0.01)
+    assert final["collisions"][0]["collider"] == "raccon.1"
+    assert final["collisions"][0]["victim"] == "lead"
+
+
+def test_a_scenario_that_begins_late_waits_from_its_begin(small: Path) -> None:
+    """--warmup-s counts from the scenario's begin (a morning peak may begin at 25,200 s)."""
+    d = small.parent
+    late = ROUTES.replace('depart="1"', 'depart="25201"').replace('depart="4"',
+                                                                 'depart="25204"')
+    (d / "late.rou.xml").write_text(late)
+    cfg = d / "late.sumocfg"
+    cfg.write_text('<configuration><input><net-file value="n.net.xml"/><route-files '
+                   'value="late.rou.xml"/></input><time><begin value="25200"/></time>'
+                   '</configuration>')
+    with SumoBridge(SumoScenario(cfg, "lead", warmup_s=60.0), WORLD, 0) as bridge:
+        bridge.wait_for_room(ENV.d_max_mps2, 10.0, None)
+        assert 25201.0 < bridge.t0 < 25210.0
+
+
+def test_a_leader_braking_harder_than_the_road_allows_is_flagged(small: Path) -> None:
+    """SUMO's leader brakes at 3 m/s^2 for the slow edge; a snowy road gives 2.65: the run
+    is flagged as raccon simulate flags a recorded trace, and results say it."""
+    snowy = ENVIRONMENTS["highway-day-snowy"]
+    scenario = SumoScenario(small, "lead")
+    res, extras = scenario.drive([Scenario(snowy, None, 0)], make_strategy("naive_cacc"),
+                                 WORLD, 30.0, False, None)
+    (extra,) = extras
+    assert extra["lead_exceeds_d_max"] is True
+    (rec,) = extra["lead_physics"]
+    assert rec["env"] == "highway-day-snowy" and rec["peak_decel_mps2"] > 2.7
+    assert rec["seed"] == 0
+    _, dry = scenario.drive([Scenario(ENV, None, 0)], make_strategy("naive_cacc"), WORLD,
+                            30.0, False, None)
+    assert dry[0]["lead_exceeds_d_max"] is False and dry[0]["lead_physics"] == []
+    # the same leader in both (SUMO does not know raccon's road)
+    assert dry[0]["sumo"]["lead_sha256"] == extra["sumo"]["lead_sha256"]
+
+
+def test_sumos_refusals_become_errors_that_say_when() -> None:
+    with SumoBridge(SumoScenario(BUILTIN_SCENARIOS["highway-waves"], "leader",
+                                 name="builtin:highway-waves"), WORLD, 0) as bridge, \
+            pytest.raises(SumoError, match=r"--sumocfg builtin:highway-waves, --leader "
+                          r"leader: SUMO refused a request at 0.00 s: .*nobody"), \
+            bridge.sumo_errors():
+        bridge.ls.vehicle.getSpeed("nobody")
+
+
 def test_a_leader_that_is_not_there_is_named(small: Path) -> None:
     with SumoBridge(SumoScenario(small, "nobody", warmup_s=20.0), WORLD, 0) as bridge, \
             pytest.raises(SumoError, match="--leader nobody: .*never entered the network"):
@@ -245,6 +314,7 @@ def test_raccon_sumo_writes_what_simulate_writes_whatever_the_workers(
     assert [r["attack"] for r in runs] == ["benign", "ramp-collision"]
     for r in runs:
         assert r["lead"] == "sumo:highway.sumocfg:leader"
+        assert r["sumo"]["scenario"] == "builtin:highway-waves"  # as named, not a path
         assert r["sumo"]["leader"] == "leader" and r["sumo"]["end"] == "duration"
         assert r["sumo"]["max_gap_difference_m"] < 1e-9
     # the forged acceleration (from 30 s, in the jam's standstill here) closes the gap
@@ -261,6 +331,11 @@ def test_raccon_sumo_refuses_bad_input_in_one_line(tmp_path: Path,
                  "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "--sumocfg" in err and "no such file" in err and "Traceback" not in err
+    assert main(["sumo", "--leader", "leadr", "--warmup-s", "300",
+                 "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "--leader leadr: in the first 300 s of highway.sumocfg it never entered" in err
+    assert not (tmp_path / "o").exists()  # said before any drive, nothing written
     assert main(["sumo", "--warmup-s", "-1", "--out", str(tmp_path / "o")]) == 2
     assert "--warmup-s: got -1.0" in capsys.readouterr().err
     assert main(["sumo", "--sumo-arg=--step-length=0.1", "--out", str(tmp_path / "o")]) == 2

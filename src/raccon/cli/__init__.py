@@ -369,11 +369,19 @@ def sumo(
     if not (math.isfinite(warmup_s) and warmup_s > 0):
         raise UserError(f"--warmup-s: got {warmup_s!r}; expected a positive number of "
                         "seconds")
-    scenario = SumoScenario(resolve_sumocfg(sumocfg), leader, warmup_s, tuple(sumo_arg or ()))
+    from raccon.world.environments import parse_env_list
+    from raccon.world.strategies import make_strategy
+
+    scenario = SumoScenario(resolve_sumocfg(sumocfg), leader, warmup_s, sumocfg,
+                            tuple(sumo_arg or ()))
+    world = _world(lag_s, platoon, ego_index, drive)
+    # once, here: a leader that is not there, or never has room, is said before any drive
+    scenario.check(world, parse_env_list(env)[0], seed,
+                   make_strategy(strategy, model=model, predictor=predictor))
     return _campaign_command(
-        "sumo", out, env, attacks, strategy, seed, replicates, only,
-        _world(lag_s, platoon, ego_index, drive), None, minutes * 60.0, not no_traces,
-        model, predictor, workers, executor_name, ray_address, driver=scenario)
+        "sumo", out, env, attacks, strategy, seed, replicates, only, world, None,
+        minutes * 60.0, not no_traces, model, predictor, workers, executor_name, ray_address,
+        driver=scenario)
 
 
 @app.command()

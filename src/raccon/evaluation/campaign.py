@@ -353,6 +353,10 @@ def run_campaign(
                                               for i in idx])
         if keep:
             kept.update(zip(idx, batch_runs, strict=True))
+        for r in batch_runs:  # a driver's leader, checked run by run (raccon sumo's)
+            for rec in r.get("lead_physics") or ():
+                if rec not in physics:
+                    physics.append(rec)
 
     waiting: list[tuple[int, list[dict[str, Any]]]] = []
     benign_left = n_benign

@@ -17,11 +17,12 @@ One drive, step by step at the world's control step (SUMO runs with that step le
 4. Everything between the leader and the ego is raccon's: V2V, the attacker, sensors,
    COMP, the ACM and the strategy, exactly as in ``raccon simulate``.
 
-The leader is the scenario's: its lane-change mode is set to 0 (it keeps its lane, so it
-stays the string's predecessor); nothing else about it changes. The drive ends when its
-duration is over, when the leader leaves the network, or when a SUMO vehicle cuts in
-between two vehicles of the string (raccon's radar would then see another vehicle); each
-run reports which (``sumo.end``).
+The leader is the scenario's: from the insertion on it makes only the lane changes its
+route needs (:data:`LEADER_LANE_CHANGES`), so it stays the string's predecessor; nothing
+else about it changes. The drive ends when its duration is over, when the string collides,
+when the leader leaves the network, is teleported or changes lanes, or when a SUMO vehicle
+cuts in between two vehicles of the string (raccon's radar would then see another
+vehicle); each run reports which (``sumo.end``).
 
 The leader's position is measured from its rear bumper plus the world's vehicle length, so
 the world's gap to it is SUMO's bumper-to-bumper gap, whatever the leader's own length.
@@ -32,17 +33,20 @@ measured acceleration); the V2V messages carry it.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import importlib
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from raccon.evaluation.campaign import check_lead_physics
 from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
+from raccon.world.environments import Environment
 from raccon.world.leader import LeaderTrajectory
 from raccon.world.simulation import (
     BatchResult,
@@ -58,7 +62,13 @@ SCENARIOS = Path(__file__).parent / "scenarios"
 BUILTIN_SCENARIOS = {"highway-waves": SCENARIOS / "highway-waves" / "highway.sumocfg"}
 RACCON_TYPE = "raccon"
 ROOM_MARGIN_M = 5.0
-"""Free road kept behind the last vehicle of the string when it is inserted (m)."""
+"""Free road kept behind the last vehicle of the string when it is inserted (m), at least;
+a SUMO car behind it must also have its own secure gap to it."""
+FOLLOWER_SEARCH_M = 300.0
+"""How far behind the string's tail a SUMO car is looked for at the insertion (m)."""
+LEADER_LANE_CHANGES = 0b01_00_00_00_00_01
+"""The leader's lane-change mode (SUMO's bits): the changes its route needs, none that would
+cause a collision, no others (for speed, courtesy or keeping right)."""
 MAX_POSITION_ERROR_M = 1e-6
 """A follower whose gap in SUMO differs from raccon's by more than this ends the drive with
 an error: SUMO did not move it as told."""
@@ -118,7 +128,11 @@ class SumoScenario:
     sumocfg: Path
     leader: str
     warmup_s: float = 3600.0
-    """The most SUMO seconds to wait for the leader to have room behind it."""
+    """The most SUMO seconds, from the scenario's begin, to wait for the leader to have room
+    behind it."""
+    name: str = ""
+    """The scenario as the user named it (``builtin:highway-waves``, a path as given): what
+    the results record (the file's absolute path differs between installs)."""
     sumo_args: tuple[str, ...] = ()
     """More SUMO options, appended to the command line (they may override the file's)."""
 
@@ -131,12 +145,16 @@ class SumoScenario:
                                 "ballistically as the world's do, the seed is the run's)")
 
     @property
+    def label(self) -> str:
+        return self.name or str(self.sumocfg)
+
+    @property
     def source(self) -> str:
         return f"sumo:{self.sumocfg.name}:{self.leader}"
 
     def command(self, dt_s: float, seed: int) -> list[str]:
         return [sumo_binary(), "-c", str(self.sumocfg), "--step-length", repr(dt_s),
-                "--step-method.ballistic", "true", "--seed", str(seed),
+                "--step-method.ballistic", "true", "--seed", str(seed), "--random", "false",
                 "--collision.action", "warn", "--no-step-log", "true",
                 "--no-warnings", "true", "--duration-log.disable", "true",
                 *self.sumo_args]
@@ -150,14 +168,29 @@ class SumoScenario:
             raise ValueError(f"a SUMO co-simulation drives one scenario at a time, got "
                              f"{len(chunk)}")
         sc = chunk[0]
-        with SumoBridge(self, world, sc.seed) as bridge:
+        with SumoBridge(self, world, sc.seed) as bridge, bridge.sumo_errors():
             lead = bridge.wait_for_room(sc.env.d_max_mps2, duration_s,
                                         strategy.equilibrium_gap_m)
             res = simulate([Scenario(sc.env, sc.attack, sc.seed, lead)], strategy, world,
                            duration_s, record_traces=record_traces, progress=progress,
                            cosim=bridge)
             report = bridge.report()
-        return res, [{"sumo": report}]
+        # the leader SUMO drove, as far as the drive went: can this road brake like it?
+        steps = int(res.metrics[0, lay.K_STEPS])
+        table = bridge.lead_table(steps)
+        physics = check_lead_physics(table, [sc.env], warn=False)
+        for rec in physics:
+            rec["seed"] = sc.seed
+        report["lead_sha256"] = hashlib.sha256(table.position_m.tobytes()).hexdigest()[:16]
+        return res, [{"sumo": report, "lead_exceeds_d_max": bool(physics),
+                      "lead_physics": physics}]
+
+    def check(self, world: WorldConfig, env: Environment, seed: int, strategy: Strategy
+              ) -> None:
+        """Run SUMO up to the string's insertion once, here: a leader that is not there or
+        never has room is named before any worker starts."""
+        with SumoBridge(self, world, seed) as bridge, bridge.sumo_errors():
+            bridge.wait_for_room(env.d_max_mps2, world.dt_s, strategy.equilibrium_gap_m)
 
 
 class SumoBridge(CoSimulation):
@@ -180,8 +213,22 @@ class SumoBridge(CoSimulation):
         self.collisions: list[dict[str, Any]] = []
         self._collided: dict[tuple[str, str, str], dict[str, Any]] = {}
         self._open = False
+        self.begin = 0.0
 
     # ------------------------------------------------------------------ SUMO's life
+    @contextlib.contextmanager
+    def sumo_errors(self) -> Iterator[None]:
+        """libsumo's refusals (TraCIException) as :class:`SumoError`, saying when."""
+        try:
+            yield
+        except self.ls.TraCIException as err:
+            when = "?"
+            with contextlib.suppress(Exception):
+                when = f"{self.ls.simulation.getTime():.2f}"
+            raise SumoError(f"--sumocfg {self.scenario.label}, --leader "
+                            f"{self.scenario.leader}: SUMO refused a request at {when} s: "
+                            f"{err}") from None
+
     def __enter__(self) -> SumoBridge:
         ls = self.ls
         with contextlib.suppress(Exception):  # a SUMO of an earlier drive of this process
@@ -192,6 +239,7 @@ class SumoBridge(CoSimulation):
             raise SumoError(f"--sumocfg {self.scenario.sumocfg}: SUMO did not start: "
                             f"{err}") from None
         self._open = True
+        self.begin = ls.simulation.getTime()
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -233,7 +281,7 @@ class SumoBridge(CoSimulation):
                 raise SumoError(f"--leader {sc.leader}: it left the network at {t:.1f} s "
                                 "before the road behind it was ever free for raccon's "
                                 f"{world.platoon_size - 1} follower(s)")
-            if t >= sc.warmup_s:
+            if t - self.begin >= sc.warmup_s:
                 what = ("never had the road behind it free for raccon's string (a SUMO "
                         "vehicle too close behind, or too near the start of its lane)"
                         if seen else "never entered the network")
@@ -243,9 +291,11 @@ class SumoBridge(CoSimulation):
                 raise SumoError(f"--leader {sc.leader}: no vehicle of that name in "
                                 f"{sc.sumocfg.name} (the scenario ended at {t:.1f} s)")
             # until the leader departs, a second of SUMO at a time (SUMO's own loop)
-            self._step(0.0 if seen else min(t + 1.0, sc.warmup_s))
+            self._step(0.0 if seen else min(t + 1.0, self.begin + sc.warmup_s))
         lane, lane_pos, x_rel, v0 = room
-        veh.setLaneChangeMode(sc.leader, 0)  # it stays the string's predecessor
+        # no lane changes for speed, courtesy or keeping right: it stays the string's
+        # predecessor; a change its route needs it still makes, and that ends the drive
+        veh.setLaneChangeMode(sc.leader, LEADER_LANE_CHANGES)
         edges = veh.getRoute(sc.leader)[veh.getRouteIndex(sc.leader):]
         route = f"raccon.route.{self.seed}"
         ls.route.add(route, list(edges))
@@ -259,6 +309,8 @@ class SumoBridge(CoSimulation):
                 set_(RACCON_TYPE, 50.0)
             vt.setImperfection(RACCON_TYPE, 0.0)
             vt.setColor(RACCON_TYPE, (220, 30, 30, 255))
+        # the leader's class: the string may use every lane the leader uses
+        ls.vehicletype.setVehicleClass(RACCON_TYPE, veh.getVehicleClass(sc.leader))
         # raccon's time 0: now. moveTo inserts each one at once, where the world starts it
         # (SUMO's insertion checks would refuse a CACC gap)
         self.t0 = ls.simulation.getTime()
@@ -292,13 +344,15 @@ class SumoBridge(CoSimulation):
         v0 = veh.getSpeed(sc.leader)
         offset = veh.getLength(sc.leader) - self.world.vehicle.length_m
         x_rel = string_positions(self.world, 0.0, v0, d_max, ego_gap)
-        need = -x_rel[-1] + offset + self.world.vehicle.length_m + ROOM_MARGIN_M
+        tail = -x_rel[-1]  # from the leader's rear to the string's last rear bumper
         pos = veh.getLanePosition(sc.leader)
-        if pos < need:
+        if pos < veh.getLength(sc.leader) + tail + ROOM_MARGIN_M:  # the string fits the lane
             return None
-        follower, gap = veh.getFollower(sc.leader, need)
-        if follower and gap < need:  # a SUMO vehicle where the string would go
-            return None
+        follower, gap = veh.getFollower(sc.leader, tail + FOLLOWER_SEARCH_M)
+        if follower:  # a SUMO car behind: it must be able to brake for the string's tail
+            secure = veh.getSecureGap(follower, veh.getSpeed(follower), v0, d_max)
+            if gap - tail < max(secure, ROOM_MARGIN_M):
+                return None
         return lane, pos - offset, x_rel, v0
 
     def _leader_state_raw(self) -> tuple[float, float, float]:
@@ -317,6 +371,8 @@ class SumoBridge(CoSimulation):
         assert self.arr is not None
         ls, veh, leader = self.ls, self.ls.vehicle, self.scenario.leader
         V = self.arr["V"][0]
+        if self.arr["K"][0, lay.K_COLLIDED]:  # raccon's string crashed: its drive is over
+            return self._stop("collision", t)
         length = self.world.vehicle.length_m
         for j, name in enumerate(self.followers, start=1):
             veh.setSpeed(name, float(V[j, lay.V_V]))
@@ -330,7 +386,13 @@ class SumoBridge(CoSimulation):
                     self.collisions.append(self._collided[key])
                 self._collided[key]["steps"] += 1
         if not self._present(leader):
+            if leader in ls.simulation.getStartingTeleportIDList():
+                return self._stop("SUMO teleported the leader (its jam rule)", t)
             return self._stop("the leader left the network", t)
+        lane = veh.getLaneID(leader)
+        if not lane.startswith(":") and lane != veh.getLaneID(self.followers[0]) and \
+                veh.getRoadID(leader) == veh.getRoadID(self.followers[0]):
+            return self._stop(f"the leader changed lanes (to {lane})", t)
         x, v, acc = self._leader_state_raw()
         lead = self.arr["lead"]
         lead[0, 0, k] = x - self.odo0
@@ -345,10 +407,9 @@ class SumoBridge(CoSimulation):
             ahead = veh.getLeader(name, max(gap, 0.0) + 50.0)
             if ahead is not None and ahead[0] and ahead[0] != front:
                 return self._stop(f"{ahead[0]} cut in ahead of {name}", t)
-            if ahead is None or not ahead[0]:
-                raise SumoError(f"SUMO lost the vehicle ahead of raccon's {name} at "
-                                f"{ls.simulation.getTime():.2f} s (raccon has {front} "
-                                f"{gap:.2f} m ahead)")
+            if ahead is None or not ahead[0]:  # it parked, left the lanes ahead, ...
+                return self._stop(f"SUMO sees no vehicle ahead of {name} (raccon has "
+                                  f"{front} {gap:.2f} m ahead)", t)
             err = abs(ahead[1] - gap)
             if err > MAX_POSITION_ERROR_M:
                 raise SumoError(
@@ -359,6 +420,13 @@ class SumoBridge(CoSimulation):
             front, x_front = name, V[j, lay.V_X]
         return True
 
+    def lead_table(self, steps: int) -> LeaderTrajectory:
+        """The leader SUMO drove over the drive's first ``steps`` steps."""
+        assert self.arr is not None
+        lead = self.arr["lead"][0, :, :max(steps, 1)]
+        return LeaderTrajectory(self.world.dt_s, lead[1].copy(), lead[2].copy(),
+                                lead[0].copy(), self.scenario.source)
+
     def _stop(self, why: str, t: float) -> bool:
         self.end, self.end_t = why, t
         return False
@@ -366,7 +434,7 @@ class SumoBridge(CoSimulation):
     def report(self) -> dict[str, Any]:
         """What the run adds to raccon simulate's: the SUMO side."""
         return {
-            "scenario": str(self.scenario.sumocfg),
+            "scenario": self.scenario.label,
             "leader": self.scenario.leader,
             "seed": self.seed,
             "start_s": self.t0,
