@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import gzip
 import json
 import shutil
 import socket
+import threading
+import time
+from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
@@ -302,3 +307,93 @@ def test_current_bundle_dir(tiny_bundle: Path, synced_v1: Path, tmp_path: Path) 
     (empty / "current").write_text("3\n")
     with pytest.raises(SyncError, match="names version 3 but .* is missing"):
         current_bundle_dir(empty)
+
+
+class _Hostile(BaseHTTPRequestHandler):
+    """Serves ``latest`` (the signed metadata in ``self.server.doc``) in a hostile way:
+    ``trickle`` sends it a byte every 0.1 s (each within any read timeout); ``gzip``
+    compresses it although identity was asked for."""
+
+    def log_message(self, *args: Any) -> None:
+        pass
+
+    def do_GET(self) -> None:  # noqa: N802
+        body = self.server.doc  # type: ignore[attr-defined]
+        mode = self.server.mode  # type: ignore[attr-defined]
+        self.send_response(200)
+        if mode == "gzip":
+            body = gzip.compress(body)
+            self.send_header("Content-Encoding", "gzip")
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        try:
+            if mode == "trickle":
+                for i in range(len(body)):
+                    self.wfile.write(body[i:i + 1])
+                    self.wfile.flush()
+                    time.sleep(0.1)
+            else:
+                self.wfile.write(body)
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+
+
+@pytest.fixture
+def hostile_server(keys: tuple[Ed25519PrivateKey, Path], tiny_bundle: Path,
+                   tmp_path: Path) -> Iterator[ThreadingHTTPServer]:
+    doc = publish(tmp_path / "www", tiny_bundle, 1, keys[0])
+    server = ThreadingHTTPServer(("127.0.0.1", 0), _Hostile)
+    server.doc = json.dumps(doc).encode()  # type: ignore[attr-defined]
+    server.daemon_threads = True
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.01},
+                              daemon=True)
+    thread.start()
+    try:
+        yield server
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+def test_a_server_that_trickles_is_cut_off_at_the_deadline(
+        hostile_server: ThreadingHTTPServer, keys: tuple[Ed25519PrivateKey, Path],
+        tmp_path: Path) -> None:
+    """TUF's slow-retrieval attack: every byte arrives within the read timeout, the whole
+    never does; the sync stops at its deadline and keeps what is installed."""
+    hostile_server.mode = "trickle"  # type: ignore[attr-defined]
+    url = f"http://127.0.0.1:{hostile_server.server_address[1]}"
+    t0 = time.monotonic()
+    with pytest.raises(SyncError, match="deadline passed.*slow-retrieval"):
+        sync(url, keys[1], tmp_path / "models", now=clock, timeout_s=5.0, deadline_s=1.0)
+    assert time.monotonic() - t0 < 3.0
+    assert_unchanged(tmp_path / "models", None)
+
+
+def test_a_compressed_answer_is_refused(hostile_server: ThreadingHTTPServer,
+                                        keys: tuple[Ed25519PrivateKey, Path],
+                                        tmp_path: Path) -> None:
+    """The vehicle asks for the bytes as they are; a gzip answer (which could expand far
+    beyond the signed length before the length is checked) is refused."""
+    hostile_server.mode = "gzip"  # type: ignore[attr-defined]
+    url = f"http://127.0.0.1:{hostile_server.server_address[1]}"
+    with pytest.raises(SyncError, match="content coding 'gzip'"):
+        sync(url, keys[1], tmp_path / "models", now=clock)
+    assert_unchanged(tmp_path / "models", None)
+
+
+def test_the_cli_takes_a_clock_for_tests(file_server: tuple[str, Path],
+                                         keys: tuple[Ed25519PrivateKey, Path],
+                                         tiny_bundle: Path, tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    from raccon.cli import main
+
+    url, root = file_server
+    publish(root, tiny_bundle, 1, keys[0])
+    args = ["vehicle", "sync", "--server", url, "--trust-key", str(keys[1]),
+            "--models", str(tmp_path / "models")]
+    assert main([*args, "--now", "2030-03-01T00:00:00Z"]) == 2  # after the expiry
+    assert "expired" in capsys.readouterr().err
+    assert main([*args, "--now", "2030-01-02"]) == 2
+    assert "--now: got '2030-01-02'; give the time zone" in capsys.readouterr().err
+    assert main([*args, "--now", "2030-01-02T00:00:00Z"]) == 0
+    assert installed_version(tmp_path / "models") == 1

@@ -54,6 +54,24 @@ def fleet_serve(
     max_uploads: Annotated[int, typer.Option(
         "--max-uploads", parser=opt.int_in(1, 1024),
         help="upload bodies held at once, 1 to 1024")] = 16,
+    max_uploads_per_vehicle: Annotated[int, typer.Option(
+        "--max-uploads-per-vehicle", parser=opt.int_in(1, 64),
+        help="uploads one vehicle may have in flight, 1 to 64")] = 2,
+    body_timeout_s: Annotated[float, typer.Option(
+        "--body-timeout-s", parser=opt.float_in(1, 3600, "s"),
+        help="time an upload's body may take to arrive, 1 to 3600 s")] = 60.0,
+    quota_batches: Annotated[int, typer.Option(
+        "--quota-batches", parser=opt.int_in(1, 1_000_000),
+        help="batches a vehicle may store in an hour")] = 600,
+    quota_mb: Annotated[float, typer.Option(
+        "--quota-mb", parser=opt.float_in(0.01, 1_000_000, "MB"),
+        help="MB a vehicle may store in an hour")] = 256.0,
+    quota_refused: Annotated[int, typer.Option(
+        "--quota-refused", parser=opt.int_in(1, 1_000_000),
+        help="invalid batches a vehicle may send in an hour before it is turned away")] = 20,
+    max_connections: Annotated[int, typer.Option(
+        "--max-connections", parser=opt.int_in(1, 100_000),
+        help="open connections at once (503 beyond)")] = 256,
     tls_cert: Annotated[Path | None, typer.Option(
         "--tls-cert", help="PEM certificate: serve HTTPS (with --tls-key)")] = None,
     tls_key: Annotated[Path | None, typer.Option("--tls-key", help="PEM private key")] = None,
@@ -68,7 +86,7 @@ def fleet_serve(
     for f in (tls_cert, tls_key):
         if f is not None and not f.is_file():
             raise UserError(f"no such file: {f}")
-    from raccon.fleet.app import serve
+    from raccon.fleet.app import Quota, serve
     from raccon.fleet.store import StoreBusy
 
     try:
@@ -84,7 +102,10 @@ def fleet_serve(
     console.print(f"fleet service on {scheme}://{host}:{port} (db {fleet.db.url}, store {store})")
     try:
         serve(fleet, host, port, ssl_certfile=str(tls_cert) if tls_cert else None,
-              ssl_keyfile=str(tls_key) if tls_key else None, max_uploads=max_uploads)
+              ssl_keyfile=str(tls_key) if tls_key else None, max_uploads=max_uploads,
+              max_uploads_per_vehicle=max_uploads_per_vehicle, body_timeout_s=body_timeout_s,
+              quota=Quota(quota_batches, int(quota_mb * (1 << 20)), quota_refused),
+              max_connections=max_connections)
     finally:
         fleet.close()
     return 0
@@ -136,6 +157,21 @@ def fleet_revoke(vehicle_id: str, db: DbOpt = None, store: StoreOpt = DEFAULT_ST
     finally:
         fleet.close()
     console.print(f"{vehicle_id} revoked")
+    return 0
+
+
+@fleet_app.command("reinstate-vehicle")
+def fleet_reinstate(vehicle_id: str, db: DbOpt = None, store: StoreOpt = DEFAULT_STORE) -> int:
+    """Give a revoked vehicle (or administrator) a new token, printed once; its batches feed
+    retraining again."""
+    fleet = _fleet(db, store)
+    try:
+        token = fleet.db.reinstate(vehicle_id)
+    finally:
+        fleet.close()
+    err_console.print(f"vehicle {vehicle_id} reinstated. Its new token (shown once, only "
+                      "its hash is kept):")
+    print(token)
     return 0
 
 
@@ -312,13 +348,33 @@ def vehicle_sync(
     trust_key: Annotated[Path, typer.Option("--trust-key", help="the fleet's signing.pub")],
     models: Annotated[Path, typer.Option("--models", help="the vehicle's models directory")],
     ca_cert: CaOpt = None,
+    deadline_s: Annotated[float, typer.Option(
+        "--deadline-s", parser=opt.float_in(1, 86_400, "s"),
+        help="the whole sync's time limit, 1 to 86400 s")] = 600.0,
+    now: Annotated[str | None, typer.Option(
+        "--now", help="for tests only: the UTC time (ISO 8601) to check expiry against, "
+        "instead of the clock")] = None,
 ) -> int:
     """Download, verify and atomically install the latest model version."""
     require(*VEHICLE_MODULES)
+    from datetime import UTC, datetime
+
     from raccon.vehicle.sync import SyncError, sync
 
+    clock = None
+    if now is not None:
+        try:
+            fixed = datetime.fromisoformat(now)
+        except ValueError:
+            raise UserError(f"--now: got {now!r}; expected an ISO 8601 time such as "
+                            "2030-01-01T00:00:00Z") from None
+        if fixed.tzinfo is None:
+            raise UserError(f"--now: got {now!r}; give the time zone (Z for UTC)")
+        fixed = fixed.astimezone(UTC)
+        clock = lambda: fixed  # noqa: E731
     try:
-        res = sync(server, trust_key, models, ca_cert=ca_cert)
+        res = sync(server, trust_key, models, ca_cert=ca_cert, deadline_s=deadline_s,
+                   now=clock)
     except SyncError as err:
         raise UserError(f"{err}; keeping the installed version") from None
     console.print(res.message, markup=False)

@@ -17,41 +17,106 @@ Endpoints (``Authorization: Bearer <token>`` where marked):
 
 A refused batch's JSON body carries ``"refused": true`` beside the ``detail``, so a client can
 tell a batch that will never be accepted from any other failure (which it retries).
+
+Limits against a hostile vehicle (each answers at once, with a reason):
+
+* a vehicle has at most ``max_uploads_per_vehicle`` uploads in flight (``429``), so stalled
+  bodies with one token cannot take every upload slot;
+* a body must arrive within ``body_timeout_s`` (``408``; a slow sender holds a slot no longer);
+* a vehicle may store at most ``quota.batches`` batches and ``quota.bytes`` bytes an hour,
+  and have at most ``quota.refused`` batches refused as invalid (``429`` with
+  ``Retry-After``: past the last, its uploads are turned away before their bodies are read);
+* a batch is decoded in a memory-capped worker process (:mod:`raccon.fleet.validate`);
+* a request with both ``Content-Length`` and ``Transfer-Encoding`` is refused (``400``: the two
+  framings disagree about where the body ends, which a proxy in front may read otherwise);
+* a client that goes away mid-upload is dropped without an error in the log.
+
+Model downloads are open to anyone who reaches the server, as package mirrors are: their
+integrity comes from the signed metadata, not from who fetched them, and a vehicle that
+fetches before it is registered still verifies everything. What they reveal (the model and
+its thresholds) is what any vehicle of the fleet carries.
 (No ``from __future__ import annotations`` here: FastAPI resolves the dependency annotations
 of the nested handlers at run time.)
 """
 
 import asyncio
+import math
+import time
+from collections import Counter, deque
+from dataclasses import dataclass
+from datetime import timedelta
 from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.requests import ClientDisconnect
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 import raccon
-from raccon.fleet.db import ROLE_ADMIN, ROLE_VEHICLE, FleetDBError, Principal
+from raccon.fleet.db import ROLE_ADMIN, ROLE_VEHICLE, FleetDBError, Principal, utc_now
 from raccon.fleet.service import BatchConflict, Fleet, StoreDamaged
 from raccon.fleet.validate import BatchInvalid
 
 _bearer = HTTPBearer(auto_error=False)
 
 
+MAX_VERSION = 2**31 - 1
+"""The largest model version number a route accepts (a longer one is a plain 404)."""
+
+
+@dataclass(frozen=True)
+class Quota:
+    """What one vehicle may store in an hour (a rolling hour, counted from the database)."""
+
+    batches: int = 600
+    """Ten a minute: a vehicle's Data Collector writes one a minute of driving."""
+    bytes: int = 256 << 20
+    """About 14 times what an hour of driving at 100 Hz takes (about 18 MB)."""
+    refused: int = 20
+    """Batches refused as invalid: past this many in an hour, the vehicle's uploads are
+    turned away before their bodies are read (an honest collector writes valid batches)."""
+
+
 def refused(status: int, detail: str) -> JSONResponse:
     return JSONResponse({"detail": detail, "refused": True}, status_code=status)
 
 
-def create_app(fleet: Fleet, max_uploads: int = 16) -> FastAPI:
+class OneFraming:
+    """ASGI middleware: a request must not carry both ``Content-Length`` and
+    ``Transfer-Encoding`` (RFC 9112 6.3: a sign of request smuggling)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http":
+            names = {k.lower() for k, _ in scope.get("headers", ())}
+            if b"content-length" in names and b"transfer-encoding" in names:
+                resp = refused(400, "a request may carry Content-Length or Transfer-Encoding, "
+                                    "not both")
+                await resp(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
+
+
+def create_app(fleet: Fleet, max_uploads: int = 16, max_uploads_per_vehicle: int = 2,
+               body_timeout_s: float = 60.0, quota: Quota | None = None) -> FastAPI:
     """The API over one :class:`Fleet` (the caller owns and closes it).
 
     At most ``max_uploads`` upload bodies are held at once (the others wait their turn), so
     memory stays below about ``2 x max_uploads x`` the batch size limit however many
-    clients send at once."""
+    clients send at once; see the module docstring for the limits per vehicle."""
+    quota = quota or Quota()
     app = FastAPI(title="raccon fleet service", version=raccon.__version__,
                   description="Vehicles upload Data Collector logs and download signed "
                               "model bundles.")
     app.state.fleet = fleet
+    app.add_middleware(OneFraming)
     slots = asyncio.Semaphore(max_uploads)
+    in_flight: Counter[str] = Counter()
+    refusals: dict[str, deque[float]] = {}  # per vehicle, when its batches were refused
 
     def principal(cred: Annotated[HTTPAuthorizationCredentials | None,
                                   Depends(_bearer)]) -> Principal:
@@ -83,20 +148,55 @@ def create_app(fleet: Fleet, max_uploads: int = 16) -> FastAPI:
         declared = request.headers.get("content-length")
         if declared is not None and declared.isdigit() and int(declared) > cap:
             return refused(413, f"batch of {declared} bytes is over the limit of {cap}")
-        async with slots:
-            buf = bytearray()
-            async for chunk in request.stream():
-                if len(buf) + len(chunk) > cap:
-                    return refused(413, f"batch is over the limit of {cap} bytes")
-                buf += chunk
-            data = bytes(buf)
-            del buf
-            try:
-                res = await run_in_threadpool(fleet.store_batch, vehicle_id, batch_id, data)
-            except BatchInvalid as err:
-                return refused(422, f"invalid batch: {err}")
-            except BatchConflict as err:
-                return refused(409, str(err))
+        recent = refusals.get(vehicle_id)
+        if recent is not None:
+            while recent and recent[0] < time.monotonic() - 3600:
+                recent.popleft()
+            if len(recent) >= quota.refused:
+                retry = max(1, math.ceil(recent[0] + 3600 - time.monotonic()))
+                return JSONResponse({"detail": f"{len(recent)} batches of {vehicle_id} were "
+                                               f"refused as invalid in the last hour (at most "
+                                               f"{quota.refused})"}, status_code=429,
+                                    headers={"Retry-After": str(retry)})
+        if in_flight[vehicle_id] >= max_uploads_per_vehicle:
+            return JSONResponse({"detail": f"{vehicle_id} already has "
+                                           f"{max_uploads_per_vehicle} uploads in flight"},
+                                status_code=429, headers={"Retry-After": "5"})
+        in_flight[vehicle_id] += 1
+        try:
+            over = await run_in_threadpool(_over_quota, fleet, quota, vehicle_id,
+                                           int(declared) if declared and declared.isdigit()
+                                           else 0)
+            if over is not None:
+                detail, retry = over
+                return JSONResponse({"detail": detail}, status_code=429,
+                                    headers={"Retry-After": str(retry)})
+            async with slots:
+                buf = bytearray()
+                try:
+                    async with asyncio.timeout(body_timeout_s):
+                        async for chunk in request.stream():
+                            if len(buf) + len(chunk) > cap:
+                                return refused(413, f"batch is over the limit of {cap} bytes")
+                            buf += chunk
+                except TimeoutError:
+                    return JSONResponse({"detail": f"the batch's body did not arrive within "
+                                                   f"{body_timeout_s:g} s"}, status_code=408)
+                except ClientDisconnect:  # it went away: nobody to answer
+                    return JSONResponse({"detail": "client disconnected"}, status_code=400)
+                data = bytes(buf)
+                del buf
+                try:
+                    res = await run_in_threadpool(fleet.store_batch, vehicle_id, batch_id, data)
+                except BatchInvalid as err:
+                    refusals.setdefault(vehicle_id, deque()).append(time.monotonic())
+                    return refused(422, f"invalid batch: {err}")
+                except BatchConflict as err:
+                    return refused(409, str(err))
+        finally:
+            in_flight[vehicle_id] -= 1
+            if not in_flight[vehicle_id]:
+                del in_flight[vehicle_id]
         body = {"status": res.status, "batch_id": batch_id, "rows": res.record.rows,
                 "sha256": res.record.sha256}
         return JSONResponse(body, status_code=201 if res.status == "stored" else 200)
@@ -113,7 +213,7 @@ def create_app(fleet: Fleet, max_uploads: int = 16) -> FastAPI:
 
     @app.get("/v1/models/{version}/files/{name}")
     def model_file(version: int, name: str) -> FileResponse:
-        path = fleet.model_file(version, name)
+        path = fleet.model_file(version, name) if 1 <= version <= MAX_VERSION else None
         if path is None:
             raise HTTPException(404, f"version {version} has no file {name!r}")
         return FileResponse(path, media_type="application/octet-stream")
@@ -150,14 +250,36 @@ def create_app(fleet: Fleet, max_uploads: int = 16) -> FastAPI:
     return app
 
 
+def _over_quota(fleet: Fleet, quota: Quota, vehicle_id: str, incoming: int
+                ) -> tuple[str, int] | None:
+    """Why ``vehicle_id`` may not store more now, and in how many seconds it may; None if
+    it may."""
+    since = utc_now() - timedelta(hours=1)
+    batches, stored, oldest = fleet.db.recent_usage(vehicle_id, since)
+    if batches < quota.batches and stored + incoming <= quota.bytes:
+        return None
+    retry = 60 if oldest is None else max(1, math.ceil(
+        (oldest + timedelta(hours=1) - utc_now()).total_seconds()))
+    if batches >= quota.batches:
+        return (f"{vehicle_id} stored {batches} batches in the last hour (quota "
+                f"{quota.batches})", retry)
+    return (f"{vehicle_id} stored {stored} bytes in the last hour; {incoming} more would pass "
+            f"the quota of {quota.bytes}", retry)
+
+
 def serve(fleet: Fleet, host: str = "127.0.0.1", port: int = 8750,
           log_level: str = "warning", ssl_certfile: str | None = None,
-          ssl_keyfile: str | None = None, max_uploads: int = 16) -> None:
+          ssl_keyfile: str | None = None, max_uploads: int = 16,
+          max_uploads_per_vehicle: int = 2, body_timeout_s: float = 60.0,
+          quota: Quota | None = None, max_connections: int = 256) -> None:
     """Run the API under uvicorn until interrupted (HTTPS when given a certificate and key:
     tokens travel in the clear otherwise, so serve plain HTTP on loopback or behind a TLS
     proxy only)."""
     import uvicorn
 
-    uvicorn.run(create_app(fleet, max_uploads), host=host, port=port, log_level=log_level,
+    # open connections are capped (503 beyond), an idle one closed after 5 s
+    app = create_app(fleet, max_uploads, max_uploads_per_vehicle, body_timeout_s, quota)
+    uvicorn.run(app, host=host, port=port, log_level=log_level,
                 timeout_graceful_shutdown=5, ssl_certfile=ssl_certfile,
-                ssl_keyfile=ssl_keyfile)
+                ssl_keyfile=ssl_keyfile, limit_concurrency=max_connections,
+                timeout_keep_alive=5)

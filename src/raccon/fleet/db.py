@@ -190,7 +190,8 @@ class FleetDB:
         token = secrets.token_urlsafe(32)
         with self._tx() as conn:
             if conn.execute(sa.select(principals.c.id).where(principals.c.id == pid)).first():
-                raise FleetDBError(f"{pid!r} is already registered (revoked ids are not reused)")
+                raise FleetDBError(f"{pid!r} is already registered (a revoked one gets a new "
+                                   "token with raccon fleet reinstate-vehicle)")
             conn.execute(principals.insert().values(
                 id=pid, role=role, token_sha256=token_sha256(token),
                 created_utc=_iso(now or utc_now()), revoked_utc=None))
@@ -203,6 +204,32 @@ class FleetDB:
             ).values(revoked_utc=_iso(now or utc_now())))
             if res.rowcount == 0:
                 raise FleetDBError(f"no active vehicle or administrator {pid!r}")
+
+    def reinstate(self, pid: str, now: datetime | None = None) -> str:
+        """Give a revoked vehicle (or administrator) a new token; returns it. Its batches
+        count again from now on, as they did before it was revoked."""
+        token = secrets.token_urlsafe(32)
+        with self._tx() as conn:
+            res = conn.execute(principals.update().where(
+                (principals.c.id == pid) & principals.c.revoked_utc.is_not(None)
+            ).values(revoked_utc=None, token_sha256=token_sha256(token)))
+            if res.rowcount == 0:
+                raise FleetDBError(f"no revoked vehicle or administrator {pid!r}")
+        return token
+
+    def recent_usage(self, vehicle_id: str, since: datetime
+                     ) -> tuple[int, int, datetime | None]:
+        """Batches and bytes ``vehicle_id`` stored since ``since``, and when the oldest of
+        them arrived."""
+        q = (sa.select(sa.func.count(), sa.func.sum(batches.c.bytes),
+                       sa.func.min(batches.c.received_utc))
+             .where((batches.c.vehicle_id == vehicle_id)
+                    & (batches.c.received_utc >= _iso(since))))
+        with self.engine.connect() as conn:
+            n, total, oldest = conn.execute(q).one()
+        when = (datetime.strptime(oldest, "%Y-%m-%dT%H:%M:%SZ").replace(tzinfo=UTC)
+                if oldest else None)
+        return int(n), int(total or 0), when
 
     def authenticate(self, token: str) -> Principal | None:
         """The principal whose live token this is, or ``None``."""
@@ -242,11 +269,15 @@ class FleetDB:
             return False
         return True
 
-    def list_batches(self, vehicle_id: str | None = None) -> list[BatchRecord]:
+    def list_batches(self, vehicle_id: str | None = None, active_only: bool = False
+                     ) -> list[BatchRecord]:
         q = sa.select(batches).order_by(batches.c.vehicle_id, batches.c.start_utc,
                                         batches.c.batch_id)
         if vehicle_id is not None:
             q = q.where(batches.c.vehicle_id == vehicle_id)
+        if active_only:  # not the batches of a revoked vehicle (retraining's rule)
+            revoked = sa.select(principals.c.id).where(principals.c.revoked_utc.is_not(None))
+            q = q.where(batches.c.vehicle_id.not_in(revoked))
         with self.engine.connect() as conn:
             return [BatchRecord(**r._mapping) for r in conn.execute(q).all()]
 

@@ -203,7 +203,8 @@ class Trip:
 
 def _trips(fleet: Fleet, dt_s: float) -> list[tuple[list[BatchRecord], dict[str, np.ndarray]]]:
     out: list[tuple[list[BatchRecord], dict[str, np.ndarray]]] = []
-    for rec in fleet.db.list_batches():  # ordered by vehicle, then start time
+    # ordered by vehicle, then start time; a revoked vehicle's batches are left out
+    for rec in fleet.db.list_batches(active_only=True):
         cols = _read_batch(fleet, rec)
         if out:
             recs, prev = out[-1]

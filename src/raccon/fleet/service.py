@@ -23,7 +23,7 @@ from typing import Any
 from raccon.fleet import signing
 from raccon.fleet.db import BatchRecord, FleetDB, FleetDBError, _iso, check_id, utc_now
 from raccon.fleet.store import FileStore, StoreBusy, StoreMismatch, fsync_dir, write_durably
-from raccon.fleet.validate import MAX_BATCH_BYTES, BatchInfo, validate_batch
+from raccon.fleet.validate import MAX_BATCH_BYTES, BatchInfo, shared_validator
 from raccon.onboard.bundle import BundleError, load_bundle
 
 DEFAULT_DB = "sqlite:///fleet-store/fleet.db"
@@ -113,7 +113,8 @@ class Fleet:
         prior = self.db.get_batch(vehicle_id, batch_id)
         if prior is not None:
             return self._same(prior, digest)
-        info: BatchInfo = validate_batch(data, vehicle_id, batch_id, self.max_batch_bytes)
+        # decoded in a memory-capped worker process (a decompression bomb fails there)
+        info: BatchInfo = shared_validator()(data, vehicle_id, batch_id, self.max_batch_bytes)
         rel = self.store.log_relpath(vehicle_id, info.day, batch_id, digest)
         self.store.write_log(rel, data)
         rec = BatchRecord(batch_id=batch_id, vehicle_id=vehicle_id, env=info.env, day=info.day,
@@ -192,11 +193,16 @@ class Fleet:
             # a version directory republished (a known-good rollback) holds the old signed
             # metadata: never a bundle file, and a name vehicles refuse
             if p.is_file() and not p.name.startswith(".") and p.name != METADATA_FILE:
-                shutil.copyfile(p, staging / p.name)
+                if p.name == "bundle.json":  # served to anyone: no path of this server
+                    _write_public_bundle_json(p, staging / p.name)
+                else:
+                    shutil.copyfile(p, staging / p.name)
                 files[p.name] = staging / p.name
+        # the signed metadata is public too: the source's name, not its path (the database
+        # keeps the path, for the administrators)
         signed = signing.build_targets(version, files, model_version=model_version,
                                        created=created, expires=expires,
-                                       extra={"source": source or str(Path(bundle_dir))})
+                                       extra={"source": Path(source or bundle_dir).name})
         doc = signing.sign_metadata(signed, key)
         # what vehicles will check, checked before anything is recorded
         signing.verify_metadata(doc, key.public_key(), created)
@@ -233,6 +239,16 @@ class Fleet:
                 "flagged_rows": sum(t["flagged_rows"] for t in per_vehicle.values()),
                 "batches_per_vehicle": {v: t["batches"] for v, t in per_vehicle.items()},
                 "latest_version": None if latest is None else latest["version"]}
+
+
+def _write_public_bundle_json(src: Path, dest: Path) -> None:
+    """``bundle.json`` as published: the training data's path (``data.path``, a path on the
+    machine that trained it) cut to its last component."""
+    meta = json.loads(src.read_text())
+    data = meta.get("data")
+    if isinstance(data, dict) and isinstance(data.get("path"), str):
+        data["path"] = Path(data["path"]).name
+    dest.write_text(json.dumps(meta, indent=1))
 
 
 __all__ = ["BatchConflict", "DEFAULT_DB", "DEFAULT_STORE", "Fleet", "StoreBusy", "StoreMismatch",

@@ -9,12 +9,27 @@ a known environment, an ISO 8601 UTC start), a bounded number of rows, finite va
 physically plausible ranges (:data:`RANGES`), and time strictly increasing at a plausible
 control rate. Any failure raises :class:`BatchInvalid` with one message that names the
 problem; nothing is written.
+
+Decoding is where a hostile file attacks memory: a Parquet page says how large it is once
+decompressed, and a 1 MB page can say 1 GiB and mean it (the footer's sizes can lie, and the
+page is decompressed before its values are counted). The server therefore decodes in worker
+processes whose data segment is capped (:class:`IsolatedValidator`, ``RLIMIT_DATA``): a
+batch that needs more than :data:`MAX_DECODE_BYTES` fails to allocate there and is refused,
+and the server's own memory never sees it. The file metadata (key-value pairs) is capped
+too (:data:`MAX_FILE_METADATA_BYTES`): a vehicle cannot pad small batches with it.
 """
 
 from __future__ import annotations
 
+import atexit
 import io
+import multiprocessing
+import os
+import resource
+import threading
 import uuid
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from datetime import UTC, datetime
 
@@ -29,6 +44,11 @@ from raccon.world.environments import ENVIRONMENTS
 MAX_BATCH_BYTES = 8 << 20
 #: most rows in one batch (15 minutes at 100 Hz)
 MAX_BATCH_ROWS = 90_000
+#: most bytes of file metadata (key-value pairs) in one batch; the collector writes < 1 KB
+MAX_FILE_METADATA_BYTES = 16 << 10
+#: most memory decoding one batch may take in a validation worker, beyond the worker's own
+#: (a 90,000-row batch, the largest, takes about 75 MiB)
+MAX_DECODE_BYTES = 192 << 20
 #: column -> (low, high), inclusive; wide enough for attacked V2V values, narrow enough to
 #: catch unit errors and garbage
 #: the schemas the service stores, with their columns: a vehicle that still runs an earlier
@@ -106,7 +126,8 @@ def parse_start(value: str) -> datetime:
 
 def validate_batch(data: bytes, vehicle_id: str, batch_id: str,
                    max_bytes: int = MAX_BATCH_BYTES, max_rows: int = MAX_BATCH_ROWS) -> BatchInfo:
-    """Check an upload of ``vehicle_id`` under ``batch_id``; returns what the service records."""
+    """Check an upload of ``vehicle_id`` under ``batch_id``; returns what the service records.
+    (In this process: the server calls it through :class:`IsolatedValidator`.)"""
     if len(data) > max_bytes:
         raise BatchInvalid(f"batch is {len(data)} bytes, over the limit of {max_bytes}")
     if not is_canonical_uuid(batch_id):
@@ -116,15 +137,27 @@ def validate_batch(data: bytes, vehicle_id: str, batch_id: str,
         raise BatchInvalid("not a Parquet file (missing PAR1 magic bytes: truncated or "
                            "another format)")
     try:
-        pf = pq.ParquetFile(io.BytesIO(data))
+        # the footer's strings and lists bounded before they are parsed
+        pf = pq.ParquetFile(io.BytesIO(data), thrift_string_size_limit=MAX_FILE_METADATA_BYTES,
+                            thrift_container_size_limit=4096)
         n_rows = pf.metadata.num_rows
         schema = pf.schema_arrow
+    except pa.ArrowMemoryError as err:
+        raise _bomb(err) from None
     except (pa.ArrowException, OSError, ValueError) as err:
+        if "Exceeded size limit" in str(err):
+            raise BatchInvalid(f"the file's metadata holds a string or a list over the limit "
+                               f"({MAX_FILE_METADATA_BYTES} bytes, 4096 items)") from None
         raise BatchInvalid(f"unreadable Parquet file: {err}") from None
     if n_rows > max_rows:
         raise BatchInvalid(f"batch has {n_rows} rows, over the limit of {max_rows}")
+    raw_meta = schema.metadata or {}
+    meta_bytes = sum(len(k) + len(v) for k, v in raw_meta.items())
+    if meta_bytes > MAX_FILE_METADATA_BYTES:
+        raise BatchInvalid(f"file metadata is {meta_bytes} bytes, over the limit of "
+                           f"{MAX_FILE_METADATA_BYTES}")
     meta = {k.decode("utf-8", "replace"): v.decode("utf-8", "replace")
-            for k, v in (schema.metadata or {}).items()}
+            for k, v in raw_meta.items()}
     missing = [k for k in REQUIRED_META if k not in meta]
     if missing:
         raise BatchInvalid(f"file metadata lacks {', '.join(missing)}")
@@ -162,7 +195,11 @@ def validate_batch(data: bytes, vehicle_id: str, batch_id: str,
     if n_rows == 0:
         raise BatchInvalid("batch has no rows")
     try:
-        table = pf.read(columns=list(columns))
+        table = pf.read(columns=list(columns), use_threads=False)
+    except pa.ArrowMemoryError as err:
+        raise _bomb(err) from None
+    except MemoryError as err:
+        raise _bomb(err) from None
     except (pa.ArrowException, OSError, ValueError) as err:
         raise BatchInvalid(f"unreadable Parquet file: {err}") from None
     if table.num_rows != n_rows:
@@ -200,3 +237,131 @@ def validate_batch(data: bytes, vehicle_id: str, batch_id: str,
                      start_utc=start.strftime("%Y-%m-%dT%H:%M:%S.%fZ"),
                      day=start.strftime("%Y-%m-%d"), model_version=model_version,
                      rows=int(n_rows), flagged_rows=flagged)
+
+
+def _bomb(err: BaseException) -> BatchInvalid:
+    return BatchInvalid(f"decoding the batch needs more memory than a batch may take "
+                        f"({MAX_DECODE_BYTES >> 20} MiB; a decompression bomb?): {err}")
+
+
+# ------------------------------------------------------------------ isolated decoding
+def _vm_data_bytes() -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmData:"):
+                return int(line.split()[1]) * 1024
+    raise OSError("no VmData in /proc/self/status")
+
+
+def _cap_worker(decode_bytes: int) -> None:
+    """A validation worker: one thread for Arrow (a thread's stack would count against the
+    cap), then its data segment capped at what it holds now plus ``decode_bytes``."""
+    if pa.default_memory_pool().backend_name != "system":
+        raise RuntimeError("a validation worker must allocate with the system allocator "
+                           "(ARROW_DEFAULT_MEMORY_POOL=system)")
+    pa.set_cpu_count(1)
+    pa.set_io_thread_count(1)
+    validate_batch(_WARM[1], "warm-up", _WARM[0])  # the decoders' own memory, before the cap
+    cap = _vm_data_bytes() + decode_bytes
+    resource.setrlimit(resource.RLIMIT_DATA, (cap, cap))
+
+
+def _validate_capped(data: bytes, vehicle_id: str, batch_id: str, max_bytes: int,
+                     max_rows: int) -> BatchInfo:
+    try:
+        return validate_batch(data, vehicle_id, batch_id, max_bytes, max_rows)
+    except MemoryError as err:  # anywhere in the checks (numpy's arrays, Python's own)
+        raise _bomb(err) from None
+
+
+def _warm_batch() -> tuple[str, bytes]:
+    """A small valid batch, decoded once by each worker before its cap is set."""
+    from raccon.fleet.local import synthetic_batch
+
+    return synthetic_batch("warm-up", rows=100)
+
+
+_WARM: tuple[str, bytes] = ("", b"")
+
+
+class IsolatedValidator:
+    """:func:`validate_batch` in worker processes with a capped data segment.
+
+    ``workers`` processes (spawned: the server has threads), each capped at its own memory
+    plus ``decode_bytes`` (``RLIMIT_DATA``). After ``workers x tasks_per_worker`` batches the
+    pool is replaced by a new one (the old finishes what it has), so that what an allocator
+    keeps is given back. (Not ``max_tasks_per_child``: in Python 3.11 a pool that replaces
+    its workers that way can hang when batches arrive as a worker exits: measured here, by
+    ``bench/fleet_hostile.py``.) A batch that needs more fails to allocate in its worker and
+    is refused (:class:`BatchInvalid`); a worker that dies (killed, crashed) refuses its
+    batch too, and the pool is started again.
+    """
+
+    def __init__(self, workers: int = 2, decode_bytes: int = MAX_DECODE_BYTES,
+                 tasks_per_worker: int = 64) -> None:
+        self.workers, self.decode_bytes, self.tasks = workers, decode_bytes, tasks_per_worker
+        self._pool: ProcessPoolExecutor | None = None
+        self._done = 0  # batches given to the current pool
+        self._lock = threading.Lock()
+
+    def _get(self) -> ProcessPoolExecutor:
+        with self._lock:
+            if self._pool is not None and self._done >= self.workers * self.tasks:
+                self._pool.shutdown(wait=False)  # it finishes its batches, then its workers go
+                self._pool = None
+            if self._pool is None:
+                self._done = 0
+                # the workers allocate from the system's malloc, which asks the kernel for
+                # what it needs (and so meets the cap); Arrow's default allocator reserves
+                # large arenas up front, inside which a bomb would fit unnoticed. Spawned
+                # workers read it from the environment (this process's Arrow is set up)
+                os.environ["ARROW_DEFAULT_MEMORY_POOL"] = "system"
+                global _WARM
+                if not _WARM[0]:
+                    _WARM = _warm_batch()
+                self._pool = ProcessPoolExecutor(
+                    self.workers, mp_context=multiprocessing.get_context("spawn"),
+                    initializer=_init_worker, initargs=(self.decode_bytes, _WARM))
+            self._done += 1
+            return self._pool
+
+    def __call__(self, data: bytes, vehicle_id: str, batch_id: str,
+                 max_bytes: int = MAX_BATCH_BYTES, max_rows: int = MAX_BATCH_ROWS
+                 ) -> BatchInfo:
+        pool = self._get()
+        try:
+            return pool.submit(_validate_capped, data, vehicle_id, batch_id, max_bytes,
+                               max_rows).result()
+        except BrokenProcessPool:
+            with self._lock:
+                if self._pool is pool:
+                    self._pool = None
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise BatchInvalid("the batch's decoding killed its worker process (out of "
+                               "memory, or a crash): refused") from None
+
+    def close(self) -> None:
+        with self._lock:
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _init_worker(decode_bytes: int, warm: tuple[str, bytes]) -> None:
+    global _WARM
+    _WARM = warm
+    _cap_worker(decode_bytes)
+
+
+_shared: IsolatedValidator | None = None
+_shared_lock = threading.Lock()
+
+
+def shared_validator() -> IsolatedValidator:
+    """The process's one :class:`IsolatedValidator` (started on first use, closed at exit)."""
+    global _shared
+    with _shared_lock:
+        if _shared is None:
+            _shared = IsolatedValidator()
+            atexit.register(_shared.close)
+        return _shared

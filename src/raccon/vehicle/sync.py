@@ -27,6 +27,7 @@ import json
 import os
 import shutil
 import tempfile
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -95,13 +96,21 @@ def current_bundle_dir(models_dir: Path) -> Path:
 def sync(server: str, trust_key: Path, models_dir: Path, *,
          now: Callable[[], datetime] | None = None, client: httpx.Client | None = None,
          timeout_s: float = 30.0, max_metadata_bytes: int = 1 << 20,
-         max_file_bytes: int = 256 << 20, ca_cert: Path | None = None) -> SyncResult:
+         max_file_bytes: int = 256 << 20, ca_cert: Path | None = None,
+         deadline_s: float = 600.0) -> SyncResult:
     """Bring ``models_dir`` to the server's latest signed version (see the module docstring).
 
     ``now`` is the clock for the expiry check (default: the system clock in UTC); ``client`` an
-    httpx client to use instead of a fresh one with ``timeout_s``. Raises :class:`SyncError`
-    (or :class:`RollbackError`) with the reason on any refusal.
+    httpx client to use instead of a fresh one with ``timeout_s`` (the most a read may wait).
+    The whole sync must end within ``deadline_s``: a server that trickles bytes, each
+    within the read timeout, is cut off there (TUF's slow-retrieval attack). Responses are
+    asked for without content coding (``Accept-Encoding: identity``), so a small signed
+    length cannot hide a large decompression. Raises :class:`SyncError` (or
+    :class:`RollbackError`) with the reason on any refusal.
     """
+    if not deadline_s > 0:
+        raise SyncError(f"deadline_s: got {deadline_s!r}; must be a positive number of seconds")
+    deadline = time.monotonic() + deadline_s
     try:
         trusted = load_public_key(trust_key)
     except SigningError as err:
@@ -111,7 +120,8 @@ def sync(server: str, trust_key: Path, models_dir: Path, *,
     own = client is None
     http = http_client(timeout_s, ca_cert) if client is None else client
     try:
-        raw = _fetch(http, f"{base}/v1/models/latest", max_metadata_bytes, "metadata")
+        raw = _fetch(http, f"{base}/v1/models/latest", max_metadata_bytes, "metadata",
+                     deadline)
         try:
             doc = json.loads(raw)
         except (ValueError, RecursionError) as err:  # bad JSON, bad UTF-8, huge integers
@@ -130,7 +140,7 @@ def sync(server: str, trust_key: Path, models_dir: Path, *,
         if installed is not None and version < installed:
             raise RollbackError(f"server offers version {version}, older than installed version "
                                 f"{installed}: refusing a rollback")
-        _install(http, base, models_dir, signed, raw, max_file_bytes)
+        _install(http, base, models_dir, signed, raw, max_file_bytes, deadline)
     finally:
         if own:
             http.close()
@@ -166,7 +176,7 @@ def _same_content(models_dir: Path, version: int, signed: dict[str, Any]) -> Non
 
 
 def _install(http: httpx.Client, base: str, models_dir: Path, signed: dict[str, Any],
-             raw_metadata: bytes, max_file_bytes: int) -> None:
+             raw_metadata: bytes, max_file_bytes: int, deadline: float) -> None:
     """Download into a staging dir, check it, then make it ``versions/N`` and current."""
     version = int(signed["version"])
     for name, info in signed["files"].items():
@@ -179,7 +189,7 @@ def _install(http: httpx.Client, base: str, models_dir: Path, signed: dict[str, 
         for name, info in signed["files"].items():
             dest = _child(staging, name)
             url = f"{base}/v1/models/{version}/files/{quote(name, safe='')}"
-            _download(http, url, dest, name, info["length"], info["sha256"])
+            _download(http, url, dest, name, info["length"], info["sha256"], deadline)
         try:
             bundle = load_bundle(staging)
         except BundleError as err:
@@ -221,11 +231,11 @@ def _child(folder: Path, name: str) -> Path:
     return path
 
 
-def _fetch(http: httpx.Client, url: str, limit: int, what: str) -> bytes:
+def _fetch(http: httpx.Client, url: str, limit: int, what: str, deadline: float) -> bytes:
     """GET ``url`` into memory, refusing more than ``limit`` bytes."""
     chunks: list[bytes] = []
     n = 0
-    with _get(http, url) as body:
+    with _get(http, url, deadline) as body:
         for chunk in body:
             n += len(chunk)
             if n > limit:
@@ -235,10 +245,10 @@ def _fetch(http: httpx.Client, url: str, limit: int, what: str) -> bytes:
 
 
 def _download(http: httpx.Client, url: str, dest: Path, name: str, length: int,
-              sha256: str) -> None:
+              sha256: str, deadline: float) -> None:
     """Stream ``url`` into ``dest``, checking length (as it arrives) and hash (at the end)."""
     h, n = hashlib.sha256(), 0
-    with _get(http, url) as body, dest.open("xb") as f:
+    with _get(http, url, deadline) as body, dest.open("xb") as f:
         for chunk in body:
             n += len(chunk)
             if n > length:
@@ -255,16 +265,32 @@ def _download(http: httpx.Client, url: str, dest: Path, name: str, length: int,
 
 
 @contextmanager
-def _get(http: httpx.Client, url: str) -> Iterator[Iterator[bytes]]:
-    """Stream a GET's body; network errors (also mid-transfer) and non-200 become SyncError."""
+def _get(http: httpx.Client, url: str, deadline: float) -> Iterator[Iterator[bytes]]:
+    """Stream a GET's body, as sent (no content coding); network errors (also mid-transfer),
+    non-200, a content coding and passing ``deadline`` (``time.monotonic()``) become
+    SyncError."""
+    if time.monotonic() > deadline:
+        raise SyncError(f"GET {url}: the sync's deadline passed before it began")
     try:
-        with http.stream("GET", url) as resp:
+        with http.stream("GET", url, headers={"Accept-Encoding": "identity"}) as resp:
             if resp.status_code != 200:
                 hint = " (nothing published?)" if resp.status_code == 404 else ""
                 raise SyncError(f"GET {url}: HTTP {resp.status_code}{hint}")
-            yield resp.iter_bytes()
+            coding = resp.headers.get("content-encoding", "identity").lower()
+            if coding != "identity":
+                raise SyncError(f"GET {url}: the server answered with content coding "
+                                f"{coding!r}, which was not asked for")
+            yield _until(resp.iter_raw(), deadline, url)
     except (httpx.HTTPError, httpx.InvalidURL) as err:
         raise SyncError(f"GET {url} failed: {type(err).__name__}: {err}") from None
+
+
+def _until(chunks: Iterator[bytes], deadline: float, url: str) -> Iterator[bytes]:
+    for chunk in chunks:
+        if time.monotonic() > deadline:
+            raise SyncError(f"GET {url}: the sync's deadline passed (the server sends too "
+                            "slowly: a slow-retrieval attack, or a bad link)")
+        yield chunk
 
 
 def _write_synced(path: Path, data: bytes) -> None:

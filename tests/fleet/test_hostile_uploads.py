@@ -1,0 +1,257 @@
+"""The upload service under a hostile vehicle, each attack through a real server on loopback:
+a decompression bomb, stalled uploads, quotas, padded file metadata, request smuggling's
+framing, a 300-digit version, a client that goes away, and what a revoked vehicle leaves."""
+
+from __future__ import annotations
+
+import io
+import json
+import socket
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from raccon.fleet.local import LocalServer, synthetic_batch
+from raccon.fleet.service import Fleet
+from raccon.fleet.validate import BatchInvalid, IsolatedValidator, validate_batch
+from tests.fleet.hostile import decompression_bomb
+
+
+def _vm(pid: int, field: str = "VmHWM") -> int:
+    """A process's ``/proc`` memory figure, in bytes."""
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) * 1024
+    raise AssertionError(field)
+
+
+def _tokens(store: Path, *vehicles: str) -> dict[str, str]:
+    fleet = Fleet(None, store)
+    try:
+        return {v: fleet.db.add_principal(v) for v in vehicles}
+    finally:
+        fleet.close()
+
+
+def _put(url: str, token: str, vehicle: str, batch: tuple[str, bytes],
+         timeout: float = 60.0) -> httpx.Response:
+    bid, data = batch
+    return httpx.put(f"{url}/v1/vehicles/{vehicle}/batches/{bid}", content=data,
+                     headers={"Authorization": f"Bearer {token}"}, timeout=timeout)
+
+
+@pytest.fixture
+def served(tmp_path: Path) -> Iterator[tuple[LocalServer, dict[str, str]]]:
+    store = tmp_path / "store"
+    tokens = _tokens(store, "car-1", "car-2", "car-3")
+    with LocalServer(store, extra_args=("--body-timeout-s", "3", "--quota-batches", "4",
+                                        "--max-uploads-per-vehicle", "2")) as server:
+        yield server, tokens
+
+
+def test_a_decompression_bomb_is_refused_and_the_server_keeps_its_memory(
+        served: tuple[LocalServer, dict[str, str]]) -> None:
+    """1 MB that decompresses to 1 GiB (its footer lying about it, so that a check of the
+    footer alone passes): refused, not stored, and the server's memory does not grow; an
+    honest batch is stored right after."""
+    server, tokens = served
+    bid, bomb = decompression_bomb("car-1", 1 << 30, lie=True)
+    assert len(bomb) < 1_200_000
+    assert server.proc is not None
+    before = _vm(server.proc.pid)
+    r = _put(server.url, tokens["car-1"], "car-1", (bid, bomb))
+    assert r.status_code == 422 and r.json()["refused"] is True
+    assert "decompression bomb" in r.json()["detail"]
+    assert _vm(server.proc.pid) - before < 64 << 20  # it never held the gigabyte
+    ok = _put(server.url, tokens["car-1"], "car-1", synthetic_batch("car-1", rows=600))
+    assert ok.status_code == 201
+    listed = httpx.get(f"{server.url}/healthz").json()
+    assert listed["status"] == "ok"
+
+
+def test_the_capped_decoder_refuses_a_bomb_the_uncapped_one_would_decode() -> None:
+    """The same bomb (256 MiB, honest footer) in this process is merely malformed after it
+    was decompressed; in a capped worker it cannot be decompressed at all."""
+    bid, bomb = decompression_bomb("car-1", 256 << 20)
+    with pytest.raises(BatchInvalid, match="unreadable Parquet file: .*levels"):
+        validate_batch(bomb, "car-1", bid)  # 256 MiB were allocated for that answer
+    capped = IsolatedValidator(workers=1, decode_bytes=64 << 20)
+    try:
+        with pytest.raises(BatchInvalid, match="decompression bomb.*malloc of size 268435456"):
+            capped(bomb, "car-1", bid)
+        honest_id, honest = synthetic_batch("car-1", rows=90_000)  # the largest batch
+        assert capped(honest, "car-1", honest_id).rows == 90_000
+    finally:
+        capped.close()
+
+
+def _stall(url: str, token: str, vehicle: str, length: int = 100_000) -> socket.socket:
+    """A PUT whose headers arrive and whose body never does."""
+    host, port = url.removeprefix("http://").split(":")
+    s = socket.create_connection((host, int(port)))
+    bid = synthetic_batch(vehicle, rows=100)[0]
+    s.sendall(f"PUT /v1/vehicles/{vehicle}/batches/{bid} HTTP/1.1\r\nHost: x\r\n"
+              f"Authorization: Bearer {token}\r\nContent-Length: {length}\r\n\r\n".encode())
+    return s
+
+
+def test_stalled_uploads_hold_no_slot_for_long_and_never_block_other_vehicles(
+        served: tuple[LocalServer, dict[str, str]]) -> None:
+    server, tokens = served
+    stalled = [_stall(server.url, tokens["car-1"], "car-1") for _ in range(16)]
+    try:
+        time.sleep(0.5)
+        t0 = time.monotonic()
+        r = _put(server.url, tokens["car-2"], "car-2", synthetic_batch("car-2"), timeout=20)
+        assert r.status_code == 201 and time.monotonic() - t0 < 5.0  # car-2 is not held up
+        third = _put(server.url, tokens["car-1"], "car-1", synthetic_batch("car-1"))
+        assert third.status_code == 429 and "in flight" in third.json()["detail"]
+        answers = []
+        for s in stalled:  # the two that got in are cut off at --body-timeout-s 3
+            s.settimeout(10)
+            try:
+                answers.append(s.recv(200).split(b"\r\n")[0])
+            except (TimeoutError, ConnectionError):
+                answers.append(b"")
+        assert sum(b" 408 " in a for a in answers) == 2
+        assert sum(b" 429 " in a for a in answers) == 14
+    finally:
+        for s in stalled:
+            s.close()
+    again = _put(server.url, tokens["car-1"], "car-1", synthetic_batch("car-1"))
+    assert again.status_code == 201  # its slots were given back
+
+
+def test_a_vehicle_over_its_hourly_quota_is_told_when_to_come_back(
+        served: tuple[LocalServer, dict[str, str]]) -> None:
+    server, tokens = served
+    for i in range(4):
+        assert _put(server.url, tokens["car-3"], "car-3",
+                    synthetic_batch("car-3", rows=200, seed=i)).status_code == 201
+    r = _put(server.url, tokens["car-3"], "car-3", synthetic_batch("car-3", rows=200, seed=9))
+    assert r.status_code == 429 and "quota 4" in r.json()["detail"]
+    assert 3500 <= int(r.headers["Retry-After"]) <= 3600
+    # the others are not counted against it
+    assert _put(server.url, tokens["car-2"], "car-2", synthetic_batch("car-2")).status_code == 201
+
+
+def test_the_byte_quota_counts_what_is_stored(tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    tokens = _tokens(store, "car-1")
+    with LocalServer(store, extra_args=("--quota-mb", "0.5")) as server:
+        batch = synthetic_batch("car-1", rows=2000)
+        assert len(batch[1]) < 0.5 * (1 << 20)
+        codes = [_put(server.url, tokens["car-1"], "car-1",
+                      synthetic_batch("car-1", rows=2000, seed=i)).status_code
+                 for i in range(6)]
+    assert codes[0] == 201 and codes[-1] == 429
+    stored = codes.count(201)
+    assert stored * len(batch[1]) <= 0.5 * (1 << 20) * 1.1
+
+
+@pytest.mark.parametrize("padding", [{b"padding": b"x" * (64 << 10)},  # one long value
+                                     {f"pad{i}".encode(): b"x" * 1000 for i in range(40)}])
+def test_padded_file_metadata_is_refused(served: tuple[LocalServer, dict[str, str]],
+                                         padding: dict[bytes, bytes]) -> None:
+    """Small batches hiding megabytes of key-value metadata: refused past 16 KiB."""
+    server, tokens = served
+    bid, data = synthetic_batch("car-1", rows=200)
+    table = pq.read_table(io.BytesIO(data))
+    meta = dict(table.schema.metadata) | padding
+    buf = io.BytesIO()
+    pq.write_table(table.replace_schema_metadata(meta), buf)
+    r = _put(server.url, tokens["car-1"], "car-1", (bid, buf.getvalue()))
+    assert r.status_code == 422 and r.json()["refused"] is True
+    assert "metadata" in r.json()["detail"] and "over the limit" in r.json()["detail"]
+
+
+def _raw(url: str, request: bytes) -> bytes:
+    host, port = url.removeprefix("http://").split(":")
+    with socket.create_connection((host, int(port)), timeout=10) as s:
+        s.sendall(request)
+        return s.recv(4096)
+
+
+def test_content_length_with_transfer_encoding_is_refused(
+        served: tuple[LocalServer, dict[str, str]]) -> None:
+    server, tokens = served
+    bid = synthetic_batch("car-1")[0]
+    answer = _raw(server.url, (
+        f"PUT /v1/vehicles/car-1/batches/{bid} HTTP/1.1\r\nHost: x\r\n"
+        f"Authorization: Bearer {tokens['car-1']}\r\nContent-Length: 5\r\n"
+        "Transfer-Encoding: chunked\r\n\r\n0\r\n\r\n").encode())
+    assert answer.startswith(b"HTTP/1.1 400")
+
+
+def test_a_300_digit_version_is_not_found_not_an_error(
+        served: tuple[LocalServer, dict[str, str]]) -> None:
+    server, _ = served
+    r = httpx.get(f"{server.url}/v1/models/{'9' * 300}/files/bundle.json", timeout=10)
+    assert r.status_code == 404
+
+
+def test_a_client_that_goes_away_leaves_no_traceback(
+        served: tuple[LocalServer, dict[str, str]]) -> None:
+    server, tokens = served
+    for _ in range(3):
+        s = _stall(server.url, tokens["car-2"], "car-2", length=50_000)
+        s.sendall(b"PAR1" + b"\0" * 1000)
+        s.close()
+    time.sleep(0.5)
+    assert _put(server.url, tokens["car-2"], "car-2", synthetic_batch("car-2")).status_code == 201
+    log = server.log.read_text()
+    assert "Traceback" not in log and "Exception in ASGI" not in log
+
+
+def test_a_revoked_vehicle_feeds_no_retraining_and_may_be_reinstated(tmp_path: Path) -> None:
+    fleet = Fleet(None, tmp_path / "store")
+    try:
+        old = fleet.db.add_principal("car-1")
+        fleet.db.add_principal("car-2")
+        for v in ("car-1", "car-2"):
+            fleet.store_batch(v, *synthetic_batch(v, rows=200))
+        fleet.db.revoke("car-1")
+        assert {b.vehicle_id for b in fleet.db.list_batches(active_only=True)} == {"car-2"}
+        assert len(fleet.db.list_batches()) == 2  # kept, for the record
+        new = fleet.db.reinstate("car-1")
+        assert fleet.db.authenticate(old) is None
+        assert fleet.db.authenticate(new) is not None
+        assert len(fleet.db.list_batches(active_only=True)) == 2
+    finally:
+        fleet.close()
+
+
+def test_published_files_carry_no_path_of_the_server(tmp_path: Path, tiny_bundle: Path) -> None:
+    from raccon.fleet import signing
+
+    key, _ = signing.generate_keypair(tmp_path / "keys")
+    fleet = Fleet(None, tmp_path / "store")
+    try:
+        v = fleet.publish(tiny_bundle, key)
+        served = fleet.model_file(v, "bundle.json")
+        assert served is not None
+        data = json.loads(served.read_text()).get("data") or {}
+        assert "/" not in str(data.get("path", ""))
+        meta = json.loads(fleet.model_file(v, "metadata.json").read_text())  # type: ignore[union-attr]
+        assert meta["signed"]["source"] == tiny_bundle.name
+        assert fleet.db.list_versions()[-1]["source"] == str(tiny_bundle)  # admins keep it
+    finally:
+        fleet.close()
+
+
+def test_a_batch_of_a_known_schema_still_passes_the_capped_decoder() -> None:
+    """The cap does not refuse honest batches of any size up to the limits."""
+    capped = IsolatedValidator(workers=1)
+    try:
+        for rows in (1, 600, 90_000):
+            bid, data = synthetic_batch("car-1", rows=rows)
+            assert capped(data, "car-1", bid).rows == rows
+    finally:
+        capped.close()
+    assert pa.__version__  # pyarrow present (the workers import it)
