@@ -255,3 +255,41 @@ def test_a_batch_of_a_known_schema_still_passes_the_capped_decoder() -> None:
     finally:
         capped.close()
     assert pa.__version__  # pyarrow present (the workers import it)
+
+
+def test_connections_that_never_finish_their_headers_are_closed(
+        served: tuple[LocalServer, dict[str, str]]) -> None:
+    """Slowloris: one connection sends nothing, one a byte of its headers every second; the
+    server closes both at its header deadline (10 s) instead of holding them for ever."""
+    from raccon.fleet.app import HEADER_TIMEOUT_S
+
+    server, _ = served
+    host, port = server.url.removeprefix("http://").split(":")
+    silent = socket.create_connection((host, int(port)))
+    slow = socket.create_connection((host, int(port)))
+    t0 = time.monotonic()
+    request = b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Pad: "
+    closed_at: dict[str, float] = {}
+    try:
+        silent.setblocking(False)
+        for i in range(int(HEADER_TIMEOUT_S) + 8):
+            try:
+                slow.sendall(request[i:i + 1] if i < len(request) else b"a")
+            except OSError:
+                closed_at.setdefault("slow", time.monotonic() - t0)
+            try:
+                if silent.recv(1) == b"":
+                    closed_at.setdefault("silent", time.monotonic() - t0)
+            except BlockingIOError:
+                pass
+            except OSError:
+                closed_at.setdefault("silent", time.monotonic() - t0)
+            if len(closed_at) == 2:
+                break
+            time.sleep(1.0)
+    finally:
+        silent.close()
+        slow.close()
+    assert set(closed_at) == {"silent", "slow"}
+    assert all(HEADER_TIMEOUT_S - 1 <= t <= HEADER_TIMEOUT_S + 4 for t in closed_at.values())
+    assert httpx.get(f"{server.url}/healthz", timeout=5).status_code == 200

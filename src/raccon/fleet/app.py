@@ -29,7 +29,9 @@ Limits against a hostile vehicle (each answers at once, with a reason):
 * a batch is decoded in a memory-capped worker process (:mod:`raccon.fleet.validate`);
 * a request with both ``Content-Length`` and ``Transfer-Encoding`` is refused (``400``: the two
   framings disagree about where the body ends, which a proxy in front may read otherwise);
-* a client that goes away mid-upload is dropped without an error in the log.
+* a client that goes away mid-upload is dropped without an error in the log;
+* under :func:`serve`, open connections are capped, and a connection must send each
+  request's headers within :data:`HEADER_TIMEOUT_S` (slowloris).
 
 Model downloads are open to anyone who reaches the server, as package mirrors are: their
 integrity comes from the signed metadata, not from who fetched them, and a vehicle that
@@ -277,9 +279,51 @@ def serve(fleet: Fleet, host: str = "127.0.0.1", port: int = 8750,
     proxy only)."""
     import uvicorn
 
-    # open connections are capped (503 beyond), an idle one closed after 5 s
+    # open connections are capped (503 beyond), an idle one closed after 5 s, and one whose
+    # request's headers do not arrive within HEADER_TIMEOUT_S (slowloris) closed then
     app = create_app(fleet, max_uploads, max_uploads_per_vehicle, body_timeout_s, quota)
     uvicorn.run(app, host=host, port=port, log_level=log_level,
                 timeout_graceful_shutdown=5, ssl_certfile=ssl_certfile,
                 ssl_keyfile=ssl_keyfile, limit_concurrency=max_connections,
-                timeout_keep_alive=5)
+                timeout_keep_alive=5, http=_header_deadline_protocol())
+
+
+HEADER_TIMEOUT_S = 10.0
+"""How long a connection may take to send a request's headers (from when it opened, or from
+its previous response) before it is closed."""
+
+
+def _header_deadline_protocol() -> type:
+    """uvicorn's h11 protocol, with a deadline for each request's headers: uvicorn closes an
+    idle connection only after a response, so one that never finishes its first request's
+    headers, or sends them a byte at a time, would stay open for ever."""
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class HeaderDeadline(H11Protocol):
+        def connection_made(self, transport: Any) -> None:
+            super().connection_made(transport)
+            self._arm()
+
+        def _arm(self) -> None:
+            self._waiting_since = self.cycle  # a new cycle is a request whose headers came
+            self._deadline = self.loop.call_later(HEADER_TIMEOUT_S, self._expire)
+
+        def _expire(self) -> None:
+            if self.cycle is self._waiting_since and not self.transport.is_closing():
+                self.transport.close()
+
+        def data_received(self, data: bytes) -> None:
+            super().data_received(data)
+            if self.cycle is not self._waiting_since:
+                self._deadline.cancel()
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            self._deadline.cancel()
+            self._arm()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._deadline.cancel()
+            super().connection_lost(exc)
+
+    return HeaderDeadline
