@@ -79,6 +79,9 @@ def main() -> None:
     ap.add_argument("--batches", type=int, default=10)
     ap.add_argument("--rows", type=int, default=6000)
     ap.add_argument("--bombs", type=int, default=16)
+    ap.add_argument("--bomb-mib", type=int, default=1024,
+                    help="what a bomb decompresses to (180: just under a worker's cap, so "
+                         "that it is decompressed in full there)")
     args = ap.parse_args()
     import tempfile
 
@@ -91,12 +94,13 @@ def main() -> None:
             tokens = {v: fleet.db.add_principal(v) for v in honest + hostile}
         finally:
             fleet.close()
-        bombs = {v: decompression_bomb(v, 1 << 30, lie=True) for v in hostile}
+        bombs = {v: decompression_bomb(v, args.bomb_mib << 20, lie=True) for v in hostile}
         with LocalServer(store, extra_args=("--quota-batches", "100000",
                                             "--quota-mb", "100000")) as server:
             assert server.proc is not None
             pid = server.proc.pid
             honest_tokens = {v: tokens[v] for v in honest}
+            _honest(server.url, honest_tokens, 1, args.rows)  # warm-up: the validators start
             n0, s0 = _honest(server.url, honest_tokens, args.batches, args.rows)
             base_rate = n0 / s0
             stop = threading.Event()
@@ -136,8 +140,10 @@ def main() -> None:
             sampler.join()
             server_peak = _vm_hwm(pid)
     rate = n1 / s1
-    print(f"honest uploads alone: {n0} stored in {s0:.2f} s, {base_rate:.1f} batches/s")
-    print(f"beside {args.bombs} vehicles sending 1 GiB bombs: {n1} stored in {s1:.2f} s, "
+    print(f"honest uploads alone (after a warm-up): {n0} stored in {s0:.2f} s, "
+          f"{base_rate:.1f} batches/s")
+    print(f"beside {args.bombs} vehicles sending {args.bomb_mib} MiB bombs: {n1} stored in "
+          f"{s1:.2f} s, "
           f"{rate:.1f} batches/s")
     print(f"ratio (with bombs / alone): {rate / base_rate:.2f}")
     print(f"bombs answered: {dict(sorted(answers.items()))} (422 refused as a bomb, 429 "

@@ -9,10 +9,10 @@ import json
 import socket
 import time
 from collections.abc import Iterator
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import httpx
-import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -210,6 +210,8 @@ def test_a_client_that_goes_away_leaves_no_traceback(
 
 
 def test_a_revoked_vehicle_feeds_no_retraining_and_may_be_reinstated(tmp_path: Path) -> None:
+    """Revoked: its batches leave retraining (kept on record). Reinstated: a new token, and
+    only what it stores from then on counts (it was revoked for a reason)."""
     fleet = Fleet(None, tmp_path / "store")
     try:
         old = fleet.db.add_principal("car-1")
@@ -219,10 +221,15 @@ def test_a_revoked_vehicle_feeds_no_retraining_and_may_be_reinstated(tmp_path: P
         fleet.db.revoke("car-1")
         assert {b.vehicle_id for b in fleet.db.list_batches(active_only=True)} == {"car-2"}
         assert len(fleet.db.list_batches()) == 2  # kept, for the record
-        new = fleet.db.reinstate("car-1")
+        new = fleet.db.reinstate("car-1", now=datetime.now(UTC) + timedelta(seconds=2))
         assert fleet.db.authenticate(old) is None
         assert fleet.db.authenticate(new) is not None
-        assert len(fleet.db.list_batches(active_only=True)) == 2
+        # what it stored before it was revoked stays out; what it stores now counts
+        assert {b.vehicle_id for b in fleet.db.list_batches(active_only=True)} == {"car-2"}
+        fleet.store_batch("car-1", *synthetic_batch("car-1", rows=200, seed=3),
+                          now=datetime.now(UTC) + timedelta(seconds=5))
+        assert sorted(b.vehicle_id for b in fleet.db.list_batches(active_only=True)) == [
+            "car-1", "car-2"]
     finally:
         fleet.close()
 
@@ -254,7 +261,102 @@ def test_a_batch_of_a_known_schema_still_passes_the_capped_decoder() -> None:
             assert capped(data, "car-1", bid).rows == rows
     finally:
         capped.close()
-    assert pa.__version__  # pyarrow present (the workers import it)
+
+
+def test_a_worker_killed_under_a_batch_costs_the_batch_nothing() -> None:
+    """A worker killed by the system (the OOM killer, a stray signal) does not make an
+    honest batch "refused": it is judged again in a new pool."""
+    import os
+    import signal
+
+    capped = IsolatedValidator(workers=1)
+    try:
+        bid, data = synthetic_batch("car-1", rows=600)
+        assert capped(data, "car-1", bid).rows == 600
+        pool = capped._pool
+        assert pool is not None
+        for pid in list(pool._processes):  # type: ignore[attr-defined]
+            os.kill(pid, signal.SIGKILL)
+        time.sleep(0.5)
+        assert capped(data, "car-1", bid).rows == 600
+        assert capped._pool is not pool  # a new pool took over
+    finally:
+        capped.close()
+
+
+def test_stalled_bodies_from_many_vehicles_hold_no_slot(tmp_path: Path) -> None:
+    """8 vehicles x 2 uploads whose bodies never come (every upload slot, were slots taken
+    before the body): an honest vehicle's batch is stored at once all the same."""
+    store = tmp_path / "store"
+    stallers = [f"stall-{i}" for i in range(8)]
+    tokens = _tokens(store, "honest", *stallers)
+    with LocalServer(store, extra_args=("--max-uploads", "16")) as server:
+        stalled = [_stall(server.url, tokens[v], v) for v in stallers for _ in range(2)]
+        try:
+            time.sleep(0.5)
+            t0 = time.monotonic()
+            r = _put(server.url, tokens["honest"], "honest", synthetic_batch("honest"),
+                     timeout=20)
+            assert r.status_code == 201 and time.monotonic() - t0 < 3.0
+        finally:
+            for sock in stalled:
+                sock.close()
+
+
+def test_a_vehicle_whose_batches_keep_being_refused_is_turned_away(tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    tokens = _tokens(store, "car-1")
+    with LocalServer(store, extra_args=("--quota-refused", "2")) as server:
+        for i in range(2):
+            bid = synthetic_batch("car-1", seed=i)[0]
+            assert _put(server.url, tokens["car-1"], "car-1",
+                        (bid, b"PAR1 not parquet PAR1")).status_code == 422
+        r = _put(server.url, tokens["car-1"], "car-1", synthetic_batch("car-1", seed=5))
+        assert r.status_code == 429 and "refused as invalid" in r.json()["detail"]
+        assert int(r.headers["Retry-After"]) > 3000
+        assert not r.json().get("refused")  # turned away for now, not refused for ever
+
+
+def test_connections_are_capped_per_client_address(tmp_path: Path) -> None:
+    """With --max-connections-per-ip 4, four idle connections from 127.0.0.1 fill its share;
+    a client at 127.0.0.2 is served all the same."""
+    store = tmp_path / "store"
+    _tokens(store, "car-1")
+    with LocalServer(store, extra_args=("--max-connections-per-ip", "4")) as server:
+        host, port = server.url.removeprefix("http://").split(":")
+        idle = [socket.create_connection((host, int(port))) for _ in range(4)]
+        try:
+            time.sleep(0.3)
+            with pytest.raises(httpx.TransportError):
+                httpx.get(f"{server.url}/healthz", timeout=5)
+            other = httpx.Client(transport=httpx.HTTPTransport(local_address="127.0.0.2"))
+            with other:
+                assert other.get(f"{server.url}/healthz", timeout=5).status_code == 200
+        finally:
+            for sock in idle:
+                sock.close()
+        time.sleep(0.3)
+        assert httpx.get(f"{server.url}/healthz", timeout=5).status_code == 200
+
+
+def test_reinstating_a_vehicle_from_the_cli_gives_a_new_token(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from raccon.cli import main
+
+    store = tmp_path / "store"
+    _tokens(store, "car-1")
+    assert main(["fleet", "reinstate-vehicle", "car-1", "--store", str(store)]) == 2
+    assert "no revoked vehicle or administrator 'car-1'" in capsys.readouterr().err
+    assert main(["fleet", "revoke-vehicle", "car-1", "--store", str(store)]) == 0
+    capsys.readouterr()
+    assert main(["fleet", "reinstate-vehicle", "car-1", "--store", str(store)]) == 0
+    token = capsys.readouterr().out.strip()
+    fleet = Fleet(None, store)
+    try:
+        who = fleet.db.authenticate(token)
+        assert who is not None and who.id == "car-1"
+    finally:
+        fleet.close()
 
 
 def test_connections_that_never_finish_their_headers_are_closed(

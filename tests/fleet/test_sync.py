@@ -320,6 +320,16 @@ class _Hostile(BaseHTTPRequestHandler):
     def do_GET(self) -> None:  # noqa: N802
         body = self.server.doc  # type: ignore[attr-defined]
         mode = self.server.mode  # type: ignore[attr-defined]
+        if mode == "headers":  # a header line a byte at a time, for ever
+            try:
+                self.wfile.write(b"HTTP/1.1 200 OK\r\nX-Pad: ")
+                for _ in range(200):
+                    self.wfile.write(b"a")
+                    self.wfile.flush()
+                    time.sleep(0.1)
+            except (BrokenPipeError, ConnectionResetError):
+                pass
+            return
         self.send_response(200)
         if mode == "gzip":
             body = gzip.compress(body)
@@ -366,6 +376,18 @@ def test_a_server_that_trickles_is_cut_off_at_the_deadline(
     with pytest.raises(SyncError, match="deadline passed.*slow-retrieval"):
         sync(url, keys[1], tmp_path / "models", now=clock, timeout_s=5.0, deadline_s=1.0)
     assert time.monotonic() - t0 < 3.0
+    assert_unchanged(tmp_path / "models", None)
+
+
+def test_a_server_that_trickles_its_headers_is_cut_off_at_the_deadline(
+        hostile_server: ThreadingHTTPServer, keys: tuple[Ed25519PrivateKey, Path],
+        tmp_path: Path) -> None:
+    hostile_server.mode = "headers"  # type: ignore[attr-defined]
+    url = f"http://127.0.0.1:{hostile_server.server_address[1]}"
+    t0 = time.monotonic()
+    with pytest.raises(SyncError, match="deadline passed while the server sent its headers"):
+        sync(url, keys[1], tmp_path / "models", now=clock, timeout_s=5.0, deadline_s=1.0)
+    assert time.monotonic() - t0 < 2.0
     assert_unchanged(tmp_path / "models", None)
 
 

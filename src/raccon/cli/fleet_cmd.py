@@ -68,10 +68,13 @@ def fleet_serve(
         help="MB a vehicle may store in an hour")] = 256.0,
     quota_refused: Annotated[int, typer.Option(
         "--quota-refused", parser=opt.int_in(1, 1_000_000),
-        help="invalid batches a vehicle may send in an hour before it is turned away")] = 20,
+        help="invalid batches a vehicle may send in an hour before it is turned away")] = 10,
     max_connections: Annotated[int, typer.Option(
         "--max-connections", parser=opt.int_in(1, 100_000),
         help="open connections at once (503 beyond)")] = 256,
+    max_connections_per_ip: Annotated[int, typer.Option(
+        "--max-connections-per-ip", parser=opt.int_in(0, 100_000),
+        help="open connections from one address (0: no limit, behind a proxy)")] = 64,
     tls_cert: Annotated[Path | None, typer.Option(
         "--tls-cert", help="PEM certificate: serve HTTPS (with --tls-key)")] = None,
     tls_key: Annotated[Path | None, typer.Option("--tls-key", help="PEM private key")] = None,
@@ -105,7 +108,8 @@ def fleet_serve(
               ssl_keyfile=str(tls_key) if tls_key else None, max_uploads=max_uploads,
               max_uploads_per_vehicle=max_uploads_per_vehicle, body_timeout_s=body_timeout_s,
               quota=Quota(quota_batches, int(quota_mb * (1 << 20)), quota_refused),
-              max_connections=max_connections)
+              max_connections=max_connections,
+              max_connections_per_ip=max_connections_per_ip)
     finally:
         fleet.close()
     return 0

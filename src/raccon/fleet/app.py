@@ -20,18 +20,23 @@ tell a batch that will never be accepted from any other failure (which it retrie
 
 Limits against a hostile vehicle (each answers at once, with a reason):
 
-* a vehicle has at most ``max_uploads_per_vehicle`` uploads in flight (``429``), so stalled
-  bodies with one token cannot take every upload slot;
-* a body must arrive within ``body_timeout_s`` (``408``; a slow sender holds a slot no longer);
+* a vehicle has at most ``max_uploads_per_vehicle`` uploads in flight (``429``);
+* a body is spooled as it arrives and takes one of the ``max_uploads`` slots only once it is
+  complete, so bodies that stall hold no slot, whichever vehicles send them; it must arrive
+  within ``body_timeout_s`` (``408``);
 * a vehicle may store at most ``quota.batches`` batches and ``quota.bytes`` bytes an hour,
-  and have at most ``quota.refused`` batches refused as invalid (``429`` with
-  ``Retry-After``: past the last, its uploads are turned away before their bodies are read);
-* a batch is decoded in a memory-capped worker process (:mod:`raccon.fleet.validate`);
+  and have at most ``quota.refused`` batches refused (invalid, over the size limit, or in
+  conflict; counted since the server started) (``429`` with ``Retry-After``: past the
+  last, its uploads are turned away before their bodies are read);
+* a batch is decoded in a memory-capped worker process (:mod:`raccon.fleet.validate`), in
+  a lane of its own for a vehicle whose batches were refused in the last hour;
 * a request with both ``Content-Length`` and ``Transfer-Encoding`` is refused (``400``: the two
   framings disagree about where the body ends, which a proxy in front may read otherwise);
 * a client that goes away mid-upload is dropped without an error in the log;
-* under :func:`serve`, open connections are capped, and a connection must send each
-  request's headers within :data:`HEADER_TIMEOUT_S` (slowloris).
+* under :func:`serve`, open connections are capped, in all and per client address, and a
+  connection must send each request's headers within :data:`HEADER_TIMEOUT_S`
+  (slowloris). Behind a proxy every client has the proxy's address: the per-address cap is
+  then the proxy's to enforce (``--max-connections-per-ip 0``).
 
 Model downloads are open to anyone who reaches the server, as package mirrors are: their
 integrity comes from the signed metadata, not from who fetched them, and a vehicle that
@@ -43,6 +48,7 @@ of the nested handlers at run time.)
 
 import asyncio
 import math
+import tempfile
 import time
 from collections import Counter, deque
 from dataclasses import dataclass
@@ -59,11 +65,19 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 import raccon
 from raccon.fleet.db import ROLE_ADMIN, ROLE_VEHICLE, FleetDBError, Principal, utc_now
 from raccon.fleet.service import BatchConflict, Fleet, StoreDamaged
-from raccon.fleet.validate import BatchInvalid
+from raccon.fleet.validate import BatchInvalid, ValidatorUnavailable
 
 _bearer = HTTPBearer(auto_error=False)
 
 
+SPOOL_BYTES = 1 << 20
+"""An upload's body is held in memory up to this size, and spooled to the store's ``tmp``
+beyond it, until the whole body is here."""
+SUSPECT_SLOTS = 2
+"""Upload slots for vehicles whose batches were refused in the last hour (apart from the
+``max_uploads`` of the others)."""
+SLOT_WAIT_S = 30.0
+"""The longest a complete upload waits for a slot before it is answered ``503``."""
 MAX_VERSION = 2**31 - 1
 """The largest model version number a route accepts (a longer one is a plain 404)."""
 
@@ -76,9 +90,10 @@ class Quota:
     """Ten a minute: a vehicle's Data Collector writes one a minute of driving."""
     bytes: int = 256 << 20
     """About 14 times what an hour of driving at 100 Hz takes (about 18 MB)."""
-    refused: int = 20
-    """Batches refused as invalid: past this many in an hour, the vehicle's uploads are
-    turned away before their bodies are read (an honest collector writes valid batches)."""
+    refused: int = 10
+    """Batches refused: past this many in an hour, the vehicle's uploads are turned away
+    before their bodies are read (an honest collector writes valid batches). A vehicle with
+    one refused is validated in the ``suspect`` lane meanwhile."""
 
 
 def refused(status: int, detail: str) -> JSONResponse:
@@ -117,6 +132,7 @@ def create_app(fleet: Fleet, max_uploads: int = 16, max_uploads_per_vehicle: int
     app.state.fleet = fleet
     app.add_middleware(OneFraming)
     slots = asyncio.Semaphore(max_uploads)
+    suspect_slots = asyncio.Semaphore(SUSPECT_SLOTS)
     in_flight: Counter[str] = Counter()
     refusals: dict[str, deque[float]] = {}  # per vehicle, when its batches were refused
 
@@ -165,37 +181,62 @@ def create_app(fleet: Fleet, max_uploads: int = 16, max_uploads_per_vehicle: int
                                            f"{max_uploads_per_vehicle} uploads in flight"},
                                 status_code=429, headers={"Retry-After": "5"})
         in_flight[vehicle_id] += 1
+        # the body is spooled (to disk past SPOOL_BYTES) as it arrives; a slot, which bounds
+        # the batches held in memory and validated at once, is taken only once it is here,
+        # so bodies that stall hold a connection and no slot
+        spool = tempfile.SpooledTemporaryFile(max_size=SPOOL_BYTES, mode="w+b",
+                                              dir=str(fleet.store.tmp))
         try:
             over = await run_in_threadpool(_over_quota, fleet, quota, vehicle_id,
                                            int(declared) if declared and declared.isdigit()
                                            else 0)
             if over is not None:
-                detail, retry = over
-                return JSONResponse({"detail": detail}, status_code=429,
-                                    headers={"Retry-After": str(retry)})
-            async with slots:
-                buf = bytearray()
-                try:
-                    async with asyncio.timeout(body_timeout_s):
-                        async for chunk in request.stream():
-                            if len(buf) + len(chunk) > cap:
-                                return refused(413, f"batch is over the limit of {cap} bytes")
-                            buf += chunk
-                except TimeoutError:
-                    return JSONResponse({"detail": f"the batch's body did not arrive within "
-                                                   f"{body_timeout_s:g} s"}, status_code=408)
-                except ClientDisconnect:  # it went away: nobody to answer
-                    return JSONResponse({"detail": "client disconnected"}, status_code=400)
-                data = bytes(buf)
-                del buf
-                try:
-                    res = await run_in_threadpool(fleet.store_batch, vehicle_id, batch_id, data)
-                except BatchInvalid as err:
-                    refusals.setdefault(vehicle_id, deque()).append(time.monotonic())
-                    return refused(422, f"invalid batch: {err}")
-                except BatchConflict as err:
-                    return refused(409, str(err))
+                return _turned_away(*over)
+            n = 0
+            try:
+                async with asyncio.timeout(body_timeout_s):
+                    async for chunk in request.stream():
+                        n += len(chunk)
+                        if n > cap:
+                            refusals.setdefault(vehicle_id, deque()).append(time.monotonic())
+                            return refused(413, f"batch is over the limit of {cap} bytes")
+                        spool.write(chunk)
+            except TimeoutError:
+                return JSONResponse({"detail": f"the batch's body did not arrive within "
+                                               f"{body_timeout_s:g} s"}, status_code=408)
+            except ClientDisconnect:  # it went away: nobody to answer
+                return JSONResponse({"detail": "client disconnected"}, status_code=400)
+            over = await run_in_threadpool(_over_quota, fleet, quota, vehicle_id, n)
+            if over is not None:  # a body without a Content-Length, now counted
+                return _turned_away(*over)
+            # a vehicle with batches refused lately waits for a slot of its own kind (and is
+            # validated in a lane of its own), so its uploads never take the honest ones'
+            suspect = bool(refusals.get(vehicle_id))
+            lane = suspect_slots if suspect else slots
+            try:
+                async with asyncio.timeout(SLOT_WAIT_S):
+                    await lane.acquire()
+            except TimeoutError:
+                return JSONResponse({"detail": "the server is busy; send the batch again"},
+                                    status_code=503, headers={"Retry-After": "5"})
+            try:
+                spool.seek(0)
+                data = spool.read()
+                res = await run_in_threadpool(fleet.store_batch, vehicle_id, batch_id, data,
+                                              None, suspect)
+            except BatchInvalid as err:
+                refusals.setdefault(vehicle_id, deque()).append(time.monotonic())
+                return refused(422, f"invalid batch: {err}")
+            except BatchConflict as err:
+                refusals.setdefault(vehicle_id, deque()).append(time.monotonic())
+                return refused(409, str(err))
+            except ValidatorUnavailable as err:  # the server's trouble: the vehicle retries
+                return JSONResponse({"detail": str(err)}, status_code=503,
+                                    headers={"Retry-After": "5"})
+            finally:
+                lane.release()
         finally:
+            spool.close()
             in_flight[vehicle_id] -= 1
             if not in_flight[vehicle_id]:
                 del in_flight[vehicle_id]
@@ -252,6 +293,10 @@ def create_app(fleet: Fleet, max_uploads: int = 16, max_uploads_per_vehicle: int
     return app
 
 
+def _turned_away(detail: str, retry: int) -> JSONResponse:
+    return JSONResponse({"detail": detail}, status_code=429, headers={"Retry-After": str(retry)})
+
+
 def _over_quota(fleet: Fleet, quota: Quota, vehicle_id: str, incoming: int
                 ) -> tuple[str, int] | None:
     """Why ``vehicle_id`` may not store more now, and in how many seconds it may; None if
@@ -273,7 +318,8 @@ def serve(fleet: Fleet, host: str = "127.0.0.1", port: int = 8750,
           log_level: str = "warning", ssl_certfile: str | None = None,
           ssl_keyfile: str | None = None, max_uploads: int = 16,
           max_uploads_per_vehicle: int = 2, body_timeout_s: float = 60.0,
-          quota: Quota | None = None, max_connections: int = 256) -> None:
+          quota: Quota | None = None, max_connections: int = 256,
+          max_connections_per_ip: int = 64) -> None:
     """Run the API under uvicorn until interrupted (HTTPS when given a certificate and key:
     tokens travel in the clear otherwise, so serve plain HTTP on loopback or behind a TLS
     proxy only)."""
@@ -285,7 +331,8 @@ def serve(fleet: Fleet, host: str = "127.0.0.1", port: int = 8750,
     uvicorn.run(app, host=host, port=port, log_level=log_level,
                 timeout_graceful_shutdown=5, ssl_certfile=ssl_certfile,
                 ssl_keyfile=ssl_keyfile, limit_concurrency=max_connections,
-                timeout_keep_alive=5, http=_header_deadline_protocol())
+                timeout_keep_alive=5,
+                http=_guarded_protocol(max_connections_per_ip))
 
 
 HEADER_TIMEOUT_S = 10.0
@@ -293,16 +340,24 @@ HEADER_TIMEOUT_S = 10.0
 its previous response) before it is closed."""
 
 
-def _header_deadline_protocol() -> type:
-    """uvicorn's h11 protocol, with a deadline for each request's headers: uvicorn closes an
+def _guarded_protocol(per_ip: int) -> type:
+    """uvicorn's h11 protocol with a deadline for each request's headers (uvicorn closes an
     idle connection only after a response, so one that never finishes its first request's
-    headers, or sends them a byte at a time, would stay open for ever."""
+    headers, or sends them a byte at a time, would stay open for ever) and at most
+    ``per_ip`` open connections from one address (0: no limit), so that one client cannot
+    take every connection the server allows."""
     from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    open_from: Counter[str] = Counter()
 
     class HeaderDeadline(H11Protocol):
         def connection_made(self, transport: Any) -> None:
             super().connection_made(transport)
+            self._ip = self.client[0] if self.client else ""
+            open_from[self._ip] += 1
             self._arm()
+            if per_ip and open_from[self._ip] > per_ip:
+                transport.close()
 
         def _arm(self) -> None:
             self._waiting_since = self.cycle  # a new cycle is a request whose headers came
@@ -324,6 +379,9 @@ def _header_deadline_protocol() -> type:
 
         def connection_lost(self, exc: Exception | None) -> None:
             self._deadline.cancel()
+            open_from[self._ip] -= 1
+            if open_from[self._ip] <= 0:
+                del open_from[self._ip]
             super().connection_lost(exc)
 
     return HeaderDeadline

@@ -15,6 +15,7 @@ force), and lookup by hash needs no per-token salt. A revoked token stays in the
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import secrets
 from collections.abc import Iterator
@@ -57,6 +58,8 @@ batches = sa.Table(
     sa.Column("path", sa.String(300), nullable=False),
     sa.Column("received_utc", sa.String(32), nullable=False),
 )
+_usage_index = sa.Index("batches_vehicle_received", batches.c.vehicle_id,
+                        batches.c.received_utc)
 fleet_meta = sa.Table(
     "fleet_meta", metadata,
     sa.Column("key", sa.String(64), primary_key=True),
@@ -83,6 +86,11 @@ def utc_now() -> datetime:
 
 def _iso(t: datetime) -> str:
     return t.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def _reinstated_key(pid: str) -> str:
+    """The ``fleet_meta`` key of when ``pid`` was last reinstated (an id may be 64 long)."""
+    return "reinstated:" + hashlib.sha256(pid.encode()).hexdigest()[:40]
 
 
 def token_sha256(token: str) -> str:
@@ -151,6 +159,10 @@ class FleetDB:
         self.engine = make_engine(url)
         try:
             metadata.create_all(self.engine)
+            # what each upload's quota check reads (a database made before it gets it too;
+            # another process creating it at the same moment is as good)
+            with contextlib.suppress(sa.exc.OperationalError, sa.exc.ProgrammingError):
+                _usage_index.create(self.engine, checkfirst=True)
         except sa.exc.OperationalError as err:
             raise FleetDBError(f"cannot open database {url!r}: {err.orig}") from None
 
@@ -206,15 +218,19 @@ class FleetDB:
                 raise FleetDBError(f"no active vehicle or administrator {pid!r}")
 
     def reinstate(self, pid: str, now: datetime | None = None) -> str:
-        """Give a revoked vehicle (or administrator) a new token; returns it. Its batches
-        count again from now on, as they did before it was revoked."""
+        """Give a revoked vehicle (or administrator) a new token; returns it. What it stored
+        before it was reinstated stays out of retraining (a vehicle is revoked because it
+        is not trusted); what it stores from now on counts."""
         token = secrets.token_urlsafe(32)
+        key = _reinstated_key(pid)
         with self._tx() as conn:
             res = conn.execute(principals.update().where(
                 (principals.c.id == pid) & principals.c.revoked_utc.is_not(None)
             ).values(revoked_utc=None, token_sha256=token_sha256(token)))
             if res.rowcount == 0:
                 raise FleetDBError(f"no revoked vehicle or administrator {pid!r}")
+            conn.execute(fleet_meta.delete().where(fleet_meta.c.key == key))
+            conn.execute(fleet_meta.insert().values(key=key, value=_iso(now or utc_now())))
         return token
 
     def recent_usage(self, vehicle_id: str, since: datetime
@@ -275,11 +291,20 @@ class FleetDB:
                                         batches.c.batch_id)
         if vehicle_id is not None:
             q = q.where(batches.c.vehicle_id == vehicle_id)
-        if active_only:  # not the batches of a revoked vehicle (retraining's rule)
+        if active_only:  # retraining's rule: not a revoked vehicle's batches, and not those
+            # a reinstated one stored before it was reinstated
             revoked = sa.select(principals.c.id).where(principals.c.revoked_utc.is_not(None))
             q = q.where(batches.c.vehicle_id.not_in(revoked))
         with self.engine.connect() as conn:
-            return [BatchRecord(**r._mapping) for r in conn.execute(q).all()]
+            rows = [BatchRecord(**r._mapping) for r in conn.execute(q).all()]
+            since = {} if not active_only else {
+                k: v for k, v in conn.execute(sa.select(fleet_meta.c.key, fleet_meta.c.value)
+                                              .where(fleet_meta.c.key.like("reinstated:%")))
+                .all()}
+        if since:
+            rows = [r for r in rows
+                    if r.received_utc >= since.get(_reinstated_key(r.vehicle_id), "")]
+        return rows
 
     def batch_totals(self) -> dict[str, dict[str, int]]:
         """Per vehicle: batches, rows and flagged rows stored."""

@@ -425,9 +425,11 @@ def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, s
             return RetrainReport(False, None if latest is None else int(latest["version"]),
                                  cand.bundle.version, f"not published: {why}", report,
                                  fleet_rows)
+        used = len(prov["batches_used"])
         version = fleet.publish(cand.path, key_path, expiry_days=expiry_days, now=now,
-                                source=f"retrain of {len(prov['batches_used'])} batches "
-                                       f"+ {data_dir}", report=report)
+                                source=f"retrain of {used} batches + {data_dir}",
+                                public_source=f"retrain of {used} batches + "
+                                              f"{Path(data_dir).name}", report=report)
         return RetrainReport(True, version, cand.bundle.version, f"published: {why}", report,
                              fleet_rows)
     finally:

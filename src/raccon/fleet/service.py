@@ -107,14 +107,16 @@ class Fleet:
 
     # ---------------------------------------------------------------- uploads
     def store_batch(self, vehicle_id: str, batch_id: str, data: bytes,
-                    now: datetime | None = None) -> StoreResult:
-        """Validate and durably store one upload of ``vehicle_id`` (raises ``BatchInvalid``)."""
+                    now: datetime | None = None, suspect: bool = False) -> StoreResult:
+        """Validate and durably store one upload of ``vehicle_id`` (raises ``BatchInvalid``);
+        ``suspect`` (its batches were refused lately) validates it in a lane of its own."""
         digest = hashlib.sha256(data).hexdigest()
         prior = self.db.get_batch(vehicle_id, batch_id)
         if prior is not None:
             return self._same(prior, digest)
         # decoded in a memory-capped worker process (a decompression bomb fails there)
-        info: BatchInfo = shared_validator()(data, vehicle_id, batch_id, self.max_batch_bytes)
+        validator = shared_validator("suspect" if suspect else "clean")
+        info: BatchInfo = validator(data, vehicle_id, batch_id, self.max_batch_bytes)
         rel = self.store.log_relpath(vehicle_id, info.day, batch_id, digest)
         self.store.write_log(rel, data)
         rec = BatchRecord(batch_id=batch_id, vehicle_id=vehicle_id, env=info.env, day=info.day,
@@ -163,8 +165,11 @@ class Fleet:
 
     def publish(self, bundle_dir: Path, key_path: Path, *, expiry_days: float | None = None,
                 now: datetime | None = None, source: str | None = None,
-                report: dict[str, Any] | None = None) -> int:
-        """Publish a bundle as the next version; returns its number."""
+                report: dict[str, Any] | None = None, public_source: str | None = None
+                ) -> int:
+        """Publish a bundle as the next version; returns its number. ``source`` (default
+        the bundle's path) is recorded for the administrators; the signed metadata, which
+        anyone may fetch, says ``public_source`` (default the bundle directory's name)."""
         key = signing.load_private_key(Path(key_path))
         try:
             bundle = load_bundle(bundle_dir)
@@ -180,14 +185,17 @@ class Fleet:
             expires = created + timedelta(days=days)
             staging = self.store.staging_dir()
             try:
+                public = public_source or Path(bundle_dir).name
                 return self._publish_staged(staging, Path(bundle_dir), bundle.version, key,
-                                            version, created, expires, source, report)
+                                            version, created, expires, source, report,
+                                            public)
             finally:
                 shutil.rmtree(staging, ignore_errors=True)  # gone already once published
 
     def _publish_staged(self, staging: Path, bundle_dir: Path, model_version: str,
                         key: Any, version: int, created: datetime, expires: datetime,
-                        source: str | None, report: dict[str, Any] | None) -> int:
+                        source: str | None, report: dict[str, Any] | None,
+                        public_source: str) -> int:
         files: dict[str, Path] = {}
         for p in sorted(Path(bundle_dir).iterdir()):
             # a version directory republished (a known-good rollback) holds the old signed
@@ -202,7 +210,7 @@ class Fleet:
         # keeps the path, for the administrators)
         signed = signing.build_targets(version, files, model_version=model_version,
                                        created=created, expires=expires,
-                                       extra={"source": Path(source or bundle_dir).name})
+                                       extra={"source": public_source})
         doc = signing.sign_metadata(signed, key)
         # what vehicles will check, checked before anything is recorded
         signing.verify_metadata(doc, key.public_key(), created)

@@ -26,12 +26,15 @@ import io
 import multiprocessing
 import os
 import resource
+import signal
 import threading
+import time
 import uuid
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -47,8 +50,9 @@ MAX_BATCH_ROWS = 90_000
 #: most bytes of file metadata (key-value pairs) in one batch; the collector writes < 1 KB
 MAX_FILE_METADATA_BYTES = 16 << 10
 #: most memory decoding one batch may take in a validation worker, beyond the worker's own
-#: (a 90,000-row batch, the largest, takes about 75 MiB)
-MAX_DECODE_BYTES = 192 << 20
+#: (a 90,000-row batch, the largest, passes with 64 MiB; a bomb just under the cap is
+#: decompressed in full, which costs CPU: the lower the cap, the less)
+MAX_DECODE_BYTES = 96 << 20
 #: column -> (low, high), inclusive; wide enough for attacked V2V values, narrow enough to
 #: catch unit errors and garbage
 #: the schemas the service stores, with their columns: a vehicle that still runs an earlier
@@ -284,61 +288,107 @@ def _warm_batch() -> tuple[str, bytes]:
 _WARM: tuple[str, bytes] = ("", b"")
 
 
+class ValidatorUnavailable(RuntimeError):
+    """The validation workers could not judge a batch (they did not answer in time, or the
+    pool could not be started): the server's trouble, not the batch's, so the vehicle keeps
+    it and sends it again later."""
+
+
+_ARROW_POOL_ENV = "ARROW_DEFAULT_MEMORY_POOL"
+
+
 class IsolatedValidator:
     """:func:`validate_batch` in worker processes with a capped data segment.
 
     ``workers`` processes (spawned: the server has threads), each capped at its own memory
-    plus ``decode_bytes`` (``RLIMIT_DATA``). After ``workers x tasks_per_worker`` batches the
-    pool is replaced by a new one (the old finishes what it has), so that what an allocator
-    keeps is given back. (Not ``max_tasks_per_child``: in Python 3.11 a pool that replaces
-    its workers that way can hang when batches arrive as a worker exits: measured here, by
-    ``bench/fleet_hostile.py``.) A batch that needs more fails to allocate in its worker and
-    is refused (:class:`BatchInvalid`); a worker that dies (killed, crashed) refuses its
-    batch too, and the pool is started again.
+    plus ``decode_bytes`` (``RLIMIT_DATA``), so a batch that needs more fails to allocate in
+    its worker and is refused (:class:`BatchInvalid`). The workers allocate with the
+    system's malloc, which asks the kernel for what it needs and so meets the cap (Arrow's
+    default allocator reserves large arenas up front, inside which a bomb would fit
+    unnoticed); only they see that setting.
+
+    A worker that dies (killed by the system, a crash) takes the batches in it along: each is
+    tried once more in a new pool, and only a batch whose decoding kills a worker twice is
+    refused. Workers that do not answer within ``timeout_s`` are replaced, and their batch
+    gets :class:`ValidatorUnavailable` (kept by the vehicle, sent again). After ``workers x
+    tasks_per_worker`` batches the pool is replaced by a new one, which gives back what an
+    allocator kept (the cap bounds it meanwhile). Not ``max_tasks_per_child``: in Python
+    3.11 a pool that replaces its workers that way can hang when batches arrive as a worker
+    exits (``bench/fleet_hostile.py`` met it).
     """
 
     def __init__(self, workers: int = 2, decode_bytes: int = MAX_DECODE_BYTES,
-                 tasks_per_worker: int = 64) -> None:
+                 tasks_per_worker: int = 2000, timeout_s: float = 120.0,
+                 nice: int = 0) -> None:
         self.workers, self.decode_bytes, self.tasks = workers, decode_bytes, tasks_per_worker
+        self.nice = nice  # added to the workers' niceness: a lower CPU priority
+        self.timeout_s = timeout_s
         self._pool: ProcessPoolExecutor | None = None
         self._done = 0  # batches given to the current pool
         self._lock = threading.Lock()
 
-    def _get(self) -> ProcessPoolExecutor:
+    def _new_pool(self) -> ProcessPoolExecutor:
+        """A pool whose workers are all started now, with the system allocator set in their
+        environment only (this process's is put back)."""
+        global _WARM
+        if not _WARM[0]:
+            _WARM = _warm_batch()
+        old = os.environ.get(_ARROW_POOL_ENV)
+        os.environ[_ARROW_POOL_ENV] = "system"
+        try:
+            pool = ProcessPoolExecutor(
+                self.workers, mp_context=multiprocessing.get_context("spawn"),
+                initializer=_init_worker, initargs=(self.decode_bytes, _WARM, self.nice))
+            started = [pool.submit(time.sleep, 0.2) for _ in range(self.workers)]
+            for f in started:  # each of them finds the others busy: a worker each
+                f.result(timeout=self.timeout_s)
+        except Exception as err:
+            raise ValidatorUnavailable(f"the validation workers did not start: "
+                                       f"{type(err).__name__}: {err}") from None
+        finally:
+            if old is None:
+                os.environ.pop(_ARROW_POOL_ENV, None)
+            else:
+                os.environ[_ARROW_POOL_ENV] = old
+        return pool
+
+    def _submit(self, *args: Any) -> tuple[ProcessPoolExecutor, Future[BatchInfo]]:
         with self._lock:
             if self._pool is not None and self._done >= self.workers * self.tasks:
                 self._pool.shutdown(wait=False)  # it finishes its batches, then its workers go
                 self._pool = None
             if self._pool is None:
-                self._done = 0
-                # the workers allocate from the system's malloc, which asks the kernel for
-                # what it needs (and so meets the cap); Arrow's default allocator reserves
-                # large arenas up front, inside which a bomb would fit unnoticed. Spawned
-                # workers read it from the environment (this process's Arrow is set up)
-                os.environ["ARROW_DEFAULT_MEMORY_POOL"] = "system"
-                global _WARM
-                if not _WARM[0]:
-                    _WARM = _warm_batch()
-                self._pool = ProcessPoolExecutor(
-                    self.workers, mp_context=multiprocessing.get_context("spawn"),
-                    initializer=_init_worker, initargs=(self.decode_bytes, _WARM))
+                self._pool, self._done = self._new_pool(), 0
             self._done += 1
-            return self._pool
+            pool = self._pool
+            try:
+                return pool, pool.submit(_validate_capped, *args)
+            except BrokenProcessPool:  # it broke since the last batch: a future that says so
+                broken: Future[BatchInfo] = Future()
+                broken.set_exception(BrokenProcessPool("a worker died"))
+                return pool, broken
+
+    def _discard(self, pool: ProcessPoolExecutor) -> None:
+        with self._lock:
+            if self._pool is pool:
+                self._pool = None
+        pool.shutdown(wait=False, cancel_futures=True)
 
     def __call__(self, data: bytes, vehicle_id: str, batch_id: str,
                  max_bytes: int = MAX_BATCH_BYTES, max_rows: int = MAX_BATCH_ROWS
                  ) -> BatchInfo:
-        pool = self._get()
-        try:
-            return pool.submit(_validate_capped, data, vehicle_id, batch_id, max_bytes,
-                               max_rows).result()
-        except BrokenProcessPool:
-            with self._lock:
-                if self._pool is pool:
-                    self._pool = None
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise BatchInvalid("the batch's decoding killed its worker process (out of "
-                               "memory, or a crash): refused") from None
+        for _ in range(2):
+            pool, future = self._submit(data, vehicle_id, batch_id, max_bytes, max_rows)
+            try:
+                return future.result(timeout=self.timeout_s)
+            except BrokenProcessPool:  # a worker died (now, or before): once more, anew
+                self._discard(pool)
+            except TimeoutError:
+                self._discard(pool)
+                raise ValidatorUnavailable(f"the validation workers did not answer within "
+                                           f"{self.timeout_s:g} s") from None
+        raise BatchInvalid("the batch's decoding killed its worker process twice (out of "
+                           "memory, or a crash): refused")
 
     def close(self) -> None:
         with self._lock:
@@ -347,21 +397,30 @@ class IsolatedValidator:
             pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _init_worker(decode_bytes: int, warm: tuple[str, bytes]) -> None:
+def _init_worker(decode_bytes: int, warm: tuple[str, bytes], nice: int = 0) -> None:
     global _WARM
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the server's to handle
+    if nice:
+        os.nice(nice)
     _WARM = warm
     _cap_worker(decode_bytes)
 
 
-_shared: IsolatedValidator | None = None
+_shared: dict[str, IsolatedValidator] = {}
 _shared_lock = threading.Lock()
+LANES = {"clean": (2, 0), "suspect": (1, 10)}
+"""The validation lanes: their workers, and how much lower their CPU priority is. Batches
+of a vehicle whose batches were refused lately are judged apart (``suspect``), so that a
+vehicle sending bombs just under the cap, each decompressed in full, spends a worker of
+low priority and not the honest vehicles' time."""
 
 
-def shared_validator() -> IsolatedValidator:
-    """The process's one :class:`IsolatedValidator` (started on first use, closed at exit)."""
-    global _shared
+def shared_validator(lane: str = "clean") -> IsolatedValidator:
+    """The process's :class:`IsolatedValidator` of ``lane`` (started on first use, closed at
+    exit)."""
     with _shared_lock:
-        if _shared is None:
-            _shared = IsolatedValidator()
-            atexit.register(_shared.close)
-        return _shared
+        if lane not in _shared:
+            workers, nice = LANES[lane]
+            _shared[lane] = IsolatedValidator(workers=workers, nice=nice)
+            atexit.register(_shared[lane].close)
+        return _shared[lane]

@@ -27,6 +27,7 @@ import json
 import os
 import shutil
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -267,12 +268,14 @@ def _download(http: httpx.Client, url: str, dest: Path, name: str, length: int,
 @contextmanager
 def _get(http: httpx.Client, url: str, deadline: float) -> Iterator[Iterator[bytes]]:
     """Stream a GET's body, as sent (no content coding); network errors (also mid-transfer),
-    non-200, a content coding and passing ``deadline`` (``time.monotonic()``) become
-    SyncError."""
+    non-200, a content coding and passing ``deadline`` (``time.monotonic()``), while the
+    headers arrive too, become SyncError."""
     if time.monotonic() > deadline:
         raise SyncError(f"GET {url}: the sync's deadline passed before it began")
     try:
-        with http.stream("GET", url, headers={"Accept-Encoding": "identity"}) as resp:
+        stream = http.stream("GET", url, headers={"Accept-Encoding": "identity"})
+        resp = _headers_by(stream, deadline, url)
+        try:
             if resp.status_code != 200:
                 hint = " (nothing published?)" if resp.status_code == 404 else ""
                 raise SyncError(f"GET {url}: HTTP {resp.status_code}{hint}")
@@ -281,8 +284,35 @@ def _get(http: httpx.Client, url: str, deadline: float) -> Iterator[Iterator[byt
                 raise SyncError(f"GET {url}: the server answered with content coding "
                                 f"{coding!r}, which was not asked for")
             yield _until(resp.iter_raw(), deadline, url)
+        finally:
+            stream.__exit__(None, None, None)
     except (httpx.HTTPError, httpx.InvalidURL) as err:
         raise SyncError(f"GET {url} failed: {type(err).__name__}: {err}") from None
+
+
+def _headers_by(stream: Any, deadline: float, url: str) -> httpx.Response:
+    """Enter ``stream`` (send the request, read the response's headers) in a thread of its
+    own, waiting for it no later than ``deadline``: a server that sends its headers a byte
+    at a time, each within the read timeout, is given up on then (the thread ends when the
+    connection does; it holds nothing of the vehicle's)."""
+    box: dict[str, Any] = {}
+
+    def enter() -> None:
+        try:
+            box["resp"] = stream.__enter__()
+        except BaseException as err:  # handed to the caller's thread
+            box["err"] = err
+
+    worker = threading.Thread(target=enter, daemon=True, name="sync-headers")
+    worker.start()
+    worker.join(max(0.0, deadline - time.monotonic()))
+    if worker.is_alive():
+        raise SyncError(f"GET {url}: the sync's deadline passed while the server sent its "
+                        "headers (a slow-retrieval attack, or a bad link)")
+    if "err" in box:
+        raise box["err"]
+    resp: httpx.Response = box["resp"]
+    return resp
 
 
 def _until(chunks: Iterator[bytes], deadline: float, url: str) -> Iterator[bytes]:
