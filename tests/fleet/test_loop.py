@@ -82,7 +82,16 @@ def test_the_whole_loop(tmp_path: Path, tiny_dataset: Path, tiny_bundle: Path,
         assert sorted(prov["batches_used"]) == sorted(r.batch_id for r in recs)
         assert prov["rows"]["flagged_or_mitigating"] >= attacked.flagged_rows
         report = json.loads(fleet.db.latest_version()["report"])
-        assert set(report) >= {"candidate", "current", "reference"}
+        assert set(report) >= {"candidate", "current", "reference", "seeds"}
+        # three training runs (the default --seeds 3): the gate judged their mean, and the
+        # published model is the run of median MAE, not the luckiest
+        seeds = report["seeds"]
+        assert [r["seed"] for r in seeds] == [0, 1, 2]
+        maes = [r["mae_mps2"] for r in seeds]
+        assert report["candidate"]["mae_mps2"] == pytest.approx(sum(maes) / 3)
+        median_seed = sorted(seeds, key=lambda r: r["mae_mps2"])[1]["seed"]
+        assert meta["training"]["seed"] == median_seed
+        assert report["mae_tolerance"] == max(100.0, report["mae_spread"])
         fleet.close()
 
         assert main(["vehicle", "sync", "--server", srv.url, "--trust-key",

@@ -371,6 +371,20 @@ def test_a_batch_with_many_flags_is_quarantined_whole() -> None:
     assert keep.sum() == n - 230 and why["quarantined"] == 0
 
 
+def test_the_gate_tolerates_no_less_than_training_varies() -> None:
+    from raccon.fleet.retrain import seed_tolerance
+
+    assert seed_tolerance(0.02, None) == 0.02  # one seed: the tolerance asked for
+    assert seed_tolerance(0.02, 0.10) == 0.10  # seeds 10 % apart: a 5 % loss is noise
+    assert seed_tolerance(0.02, 0.01) == 0.02
+    ok, _ = gate({"mae_mps2": 1.0, "fp_pct": 0.5}, {"mae_mps2": 1.05, "fp_pct": 0.5},
+                 seed_tolerance(0.02, 0.10))
+    assert ok
+    ok, why = gate({"mae_mps2": 1.0, "fp_pct": 0.5}, {"mae_mps2": 1.05, "fp_pct": 0.5},
+                   seed_tolerance(0.02, None))
+    assert not ok and "worse than the current" in why
+
+
 def test_gate_publishes_only_what_is_no_worse() -> None:
     cur = {"mae_mps2": 0.10, "fp_pct": 0.5}
     assert gate(None, cur)[0]

@@ -207,6 +207,10 @@ def fleet_retrain(
     db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
     epochs: Annotated[int, typer.Option("--epochs", parser=opt.EPOCHS)] = 30,
     seed: Annotated[int, typer.Option("--seed", parser=opt.SEED)] = 0,
+    seeds: Annotated[int, typer.Option(
+        "--seeds", parser=opt.int_in(1, 20),
+        help="training runs (seeds seed..seed+N-1): the gate judges their mean, with "
+             "tolerances at least their spread (1 to 20)")] = 3,
     guard_s: Annotated[float, typer.Option("--guard-s", parser=opt.float_in(0, 3600, "s"),
                                            help="0 to 3600 s")] = 5.0,
     vehicle_cap: Annotated[float, typer.Option(
@@ -236,7 +240,8 @@ def fleet_retrain(
             rep = retrain(fleet, data, key, epochs=epochs, seed=seed, guard_s=guard_s,
                           vehicle_cap=vehicle_cap, quarantine_pct=quarantine_pct,
                           mae_tolerance=mae_tolerance,
-                          fp_tolerance=fp_tolerance, expiry_days=expiry_days, progress=update)
+                          fp_tolerance=fp_tolerance, expiry_days=expiry_days, progress=update,
+                          seeds=seeds)
     finally:
         fleet.close()
     rows = rep.fleet_rows

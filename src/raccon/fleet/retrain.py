@@ -325,6 +325,13 @@ def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures],
             "fp_pct": float(np.mean(fps)) if fps else 0.0}
 
 
+def seed_tolerance(asked: float, spread: float | None) -> float:
+    """A tolerance of the gate (MAE, relative; false positives, points): the one asked for,
+    or the seeds' spread if that is larger (a candidate is not "worse" by less than training
+    itself varies); ``asked`` with one seed, whose spread is not measured."""
+    return asked if spread is None else max(asked, spread)
+
+
 def gate(current: dict[str, float] | None, candidate: dict[str, float],
          mae_tolerance: float = MAE_TOLERANCE,
          fp_tolerance: float = FP_TOLERANCE_PCT) -> tuple[bool, str]:
@@ -347,7 +354,12 @@ def gate(current: dict[str, float] | None, candidate: dict[str, float],
 
 @dataclass
 class Candidate:
-    """A candidate bundle trained from the base data set plus the fleet's clean rows."""
+    """A candidate bundle trained from the base data set plus the fleet's clean rows.
+
+    Trained with each seed of ``seeds``: ``seed_scores`` are each seed's val scores,
+    ``scores`` their mean (what the gate judges), and ``path``/``bundle`` the model of the
+    seed whose MAE is the median (the one that would be published: a typical run, not the
+    luckiest, whose val score would flatter it)."""
 
     path: Path
     bundle: ModelBundle
@@ -357,13 +369,31 @@ class Candidate:
     provenance: dict[str, Any]
     reference: str
     test_scores: dict[str, dict[str, float] | None] = field(default_factory=dict)
+    seed_scores: list[dict[str, Any]] = field(default_factory=list)
+
+    def mae_spread(self) -> float | None:
+        """The seeds' MAE spread (sample standard deviation over the mean); None for one."""
+        maes = [float(r["mae_mps2"]) for r in self.seed_scores]
+        if len(maes) < 2:
+            return None
+        return float(np.std(maes, ddof=1) / np.mean(maes))
+
+    def fp_spread(self) -> float | None:
+        """The seeds' spread of benign false positives (sample standard deviation, points);
+        None for one seed."""
+        fps = [float(r["fp_pct"]) for r in self.seed_scores]
+        return float(np.std(fps, ddof=1)) if len(fps) >= 2 else None
 
 
 def build_candidate(fleet: Fleet, data_dir: Path, out_dir: Path, *, epochs: int = 30,
                     seed: int = 0, guard_s: float = GUARD_S, vehicle_cap: float = VEHICLE_CAP,
                     screen: bool = True, quarantine_pct: float = QUARANTINE_PCT,
-                    progress: Callable[[float], None] | None = None) -> Candidate:
-    """Train a candidate into ``out_dir`` and score it and the current version on ``val``."""
+                    progress: Callable[[float], None] | None = None,
+                    seeds: int = 1) -> Candidate:
+    """Train a candidate into ``out_dir`` with ``seeds`` seeds (``seed``, ``seed + 1``, ...)
+    and score it and the current version on ``val`` (see :class:`Candidate`)."""
+    if not (isinstance(seeds, int) and seeds >= 1):
+        raise ValueError(f"seeds: got {seeds!r}; must be a whole number, at least 1")
     data_dir = Path(data_dir)
     manifest = load_manifest(data_dir)
     world = WorldConfig.model_validate(manifest["world"])
@@ -376,10 +406,17 @@ def build_candidate(fleet: Fleet, data_dir: Path, out_dir: Path, *, epochs: int 
                  if cur_res is not None and screen else None)
     extra, provenance = fleet_drives(fleet, current, world, base_train, guard_s, vehicle_cap,
                                      screen, quarantine_pct, sustained)
-    path = train_bundle(data_dir, out_dir, epochs=epochs, seed=seed, progress=progress,
-                        extra_train=extra, provenance=provenance, feats=base)
-    candidate = load_bundle(path)
-    cand_res = signed_residuals(candidate, base)
+    trained: list[tuple[Path, ModelBundle, dict[str, np.ndarray]]] = []
+    for k in range(seeds):
+        def part(f: float, _k: int = k) -> None:
+            if progress is not None:
+                progress((_k + f) / seeds)
+
+        out = Path(out_dir) if seeds == 1 else Path(out_dir) / f"seed-{seed + k}"
+        path = train_bundle(data_dir, out, epochs=epochs, seed=seed + k, progress=part,
+                            extra_train=extra, provenance=provenance, feats=base)
+        bundle = load_bundle(path)
+        trained.append((path, bundle, signed_residuals(bundle, base)))
     has_test = any((f.split == "test").any() for f in base.values())
 
     def scores(bundle: ModelBundle | None, res: dict[str, np.ndarray] | None,
@@ -388,12 +425,20 @@ def build_candidate(fleet: Fleet, data_dir: Path, out_dir: Path, *, epochs: int 
             return None
         return reference_scores(bundle, base, split, res)
 
-    cand_val = scores(candidate, cand_res, "val")
-    assert cand_val is not None
-    return Candidate(path, candidate, current, cand_val, scores(current, cur_res, "val"),
+    per_seed: list[dict[str, Any]] = []
+    for k, (_, bundle, res) in enumerate(trained):
+        val = scores(bundle, res, "val")
+        assert val is not None
+        per_seed.append({"seed": seed + k, **val})
+    order = sorted(range(seeds), key=lambda k: (per_seed[k]["mae_mps2"], k))
+    median = order[(seeds - 1) // 2]
+    path, candidate, cand_res = trained[median]
+    mean = {key: float(np.mean([r[key] for r in per_seed]))
+            for key in per_seed[0] if key != "seed"}
+    return Candidate(path, candidate, current, mean, scores(current, cur_res, "val"),
                      provenance, f"{data_dir} val split ({manifest['content_sha256'][:12]})",
                      {"candidate": scores(candidate, cand_res, "test"),
-                      "current": scores(current, cur_res, "test")})
+                      "current": scores(current, cur_res, "test")}, per_seed)
 
 
 def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, seed: int = 0,
@@ -401,8 +446,13 @@ def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, s
             quarantine_pct: float = QUARANTINE_PCT,
             mae_tolerance: float = MAE_TOLERANCE, fp_tolerance: float = FP_TOLERANCE_PCT,
             expiry_days: float | None = None, now: datetime | None = None,
-            progress: Callable[[float], None] | None = None) -> RetrainReport:
-    """Train a candidate from the base data set and the fleet's logs; publish it if it passes."""
+            progress: Callable[[float], None] | None = None,
+            seeds: int = 1) -> RetrainReport:
+    """Train a candidate from the base data set and the fleet's logs; publish it if it passes.
+
+    With ``seeds`` above 1 the gate judges the mean of the seeds' val scores, and its MAE
+    tolerance is at least the seeds' measured spread (:func:`seed_tolerance`): one lucky or
+    unlucky training run decides nothing."""
     from raccon.fleet import signing
 
     signing.load_private_key(Path(key_path))  # fail before the long part
@@ -410,13 +460,20 @@ def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, s
     try:
         cand = build_candidate(fleet, data_dir, work, epochs=epochs, seed=seed,
                                guard_s=guard_s, vehicle_cap=vehicle_cap,
-                               quarantine_pct=quarantine_pct, progress=progress)
-        ok, why = gate(cand.current_scores, cand.scores, mae_tolerance, fp_tolerance)
+                               quarantine_pct=quarantine_pct, progress=progress, seeds=seeds)
+        tolerance = seed_tolerance(mae_tolerance, cand.mae_spread())
+        fp_tol = seed_tolerance(fp_tolerance, cand.fp_spread())
+        ok, why = gate(cand.current_scores, cand.scores, tolerance, fp_tol)
+        if seeds > 1:
+            why = f"{why} (mean of {seeds} seeds; MAE spread {cand.mae_spread():.1%})"
         prov = cand.provenance
         report = {"candidate": cand.scores, "current": cand.current_scores,
                   "current_model_version": None if cand.current is None
                   else cand.current.version,
-                  "mae_tolerance": mae_tolerance, "fp_tolerance_pct": fp_tolerance,
+                  "seeds": cand.seed_scores, "mae_spread": cand.mae_spread(),
+                  "mae_tolerance": tolerance, "mae_tolerance_asked": mae_tolerance,
+                  "fp_spread_pct": cand.fp_spread(), "fp_tolerance_pct": fp_tol,
+                  "fp_tolerance_asked_pct": fp_tolerance,
                   "reference": cand.reference, "test_split": cand.test_scores,
                   "fleet": {k: v for k, v in prov.items() if k != "batches_used"}}
         fleet_rows = dict(prov["rows"])
