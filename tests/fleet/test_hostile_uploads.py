@@ -102,30 +102,33 @@ def _stall(url: str, token: str, vehicle: str, length: int = 100_000) -> socket.
 
 
 def test_stalled_uploads_hold_no_slot_for_long_and_never_block_other_vehicles(
-        served: tuple[LocalServer, dict[str, str]]) -> None:
-    server, tokens = served
-    stalled = [_stall(server.url, tokens["car-1"], "car-1") for _ in range(16)]
-    try:
-        time.sleep(0.5)
-        t0 = time.monotonic()
-        r = _put(server.url, tokens["car-2"], "car-2", synthetic_batch("car-2"), timeout=20)
-        assert r.status_code == 201 and time.monotonic() - t0 < 5.0  # car-2 is not held up
-        third = _put(server.url, tokens["car-1"], "car-1", synthetic_batch("car-1"))
-        assert third.status_code == 429 and "in flight" in third.json()["detail"]
-        answers = []
-        for s in stalled:  # the two that got in are cut off at --body-timeout-s 3
-            s.settimeout(10)
-            try:
-                answers.append(s.recv(200).split(b"\r\n")[0])
-            except (TimeoutError, ConnectionError):
-                answers.append(b"")
-        assert sum(b" 408 " in a for a in answers) == 2
-        assert sum(b" 429 " in a for a in answers) == 14
-    finally:
-        for s in stalled:
-            s.close()
-    again = _put(server.url, tokens["car-1"], "car-1", synthetic_batch("car-1"))
-    assert again.status_code == 201  # its slots were given back
+        tmp_path: Path) -> None:
+    store = tmp_path / "store"
+    tokens = _tokens(store, "car-1", "car-2")
+    with LocalServer(store, extra_args=("--body-timeout-s", "6")) as server:
+        stalled = [_stall(server.url, tokens["car-1"], "car-1") for _ in range(16)]
+        try:
+            time.sleep(0.5)
+            third = _put(server.url, tokens["car-1"], "car-1", synthetic_batch("car-1"))
+            assert third.status_code == 429 and "in flight" in third.json()["detail"]
+            t0 = time.monotonic()
+            r = _put(server.url, tokens["car-2"], "car-2", synthetic_batch("car-2"),
+                     timeout=20)
+            assert r.status_code == 201 and time.monotonic() - t0 < 5.0  # not held up
+            answers = []
+            for sock in stalled:  # the two that got in are cut off at --body-timeout-s 6
+                sock.settimeout(15)
+                try:
+                    answers.append(sock.recv(200).split(b"\r\n")[0])
+                except (TimeoutError, ConnectionError):
+                    answers.append(b"")
+            assert sum(b" 408 " in a for a in answers) == 2
+            assert sum(b" 429 " in a for a in answers) == 14
+        finally:
+            for sock in stalled:
+                sock.close()
+        again = _put(server.url, tokens["car-1"], "car-1", synthetic_batch("car-1"))
+        assert again.status_code == 201  # its slots were given back
 
 
 def test_a_vehicle_over_its_hourly_quota_is_told_when_to_come_back(
@@ -395,3 +398,33 @@ def test_connections_that_never_finish_their_headers_are_closed(
     assert set(closed_at) == {"silent", "slow"}
     assert all(HEADER_TIMEOUT_S - 1 <= t <= HEADER_TIMEOUT_S + 4 for t in closed_at.values())
     assert httpx.get(f"{server.url}/healthz", timeout=5).status_code == 200
+
+
+def test_the_per_address_cap_counts_an_ipv6_client_by_its_64() -> None:
+    from raccon.fleet.app import _address_key
+
+    assert _address_key("2001:db8:1:2:aaaa::1") == _address_key("2001:db8:1:2:bbbb::9")
+    assert _address_key("2001:db8:1:3::1") != _address_key("2001:db8:1:2::1")
+    assert _address_key("192.0.2.7") == "192.0.2.7"
+    assert _address_key("") == ""
+
+
+def test_a_killed_server_leaves_no_validation_worker_behind(tmp_path: Path) -> None:
+    """SIGKILL (a crash, the OOM killer) gives the workers no word: they notice their
+    server is gone and exit, instead of waiting for ever with their memory."""
+    import os
+    import subprocess
+
+    store = tmp_path / "store"
+    tokens = _tokens(store, "car-1")
+    server = LocalServer(store).start()
+    assert server.proc is not None
+    assert _put(server.url, tokens["car-1"], "car-1", synthetic_batch("car-1")).status_code == 201
+    kids = subprocess.run(["pgrep", "-P", str(server.proc.pid)], capture_output=True,
+                          text=True, check=False).stdout.split()
+    assert len(kids) >= 2  # the validation workers (and Python's resource tracker)
+    server.kill()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(os.path.exists(f"/proc/{k}") for k in kids):
+        time.sleep(0.2)
+    assert not [k for k in kids if os.path.exists(f"/proc/{k}")]

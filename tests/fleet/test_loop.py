@@ -90,8 +90,11 @@ def test_the_whole_loop(tmp_path: Path, tiny_dataset: Path, tiny_bundle: Path,
         maes = [r["mae_mps2"] for r in seeds]
         assert report["candidate"]["mae_mps2"] == pytest.approx(sum(maes) / 3)
         median_seed = sorted(seeds, key=lambda r: r["mae_mps2"])[1]["seed"]
-        assert meta["training"]["seed"] == median_seed
-        assert report["mae_tolerance"] == max(100.0, report["mae_spread"])
+        assert meta["training"]["seed"] == median_seed == report["published_seed"]
+        assert report["published_run"]["seed"] == median_seed
+        spread = report["mae_spread"]  # the mean's uncertainty, within [asked, 2 x asked]
+        assert report["mae_tolerance"] == pytest.approx(min(max(100.0, spread / 3 ** 0.5),
+                                                            200.0))
         fleet.close()
 
         assert main(["vehicle", "sync", "--server", srv.url, "--trust-key",

@@ -371,17 +371,20 @@ def test_a_batch_with_many_flags_is_quarantined_whole() -> None:
     assert keep.sum() == n - 230 and why["quarantined"] == 0
 
 
-def test_the_gate_tolerates_no_less_than_training_varies() -> None:
+def test_the_gate_widens_by_the_means_uncertainty_and_no_more() -> None:
     from raccon.fleet.retrain import seed_tolerance
 
-    assert seed_tolerance(0.02, None) == 0.02  # one seed: the tolerance asked for
-    assert seed_tolerance(0.02, 0.10) == 0.10  # seeds 10 % apart: a 5 % loss is noise
-    assert seed_tolerance(0.02, 0.01) == 0.02
-    ok, _ = gate({"mae_mps2": 1.0, "fp_pct": 0.5}, {"mae_mps2": 1.05, "fp_pct": 0.5},
-                 seed_tolerance(0.02, 0.10))
+    assert seed_tolerance(0.02, None, 1) == 0.02  # one run: the tolerance asked for
+    # three runs 6 % apart: the mean is uncertain by 6 / sqrt(3) = 3.5 %
+    assert seed_tolerance(0.02, 0.06, 3) == pytest.approx(0.06 / 3 ** 0.5)
+    assert seed_tolerance(0.02, 0.01, 3) == 0.02
+    # unstable runs (14 % apart) buy no more than twice the tolerance asked
+    assert seed_tolerance(0.02, 0.14, 3) == 0.04
+    ok, _ = gate({"mae_mps2": 1.0, "fp_pct": 0.5}, {"mae_mps2": 1.03, "fp_pct": 0.5},
+                 seed_tolerance(0.02, 0.06, 3))
     assert ok
-    ok, why = gate({"mae_mps2": 1.0, "fp_pct": 0.5}, {"mae_mps2": 1.05, "fp_pct": 0.5},
-                   seed_tolerance(0.02, None))
+    ok, why = gate({"mae_mps2": 1.0, "fp_pct": 0.5}, {"mae_mps2": 1.10, "fp_pct": 0.5},
+                   seed_tolerance(0.02, 0.14, 3))
     assert not ok and "worse than the current" in why
 
 

@@ -234,6 +234,11 @@ def fleet_retrain(
     require("torch")  # retraining trains (the train extra)
     from raccon.fleet.retrain import retrain
 
+    why = opt.SEED_RANGE.problem(seed + seeds - 1)  # every run's seed within the range
+    if why is not None:
+        raise UserError(f"--seed: got {seed} with --seeds {seeds}; the last run's seed, "
+                        f"{seed + seeds - 1}, is {why}")
+
     fleet = _fleet(db, store)
     try:
         with progress_bar("retrain") as update:

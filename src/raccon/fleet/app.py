@@ -47,6 +47,7 @@ of the nested handlers at run time.)
 """
 
 import asyncio
+import ipaddress
 import math
 import tempfile
 import time
@@ -122,9 +123,11 @@ def create_app(fleet: Fleet, max_uploads: int = 16, max_uploads_per_vehicle: int
                body_timeout_s: float = 60.0, quota: Quota | None = None) -> FastAPI:
     """The API over one :class:`Fleet` (the caller owns and closes it).
 
-    At most ``max_uploads`` upload bodies are held at once (the others wait their turn), so
-    memory stays below about ``2 x max_uploads x`` the batch size limit however many
-    clients send at once; see the module docstring for the limits per vehicle."""
+    Bodies arriving are spooled: in memory up to :data:`SPOOL_BYTES` each (so at most
+    that times the open connections), on disk beyond it; ``max_uploads`` complete batches
+    (plus :data:`SUSPECT_SLOTS`) are held and validated at once, so memory stays below
+    about ``max_connections x SPOOL_BYTES + 2 x max_uploads x`` the batch size limit; see
+    the module docstring for the limits per vehicle."""
     quota = quota or Quota()
     app = FastAPI(title="raccon fleet service", version=raccon.__version__,
                   description="Vehicles upload Data Collector logs and download signed "
@@ -165,6 +168,7 @@ def create_app(fleet: Fleet, max_uploads: int = 16, max_uploads_per_vehicle: int
         cap = fleet.max_batch_bytes
         declared = request.headers.get("content-length")
         if declared is not None and declared.isdigit() and int(declared) > cap:
+            refusals.setdefault(vehicle_id, deque()).append(time.monotonic())
             return refused(413, f"batch of {declared} bytes is over the limit of {cap}")
         recent = refusals.get(vehicle_id)
         if recent is not None:
@@ -230,7 +234,9 @@ def create_app(fleet: Fleet, max_uploads: int = 16, max_uploads_per_vehicle: int
             except BatchConflict as err:
                 refusals.setdefault(vehicle_id, deque()).append(time.monotonic())
                 return refused(409, str(err))
-            except ValidatorUnavailable as err:  # the server's trouble: the vehicle retries
+            except ValidatorUnavailable as err:  # no verdict: the vehicle keeps it, retries
+                if err.strike:
+                    refusals.setdefault(vehicle_id, deque()).append(time.monotonic())
                 return JSONResponse({"detail": str(err)}, status_code=503,
                                     headers={"Retry-After": "5"})
             finally:
@@ -293,6 +299,18 @@ def create_app(fleet: Fleet, max_uploads: int = 16, max_uploads_per_vehicle: int
     return app
 
 
+def _address_key(host: str) -> str:
+    """What the per-address cap counts: an IPv4 address, or an IPv6 /64 (a client holds a
+    whole /64 and could rotate within it)."""
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        return host
+    if ip.version == 6:
+        return str(ipaddress.ip_network(f"{ip}/64", strict=False))
+    return str(ip)
+
+
 def _turned_away(detail: str, retry: int) -> JSONResponse:
     return JSONResponse({"detail": detail}, status_code=429, headers={"Retry-After": str(retry)})
 
@@ -353,7 +371,7 @@ def _guarded_protocol(per_ip: int) -> type:
     class HeaderDeadline(H11Protocol):
         def connection_made(self, transport: Any) -> None:
             super().connection_made(transport)
-            self._ip = self.client[0] if self.client else ""
+            self._ip = _address_key(self.client[0] if self.client else "")
             open_from[self._ip] += 1
             self._arm()
             if per_ip and open_from[self._ip] > per_ip:

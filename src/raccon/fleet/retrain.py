@@ -46,6 +46,7 @@ agree with its radar history).
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import uuid
 from collections.abc import Callable
@@ -325,11 +326,20 @@ def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures],
             "fp_pct": float(np.mean(fps)) if fps else 0.0}
 
 
-def seed_tolerance(asked: float, spread: float | None) -> float:
-    """A tolerance of the gate (MAE, relative; false positives, points): the one asked for,
-    or the seeds' spread if that is larger (a candidate is not "worse" by less than training
-    itself varies); ``asked`` with one seed, whose spread is not measured."""
-    return asked if spread is None else max(asked, spread)
+SEED_WIDENING_CAP = 2.0
+"""The most the seeds' spread may widen the MAE tolerance: this many times the one asked."""
+
+
+def seed_tolerance(asked: float, spread: float | None, n: int) -> float:
+    """The gate's MAE tolerance (relative) for the mean of ``n`` training runs whose MAEs
+    spread by ``spread`` (relative standard deviation): the one asked for, or the mean's own
+    uncertainty (``spread / sqrt(n)``) if that is larger, never more than
+    :data:`SEED_WIDENING_CAP` times the one asked (unstable training, poisoned data among
+    the causes, must not buy a looser gate). ``asked`` for one run, whose spread is not
+    measured. The false-positive tolerance is never widened."""
+    if spread is None or n < 2:
+        return asked
+    return min(max(asked, spread / math.sqrt(n)), SEED_WIDENING_CAP * asked)
 
 
 def gate(current: dict[str, float] | None, candidate: dict[str, float],
@@ -370,6 +380,8 @@ class Candidate:
     reference: str
     test_scores: dict[str, dict[str, float] | None] = field(default_factory=dict)
     seed_scores: list[dict[str, Any]] = field(default_factory=list)
+    seed: int = 0
+    """The seed of the run in ``path``."""
 
     def mae_spread(self) -> float | None:
         """The seeds' MAE spread (sample standard deviation over the mean); None for one."""
@@ -430,15 +442,17 @@ def build_candidate(fleet: Fleet, data_dir: Path, out_dir: Path, *, epochs: int 
         val = scores(bundle, res, "val")
         assert val is not None
         per_seed.append({"seed": seed + k, **val})
-    order = sorted(range(seeds), key=lambda k: (per_seed[k]["mae_mps2"], k))
-    median = order[(seeds - 1) // 2]
-    path, candidate, cand_res = trained[median]
     mean = {key: float(np.mean([r[key] for r in per_seed]))
             for key in per_seed[0] if key != "seed"}
+    # the run of median MAE (with an even number, the one closest to the mean): typical
+    median = min(range(seeds), key=lambda k: (
+        abs(per_seed[k]["mae_mps2"] - float(np.median([r["mae_mps2"] for r in per_seed])))
+        if seeds % 2 else abs(per_seed[k]["mae_mps2"] - mean["mae_mps2"]), k))
+    path, candidate, cand_res = trained[median]
     return Candidate(path, candidate, current, mean, scores(current, cur_res, "val"),
                      provenance, f"{data_dir} val split ({manifest['content_sha256'][:12]})",
                      {"candidate": scores(candidate, cand_res, "test"),
-                      "current": scores(current, cur_res, "test")}, per_seed)
+                      "current": scores(current, cur_res, "test")}, per_seed, seed + median)
 
 
 def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, seed: int = 0,
@@ -450,9 +464,10 @@ def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, s
             seeds: int = 1) -> RetrainReport:
     """Train a candidate from the base data set and the fleet's logs; publish it if it passes.
 
-    With ``seeds`` above 1 the gate judges the mean of the seeds' val scores, and its MAE
-    tolerance is at least the seeds' measured spread (:func:`seed_tolerance`): one lucky or
-    unlucky training run decides nothing."""
+    With ``seeds`` above 1 the gate judges the mean of the seeds' val scores, with an MAE
+    tolerance of at least the mean's measured uncertainty (:func:`seed_tolerance`), and the
+    run that would be published must pass on its own as well: one lucky or unlucky training
+    run decides nothing."""
     from raccon.fleet import signing
 
     signing.load_private_key(Path(key_path))  # fail before the long part
@@ -461,19 +476,24 @@ def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, s
         cand = build_candidate(fleet, data_dir, work, epochs=epochs, seed=seed,
                                guard_s=guard_s, vehicle_cap=vehicle_cap,
                                quarantine_pct=quarantine_pct, progress=progress, seeds=seeds)
-        tolerance = seed_tolerance(mae_tolerance, cand.mae_spread())
-        fp_tol = seed_tolerance(fp_tolerance, cand.fp_spread())
-        ok, why = gate(cand.current_scores, cand.scores, tolerance, fp_tol)
+        tolerance = seed_tolerance(mae_tolerance, cand.mae_spread(), seeds)
+        ok, why = gate(cand.current_scores, cand.scores, tolerance, fp_tolerance)
+        published = next(r for r in cand.seed_scores if r["seed"] == cand.seed)
+        if ok and seeds > 1:  # and the run that would be published, on its own
+            ok_run, why_run = gate(cand.current_scores, published, tolerance, fp_tolerance)
+            if not ok_run:
+                ok, why = False, f"the run of seed {published['seed']}: {why_run}"
         if seeds > 1:
-            why = f"{why} (mean of {seeds} seeds; MAE spread {cand.mae_spread():.1%})"
+            why = (f"{why} (mean of {seeds} seeds; MAE spread {cand.mae_spread():.1%}, "
+                   f"tolerance {tolerance:.1%})")
         prov = cand.provenance
         report = {"candidate": cand.scores, "current": cand.current_scores,
                   "current_model_version": None if cand.current is None
                   else cand.current.version,
-                  "seeds": cand.seed_scores, "mae_spread": cand.mae_spread(),
+                  "seeds": cand.seed_scores, "published_seed": published["seed"],
+                  "published_run": published, "mae_spread": cand.mae_spread(),
                   "mae_tolerance": tolerance, "mae_tolerance_asked": mae_tolerance,
-                  "fp_spread_pct": cand.fp_spread(), "fp_tolerance_pct": fp_tol,
-                  "fp_tolerance_asked_pct": fp_tolerance,
+                  "fp_spread_pct": cand.fp_spread(), "fp_tolerance_pct": fp_tolerance,
                   "reference": cand.reference, "test_split": cand.test_scores,
                   "fleet": {k: v for k, v in prov.items() if k != "batches_used"}}
         fleet_rows = dict(prov["rows"])

@@ -22,6 +22,7 @@ too (:data:`MAX_FILE_METADATA_BYTES`): a vehicle cannot pad small batches with i
 from __future__ import annotations
 
 import atexit
+import contextlib
 import io
 import multiprocessing
 import os
@@ -30,7 +31,7 @@ import signal
 import threading
 import time
 import uuid
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -289,9 +290,17 @@ _WARM: tuple[str, bytes] = ("", b"")
 
 
 class ValidatorUnavailable(RuntimeError):
-    """The validation workers could not judge a batch (they did not answer in time, or the
-    pool could not be started): the server's trouble, not the batch's, so the vehicle keeps
-    it and sends it again later."""
+    """The validation workers could not judge a batch (they did not answer in time, died
+    under it twice, or could not be started): not a verdict on the batch, so the vehicle
+    keeps it and sends it again later. ``strike`` says the batch may be to blame (it was in
+    the workers that died or hung): the server counts it against the vehicle."""
+
+    def __init__(self, message: str, strike: bool = False) -> None:
+        super().__init__(message)
+        self.strike = strike
+
+
+_ENV_LOCK = threading.Lock()  # the environment is the process's: one lane sets it at a time
 
 
 _ARROW_POOL_ENV = "ARROW_DEFAULT_MEMORY_POOL"
@@ -308,13 +317,14 @@ class IsolatedValidator:
     unnoticed); only they see that setting.
 
     A worker that dies (killed by the system, a crash) takes the batches in it along: each is
-    tried once more in a new pool, and only a batch whose decoding kills a worker twice is
-    refused. Workers that do not answer within ``timeout_s`` are replaced, and their batch
-    gets :class:`ValidatorUnavailable` (kept by the vehicle, sent again). After ``workers x
-    tasks_per_worker`` batches the pool is replaced by a new one, which gives back what an
-    allocator kept (the cap bounds it meanwhile). Not ``max_tasks_per_child``: in Python
-    3.11 a pool that replaces its workers that way can hang when batches arrive as a worker
-    exits (``bench/fleet_hostile.py`` met it).
+    tried once more in a new pool. Workers that die twice under a batch, or do not answer
+    within ``timeout_s`` (then killed), give :class:`ValidatorUnavailable` with a strike: the
+    vehicle keeps the batch and sends it again, and the server counts the strike against it
+    (an honest batch that met a hostile one is not lost, a hostile vehicle is throttled).
+    After ``workers x tasks_per_worker`` batches the pool is replaced by a new one, which
+    gives back what an allocator kept (the cap bounds it meanwhile). Not
+    ``max_tasks_per_child``: in Python 3.11 a pool that replaces its workers that way can
+    hang when batches arrive as a worker exits (``bench/fleet_hostile.py`` met it).
     """
 
     def __init__(self, workers: int = 2, decode_bytes: int = MAX_DECODE_BYTES,
@@ -333,23 +343,31 @@ class IsolatedValidator:
         global _WARM
         if not _WARM[0]:
             _WARM = _warm_batch()
-        old = os.environ.get(_ARROW_POOL_ENV)
-        os.environ[_ARROW_POOL_ENV] = "system"
+        pool: ProcessPoolExecutor | None = None
         try:
-            pool = ProcessPoolExecutor(
-                self.workers, mp_context=multiprocessing.get_context("spawn"),
-                initializer=_init_worker, initargs=(self.decode_bytes, _WARM, self.nice))
-            started = [pool.submit(time.sleep, 0.2) for _ in range(self.workers)]
-            for f in started:  # each of them finds the others busy: a worker each
+            with _ENV_LOCK:
+                old = os.environ.get(_ARROW_POOL_ENV)
+                os.environ[_ARROW_POOL_ENV] = "system"
+                try:
+                    pool = ProcessPoolExecutor(
+                        self.workers, mp_context=multiprocessing.get_context("spawn"),
+                        initializer=_init_worker,
+                        initargs=(self.decode_bytes, _WARM, self.nice))
+                    # each submit finds no worker idle and starts one, here, now (none is
+                    # started later: workers are never replaced one by one)
+                    started = [pool.submit(time.sleep, 0.2) for _ in range(self.workers)]
+                finally:
+                    if old is None:
+                        os.environ.pop(_ARROW_POOL_ENV, None)
+                    else:
+                        os.environ[_ARROW_POOL_ENV] = old
+            for f in started:
                 f.result(timeout=self.timeout_s)
         except Exception as err:
+            if pool is not None:
+                _kill(pool)
             raise ValidatorUnavailable(f"the validation workers did not start: "
                                        f"{type(err).__name__}: {err}") from None
-        finally:
-            if old is None:
-                os.environ.pop(_ARROW_POOL_ENV, None)
-            else:
-                os.environ[_ARROW_POOL_ENV] = old
         return pool
 
     def _submit(self, *args: Any) -> tuple[ProcessPoolExecutor, Future[BatchInfo]]:
@@ -368,11 +386,14 @@ class IsolatedValidator:
                 broken.set_exception(BrokenProcessPool("a worker died"))
                 return pool, broken
 
-    def _discard(self, pool: ProcessPoolExecutor) -> None:
+    def _discard(self, pool: ProcessPoolExecutor, kill: bool = False) -> None:
         with self._lock:
             if self._pool is pool:
                 self._pool = None
-        pool.shutdown(wait=False, cancel_futures=True)
+        if kill:  # hung workers: stop them, their CPU and memory with them
+            _kill(pool)
+        else:
+            pool.shutdown(wait=False)
 
     def __call__(self, data: bytes, vehicle_id: str, batch_id: str,
                  max_bytes: int = MAX_BATCH_BYTES, max_rows: int = MAX_BATCH_ROWS
@@ -381,14 +402,15 @@ class IsolatedValidator:
             pool, future = self._submit(data, vehicle_id, batch_id, max_bytes, max_rows)
             try:
                 return future.result(timeout=self.timeout_s)
-            except BrokenProcessPool:  # a worker died (now, or before): once more, anew
-                self._discard(pool)
+            except (BrokenProcessPool, CancelledError):  # a worker died (under this batch
+                self._discard(pool)  # or another): once more, in a new pool
             except TimeoutError:
-                self._discard(pool)
+                self._discard(pool, kill=True)
                 raise ValidatorUnavailable(f"the validation workers did not answer within "
-                                           f"{self.timeout_s:g} s") from None
-        raise BatchInvalid("the batch's decoding killed its worker process twice (out of "
-                           "memory, or a crash): refused")
+                                           f"{self.timeout_s:g} s", strike=True) from None
+        # twice: this batch, or others beside it, killed the workers; not a verdict on it
+        raise ValidatorUnavailable("the validation workers died twice under the batch (out "
+                                   "of memory, or a crash)", strike=True)
 
     def close(self) -> None:
         with self._lock:
@@ -397,8 +419,26 @@ class IsolatedValidator:
             pool.shutdown(wait=True, cancel_futures=True)
 
 
+def _kill(pool: ProcessPoolExecutor) -> None:
+    """Stop a pool's workers now (SIGKILL) and shut it down."""
+    for proc in list(getattr(pool, "_processes", {}).values()):
+        with contextlib.suppress(Exception):
+            proc.kill()
+    pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _orphan_watch(parent: int) -> None:
+    """A worker whose server died (SIGKILL, a crash) exits: a pool's worker holds both ends
+    of its task pipe and would otherwise wait for ever, with its memory."""
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(0)
+
+
 def _init_worker(decode_bytes: int, warm: tuple[str, bytes], nice: int = 0) -> None:
     global _WARM
+    threading.Thread(target=_orphan_watch, args=(os.getppid(),), daemon=True,
+                     name="orphan-watch").start()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the server's to handle
     if nice:
         os.nice(nice)

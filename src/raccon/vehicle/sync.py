@@ -293,8 +293,10 @@ def _get(http: httpx.Client, url: str, deadline: float) -> Iterator[Iterator[byt
 def _headers_by(stream: Any, deadline: float, url: str) -> httpx.Response:
     """Enter ``stream`` (send the request, read the response's headers) in a thread of its
     own, waiting for it no later than ``deadline``: a server that sends its headers a byte
-    at a time, each within the read timeout, is given up on then (the thread ends when the
-    connection does; it holds nothing of the vehicle's)."""
+    at a time, each within the read timeout, is given up on then. The abandoned thread, and
+    its connection, last until the server stops sending or the read timeout passes (a
+    blocked read cannot be interrupted from another thread); it holds nothing of the
+    vehicle's."""
     box: dict[str, Any] = {}
 
     def enter() -> None:
