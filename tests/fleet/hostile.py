@@ -52,8 +52,10 @@ def decompression_bomb(vehicle_id: str, size: int = 1 << 30, *, lie: bool = Fals
     """``(batch id, bytes)`` of a batch whose last column's page decompresses to ``size``."""
     batch_id, data = synthetic_batch(vehicle_id, rows=rows)
     buf = io.BytesIO()
+    # version 1 data pages: the levels inside the compressed part, so that the page is one
+    # gzip stream (pyarrow 27 writes version 2 pages, levels uncompressed before the values)
     pq.write_table(pq.read_table(io.BytesIO(data)), buf, compression="gzip",
-                   use_dictionary=False)
+                   use_dictionary=False, data_page_version="1.0")
     data = buf.getvalue()
     n = len(data)
     footer_len = struct.unpack("<i", data[-8:-4])[0]

@@ -78,9 +78,15 @@ def test_a_decompression_bomb_is_refused_and_the_server_keeps_its_memory(
 def test_the_capped_decoder_refuses_a_bomb_the_uncapped_one_would_decode() -> None:
     """The same bomb (256 MiB, honest footer) in this process is merely malformed after it
     was decompressed; in a capped worker it cannot be decompressed at all."""
+    import resource
+
     bid, bomb = decompression_bomb("car-1", 256 << 20)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss << 10
     with pytest.raises(BatchInvalid, match="unreadable Parquet file: .*levels"):
-        validate_batch(bomb, "car-1", bid)  # 256 MiB were allocated for that answer
+        validate_batch(bomb, "car-1", bid)
+    # 256 MiB were allocated for that answer (the peak grows unless it was higher before)
+    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss << 10
+    assert after - before > 200 << 20 or before > 400 << 20
     capped = IsolatedValidator(workers=1, decode_bytes=64 << 20)
     try:
         with pytest.raises(BatchInvalid, match="decompression bomb.*malloc of size 268435456"):
