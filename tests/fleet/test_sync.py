@@ -365,29 +365,22 @@ def hostile_server(keys: tuple[Ed25519PrivateKey, Path], tiny_bundle: Path,
         server.server_close()
 
 
+@pytest.mark.parametrize(("mode", "why", "within_s"), [
+    ("trickle", "deadline passed.*slow-retrieval", 3.0),  # the body, a byte at a time
+    ("headers", "deadline passed while the server sent its headers", 2.0),
+])
 def test_a_server_that_trickles_is_cut_off_at_the_deadline(
         hostile_server: ThreadingHTTPServer, keys: tuple[Ed25519PrivateKey, Path],
-        tmp_path: Path) -> None:
+        tmp_path: Path, mode: str, why: str, within_s: float) -> None:
     """TUF's slow-retrieval attack: every byte arrives within the read timeout, the whole
-    never does; the sync stops at its deadline and keeps what is installed."""
-    hostile_server.mode = "trickle"  # type: ignore[attr-defined]
+    never does (its body, or its headers); the sync stops at its deadline and keeps what
+    is installed."""
+    hostile_server.mode = mode  # type: ignore[attr-defined]
     url = f"http://127.0.0.1:{hostile_server.server_address[1]}"
     t0 = time.monotonic()
-    with pytest.raises(SyncError, match="deadline passed.*slow-retrieval"):
+    with pytest.raises(SyncError, match=why):
         sync(url, keys[1], tmp_path / "models", now=clock, timeout_s=5.0, deadline_s=1.0)
-    assert time.monotonic() - t0 < 3.0
-    assert_unchanged(tmp_path / "models", None)
-
-
-def test_a_server_that_trickles_its_headers_is_cut_off_at_the_deadline(
-        hostile_server: ThreadingHTTPServer, keys: tuple[Ed25519PrivateKey, Path],
-        tmp_path: Path) -> None:
-    hostile_server.mode = "headers"  # type: ignore[attr-defined]
-    url = f"http://127.0.0.1:{hostile_server.server_address[1]}"
-    t0 = time.monotonic()
-    with pytest.raises(SyncError, match="deadline passed while the server sent its headers"):
-        sync(url, keys[1], tmp_path / "models", now=clock, timeout_s=5.0, deadline_s=1.0)
-    assert time.monotonic() - t0 < 2.0
+    assert time.monotonic() - t0 < within_s
     assert_unchanged(tmp_path / "models", None)
 
 

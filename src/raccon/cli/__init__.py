@@ -122,6 +122,25 @@ WorkersOpt = Annotated[int | None, typer.Option(
     "or $RACCON_WORKERS), or tasks at once on a Ray cluster (default: its CPUs); results "
     "are the same for any number and either executor")]
 
+# the options raccon simulate and raccon sumo share
+CampaignOpt = Annotated[str | None, typer.Option(
+    "--attacks", help="campaign file (YAML/JSON) or builtin:NAME")]
+StrategyOpt = Annotated[str, typer.Option("--strategy")]
+ReplicatesOpt = Annotated[int, typer.Option("--replicates", parser=opt.REPLICATES,
+                                            help="seeds seed..seed+R-1")]
+LagOpt = Annotated[float | None, typer.Option("--lag-s", parser=opt.ANY_FLOAT,
+                                              help="actuator lag (s)")]
+PlatoonOpt = Annotated[int, typer.Option("--platoon", parser=opt.PLATOON,
+                                         help="vehicles in the string")]
+EgoIndexOpt = Annotated[int | None, typer.Option("--ego-index", parser=opt.EGO_INDEX)]
+NoTracesOpt = Annotated[bool, typer.Option("--no-traces")]
+ModelOpt = Annotated[Path | None, typer.Option(
+    "--model", help="model bundle, for --strategy raccon or degrade_acc")]
+PredictorOpt = Annotated[str | None, typer.Option(
+    "--predictor", help="paper or trusted (default: the bundle's)")]
+OnlyOpt = Annotated[list[str] | None, typer.Option(
+    "--only", help="run only the campaign's attack of this name (repeatable)")]
+
 ExecutorOpt = Annotated[str, typer.Option(
     "--executor", help="local: processes on this machine; ray: a Ray cluster (at "
     "--ray-address or $RAY_ADDRESS, else a local one for the run; pip install -e \".[ray]\")")]
@@ -242,30 +261,23 @@ def _f(x: float | None, nd: int = 3) -> str:
 def simulate(
     out: Annotated[Path, typer.Option("--out", help="output directory")],
     env: EnvOpt = "highway-day-clear",
-    attacks: Annotated[str | None, typer.Option(
-        "--attacks", help="campaign file (YAML/JSON) or builtin:NAME")] = None,
-    strategy: Annotated[str, typer.Option("--strategy")] = "naive_cacc",
+    attacks: CampaignOpt = None,
+    strategy: StrategyOpt = "naive_cacc",
     seed: SeedOpt = 0,
-    replicates: Annotated[int, typer.Option("--replicates", parser=opt.REPLICATES,
-                                            help="seeds seed..seed+R-1")] = 1,
-    lag_s: Annotated[float | None, typer.Option("--lag-s", parser=opt.ANY_FLOAT,
-                                                help="actuator lag (s)")] = None,
-    platoon: Annotated[int, typer.Option("--platoon", parser=opt.PLATOON,
-                                         help="vehicles in the string")] = 2,
-    ego_index: Annotated[int | None, typer.Option("--ego-index", parser=opt.EGO_INDEX)] = None,
+    replicates: ReplicatesOpt = 1,
+    lag_s: LagOpt = None,
+    platoon: PlatoonOpt = 2,
+    ego_index: EgoIndexOpt = None,
     drive: DriveOpt = "ego",
     minutes: Annotated[float, typer.Option("--minutes", parser=opt.minutes(0.01),
                                            help="0.01 to 1440 (24 h)")] = 15.0,
     lead_trace: Annotated[str | None, typer.Option(
         "--lead-trace", help="CSV path, carma:RUN[:VEHICLE] or ngsim:LANE[:ROW]")] = None,
     real: Annotated[Path | None, typer.Option("--real", help="real data directory")] = None,
-    no_traces: Annotated[bool, typer.Option("--no-traces")] = False,
-    model: Annotated[Path | None, typer.Option(
-        "--model", help="model bundle, for --strategy raccon or degrade_acc")] = None,
-    predictor: Annotated[str | None, typer.Option(
-        "--predictor", help="paper or trusted (default: the bundle's)")] = None,
-    only: Annotated[list[str] | None, typer.Option(
-        "--only", help="run only the campaign's attack of this name (repeatable)")] = None,
+    no_traces: NoTracesOpt = False,
+    model: ModelOpt = None,
+    predictor: PredictorOpt = None,
+    only: OnlyOpt = None,
     workers: WorkersOpt = None,
     executor_name: ExecutorOpt = "local",
     ray_address: RayAddressOpt = None,
@@ -327,17 +339,13 @@ def sumo(
     leader: Annotated[str, typer.Option(
         "--leader", help="the SUMO vehicle the string follows")] = "leader",
     env: EnvOpt = "highway-day-clear",
-    attacks: Annotated[str | None, typer.Option(
-        "--attacks", help="campaign file (YAML/JSON) or builtin:NAME")] = None,
-    strategy: Annotated[str, typer.Option("--strategy")] = "naive_cacc",
+    attacks: CampaignOpt = None,
+    strategy: StrategyOpt = "naive_cacc",
     seed: SeedOpt = 0,
-    replicates: Annotated[int, typer.Option("--replicates", parser=opt.REPLICATES,
-                                            help="seeds seed..seed+R-1")] = 1,
-    lag_s: Annotated[float | None, typer.Option("--lag-s", parser=opt.ANY_FLOAT,
-                                                help="actuator lag (s)")] = None,
-    platoon: Annotated[int, typer.Option("--platoon", parser=opt.PLATOON,
-                                         help="vehicles in the string")] = 2,
-    ego_index: Annotated[int | None, typer.Option("--ego-index", parser=opt.EGO_INDEX)] = None,
+    replicates: ReplicatesOpt = 1,
+    lag_s: LagOpt = None,
+    platoon: PlatoonOpt = 2,
+    ego_index: EgoIndexOpt = None,
     drive: DriveOpt = "ego",
     minutes: Annotated[float, typer.Option(
         "--minutes", parser=opt.minutes(0.01),
@@ -348,13 +356,10 @@ def sumo(
     sumo_arg: Annotated[list[str] | None, typer.Option(
         "--sumo-arg", help="one more SUMO option, e.g. --sumo-arg=--time-to-teleport=-1 "
         "(repeatable)")] = None,
-    no_traces: Annotated[bool, typer.Option("--no-traces")] = False,
-    model: Annotated[Path | None, typer.Option(
-        "--model", help="model bundle, for --strategy raccon or degrade_acc")] = None,
-    predictor: Annotated[str | None, typer.Option(
-        "--predictor", help="paper or trusted (default: the bundle's)")] = None,
-    only: Annotated[list[str] | None, typer.Option(
-        "--only", help="run only the campaign's attack of this name (repeatable)")] = None,
+    no_traces: NoTracesOpt = False,
+    model: ModelOpt = None,
+    predictor: PredictorOpt = None,
+    only: OnlyOpt = None,
     workers: WorkersOpt = None,
     executor_name: ExecutorOpt = "local",
     ray_address: RayAddressOpt = None,
