@@ -58,9 +58,10 @@ def main() -> None:
     try:
         build_dataset(root / "data", envs, minutes=args.minutes, seed=0)
         v1 = train_bundle(root / "data", root / "v1", epochs=args.epochs)
-        key, _ = signing.generate_keypair(root / "keys")
+        key, _ = signing.generate_keypair(root / "keys", "targets")
         fleet = Fleet(None, root / "store")
-        fleet.publish(v1, key)
+        fleet.init_trust([key], 1, [key], 1)  # one key for all: a benchmark, not a fleet
+        fleet.publish(v1, [key])
         bundle = load_bundle(v1)
         truth: dict[str, np.ndarray] = {}
         for i, env in enumerate(envs):

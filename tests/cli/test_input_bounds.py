@@ -271,6 +271,10 @@ def test_empty_list_items_are_refused(tmp_path: Path, capsys, args: list[str],
                "--logs", "l"], "vehicle"),
     ("cryptography", ["vehicle", "sync", "--server", "http://127.0.0.1:9", "--trust-key",
                       "k.pub", "--models", "m"], "vehicle"),
+    ("tuf", ["vehicle", "sync", "--server", "http://127.0.0.1:9", "--trust-root",
+             "root.json", "--models", "m"], "vehicle"),
+    ("tuf", ["fleet", "trust-init", "--root-key", "r.key", "--targets-key", "t.pub"],
+     "fleet"),
 ])
 def test_a_missing_extra_is_one_line_naming_it(tmp_path: Path, monkeypatch, capsys,
                                                blocked: str, args: list[str], extra: str

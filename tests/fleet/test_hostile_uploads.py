@@ -201,8 +201,10 @@ def test_content_length_with_transfer_encoding_is_refused(
 def test_a_300_digit_version_is_not_found_not_an_error(
         served: tuple[LocalServer, dict[str, str]]) -> None:
     server, _ = served
-    r = httpx.get(f"{server.url}/v1/models/{'9' * 300}/files/bundle.json", timeout=10)
-    assert r.status_code == 404
+    for path in (f"metadata/{'9' * 300}.root.json", f"targets/models/{'9' * 300}/"
+                 f"{'0' * 64}.bundle.json"):
+        r = httpx.get(f"{server.url}/v1/tuf/{path}", timeout=10)
+        assert r.status_code == 404, path
 
 
 def test_a_client_that_goes_away_leaves_no_traceback(
@@ -244,18 +246,20 @@ def test_a_revoked_vehicle_feeds_no_retraining_and_may_be_reinstated(tmp_path: P
 
 
 def test_published_files_carry_no_path_of_the_server(tmp_path: Path, tiny_bundle: Path) -> None:
-    from raccon.fleet import signing
+    from tests.fleet.trust import init_trust, make_keys, publish
 
-    key, _ = signing.generate_keypair(tmp_path / "keys")
+    keys = make_keys(tmp_path / "keys")
     fleet = Fleet(None, tmp_path / "store")
     try:
-        v = fleet.publish(tiny_bundle, key)
-        served = fleet.model_file(v, "bundle.json")
-        assert served is not None
-        data = json.loads(served.read_text()).get("data") or {}
+        init_trust(fleet, keys)
+        v = publish(fleet, tiny_bundle, keys)
+        data = json.loads((fleet.store.model_dir(v) / "bundle.json").read_text()).get(
+            "data") or {}
         assert "/" not in str(data.get("path", ""))
-        meta = json.loads(fleet.model_file(v, "metadata.json").read_text())  # type: ignore[union-attr]
-        assert meta["signed"]["source"] == tiny_bundle.name
+        [release] = (fleet.store.root / "tuf" / "targets").glob("*.release.json")
+        assert json.loads(release.read_text())["source"] == tiny_bundle.name
+        for p in (fleet.store.root / "tuf" / "metadata").iterdir():
+            assert str(tmp_path) not in p.read_text(), p
         assert fleet.db.list_versions()[-1]["source"] == str(tiny_bundle)  # admins keep it
     finally:
         fleet.close()

@@ -28,13 +28,28 @@ def _token(capsys: pytest.CaptureFixture[str], *args: str) -> str:
     return capsys.readouterr().out.strip().splitlines()[-1]
 
 
+def _trust(keys: Path, store: Path) -> tuple[Path, list[str]]:
+    """Root and targets keys (2 of 3 each) by the CLI, then ``fleet trust-init``; the root
+    file to give vehicles, and ``--key`` options of two targets keys (a threshold)."""
+    for role in ("root", "targets"):
+        for i in (1, 2, 3):
+            assert main(["fleet", "keygen", "--out", str(keys), "--name", f"{role}-{i}"]) == 0
+    assert main(["fleet", "trust-init", "--store", str(store),
+                 "--root-key", str(keys / "root-1.key"), "--root-key", str(keys / "root-2.key"),
+                 "--root-key", str(keys / "root-3.pub"),
+                 "--targets-key", str(keys / "targets-1.key"),
+                 "--targets-key", str(keys / "targets-2.key"),
+                 "--targets-key", str(keys / "targets-3.pub")]) == 0
+    return (store / "tuf" / "metadata" / "1.root.json",
+            ["--key", str(keys / "targets-1.key"), "--key", str(keys / "targets-2.key")])
+
+
 def test_the_whole_loop(tmp_path: Path, tiny_dataset: Path, tiny_bundle: Path,
                         capsys: pytest.CaptureFixture[str]) -> None:
     store, keys = tmp_path / "store", tmp_path / "keys"
     fleet_opts = ["--store", str(store)]
-    assert main(["fleet", "keygen", "--out", str(keys)]) == 0
-    assert main(["fleet", "publish", "--model", str(tiny_bundle), "--key",
-                 str(keys / "signing.key"), *fleet_opts]) == 0
+    root, two_keys = _trust(keys, store)
+    assert main(["fleet", "publish", "--model", str(tiny_bundle), *two_keys, *fleet_opts]) == 0
     tokens = {v: _token(capsys, "fleet", "add-vehicle", v, *fleet_opts)
               for v in ("car-1", "car-2")}
     (tmp_path / "attack.yaml").write_text(ATTACK)
@@ -42,8 +57,8 @@ def test_the_whole_loop(tmp_path: Path, tiny_dataset: Path, tiny_bundle: Path,
         models = {v: tmp_path / v / "models" for v in tokens}
         logs = {v: tmp_path / v / "logs" for v in tokens}
         for v in tokens:
-            assert main(["vehicle", "sync", "--server", srv.url, "--trust-key",
-                         str(keys / "signing.pub"), "--models", str(models[v])]) == 0
+            assert main(["vehicle", "sync", "--server", srv.url, "--trust-root", str(root),
+                         "--models", str(models[v])]) == 0
             assert installed_version(models[v]) == 1
         assert main(["vehicle", "drive", "--models", str(models["car-1"]), "--env",
                      "highway-day-clear", "--minutes", "1.5", "--logs", str(logs["car-1"]),
@@ -69,11 +84,22 @@ def test_the_whole_loop(tmp_path: Path, tiny_dataset: Path, tiny_bundle: Path,
         fleet.close()
 
         # the gate is tested on its own below; here it must let the candidate through (two
-        # epochs on one minute of data are far from converged, so MAE moves a lot)
+        # epochs on one minute of data are far from converged, so MAE moves a lot). The
+        # retraining service holds one targets key: it proposes, a release key approves.
+        capsys.readouterr()
         rc = main(["fleet", "retrain", "--data", str(tiny_dataset), "--key",
-                   str(keys / "signing.key"), "--epochs", "2", "--mae-tolerance", "100",
+                   str(keys / "targets-1.key"), "--epochs", "2", "--mae-tolerance", "100",
                    "--fp-tolerance", "100", "--vehicle-cap", "10", *fleet_opts])
         assert rc == 0
+        assert "proposed as version 2, waiting for approval" in capsys.readouterr().out
+        fleet = Fleet(None, store)
+        assert fleet.current_bundle_dir().name == "1"  # type: ignore[union-attr]
+        fleet.close()
+        assert main(["vehicle", "sync", "--server", srv.url, "--models",
+                     str(models["car-1"])]) == 0
+        assert installed_version(models["car-1"]) == 1  # nothing new for vehicles yet
+        assert main(["fleet", "approve", "--key", str(keys / "targets-3.key"),
+                     *fleet_opts]) == 0
         fleet = Fleet(None, store)
         v2 = fleet.current_bundle_dir()
         assert v2 is not None and v2.name == "2"
@@ -97,8 +123,8 @@ def test_the_whole_loop(tmp_path: Path, tiny_dataset: Path, tiny_bundle: Path,
                                                             200.0))
         fleet.close()
 
-        assert main(["vehicle", "sync", "--server", srv.url, "--trust-key",
-                     str(keys / "signing.pub"), "--models", str(models["car-1"])]) == 0
+        assert main(["vehicle", "sync", "--server", srv.url, "--models",
+                     str(models["car-1"])]) == 0
         assert installed_version(models["car-1"]) == 2
         shutil.rmtree(logs["car-1"])
         assert main(["vehicle", "drive", "--models", str(models["car-1"]), "--env",
@@ -120,13 +146,13 @@ def test_retrain_keeps_the_current_version_when_the_candidate_is_worse(
         tmp_path: Path, tiny_dataset: Path, tiny_bundle: Path,
         capsys: pytest.CaptureFixture[str]) -> None:
     store, keys = tmp_path / "store", tmp_path / "keys"
-    assert main(["fleet", "keygen", "--out", str(keys)]) == 0
-    assert main(["fleet", "publish", "--model", str(tiny_bundle), "--key",
-                 str(keys / "signing.key"), "--store", str(store)]) == 0
+    _, two_keys = _trust(keys, store)
+    assert main(["fleet", "publish", "--model", str(tiny_bundle), *two_keys,
+                 "--store", str(store)]) == 0
     capsys.readouterr()
     # one epoch (the current version had two) cannot match it with no tolerance
-    rc = main(["fleet", "retrain", "--data", str(tiny_dataset), "--key",
-               str(keys / "signing.key"), "--epochs", "1", "--mae-tolerance", "0",
+    rc = main(["fleet", "retrain", "--data", str(tiny_dataset), *two_keys,
+               "--epochs", "1", "--mae-tolerance", "0",
                "--fp-tolerance", "0", "--store", str(store)])
     out = capsys.readouterr().out
     assert rc == 3, out
@@ -211,9 +237,9 @@ def test_https_upload_and_sync_and_unreadable_batches_set_aside(
 
     cert, key = _self_signed(tmp_path)
     store, keys = tmp_path / "store", tmp_path / "keys"
-    assert main(["fleet", "keygen", "--out", str(keys)]) == 0
-    assert main(["fleet", "publish", "--model", str(tiny_bundle), "--key",
-                 str(keys / "signing.key"), "--store", str(store)]) == 0
+    root, two_keys = _trust(keys, store)
+    assert main(["fleet", "publish", "--model", str(tiny_bundle), *two_keys,
+                 "--store", str(store)]) == 0
     token = _token(capsys, "fleet", "add-vehicle", "car-1", "--store", str(store))
     logs = tmp_path / "logs"
     logs.mkdir()
@@ -231,7 +257,6 @@ def test_https_upload_and_sync_and_unreadable_batches_set_aside(
         assert (logs / "sent" / f"{bid}.parquet").exists()
         assert (logs / "rejected" / "0f0f0f0f-0000-4000-8000-000000000000.reason.txt"
                 ).read_text().startswith("unreadable")
-        assert main(["vehicle", "sync", "--server", srv.url, "--trust-key",
-                     str(keys / "signing.pub"), "--models", str(tmp_path / "m"),
-                     "--ca-cert", str(cert)]) == 0
+        assert main(["vehicle", "sync", "--server", srv.url, "--trust-root", str(root),
+                     "--models", str(tmp_path / "m"), "--ca-cert", str(cert)]) == 0
         assert installed_version(tmp_path / "m") == 1

@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import hashlib
 import io
-import json
 import os
 import uuid
 from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -25,8 +25,11 @@ from raccon.fleet.db import FleetDB, FleetDBError
 from raccon.fleet.local import LocalServer, synthetic_batch
 from raccon.fleet.retrain import clean_rows, gate
 from raccon.fleet.service import BatchConflict, Fleet
+from raccon.fleet.tuf_repo import TrustError
 from raccon.fleet.validate import BatchInvalid, validate_batch
 from raccon.onboard.bundle import BundleError
+from raccon.vehicle.sync import sync
+from tests.fleet.trust import Keys, init_trust, make_keys, publish, root_file
 
 NOW = datetime(2026, 12, 1, 12, 0, tzinfo=UTC)
 
@@ -270,31 +273,89 @@ def test_bad_uploads_are_refused_and_store_nothing(served) -> None:
                       headers={"Authorization": f"Bearer {tok['ops']}"}).json()
     assert stats["batches"] == 0
     assert not list((srv.store / "logs").rglob("*.parquet"))
-    assert httpx.get(f"{srv.url}/v1/models/latest").status_code == 404
+    assert httpx.get(f"{srv.url}/v1/tuf/metadata/timestamp.json").status_code == 404
     schema = httpx.get(f"{srv.url}/openapi.json").json()
     assert "/v1/vehicles/{vehicle_id}/batches/{batch_id}" in schema["paths"]
 
 
 # ------------------------------------------------------------------ publishing
+def _targets(fleet: Fleet) -> Any:
+    return fleet.repo().read("targets").signed
+
+
 def test_publish_signs_versions_in_order(tmp_path: Path, tiny_bundle: Path) -> None:
-    key, pub = signing.generate_keypair(tmp_path / "keys")
+    keys = make_keys(tmp_path / "keys")
     fleet = Fleet(None, tmp_path / "store")
-    assert fleet.publish(tiny_bundle, key, now=NOW) == 1
-    assert fleet.publish(tiny_bundle, key, now=NOW + timedelta(hours=1), expiry_days=2) == 2
-    doc = fleet.latest_metadata()
-    signed = signing.verify_metadata(doc, signing.load_public_key(pub), NOW + timedelta(days=1))
-    assert signed["version"] == 2 and signed["expires"] == "2026-12-03T13:00:00Z"
-    for name, info in signed["files"].items():
-        assert signing.file_info(fleet.store.model_dir(2) / name) == info
-    with pytest.raises(signing.ExpiredError):
-        signing.verify_metadata(doc, signing.load_public_key(pub), NOW + timedelta(days=3))
+    init_trust(fleet, keys, now=NOW)
+    assert publish(fleet, tiny_bundle, keys, now=NOW) == 1
+    assert publish(fleet, tiny_bundle, keys, now=NOW + timedelta(hours=1),
+                   expiry_days=2) == 2
+    targets = _targets(fleet)
+    assert targets.version == 3  # v1 empty (trust-init), then one per release
+    assert targets.expires == NOW + timedelta(hours=1, days=2)
+    for name in ("bundle.json", "weights.npz"):
+        info = targets.targets[f"models/2/{name}"]
+        assert info.hashes["sha256"] == signing.file_info(fleet.store.model_dir(2) / name)[
+            "sha256"]
+    root = fleet.repo().root_md().signed
+    root.verify_delegate("targets", fleet.repo().read("targets").signed_bytes,
+                         fleet.repo().read("targets").signatures)
     with pytest.raises(BundleError, match="cannot publish"):
-        fleet.publish(tmp_path / "keys", key)
-    os.chmod(key, 0o644)
+        fleet.publish(tmp_path / "keys", keys.targets[:2])
+    os.chmod(keys.targets[0], 0o644)
     with pytest.raises(signing.SigningError):
-        fleet.publish(tiny_bundle, key)
+        fleet.publish(tiny_bundle, keys.targets[:2])
+    os.chmod(keys.targets[0], 0o600)
+    with pytest.raises(TrustError, match="is a public key"):
+        fleet.publish(tiny_bundle, [Keys.pub(keys.targets[0])])
+    with pytest.raises(TrustError, match="not a targets key"):
+        fleet.publish(tiny_bundle, [keys.root[0]])
     assert [v["version"] for v in fleet.db.list_versions()] == [1, 2]
     assert not list(fleet.store.tmp.iterdir())
+    fleet.close()
+
+
+def test_one_targets_key_proposes_and_a_second_publishes(tmp_path: Path,
+                                                         tiny_bundle: Path) -> None:
+    """The targets threshold (2 of 3): the retraining service's key alone cannot publish."""
+    keys = make_keys(tmp_path / "keys")
+    fleet = Fleet(None, tmp_path / "store")
+    init_trust(fleet, keys)
+    prop = fleet.publish(tiny_bundle, keys.targets[:1])
+    assert not prop.complete and prop.release["version"] == 1
+    assert (len(prop.signed_by), prop.threshold) == (1, 2)
+    assert fleet.db.list_versions() == [] and _targets(fleet).version == 1
+    with pytest.raises(TrustError, match="a proposal is waiting"):
+        fleet.publish(tiny_bundle, keys.targets[1:2])
+    with pytest.raises(TrustError, match="signed this proposal already"):
+        fleet.approve(keys.targets[:1])
+    done = fleet.approve(keys.targets[2:3])
+    assert done.complete and _targets(fleet).version == 2
+    assert [v["version"] for v in fleet.db.list_versions()] == [1]
+    assert fleet.repo().pending() is None
+    # a withdrawn proposal leaves no version and no files behind
+    assert not fleet.publish(tiny_bundle, keys.targets[:1]).complete
+    assert fleet.store.model_dir(2).is_dir()
+    assert fleet.withdraw() is not None
+    assert not fleet.store.model_dir(2).exists() and fleet.repo().pending() is None
+    assert publish(fleet, tiny_bundle, keys) == 2
+    fleet.close()
+
+
+def test_renewal_extends_the_targets_and_changes_nothing_else(tmp_path: Path,
+                                                              tiny_bundle: Path) -> None:
+    keys = make_keys(tmp_path / "keys")
+    fleet = Fleet(None, tmp_path / "store")
+    init_trust(fleet, keys, now=NOW)
+    publish(fleet, tiny_bundle, keys, now=NOW)
+    before = _targets(fleet)
+    later = NOW + timedelta(days=80)
+    assert not fleet.renew(keys.targets[:1], now=later).complete
+    assert fleet.approve(keys.targets[1:2], now=later).complete
+    after = _targets(fleet)
+    assert after.version == before.version + 1 and after.targets == before.targets
+    assert after.expires == later + timedelta(days=90)
+    assert [v["version"] for v in fleet.db.list_versions()] == [1]
     fleet.close()
 
 
@@ -302,25 +363,27 @@ def test_concurrent_publishers_get_consecutive_versions(tmp_path: Path,
                                                        tiny_bundle: Path) -> None:
     from concurrent.futures import ThreadPoolExecutor
 
-    key, pub = signing.generate_keypair(tmp_path / "keys")
-    Fleet(None, tmp_path / "store").close()
+    keys = make_keys(tmp_path / "keys")
+    first = Fleet(None, tmp_path / "store")
+    init_trust(first, keys)
+    first.close()
 
-    def publish(_: int) -> int:
+    def one(_: int) -> int:
         fleet = Fleet(None, tmp_path / "store")  # one process each, as two CLI commands
         try:
-            return fleet.publish(tiny_bundle, key)
+            return publish(fleet, tiny_bundle, keys)
         finally:
             fleet.close()
 
     with ThreadPoolExecutor(4) as pool:
-        assert sorted(pool.map(publish, range(4))) == [1, 2, 3, 4]
+        assert sorted(pool.map(one, range(4))) == [1, 2, 3, 4]
     fleet = Fleet(None, tmp_path / "store")
-    for v in (1, 2, 3, 4):
-        doc = json.loads((fleet.store.model_dir(v) / "metadata.json").read_text())
-        signed = signing.verify_metadata(doc, signing.load_public_key(pub), datetime.now(UTC))
-        assert signed["version"] == v
-        for name, info in signed["files"].items():
-            assert signing.file_info(fleet.store.model_dir(v) / name) == info
+    repo = fleet.repo()
+    for v in (1, 2, 3, 4):  # targets v2..v5, each naming its release's files
+        targets = repo.read("targets", v + 1).signed
+        for name in ("bundle.json", "weights.npz"):
+            assert targets.targets[f"models/{v}/{name}"].hashes["sha256"] == \
+                signing.file_info(fleet.store.model_dir(v) / name)["sha256"]
     fleet.close()
 
 
@@ -419,21 +482,20 @@ def test_postgresql_back_end_serves_the_same_api(pg_url: str, tmp_path: Path,
                                                  tiny_bundle: Path) -> None:
     fleet = Fleet(pg_url, tmp_path / "store")
     token = fleet.db.add_principal("car-1")
-    key, pub = signing.generate_keypair(tmp_path / "keys")
-    assert fleet.publish(tiny_bundle, key) == 1
+    keys = make_keys(tmp_path / "keys")
+    init_trust(fleet, keys)
+    assert publish(fleet, tiny_bundle, keys) == 1
     fleet.close()
     with LocalServer(tmp_path / "store", db=pg_url) as srv:
         bid, data = synthetic_batch("car-1")
         assert _put(srv, "car-1", bid, data, token).status_code == 201
         assert _put(srv, "car-1", bid, data, token).status_code == 200
-        doc = httpx.get(f"{srv.url}/v1/models/latest").json()
-        assert signing.verify_metadata(doc, signing.load_public_key(pub),
-                                       datetime.now(UTC))["version"] == 1
+        models = tmp_path / "models"
+        assert sync(srv.url, models, trust_root=root_file(tmp_path / "store")).version == 1
     fleet = Fleet(pg_url, tmp_path / "store")
     assert [r.batch_id for r in fleet.db.list_batches()] == [bid]
     assert fleet.db.authenticate(token).id == "car-1"
     fleet.close()
-    assert json.loads(json.dumps(doc))["signed"]["_type"] == signing.METADATA_TYPE
 
 
 def test_offline_replay_of_a_log_reproduces_the_on_board_predictions(
@@ -534,13 +596,13 @@ def test_a_store_opened_with_another_database_is_refused_untouched(tmp_path: Pat
 
 def test_republishing_an_installed_version_gives_a_version_vehicles_accept(
         tmp_path: Path, tiny_bundle: Path) -> None:
-    key, pub = signing.generate_keypair(tmp_path / "keys")
+    keys = make_keys(tmp_path / "keys")
     fleet = Fleet(None, tmp_path / "store")
-    assert fleet.publish(tiny_bundle, key) == 1
-    assert fleet.publish(fleet.store.model_dir(1), key) == 2  # roll forward to a known bundle
-    signed = signing.verify_metadata(fleet.latest_metadata(), signing.load_public_key(pub),
-                                     datetime.now(UTC))
-    assert sorted(signed["files"]) == ["bundle.json", "weights.npz"]
+    init_trust(fleet, keys)
+    assert publish(fleet, tiny_bundle, keys) == 1
+    assert publish(fleet, fleet.store.model_dir(1), keys) == 2  # roll forward to a known one
+    assert sorted(p for p in _targets(fleet).targets) == [
+        "models/2/bundle.json", "models/2/weights.npz", "release.json"]
     fleet.close()
 
 

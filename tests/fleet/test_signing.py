@@ -1,4 +1,4 @@
-"""Keys, canonical signing and the strict checks of verify_metadata."""
+"""Key files, canonical signing and the strict checks of the migration handover."""
 
 from __future__ import annotations
 
@@ -15,12 +15,12 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from raccon.fleet.signing import (
-    METADATA_TYPE,
+    HANDOVER_TYPE,
     ExpiredError,
     MetadataError,
     SignatureError,
     SigningError,
-    build_targets,
+    build_handover,
     canonical_json,
     file_info,
     generate_keypair,
@@ -30,7 +30,7 @@ from raccon.fleet.signing import (
     parse_utc,
     sign_metadata,
     utc_iso,
-    verify_metadata,
+    verify_handover,
 )
 
 CREATED = datetime(2030, 1, 1, tzinfo=UTC)
@@ -47,17 +47,12 @@ def key() -> Ed25519PrivateKey:
     return Ed25519PrivateKey.from_private_bytes(bytes(range(32)))
 
 
-@pytest.fixture
-def files(tmp_path: Path) -> dict[str, Path]:
-    (tmp_path / "bundle.json").write_text('{"a": 1}')
-    (tmp_path / "weights.npz").write_bytes(bytes(range(256)) * 4)
-    return {"bundle.json": tmp_path / "bundle.json", "weights.npz": tmp_path / "weights.npz"}
+ROOT = b'{"signed": {"_type": "root", "version": 1}}'
 
 
 @pytest.fixture
-def doc(files: dict[str, Path], key: Ed25519PrivateKey) -> dict[str, Any]:
-    signed = build_targets(3, files, model_version="1-abc", created=CREATED, expires=EXPIRES)
-    return sign_metadata(signed, key)
+def doc(key: Ed25519PrivateKey) -> dict[str, Any]:
+    return sign_metadata(build_handover(ROOT, 1, created=CREATED, expires=EXPIRES), key)
 
 
 def test_generate_keypair_modes_and_no_overwrite(tmp_path: Path) -> None:
@@ -74,6 +69,10 @@ def test_generate_keypair_modes_and_no_overwrite(tmp_path: Path) -> None:
     with pytest.raises(SigningError, match="refusing to overwrite"):
         generate_keypair(out)
     assert key_path.read_bytes() == before
+    assert generate_keypair(out, "root-1") == (out / "root-1.key", out / "root-1.pub")
+    for bad in ("../x", "a/b", ".hidden", ""):
+        with pytest.raises(SigningError, match="bad file name"):
+            generate_keypair(out, bad)
 
 
 def test_load_private_key_refuses_group_or_world_access(tmp_path: Path) -> None:
@@ -143,51 +142,43 @@ def test_utc_iso_round_trip() -> None:
             parse_utc(bad)  # type: ignore[arg-type]
 
 
-def test_build_targets_fields_and_refusals(files: dict[str, Path]) -> None:
-    signed = build_targets(1, files, model_version="m", created=CREATED, expires=EXPIRES,
-                           extra={"notes": "x"})
-    assert signed == {"_type": METADATA_TYPE, "version": 1, "created": "2030-01-01T00:00:00Z",
-                      "expires": "2030-01-31T00:00:00Z", "model_version": "m", "notes": "x",
-                      "files": {n: file_info(p) for n, p in files.items()}}
-    for version in (0, True, "1"):
-        with pytest.raises(ValueError, match="version"):
-            build_targets(version, files, model_version="m", created=CREATED,  # type: ignore[arg-type]
-                          expires=EXPIRES)
+def test_build_handover_fields_and_refusals() -> None:
+    import hashlib
+    signed = build_handover(ROOT, 1, created=CREATED, expires=EXPIRES)
+    assert signed == {"_type": HANDOVER_TYPE, "version": 1, "created": "2030-01-01T00:00:00Z",
+                      "expires": "2030-01-31T00:00:00Z",
+                      "root": {"version": 1, "length": len(ROOT),
+                               "sha256": hashlib.sha256(ROOT).hexdigest()}}
     with pytest.raises(ValueError, match="after created"):
-        build_targets(1, files, model_version="m", created=CREATED, expires=CREATED)
-    with pytest.raises(ValueError, match="replace standard"):
-        build_targets(1, files, model_version="m", created=CREATED, expires=EXPIRES,
-                      extra={"version": 9})
+        build_handover(ROOT, 1, created=CREATED, expires=CREATED)
 
 
 def test_sign_verify_round_trip(doc: dict[str, Any], key: Ed25519PrivateKey) -> None:
     assert doc["signatures"][0]["keyid"] == key_id(key.public_key())
-    signed = verify_metadata(doc, key.public_key(), NOW)
-    assert signed == doc["signed"]
-    assert signed["version"] == 3 and set(signed["files"]) == {"bundle.json", "weights.npz"}
+    assert verify_handover(doc, key.public_key(), NOW) == doc["signed"]["root"]
 
 
 @pytest.mark.parametrize("field, value", [
-    ("version", 4), ("model_version", "1-evil"), ("expires", "2099-01-01T00:00:00Z"),
-    ("files", {"weights.npz": {"length": 1, "sha256": "0" * 64}}),
+    ("version", 4), ("expires", "2099-01-01T00:00:00Z"),
+    ("root", {"version": 1, "length": 1, "sha256": "0" * 64}),
 ])
 def test_tampered_signed_field_is_refused(doc: dict[str, Any], key: Ed25519PrivateKey,
                                           field: str, value: Any) -> None:
     doc["signed"][field] = value
     with pytest.raises(SignatureError, match="bad signature"):
-        verify_metadata(doc, key.public_key(), NOW)
+        verify_handover(doc, key.public_key(), NOW)
 
 
 def test_corrupt_signature_is_refused(doc: dict[str, Any], key: Ed25519PrivateKey) -> None:
     doc["signatures"][0]["sig"] = "!!not base64!!"
     with pytest.raises(SignatureError, match="bad signature"):
-        verify_metadata(doc, key.public_key(), NOW)
+        verify_handover(doc, key.public_key(), NOW)
 
 
 def test_other_key_is_refused(doc: dict[str, Any]) -> None:
     other = Ed25519PrivateKey.from_private_bytes(bytes(range(1, 33))).public_key()
     with pytest.raises(SignatureError, match=f"not signed by the trusted key {key_id(other)[:12]}"):
-        verify_metadata(doc, other, NOW)
+        verify_handover(doc, other, NOW)
 
 
 def test_signature_by_other_key_with_trusted_keyid_is_refused(
@@ -196,15 +187,14 @@ def test_signature_by_other_key_with_trusted_keyid_is_refused(
     forged = sign_metadata(doc["signed"], other)
     forged["signatures"][0]["keyid"] = key_id(key.public_key())
     with pytest.raises(SignatureError, match="bad signature"):
-        verify_metadata(forged, key.public_key(), NOW)
+        verify_handover(forged, key.public_key(), NOW)
 
 
 def test_expired_metadata_is_refused(doc: dict[str, Any], key: Ed25519PrivateKey) -> None:
-    assert verify_metadata(doc, key.public_key(), EXPIRES - timedelta(seconds=1))
+    assert verify_handover(doc, key.public_key(), EXPIRES - timedelta(seconds=1))
     for now in (EXPIRES, EXPIRES + timedelta(days=1)):
-        with pytest.raises(ExpiredError, match="version 3 expired at 2030-01-31T00:00:00Z.*"
-                                               "freeze attack"):
-            verify_metadata(doc, key.public_key(), now)
+        with pytest.raises(ExpiredError, match="expired at 2030-01-31T00:00:00Z"):
+            verify_handover(doc, key.public_key(), now)
 
 
 def _drop(d: dict[str, Any], k: str) -> None:
@@ -212,27 +202,18 @@ def _drop(d: dict[str, Any], k: str) -> None:
 
 
 @pytest.mark.parametrize("mutate, message", [
-    (lambda s: _drop(s, "version"), "version must be an integer"),
-    (lambda s: s.update(version=True), "version must be an integer"),
-    (lambda s: s.update(version="3"), "version must be an integer"),
-    (lambda s: s.update(version=0), "version must be an integer"),
-    (lambda s: s.update(_type="tuf.targets"), "_type"),
+    (lambda s: s.update(_type="raccon.targets/1"), "_type"),
     (lambda s: _drop(s, "expires"), "lacks 'expires'"),
     (lambda s: s.update(created="yesterday"), "bad timestamp"),
     (lambda s: s.update(expires=s["created"]), "before it was created"),
-    (lambda s: _drop(s, "model_version"), "model_version"),
-    (lambda s: s.update(files={}), "non-empty"),
-    (lambda s: s.update(files=["bundle.json"]), "non-empty"),
-    (lambda s: s["files"].update({"../x": s["files"]["bundle.json"]}), "bad file name '../x'"),
-    (lambda s: s["files"].update({"a/b": s["files"]["bundle.json"]}), "bad file name"),
-    (lambda s: s["files"].update({"a\\b": s["files"]["bundle.json"]}), "bad file name"),
-    (lambda s: s["files"].update({".hidden": s["files"]["bundle.json"]}), "bad file name"),
-    (lambda s: s["files"].update({"..": s["files"]["bundle.json"]}), "bad file name"),
-    (lambda s: s["files"]["weights.npz"].update(length=-1), "'length'"),
-    (lambda s: s["files"]["weights.npz"].update(length=False), "'length'"),
-    (lambda s: s["files"]["weights.npz"].update(length="10"), "'length'"),
-    (lambda s: s["files"]["weights.npz"].update(sha256="AB" * 32), "'sha256'"),
-    (lambda s: s["files"]["weights.npz"].update(sha256="ab"), "'sha256'"),
+    (lambda s: _drop(s, "root"), "'root' must hold"),
+    (lambda s: s.update(root=["x"]), "'root' must hold"),
+    (lambda s: s["root"].update(version=0), "'root' must hold"),
+    (lambda s: s["root"].update(version=True), "'root' must hold"),
+    (lambda s: s["root"].update(length=0), "'root' must hold"),
+    (lambda s: s["root"].update(length="10"), "'root' must hold"),
+    (lambda s: s["root"].update(sha256="AB" * 32), "'root' must hold"),
+    (lambda s: s["root"].update(sha256="ab"), "'root' must hold"),
     (lambda s: s.update(extra=float("nan")), "canonical JSON"),
 ])
 def test_malformed_signed_part_is_refused(doc: dict[str, Any], key: Ed25519PrivateKey,
@@ -242,7 +223,7 @@ def test_malformed_signed_part_is_refused(doc: dict[str, Any], key: Ed25519Priva
     if message != "canonical JSON":  # re-signed, so only the structure check can refuse it
         bad = sign_metadata(bad["signed"], key)
     with pytest.raises(MetadataError, match=message) as info:
-        verify_metadata(bad, key.public_key(), NOW)
+        verify_handover(bad, key.public_key(), NOW)
     assert not isinstance(info.value, SignatureError | ExpiredError)
 
 
@@ -251,10 +232,10 @@ def test_malformed_signed_part_is_refused(doc: dict[str, Any], key: Ed25519Priva
                                  {"signed": {}, "signatures": {}}])
 def test_malformed_envelope_is_refused(bad: Any, key: Ed25519PrivateKey) -> None:
     with pytest.raises(MetadataError, match="'signed' object and a 'signatures' list"):
-        verify_metadata(bad, key.public_key(), NOW)
+        verify_handover(bad, key.public_key(), NOW)
 
 
 def test_unsigned_metadata_is_refused(doc: dict[str, Any], key: Ed25519PrivateKey) -> None:
     doc["signatures"] = []
     with pytest.raises(SignatureError, match="not signed by the trusted key"):
-        verify_metadata(doc, key.public_key(), NOW)
+        verify_handover(doc, key.public_key(), NOW)

@@ -51,6 +51,7 @@ EXTRA_MODULES: dict[str, tuple[str, ...]] = {
     "fastapi": ("fleet",), "uvicorn": ("fleet",), "sqlalchemy": ("fleet",),
     "psycopg": ("fleet",),
     "httpx": ("vehicle", "fleet"), "cryptography": ("vehicle", "fleet"),
+    "tuf": ("vehicle", "fleet"), "securesystemslib": ("vehicle", "fleet"),
     "nevergrad": ("redteam",), "ray": ("ray",), "gymnasium": ("rl",),
     "libsumo": ("sumo",), "sumo": ("sumo",),
 }

@@ -21,7 +21,7 @@ app.add_typer(vehicle_app, name="vehicle")
 
 # Each command first checks the optional modules it needs (raccon.cli.require), so a missing
 # extra is one line, "this command needs the 'fleet' extra: ...", before any work is done.
-VEHICLE_MODULES = ("httpx", "cryptography")  # the 'vehicle' extra: no database, no server
+VEHICLE_MODULES = ("httpx", "cryptography", "tuf")  # the 'vehicle' extra: no database, no server
 
 DbOpt = Annotated[str | None, typer.Option(
     "--db", help="database URL: sqlite:///PATH (default STORE/fleet.db) or "
@@ -33,7 +33,7 @@ CaOpt = Annotated[Path | None, typer.Option(
 
 
 def _fleet(db: str | None, store: Path, recover: bool = False) -> Any:
-    require("sqlalchemy", "cryptography")
+    require("sqlalchemy", "cryptography", "tuf")
     from raccon.fleet.service import Fleet
     from raccon.fleet.store import StoreMismatch
 
@@ -83,7 +83,7 @@ def fleet_serve(
 
     Plain HTTP sends tokens in the clear: use it on loopback or behind a TLS proxy, or give
     --tls-cert and --tls-key."""
-    require("fastapi", "uvicorn", "sqlalchemy", "cryptography")
+    require("fastapi", "uvicorn", "sqlalchemy", "cryptography", "tuf")
     if (tls_cert is None) != (tls_key is None):
         raise UserError("--tls-cert and --tls-key go together")
     for f in (tls_cert, tls_key):
@@ -116,16 +116,160 @@ def fleet_serve(
 
 
 @fleet_app.command("keygen")
-def fleet_keygen(out: Annotated[Path, typer.Option(
-        "--out", help="directory for signing.key (0600) and signing.pub; keep it outside the "
-                      "repository and the store")]) -> int:
-    """Create the fleet's Ed25519 signing key pair."""
+def fleet_keygen(
+    out: Annotated[Path, typer.Option(
+        "--out", help="directory for NAME.key (0600) and NAME.pub; keep it outside the "
+                      "repository and the store, each offline key on its own medium")],
+    name: Annotated[str, typer.Option(
+        "--name", help="file name stem, e.g. root-1, targets-release")] = "signing",
+) -> int:
+    """Create an Ed25519 key pair (for a TUF role: root, targets)."""
     require("cryptography")
     from raccon.fleet.signing import generate_keypair, key_id, load_public_key
 
-    key, pub = generate_keypair(out)
+    key, pub = generate_keypair(out, name)
     console.print(f"private key: {key} (mode 0600)\npublic key:  {pub} "
-                  f"(key id {key_id(load_public_key(pub))[:16]}); give it to the vehicles")
+                  f"(key id {key_id(load_public_key(pub))[:16]})")
+    return 0
+
+
+KeysOpt = Annotated[list[Path], typer.Option(
+    "--key", help="a private targets key (.key); repeat for more signatures")]
+
+
+def _print_proposal(prop: Any, fleet: Any) -> None:
+    from raccon.fleet.tuf_repo import iter_proposal_lines
+
+    for line in iter_proposal_lines(prop):
+        console.print(line, markup=False)
+    if prop.complete:
+        what = ("" if prop.release is None else
+                f"version {prop.release['version']} (model {prop.release['model_version']}) ")
+        console.print(f"published {what}in targets v{prop.metadata.signed.version}, expiring "
+                      f"{prop.metadata.signed.expires:%Y-%m-%dT%H:%M:%SZ}", markup=False)
+    else:
+        console.print(f"waiting for {prop.threshold - len(prop.signed_by)} more signature(s): "
+                      "raccon fleet approve --key ANOTHER_TARGETS.key", markup=False)
+
+
+@fleet_app.command("trust-init")
+def fleet_trust_init(
+    root_key: Annotated[list[Path], typer.Option(
+        "--root-key", help="a root key: .key signs root v1, .pub is only listed; repeat")],
+    targets_key: Annotated[list[Path], typer.Option(
+        "--targets-key", help="a targets key (.pub, or .key to sign targets v1); repeat")],
+    root_threshold: Annotated[int, typer.Option(
+        "--root-threshold", parser=opt.int_in(1, 64))] = 2,
+    targets_threshold: Annotated[int, typer.Option(
+        "--targets-threshold", parser=opt.int_in(1, 64))] = 2,
+    legacy_key: Annotated[Path | None, typer.Option(
+        "--legacy-key", help="the earlier format's signing.key: signs a handover so vehicles "
+                             "that trust only its signing.pub take the new root")] = None,
+    timestamp_hours: Annotated[float, typer.Option(
+        "--timestamp-hours", parser=opt.float_in(0.05, 720, "h"),
+        help="timestamp lifetime, renewed by the server at half (0.05 to 720 h)")] = 6.0,
+    snapshot_hours: Annotated[float, typer.Option(
+        "--snapshot-hours", parser=opt.float_in(0.05, 8760, "h"))] = 24.0,
+    targets_days: Annotated[float, typer.Option(
+        "--targets-days", parser=opt.EXPIRY_DAYS,
+        help="default targets lifetime (renew with raccon fleet renew)")] = 90.0,
+    root_days: Annotated[float, typer.Option("--root-days", parser=opt.EXPIRY_DAYS)] = 365.0,
+    db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
+) -> int:
+    """Make the store's TUF repository: root v1, the online snapshot and timestamp keys
+    (in STORE/tuf/keys), and targets v1 (carrying over the latest version published before)."""
+    require("tuf")
+    from datetime import timedelta
+
+    from raccon.fleet.tuf_repo import Lifetimes
+
+    life = Lifetimes(root=timedelta(days=root_days), targets=timedelta(days=targets_days),
+                     snapshot=timedelta(hours=snapshot_hours),
+                     timestamp=timedelta(hours=timestamp_hours))
+    fleet = _fleet(db, store)
+    try:
+        prop = fleet.init_trust(root_key, root_threshold, targets_key, targets_threshold,
+                                legacy_key=legacy_key, lifetimes=life)
+        _print_proposal(prop, fleet)
+    finally:
+        fleet.close()
+    console.print(f"give vehicles {store / 'tuf' / 'metadata' / '1.root.json'} "
+                  "(raccon vehicle sync --trust-root)", markup=False)
+    return 0
+
+
+@fleet_app.command("approve")
+def fleet_approve(key: KeysOpt, db: DbOpt = None, store: StoreOpt = DEFAULT_STORE) -> int:
+    """Sign the proposal waiting (a release or a renewal); publish it at the threshold."""
+    require("tuf")
+    fleet = _fleet(db, store)
+    try:
+        _print_proposal(fleet.approve(key), fleet)
+    finally:
+        fleet.close()
+    return 0
+
+
+@fleet_app.command("renew")
+def fleet_renew(
+    key: KeysOpt, db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
+    expiry_days: Annotated[float | None, typer.Option(
+        "--expiry-days", parser=opt.EXPIRY_DAYS, help="default: the store's")] = None,
+) -> int:
+    """Propose the targets in force again with a new expiry (before they expire)."""
+    require("tuf")
+    fleet = _fleet(db, store)
+    try:
+        _print_proposal(fleet.renew(key, expiry_days=expiry_days), fleet)
+    finally:
+        fleet.close()
+    return 0
+
+
+@fleet_app.command("withdraw")
+def fleet_withdraw(db: DbOpt = None, store: StoreOpt = DEFAULT_STORE) -> int:
+    """Drop the proposal waiting for approval."""
+    require("tuf")
+    fleet = _fleet(db, store)
+    try:
+        prop = fleet.withdraw()
+    finally:
+        fleet.close()
+    console.print("nothing was waiting" if prop is None else f"withdrew {prop.describe()}",
+                  markup=False)
+    return 0
+
+
+@fleet_app.command("rotate-root")
+def fleet_rotate_root(
+    sign_key: Annotated[list[Path], typer.Option(
+        "--sign-key", help="a private root key, old or new (a threshold of each must sign), "
+                           "or a new targets key to sign the targets again; repeat")],
+    root_key: Annotated[list[Path] | None, typer.Option(
+        "--root-key", help="the new root's keys (.pub or .key), replacing all; repeat")] = None,
+    root_threshold: Annotated[int | None, typer.Option(
+        "--root-threshold", parser=opt.int_in(1, 64))] = None,
+    targets_key: Annotated[list[Path] | None, typer.Option(
+        "--targets-key", help="the new targets keys, replacing all; repeat")] = None,
+    targets_threshold: Annotated[int | None, typer.Option(
+        "--targets-threshold", parser=opt.int_in(1, 64))] = None,
+    rotate_online: Annotated[bool, typer.Option(
+        "--rotate-online", help="new snapshot and timestamp keys (after a server "
+                                "compromise)")] = False,
+    db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
+) -> int:
+    """Sign a new root version; vehicles that trust the old one follow the chain."""
+    require("tuf")
+    fleet = _fleet(db, store)
+    try:
+        version, prop = fleet.repo().rotate_root(
+            sign_key, root_key or None, root_threshold, targets_key or None,
+            targets_threshold, rotate_online)
+        console.print(f"root v{version} written", markup=False)
+        if prop is not None:
+            _print_proposal(prop, fleet)
+    finally:
+        fleet.close()
     return 0
 
 
@@ -182,20 +326,19 @@ def fleet_reinstate(vehicle_id: str, db: DbOpt = None, store: StoreOpt = DEFAULT
 @fleet_app.command("publish")
 def fleet_publish(
     model: Annotated[Path, typer.Option("--model", help="bundle made by raccon train")],
-    key: Annotated[Path, typer.Option("--key", help="signing.key from raccon fleet keygen")],
+    key: KeysOpt,
     db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
-    expiry_days: Annotated[float, typer.Option("--expiry-days", parser=opt.EXPIRY_DAYS,
-                                               help="0.001 to 3650 days")] = 30.0,
+    expiry_days: Annotated[float | None, typer.Option(
+        "--expiry-days", parser=opt.EXPIRY_DAYS,
+        help="targets lifetime, 0.001 to 3650 days (default: the store's)")] = None,
 ) -> int:
-    """Publish a bundle as the next version, with signed metadata."""
+    """Propose a bundle as the next version; published once the targets threshold signed."""
+    require("tuf")
     fleet = _fleet(db, store)
     try:
-        version = fleet.publish(model, key, expiry_days=expiry_days)
-        latest = fleet.db.latest_version()
+        _print_proposal(fleet.publish(model, key, expiry_days=expiry_days), fleet)
     finally:
         fleet.close()
-    console.print(f"published version {version} (model {latest['model_version']}, expires "
-                  f"{latest['expires_utc']})")
     return 0
 
 
@@ -203,7 +346,7 @@ def fleet_publish(
 def fleet_retrain(
     data: Annotated[Path, typer.Option("--data", help="base data set (raccon data build); its "
                                                       "val split is the reference for the gate")],
-    key: Annotated[Path, typer.Option("--key", help="signing.key")],
+    key: KeysOpt,
     db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
     epochs: Annotated[int, typer.Option("--epochs", parser=opt.EPOCHS)] = 30,
     seed: Annotated[int, typer.Option("--seed", parser=opt.SEED)] = 0,
@@ -225,13 +368,15 @@ def fleet_retrain(
     fp_tolerance: Annotated[float, typer.Option(
         "--fp-tolerance", parser=opt.float_in(0, 100, "points"),
         help="false-positive increase allowed, 0 to 100 percentage points")] = 0.1,
-    expiry_days: Annotated[float, typer.Option("--expiry-days", parser=opt.EXPIRY_DAYS)] = 30.0,
+    expiry_days: Annotated[float | None, typer.Option(
+        "--expiry-days", parser=opt.EXPIRY_DAYS)] = None,
 ) -> int:
-    """Retrain on the stored logs plus DATA; publish only if no worse than the current version.
+    """Retrain on the stored logs plus DATA; propose it only if no worse than the current
+    version (published at once when the keys given reach the targets threshold).
 
-    Exit status 0 when a version was published, 3 when the candidate was kept back.
+    Exit status 0 when a version was published or proposed, 3 when it was kept back.
     """
-    require("torch")  # retraining trains (the train extra)
+    require("torch", "tuf")  # retraining trains (the train extra)
     from raccon.fleet.retrain import retrain
 
     why = opt.SEED_RANGE.problem(seed + seeds - 1)  # every run's seed within the range
@@ -261,6 +406,10 @@ def fleet_retrain(
     if rep.published:
         console.print(f"version {rep.version} (model {rep.candidate_model_version})")
         return 0
+    if rep.proposed is not None:
+        console.print(f"approve it with raccon fleet approve --key RELEASE.key; version "
+                      f"{rep.version} stays current until then", markup=False)
+        return 0
     console.print(f"kept version {rep.version}")
     return 3
 
@@ -274,11 +423,12 @@ def fleet_status(db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
         stats = fleet.stats()
         versions = fleet.db.list_versions()
         people = fleet.db.list_principals()
+        trust = _trust_status(fleet)
     finally:
         fleet.close()
     if as_json:
-        print(json.dumps({"stats": stats, "versions": versions, "principals": people},
-                         indent=1))
+        print(json.dumps({"stats": stats, "versions": versions, "principals": people,
+                          "trust": trust}, indent=1))
         return 0
     t = Table(title="published versions")
     for c in ("version", "model", "created", "expires", "source"):
@@ -287,9 +437,25 @@ def fleet_status(db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
         t.add_row(str(v["version"]), v["model_version"], v["created_utc"], v["expires_utc"],
                   v["source"])
     console.print(t)
+    if trust:
+        console.print("TUF metadata expires: " + ", ".join(
+            f"{r} {t}" for r, t in trust["expires"].items()), markup=False)
+        if trust["pending"]:
+            console.print(f"waiting for approval: {trust['pending']}", markup=False)
+    else:
+        console.print("no TUF repository yet: raccon fleet trust-init", markup=False)
     console.print(f"{len(people)} vehicles and administrators; {stats['batches']} batches, "
                   f"{stats['rows']} rows ({stats['flagged_rows']} flagged)")
     return 0
+
+
+def _trust_status(fleet: Any) -> dict[str, Any]:
+    repo = fleet.repo()
+    if not repo.initialized:
+        return {}
+    pending = repo.pending()
+    return {"expires": repo.expiries(), "pending": None if pending is None
+            else pending.describe()}
 
 
 # ------------------------------------------------------------------ vehicle side
@@ -359,8 +525,13 @@ def vehicle_upload(
 @vehicle_app.command("sync")
 def vehicle_sync(
     server: Annotated[str, typer.Option("--server")],
-    trust_key: Annotated[Path, typer.Option("--trust-key", help="the fleet's signing.pub")],
     models: Annotated[Path, typer.Option("--models", help="the vehicle's models directory")],
+    trust_root: Annotated[Path | None, typer.Option(
+        "--trust-root", help="the fleet's root.json (needed for the first sync; later the "
+                             "root trusted last is used)")] = None,
+    trust_key: Annotated[Path | None, typer.Option(
+        "--trust-key", help="migration: the signing.pub of the fleet's format before TUF; "
+                            "the first root is taken from its signed handover")] = None,
     ca_cert: CaOpt = None,
     deadline_s: Annotated[float, typer.Option(
         "--deadline-s", parser=opt.float_in(1, 86_400, "s"),
@@ -387,8 +558,8 @@ def vehicle_sync(
         fixed = fixed.astimezone(UTC)
         clock = lambda: fixed  # noqa: E731
     try:
-        res = sync(server, trust_key, models, ca_cert=ca_cert, deadline_s=deadline_s,
-                   now=clock)
+        res = sync(server, models, trust_root=trust_root, trust_key=trust_key,
+                   ca_cert=ca_cert, deadline_s=deadline_s, now=clock)
     except SyncError as err:
         raise UserError(f"{err}; keeping the installed version") from None
     console.print(res.message, markup=False)

@@ -7,9 +7,15 @@ Endpoints (``Authorization: Bearer <token>`` where marked):
   ``200 duplicate`` for the same id and bytes again, ``409`` for the same id with other bytes,
   ``413`` over the size limit, ``422`` invalid (the detail says why), ``401``/``403`` for a
   missing, wrong or revoked token or another vehicle's path.
-* ``GET /v1/models/latest``: the newest version's signed metadata; ``404`` before the first.
-* ``GET /v1/models/{version}/files/{name}``: one file of a published version (open to the
-  fleet: the signed metadata protects it).
+* ``GET /v1/tuf/metadata/{N.root|N.targets|N.snapshot|timestamp}.json`` and
+  ``GET /v1/tuf/targets/{path}``: the TUF repository (:mod:`raccon.fleet.tuf_repo`), what
+  ``raccon vehicle sync`` reads; the timestamp is signed again when half its life has passed.
+  Open to anyone: TUF's metadata protects what it serves, and a model is no secret worth a
+  token (the thresholds in a bundle tell an attacker how far to bias; they are also in
+  every vehicle, so a token would not keep them).
+* ``GET /v1/tuf/handover.json``: the first root vouched for by the earlier signing key (for
+  vehicles migrating from the format before TUF); ``GET /v1/models/...``, that format's routes,
+  answers ``410`` with what to do.
 * ``GET /v1/admin/vehicles``, ``POST /v1/admin/vehicles/{id}`` (returns the new token once),
   ``DELETE /v1/admin/vehicles/{id}``, ``GET /v1/admin/batches``, ``GET /v1/admin/stats``
   (administrator token).
@@ -65,7 +71,8 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 import raccon
 from raccon.fleet.db import ROLE_ADMIN, ROLE_VEHICLE, FleetDBError, Principal, utc_now
-from raccon.fleet.service import BatchConflict, Fleet, StoreDamaged
+from raccon.fleet.service import BatchConflict, Fleet
+from raccon.fleet.tuf_repo import TrustError
 from raccon.fleet.validate import BatchInvalid, ValidatorUnavailable
 
 _bearer = HTTPBearer(auto_error=False)
@@ -79,7 +86,9 @@ SUSPECT_SLOTS = 2
 ``max_uploads`` of the others)."""
 SLOT_WAIT_S = 30.0
 """The longest a complete upload waits for a slot before it is answered ``503``."""
-MAX_VERSION = 2**31 - 1
+LEGACY_GONE = ("this fleet serves model updates through The Update Framework now: update "
+               "raccon on the vehicle and run raccon vehicle sync with --trust-key (the "
+               "fleet's signing.pub, for the handover) or --trust-root (the fleet's root.json)")
 """The largest model version number a route accepts (a longer one is a plain 404)."""
 
 
@@ -250,22 +259,37 @@ def create_app(fleet: Fleet, max_uploads: int = 16, max_uploads_per_vehicle: int
                 "sha256": res.record.sha256}
         return JSONResponse(body, status_code=201 if res.status == "stored" else 200)
 
-    @app.get("/v1/models/latest")
-    def latest() -> JSONResponse:
-        try:
-            doc = fleet.latest_metadata()
-        except StoreDamaged as err:
-            raise HTTPException(503, str(err)) from None
-        if doc is None:
-            raise HTTPException(404, "no model version is published yet")
-        return JSONResponse(doc)
+    repo = fleet.repo()
 
-    @app.get("/v1/models/{version}/files/{name}")
-    def model_file(version: int, name: str) -> FileResponse:
-        path = fleet.model_file(version, name) if 1 <= version <= MAX_VERSION else None
+    @app.get("/v1/tuf/metadata/{name}")
+    def tuf_metadata(name: str) -> FileResponse:
+        try:
+            if name == "timestamp.json":
+                repo.refresh_online()  # signs snapshot and timestamp again when due
+            path = repo.metadata_file(name)
+        except (TrustError, OSError) as err:
+            raise HTTPException(503, f"the update repository cannot answer: {err}") from None
         if path is None:
-            raise HTTPException(404, f"version {version} has no file {name!r}")
-        return FileResponse(path, media_type="application/octet-stream")
+            raise HTTPException(404, f"no metadata {name!r}")
+        return FileResponse(path, media_type="application/json")
+
+    @app.get("/v1/tuf/targets/{path:path}")
+    def tuf_target(path: str) -> FileResponse:
+        found = repo.target_file(path, fleet.store.models)
+        if found is None:
+            raise HTTPException(404, f"no target {path!r}")
+        return FileResponse(found, media_type="application/octet-stream")
+
+    @app.get("/v1/tuf/handover.json")
+    def tuf_handover() -> FileResponse:
+        path = repo.dir / "handover.json"
+        if not path.is_file():
+            raise HTTPException(404, "this fleet has no handover from an earlier signing key")
+        return FileResponse(path, media_type="application/json")
+
+    @app.get("/v1/models/{rest:path}")
+    def legacy_models(rest: str) -> JSONResponse:
+        return JSONResponse({"detail": LEGACY_GONE}, status_code=410)
 
     @app.get("/v1/admin/vehicles")
     def vehicles(_: Annotated[Principal, Depends(admin)]) -> list[dict[str, Any]]:

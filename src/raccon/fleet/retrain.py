@@ -94,6 +94,7 @@ class RetrainReport:
     reason: str
     gate: dict[str, Any] = field(default_factory=dict)
     fleet_rows: dict[str, int] = field(default_factory=dict)
+    proposed: int | None = None  # the version waiting for approval, if any
 
     def to_json(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -455,7 +456,7 @@ def build_candidate(fleet: Fleet, data_dir: Path, out_dir: Path, *, epochs: int 
                       "current": scores(current, cur_res, "test")}, per_seed, seed + median)
 
 
-def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, seed: int = 0,
+def retrain(fleet: Fleet, data_dir: Path, keys: list[Path], *, epochs: int = 30, seed: int = 0,
             guard_s: float = GUARD_S, vehicle_cap: float = VEHICLE_CAP,
             quarantine_pct: float = QUARANTINE_PCT,
             mae_tolerance: float = MAE_TOLERANCE, fp_tolerance: float = FP_TOLERANCE_PCT,
@@ -467,10 +468,10 @@ def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, s
     With ``seeds`` above 1 the gate judges the mean of the seeds' val scores, with an MAE
     tolerance of at least the mean's measured uncertainty (:func:`seed_tolerance`), and the
     run that would be published must pass on its own as well: one lucky or unlucky training
-    run decides nothing."""
-    from raccon.fleet import signing
-
-    signing.load_private_key(Path(key_path))  # fail before the long part
+    run decides nothing. A candidate that passes is proposed, signed with the targets
+    ``keys``; it is published once the proposal has its threshold of signatures (at once if
+    ``keys`` suffice, else when a release key approves it: ``raccon fleet approve``)."""
+    fleet.repo().signers(keys)  # fail before the long part
     work = fleet.store.tmp / f"candidate-{uuid.uuid4().hex}"
     try:
         cand = build_candidate(fleet, data_dir, work, epochs=epochs, seed=seed,
@@ -503,12 +504,20 @@ def retrain(fleet: Fleet, data_dir: Path, key_path: Path, *, epochs: int = 30, s
                                  cand.bundle.version, f"not published: {why}", report,
                                  fleet_rows)
         used = len(prov["batches_used"])
-        version = fleet.publish(cand.path, key_path, expiry_days=expiry_days, now=now,
-                                source=f"retrain of {used} batches + {data_dir}",
-                                public_source=f"retrain of {used} batches + "
-                                              f"{Path(data_dir).name}", report=report)
-        return RetrainReport(True, version, cand.bundle.version, f"published: {why}", report,
-                             fleet_rows)
+        prop = fleet.publish(cand.path, keys, expiry_days=expiry_days, now=now,
+                             source=f"retrain of {used} batches + {data_dir}",
+                             public_source=f"retrain of {used} batches + "
+                                           f"{Path(data_dir).name}", report=report)
+        assert prop.release is not None
+        if prop.complete:
+            return RetrainReport(True, int(prop.release["version"]), cand.bundle.version,
+                                 f"published: {why}", report, fleet_rows)
+        latest = fleet.db.latest_version()
+        return RetrainReport(False, None if latest is None else int(latest["version"]),
+                             cand.bundle.version,
+                             f"proposed as version {prop.release['version']}, waiting for "
+                             f"approval ({prop.describe()}): {why}", report, fleet_rows,
+                             proposed=int(prop.release["version"]))
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -4,8 +4,9 @@
 (:mod:`raccon.fleet.store`). Storing a batch is idempotent on its client-chosen batch id: the
 same id with the same bytes is stored once (``"duplicate"`` the second time), the same id with
 other bytes is refused (``BatchConflict``), and a batch is recorded only once its file is
-durable. Publishing copies a bundle into ``models/<N>`` with metadata signed by the fleet's
-Ed25519 key (:mod:`raccon.fleet.signing`), then records version ``N``.
+durable. Publishing copies a bundle into ``models/<N>`` and proposes it in the store's TUF
+repository (:mod:`raccon.fleet.tuf_repo`); version ``N`` is recorded once the proposal has its
+threshold of targets signatures.
 """
 
 from __future__ import annotations
@@ -16,13 +17,14 @@ import os
 import shutil
 import uuid
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 from raccon.fleet import signing
-from raccon.fleet.db import BatchRecord, FleetDB, FleetDBError, _iso, check_id, utc_now
+from raccon.fleet.db import BatchRecord, FleetDB, _iso, check_id, utc_now
 from raccon.fleet.store import FileStore, StoreBusy, StoreMismatch, fsync_dir, write_durably
+from raccon.fleet.tuf_repo import FleetRepository, Lifetimes, Proposal
 from raccon.fleet.validate import MAX_BATCH_BYTES, BatchInfo, shared_validator
 from raccon.onboard.bundle import BundleError, load_bundle
 
@@ -30,7 +32,8 @@ DEFAULT_DB = "sqlite:///fleet-store/fleet.db"
 DEFAULT_STORE = Path("fleet-store")
 
 
-METADATA_FILE = "metadata.json"
+#: the earlier format's signed metadata in a version's directory (read only to migrate)
+LEGACY_METADATA = "metadata.json"
 STORE_ID_FILE = ".store-id"
 
 
@@ -67,6 +70,7 @@ class Fleet:
         self.max_batch_bytes = max_batch_bytes
         self.recovered: dict[str, int] = {}
         self._lock = None
+        self._repo: FleetRepository | None = None
         if recover:  # the serving process: own the store, then clean what a crash left
             self._lock = self.store.lock()
             try:
@@ -138,102 +142,154 @@ class Fleet:
         return StoreResult("duplicate", prior)
 
     # ---------------------------------------------------------------- versions
-    def latest_metadata(self) -> dict[str, Any] | None:
+    def repo(self, now: datetime | None = None, expiry_days: float | None = None,
+             lifetimes: Lifetimes | None = None) -> FleetRepository:
+        """The store's TUF repository (:mod:`raccon.fleet.tuf_repo`); ``now`` fixes its clock,
+        ``expiry_days`` the lifetime of targets it signs, ``lifetimes`` all (for init)."""
+        if now is None and expiry_days is None and lifetimes is None:
+            if self._repo is None:
+                self._repo = FleetRepository(self.store.root, lock=self.store.publish_lock)
+            return self._repo
+        return FleetRepository(self.store.root, lock=self.store.publish_lock,
+                               now=None if now is None else (lambda: now),
+                               lifetimes=lifetimes, targets_days=expiry_days)
+
+    def init_trust(self, root_keys: list[Path], root_threshold: int, targets_keys: list[Path],
+                   targets_threshold: int, *, legacy_key: Path | None = None,
+                   now: datetime | None = None, lifetimes: Lifetimes | None = None
+                   ) -> Proposal:
+        """Make the store's TUF repository. A store that published versions in the earlier
+        format carries its latest one over as targets version 1 (its files checked against
+        their old signed metadata first); ``legacy_key`` (that format's ``signing.key``) signs a
+        handover for vehicles that trust only it."""
+        repo = self.repo(now, lifetimes=lifetimes or Lifetimes())
         latest = self.db.latest_version()
-        if latest is None:
-            return None
-        path = self.store.model_dir(latest["version"]) / METADATA_FILE
-        try:
-            doc: dict[str, Any] = json.loads(path.read_text())
-        except (OSError, ValueError) as err:
-            raise StoreDamaged(f"version {latest['version']}'s metadata is unreadable: "
-                               f"{err}") from None
-        return doc
+        release = None if latest is None else self._legacy_release(int(latest["version"]),
+                                                                   latest["model_version"])
+        if legacy_key is not None:
+            signing.load_private_key(Path(legacy_key))  # refuse a bad key before anything
+        prop = repo.init(root_keys, root_threshold, targets_keys, targets_threshold,
+                         release=release)
+        if legacy_key is not None:
+            repo.write_handover(Path(legacy_key))
+        return prop
 
-    def model_file(self, version: int, name: str) -> Path | None:
-        """A published file, or ``None`` (unknown version, or a name not in its metadata)."""
+    def _legacy_release(self, version: int, model_version: str
+                        ) -> tuple[int, str, dict[str, Path], str]:
         d = self.store.model_dir(version)
-        meta = d / METADATA_FILE
-        if not meta.is_file():
-            return None
-        files = json.loads(meta.read_text())["signed"]["files"]
-        if name == METADATA_FILE:
-            return meta
-        if name not in files:
-            return None
-        return d / name
+        try:
+            signed = json.loads((d / LEGACY_METADATA).read_text())["signed"]
+            listed = signed["files"]
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise StoreDamaged(f"version {version}'s metadata ({d / LEGACY_METADATA}) is "
+                               f"unreadable: {err}") from None
+        files = {}
+        for name, info in sorted(listed.items()):
+            if signing.file_info(d / name) != info:
+                raise StoreDamaged(f"version {version}'s {name} differs from its signed "
+                                   "metadata: the store was changed; publish a bundle anew")
+            files[name] = d / name
+        return version, model_version, files, str(signed.get("source", d.name))
 
-    def publish(self, bundle_dir: Path, key_path: Path, *, expiry_days: float | None = None,
+    def publish(self, bundle_dir: Path, keys: list[Path], *, expiry_days: float | None = None,
                 now: datetime | None = None, source: str | None = None,
                 report: dict[str, Any] | None = None, public_source: str | None = None
-                ) -> int:
-        """Publish a bundle as the next version; returns its number. ``source`` (default
-        the bundle's path) is recorded for the administrators; the signed metadata, which
-        anyone may fetch, says ``public_source`` (default the bundle directory's name)."""
-        key = signing.load_private_key(Path(key_path))
+                ) -> Proposal:
+        """Propose a bundle as the next version, signed with the targets ``keys`` (private key
+        files); it is published once the proposal has the targets threshold of signatures
+        (at once if ``keys`` suffice, else after :meth:`approve`). ``source`` (default the
+        bundle's path) is recorded for the administrators; the release, which anyone may
+        fetch, says ``public_source`` (default the bundle directory's name)."""
+        repo = self.repo(now, expiry_days)
+        signers = repo.signers(keys)
         try:
             bundle = load_bundle(bundle_dir)
         except BundleError as err:
             raise BundleError(f"cannot publish {bundle_dir}: {err}") from None
-        days = signing.DEFAULT_EXPIRY_DAYS if expiry_days is None else expiry_days
-        if not days > 0:
-            raise ValueError("expiry must be a positive number of days")
-        with self.store.publish_lock():  # one publisher at a time: version numbers in order
+        with repo.locked():  # one publisher at a time: version numbers in order
+            repo.refuse_pending()
             latest = self.db.latest_version()
             version = 1 if latest is None else int(latest["version"]) + 1
             created = now or utc_now()
-            expires = created + timedelta(days=days)
-            staging = self.store.staging_dir()
+            files = self._stage(Path(bundle_dir), version)
+            record = {"version": version, "model_version": bundle.version,
+                      "created": _iso(created), "source": source or str(Path(bundle_dir)),
+                      "report": report or {}}
             try:
-                public = public_source or Path(bundle_dir).name
-                return self._publish_staged(staging, Path(bundle_dir), bundle.version, key,
-                                            version, created, expires, source, report,
-                                            public)
-            finally:
-                shutil.rmtree(staging, ignore_errors=True)  # gone already once published
+                prop = repo.propose_release(version, bundle.version, files,
+                                            public_source or Path(bundle_dir).name, signers,
+                                            record)
+            except BaseException:
+                shutil.rmtree(self.store.model_dir(version), ignore_errors=True)
+                raise
+            if prop.complete:
+                self._record(prop)
+            return prop
 
-    def _publish_staged(self, staging: Path, bundle_dir: Path, model_version: str,
-                        key: Any, version: int, created: datetime, expires: datetime,
-                        source: str | None, report: dict[str, Any] | None,
-                        public_source: str) -> int:
-        files: dict[str, Path] = {}
-        for p in sorted(Path(bundle_dir).iterdir()):
-            # a version directory republished (a known-good rollback) holds the old signed
-            # metadata: never a bundle file, and a name vehicles refuse
-            if p.is_file() and not p.name.startswith(".") and p.name != METADATA_FILE:
-                if p.name == "bundle.json":  # served to anyone: no path of this server
-                    _write_public_bundle_json(p, staging / p.name)
-                else:
-                    shutil.copyfile(p, staging / p.name)
-                files[p.name] = staging / p.name
-        # the signed metadata is public too: the source's name, not its path (the database
-        # keeps the path, for the administrators)
-        signed = signing.build_targets(version, files, model_version=model_version,
-                                       created=created, expires=expires,
-                                       extra={"source": public_source})
-        doc = signing.sign_metadata(signed, key)
-        # what vehicles will check, checked before anything is recorded
-        signing.verify_metadata(doc, key.public_key(), created)
-        (staging / METADATA_FILE).write_text(json.dumps(doc, indent=1, sort_keys=True))
-        for p in staging.iterdir():
-            fd = os.open(p, os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-        fsync_dir(staging)
-        final = self.store.model_dir(version)
-        if final.exists():  # left by a publish that crashed before recording it
-            shutil.rmtree(final)
-        os.replace(staging, final)
-        fsync_dir(final.parent)
+    def approve(self, keys: list[Path], now: datetime | None = None) -> Proposal:
+        """Sign the pending proposal with more targets keys; record its version once
+        published."""
+        repo = self.repo(now)
+        prop = repo.approve(repo.signers(keys))
+        if prop.complete:
+            self._record(prop)
+        return prop
+
+    def renew(self, keys: list[Path], *, expiry_days: float | None = None,
+              now: datetime | None = None) -> Proposal:
+        """Propose the targets in force again with a new expiry (offline keys sign it)."""
+        repo = self.repo(now, expiry_days)
+        return repo.propose_renewal(repo.signers(keys))
+
+    def withdraw(self) -> Proposal | None:
+        """Drop the pending proposal (and the files of the version it would have added)."""
+        repo = self.repo()
+        with repo.locked():
+            prop = repo.withdraw()
+            if prop is not None and prop.release is not None:
+                version = int(prop.release["version"])
+                recorded = {int(v["version"]) for v in self.db.list_versions()}
+                if version not in recorded:
+                    shutil.rmtree(self.store.model_dir(version), ignore_errors=True)
+            return prop
+
+    def _record(self, prop: Proposal) -> None:
+        rec = prop.record
+        if not rec:  # a renewal, or a version carried over from the earlier format
+            return
+        self.db.add_version(int(rec["version"]), rec["model_version"],
+                            signing.parse_utc(rec["created"]), prop.metadata.signed.expires,
+                            rec["source"], json.dumps(rec["report"]))
+
+    def _stage(self, bundle_dir: Path, version: int) -> dict[str, Path]:
+        """Copy a bundle's files into ``models/N`` durably; returns name -> final path."""
+        staging = self.store.staging_dir()
         try:
-            self.db.add_version(version, model_version, created, expires,
-                                source or str(Path(bundle_dir)), json.dumps(report or {}))
-        except FleetDBError:
-            shutil.rmtree(final, ignore_errors=True)
-            raise
-        return version
+            names = []
+            for p in sorted(bundle_dir.iterdir()):
+                # a version directory republished (a known-good rollback) may hold the
+                # earlier format's signed metadata: never a bundle file
+                if p.is_file() and not p.name.startswith(".") and p.name != LEGACY_METADATA:
+                    if p.name == "bundle.json":  # served to anyone: no path of this server
+                        _write_public_bundle_json(p, staging / p.name)
+                    else:
+                        shutil.copyfile(p, staging / p.name)
+                    names.append(p.name)
+            for name in names:
+                fd = os.open(staging / name, os.O_RDONLY)
+                try:
+                    os.fsync(fd)
+                finally:
+                    os.close(fd)
+            fsync_dir(staging)
+            final = self.store.model_dir(version)
+            if final.exists():  # left by a publish that crashed or was withdrawn
+                shutil.rmtree(final)
+            os.replace(staging, final)
+            fsync_dir(final.parent)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)  # gone already once moved
+        return {name: final / name for name in names}
 
     def current_bundle_dir(self) -> Path | None:
         latest = self.db.latest_version()

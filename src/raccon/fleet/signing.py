@@ -1,27 +1,22 @@
-"""Signed targets metadata for fleet model updates (after TUF and Uptane).
+"""Ed25519 key files, and the one document the fleet's first signing scheme still signs.
 
-The fleet server publishes each model bundle as a numbered *version* together with a metadata
-document that a vehicle verifies before it downloads anything::
+Model updates are secured with The Update Framework (:mod:`raccon.fleet.tuf_repo`, python-tuf).
+This module keeps what is ours around it:
 
-    {"signed": {"_type": "raccon.targets/1", "version": 3,
-                "created": "2030-01-01T00:00:00Z", "expires": "2030-01-31T00:00:00Z",
-                "model_version": "1-02a5a186565a",
-                "files": {"bundle.json": {"length": 1234, "sha256": "<hex>"}, ...}},
+* key files: :func:`generate_keypair` writes ``NAME.key`` (PKCS8 PEM, mode 0600, never
+  overwritten) and ``NAME.pub``; :func:`load_private_key` refuses a key others may read. Every
+  TUF role's keys are such files.
+* the *handover* (migration from the fleet's earlier format, where one Ed25519 key signed
+  every model version): the old key signs the hash and length of the first TUF root, so a
+  vehicle provisioned with only that key's ``signing.pub`` can take the root as its trust
+  anchor without being provisioned again::
+
+    {"signed": {"_type": "raccon.tuf-handover/1", "version": 1,
+                "created": "2030-01-01T00:00:00Z", "expires": "2031-01-01T00:00:00Z",
+                "root": {"version": 1, "length": 1234, "sha256": "<hex>"}},
      "signatures": [{"keyid": "<sha256 hex of the raw public key>", "sig": "<base64>"}]}
 
-The Ed25519 signature covers :func:`canonical_json` of ``signed`` (sorted keys, no spaces), so
-any change to a field breaks it. What each part defends against:
-
-* the signature, by a key the vehicle was provisioned with: a forged or altered model;
-* ``length`` and ``sha256`` per file: a tampered, truncated or endless download;
-* ``expires``: a *freeze attack* (a man in the middle or a stale mirror keeps serving an old,
-  validly signed version so the vehicle never learns of a fix);
-* ``version``, compared by the vehicle with the installed one: a *rollback* to an older,
-  validly signed model (see :mod:`raccon.vehicle.sync`).
-
-File names are plain names (no directories, no leading dot), so a vehicle never writes
-outside the version's directory. This module is pure computation plus key-file I/O; HTTP
-lives in the server and in :mod:`raccon.vehicle.sync`.
+  The Ed25519 signature covers :func:`canonical_json` of ``signed`` (sorted keys, no spaces).
 """
 
 from __future__ import annotations
@@ -41,13 +36,11 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
-METADATA_TYPE = "raccon.targets/1"
-DEFAULT_EXPIRY_DAYS = 30
+HANDOVER_TYPE = "raccon.tuf-handover/1"
 
 _SHA256_HEX = re.compile(r"[0-9a-f]{64}")
 _UTC_ISO = re.compile(r"\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}Z")
 _UTC_FORMAT = "%Y-%m-%dT%H:%M:%SZ"
-_RESERVED = ("_type", "version", "created", "expires", "model_version", "files")
 
 
 class SigningError(ValueError):
@@ -68,15 +61,16 @@ class ExpiredError(MetadataError):
 
 # --- keys -------------------------------------------------------------------------------------
 
-def generate_keypair(out_dir: Path) -> tuple[Path, Path]:
-    """Write a new Ed25519 key pair: ``signing.key`` (PKCS8 PEM, mode 0600) and ``signing.pub``.
+def generate_keypair(out_dir: Path, name: str = "signing") -> tuple[Path, Path]:
+    """Write a new Ed25519 key pair: ``NAME.key`` (PKCS8 PEM, mode 0600) and ``NAME.pub``.
 
     The private key file is created with ``O_EXCL`` and mode 0600, so it is never readable by
     others, not even briefly, and an existing key is never overwritten. ``out_dir`` is created
     with mode 0700 if missing. Returns ``(key path, public key path)``.
     """
+    _check_name(name, SigningError)
     out_dir = Path(out_dir)
-    key_path, pub_path = out_dir / "signing.key", out_dir / "signing.pub"
+    key_path, pub_path = out_dir / f"{name}.key", out_dir / f"{name}.pub"
     if key_path.exists():
         raise SigningError(f"{key_path} already exists; refusing to overwrite a signing key")
     out_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
@@ -183,83 +177,57 @@ def sign_metadata(signed: dict[str, Any], private_key: Ed25519PrivateKey) -> dic
                             "sig": base64.b64encode(sig).decode("ascii")}]}
 
 
-def build_targets(version: int, files: dict[str, Path], *, model_version: str,
-                  created: datetime, expires: datetime,
-                  extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """The ``signed`` part for one published version (hashing each file in ``files``).
-
-    ``files`` maps the published file name to its path on disk. ``extra`` adds fields (they may
-    not replace the standard ones).
-    """
-    if not _is_int(version) or version < 1:
-        raise ValueError(f"version must be an integer >= 1, got {version!r}")
+def build_handover(root_bytes: bytes, root_version: int, *, created: datetime,
+                   expires: datetime) -> dict[str, Any]:
+    """The ``signed`` part of a handover naming one root metadata file (see the docstring)."""
     if expires <= created:
         raise ValueError(f"expires ({expires}) must be after created ({created})")
-    if not files:
-        raise ValueError("a published version needs at least one file")
-    for name in files:
-        _check_name(name, ValueError)
-    clash = sorted(set(extra or {}) & set(_RESERVED))
-    if clash:
-        raise ValueError(f"extra fields may not replace standard fields {clash}")
-    return {"_type": METADATA_TYPE, "version": version, "created": utc_iso(created),
-            "expires": utc_iso(expires), "model_version": model_version,
-            "files": {name: file_info(p) for name, p in sorted(files.items())}, **(extra or {})}
+    return {"_type": HANDOVER_TYPE, "version": 1, "created": utc_iso(created),
+            "expires": utc_iso(expires),
+            "root": {"version": int(root_version), "length": len(root_bytes),
+                     "sha256": hashlib.sha256(root_bytes).hexdigest()}}
 
 
-# --- verification -----------------------------------------------------------------------------
-
-def verify_metadata(doc: Any, trusted_key: Ed25519PublicKey, now: datetime) -> dict[str, Any]:
-    """Check a metadata document's structure, signature and expiry; return its ``signed`` part.
+def verify_handover(doc: Any, trusted_key: Ed25519PublicKey, now: datetime) -> dict[str, Any]:
+    """Check a handover's structure, signature and expiry; return its ``root`` entry.
 
     The order is: strict structure (:class:`MetadataError`), a valid signature by
     ``trusted_key`` (:class:`SignatureError`), then ``now < expires`` (:class:`ExpiredError`).
-    ``now`` must be timezone-aware. Rollback is the caller's check (it knows what is installed).
+    ``now`` must be timezone-aware.
     """
     if now.tzinfo is None or now.utcoffset() is None:
         raise ValueError("now must be a timezone-aware datetime")
     if not isinstance(doc, dict) or not isinstance(doc.get("signed"), dict) \
             or not isinstance(doc.get("signatures"), list):
-        raise MetadataError("metadata must be an object with a 'signed' object and a "
+        raise MetadataError("the handover must be an object with a 'signed' object and a "
                             "'signatures' list")
     signed: dict[str, Any] = doc["signed"]
-    if signed.get("_type") != METADATA_TYPE:
-        raise MetadataError(f"metadata _type is {signed.get('_type')!r}, expected "
-                            f"{METADATA_TYPE!r}")
-    version = signed.get("version")
-    if not _is_int(version) or version < 1:
-        raise MetadataError(f"metadata version must be an integer >= 1, got {version!r}")
+    if signed.get("_type") != HANDOVER_TYPE:
+        raise MetadataError(f"handover _type is {signed.get('_type')!r}, expected "
+                            f"{HANDOVER_TYPE!r}")
     for field in ("created", "expires"):
         if field not in signed:
-            raise MetadataError(f"metadata of version {version} lacks {field!r}")
+            raise MetadataError(f"the handover lacks {field!r}")
     created, expires = parse_utc(signed["created"]), parse_utc(signed["expires"])
     if expires <= created:
-        raise MetadataError(f"metadata of version {version} expires ({signed['expires']}) "
-                            f"before it was created ({signed['created']})")
-    if not isinstance(signed.get("model_version"), str) or not signed["model_version"]:
-        raise MetadataError(f"metadata of version {version}: model_version must be a non-empty "
-                            f"string, got {signed.get('model_version')!r}")
-    files = signed.get("files")
-    if not isinstance(files, dict) or not files:
-        raise MetadataError(f"metadata of version {version}: 'files' must be a non-empty object")
-    for name, info in files.items():
-        _check_name(name, MetadataError)
-        if not isinstance(info, dict) or not _is_int(info.get("length")) \
-                or info["length"] < 0:
-            raise MetadataError(f"metadata file {name!r}: 'length' must be an integer >= 0")
-        if not isinstance(info.get("sha256"), str) or not _SHA256_HEX.fullmatch(info["sha256"]):
-            raise MetadataError(f"metadata file {name!r}: 'sha256' must be 64 lowercase hex "
-                                f"digits")
+        raise MetadataError(f"the handover expires ({signed['expires']}) before it was "
+                            f"created ({signed['created']})")
+    root = signed.get("root")
+    if not isinstance(root, dict) or not _is_int(root.get("version")) or root["version"] < 1 \
+            or not _is_int(root.get("length")) or root["length"] < 1 \
+            or not isinstance(root.get("sha256"), str) \
+            or not _SHA256_HEX.fullmatch(root["sha256"]):
+        raise MetadataError("the handover's 'root' must hold a version >= 1, a length >= 1 and "
+                            "a sha256 of 64 lowercase hex digits")
     try:
         message = canonical_json(signed)
     except (ValueError, TypeError) as err:
-        raise MetadataError(f"metadata of version {version} is not canonical JSON: {err}"
-                            ) from None
+        raise MetadataError(f"the handover is not canonical JSON: {err}") from None
 
     trusted_id = key_id(trusted_key)
     mine = [s for s in doc["signatures"] if isinstance(s, dict) and s.get("keyid") == trusted_id]
     if not mine:
-        raise SignatureError(f"metadata is not signed by the trusted key {trusted_id[:12]}")
+        raise SignatureError(f"the handover is not signed by the trusted key {trusted_id[:12]}")
     for s in mine:
         try:
             trusted_key.verify(base64.b64decode(str(s.get("sig")), validate=True), message)
@@ -267,13 +235,11 @@ def verify_metadata(doc: Any, trusted_key: Ed25519PublicKey, now: datetime) -> d
         except (InvalidSignature, binascii.Error, ValueError):
             continue
     else:
-        raise SignatureError(f"bad signature by the trusted key {trusted_id[:12]} on metadata of "
-                             f"version {version}: it was altered or the signature is corrupt")
-
+        raise SignatureError(f"bad signature by the trusted key {trusted_id[:12]} on the "
+                             "handover: it was altered or the signature is corrupt")
     if now >= expires:
-        raise ExpiredError(f"metadata of version {version} expired at {signed['expires']}; "
-                           f"refusing it (freeze attack or stale server)")
-    return signed
+        raise ExpiredError(f"the handover expired at {signed['expires']}; refusing it")
+    return dict(root)
 
 
 def _is_int(x: object) -> TypeGuard[int]:

@@ -1,17 +1,26 @@
-"""Pull, verify and install the newest signed model bundle from the fleet server.
+"""Pull, verify and install the newest model version through The Update Framework.
 
-The vehicle trusts one Ed25519 public key. :func:`sync` fetches the latest metadata
-(``GET {server}/v1/models/latest``), verifies it with :func:`raccon.fleet.signing.verify_metadata`
-(signature, structure, expiry against freeze attacks), and compares its ``version`` with the
-installed one: equal means up to date, lower is refused as a rollback. A newer version is
-downloaded file by file (``GET {server}/v1/models/{N}/files/{name}``), each stream cut off as
-soon as it exceeds the signed length and checked against the signed SHA-256, then loaded with
-:func:`raccon.onboard.bundle.load_bundle` before it can become current.
+The vehicle runs python-tuf's ``Updater`` against the fleet's repository
+(:mod:`raccon.fleet.tuf_repo`; ``{server}/v1/tuf/metadata/`` and ``/v1/tuf/targets/``), over
+httpx through :class:`HttpxFetcher` (the fleet's CA, ``Accept-Encoding: identity``, and one
+deadline for the whole sync). The Updater walks the root chain (each new root signed by a
+threshold of the old one's keys and of its own), then checks timestamp, snapshot and targets:
+signatures and thresholds, versions never going back, expiry, lengths and hashes. The signed
+``release.json`` names the version ``N``, its model and its files; each file is downloaded
+with its signed length and hash, the whole is loaded with
+:func:`raccon.onboard.bundle.load_bundle`, and only then does it become current. A version
+below the installed one is refused as a rollback.
+
+The trust anchor is the fleet's ``root.json`` (``trust_root``, from ``raccon fleet
+trust-init``); after the first sync the root the vehicle last trusted (``DIR/tuf/root.json``)
+is. A vehicle from before TUF, which trusts one Ed25519 key (``signing.pub``), takes the
+first root from the fleet's *handover* instead: the root's hash, signed by that key.
 
 Installed layout under the models directory ``DIR``::
 
     DIR/current               the installed version N (text), switched atomically
-    DIR/versions/N/           bundle.json, weights.npz, metadata.json (the verified document)
+    DIR/versions/N/           bundle.json, weights.npz, release.json (the verified release)
+    DIR/tuf/                  the Updater's trusted metadata (root history, timestamp, ...)
     DIR/.staging-N-XXXX/      a download in progress, removed on any failure
 
 Only the final ``os.replace`` of ``DIR/current`` changes what the vehicle runs, so a failure
@@ -35,16 +44,19 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
-from urllib.parse import quote
 
 import httpx
+from tuf.api import exceptions as tuf_exceptions
+from tuf.api.metadata import TargetFile
+from tuf.ngclient import FetcherInterface, Updater, UpdaterConfig
 
-from raccon.fleet.signing import MetadataError, SigningError, load_public_key, verify_metadata
+from raccon.fleet.signing import MetadataError, SigningError, load_public_key, verify_handover
 from raccon.fleet.store import fsync_dir
+from raccon.fleet.tuf_repo import RELEASE
 from raccon.onboard.bundle import BundleError, load_bundle
 from raccon.vehicle.http import client as http_client
 
-METADATA_FILE = "metadata.json"
+TUF_DIR = "tuf"
 
 
 class SyncError(RuntimeError):
@@ -94,60 +106,211 @@ def current_bundle_dir(models_dir: Path) -> Path:
                     f"(run a sync or point to a trained bundle)")
 
 
-def sync(server: str, trust_key: Path, models_dir: Path, *,
-         now: Callable[[], datetime] | None = None, client: httpx.Client | None = None,
-         timeout_s: float = 30.0, max_metadata_bytes: int = 1 << 20,
-         max_file_bytes: int = 256 << 20, ca_cert: Path | None = None,
-         deadline_s: float = 600.0) -> SyncResult:
-    """Bring ``models_dir`` to the server's latest signed version (see the module docstring).
+def sync(server: str, models_dir: Path, *, trust_root: Path | None = None,
+         trust_key: Path | None = None, now: Callable[[], datetime] | None = None,
+         client: httpx.Client | None = None, timeout_s: float = 30.0,
+         max_metadata_bytes: int = 1 << 20, max_file_bytes: int = 256 << 20,
+         ca_cert: Path | None = None, deadline_s: float = 600.0) -> SyncResult:
+    """Bring ``models_dir`` to the fleet's latest version (see the module docstring).
 
-    ``now`` is the clock for the expiry check (default: the system clock in UTC); ``client`` an
-    httpx client to use instead of a fresh one with ``timeout_s`` (the most a read may wait).
-    The whole sync must end within ``deadline_s``: a server that trickles bytes, each
-    within the read timeout, is cut off there (TUF's slow-retrieval attack). Responses are
-    asked for without content coding (``Accept-Encoding: identity``), so a small signed
-    length cannot hide a large decompression. Raises :class:`SyncError` (or
-    :class:`RollbackError`) with the reason on any refusal.
+    ``trust_root`` is the fleet's root metadata (needed for the first sync unless
+    ``trust_key``, the earlier format's ``signing.pub``, takes it from the handover); ``now``
+    the clock that expiry is checked against (default: the system clock in UTC); ``client``
+    an httpx client to use instead of a fresh one with ``timeout_s`` (the most a read may
+    wait). The whole sync must end within ``deadline_s``: a server that trickles bytes, each
+    within the read timeout, is cut off there (TUF's slow-retrieval attack). No metadata
+    file may exceed ``max_metadata_bytes``, no model file ``max_file_bytes``. Raises
+    :class:`SyncError` (or :class:`RollbackError`) with the reason on any refusal.
     """
     if not deadline_s > 0:
         raise SyncError(f"deadline_s: got {deadline_s!r}; must be a positive number of seconds")
     deadline = time.monotonic() + deadline_s
-    try:
-        trusted = load_public_key(trust_key)
-    except SigningError as err:
-        raise SyncError(str(err)) from None
     models_dir = Path(models_dir)
     base = server.rstrip("/")
+    clock = now or _utc_now
     own = client is None
     http = http_client(timeout_s, ca_cert) if client is None else client
     try:
-        raw = _fetch(http, f"{base}/v1/models/latest", max_metadata_bytes, "metadata",
-                     deadline)
-        try:
-            doc = json.loads(raw)
-        except (ValueError, RecursionError) as err:  # bad JSON, bad UTF-8, huge integers
-            raise SyncError(f"metadata from {base}/v1/models/latest is not JSON: {err}") from None
-        try:
-            signed = verify_metadata(doc, trusted, (now or _utc_now)())
-        except MetadataError as err:
-            raise SyncError(str(err)) from err
-        version, model = int(signed["version"]), str(signed["model_version"])
+        fetcher = HttpxFetcher(http, deadline)
+        tuf_dir = models_dir / TUF_DIR
+        bootstrap = _trust_anchor(tuf_dir, trust_root, trust_key, base, fetcher, clock,
+                                  max_metadata_bytes)
         installed = installed_version(models_dir)
         _remove_stale_staging(models_dir)
-        if installed == version:
-            _same_content(models_dir, installed, signed)
-            return SyncResult("up-to-date", version, model,
-                              f"version {version} (model {model}) is already installed")
-        if installed is not None and version < installed:
-            raise RollbackError(f"server offers version {version}, older than installed version "
-                                f"{installed}: refusing a rollback")
-        _install(http, base, models_dir, signed, raw, max_file_bytes, deadline)
+        models_dir.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=models_dir))
+        try:
+            with _refusals(base):
+                updater = _updater(tuf_dir, base, fetcher, bootstrap, clock, max_metadata_bytes)
+                release = _release(updater, staging)
+                version, model = release["version"], release["model_version"]
+                targets = _file_targets(updater, release, max_file_bytes)
+                if installed == version:
+                    _same_content(updater, models_dir, version, targets)
+                    return SyncResult("up-to-date", version, model,
+                                      f"version {version} (model {model}) is already installed")
+                if installed is not None and version < installed:
+                    raise RollbackError(f"the fleet offers version {version}, older than the "
+                                        f"installed version {installed}: refusing a rollback")
+                for name, info in targets.items():
+                    updater.download_target(info, str(_child(staging, name)))
+            _install(models_dir, staging, release)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
     finally:
         if own:
             http.close()
     return SyncResult("installed", version, model,
                       f"installed version {version} (model {model}) from {base}"
                       + ("" if installed is None else f", replacing version {installed}"))
+
+
+class HttpxFetcher(FetcherInterface):
+    """python-tuf's fetcher over an httpx client: no content coding, one deadline for all."""
+
+    def __init__(self, http: httpx.Client, deadline: float) -> None:
+        self.http, self.deadline = http, deadline
+
+    def _fetch(self, url: str) -> Iterator[bytes]:
+        cm = _get(self.http, url, self.deadline)
+        body = cm.__enter__()
+
+        def chunks() -> Iterator[bytes]:
+            try:
+                yield from body
+            except BaseException as err:
+                if cm.__exit__(type(err), err, err.__traceback__):
+                    return
+                raise
+            else:
+                cm.__exit__(None, None, None)
+
+        return chunks()
+
+
+def _trust_anchor(tuf_dir: Path, trust_root: Path | None, trust_key: Path | None, base: str,
+                  fetcher: HttpxFetcher, clock: Callable[[], datetime], limit: int
+                  ) -> bytes | None:
+    """Root bytes to start from, or None to start from the root trusted last time."""
+    if trust_root is not None:
+        try:
+            return Path(trust_root).read_bytes()
+        except OSError as err:
+            raise SyncError(f"cannot read the trusted root {trust_root}: "
+                            f"{err.strerror or err}") from None
+    if (tuf_dir / "root.json").is_file():
+        return None
+    if trust_key is None:
+        raise SyncError("no trust anchor: give the fleet's root.json (--trust-root), or, for "
+                        "a vehicle provisioned before TUF, the fleet's signing.pub "
+                        "(--trust-key)")
+    try:
+        key = load_public_key(trust_key)
+    except SigningError as err:
+        raise SyncError(str(err)) from None
+    url = f"{base}/v1/tuf/handover.json"
+    with _refusals(base):
+        raw = fetcher.download_bytes(url, limit)
+        try:
+            doc = json.loads(raw)
+        except (ValueError, RecursionError) as err:
+            raise SyncError(f"the handover from {url} is not JSON: {err}") from None
+        try:
+            entry = verify_handover(doc, key, clock())
+        except MetadataError as err:
+            raise SyncError(str(err)) from err
+        root_url = f"{base}/v1/tuf/metadata/{entry['version']}.root.json"
+        root = fetcher.download_bytes(root_url, entry["length"])
+    if len(root) != entry["length"] or hashlib.sha256(root).hexdigest() != entry["sha256"]:
+        raise SyncError(f"{root_url} does not match the handover's signed length and hash")
+    return root
+
+
+def _updater(tuf_dir: Path, base: str, fetcher: HttpxFetcher, bootstrap: bytes | None,
+             clock: Callable[[], datetime], limit: int) -> Updater:
+    tuf_dir.mkdir(parents=True, exist_ok=True)
+    config = UpdaterConfig(root_max_length=limit, timestamp_max_length=min(limit, 16384),
+                           snapshot_max_length=limit, targets_max_length=limit)
+    updater = Updater(str(tuf_dir), f"{base}/v1/tuf/metadata/", None,
+                      f"{base}/v1/tuf/targets/", fetcher, config, bootstrap=bootstrap)
+    # python-tuf reads the clock once, when the Updater is made; a test clock replaces it
+    # (the Updater has no public way to take one; tuf is pinned below 8, where it is so)
+    trusted = getattr(updater, "_trusted_set", None)
+    if trusted is None or not hasattr(trusted, "reference_time"):
+        raise SyncError("this python-tuf has no reference time to set: install tuf 7")
+    trusted.reference_time = clock()
+    updater.refresh()
+    return updater
+
+
+def _release(updater: Updater, staging: Path) -> dict[str, Any]:
+    """The signed release pointer, downloaded, checked and parsed."""
+    info = updater.get_targetinfo(RELEASE)
+    if info is None:
+        raise SyncError("the fleet's targets name no release (nothing published yet)")
+    path = updater.download_target(info, str(staging / RELEASE))
+    try:
+        release = json.loads(Path(path).read_bytes())
+    except (ValueError, RecursionError) as err:
+        raise SyncError(f"the signed {RELEASE} is not JSON: {err}") from None
+    ok = (isinstance(release, dict) and _is_int(release.get("version"))
+          and release["version"] >= 1 and isinstance(release.get("model_version"), str)
+          and release["model_version"] and isinstance(release.get("files"), list)
+          and release["files"] and all(isinstance(n, str) for n in release["files"]))
+    if not ok:
+        raise SyncError(f"the signed {RELEASE} must hold a version >= 1, a model_version and "
+                        f"a non-empty list of file names; got {str(release)[:200]}")
+    return dict(release)
+
+
+def _file_targets(updater: Updater, release: dict[str, Any], limit: int
+                  ) -> dict[str, TargetFile]:
+    out = {}
+    for name in release["files"]:
+        _child(Path("."), name)  # a plain file name, or refused
+        info = updater.get_targetinfo(f"models/{release['version']}/{name}")
+        if info is None:
+            raise SyncError(f"release {release['version']} names {name!r}, which the signed "
+                            "targets do not list")
+        if info.length > limit:
+            raise SyncError(f"{name}: {info.length} bytes exceeds the limit of {limit} bytes")
+        out[name] = info
+    return out
+
+
+@contextmanager
+def _refusals(base: str) -> Iterator[None]:
+    """python-tuf's refusals and download failures as a SyncError saying which."""
+    try:
+        yield
+    except SyncError:
+        raise
+    except tuf_exceptions.ExpiredMetadataError as err:
+        raise SyncError(f"refusing expired metadata from {base} (a freeze attack or a stale "
+                        f"server): {err}") from None
+    except tuf_exceptions.BadVersionNumberError as err:
+        raise SyncError(f"refusing metadata from {base} older than the trusted (a rollback "
+                        f"attack): {err}") from None
+    except tuf_exceptions.UnsignedMetadataError as err:
+        raise SyncError(f"refusing metadata from {base} without the threshold of valid "
+                        f"signatures: {err}") from None
+    except tuf_exceptions.LengthOrHashMismatchError as err:
+        raise SyncError(f"refusing a download from {base} whose length or hash differs from "
+                        f"the signed one (tampered, mixed or endless data): {err}") from None
+    except tuf_exceptions.RepositoryError as err:
+        raise SyncError(f"refusing the fleet's metadata from {base}: "
+                        f"{type(err).__name__}: {err}") from None
+    except tuf_exceptions.DownloadLengthMismatchError as err:
+        raise SyncError(f"refusing a download from {base} longer than allowed (endless "
+                        f"data): {err}") from None
+    except tuf_exceptions.DownloadHTTPError as err:
+        hint = " (nothing published?)" if err.status_code == 404 else ""
+        raise SyncError(f"{err}{hint}") from None
+    except tuf_exceptions.DownloadError as err:
+        cause = err.__cause__ or err.__context__
+        raise SyncError(f"{err}" + (f": {cause}" if cause else "")) from None
+    except (OSError, ValueError) as err:  # python-tuf writing its metadata, bad arguments
+        raise SyncError(f"sync failed: {type(err).__name__}: {err}") from None
 
 
 def _utc_now() -> datetime:
@@ -163,53 +326,37 @@ def _remove_stale_staging(models_dir: Path) -> None:
             p.unlink(missing_ok=True)
 
 
-def _same_content(models_dir: Path, version: int, signed: dict[str, Any]) -> None:
+def _same_content(updater: Updater, models_dir: Path, version: int,
+                  targets: dict[str, TargetFile]) -> None:
     """The same version number must name the same files (a re-signed expiry is fine)."""
-    try:
-        doc = json.loads((models_dir / "versions" / str(version) / METADATA_FILE).read_bytes())
-        mine = doc["signed"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return  # nothing recorded to compare with (a version installed by hand)
-    if mine.get("files") != signed["files"] or mine.get("model_version") != signed[
-            "model_version"]:
-        raise SyncError(f"server offers version {version} with other files than the installed "
-                        f"version {version}: refusing it (a version number names one content)")
+    installed = models_dir / "versions" / str(version)
+    for name, info in targets.items():
+        if updater.find_cached_target(info, str(installed / name)) is None:
+            raise SyncError(f"the fleet offers version {version} with other files than the "
+                            f"installed version {version} ({name}): refusing it (a version "
+                            "number names one content)")
 
 
-def _install(http: httpx.Client, base: str, models_dir: Path, signed: dict[str, Any],
-             raw_metadata: bytes, max_file_bytes: int, deadline: float) -> None:
-    """Download into a staging dir, check it, then make it ``versions/N`` and current."""
-    version = int(signed["version"])
-    for name, info in signed["files"].items():
-        if info["length"] > max_file_bytes:
-            raise SyncError(f"{name}: {info['length']} bytes exceeds the limit of "
-                            f"{max_file_bytes} bytes")
-    models_dir.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".staging-{version}-", dir=models_dir))
+def _install(models_dir: Path, staging: Path, release: dict[str, Any]) -> None:
+    """Check the staged download, then make it ``versions/N`` and current."""
+    version = int(release["version"])
     try:
-        for name, info in signed["files"].items():
-            dest = _child(staging, name)
-            url = f"{base}/v1/models/{version}/files/{quote(name, safe='')}"
-            _download(http, url, dest, name, info["length"], info["sha256"], deadline)
-        try:
-            bundle = load_bundle(staging)
-        except BundleError as err:
-            raise SyncError(f"version {version} is not a loadable bundle: {err}") from None
-        if bundle.version != signed["model_version"]:
-            raise SyncError(f"version {version}: the bundle's model_version {bundle.version!r} "
-                            f"differs from the signed {signed['model_version']!r}")
-        _write_synced(staging / METADATA_FILE, raw_metadata)
-        fsync_dir(staging)
-        versions = models_dir / "versions"
-        versions.mkdir(exist_ok=True)
-        final = versions / str(version)
-        if final.exists():  # left over from an interrupted attempt (it is not current)
-            shutil.rmtree(final)
-        os.replace(staging, final)
-        fsync_dir(versions)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+        bundle = load_bundle(staging)
+    except BundleError as err:
+        raise SyncError(f"version {version} is not a loadable bundle: {err}") from None
+    if bundle.version != release["model_version"]:
+        raise SyncError(f"version {version}: the bundle's model_version {bundle.version!r} "
+                        f"differs from the signed {release['model_version']!r}")
+    for p in staging.iterdir():
+        _fsync_file(p)
+    fsync_dir(staging)
+    versions = models_dir / "versions"
+    versions.mkdir(exist_ok=True)
+    final = versions / str(version)
+    if final.exists():  # left over from an interrupted attempt (it is not current)
+        shutil.rmtree(final)
+    os.replace(staging, final)
+    fsync_dir(versions)
     fd, tmp = tempfile.mkstemp(prefix=".current-", dir=models_dir)
     try:
         with os.fdopen(fd, "w") as f:
@@ -226,43 +373,10 @@ def _install(http: httpx.Client, base: str, models_dir: Path, signed: dict[str, 
 def _child(folder: Path, name: str) -> Path:
     """``folder/name``, refusing any name that would land elsewhere or clash with ours."""
     path = folder / name
-    if name in ("", ".", "..", METADATA_FILE) or name.startswith(".") or path.name != name \
+    if name in ("", ".", "..", RELEASE, TUF_DIR) or name.startswith(".") or path.name != name \
             or path.resolve().parent != folder.resolve():
         raise SyncError(f"refusing file name {name!r}: it is not a plain bundle file name")
     return path
-
-
-def _fetch(http: httpx.Client, url: str, limit: int, what: str, deadline: float) -> bytes:
-    """GET ``url`` into memory, refusing more than ``limit`` bytes."""
-    chunks: list[bytes] = []
-    n = 0
-    with _get(http, url, deadline) as body:
-        for chunk in body:
-            n += len(chunk)
-            if n > limit:
-                raise SyncError(f"{what} from {url} exceeds {limit} bytes")
-            chunks.append(chunk)
-    return b"".join(chunks)
-
-
-def _download(http: httpx.Client, url: str, dest: Path, name: str, length: int,
-              sha256: str, deadline: float) -> None:
-    """Stream ``url`` into ``dest``, checking length (as it arrives) and hash (at the end)."""
-    h, n = hashlib.sha256(), 0
-    with _get(http, url, deadline) as body, dest.open("xb") as f:
-        for chunk in body:
-            n += len(chunk)
-            if n > length:
-                raise SyncError(f"{name}: the server sent more than the signed {length} bytes "
-                                f"(tampered or wrong file)")
-            h.update(chunk)
-            f.write(chunk)
-        f.flush()
-        os.fsync(f.fileno())
-    if n < length:
-        raise SyncError(f"{name}: truncated download, {n} of the signed {length} bytes")
-    if h.hexdigest() != sha256:
-        raise SyncError(f"{name}: sha256 mismatch (tampered or corrupt download)")
 
 
 @contextmanager
@@ -277,8 +391,8 @@ def _get(http: httpx.Client, url: str, deadline: float) -> Iterator[Iterator[byt
         resp = _headers_by(stream, deadline, url)
         try:
             if resp.status_code != 200:
-                hint = " (nothing published?)" if resp.status_code == 404 else ""
-                raise SyncError(f"GET {url}: HTTP {resp.status_code}{hint}")
+                raise tuf_exceptions.DownloadHTTPError(f"GET {url}: HTTP {resp.status_code}",
+                                                       resp.status_code)
             coding = resp.headers.get("content-encoding", "identity").lower()
             if coding != "identity":
                 raise SyncError(f"GET {url}: the server answered with content coding "
@@ -325,9 +439,13 @@ def _until(chunks: Iterator[bytes], deadline: float, url: str) -> Iterator[bytes
         yield chunk
 
 
-def _write_synced(path: Path, data: bytes) -> None:
-    with path.open("xb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
+
+def _is_int(x: object) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
