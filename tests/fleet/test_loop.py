@@ -98,7 +98,7 @@ def test_the_whole_loop(tmp_path: Path, tiny_dataset: Path, tiny_bundle: Path,
         assert main(["vehicle", "sync", "--server", srv.url, "--models",
                      str(models["car-1"])]) == 0
         assert installed_version(models["car-1"]) == 1  # nothing new for vehicles yet
-        assert main(["fleet", "approve", "--key", str(keys / "targets-3.key"),
+        assert main(["fleet", "approve", "--key", str(keys / "targets-3.key"), "--yes",
                      *fleet_opts]) == 0
         fleet = Fleet(None, store)
         v2 = fleet.current_bundle_dir()

@@ -324,10 +324,24 @@ def test_a_bad_trust_anchor_is_a_sync_error(file_server: tuple[str, Path],
     with pytest.raises(SyncError, match="missing.pub"):
         sync(file_server[0], tmp_path / "models", trust_key=tmp_path / "missing.pub")
     (tmp_path / "garbage.json").write_text("{}")
-    with pytest.raises(SyncError, match="refusing the fleet's metadata"):
+    with pytest.raises(SyncError, match="the trusted root given is not valid root metadata"):
         sync(file_server[0], tmp_path / "models", trust_root=tmp_path / "garbage.json")
     with pytest.raises(SyncError, match="no trust anchor"):
         sync(file_server[0], tmp_path / "models")
+    with pytest.raises(SyncError, match="not both"):
+        sync(file_server[0], tmp_path / "models", trust_root=tmp_path / "garbage.json",
+             trust_key=tmp_path / "missing.pub")
+
+
+def test_an_unreadable_cached_root_says_to_give_the_root_again(
+        file_server: tuple[str, Path], synced_v1: Path) -> None:
+    url, _ = file_server
+    root = synced_v1 / "tuf" / "root.json"
+    root.resolve().write_bytes(root.read_bytes()[:50])  # a truncated cache (power loss)
+    with pytest.raises(SyncError, match="unreadable .*give the fleet's root.json again with "
+                                        "--trust-root"):
+        sync(url, synced_v1)
+    assert_unchanged(synced_v1, 1)
 
 
 def test_current_bundle_dir(tiny_bundle: Path, synced_v1: Path, tmp_path: Path) -> None:

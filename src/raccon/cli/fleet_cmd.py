@@ -174,6 +174,9 @@ def fleet_trust_init(
         "--targets-days", parser=opt.EXPIRY_DAYS,
         help="default targets lifetime (renew with raccon fleet renew)")] = 90.0,
     root_days: Annotated[float, typer.Option("--root-days", parser=opt.EXPIRY_DAYS)] = 365.0,
+    no_carry_over: Annotated[bool, typer.Option(
+        "--no-carry-over", help="start without the version published in the earlier "
+                                "format")] = False,
     db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
 ) -> int:
     """Make the store's TUF repository: root v1, the online snapshot and timestamp keys
@@ -189,7 +192,8 @@ def fleet_trust_init(
     fleet = _fleet(db, store)
     try:
         prop = fleet.init_trust(root_key, root_threshold, targets_key, targets_threshold,
-                                legacy_key=legacy_key, lifetimes=life)
+                                legacy_key=legacy_key, lifetimes=life,
+                                carry_over=not no_carry_over)
         _print_proposal(prop, fleet)
     finally:
         fleet.close()
@@ -199,14 +203,84 @@ def fleet_trust_init(
 
 
 @fleet_app.command("approve")
-def fleet_approve(key: KeysOpt, db: DbOpt = None, store: StoreOpt = DEFAULT_STORE) -> int:
-    """Sign the proposal waiting (a release or a renewal); publish it at the threshold."""
+def fleet_approve(
+    key: Annotated[list[Path] | None, typer.Option(
+        "--key", help="a private targets key (.key); repeat for more signatures")] = None,
+    signed: Annotated[Path | None, typer.Option(
+        "--signed", help="a copy of the proposal signed offline (raccon fleet "
+                         "sign-proposal)")] = None,
+    yes: Annotated[bool, typer.Option(
+        "--yes", help="sign without asking (after reading the proposal otherwise)")] = False,
+    db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
+) -> int:
+    """Show the proposal waiting (its signed content), then sign it; publish it at the
+    threshold (with no key: one that has its signatures, after a failed publish)."""
     require("tuf")
     fleet = _fleet(db, store)
     try:
-        _print_proposal(fleet.approve(key), fleet)
+        shown = _confirm(fleet.repo().pending(), yes)
+        _print_proposal(fleet.approve(key or [], signed_file=signed, expect=shown), fleet)
     finally:
         fleet.close()
+    return 0
+
+
+def _confirm(prop: Any, yes: bool) -> str:
+    """Print what would be signed, all of it signed content; ask unless ``yes``. Returns
+    the digest of what was shown (signing anything else is refused)."""
+    from raccon.fleet.tuf_repo import iter_proposal_lines
+
+    if prop is None:
+        raise UserError("nothing is waiting for approval")
+    for line in iter_proposal_lines(prop):
+        console.print(line, markup=False)
+    if not yes and not typer.confirm("sign it?", default=False):
+        raise UserError("not signed")
+    digest: str = prop.digest
+    return digest
+
+
+@fleet_app.command("sign-proposal")
+def fleet_sign_proposal(
+    proposal: Annotated[Path, typer.Argument(help="a copy of STORE/tuf/proposal.json")],
+    key: KeysOpt,
+    yes: Annotated[bool, typer.Option("--yes", help="sign without asking")] = False,
+) -> int:
+    """Sign a proposal on an offline machine (no store); bring the file back to the server
+    and run raccon fleet approve --signed FILE."""
+    require("tuf")
+    import json as json_mod
+
+    from raccon.fleet.tuf_repo import TrustError, proposal_from_doc, sign_proposal_file
+
+    try:
+        doc = json_mod.loads(proposal.read_bytes())
+    except (OSError, ValueError) as err:
+        raise UserError(f"cannot read the proposal {proposal}: {err}") from None
+    try:
+        _confirm(proposal_from_doc(doc, None, str(proposal)), yes)
+        prop = sign_proposal_file(proposal, key)
+    except TrustError as err:
+        raise UserError(str(err)) from None
+    console.print(f"{proposal}: {len(prop.metadata.signatures)} signature(s) now (checked "
+                  "against the root when approved)", markup=False)
+    return 0
+
+
+@fleet_app.command("handover")
+def fleet_handover(
+    legacy_key: Annotated[Path, typer.Option(
+        "--legacy-key", help="the earlier format's signing.key")],
+    db: DbOpt = None, store: StoreOpt = DEFAULT_STORE,
+) -> int:
+    """Sign the migration handover (root v1's hash, by the earlier single key) again."""
+    require("tuf")
+    fleet = _fleet(db, store)
+    try:
+        path = fleet.handover(legacy_key)
+    finally:
+        fleet.close()
+    console.print(f"wrote {path}", markup=False)
     return 0
 
 
@@ -262,10 +336,13 @@ def fleet_rotate_root(
     require("tuf")
     fleet = _fleet(db, store)
     try:
-        version, prop = fleet.repo().rotate_root(
+        version, prop, dropped = fleet.repo().rotate_root(
             sign_key, root_key or None, root_threshold, targets_key or None,
             targets_threshold, rotate_online)
         console.print(f"root v{version} written", markup=False)
+        if dropped is not None:
+            console.print(f"dropped the proposal that was waiting ({dropped.describe()}): "
+                          "the targets keys changed; propose it again", markup=False)
         if prop is not None:
             _print_proposal(prop, fleet)
     finally:
@@ -407,8 +484,9 @@ def fleet_retrain(
         console.print(f"version {rep.version} (model {rep.candidate_model_version})")
         return 0
     if rep.proposed is not None:
-        console.print(f"approve it with raccon fleet approve --key RELEASE.key; version "
-                      f"{rep.version} stays current until then", markup=False)
+        now = "nothing is published" if rep.version is None else f"version {rep.version} stays"
+        console.print(f"approve it with raccon fleet approve --key RELEASE.key; {now} until "
+                      "then", markup=False)
         return 0
     console.print(f"kept version {rep.version}")
     return 3

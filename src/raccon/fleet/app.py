@@ -54,6 +54,7 @@ of the nested handlers at run time.)
 
 import asyncio
 import ipaddress
+import logging
 import math
 import tempfile
 import time
@@ -72,7 +73,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 import raccon
 from raccon.fleet.db import ROLE_ADMIN, ROLE_VEHICLE, FleetDBError, Principal, utc_now
 from raccon.fleet.service import BatchConflict, Fleet
-from raccon.fleet.tuf_repo import TrustError
+from raccon.fleet.tuf_repo import RepositoryBusy
 from raccon.fleet.validate import BatchInvalid, ValidatorUnavailable
 
 _bearer = HTTPBearer(auto_error=False)
@@ -89,7 +90,8 @@ SLOT_WAIT_S = 30.0
 LEGACY_GONE = ("this fleet serves model updates through The Update Framework now: update "
                "raccon on the vehicle and run raccon vehicle sync with --trust-key (the "
                "fleet's signing.pub, for the handover) or --trust-root (the fleet's root.json)")
-"""The largest model version number a route accepts (a longer one is a plain 404)."""
+"""The answer (``410``) of the routes of the format before TUF, to vehicles that use them."""
+log = logging.getLogger("raccon.fleet")
 
 
 @dataclass(frozen=True)
@@ -263,11 +265,17 @@ def create_app(fleet: Fleet, max_uploads: int = 16, max_uploads_per_vehicle: int
 
     @app.get("/v1/tuf/metadata/{name}")
     def tuf_metadata(name: str) -> FileResponse:
+        if name == "timestamp.json":
+            try:  # signs snapshot and timestamp again when due
+                repo.refresh_online()
+            except RepositoryBusy:
+                pass  # a publisher is writing them right now
+            except (ValueError, OSError) as err:  # the one on disk may be valid for hours
+                log.error("cannot sign the timestamp again (serving the one on disk): %s",
+                          err)
         try:
-            if name == "timestamp.json":
-                repo.refresh_online()  # signs snapshot and timestamp again when due
             path = repo.metadata_file(name)
-        except (TrustError, OSError) as err:
+        except (ValueError, OSError) as err:
             raise HTTPException(503, f"the update repository cannot answer: {err}") from None
         if path is None:
             raise HTTPException(404, f"no metadata {name!r}")

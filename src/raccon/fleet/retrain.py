@@ -471,7 +471,9 @@ def retrain(fleet: Fleet, data_dir: Path, keys: list[Path], *, epochs: int = 30,
     run decides nothing. A candidate that passes is proposed, signed with the targets
     ``keys``; it is published once the proposal has its threshold of signatures (at once if
     ``keys`` suffice, else when a release key approves it: ``raccon fleet approve``)."""
-    fleet.repo().signers(keys)  # fail before the long part
+    repo = fleet.repo()
+    repo.signers(keys)  # fail before the long part
+    repo.refuse_pending()
     work = fleet.store.tmp / f"candidate-{uuid.uuid4().hex}"
     try:
         cand = build_candidate(fleet, data_dir, work, epochs=epochs, seed=seed,

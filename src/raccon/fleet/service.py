@@ -24,7 +24,7 @@ from typing import Any
 from raccon.fleet import signing
 from raccon.fleet.db import BatchRecord, FleetDB, _iso, check_id, utc_now
 from raccon.fleet.store import FileStore, StoreBusy, StoreMismatch, fsync_dir, write_durably
-from raccon.fleet.tuf_repo import FleetRepository, Lifetimes, Proposal
+from raccon.fleet.tuf_repo import FleetRepository, Lifetimes, Proposal, TrustError
 from raccon.fleet.validate import MAX_BATCH_BYTES, BatchInfo, shared_validator
 from raccon.onboard.bundle import BundleError, load_bundle
 
@@ -39,10 +39,6 @@ STORE_ID_FILE = ".store-id"
 
 class BatchConflict(ValueError):
     """A batch id already stored with other content."""
-
-
-class StoreDamaged(RuntimeError):
-    """A recorded file of the store is missing or unreadable (the operator must look)."""
 
 
 @dataclass(frozen=True)
@@ -156,14 +152,18 @@ class Fleet:
 
     def init_trust(self, root_keys: list[Path], root_threshold: int, targets_keys: list[Path],
                    targets_threshold: int, *, legacy_key: Path | None = None,
-                   now: datetime | None = None, lifetimes: Lifetimes | None = None
-                   ) -> Proposal:
+                   now: datetime | None = None, lifetimes: Lifetimes | None = None,
+                   carry_over: bool = True) -> Proposal:
         """Make the store's TUF repository. A store that published versions in the earlier
         format carries its latest one over as targets version 1 (its files checked against
         their old signed metadata first); ``legacy_key`` (that format's ``signing.key``) signs a
-        handover for vehicles that trust only it."""
+        handover for vehicles that trust only it. ``carry_over=False`` starts with no
+        release (the next publish takes the next number)."""
         repo = self.repo(now, lifetimes=lifetimes or Lifetimes())
-        latest = self.db.latest_version()
+        if repo.initialized:
+            raise TrustError(f"{repo.meta_dir} already holds a root; change it with raccon "
+                             "fleet rotate-root")
+        latest = self.db.latest_version() if carry_over else None
         release = None if latest is None else self._legacy_release(int(latest["version"]),
                                                                    latest["model_version"])
         if legacy_key is not None:
@@ -174,6 +174,10 @@ class Fleet:
             repo.write_handover(Path(legacy_key))
         return prop
 
+    def handover(self, legacy_key: Path, now: datetime | None = None) -> Path:
+        """Sign the handover again (it expires with the root's lifetime)."""
+        return self.repo(now).write_handover(Path(legacy_key))
+
     def _legacy_release(self, version: int, model_version: str
                         ) -> tuple[int, str, dict[str, Path], str]:
         d = self.store.model_dir(version)
@@ -181,13 +185,19 @@ class Fleet:
             signed = json.loads((d / LEGACY_METADATA).read_text())["signed"]
             listed = signed["files"]
         except (OSError, ValueError, KeyError, TypeError) as err:
-            raise StoreDamaged(f"version {version}'s metadata ({d / LEGACY_METADATA}) is "
-                               f"unreadable: {err}") from None
+            raise TrustError(f"version {version}'s metadata ({d / LEGACY_METADATA}) is "
+                             f"unreadable: {err}; give --no-carry-over to start without it "
+                             "and publish a bundle after") from None
         files = {}
         for name, info in sorted(listed.items()):
-            if signing.file_info(d / name) != info:
-                raise StoreDamaged(f"version {version}'s {name} differs from its signed "
-                                   "metadata: the store was changed; publish a bundle anew")
+            try:
+                same = signing.file_info(d / name) == info
+            except OSError:
+                same = False
+            if not same:
+                raise TrustError(f"version {version}'s {name} differs from its signed "
+                                 "metadata (the store was changed): give --no-carry-over to "
+                                 "start without it and publish a bundle after")
             files[name] = d / name
         return version, model_version, files, str(signed.get("source", d.name))
 
@@ -209,7 +219,9 @@ class Fleet:
         with repo.locked():  # one publisher at a time: version numbers in order
             repo.refuse_pending()
             latest = self.db.latest_version()
-            version = 1 if latest is None else int(latest["version"]) + 1
+            in_force = repo.release_in_force()  # ahead of the table after a crash
+            version = 1 + max(0 if latest is None else int(latest["version"]),
+                              0 if in_force is None else int(in_force["version"]))
             created = now or utc_now()
             files = self._stage(Path(bundle_dir), version)
             record = {"version": version, "model_version": bundle.version,
@@ -220,19 +232,25 @@ class Fleet:
                                             public_source or Path(bundle_dir).name, signers,
                                             record)
             except BaseException:
-                shutil.rmtree(self.store.model_dir(version), ignore_errors=True)
+                # kept if vehicles may be fetching them, or a proposal names them
+                if not repo.names_release(version) and not repo.has_proposal():
+                    shutil.rmtree(self.store.model_dir(version), ignore_errors=True)
                 raise
             if prop.complete:
                 self._record(prop)
             return prop
 
-    def approve(self, keys: list[Path], now: datetime | None = None) -> Proposal:
-        """Sign the pending proposal with more targets keys; record its version once
-        published."""
+    def approve(self, keys: list[Path], now: datetime | None = None,
+                signed_file: Path | None = None, expect: str | None = None) -> Proposal:
+        """Sign the pending proposal with more targets keys (and the signatures added
+        offline to ``signed_file``), if it is still the one whose signed bytes hash to
+        ``expect``; record its version once published."""
         repo = self.repo(now)
-        prop = repo.approve(repo.signers(keys))
-        if prop.complete:
-            self._record(prop)
+        signers = repo.signers(keys, allow_none=True)  # a complete one needs none
+        with repo.locked():
+            prop = repo.approve(signers, signed_file, expect)
+            if prop.complete:
+                self._record(prop)
         return prop
 
     def renew(self, keys: list[Path], *, expiry_days: float | None = None,
@@ -249,7 +267,7 @@ class Fleet:
             if prop is not None and prop.release is not None:
                 version = int(prop.release["version"])
                 recorded = {int(v["version"]) for v in self.db.list_versions()}
-                if version not in recorded:
+                if version not in recorded and not repo.names_release(version):
                     shutil.rmtree(self.store.model_dir(version), ignore_errors=True)
             return prop
 

@@ -87,8 +87,16 @@ def generate_keypair(out_dir: Path, name: str = "signing") -> tuple[Path, Path]:
         f.write(pem)
         f.flush()
         os.fsync(f.fileno())
-    pub_path.write_bytes(private_key.public_key().public_bytes(
-        serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
+    with pub_path.open("wb") as f:
+        f.write(private_key.public_key().public_bytes(
+            serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
+        f.flush()
+        os.fsync(f.fileno())
+    dir_fd = os.open(out_dir, os.O_RDONLY)  # the two new names survive a power loss
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
     return key_path, pub_path
 
 

@@ -116,10 +116,14 @@ class FileStore:
         (self.root / relpath).unlink(missing_ok=True)
 
     @contextmanager
-    def publish_lock(self) -> Iterator[None]:
-        """Wait for, then hold, ``STORE/.publish.lock`` (publishers run one at a time)."""
+    def publish_lock(self, blocking: bool = True) -> Iterator[None]:
+        """Wait for, then hold, ``STORE/.publish.lock`` (publishers run one at a time);
+        with ``blocking=False``, :class:`StoreBusy` if another holds it."""
         with open(self.root / ".publish.lock", "ab") as f:
-            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+            except BlockingIOError:
+                raise StoreBusy(f"{self.root} is being published to") from None
             try:
                 yield
             finally:

@@ -54,7 +54,7 @@ from pathlib import Path
 from typing import Any
 
 from securesystemslib.signer import CryptoSigner, Key, Signer, SSlibKey
-from tuf.api.exceptions import UnsignedMetadataError
+from tuf.api.exceptions import LengthOrHashMismatchError, UnsignedMetadataError
 from tuf.api.metadata import (
     Metadata,
     MetaFile,
@@ -70,9 +70,10 @@ from tuf.api.serialization.json import JSONSerializer
 from tuf.repository import Repository
 
 from raccon.fleet import signing
-from raccon.fleet.store import write_durably
+from raccon.fleet.store import StoreBusy, fsync_dir, write_durably
 
 RELEASE = "release.json"
+PROPOSAL = "proposal.json"
 ONLINE_ROLES = ("snapshot", "timestamp")
 _ROLES = ("root", "targets", "snapshot", "timestamp")
 OFFLINE_ROLES = ("root", "targets")
@@ -85,6 +86,10 @@ _MODEL_TARGET = re.compile(r"models/(\d{1,9})/([0-9a-f]{64})\.([A-Za-z0-9_][A-Za
 
 class TrustError(ValueError):
     """A trust operation was refused; the message says why and what to do."""
+
+
+class RepositoryBusy(TrustError):
+    """Another writer holds the repository (only raised when not waiting for it)."""
 
 
 @dataclass(frozen=True)
@@ -118,19 +123,26 @@ class Proposal:
     """A targets version waiting for its threshold of signatures."""
 
     metadata: Metadata[Targets]
-    release: dict[str, Any] | None  # the release it publishes; None for a renewal
-    record: dict[str, Any] = field(default_factory=dict)  # for the versions table
+    release: dict[str, Any] | None  # the signed release.json it names (None: no release)
+    record: dict[str, Any] = field(default_factory=dict)  # for the versions table (unsigned:
+    #                                  administrators' notes; version and model are the signed)
     signed_by: list[str] = field(default_factory=list)  # key ids, valid ones
     threshold: int = 1
+    renewal: bool = False  # names the release already in force
+    release_json: bytes = b""  # the release file's bytes (its hash is in the targets)
 
     @property
     def complete(self) -> bool:
         return len(self.signed_by) >= self.threshold
 
+    @property
+    def digest(self) -> str:
+        """SHA-256 of the signed bytes: what an approver saw is what gets signed."""
+        return hashlib.sha256(self.metadata.signed_bytes).hexdigest()
+
     def describe(self) -> str:
-        what = ("the first targets, empty" if self.release is None
-                and self.metadata.signed.version == 1 else
-                "renewal of the targets in force" if self.release is None else
+        what = ("targets without a release" if self.release is None else
+                f"renewal of version {self.release['version']}" if self.renewal else
                 f"version {self.release['version']} (model {self.release['model_version']})")
         return (f"targets v{self.metadata.signed.version}: {what}, signed by "
                 f"{len(self.signed_by)} of the {self.threshold} keys needed")
@@ -175,7 +187,7 @@ class FleetRepository(Repository):
 
     def __init__(self, store_root: Path, *, now: Callable[[], datetime] | None = None,
                  lifetimes: Lifetimes | None = None, targets_days: float | None = None,
-                 lock: Callable[[], AbstractContextManager[Any]] | None = None) -> None:
+                 lock: Callable[..., AbstractContextManager[Any]] | None = None) -> None:
         from raccon.fleet.db import utc_now
 
         self.dir = Path(store_root) / "tuf"
@@ -184,32 +196,50 @@ class FleetRepository(Repository):
         self.keys_dir = self.dir / "keys"
         self.tmp = Path(store_root) / "tmp"
         self.clock = now or utc_now
-        self.lifetimes = lifetimes or self._stored_lifetimes()
-        if targets_days is not None:
-            if not targets_days > 0:
-                raise TrustError(f"targets expiry: got {targets_days} days; must be positive")
-            self.lifetimes = replace(self.lifetimes, targets=timedelta(days=targets_days))
-        self._outer_lock = lock or nullcontext
+        if targets_days is not None and not targets_days > 0:
+            raise TrustError(f"targets expiry: got {targets_days} days; must be positive")
+        self._given, self._targets_days = lifetimes, targets_days
+        self._stored: tuple[tuple[int, int, int] | None, Lifetimes] | None = None
+        self._outer_lock = lock or (lambda blocking=True: nullcontext())
         self._rlock = threading.RLock()
         self._depth = 0
-        self._fresh: set[str] = set()
-        self._online: dict[str, tuple[tuple[int, int, int], Signer]] = {}
+        self._online: dict[str, tuple[tuple[int, int, int, int], Signer]] = {}
         self._hashes: dict[tuple[str, int, int], str] = {}
 
-    @contextmanager
-    def locked(self) -> Iterator[None]:
-        """Hold the repository (reentrant within this process; across processes through
-        the lock given at construction)."""
-        with self._rlock:
-            outer = self._outer_lock() if self._depth == 0 else nullcontext()
-            with outer:
-                self._depth += 1
-                try:
-                    yield
-                finally:
-                    self._depth -= 1
+    @property
+    def lifetimes(self) -> Lifetimes:
+        """Those given, else the store's (``tuf/lifetimes.json``, read again when it
+        changes: a server started before ``trust-init`` signs with the lifetimes chosen)."""
+        life = self._given or self._stored_lifetimes()
+        if self._targets_days is not None:
+            life = replace(life, targets=timedelta(days=self._targets_days))
+        return life
 
-    def signers(self, paths: Iterable[Path]) -> list[Signer]:
+    @contextmanager
+    def locked(self, blocking: bool = True) -> Iterator[None]:
+        """Hold the repository (reentrant within this process; across processes through
+        the lock given at construction). ``blocking=False``: :class:`RepositoryBusy` at
+        once if another holds it."""
+        if not self._rlock.acquire(blocking=blocking):
+            raise RepositoryBusy("another thread is writing the repository")
+        try:
+            try:
+                outer = self._outer_lock(blocking) if self._depth == 0 else nullcontext()
+                outer.__enter__()
+            except StoreBusy as err:
+                raise RepositoryBusy(str(err)) from None
+            self._depth += 1
+            try:
+                if self._depth == 1:
+                    self._repair()
+                yield
+            finally:
+                self._depth -= 1
+                outer.__exit__(None, None, None)
+        finally:
+            self._rlock.release()
+
+    def signers(self, paths: Iterable[Path], allow_none: bool = False) -> list[Signer]:
         """Signers from private targets key files, refusing public or foreign keys."""
         out: list[Signer] = []
         allowed = set(self.role_keyids("targets"))
@@ -223,19 +253,54 @@ class FleetRepository(Repository):
             if any(s.public_key.keyid == key.keyid for s in out):
                 raise TrustError(f"{p} is the same key as another one given")
             out.append(signer)
-        if not out:
+        if not out and not allow_none:
             raise TrustError("give at least one private targets key")
         return out
+
+    def _repair(self, fallback: tuple[int, int] | None = None) -> None:
+        """Remove targets and snapshot versions the timestamp does not reach: a publish
+        that stopped (a crash, a power loss, an error) after writing them and before the
+        timestamp. Vehicles never saw them; the proposal that made them is still there.
+        A timestamp naming a snapshot that is not there (forged) reaches nothing we can
+        tell: then ``fallback`` (snapshot, targets) versions are kept, and those above go,
+        or, without one, everything stays (rotate the online keys)."""
+        if self.latest_version("timestamp") is None:
+            reach_snapshot, reach_targets = 0, 0
+        else:
+            try:
+                ts = self.read("timestamp").signed
+                reach_snapshot = ts.snapshot_meta.version
+                snap = self.read("snapshot", reach_snapshot).signed
+                reach_targets = snap.meta["targets.json"].version
+            except (TrustError, KeyError):
+                if fallback is None:
+                    return
+                reach_snapshot, reach_targets = fallback
+        for role, reach in (("snapshot", reach_snapshot), ("targets", reach_targets)):
+            for p in self.meta_dir.glob(f"*.{role}.json"):
+                m = _META_NAME.fullmatch(p.name)
+                if m and int(m[1]) > reach:
+                    p.unlink(missing_ok=True)
 
     def _stored_lifetimes(self) -> Lifetimes:
         path = self.dir / "lifetimes.json"
         try:
-            doc = json.loads(path.read_bytes())
+            st = path.stat()
+            stamp: tuple[int, int, int] | None = (st.st_ino, st.st_mtime_ns, st.st_size)
         except FileNotFoundError:
-            return Lifetimes()
-        except (OSError, ValueError) as err:
-            raise TrustError(f"{path} is unreadable: {err}") from None
-        return Lifetimes.from_json(doc, path)
+            stamp = None
+        if self._stored is not None and self._stored[0] == stamp:
+            return self._stored[1]
+        if stamp is None:
+            life = Lifetimes()
+        else:
+            try:
+                doc = json.loads(path.read_bytes())
+            except (OSError, ValueError) as err:
+                raise TrustError(f"{path} is unreadable: {err}") from None
+            life = Lifetimes.from_json(doc, path)
+        self._stored = (stamp, life)
+        return life
 
     # ------------------------------------------------------------------ reading
     @property
@@ -280,7 +345,7 @@ class FleetRepository(Repository):
     def open(self, role: str) -> Metadata[Any]:
         if role in OFFLINE_ROLES or self.latest_version(role) is not None:
             return self.read(role)
-        self._fresh.add(role)  # the first snapshot or timestamp of the repository
+        # the first snapshot or timestamp of the repository (version 1)
         expires = self.clock() + self.lifetimes.of(role)
         signed: Signed
         if role == "snapshot":
@@ -292,9 +357,7 @@ class FleetRepository(Repository):
     def close(self, role: str, md: Metadata[Any]) -> None:
         if role not in ONLINE_ROLES:
             raise AssertionError(f"{role} is threshold-signed, not closed with one key")
-        if role in self._fresh:
-            self._fresh.discard(role)
-        else:
+        if self.latest_version(role) is not None:  # else the first one, version 1
             md.signed.version += 1
         md.signed.expires = self.clock() + self.lifetimes.of(role)
         md.sign(self.online_signer(role))
@@ -304,10 +367,16 @@ class FleetRepository(Repository):
 
     @property
     def targets_infos(self) -> dict[str, MetaFile]:
-        version = self.latest_version("targets")
-        if version is None:
-            raise TrustError("no targets metadata is in force yet")
-        return {"targets.json": MetaFile(version=version)}
+        """The newest targets version that the root's targets keys signed: the online
+        snapshot key never vouches for targets written by anyone else."""
+        root = self.root_md().signed
+        versions = sorted((int(m[1]) for p in self.meta_dir.glob("*.targets.json")
+                           if (m := _META_NAME.fullmatch(p.name))), reverse=True)
+        for version in versions:
+            md = self.read("targets", version)
+            if root.get_verification_result("targets", md.signed_bytes, md.signatures):
+                return {"targets.json": MetaFile(version=version)}
+        raise TrustError("no targets metadata signed by the targets keys is in force yet")
 
     @property
     def snapshot_info(self) -> MetaFile:
@@ -321,14 +390,17 @@ class FleetRepository(Repository):
     # ------------------------------------------------------------------ keys
     def online_signer(self, role: str) -> Signer:
         """The online key of ``role`` (read again whenever its file changed: a rotation by
-        another process takes effect in a running server)."""
+        another process takes effect in a running server). A rotation interrupted after
+        its root was written left the new key as ``next-ROLE``: it takes over here."""
         path = self.keys_dir / f"{role}.key"
+        if self._recover_online_key(role):
+            self._online.pop(role, None)
         try:
             st = path.stat()
         except OSError:
             raise TrustError(f"the {role} key {path} is missing: the server signs {role} "
                              "metadata with it") from None
-        stamp = (st.st_ino, st.st_mtime_ns, st.st_size)
+        stamp = (st.st_ino, st.st_mtime_ns, st.st_size, st.st_mode)
         cached = self._online.get(role)
         if cached is None or cached[0] != stamp:
             key, signer = key_from_file(path)
@@ -341,10 +413,21 @@ class FleetRepository(Repository):
             raise TrustError(f"{path} is not a {role} key of the root in force")
         return signer
 
+    def _recover_online_key(self, role: str) -> bool:
+        """Activate ``next-ROLE.key`` if the root in force names it (it was written; the
+        renames were not, or not all)."""
+        nxt = self.keys_dir / f"next-{role}.key"
+        if not nxt.is_file() or not self.initialized:
+            return False
+        if key_from_file(nxt)[0].keyid not in self.role_keyids(role):
+            return False
+        self._activate_online_keys((role,))
+        return True
+
     def _new_online_keys(self) -> dict[str, Key]:
         """New snapshot and timestamp keys as ``keys/next-ROLE.key``; they take over only
         with :meth:`_activate_online_keys`, once the root naming them is written."""
-        self.keys_dir.mkdir(parents=True, exist_ok=True)
+        self.keys_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
         made = {}
         for role in ONLINE_ROLES:
             for ext in ("key", "pub"):
@@ -353,15 +436,22 @@ class FleetRepository(Repository):
             made[role] = key_from_file(pub)[0]
         return made
 
-    def _activate_online_keys(self) -> None:
-        """``next-ROLE`` keys become the online keys; the old ones stay as ``retired-*``."""
-        for role in ONLINE_ROLES:
+    def _activate_online_keys(self, roles: Iterable[str] = ONLINE_ROLES) -> None:
+        """``next-ROLE`` keys become the online keys; the old ones stay as ``retired-N-*``
+        (a new number each time, never overwritten)."""
+        for role in roles:
+            used = [int(m[1]) for p in self.keys_dir.glob(f"retired-*-{role}.*")
+                    if (m := re.fullmatch(rf"retired-(\d+)-{role}\.(key|pub)", p.name))]
+            n = max(used, default=0) + 1
             for ext in ("key", "pub"):
                 old = self.keys_dir / f"{role}.{ext}"
+                nxt = self.keys_dir / f"next-{role}.{ext}"
+                if not nxt.exists():
+                    continue
                 if old.exists():
-                    n = len(list(self.keys_dir.glob(f"retired-*-{role}.{ext}"))) + 1
                     old.rename(self.keys_dir / f"retired-{n}-{role}.{ext}")
-                (self.keys_dir / f"next-{role}.{ext}").rename(old)
+                nxt.rename(old)
+        fsync_dir(self.keys_dir)
         self._online.clear()
 
     def _drop_next_online_keys(self) -> None:
@@ -410,20 +500,33 @@ class FleetRepository(Repository):
             if release is not None:
                 return self.propose_release(*release, tsigners, {})
             targets = Targets(version=1, expires=self.clock() + self.lifetimes.targets)
-            return self._propose(Metadata(targets), None, {}, tsigners)
+            return self._propose(Metadata(targets), {}, tsigners)
 
     # ------------------------------------------------------------------ targets
     def pending(self) -> Proposal | None:
-        path = self.dir / "proposal.json"
+        """The proposal waiting, judged against the root in force. What it publishes is
+        read from its signed targets (the release file named there, checked against its
+        signed hash), never from the proposal file's notes."""
+        path = self.dir / PROPOSAL
         if not path.is_file():
             return None
         try:
             doc = json.loads(path.read_bytes())
-            md: Metadata[Targets] = Metadata.from_dict(doc["targets"])
-        except (OSError, ValueError, KeyError, TypeError, DeserializationError) as err:
+        except (OSError, ValueError) as err:
             raise TrustError(f"{path} is unreadable ({err}); remove it with raccon fleet "
                              "withdraw") from None
-        return self._judge(Proposal(md, doc.get("release"), doc.get("record") or {}))
+        return self._judge(proposal_from_doc(doc, self.targets_dir, str(path)))
+
+    def has_proposal(self) -> bool:
+        return (self.dir / PROPOSAL).is_file()
+
+    def release_in_force(self) -> dict[str, Any] | None:
+        """The signed release the targets in force name (None before the first)."""
+        if self.latest_version("targets") is None:
+            return None
+        release, _ = signed_release(self.targets_in_force(), self.targets_dir,
+                                    "the targets in force")
+        return release
 
     def propose_release(self, version: int, model_version: str, files: dict[str, Path],
                         source: str, signers: list[Signer], record: dict[str, Any]
@@ -444,34 +547,59 @@ class FleetRepository(Repository):
             for name, path in sorted(files.items()):
                 tf = TargetFile.from_file(f"models/{version}/{name}", str(path))
                 targets.targets[tf.path] = tf
-            return self._propose(Metadata(targets), release, record, signers)
+            return self._propose(Metadata(targets), record, signers)
 
     def propose_renewal(self, signers: list[Signer]) -> Proposal:
         """The targets in force again, with a new expiry (offline keys must sign it)."""
         with self.locked():
             self.refuse_pending()
-            current = self.read("targets").signed
-            targets = Targets(version=self._next_targets_version(),
-                              expires=self.clock() + self.lifetimes.targets,
-                              targets=deepcopy(current.targets))
-            return self._propose(Metadata(targets), None, {}, signers)
+            return self._propose(self._renewal(), {}, signers)
 
-    def approve(self, signers: list[Signer]) -> Proposal:
-        """Add signatures to the pending proposal; publish it once they reach the threshold."""
+    def approve(self, signers: list[Signer], signed_file: Path | None = None,
+                expect: str | None = None) -> Proposal:
+        """Add signatures to the pending proposal (by ``signers``, and those that
+        :func:`sign_proposal_file` added offline to a copy, ``signed_file``: only valid
+        ones by targets keys that have not signed yet); publish it once they reach the
+        threshold. ``expect``: the SHA-256 of the signed bytes shown to the approver; a
+        proposal that changed since is refused."""
         with self.locked():
             prop = self.pending()
             if prop is None:
                 raise TrustError("nothing is waiting for approval")
+            if expect is not None and prop.digest != expect:
+                raise TrustError("the proposal waiting is not the one shown (it was withdrawn "
+                                 "and another proposed meanwhile): nothing was signed")
             for s in signers:
                 if s.public_key.keyid in prop.signed_by:
                     raise TrustError(f"key {s.public_key.keyid[:12]} has signed this proposal "
                                      "already: another targets key must approve it")
-            return self._propose(prop.metadata, prop.release, prop.record, signers)
+            if signed_file is not None:
+                try:
+                    theirs = Metadata.from_dict(json.loads(Path(signed_file).read_bytes())[
+                        "targets"])
+                except (OSError, ValueError, KeyError, TypeError, DeserializationError) as err:
+                    raise TrustError(f"{signed_file} is not a proposal file: {err}") from None
+                if theirs.signed_bytes != prop.metadata.signed_bytes:
+                    raise TrustError(f"{signed_file} holds another proposal than the one "
+                                     "waiting: refusing its signatures")
+                root = self.root_md().signed
+                valid = root.get_verification_result("targets", theirs.signed_bytes,
+                                                     theirs.signatures).signed
+                added = [k for k in valid if k not in prop.metadata.signatures]
+                if not added:
+                    raise TrustError(f"{signed_file} adds no valid signature by a targets key "
+                                     "that has not signed yet")
+                for k in added:
+                    prop.metadata.signatures[k] = theirs.signatures[k]
+            elif not signers and not prop.complete:
+                raise TrustError("give --key (a private targets key) or --signed (a copy of "
+                                 "the proposal signed offline)")
+            return self._propose(prop.metadata, prop.record, signers)
 
     def withdraw(self) -> Proposal | None:
         with self.locked():
             prop = self.pending()
-            (self.dir / "proposal.json").unlink(missing_ok=True)
+            (self.dir / PROPOSAL).unlink(missing_ok=True)
             return prop
 
     def refuse_pending(self) -> None:
@@ -479,6 +607,37 @@ class FleetRepository(Repository):
         if prop is not None:
             raise TrustError(f"a proposal is waiting ({prop.describe()}): approve it with "
                              "raccon fleet approve, or withdraw it with raccon fleet withdraw")
+
+    def names_release(self, version: int) -> bool:
+        """Whether any targets version written names files of release ``version``."""
+        prefix = f"models/{version}/"
+        for p in self.meta_dir.glob("*.targets.json"):
+            try:
+                md: Metadata[Targets] = Metadata.from_bytes(p.read_bytes())
+            except (OSError, DeserializationError):
+                return True  # cannot tell: keep the files
+            if any(path.startswith(prefix) for path in md.signed.targets):
+                return True
+        return False
+
+    def targets_in_force(self, root: Root | None = None) -> Metadata[Targets]:
+        """The newest targets metadata, refused unless the threshold of targets keys of
+        ``root`` (default: the root in force) signed it: nothing unsigned on disk is ever
+        signed again or taken as the release in force."""
+        md: Metadata[Targets] = self.read("targets")
+        root = root or self.root_md().signed
+        got = root.get_verification_result("targets", md.signed_bytes, md.signatures)
+        if not got:
+            raise TrustError(f"{self.path('targets', md.signed.version)} has {len(got.signed)} "
+                             f"valid signatures and needs {got.threshold}: it is not the "
+                             "targets the fleet signed (remove it, or withdraw)")
+        return md
+
+    def _renewal(self, base: Metadata[Targets] | None = None) -> Metadata[Targets]:
+        current = (base or self.targets_in_force()).signed
+        return Metadata(Targets(version=self._next_targets_version(),
+                                expires=self.clock() + self.lifetimes.targets,
+                                targets=deepcopy(current.targets)))
 
     def _next_targets_version(self) -> int:
         return (self.latest_version("targets") or 0) + 1
@@ -488,42 +647,78 @@ class FleetRepository(Repository):
         result = root.get_verification_result("targets", prop.metadata.signed_bytes,
                                                prop.metadata.signatures)
         prop.signed_by, prop.threshold = sorted(result.signed), result.threshold
+        if prop.release is not None and self.latest_version("targets") is not None:
+            current = self.read("targets").signed.targets.get(RELEASE)
+            prop.renewal = current == prop.metadata.signed.targets.get(RELEASE)
         return prop
 
-    def _propose(self, md: Metadata[Targets], release: dict[str, Any] | None,
-                 record: dict[str, Any], signers: list[Signer]) -> Proposal:
+    def _propose(self, md: Metadata[Targets], record: dict[str, Any], signers: list[Signer]
+                 ) -> Proposal:
         allowed = set(self.role_keyids("targets"))
         for s in signers:
             if s.public_key.keyid not in allowed:
                 raise TrustError(f"key {s.public_key.keyid[:12]} is not a targets key of the "
                                  "root in force")
             md.sign(s, append=True)
-        prop = self._judge(Proposal(md, release, record))
+        release, data = signed_release(md, self.targets_dir, "the proposal")
+        if release is not None and record:  # the versions table says what was signed
+            record = {**record, "version": release["version"],
+                      "model_version": release["model_version"]}
+        prop = self._judge(Proposal(md, release, record, release_json=data))
+
+        def keep() -> None:
+            write_durably(self.dir / PROPOSAL, json.dumps(proposal_doc(prop), indent=1)
+                          .encode(), self.tmp)
+
         if not prop.complete:
-            doc = {"targets": md.to_dict(), "release": release, "record": record}
-            write_durably(self.dir / "proposal.json", json.dumps(doc, indent=1).encode(),
-                          self.tmp)
+            keep()
             return prop
         if md.signed.version != self._next_targets_version():
             raise TrustError(f"the proposal is targets v{md.signed.version} but v"
                              f"{self._next_targets_version()} is next; withdraw it")
         if md.signed.is_expired(self.clock()):
             raise TrustError(f"the proposal expired at {md.signed.expires}; withdraw it")
-        self._write("targets", md)
-        (self.dir / "proposal.json").unlink(missing_ok=True)
-        self.do_snapshot()
-        self.do_timestamp()
+        try:
+            for role in ONLINE_ROLES:  # refuse now rather than half-publish
+                self.online_signer(role)
+            self._publish_targets(md)
+        except BaseException:
+            keep()  # its signatures are not lost: approve it (with no key) once fixed
+            raise
+        (self.dir / PROPOSAL).unlink(missing_ok=True)
         return prop
+
+    def _publish_targets(self, md: Metadata[Targets]) -> None:
+        """Write targets N, then the snapshot naming it, then the timestamp naming that;
+        vehicles see nothing until the timestamp is replaced, so on a failure before that
+        the new targets and snapshot are removed again (the proposal stays)."""
+        before = (self.latest_version("snapshot") or 0, self.latest_version("targets") or 0)
+        self._write("targets", md)
+        try:
+            try:
+                self.do_snapshot()
+                self.do_timestamp()
+            except ValueError as err:  # python-tuf: the timestamp or snapshot on disk is ahead
+                raise TrustError(
+                    f"the online metadata on disk is ahead of this repository ({err}): "
+                    "something else signed it, a compromised snapshot or timestamp key? "
+                    "Rotate them: raccon fleet rotate-root --rotate-online --sign-key ..."
+                ) from None
+        except BaseException:
+            self._repair(before)  # what the timestamp does not reach goes (it may be written)
+            raise
 
     # ------------------------------------------------------------------ root
     def rotate_root(self, signer_files: list[Path], root_keys: list[Path] | None = None,
                     root_threshold: int | None = None, targets_keys: list[Path] | None = None,
                     targets_threshold: int | None = None, rotate_online: bool = False
-                    ) -> tuple[int, Proposal | None]:
+                    ) -> tuple[int, Proposal | None, Proposal | None]:
         """Root version N+1 with the keys and thresholds given (the rest unchanged), signed
         with the private keys in ``signer_files``: a threshold of the old root keys and of
         the new ones must be among them. New targets keys need the targets signed again:
-        that renewal is proposed (and published if the new targets keys given suffice)."""
+        that renewal is proposed (and published if the new targets keys given suffice), and
+        a proposal that was waiting is dropped. Returns (root version, the renewal, the
+        dropped proposal). With nothing changed, it renews the root's expiry."""
         with self.locked():
             old_md = self.root_md()
             old = old_md.signed
@@ -557,6 +752,20 @@ class FleetRepository(Repository):
                         md.sign(s, append=True)
                     if s.public_key.keyid in new.roles["targets"].keyids:
                         tsigners.append(s)
+                targets_change = (
+                    set(new.roles["targets"].keyids) != set(old.roles["targets"].keyids)
+                    or new.roles["targets"].threshold != old.roles["targets"].threshold)
+                if targets_change and len(tsigners) < new.roles["targets"].threshold:
+                    raise TrustError(
+                        f"new targets keys: the targets in force must be signed again by "
+                        f"{new.roles['targets'].threshold} of them in this command (give "
+                        f"them with --sign-key; got {len(tsigners)}), or every vehicle "
+                        "refuses the fleet's metadata until they are")
+                # what the new keys sign: the targets in force, as the old root verifies them
+                base = self.targets_in_force(old) if targets_change else None
+                if not online:  # the online keys must be usable before anything is written
+                    for role in ONLINE_ROLES:
+                        self.online_signer(role)
                 for who, root in (("old", old), ("new", new)):
                     got = root.get_verification_result("root", md.signed_bytes,
                                                        md.signatures)
@@ -569,22 +778,46 @@ class FleetRepository(Repository):
             except BaseException:
                 self._drop_next_online_keys()
                 raise
+            prop, dropped = None, None
+            if base is not None and self.has_proposal():  # signed under the old targets keys
+                try:
+                    dropped = self.pending()
+                except TrustError:
+                    dropped = None
+                (self.dir / PROPOSAL).unlink(missing_ok=True)
             if online:
                 self._activate_online_keys()
-            prop = None
-            if set(new.roles["targets"].keyids) != set(old.roles["targets"].keyids) \
-                    or new.roles["targets"].threshold != old.roles["targets"].threshold:
-                pending = self.pending()
-                if pending is not None:  # its signatures may no longer count
-                    (self.dir / "proposal.json").unlink()
-                current = self.read("targets").signed
-                renewal = Targets(version=self._next_targets_version(),
-                                  expires=self.clock() + self.lifetimes.targets,
-                                  targets=deepcopy(current.targets))
-                prop = self._propose(Metadata(renewal), None, {}, tsigners)
-            self.do_snapshot(force=True)  # signed by the online keys the new root names
-            self.do_timestamp(force=True)
-            return new.version, prop
+                if base is not None:  # the renewal goes out with the fresh snapshot
+                    renewal = self._renewal(base)
+                    for s in tsigners:
+                        renewal.sign(s, append=True)
+                    prop = self._judge(Proposal(renewal, None, {}))
+                    self._write("targets", renewal)
+                self._restart_online()
+            elif base is not None:
+                prop = self._propose(self._renewal(base), {}, tsigners)
+            else:
+                self.do_snapshot(force=True)  # signed by the online keys the new root names
+                self.do_timestamp(force=True)
+            return new.version, prop, dropped
+
+    def _restart_online(self) -> None:
+        """Snapshot and timestamp signed afresh by new online keys, whatever the old ones
+        signed: after a compromise they may name versions that never existed (vehicles drop
+        their trusted timestamp and snapshot when those keys rotate, as TUF says)."""
+        targets = self.targets_infos
+        snap_version = (self.latest_version("snapshot") or 0) + 1
+        snap = Metadata(Snapshot(version=snap_version, meta=deepcopy(targets),
+                                 expires=self.clock() + self.lifetimes.snapshot))
+        snap.sign(self.online_signer("snapshot"))
+        self._write("snapshot", snap)
+        self._prune_snapshots(snap_version)
+        old = self.latest_version("timestamp")
+        ts_version = 1 if old is None else self.read("timestamp").signed.version + 1
+        ts = Metadata(Timestamp(version=ts_version, snapshot_meta=self.snapshot_info,
+                                expires=self.clock() + self.lifetimes.timestamp))
+        ts.sign(self.online_signer("timestamp"))
+        self._write("timestamp", ts)
 
     # ------------------------------------------------------------------ online
     def refresh_online(self) -> bool:
@@ -594,12 +827,16 @@ class FleetRepository(Repository):
             return False
         now = self.clock()
 
-        def due(role: str) -> bool:
-            return self.read(role).signed.expires - now < self.lifetimes.of(role) / 2
+        def due(role: str) -> bool:  # half its life gone, or not signed by the key in force
+            md = self.read(role)
+            if md.signed.expires - now < self.lifetimes.of(role) / 2:
+                return True
+            root = self.root_md().signed
+            return not root.get_verification_result(role, md.signed_bytes, md.signatures)
 
         if not (due("timestamp") or due("snapshot")):
             return False
-        with self.locked():
+        with self.locked(blocking=False):  # a publisher writes them anyway
             if due("snapshot"):
                 self.do_snapshot(force=True)
                 self.do_timestamp(force=True)
@@ -639,7 +876,10 @@ class FleetRepository(Repository):
             return None
         k = (str(p), st.st_mtime_ns, st.st_size)
         if k not in self._hashes:
-            self._hashes[k] = signing.file_info(p)["sha256"]
+            try:
+                self._hashes[k] = signing.file_info(p)["sha256"]
+            except OSError:
+                return None
         return p if self._hashes[k] == digest else None
 
     # ------------------------------------------------------------------ migration
@@ -668,6 +908,86 @@ class FleetRepository(Repository):
                 p.unlink(missing_ok=True)
 
 
+def signed_release(md: Metadata[Targets], targets_dir: Path, what: str
+                   ) -> tuple[dict[str, Any] | None, bytes]:
+    """The release file a targets metadata names, from ``targets_dir`` by its signed hash,
+    checked against the signed length and hash, and parsed."""
+    tf = md.signed.targets.get(RELEASE)
+    if tf is None:
+        return None, b""
+    digest = tf.hashes.get("sha256", "")
+    path = Path(targets_dir) / f"{digest}.{RELEASE}"
+    try:
+        data = path.read_bytes()
+        tf.verify_length_and_hashes(data)
+        release = json.loads(data)
+    except (OSError, ValueError, LengthOrHashMismatchError) as err:
+        raise TrustError(f"{what} names a release file {path} that is missing or not the "
+                         f"one signed: {err}") from None
+    _check_release(release, str(path))
+    return release, data
+
+
+def _check_release(release: Any, where: str) -> None:
+    if not isinstance(release, dict) or not isinstance(release.get("version"), int) \
+            or not isinstance(release.get("model_version"), str) \
+            or not isinstance(release.get("files"), list):
+        raise TrustError(f"{where} is not a release (version, model_version, files)")
+
+
+def proposal_doc(prop: Proposal) -> dict[str, Any]:
+    """The proposal file: the targets with their signatures, the release file's bytes (so
+    it can be checked and signed offline), and the unsigned notes for the versions table."""
+    return {"targets": prop.metadata.to_dict(), "release_json": prop.release_json.decode(),
+            "record": prop.record}
+
+
+def proposal_from_doc(doc: Any, targets_dir: Path | None, where: str) -> Proposal:
+    """A proposal file read back; the release from the file's own copy when ``targets_dir``
+    is None (offline), else from the store, each checked against the signed hash."""
+    try:
+        md: Metadata[Targets] = Metadata.from_dict(deepcopy(doc["targets"]))
+        data = str(doc.get("release_json", "")).encode()
+        record = dict(doc.get("record") or {})
+    except (KeyError, TypeError, ValueError, DeserializationError) as err:
+        raise TrustError(f"{where} is not a proposal file ({err}); remove it with raccon "
+                         "fleet withdraw") from None
+    if not isinstance(md.signed, Targets):
+        raise TrustError(f"{where} holds {md.signed.type} metadata, not targets")
+    if targets_dir is None:
+        tf = md.signed.targets.get(RELEASE)
+        release = None
+        if tf is not None:
+            try:
+                tf.verify_length_and_hashes(data)
+                release = json.loads(data)
+            except (ValueError, LengthOrHashMismatchError) as err:
+                raise TrustError(f"{where}: the release it carries is not the one its "
+                                 f"targets sign ({err})") from None
+            _check_release(release, where)
+    else:
+        release, data = signed_release(md, targets_dir, where)
+    return Proposal(md, release, record, release_json=data)
+
+
+def sign_proposal_file(path: Path, key_files: list[Path]) -> Proposal:
+    """Sign a copy of ``STORE/tuf/proposal.json`` on an offline machine (no store needed):
+    each key's signature is added; ``raccon fleet approve --signed FILE`` brings them back."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_bytes())
+    except (OSError, ValueError) as err:
+        raise TrustError(f"cannot read the proposal {path}: {err}") from None
+    prop = proposal_from_doc(doc, None, str(path))
+    for key_file in key_files:
+        _, signer = key_from_file(key_file)
+        if signer is None:
+            raise TrustError(f"{key_file} is a public key: signing needs a private key")
+        prop.metadata.sign(signer, append=True)
+    write_durably(path, json.dumps(proposal_doc(prop), indent=1).encode(), path.parent)
+    return prop
+
+
 def _check_threshold(option: str, threshold: int, n_keys: int) -> None:
     if not 1 <= threshold <= n_keys:
         raise TrustError(f"{option}: got {threshold}; must be between 1 and the number of "
@@ -675,11 +995,16 @@ def _check_threshold(option: str, threshold: int, n_keys: int) -> None:
 
 
 def iter_proposal_lines(prop: Proposal) -> Iterator[str]:
-    """What a signer should read before approving: the release and each file's hash."""
+    """What a signer should read before approving, all of it signed content: the release,
+    each file's hash, the expiry."""
     yield prop.describe()
+    if prop.release is not None:
+        yield f"  release: {json.dumps(prop.release, sort_keys=True)}"
     for path, tf in sorted(prop.metadata.signed.targets.items()):
         yield f"  {path}: {tf.length} bytes, sha256 {tf.hashes.get('sha256', '?')}"
+    yield f"  expires {prop.metadata.signed.expires:%Y-%m-%dT%H:%M:%SZ}"
 
 
-__all__ = ["FleetRepository", "Lifetimes", "Proposal", "RELEASE", "TrustError",
-           "UnsignedMetadataError", "iter_proposal_lines", "key_from_file", "keys_from_files"]
+__all__ = ["FleetRepository", "Lifetimes", "Proposal", "RELEASE", "RepositoryBusy", "TrustError",
+           "UnsignedMetadataError", "iter_proposal_lines", "key_from_file", "keys_from_files",
+           "sign_proposal_file"]

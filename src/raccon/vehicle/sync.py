@@ -48,6 +48,7 @@ from typing import Any
 import httpx
 from tuf.api import exceptions as tuf_exceptions
 from tuf.api.metadata import TargetFile
+from tuf.api.serialization import DeserializationError
 from tuf.ngclient import FetcherInterface, Updater, UpdaterConfig
 
 from raccon.fleet.signing import MetadataError, SigningError, load_public_key, verify_handover
@@ -130,8 +131,8 @@ def sync(server: str, models_dir: Path, *, trust_root: Path | None = None,
     clock = now or _utc_now
     own = client is None
     http = http_client(timeout_s, ca_cert) if client is None else client
+    fetcher = HttpxFetcher(http, deadline)
     try:
-        fetcher = HttpxFetcher(http, deadline)
         tuf_dir = models_dir / TUF_DIR
         bootstrap = _trust_anchor(tuf_dir, trust_root, trust_key, base, fetcher, clock,
                                   max_metadata_bytes)
@@ -158,6 +159,7 @@ def sync(server: str, models_dir: Path, *, trust_root: Path | None = None,
         finally:
             shutil.rmtree(staging, ignore_errors=True)
     finally:
+        fetcher.close()
         if own:
             http.close()
     return SyncResult("installed", version, model,
@@ -166,32 +168,78 @@ def sync(server: str, models_dir: Path, *, trust_root: Path | None = None,
 
 
 class HttpxFetcher(FetcherInterface):
-    """python-tuf's fetcher over an httpx client: no content coding, one deadline for all."""
+    """python-tuf's fetcher over an httpx client: no content coding, one deadline for all.
+
+    python-tuf stops reading a download that passes its length limit and drops the
+    iterator unclosed. Left to the garbage collector, its clean-up would run in whatever
+    thread the collector interrupts, and could wait there on a lock of httpx's connection
+    pool that the interrupted thread holds (a deadlock seen in the endless-data test). So
+    every response is closed here, in the caller's thread: when its body ends or fails,
+    when the next download starts (python-tuf downloads one at a time), and by
+    :meth:`close` at the end of the sync.
+    """
 
     def __init__(self, http: httpx.Client, deadline: float) -> None:
         self.http, self.deadline = http, deadline
+        self._open: list[_Body] = []
 
     def _fetch(self, url: str) -> Iterator[bytes]:
+        self.close()
         cm = _get(self.http, url, self.deadline)
-        body = cm.__enter__()
+        body = _Body(cm, cm.__enter__(), self)
+        self._open.append(body)
+        return body
 
-        def chunks() -> Iterator[bytes]:
+    def close(self) -> None:
+        """Close every response still open (errors in closing are of no interest now)."""
+        while self._open:
             try:
-                yield from body
-            except BaseException as err:
-                if cm.__exit__(type(err), err, err.__traceback__):
-                    return
-                raise
-            else:
-                cm.__exit__(None, None, None)
+                self._open.pop().release(None)
+            except Exception:  # noqa: BLE001, S110 - the download is over either way
+                pass
 
-        return chunks()
+
+class _Body:
+    """A response's chunks; the response is closed when they end or fail (see above)."""
+
+    def __init__(self, cm: Any, chunks: Iterator[bytes], owner: HttpxFetcher) -> None:
+        self.cm, self.chunks, self.owner, self.done = cm, chunks, owner, False
+
+    def __iter__(self) -> _Body:
+        return self
+
+    def __next__(self) -> bytes:
+        try:
+            return next(self.chunks)
+        except StopIteration:
+            self.release(None)
+            raise
+        except BaseException as err:
+            self.release(err)  # raises httpx errors as SyncError (it never suppresses one)
+            raise
+
+    def release(self, err: BaseException | None) -> None:
+        if self.done:
+            return
+        self.done = True
+        if self in self.owner._open:
+            self.owner._open.remove(self)
+        close = getattr(self.chunks, "close", None)
+        if close is not None:
+            close()
+        if err is None:
+            self.cm.__exit__(None, None, None)
+        else:
+            self.cm.__exit__(type(err), err, err.__traceback__)
 
 
 def _trust_anchor(tuf_dir: Path, trust_root: Path | None, trust_key: Path | None, base: str,
                   fetcher: HttpxFetcher, clock: Callable[[], datetime], limit: int
                   ) -> bytes | None:
     """Root bytes to start from, or None to start from the root trusted last time."""
+    if trust_root is not None and trust_key is not None:
+        raise SyncError("give --trust-root or --trust-key, not both: the root, once a "
+                        "vehicle has it, is what it trusts")
     if trust_root is not None:
         try:
             return Path(trust_root).read_bytes()
@@ -210,7 +258,13 @@ def _trust_anchor(tuf_dir: Path, trust_root: Path | None, trust_key: Path | None
         raise SyncError(str(err)) from None
     url = f"{base}/v1/tuf/handover.json"
     with _refusals(base):
-        raw = fetcher.download_bytes(url, limit)
+        try:
+            raw = fetcher.download_bytes(url, limit)
+        except tuf_exceptions.DownloadHTTPError as err:
+            if err.status_code != 404:
+                raise
+            raise SyncError(f"{url}: this fleet has no handover from its earlier signing key; "
+                            "give the vehicle the fleet's root.json (--trust-root)") from None
         try:
             doc = json.loads(raw)
         except (ValueError, RecursionError) as err:
@@ -231,8 +285,16 @@ def _updater(tuf_dir: Path, base: str, fetcher: HttpxFetcher, bootstrap: bytes |
     tuf_dir.mkdir(parents=True, exist_ok=True)
     config = UpdaterConfig(root_max_length=limit, timestamp_max_length=min(limit, 16384),
                            snapshot_max_length=limit, targets_max_length=limit)
-    updater = Updater(str(tuf_dir), f"{base}/v1/tuf/metadata/", None,
-                      f"{base}/v1/tuf/targets/", fetcher, config, bootstrap=bootstrap)
+    try:
+        updater = Updater(str(tuf_dir), f"{base}/v1/tuf/metadata/", None,
+                          f"{base}/v1/tuf/targets/", fetcher, config, bootstrap=bootstrap)
+    except (OSError, tuf_exceptions.RepositoryError, DeserializationError) as err:
+        if bootstrap is not None:
+            raise SyncError(f"the trusted root given is not valid root metadata: "
+                            f"{type(err).__name__}: {err}") from None
+        raise SyncError(f"the root this vehicle trusted last ({tuf_dir / 'root.json'}) is "
+                        f"unreadable ({type(err).__name__}: {err}): give the fleet's root.json "
+                        "again with --trust-root") from None
     # python-tuf reads the clock once, when the Updater is made; a test clock replaces it
     # (the Updater has no public way to take one; tuf is pinned below 8, where it is so)
     trusted = getattr(updater, "_trusted_set", None)
@@ -289,7 +351,8 @@ def _refusals(base: str) -> Iterator[None]:
         raise SyncError(f"refusing expired metadata from {base} (a freeze attack or a stale "
                         f"server): {err}") from None
     except tuf_exceptions.BadVersionNumberError as err:
-        raise SyncError(f"refusing metadata from {base} older than the trusted (a rollback "
+        raise SyncError(f"refusing metadata from {base} older than the trusted or not the "
+                        f"version the fleet's metadata names (a rollback or mix-and-match "
                         f"attack): {err}") from None
     except tuf_exceptions.UnsignedMetadataError as err:
         raise SyncError(f"refusing metadata from {base} without the threshold of valid "
@@ -304,7 +367,8 @@ def _refusals(base: str) -> Iterator[None]:
         raise SyncError(f"refusing a download from {base} longer than allowed (endless "
                         f"data): {err}") from None
     except tuf_exceptions.DownloadHTTPError as err:
-        hint = " (nothing published?)" if err.status_code == 404 else ""
+        hint = (" (nothing published?)" if err.status_code == 404
+                and "/timestamp.json:" in str(err) else "")
         raise SyncError(f"{err}{hint}") from None
     except tuf_exceptions.DownloadError as err:
         cause = err.__cause__ or err.__context__
