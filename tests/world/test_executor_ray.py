@@ -121,3 +121,19 @@ def test_an_address_where_no_cluster_answers_is_refused_at_once_naming_the_optio
         _reachable("::1:6379", "--ray-address")  # Ray would refuse it, naming nothing
     with pytest.raises(ValueError, match="--ray-address: got ''; expected HOST:PORT"):
         executor("ray", None, "")
+
+
+def test_sumo_with_executor_ray_writes_the_results_of_the_local_executor(
+        cluster: RayShards, tmp_path: Path) -> None:
+    """A drive in SUMO runs in a Ray worker (libsumo in that process) as it does here."""
+    if not os.environ.get("RACCON_REQUIRE_SUMO"):
+        pytest.importorskip("libsumo")
+    args = ["sumo", "--sumocfg", "builtin:highway-waves", "--attacks", "builtin:demo",
+            "--only", "ramp-collision", "--minutes", "0.5", "--no-traces"]
+    ray_args = ["--executor", "ray"] + (["--ray-address", ADDRESS] if ADDRESS else [])
+    assert main([*args, *ray_args, "--out", str(tmp_path / "ray")]) == 0
+    assert main([*args, "--workers", "1", "--out", str(tmp_path / "local")]) == 0
+    local = (tmp_path / "local" / "results.json").read_bytes()
+    assert (tmp_path / "ray" / "results.json").read_bytes() == local
+    runs = json.loads(local)["runs"]
+    assert [r["sumo"]["end"] for r in runs] == ["duration", "duration"]
