@@ -36,7 +36,7 @@ from raccon.validation_errors import (
     format_validation_error,
     short_repr,
 )
-from raccon.world import kernels
+from raccon.world import attack_kernels
 from raccon.world import layout as lay
 
 
@@ -233,9 +233,9 @@ def test_every_valid_spec_forges_finite_values(spec: AttackSpec, t: float, x: fl
     assert np.isfinite(A[0, [lay.A_START, lay.A_B, lay.A_F, lay.A_LOW, lay.A_HIGH,
                              lay.A_DURATION, lay.A_RATE, lay.A_PHASE]]).all()
     t = t + spec.start_s  # the bias clock counts from start_s, up to MAX_TIME_S later
-    forged = kernels.forge(A, 0, 0, t, np.uint64(12345), 7, x)
+    forged = attack_kernels.forge(A, 0, 0, t, np.uint64(12345), 7, x)
     assert math.isfinite(forged)
-    kernels.window_open(A[0, lay.A_ACTION], A[0, lay.A_FREQ], A[0, lay.A_START],
+    attack_kernels.window_open(A[0, lay.A_ACTION], A[0, lay.A_FREQ], A[0, lay.A_START],
                         A[0, lay.A_END], A[0, lay.A_PERIOD], A[0, lay.A_DURATION], t, 0.1)
     if spec.period_s is not None:
         assert math.isfinite((t - spec.start_s) / spec.period_s)

@@ -26,7 +26,7 @@ from raccon.attacks.mechanisms import (
     register_mechanism,
 )
 from raccon.attacks.spec import AttackSpec, CampaignError, parse_campaign
-from raccon.world import kernels
+from raccon.world import channel
 from raccon.world import layout as lay
 from raccon.world.config import V2VConfig, WorldConfig
 from raccon.world.environments import ENVIRONMENTS
@@ -555,13 +555,13 @@ def _receiver() -> dict[str, np.ndarray]:
 def _enqueue(arr: dict[str, np.ndarray], arrive: float, send: float, seq: float,
              sender: float = 0.0, accel: float = 0.5, speed: float = 20.0,
              flags: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
-    ok = kernels._enqueue(arr["Q"], arr["V"], 0, 1, float(arrive), float(send), float(seq),
+    ok = channel._enqueue(arr["Q"], arr["V"], 0, 1, float(arrive), float(send), float(seq),
                           float(sender), float(accel), float(speed), 0.4, 20.0, *flags)
     assert ok
 
 
 def _deliver(arr: dict[str, np.ndarray], t: float, is_ego: bool = True) -> np.ndarray:
-    kernels._deliver(arr["P"], arr["V"], arr["Q"], arr["L"], arr["K"], 0, 1, float(t), is_ego)
+    channel._deliver(arr["P"], arr["V"], arr["Q"], arr["L"], arr["K"], 0, 1, float(t), is_ego)
     return arr["L"][0, : int(arr["K"][0, lay.K_LOG_N])]
 
 

@@ -1,4 +1,4 @@
-"""The V2V receiver's bounded, resynchronising sequence window (``kernels._deliver``).
+"""The V2V receiver's bounded, resynchronising sequence window (``channel._deliver``).
 
 Before the window, the receiver accepted any fresh right-sender message whose sequence number
 exceeded the held one, with no upper bound and no way back: one forged message numbered
@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 from raccon.attacks.spec import AttackSpec
-from raccon.world import kernels
+from raccon.world import channel, engine
 from raccon.world import layout as lay
 from raccon.world import simulation as sim
 from raccon.world.config import V2VConfig, WorldConfig
@@ -35,8 +35,8 @@ LOSSLESS = WorldConfig(v2v=V2VConfig(loss_prob=0.0))
 DEFAULT = WorldConfig()  # 2 % random loss
 PERIOD = 1.0 / DEFAULT.v2v.rate_hz
 STALE = DEFAULT.v2v.staleness_s
-SLACK = kernels.SEQ_SLACK
-RUN = int(kernels.RESYNC_RUN)
+SLACK = channel.SEQ_SLACK
+RUN = int(channel.RESYNC_RUN)
 T_ATTACK = 10.03  # 0.03 s after a send slot of the predecessor
 
 
@@ -236,9 +236,9 @@ def _drive(world: WorldConfig, duration_s: float, at_s: float, new_seq: float
     for k0, k1 in ((0, k_at), (k_at, n_steps)):
         if k0 == k_at:
             arr["V"][0, world.ego - 1, lay.V_SEQ] = new_seq
-        kernels.advance(arr["P"], arr["A"], arr["V"], arr["Q"], L, arr["R"], arr["K"],
-                        arr["S"], arr["keys"], arr["lead"], T, OBS, a_ext, fast, k0, k1, dt,
-                        0, kernels.LAW_CACC, kernels.PHASE_BOTH)
+        engine.advance(arr["P"], arr["A"], arr["V"], arr["Q"], L, arr["R"], arr["K"],
+                       arr["S"], arr["keys"], arr["lead"], T, OBS, a_ext, fast, k0, k1, dt,
+                       0, engine.LAW_CACC, engine.PHASE_BOTH)
     K = arr["K"][0]
     return L[0, : int(K[lay.K_LOG_N])], K
 
@@ -294,16 +294,16 @@ def _rx(held_seq: float = 50.0, held_send: float = 4.98) -> dict[str, np.ndarray
 
 def _put(arr: dict[str, np.ndarray], arrive: float, send: float, seq: float,
          sender: float = 0.0, accel: float = 0.5, fabricated: float = 0.0) -> None:
-    assert kernels._enqueue(arr["Q"], arr["V"], 0, 1, float(arrive), float(send), float(seq),
+    assert channel._enqueue(arr["Q"], arr["V"], 0, 1, float(arrive), float(send), float(seq),
                             float(sender), float(accel), 20.0, 0.4, 20.0, fabricated,
                             fabricated, fabricated)
 
 
 def _take(arr: dict[str, np.ndarray], t: float, rate_hz: float | None = None) -> np.ndarray:
     if rate_hz is None:
-        kernels._deliver(arr["P"], arr["V"], arr["Q"], arr["L"], arr["K"], 0, 1, float(t), True)
+        channel._deliver(arr["P"], arr["V"], arr["Q"], arr["L"], arr["K"], 0, 1, float(t), True)
     else:
-        kernels._deliver(arr["P"], arr["V"], arr["Q"], arr["L"], arr["K"], 0, 1, float(t), True,
+        channel._deliver(arr["P"], arr["V"], arr["Q"], arr["L"], arr["K"], 0, 1, float(t), True,
                          float(rate_hz))
     return arr["L"][0, : int(arr["K"][0, lay.K_LOG_N])]
 

@@ -6,22 +6,23 @@ import numpy as np
 import pytest
 
 from raccon.attacks.spec import CampaignError, builtin_campaign, parse_campaign
-from raccon.world import kernels
+from raccon.world import engine
 from raccon.world.config import NOISE_FIELDS, VehicleConfig, WorldConfig, WorldVariant
+from raccon.world.kernel_constants import AIR_DENSITY, GRAVITY
 
 V, M, CDA, CRR, P, DRIVE, D = 25.0, 1500.0, 0.66, 0.01, 100_000.0, 3.5, 8.0
 
 
 def _acm(a_des: float, mass: float, mass_ff: float, cda: float, cda_ff: float) -> float:
     """One ACM step without lag (alpha 1): the acceleration the forces give at once."""
-    return kernels.acm_accel(V, a_des, 0.0, 0.0, mass, 1.0 / mass, cda, CRR, P, DRIVE, D,
+    return engine.acm_accel(V, a_des, 0.0, 0.0, mass, 1.0 / mass, cda, CRR, P, DRIVE, D,
                              1.0, 1.0, mass_ff, cda_ff)[0]
 
 
 def test_a_load_the_controller_does_not_know_scales_the_response() -> None:
     """The feed-forward asks for m_ff a + F_res(m_ff, cda_ff); the true car gets (that -
     F_res(m, cda)) / m: a gain m_ff / m and an offset. With no mismatch: exactly a_des."""
-    f_res = lambda m, c: 0.5 * kernels.AIR_DENSITY * c * V * V + CRR * m * kernels.GRAVITY  # noqa: E731
+    f_res = lambda m, c: 0.5 * AIR_DENSITY * c * V * V + CRR * m * GRAVITY  # noqa: E731
     assert _acm(1.0, M, M, CDA, CDA) == pytest.approx(1.0, abs=1e-12)
     heavy = _acm(1.0, 1.2 * M, M, CDA, CDA)
     assert heavy == pytest.approx((M * 1.0 + f_res(M, CDA) - f_res(1.2 * M, CDA)) / (1.2 * M))

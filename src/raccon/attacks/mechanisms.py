@@ -8,7 +8,7 @@ engine's primitive channel actions (:mod:`raccon.world.layout`, ``ACT_*``):
 * ``inject``: add fabricated messages under the expected sender id with sequence numbers
   ahead of the genuine ones, so the receiver's freshness checks pass and genuine messages
   that follow are rejected as old (masquerade, MITM fabrication). The receiver's sequence
-  window (:func:`raccon.world.kernels._deliver`) bounds how far ahead: at most
+  window (:func:`raccon.world.channel._deliver`) bounds how far ahead: at most
   ``(t - t_held) * rate + SEQ_SLACK`` numbers (8 plus the messages the sender can have
   sent since the held one). A ``seq_jump`` inside it takes the stream over as intended
   (the default 1, and up to 8 at 10 Hz with the default phase); one beyond it is

@@ -11,8 +11,8 @@ value it got (``attacks[0].period_s: got 5e-324; out of range: must be within [0
 unknown fields are errors too; see :func:`load_campaign`.
 
 Bounds. Every number of a spec lies in a range an honest experiment never leaves but that keeps
-every quantity the engine derives from it finite (:mod:`raccon.world.kernels`, ``forge`` and
-``window_open``):
+every quantity the engine derives from it finite (:mod:`raccon.world.attack_kernels`,
+``forge`` and ``window_open``):
 
 * times (``start_s``, ``end_s``, ``period_s``, ``duration_s``) at most :data:`MAX_TIME_S`
   (1e6 s, eleven days of driving); ``period_s`` and ``duration_s`` at least

@@ -24,7 +24,7 @@ of them by :func:`run_fuzz`):
   mutate, flood, drop) with parameters no campaign may hold: non-finite, huge and subnormal
   payload biases, sequence jumps of ``2**63 - 1``, ``2**31`` or NaN, backward jumps, wrong
   sender ids. Those messages travel through the world's channel and the receiver
-  (:func:`raccon.world.kernels._deliver`) like any attacker's. Two things the mechanism API
+  (:func:`raccon.world.channel._deliver`) like any attacker's. Two things the mechanism API
   cannot express: a send time other than "now", and more than one message per control step.
 * **closed loop, messages, kernel level**: :func:`drive` is :func:`~raccon.world.simulation.
   simulate`'s step-by-step loop with a hook; a :class:`QueueInjector` writes crafted messages

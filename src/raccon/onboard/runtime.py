@@ -39,7 +39,7 @@ from raccon.onboard.predictor import (
     compiled_params,
 )
 from raccon.world import layout as lay
-from raccon.world.kernels import AIR_DENSITY, GRAVITY
+from raccon.world.kernel_constants import AIR_DENSITY, GRAVITY
 
 STRATEGY_RACCON = "raccon"
 STRATEGY_DEGRADE = "degrade_acc"

@@ -53,7 +53,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from raccon.attacks.spec import AttackSpec, Campaign, campaign_from
-from raccon.world import kernels
+from raccon.world import engine
 from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
 from raccon.world.control import G_MIN_M, T_GAP_CACC_S
@@ -232,7 +232,7 @@ class _Drives:
                     fast = d.strategy.radar_fast()
                     self.fast[r] = 0.0 if fast is None else float(np.asarray(fast)[0])
             for lo, hi in self._groups(now):
-                self._advance(lo, hi, kernels.PHASE_ACT)
+                self._advance(lo, hi, engine.PHASE_ACT)
             self.k[now] += 1
             steps[live] += 1
             self._sense(now[self.k[now] < self.n_steps])
@@ -279,7 +279,7 @@ class _Drives:
         if self.view == "attacker":
             self._tamper(rows[self.bias[rows] != 0.0])
         for lo, hi in self._groups(rows):
-            self._advance(lo, hi, kernels.PHASE_SENSE)
+            self._advance(lo, hi, engine.PHASE_SENSE)
 
     def _tamper(self, rows: np.ndarray) -> None:
         """The bias onto each genuine message from the predecessor that has just entered

@@ -143,7 +143,7 @@ V_A_PREV = 21
 V_RADAR_NEW = 22
 V_MSG_NEW = 23
 V_NEXT_ARRIVAL = 24  # earliest arrival among queued messages (inf when none)
-# receiver resynchronisation of vehicle j (see kernels._deliver)
+# receiver resynchronisation of vehicle j (see channel._deliver)
 V_SEQ_CAND = 25  # sequence number of the latest rejected-but-plausible message
 V_SEQ_RUN = 26  # how many such messages in a row had consecutive numbers (0: none)
 N_V = 27

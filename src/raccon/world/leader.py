@@ -27,6 +27,7 @@ import numpy as np
 
 from raccon.validation_errors import Range
 from raccon.world.environments import Environment
+from raccon.world.kernel_constants import AIR_DENSITY
 
 MAX_DURATION_S = 24 * 3600.0
 """Longest drive (and lead trace) raccon simulates: 24 h. Every array of a run grows with
@@ -36,7 +37,6 @@ its length (the leader, the traces, the message log), so an unbounded one (``--m
 DURATION_RANGE = Range(0.0, MAX_DURATION_S, "s", lo_open=True, note="at most 24 h")
 """What ``duration_s`` of a drive may be; :meth:`Range.require` states it when it is not."""
 
-AIR_DENSITY = 1.225
 LEAD_CDA_M2 = 0.66
 LEAD_MASS_KG = 1500.0
 

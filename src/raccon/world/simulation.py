@@ -20,11 +20,13 @@ import numpy as np
 
 from raccon.attacks.mechanisms import compile_attack
 from raccon.attacks.spec import AttackSpec
-from raccon.world import kernels
+from raccon.world import engine
 from raccon.world import layout as lay
+from raccon.world.attack_kernels import window_series
 from raccon.world.config import WorldConfig
 from raccon.world.control import G_MIN_M, T_GAP_CACC_S
 from raccon.world.environments import Environment
+from raccon.world.kernel_constants import AIR_DENSITY, GRAVITY
 from raccon.world.leader import DURATION_RANGE, LeaderTrajectory, generate_leader
 from raccon.world.strategies import Strategy, StrategyContext
 
@@ -67,7 +69,7 @@ class BatchResult:
             raise ValueError("no attack rows kept")
         dt = self.world.dt_s
         period = max(1, int(round(1.0 / (self.world.v2v.rate_hz * dt)))) * dt
-        return kernels.window_series(self.attack_rows, b, n_steps, dt, period)
+        return window_series(self.attack_rows, b, n_steps, dt, period)
 
     def message_log(self, b: int) -> np.ndarray:
         """Every message addressed to scenario ``b``'s ego, in order of reception/drop."""
@@ -222,8 +224,8 @@ def build_batch(scenarios: Sequence[Scenario], world: WorldConfig, duration_s: f
         V[b, 0, lay.V_V] = v0
         for j in range(1, n):
             V[b, j, lay.V_V] = v0
-            f_res = 0.5 * kernels.AIR_DENSITY * veh.cda_m2 * v0 * v0 + (
-                veh.rolling_resistance * veh.mass_kg * kernels.GRAVITY if v0 > 0.01 else 0.0)
+            f_res = 0.5 * AIR_DENSITY * veh.cda_m2 * v0 * v0 + (
+                veh.rolling_resistance * veh.mass_kg * GRAVITY if v0 > 0.01 else 0.0)
             V[b, j, lay.V_FD] = f_res  # cruising: drive force balances resistance
             V[b, j, lay.V_HELD_ID] = -1.0
             V[b, j, lay.V_NEXT_ARRIVAL] = np.inf
@@ -294,21 +296,21 @@ class StepHook:
 def advance_rows(arr: dict[str, np.ndarray], k0: int, k1: int, a_ext: np.ndarray,
                  fast: np.ndarray, dt: float, decim: int, law: int, phase: int,
                  rows: tuple[int, int] | None = None) -> None:
-    """:func:`kernels.advance` over the engine arrays ``arr`` (:func:`build_batch`'s, with
+    """:func:`engine.advance` over the engine arrays ``arr`` (:func:`build_batch`'s, with
     ``T``, ``L`` and ``OBS``): every scenario, or the scenarios ``rows = (lo, hi)`` (their
     observation rows, ``a_ext`` and ``fast`` with them; the leader table is shared)."""
     if rows is None:  # every scenario: the arrays themselves (a step's hot path)
-        kernels.advance(arr["P"], arr["A"], arr["V"], arr["Q"], arr["L"], arr["R"], arr["K"],
-                        arr["S"], arr["keys"], arr["lead"], arr["T"], arr["OBS"], a_ext, fast,
-                        k0, k1, dt, decim, law, phase)
+        engine.advance(arr["P"], arr["A"], arr["V"], arr["Q"], arr["L"], arr["R"], arr["K"],
+                       arr["S"], arr["keys"], arr["lead"], arr["T"], arr["OBS"], a_ext, fast,
+                       k0, k1, dt, decim, law, phase)
         return
     lo, hi = rows
     m = arr["OBS"].shape[0] // max(arr["P"].shape[0], 1)  # observation rows per scenario
     sl, ol = slice(lo, hi), slice(lo * m, hi * m)
-    kernels.advance(arr["P"][sl], arr["A"][sl], arr["V"][sl], arr["Q"][sl], arr["L"][sl],
-                    arr["R"][sl], arr["K"][sl], arr["S"][sl], arr["keys"][sl], arr["lead"],
-                    arr["T"][sl], arr["OBS"][ol], a_ext[ol], fast[ol], k0, k1, dt, decim,
-                    law, phase)
+    engine.advance(arr["P"][sl], arr["A"][sl], arr["V"][sl], arr["Q"][sl], arr["L"][sl],
+                   arr["R"][sl], arr["K"][sl], arr["S"][sl], arr["keys"][sl], arr["lead"],
+                   arr["T"][sl], arr["OBS"][ol], a_ext[ol], fast[ol], k0, k1, dt, decim,
+                   law, phase)
 
 
 def simulate(
@@ -372,7 +374,7 @@ def simulate(
                 break
             k1 = min(n_steps, k0 + span)
             advance_rows(arr, k0, k1, a_ext, fast, dt, decim, strategy.law_code,
-                         kernels.PHASE_BOTH)
+                         engine.PHASE_BOTH)
             if progress is not None and (cosim is None or k1 % chunk_steps == 0):
                 progress(k1, n_steps)
     else:
@@ -381,7 +383,7 @@ def simulate(
                 break
             if hook is not None:
                 hook.before_sense(k, k * dt)
-            advance_rows(arr, k, k + 1, a_ext, fast, dt, decim, 0, kernels.PHASE_SENSE)
+            advance_rows(arr, k, k + 1, a_ext, fast, dt, decim, 0, engine.PHASE_SENSE)
             if hook is not None:
                 hook.after_sense(k, k * dt)
             if not OBS[:, lay.O_ALIVE].any():
@@ -392,7 +394,7 @@ def simulate(
                                  f"expected ({rows},)")
             want_fast = strategy.radar_fast()
             fast[:] = 0.0 if want_fast is None else want_fast
-            advance_rows(arr, k, k + 1, a_des, fast, dt, decim, 0, kernels.PHASE_ACT)
+            advance_rows(arr, k, k + 1, a_des, fast, dt, decim, 0, engine.PHASE_ACT)
             if progress is not None and (k + 1) % chunk_steps == 0:
                 progress(k + 1, n_steps)
     if progress is not None:

@@ -31,7 +31,7 @@ from raccon.world.control import (
     Controller,
     get_controller,
 )
-from raccon.world.kernels import LAW_ACC, LAW_CACC
+from raccon.world.engine import LAW_ACC, LAW_CACC
 
 
 @dataclass(frozen=True)
