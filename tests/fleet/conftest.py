@@ -1,4 +1,5 @@
-"""A tiny data set and bundle for the fleet tests, plus a local HTTP server for the URL layout."""
+"""A tiny data set and bundle for the fleet tests, keys and a fleet with its TUF repository,
+and a local HTTP server for the URL layout."""
 
 from __future__ import annotations
 
@@ -12,8 +13,27 @@ from typing import Any
 import pytest
 
 from raccon.data.dataset import build_dataset
+from raccon.fleet.service import Fleet
 from raccon.training.train import train_bundle
 from raccon.world.environments import parse_env_list
+from tests.fleet.trust import Keys, init_trust, make_keys
+
+
+@pytest.fixture
+def keys(tmp_path: Path) -> Keys:
+    """Three root and three targets keys of a fleet of the test's own."""
+    return make_keys(tmp_path / "keys")
+
+
+@pytest.fixture
+def fleet(tmp_path: Path, keys: Keys) -> Iterator[Fleet]:
+    """A fleet store with its TUF repository made (root 2 of 3, targets 2 of 3)."""
+    f = Fleet(None, tmp_path / "store")
+    try:
+        init_trust(f, keys)
+        yield f
+    finally:
+        f.close()
 
 
 @pytest.fixture(scope="session")

@@ -28,22 +28,7 @@ from raccon.vehicle.sync import (
     installed_version,
     sync,
 )
-from tests.fleet.trust import Keys, init_trust, make_keys, publish, root_file
-
-
-@pytest.fixture
-def keys(tmp_path: Path) -> Keys:
-    return make_keys(tmp_path / "keys")
-
-
-@pytest.fixture
-def fleet(tmp_path: Path, keys: Keys) -> Iterator[Fleet]:
-    f = Fleet(None, tmp_path / "store")
-    init_trust(f, keys)
-    try:
-        yield f
-    finally:
-        f.close()
+from tests.fleet.trust import Keys, init_trust, make_keys, publish, root_file, variant
 
 
 def mirror(store: Path, www: Path) -> None:
@@ -65,15 +50,6 @@ def mirror(store: Path, www: Path) -> None:
 def served(www: Path, version: int, name: str) -> Path:
     [path] = (www / "v1" / "tuf" / "targets" / "models" / str(version)).glob(f"*.{name}")
     return path
-
-
-def variant(bundle: Path, folder: Path, model_version: str) -> Path:
-    """A copy of ``bundle`` whose bundle.json says another model_version."""
-    shutil.copytree(bundle, folder)
-    meta = json.loads((folder / "bundle.json").read_text())
-    meta["model_version"] = model_version
-    (folder / "bundle.json").write_text(json.dumps(meta))
-    return folder
 
 
 def assert_unchanged(models: Path, version: int | None) -> None:

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
@@ -15,35 +14,14 @@ import pytest
 from raccon.cli import main
 from raccon.fleet.service import Fleet
 from raccon.fleet.tuf_repo import FleetRepository, Lifetimes, TrustError
-from tests.fleet.trust import Keys, init_trust, make_keys, publish
-
-
-@pytest.fixture
-def keys(tmp_path: Path) -> Keys:
-    return make_keys(tmp_path / "keys")
-
-
-@pytest.fixture
-def fleet(tmp_path: Path, keys: Keys) -> Iterator[Fleet]:
-    f = Fleet(None, tmp_path / "store")
-    init_trust(f, keys)
-    yield f
-    f.close()
-
-
-def _variant(bundle: Path, folder: Path, model_version: str) -> Path:
-    shutil.copytree(bundle, folder)
-    meta = json.loads((folder / "bundle.json").read_text())
-    meta["model_version"] = model_version
-    (folder / "bundle.json").write_text(json.dumps(meta))
-    return folder
+from tests.fleet.trust import Keys, init_trust, make_keys, publish, variant
 
 
 def test_approval_reads_the_signed_release_not_the_proposal_files_notes(
         fleet: Fleet, keys: Keys, tiny_bundle: Path, tmp_path: Path) -> None:
     """The machine holding the store rewrites the proposal's notes to look benign: what is
     shown, recorded and published is what the targets sign."""
-    prop = fleet.publish(_variant(tiny_bundle, tmp_path / "evil", "666-evil"),
+    prop = fleet.publish(variant(tiny_bundle, tmp_path / "evil", "666-evil"),
                          keys.targets[:1])
     path = fleet.store.root / "tuf" / "proposal.json"
     doc = json.loads(path.read_text())
@@ -210,7 +188,7 @@ def test_approval_of_a_proposal_other_than_the_one_shown_is_refused(
         fleet: Fleet, keys: Keys, tiny_bundle: Path, tmp_path: Path) -> None:
     shown = fleet.publish(tiny_bundle, keys.targets[:1]).digest
     fleet.withdraw()
-    fleet.publish(_variant(tiny_bundle, tmp_path / "other", "2-other"), keys.targets[:1])
+    fleet.publish(variant(tiny_bundle, tmp_path / "other", "2-other"), keys.targets[:1])
     with pytest.raises(TrustError, match="not the one shown"):
         fleet.approve(keys.targets[1:2], expect=shown)
     assert fleet.db.list_versions() == []

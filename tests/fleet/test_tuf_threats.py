@@ -44,7 +44,7 @@ from raccon.fleet.tuf_repo import (
 )
 from raccon.onboard.bundle import load_bundle
 from raccon.vehicle.sync import RollbackError, SyncError, installed_version, sync
-from tests.fleet.trust import Keys, init_trust, make_keys, publish, root_file
+from tests.fleet.trust import Keys, init_trust, make_keys, publish, root_file, variant
 
 #: python-tuf's cap on timestamp.json as the vehicle configures it (sync's _updater)
 TIMESTAMP_CAP = 16384
@@ -61,24 +61,14 @@ def keys(tmp_path_factory: pytest.TempPathFactory) -> Keys:
     return make_keys(tmp_path_factory.mktemp("tuf-keys"))
 
 
-def _variant(bundle: Path, dest: Path, model_version: str) -> Path:
-    """A copy of ``bundle`` whose bundle.json names another model version."""
-    shutil.copytree(bundle, dest)
-    meta = json.loads((dest / "bundle.json").read_text())
-    meta["model_version"] = model_version
-    (dest / "bundle.json").write_text(json.dumps(meta, indent=1))
-    assert load_bundle(dest).version == model_version
-    return dest
-
-
 @pytest.fixture(scope="module")
 def bundle_v2(tiny_bundle: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _variant(tiny_bundle, tmp_path_factory.mktemp("bundle-v2") / "b", "2-threats")
+    return variant(tiny_bundle, tmp_path_factory.mktemp("bundle-v2") / "b", "2-threats")
 
 
 @pytest.fixture(scope="module")
 def bundle_evil(tiny_bundle: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _variant(tiny_bundle, tmp_path_factory.mktemp("bundle-evil") / "b", "666-evil")
+    return variant(tiny_bundle, tmp_path_factory.mktemp("bundle-evil") / "b", "666-evil")
 
 
 @pytest.fixture

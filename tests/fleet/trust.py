@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import shutil
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -9,6 +11,7 @@ from pathlib import Path
 from raccon.fleet.service import Fleet
 from raccon.fleet.signing import generate_keypair
 from raccon.fleet.tuf_repo import Proposal
+from raccon.onboard.bundle import load_bundle
 
 
 @dataclass(frozen=True)
@@ -48,6 +51,16 @@ def publish(fleet: Fleet, bundle: Path, keys: Keys, n_keys: int = 2,
     prop = fleet.publish(bundle, keys.targets[:n_keys], now=now, **kw)  # type: ignore[arg-type]
     assert prop.complete and prop.release is not None
     return int(prop.release["version"])
+
+
+def variant(bundle: Path, dest: Path, model_version: str) -> Path:
+    """A copy of ``bundle`` whose bundle.json names another model version."""
+    shutil.copytree(bundle, dest)
+    meta = json.loads((dest / "bundle.json").read_text())
+    meta["model_version"] = model_version
+    (dest / "bundle.json").write_text(json.dumps(meta, indent=1))
+    assert load_bundle(dest).version == model_version
+    return dest
 
 
 def root_file(store: Path, version: int = 1) -> Path:

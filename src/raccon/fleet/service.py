@@ -23,7 +23,7 @@ from typing import Any
 
 from raccon.fleet import signing
 from raccon.fleet.db import BatchRecord, FleetDB, _iso, check_id, utc_now
-from raccon.fleet.store import FileStore, StoreBusy, StoreMismatch, fsync_dir, write_durably
+from raccon.fleet.store import FileStore, StoreBusy, StoreMismatch, fsync_path, write_durably
 from raccon.fleet.tuf_repo import FleetRepository, Lifetimes, Proposal, TrustError
 from raccon.fleet.validate import MAX_BATCH_BYTES, BatchInfo, shared_validator
 from raccon.onboard.bundle import BundleError, load_bundle
@@ -294,17 +294,13 @@ class Fleet:
                         shutil.copyfile(p, staging / p.name)
                     names.append(p.name)
             for name in names:
-                fd = os.open(staging / name, os.O_RDONLY)
-                try:
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
-            fsync_dir(staging)
+                fsync_path(staging / name)
+            fsync_path(staging)
             final = self.store.model_dir(version)
             if final.exists():  # left by a publish that crashed or was withdrawn
                 shutil.rmtree(final)
             os.replace(staging, final)
-            fsync_dir(final.parent)
+            fsync_path(final.parent)
         finally:
             shutil.rmtree(staging, ignore_errors=True)  # gone already once moved
         return {name: final / name for name in names}

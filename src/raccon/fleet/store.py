@@ -50,7 +50,8 @@ class StoreMismatch(RuntimeError):
     """The database does not describe this store (a wrong ``--db`` or ``--store``)."""
 
 
-def fsync_dir(path: Path) -> None:
+def fsync_path(path: Path) -> None:
+    """Flush a file's data, or a directory's entries, to disk."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -70,7 +71,7 @@ def make_dirs_durably(path: Path) -> None:
             d.mkdir()
         except FileExistsError:
             continue
-        fsync_dir(d.parent)
+        fsync_path(d.parent)
 
 
 def write_durably(final: Path, data: bytes, tmp_dir: Path) -> None:
@@ -91,7 +92,7 @@ def write_durably(final: Path, data: bytes, tmp_dir: Path) -> None:
     except BaseException:
         tmp.unlink(missing_ok=True)  # a full disk or a bad name leaves nothing behind
         raise
-    fsync_dir(final.parent)
+    fsync_path(final.parent)
 
 
 class FileStore:

@@ -70,7 +70,7 @@ from tuf.api.serialization.json import JSONSerializer
 from tuf.repository import Repository
 
 from raccon.fleet import signing
-from raccon.fleet.store import StoreBusy, fsync_dir, write_durably
+from raccon.fleet.store import StoreBusy, fsync_path, write_durably
 
 RELEASE = "release.json"
 PROPOSAL = "proposal.json"
@@ -203,6 +203,7 @@ class FleetRepository(Repository):
         self._outer_lock = lock or (lambda blocking=True: nullcontext())
         self._rlock = threading.RLock()
         self._depth = 0
+        self._fresh: tuple[tuple[tuple[str, int, int, int], ...], datetime] | None = None
         self._online: dict[str, tuple[tuple[int, int, int, int], Signer]] = {}
         self._hashes: dict[tuple[str, int, int], str] = {}
 
@@ -451,7 +452,7 @@ class FleetRepository(Repository):
                 if old.exists():
                     old.rename(self.keys_dir / f"retired-{n}-{role}.{ext}")
                 nxt.rename(old)
-        fsync_dir(self.keys_dir)
+        fsync_path(self.keys_dir)
         self._online.clear()
 
     def _drop_next_online_keys(self) -> None:
@@ -826,6 +827,11 @@ class FleetRepository(Repository):
         if self.latest_version("snapshot") is None:
             return False
         now = self.clock()
+        # every vehicle's sync asks: the answer is kept until a file changes or half a
+        # lifetime passes, rather than parsed and verified again each time
+        stamp = self._online_stamp()
+        if self._fresh is not None and self._fresh[0] == stamp and now < self._fresh[1]:
+            return False
 
         def due(role: str) -> bool:  # half its life gone, or not signed by the key in force
             md = self.read(role)
@@ -835,7 +841,10 @@ class FleetRepository(Repository):
             return not root.get_verification_result(role, md.signed_bytes, md.signatures)
 
         if not (due("timestamp") or due("snapshot")):
+            self._fresh = (stamp, min(self.read(r).signed.expires - self.lifetimes.of(r) / 2
+                                      for r in ONLINE_ROLES))
             return False
+        self._fresh = None
         with self.locked(blocking=False):  # a publisher writes them anyway
             if due("snapshot"):
                 self.do_snapshot(force=True)
@@ -843,6 +852,19 @@ class FleetRepository(Repository):
             elif due("timestamp"):
                 self.do_timestamp(force=True)
         return True
+
+    def _online_stamp(self) -> tuple[tuple[str, int, int, int], ...]:
+        """Identity of the files the online metadata's freshness depends on."""
+        out = []
+        for p in (self.path("timestamp"), self.path("snapshot"), self.path("root"),
+                  self.keys_dir / "snapshot.key", self.keys_dir / "timestamp.key",
+                  self.dir / "lifetimes.json"):
+            try:
+                st = p.stat()
+                out.append((p.name, st.st_ino, st.st_mtime_ns, st.st_size))
+            except OSError:
+                out.append((p.name, 0, 0, 0))
+        return tuple(out)
 
     def expiries(self) -> dict[str, str]:
         """When each role's metadata in force expires (for ``raccon fleet status``)."""

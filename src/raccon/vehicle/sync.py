@@ -52,7 +52,7 @@ from tuf.api.serialization import DeserializationError
 from tuf.ngclient import FetcherInterface, Updater, UpdaterConfig
 
 from raccon.fleet.signing import MetadataError, SigningError, load_public_key, verify_handover
-from raccon.fleet.store import fsync_dir
+from raccon.fleet.store import fsync_path
 from raccon.fleet.tuf_repo import RELEASE
 from raccon.onboard.bundle import BundleError, load_bundle
 from raccon.vehicle.http import client as http_client
@@ -340,6 +340,21 @@ def _file_targets(updater: Updater, release: dict[str, Any], limit: int
     return out
 
 
+#: what python-tuf refused, by its error (the first that matches: subclasses first), and why
+_REPOSITORY_REFUSALS: tuple[tuple[type[Exception], str, str], ...] = (
+    (tuf_exceptions.ExpiredMetadataError, "expired metadata",
+     " (a freeze attack or a stale server)"),
+    (tuf_exceptions.BadVersionNumberError, "metadata",
+     " older than the trusted or not the version the fleet's metadata names (a rollback or "
+     "mix-and-match attack)"),
+    (tuf_exceptions.UnsignedMetadataError, "metadata",
+     " without the threshold of valid signatures"),
+    (tuf_exceptions.LengthOrHashMismatchError, "a download",
+     " whose length or hash differs from the signed one (tampered, mixed or endless data)"),
+    (tuf_exceptions.RepositoryError, "the fleet's metadata", ""),
+)
+
+
 @contextmanager
 def _refusals(base: str) -> Iterator[None]:
     """python-tuf's refusals and download failures as a SyncError saying which."""
@@ -347,22 +362,10 @@ def _refusals(base: str) -> Iterator[None]:
         yield
     except SyncError:
         raise
-    except tuf_exceptions.ExpiredMetadataError as err:
-        raise SyncError(f"refusing expired metadata from {base} (a freeze attack or a stale "
-                        f"server): {err}") from None
-    except tuf_exceptions.BadVersionNumberError as err:
-        raise SyncError(f"refusing metadata from {base} older than the trusted or not the "
-                        f"version the fleet's metadata names (a rollback or mix-and-match "
-                        f"attack): {err}") from None
-    except tuf_exceptions.UnsignedMetadataError as err:
-        raise SyncError(f"refusing metadata from {base} without the threshold of valid "
-                        f"signatures: {err}") from None
-    except tuf_exceptions.LengthOrHashMismatchError as err:
-        raise SyncError(f"refusing a download from {base} whose length or hash differs from "
-                        f"the signed one (tampered, mixed or endless data): {err}") from None
     except tuf_exceptions.RepositoryError as err:
-        raise SyncError(f"refusing the fleet's metadata from {base}: "
-                        f"{type(err).__name__}: {err}") from None
+        what, why = next((w, y) for c, w, y in _REPOSITORY_REFUSALS if isinstance(err, c))
+        name = f"{type(err).__name__}: " if type(err) is tuf_exceptions.RepositoryError else ""
+        raise SyncError(f"refusing {what} from {base}{why}: {name}{err}") from None
     except tuf_exceptions.DownloadLengthMismatchError as err:
         raise SyncError(f"refusing a download from {base} longer than allowed (endless "
                         f"data): {err}") from None
@@ -412,15 +415,15 @@ def _install(models_dir: Path, staging: Path, release: dict[str, Any]) -> None:
         raise SyncError(f"version {version}: the bundle's model_version {bundle.version!r} "
                         f"differs from the signed {release['model_version']!r}")
     for p in staging.iterdir():
-        _fsync_file(p)
-    fsync_dir(staging)
+        fsync_path(p)
+    fsync_path(staging)
     versions = models_dir / "versions"
     versions.mkdir(exist_ok=True)
     final = versions / str(version)
     if final.exists():  # left over from an interrupted attempt (it is not current)
         shutil.rmtree(final)
     os.replace(staging, final)
-    fsync_dir(versions)
+    fsync_path(versions)
     fd, tmp = tempfile.mkstemp(prefix=".current-", dir=models_dir)
     try:
         with os.fdopen(fd, "w") as f:
@@ -431,7 +434,7 @@ def _install(models_dir: Path, staging: Path, release: dict[str, Any]) -> None:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    fsync_dir(models_dir)
+    fsync_path(models_dir)
 
 
 def _child(folder: Path, name: str) -> Path:
@@ -501,14 +504,6 @@ def _until(chunks: Iterator[bytes], deadline: float, url: str) -> Iterator[bytes
             raise SyncError(f"GET {url}: the sync's deadline passed (the server sends too "
                             "slowly: a slow-retrieval attack, or a bad link)")
         yield chunk
-
-
-def _fsync_file(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _is_int(x: object) -> bool:

@@ -7,11 +7,8 @@ messages a discrete stage touches (:func:`_message_hit`) and compute a forged va
 (:func:`forge`). What the attacker does on the link with them (mutating, dropping,
 injecting, flooding, replaying) is in :mod:`raccon.world.channel`.
 
-Kernels here and in the modules imported below inline one another across module
-boundaries (``inline="always"``), while numba's cache checks only the file that defines
-a cached function; the cache directory :func:`raccon._numba_cache_dir` keys on a hash of
-every source file is what makes that safe: an edit to any module gives every kernel a
-fresh cache.
+Its kernels are inlined across module boundaries; :mod:`raccon.world.kernel_constants`
+says why numba's cache stays right.
 """
 
 from __future__ import annotations

@@ -6,11 +6,8 @@ mutations, drops and flooding on the ego's link), :func:`_inject` puts fabricate
 or spoofed messages on that link, :func:`_deliver` hands arrived messages to the receiver's
 checks and sequence window, and :func:`_log` records everything addressed to the ego.
 
-Kernels here and in the modules imported below inline one another across module
-boundaries (``inline="always"``), while numba's cache checks only the file that defines
-a cached function; the cache directory :func:`raccon._numba_cache_dir` keys on a hash of
-every source file is what makes that safe: an edit to any module gives every kernel a
-fresh cache.
+Its kernels are inlined across module boundaries; :mod:`raccon.world.kernel_constants`
+says why numba's cache stays right.
 """
 
 from __future__ import annotations

@@ -10,11 +10,8 @@ ego's desired acceleration comes in between, either from a numba law (fused runs
 ``P_DRIVE_ALL`` every follower's does, each from its own observation row
 (``OBS[b * (n - 1) + j - 1]``; otherwise ``OBS[b]`` is the ego's).
 
-Kernels here and in the modules imported below inline one another across module
-boundaries (``inline="always"``), while numba's cache checks only the file that defines
-a cached function; the cache directory :func:`raccon._numba_cache_dir` keys on a hash of
-every source file is what makes that safe: an edit to any module gives every kernel a
-fresh cache.
+Its kernels are inlined across module boundaries; :mod:`raccon.world.kernel_constants`
+says why numba's cache stays right.
 """
 
 from __future__ import annotations

@@ -5,11 +5,8 @@ a stream id, the vehicle and a counter), so every draw is a pure function of the
 and never of the batch it shares, the chunking, or the order of evaluation. Each consumer
 draws from its own stream (``S_*``).
 
-Kernels here and in the modules imported below inline one another across module
-boundaries (``inline="always"``), while numba's cache checks only the file that defines
-a cached function; the cache directory :func:`raccon._numba_cache_dir` keys on a hash of
-every source file is what makes that safe: an edit to any module gives every kernel a
-fresh cache.
+Its kernels are inlined across module boundaries; :mod:`raccon.world.kernel_constants`
+says why numba's cache stays right.
 """
 
 from __future__ import annotations
