@@ -188,30 +188,40 @@ def test_evaluate_drives_a_campaign_s_worlds_and_real_leaders(model: Path,
     """A campaign with two world variants and two real leaders: every attack (and the benign
     run) in each variant behind the synthetic leader, and behind each real leader in the
     unchanged world, each drive compared with the same drive's benign CACC; goals per world,
-    and the largest benign false-positive cell named."""
+    and the largest benign false-positive cell named. CARMA run 13's leader reports the
+    opposite of its motion at times (38-55 s into the run): it is named, and its cells are
+    kept apart in the
+    goals behind leaders whose reports agree with their motion."""
     camp = tmp_path / "gen.yaml"
     camp.write_text(
         "worlds:\n  - {name: slow, vehicle: {lag_s: 0.5}}\n"
         "  - {name: heavy, vehicle: {mass_kg: 1800, controller_mass_kg: 1500}}\n"
-        "leads: ['carma:5', 'ngsim:1']\n"
+        "leads: ['carma:5', 'ngsim:1', 'carma:13']\n"
         "attacks:\n  - {name: jam, operation: delivery_prevention, frequency: cluster, "
         "start_s: 5, period_s: 10, duration_s: 2, mechanism: jamming}\n")
     out = tmp_path / "ev"
     assert main(["evaluate", "--model", str(model), "--attacks", str(camp), "--env",
-                 "highway-day-clear", "--minutes", "0.5", "--no-traces", "--out",
+                 "highway-day-clear", "--minutes", "1", "--no-traces", "--out",
                  str(out)]) == 0
     res = json.loads((out / "results.json").read_text())
     cells = {(r["world"], r["lead"]) for r in res["runs"]}
     assert cells == {("slow", "generator"), ("heavy", "generator"),
-                     ("nominal", "carma:5:leader"), ("nominal", "ngsim:1:4")}
-    assert len(res["runs"]) == 4 * 2 * 4  # cells x (benign + jam) x strategies
+                     ("nominal", "carma:5:leader"), ("nominal", "ngsim:1:4"),
+                     ("nominal", "carma:13:leader")}
+    assert len(res["runs"]) == 5 * 2 * 4  # cells x (benign + jam) x strategies
+    assert [w["trace"] for w in res["report_warnings"]] == ["carma:13:leader"]
+    assert {r["lead"] for r in res["runs"] if r["lead_reports_inconsistent"]} == {
+        "carma:13:leader"}
     raccon = [r for r in res["runs"] if r["strategy"] == "raccon"]
     assert {r["world"]: r["guard_lag_s"] for r in raccon if r["attack"] == "benign"
             and r["lead"] == "generator"}["slow"] == pytest.approx(0.55, abs=0.03)
     assert set(res["goals_by_world"]) == {"slow", "heavy", "real leaders"}
     g = res["goals"]["raccon"]
-    assert g["benign_cells"] == 4 and g["benign_false_positive_max_cell"].count("/") == 3
+    assert g["benign_cells"] == 5 and g["benign_false_positive_max_cell"].count("/") == 3
     assert g["benign_false_positive_max_pct"] >= g["benign_false_positive_pct"]
+    assert g["benign_cells_consistent"] == 4
+    assert "carma:13" not in g["benign_false_positive_max_consistent_cell"]
+    assert g["benign_false_positive_max_consistent_pct"] <= g["benign_false_positive_max_pct"]
     assert "## Goals per world" in (out / "report.md").read_text()
     # raccon simulate drives one world: such a campaign is refused, saying what to use
     assert main(["simulate", "--attacks", str(camp), "--minutes", "0.1", "--out",

@@ -15,6 +15,7 @@ from raccon.evaluation.campaign import (
     D_MAX_TOLERANCE_MPS2,
     PhysicsWarning,
     check_lead_physics,
+    check_lead_reports,
     peak_deceleration,
     run_campaign,
     running_median,
@@ -218,3 +219,35 @@ def test_run_campaign_without_a_lead_has_no_physics_warnings() -> None:
         res = run_campaign(None, [RAINY], "naive_cacc", duration_s=20.0, traces=False)
     assert res["physics_warnings"] == []
     assert [r["lead_exceeds_d_max"] for r in res["runs"]] == [False]
+
+
+def _accelerating(report_sign: float, total_s: float = 40.0) -> LeaderTrajectory:
+    """Speed up at 1 m/s^2 and brake at 1 m/s^2 in turns (5 s each), reporting
+    ``report_sign`` times the true acceleration for the first 10 s."""
+    t = np.arange(int(round(total_s / DT))) * DT
+    a = np.where((t // 5) % 2 == 0, 1.0, -1.0)
+    v = 10.0 + np.cumsum(a) * DT
+    reported = np.where(t < 10.0, report_sign * a, a)
+    return LeaderTrajectory(DT, v, reported, 50.0 + np.cumsum(v) * DT, "test:report")
+
+
+def test_a_leader_reporting_the_opposite_of_its_motion_is_named() -> None:
+    """A sender whose reported acceleration has the wrong sign a quarter of the time is a
+    faulty sender, and said so; one that reports its motion, or reports nothing, is not."""
+    assert check_lead_reports(_accelerating(1.0)) is None
+    assert check_lead_reports(None) is None
+    rec = check_lead_reports(_accelerating(-1.0))
+    assert rec is not None and rec["trace"] == "test:report"
+    assert 20.0 < rec["opposite_sign_pct"] < 30.0  # 10 s of 40, less the turns' windows
+    assert rec["rms_mps2"] > 0.5
+    assert check_lead_reports(_accelerating(-1.0), duration_s=8.0)["opposite_sign_pct"] > 90
+    assert check_lead_reports(_accelerating(-1.0).__class__(
+        DT, np.full(100, 5.0), None, np.arange(100) * 0.05, "x")) is None  # no report
+
+
+def test_the_real_leaders_with_faulty_reports_are_carma_13s_leader_and_follower1() -> None:
+    from raccon.world.traces import list_real_leaders
+
+    named = {rec["trace"] for _, tr in list_real_leaders(None, dt_s=0.1, include_preceding=True)
+             if (rec := check_lead_reports(tr)) is not None}
+    assert named == {"carma:13:leader", "carma:13:follower1"}

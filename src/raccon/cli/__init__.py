@@ -252,6 +252,13 @@ def print_physics_warnings(result: dict[str, Any]) -> None:
             f"({w['d_max_mps2']:.2f} m/s^2): collisions there, benign runs included, are "
             "the road's, not the controller's (results.json: physics_warnings)",
             style="yellow", markup=False, highlight=False)
+    for w in result.get("report_warnings", []):
+        err_console.print(
+            f"warning: lead trace {w['trace']} reports an acceleration of the opposite sign "
+            f"to its speed's change {w['opposite_sign_pct']:.1f} % of the time (RMS "
+            f"{w['rms_mps2']:.2f} m/s^2): its messages contradict its motion, so flags "
+            "behind it are not all false (results.json: report_warnings)",
+            style="yellow", markup=False, highlight=False)
 
 
 def _f(x: float | None, nd: int = 3) -> str:

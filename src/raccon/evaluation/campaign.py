@@ -159,6 +159,50 @@ def check_lead_physics(lead: LeaderTrajectory | None, envs: Sequence[Environment
     return records
 
 
+#: a recorded leader whose reported acceleration has the opposite sign of its speed's change
+#: this often (% of the time it accelerates or brakes beyond REPORT_MIN_ACCEL_MPS2, both
+#: averaged over REPORT_WINDOW_S) reports what it does not do: a faulty sender
+REPORT_OPPOSITE_PCT = 5.0
+REPORT_MIN_ACCEL_MPS2 = 0.5
+REPORT_WINDOW_S = 1.0
+
+
+def check_lead_reports(lead: LeaderTrajectory | None, duration_s: float | None = None
+                       ) -> dict[str, Any] | None:
+    """Does a recorded leader's acceleration, the value its V2V messages report, agree with
+    its motion? ``None`` when it does (or there is no recorded acceleration); otherwise
+    ``{"trace", "opposite_sign_pct", "rms_mps2"}``: the share of the time (its speed's
+    change beyond :data:`REPORT_MIN_ACCEL_MPS2`) the two have opposite signs, above
+    :data:`REPORT_OPPOSITE_PCT`, and their RMS difference, both over
+    :data:`REPORT_WINDOW_S` averages of the first ``duration_s``. Flags behind such a
+    leader are not all false: its messages do contradict what the radar sees (CARMA run 13's
+    leader and follower 1 report braking while they speed up, and the reverse, at low
+    speed)."""
+    accel = None if lead is None else getattr(lead, "accel_mps2", None)
+    if lead is None or accel is None:
+        return None
+    dt = float(lead.dt_s)
+    speed = np.asarray(lead.speed_mps, dtype=float).ravel()
+    n = speed.size if duration_s is None else min(speed.size,
+                                                  int(math.floor(duration_s / dt)) + 1)
+    k = max(1, int(round(REPORT_WINDOW_S / dt)))
+    if n < k + 2:
+        return None
+    box = np.ones(k) / k
+    reported = np.convolve(np.asarray(accel, float).ravel()[:n], box, "valid")
+    moved = np.convolve(np.gradient(speed[:n], dt), box, "valid")
+    ok = np.isfinite(reported) & np.isfinite(moved)
+    big = ok & (np.abs(moved) > REPORT_MIN_ACCEL_MPS2)
+    if not big.any():
+        return None
+    opposite = 100.0 * float(np.mean(np.sign(reported[big]) != np.sign(moved[big])))
+    if opposite <= REPORT_OPPOSITE_PCT:
+        return None
+    rms = float(np.sqrt(np.mean((reported[ok] - moved[ok]) ** 2)))
+    return {"trace": str(getattr(lead, "source", "lead trace")),
+            "opposite_sign_pct": round(opposite, 1), "rms_mps2": round(rms, 3)}
+
+
 def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.+-]+", "_", name)[:120]
 
@@ -313,6 +357,7 @@ def run_campaign(
                             "drives (raccon simulate drives one world and one leader: use "
                             "--lag-s and --lead-trace, or drop those keys)")
     physics = check_lead_physics(lead, envs, duration_s, stacklevel=2)
+    reports = [w for w in [check_lead_reports(lead, duration_s)] if w is not None]
     flagged = {r["env"] for r in physics}
     scenarios = build_scenarios(campaign, envs, seeds, lead)
     total = len(scenarios)
@@ -345,6 +390,8 @@ def run_campaign(
 
     def take(k: int, batch_runs: list[dict[str, Any]]) -> None:
         idx = batches[k]
+        for r in batch_runs:  # the leader's messages contradict its motion (see reports)
+            r["lead_reports_inconsistent"] = bool(reports)
         add_severity(batch_runs, None if k < n_benign else benign)
         groups.add(batch_runs, idx)
         if writer is not None:
@@ -380,6 +427,7 @@ def run_campaign(
         "world": world.model_dump(),
         "attacks": [a.model_dump(mode="json") for a in campaign.attacks] if campaign else [],
         "physics_warnings": physics,
+        "report_warnings": reports,
         "n_runs": total,
         "groups": groups.rows(),
         "runs": [kept[i] for i in range(total)] if keep else None,

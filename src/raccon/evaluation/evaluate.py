@@ -26,6 +26,7 @@ from raccon.evaluation.campaign import (
     add_severity,
     build_scenarios,
     check_lead_physics,
+    check_lead_reports,
     summarize_batch,
 )
 from raccon.evaluation.runs_dataset import RunsWriter, jsonable, write_runs
@@ -119,6 +120,8 @@ class Cell:
     group: str  # the report's row: the world's name, or "real leaders"
     #: the environments whose road cannot deliver the leader's braking (physics records)
     physics: tuple[dict[str, Any], ...] = ()
+    #: the leader's reported acceleration contradicts its motion (see check_lead_reports)
+    reports: dict[str, Any] | None = None
 
 
 def real_leads(specs: Sequence[str], real_dir: Path | None,
@@ -147,9 +150,10 @@ def suite_cells(name: str, camp: Campaign, envs: Sequence[Environment], seeds: S
     variants = ([(v.name, _apply(name, v, world)) for v in camp.worlds] if camp.worlds
                 else [(NOMINAL_WORLD, world)])
     outer = tuple(check_lead_physics(lead, envs, duration_s, warn=False))
+    outer_reports = check_lead_reports(lead, duration_s)
     for wname, w in variants:
         cells.append(Cell(name, wname, w, duration_s, build_scenarios(camp, envs, seeds, lead),
-                          wname, outer))
+                          wname, outer, outer_reports))
     seen = {lead.source} if lead is not None else set()
     for tr in real_leads(camp.leads or [], real_dir, world.dt_s):
         length = min(duration_s, tr.duration_s - LEAD_MARGIN_S)
@@ -157,7 +161,8 @@ def suite_cells(name: str, camp: Campaign, envs: Sequence[Environment], seeds: S
             seen.add(tr.source)
             cells.append(Cell(name, NOMINAL_WORLD, world, length,
                               build_scenarios(camp, envs, seeds, tr), REAL_GROUP,
-                              tuple(check_lead_physics(tr, envs, length, warn=False))))
+                              tuple(check_lead_physics(tr, envs, length, warn=False)),
+                              check_lead_reports(tr, length)))
     return cells
 
 
@@ -256,6 +261,7 @@ def evaluate(
             r["duration_s"] = cell.duration_s
             beyond = [p for p in cell.physics if p["env"] == r["env"]]
             r["lead_exceeds_d_max"] = bool(beyond)
+            r["lead_reports_inconsistent"] = cell.reports is not None
             # a collision counts as the road's only from the leader's impossible
             # braking on (one second before its peak); before it, the controller's
             r["collision_beyond_road"] = bool(
@@ -277,6 +283,8 @@ def evaluate(
         "seeds": list(seeds),
         "data_seed": bundle.meta.data.seed if bundle.meta.data is not None else None,
         "physics_warnings": physics,
+        "report_warnings": list({c.reports["trace"]: c.reports for c in cells
+                                 if c.reports is not None}.values()),
         "runs": runs,
         "goals": goals(runs),
     }
@@ -404,6 +412,12 @@ def goals(runs: list[dict[str, Any]]) -> dict[str, Any]:
         cell_fp = {k: pooled_detection(v)["false_positive_pct"] for k, v in cells.items()}
         cell_fp = {k: v for k, v in cell_fp.items() if v is not None}
         worst_cell = max(cell_fp, key=lambda k: cell_fp[k]) if cell_fp else None
+        # apart: the leaders whose reports agree with their motion (behind the others a flag
+        # may be right: the message contradicts the radar)
+        faulty = {"/".join(map(str, (*_drive(r)[:3], _drive(r)[4]))) for r in mine
+                  if r.get("lead_reports_inconsistent")}
+        fp_ok = {k: v for k, v in cell_fp.items() if k not in faulty}
+        worst_ok = max(fp_ok, key=lambda k: fp_ok[k]) if fp_ok else None
         pooled_i = pooled_detection(det_impact) if det_impact else None
         lat = [d["latency_s"] for d in det_impact if d.get("latency_s") is not None]
         # every detected attack window's delay, pooled over the runs
@@ -422,6 +436,10 @@ def goals(runs: list[dict[str, Any]]) -> dict[str, Any]:
             "benign_false_positive_max_pct": cell_fp[worst_cell] if worst_cell else None,
             "benign_false_positive_max_cell": worst_cell,
             "benign_cells_above_1pct": sum(v > 1.0 for v in cell_fp.values()),
+            "benign_false_positive_max_consistent_pct": fp_ok[worst_ok] if worst_ok else None,
+            "benign_false_positive_max_consistent_cell": worst_ok,
+            "benign_cells_above_1pct_consistent": sum(v > 1.0 for v in fp_ok.values()),
+            "benign_cells_consistent": len(fp_ok),
             "benign_cells": len(cell_fp),
             "impactful_recall": pooled_i["recall"] if pooled_i else None,
             "impactful_precision": pooled_i["precision"] if pooled_i else None,
