@@ -191,6 +191,10 @@ def test_tradeoff_scales_the_thresholds_and_recall_follows(inputs, tmp_path: Pat
                                 envs=("highway-day-clear",)))
     assert strat.runtime.threshold_[0] == pytest.approx(
         0.5 * bundle.thresholds(bundle.default_predictor)["highway-day-clear"])
+    # they adapt as the bundle's do (a trained bundle's trusted thresholds widen beyond
+    # the training worlds)
+    assert strat.runtime.comparator.adaptive_ == bundle.adaptive(bundle.default_predictor)
+    assert strat.runtime.comparator.adaptive_ is not None
     ctx = ExperimentContext(out_dir=tmp_path, data_dir=data, model_dir=model,
                             envs=parse_env_list("highway-day-clear"), quick=True, minutes=1.5)
     res = run_tradeoff(ctx, scales=(0.5, 4.0))

@@ -17,6 +17,10 @@ from raccon.onboard.features import (
     GATE_RUN,
     GATE_SPEED_MPS,
     HISTORY_STEPS,
+    NOISE_NIS_CLIP,
+    NOISE_SAMPLE_MAX_S,
+    NOISE_SETTLE_S,
+    NOISE_TAU_S,
     ONSET_MAX_S,
     RADAR_MIN_RANGE_M,
     RADAR_RANGE_M,
@@ -28,7 +32,7 @@ from raccon.onboard.features import (
     SPEED_MAX_MPS,
     SPEED_MIN_MPS,
 )
-from raccon.onboard.filters import steady_state_gain
+from raccon.onboard.filters import steady_state
 from raccon.onboard.kernel import BLIND_S
 from raccon.onboard.mitigator import FAULT_BRAKE_SHORTFALL_MPS2
 from raccon.onboard.runtime import OnboardRuntime
@@ -123,15 +127,30 @@ class ReferenceStep:
         envs = runtime.envs_
         B = len(envs)
         sen, mit, chk = runtime.sensors, runtime.mitigator, runtime.checker
-        gains = []
+        gains, inv_s = [], []
         for e in envs:
             f = sen.radar_noise_factor[e]
             g, v = sen.gap_noise_m * f, sen.speed_noise_mps * f
-            gains.append([steady_state_gain(sen.dt_s, max(1, round(1 / (hz * sen.dt_s))), g, v,
-                                            sen.jerk_psd)
-                          for hz in (sen.radar_hz, sen.radar_max_hz)])
+            both = [steady_state(sen.dt_s, max(1, round(1 / (hz * sen.dt_s))), g, v,
+                                 sen.jerk_psd) for hz in (sen.radar_hz, sen.radar_max_hz)]
+            gains.append([k for k, _ in both])
+            inv_s.append([1.0 / sd for _, sd in both])
         self.G = np.array(gains)  # [row, normal|fast, state, (gap, speed)]
-        self.thr = np.array([runtime.comparator.thresholds_[e] for e in envs])
+        self.inv_s = np.array(inv_s)  # [row, normal|fast, (gap, speed)]
+        comp = runtime.comparator
+        self.thr = np.array([comp.thresholds_[e] for e in envs])
+        # thresholds that adapt: the reference noise ratio per row, the largest factor, and
+        # the allowance per m/s^2 of change of the filtered a_P over 0.1 s (K_A x lag / 0.1 s)
+        a = comp.adaptive_
+        self.noise_max = 1.0 if a is None else a.max_scale
+        self.noise_ref = np.array([1.0 if a is None else a.reference[e] for e in envs])
+        self.jerk_ref = np.array([0.0 if a is None else a.jerk_reference[e] for e in envs])
+        self.jerk_gain = 0.0 if a is None else K_A * a.jerk_lag_s / (10 * sen.dt_s)
+        self.allow_max = 0.0 if a is None else a.allowance_max_mps2
+        self.settle = np.zeros(B)
+        self.nis = np.zeros(B)
+        self.nis_n = np.zeros(B)
+        self.nis_age = np.zeros(B)
         self.c = {
             "dt_s": sen.dt_s, "persistence": runtime.comparator.persistence_steps,
             "hold_s": mit.hold_s, "clean_messages": mit.clean_messages, "ramp_s": mit.ramp_s,
@@ -348,6 +367,21 @@ class ReferenceStep:
         ig, iv = gap - x[:, 0], v_p - x[:, 1]
         upd = gain[:, :, 0] * ig[:, None] + gain[:, :, 1] * iv[:, None]
         x[:] = np.where(radar_new[:, None], x + upd, x)
+        # the noise ratio: a running mean (time-weighted, each sample for at most the radar's
+        # nominal period; a plain mean over the first samples) of the innovations squared
+        # over their expected variances, once the filter has tracked the radar for a second
+        # without a refused reading since it started or restarted on a new target
+        inv = np.where((self.fast > 0.5)[:, None], self.inv_s[:, 1], self.inv_s[:, 0])
+        self.settle = np.where(restart | init, 0.0, self.settle)
+        self.settle = np.where(radar_ok & self.started, self.settle + dt, 0.0)
+        self.nis_age = self.nis_age + dt
+        use = radar_new & (self.settle >= NOISE_SETTLE_S)
+        nis = np.minimum(0.5 * (ig * ig * inv[:, 0] + iv * iv * inv[:, 1]), NOISE_NIS_CLIP)
+        self.nis_n = self.nis_n + use
+        w = np.maximum(np.minimum(self.nis_age, NOISE_SAMPLE_MAX_S) / NOISE_TAU_S,
+                       1.0 / np.maximum(self.nis_n, 1.0))
+        self.nis = np.where(use, self.nis + w * (nis - self.nis), self.nis)
+        self.nis_age = np.where(radar_new, 0.0, self.nis_age)
         self.pos = (self.pos + 1) % HISTORY_STEPS
         self.hist[self.pos] = x[:, 2]
         xt = np.stack([x[:, 0], x[:, 1], x[:, 2], self.hist[(self.pos - 10) % HISTORY_STEPS],
@@ -360,8 +394,17 @@ class ReferenceStep:
         pred = self.rt.predictor.predict(xt if c["pred_trusted"] else xp)
         if c["pred_v2v"]:
             pred = law(pred, v_p, v_e, gap, d, T_GAP_CACC_S, 0.0)
+        scale = np.clip(np.sqrt(self.nis) / self.noise_ref, 1.0, self.noise_max)
+        # the allowance: P's filtered jerk beyond the reference, capped, for a residual of the
+        # jerk's sign, once the filter has settled
+        change = np.where(self.settle >= NOISE_SETTLE_S, xt[:, 2] - xt[:, 3], 0.0)
+        beyond = np.maximum(np.abs(change) - self.jerk_ref, 0.0)
         with np.errstate(invalid="ignore"):
-            self.run = np.where(np.abs(a_c - pred) > self.thr, self.run + 1, 0)
+            same = (a_c - pred) * change > 0.0
+        allowance = np.where(same, np.minimum(self.jerk_gain * beyond, self.allow_max), 0.0)
+        limit = self.thr * scale + allowance
+        with np.errstate(invalid="ignore"):
+            self.run = np.where(np.abs(a_c - pred) > limit, self.run + 1, 0)
         blind = ~np.isfinite(pred)
         # the Message Checker: the friction range and the leaky speed-consistency integral
         fresh = ~no_comm

@@ -143,6 +143,16 @@ def test_bundle_contents(bundle_dir: Path, features: dict, data_dir: Path) -> No
     assert set(meta.versions) >= {"raccon", "numpy", "torch", "python"}
     assert meta.training is not None and meta.training.epochs == EPOCHS
     assert 1 <= meta.training.best_epoch["trusted"] <= EPOCHS
+    # the trusted Predictor's thresholds widen beyond the training worlds; the paper's not
+    assert b.adaptive("paper") is None
+    adaptive = b.adaptive("trusted")
+    assert adaptive is not None and set(adaptive.reference) == set(ENVS)
+    for env, f in features.items():
+        ratio = np.sqrt(f.noise_nis)
+        assert adaptive.reference[env] == pytest.approx(float(np.median(ratio)))
+        assert 0.7 < adaptive.reference[env] < 1.3  # the nominal radar: a ratio near 1
+        assert adaptive.jerk_reference[env] == pytest.approx(
+            float(np.percentile(np.abs(f.accel_change), 99)))
     # the file is exactly the validated model
     raw = json.loads((bundle_dir / "bundle.json").read_text())
     assert raw["schema_version"] == "raccon.bundle/2"
@@ -262,3 +272,15 @@ def test_v2v_accel_target(data_dir: Path, bundle_dir: Path, tmp_path: Path) -> N
         assert b.thresholds("paper")[env] < ref.thresholds("paper")[env]
     with pytest.raises(ValueError, match="unknown target"):
         train_bundle(data_dir, tmp_path / "x", target="speed")
+
+
+def test_cli_train_refuses_an_allowance_for_fixed_thresholds(data_dir: Path, tmp_path: Path,
+                                                             capsys) -> None:
+    assert main(["train", "--data", str(data_dir), "--out", str(tmp_path / "m"),
+                 "--fixed-thresholds", "--jerk-lag-s", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert "--jerk-lag-s" in err and "--fixed-thresholds" in err
+    assert not (tmp_path / "m").exists()
+    assert main(["train", "--data", str(data_dir), "--out", str(tmp_path / "n"),
+                 "--jerk-reference-pct", "101"]) == 2
+    assert "--jerk-reference-pct" in capsys.readouterr().err

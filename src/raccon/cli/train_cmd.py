@@ -75,14 +75,36 @@ def train(
     target: Annotated[str, typer.Option(
         "--target", help="default (paper: a_E^C, trusted: a_P), comp_accel or v2v_accel")
     ] = "default",
+    fixed_thresholds: Annotated[bool, typer.Option(
+        "--fixed-thresholds", help="the trusted Predictor's thresholds do not adapt to the "
+        "noise and P's jerk the radar measures (as before RACCON v2's adaptation)")] = False,
+    jerk_lag_s: Annotated[float | None, typer.Option(
+        "--jerk-lag-s", parser=opt.float_in(0.0, 2.0, "s"),
+        help="the manoeuvre allowance's filter lag, 0 (none) to 2 s [default: 0.25]")] = None,
+    jerk_reference_pct: Annotated[float | None, typer.Option(
+        "--jerk-reference-pct", parser=opt.float_in(0.0, 100.0, "%"),
+        help="the allowance starts beyond this percentile of P's jerk in the training drives, "
+             "0 to 100 [default: 99]")] = None,
 ) -> int:
     """Train the paper and trusted Predictors and write a model bundle."""
+    from raccon.cli import UserError
+
+    given = [name for name, v in (("--jerk-lag-s", jerk_lag_s),
+                                  ("--jerk-reference-pct", jerk_reference_pct)) if v is not None]
+    if fixed_thresholds and given:
+        raise UserError(f"{', '.join(given)}: the allowance of adaptive thresholds; "
+                        "--fixed-thresholds has none")
     require("torch")
-    from raccon.training.train import train_bundle
+    from raccon.onboard.comparator import JERK_REFERENCE_PCT
+    from raccon.training.train import JERK_LAG_S, train_bundle
 
     with progress_bar("train") as update:
-        path = train_bundle(data, out, epochs=epochs, hidden=hidden, seed=seed,
-                            target=target, progress=update)
+        path = train_bundle(
+            data, out, epochs=epochs, hidden=hidden, seed=seed, target=target,
+            progress=update, adapt=not fixed_thresholds,
+            jerk_lag_s=JERK_LAG_S if jerk_lag_s is None else jerk_lag_s,
+            jerk_reference_pct=(JERK_REFERENCE_PCT if jerk_reference_pct is None
+                                else jerk_reference_pct))
     bundle = _load(path)
     th = bundle.meta.thresholds
     fp = "-" if th.target_fp_pct is None else f"{th.target_fp_pct:g}"
@@ -129,6 +151,15 @@ def model_info(
         ("target FP % / persistence", f"{_opt(th.target_fp_pct)} / "
                                       f"{th.persistence_steps} steps"),
     ]
+    for name in ("paper", "trusted"):
+        a = bundle.adaptive(name)
+        allowance = ("no manoeuvre allowance" if a is None or a.jerk_lag_s == 0
+                     or a.allowance_max_mps2 == 0 else
+                     f"manoeuvre allowance with a {a.jerk_lag_s:g} s filter lag beyond the "
+                     f"{a.jerk_reference_pct:g}th percentile of the training jerk, at most "
+                     f"{a.allowance_max_mps2:g} m/s^2")
+        rows.append((f"{name} thresholds", "fixed" if a is None else (
+            f"adapt: noise scale up to x{a.max_scale:g}, {allowance}")))
     for name, spec in meta.models.items():
         desc = (f"{len(spec.features)} inputs, hidden {spec.hidden}, {spec.activation}, "
                 f"target {spec.target}")

@@ -96,10 +96,10 @@ class ResidualRecorder(RacconStrategy):
 
 
 def open_loop_bundle(bundle: ModelBundle) -> ModelBundle:
-    """A copy of ``bundle`` (in memory) whose detector never flags."""
+    """A copy of ``bundle`` (in memory) whose detector never flags (its thresholds fixed)."""
     table = {e: NEVER for e in ENVIRONMENTS}
     thresholds = bundle.meta.thresholds.model_copy(
-        update={"per_env": {"paper": dict(table), "trusted": dict(table)}})
+        update={"per_env": {"paper": dict(table), "trusted": dict(table)}, "adaptive": None})
     return replace(bundle, meta=bundle.meta.model_copy(update={"thresholds": thresholds}))
 
 

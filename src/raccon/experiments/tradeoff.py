@@ -32,8 +32,9 @@ QUICK_SCALES = (0.5, 1.0, 2.0)
 
 @dataclass(frozen=True, eq=False)
 class ScaledRaccon:
-    """A factory of RACCON whose Comparator thresholds are the bundle's times ``scale``
-    (it pickles, for worker processes)."""
+    """A factory of RACCON whose Comparator thresholds are the bundle's times ``scale``,
+    adapting on board as the bundle's (it pickles, for worker processes): the noise scale
+    multiplies the scaled threshold, the manoeuvre allowance is added unscaled."""
 
     bundle: Any
     scale: float
@@ -54,7 +55,9 @@ def _scaled_runtime(thresholds: dict[str, float], bundle: Any, collector: Any) -
     from raccon.onboard.runtime import OnboardRuntime
 
     rt = OnboardRuntime.from_bundle(bundle, collector=collector)
-    rt.comparator = Comparator.from_thresholds(thresholds, bundle.persistence_steps)
+    # the scaled thresholds adapt as the bundle's do (the noise scale, the manoeuvre allowance)
+    rt.comparator = Comparator.from_thresholds(thresholds, bundle.persistence_steps,
+                                               bundle.adaptive(bundle.default_predictor))
     return rt
 
 

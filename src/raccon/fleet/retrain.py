@@ -115,6 +115,18 @@ def rolling_mean(x: np.ndarray, steps: int) -> np.ndarray:
     return np.convolve(x, np.ones(steps) / steps, mode="same")
 
 
+def adaptation_of(bundle: ModelBundle | None) -> dict[str, Any]:
+    """:func:`train_bundle`'s settings for thresholds that adapt as ``bundle``'s trusted
+    Predictor's do (fixed ones stay fixed; without a bundle, training's defaults)."""
+    if bundle is None:
+        return {}
+    a = bundle.adaptive("trusted")
+    if a is None:
+        return {"adapt": False}
+    return {"adapt": True, "jerk_lag_s": a.jerk_lag_s,
+            "jerk_reference_pct": a.jerk_reference_pct}
+
+
 def signed_residuals(bundle: ModelBundle,
                      feats: dict[str, EnvFeatures]) -> dict[str, np.ndarray]:
     """Per environment, ``a_E^C - a_E^pred`` of the bundle's default Predictor on every row."""
@@ -141,8 +153,8 @@ def sustained_thresholds(residuals: dict[str, np.ndarray], feats: dict[str, EnvF
 def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float,
                guard_s: float = GUARD_S, screen: bool = True,
                quarantine_pct: float = QUARANTINE_PCT, sustained: float | None = None,
-               window_s: float = SUSTAINED_WINDOW_S, residual: np.ndarray | None = None
-               ) -> tuple[np.ndarray, dict[str, int]]:
+               window_s: float = SUSTAINED_WINDOW_S, residual: np.ndarray | None = None,
+               compared: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, int]]:
     """Mask of a batch's rows usable for training, and counts of why rows were dropped.
 
     Rows whose residual exceeds ``threshold``, or whose residual's centred ``window_s``
@@ -150,7 +162,12 @@ def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float
     not), are dropped with their ``guard_s`` surroundings. A trip with more than
     ``quarantine_pct`` % of its rows flagged or above the threshold is dropped whole (an
     attacked trip: the attack's undetected rows are in it too). ``residual`` is the signed
-    residual to screen (default: the logged ``comp - pred``). ``screen=False`` keeps every
+    residual to screen (default: the logged ``comp - pred``), ``compared`` the residual as the
+    thresholds see it (default: its magnitude; see
+    :meth:`raccon.onboard.comparator.Comparator.compared_residual`; the replay restarts the
+    noise ratio's running mean at each trip, so in a trip's first seconds it can differ from
+    the vehicle's). The sustained screen does not adapt: a drive noisier than the reference
+    data loses more rows to it, which only costs training rows. ``screen=False`` keeps every
     row (no defence: only for measuring what they buy)."""
     n = len(cols["anomaly"])
     if not screen:
@@ -161,7 +178,8 @@ def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float
                | (cols["mode"] != 0))
     signed = (cols[TARGET].astype(float) - cols["pred_accel_mps2"] if residual is None
               else np.asarray(residual, float))
-    screened = np.abs(signed) > threshold if threshold is not None else np.zeros(n, bool)
+    seen = np.abs(signed) if compared is None else np.asarray(compared, float)
+    screened = seen > threshold if threshold is not None else np.zeros(n, bool)
     drift = (np.abs(rolling_mean(signed, int(round(window_s / dt_s)))) > sustained
              if sustained is not None else np.zeros(n, bool))
     bad = suspect | screened | drift
@@ -244,14 +262,19 @@ def screen_fleet(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
                                else current.radar_noise_factor)
         for (recs, cols), f in zip(part, feats, strict=True):
             n, k0 = len(cols["time_s"]), len(cols["time_s"]) - len(f.y)
-            residual = None
+            residual = compared = None
+            env = recs[0].env
             if current is not None and name is not None:
                 residual = np.zeros(n)  # warm-up rows: no prediction (never trained on)
                 residual[k0:] = f.y - predicted_comp(current.models[name], f, name,
                                                      current.target(name))
-            env = recs[0].env
+                compared = np.zeros(n)
+                if env in thresholds:  # as the thresholds see it (they may adapt)
+                    compared[k0:] = current.comparator(name).compared_residual(
+                        env, residual[k0:], f.noise_nis, f.accel_change, world.dt_s)
             keep, why = clean_rows(cols, thresholds.get(env), world.dt_s, guard_s, screen,
-                                   quarantine_pct, sustained.get(env), residual=residual)
+                                   quarantine_pct, sustained.get(env), residual=residual,
+                                   compared=compared)
             trips.append(Trip(recs[0].vehicle_id, env, [r.batch_id for r in recs], keep, why,
                               replace(f, split=np.where(keep[k0:], "train", "guard"))))
     return trips
@@ -306,6 +329,8 @@ def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures],
     ``residuals`` (:func:`signed_residuals` of the bundle) are computed when not given.
     """
     table = bundle.thresholds(bundle.default_predictor)
+    comp = bundle.comparator(bundle.default_predictor)
+    dt_s = bundle.world.dt_s
     if residuals is None:
         residuals = signed_residuals(bundle, feats)
     errs, fps = [], []
@@ -317,7 +342,9 @@ def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures],
             raise ValueError(f"bundle {bundle.version} has no threshold for {env}")
         resid = np.abs(residuals[env])
         errs.append(resid[val])
-        fp = thr_mod.message_fp_pct(resid, f.v2v_seq, table[env], bundle.persistence_steps,
+        # false positives on the residual as the thresholds see it (they may adapt)
+        seen = comp.compared_residual(env, residuals[env], f.noise_nis, f.accel_change, dt_s)
+        fp = thr_mod.message_fp_pct(seen, f.v2v_seq, table[env], bundle.persistence_steps,
                                     mask=val)
         if np.isfinite(fp):
             fps.append(fp)
@@ -420,6 +447,7 @@ def build_candidate(fleet: Fleet, data_dir: Path, out_dir: Path, *, epochs: int 
     extra, provenance = fleet_drives(fleet, current, world, base_train, guard_s, vehicle_cap,
                                      screen, quarantine_pct, sustained)
     trained: list[tuple[Path, ModelBundle, dict[str, np.ndarray]]] = []
+    adaptation = adaptation_of(current)  # the candidate's thresholds adapt as the current's
     for k in range(seeds):
         def part(f: float, _k: int = k) -> None:
             if progress is not None:
@@ -427,7 +455,8 @@ def build_candidate(fleet: Fleet, data_dir: Path, out_dir: Path, *, epochs: int 
 
         out = Path(out_dir) if seeds == 1 else Path(out_dir) / f"seed-{seed + k}"
         path = train_bundle(data_dir, out, epochs=epochs, seed=seed + k, progress=part,
-                            extra_train=extra, provenance=provenance, feats=base)
+                            extra_train=extra, provenance=provenance, feats=base,
+                            **adaptation)
         bundle = load_bundle(path)
         trained.append((path, bundle, signed_residuals(bundle, base)))
     has_test = any((f.split == "test").any() for f in base.values())

@@ -65,7 +65,8 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from raccon.onboard.features import PAPER_FEATURES, TRUSTED_FEATURES
+from raccon.onboard.comparator import Adaptive, Comparator
+from raccon.onboard.features import NOISE_NIS_CLIP, NOISE_TAU_S, PAPER_FEATURES, TRUSTED_FEATURES
 from raccon.onboard.mlp import MLP
 from raccon.validation_errors import (
     NOT_GIVEN,
@@ -179,6 +180,45 @@ class PaperThreeStage(_Section):
     selection: dict[EnvName, dict[str, Any]]
 
 
+class AdaptiveSpec(_Section):
+    """How one predictor's thresholds adapt to what the trusted sensors see beyond the
+    training worlds (see :mod:`raccon.onboard.comparator`): a threshold times the noise ratio
+    over its environment's reference (within 1 and ``max_scale``), plus ``K_A x jerk_lag_s``
+    times P's jerk beyond the jerk reference."""
+
+    tau_s: PositiveFinite = Field(description="time constant of the noise ratio's running "
+                                              "mean (s); the runtime's own (NOISE_TAU_S)")
+    nis_clip: PositiveFinite = Field(description="the most one radar sample adds (NIS)")
+    max_scale: Annotated[float, Field(ge=1, le=100, strict=True)] = Field(
+        description="the largest factor on a threshold, within [1, 100]")
+    reference: dict[EnvName, PositiveFinite] = Field(
+        min_length=1, description="per environment, the noise ratio the thresholds were "
+        "calibrated at (the median over the training drives)")
+    jerk_lag_s: Annotated[float, Field(ge=0, le=2, strict=True)] = Field(
+        description="the radar filter's lag behind a change of P's acceleration (s), within "
+                    "[0, 2]: the manoeuvre allowance per m/s^3 of P's jerk is K_A times it")
+    jerk_reference: dict[EnvName, NonNegativeFinite] = Field(
+        min_length=1, description="per environment, the change of P's filtered acceleration "
+        "over the jerk window (m/s^2) the thresholds were calibrated over (a high "
+        "percentile in the training drives, the 99th by default): the allowance counts only "
+        "what exceeds it")
+    jerk_reference_pct: Annotated[float, Field(ge=0, le=100, strict=True)] = Field(
+        description="the percentile of P's jerk in the training drives the jerk reference "
+                    "is, within [0, 100]")
+    allowance_max_mps2: Annotated[float, Field(ge=0, le=5, strict=True)] = Field(
+        description="the largest manoeuvre allowance (m/s^2), within [0, 5]")
+
+    @model_validator(mode="after")
+    def _check_runtime(self) -> AdaptiveSpec:
+        for name, value, ours in (("tau_s", self.tau_s, NOISE_TAU_S),
+                                  ("nis_clip", self.nis_clip, NOISE_NIS_CLIP)):
+            if value != ours:
+                raise field_error(name, value, f"this runtime measures the noise ratio with "
+                                  f"{name} {ours:g}; the thresholds were calibrated for "
+                                  f"another ({RETRAIN_HINT})")
+        return self
+
+
 class ThresholdSpec(_Section):
     """The Comparator's thresholds and how they were calibrated."""
 
@@ -196,6 +236,9 @@ class ThresholdSpec(_Section):
     val_message_fp_pct: dict[Predictor, dict[EnvName, FpPct]] | None = None
     methods_per_predictor: dict[Predictor, str | None] | None = None
     paper_three_stage: PaperThreeStage | None = None
+    adaptive: dict[Predictor, AdaptiveSpec] | None = Field(
+        None, description="per predictor whose thresholds adapt to the noise and P's jerk "
+        "the radar measures: how (absent: fixed thresholds)")
 
 
 class KalmanSpec(_Section):
@@ -299,6 +342,15 @@ class BundleMeta(NamedErrorsModel):
                 problems.append((("thresholds", "per_env", pred), got,
                                  "every predictor needs a threshold table (environment -> "
                                  "m/s^2) with at least one environment"))
+        for pred, adapt in (self.thresholds.adaptive or {}).items():
+            table = self.thresholds.per_env.get(pred, {})
+            for name, refs in (("reference", adapt.reference),
+                               ("jerk_reference", adapt.jerk_reference)):
+                missing = sorted(set(table) - set(refs))
+                if missing:
+                    problems.append((("thresholds", "adaptive", pred, name), sorted(refs),
+                                     f"no value for environment(s) {missing}, which have "
+                                     "thresholds"))
         if problems:
             raise field_errors(problems, "BundleMeta")
         return self
@@ -398,6 +450,20 @@ class ModelBundle:
             if name == predictor:
                 return dict(table)
         raise KeyError(predictor)
+
+    def comparator(self, predictor: str) -> Comparator:
+        """``predictor``'s Comparator: its thresholds, persistence and adaptation."""
+        return Comparator.from_thresholds(self.thresholds(predictor), self.persistence_steps,
+                                          self.adaptive(predictor))
+
+    def adaptive(self, predictor: str) -> Adaptive | None:
+        """How ``predictor``'s thresholds adapt (None: they are fixed)."""
+        for name, spec in (self.meta.thresholds.adaptive or {}).items():
+            if name == predictor:
+                return Adaptive(dict(spec.reference), spec.max_scale, spec.jerk_lag_s,
+                                dict(spec.jerk_reference), spec.allowance_max_mps2,
+                                spec.jerk_reference_pct)
+        return None
 
     def target(self, model: str) -> str:
         """What ``model`` predicts: ``comp_accel`` (a_E^C directly) or ``v2v_accel``

@@ -25,8 +25,12 @@ sees on board (around a sensor fault, see its caveats).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numba as nb
 import numpy as np
+
+from raccon.onboard.filters import N_GAINS
 
 PAPER_FEATURES = ("v2v_accel_prev_mps2", "speed_p_prev_mps", "speed_e_prev_mps", "gap_prev_m")
 TRUSTED_FEATURES = (
@@ -37,6 +41,9 @@ N_PAPER = len(PAPER_FEATURES)
 N_TRUSTED = len(TRUSTED_FEATURES)
 #: steps of filtered preceding acceleration kept (the lag-10 and lag-20 features)
 HISTORY_STEPS = 21
+#: the lag-10 feature: the change of the filtered acceleration over these steps is P's jerk as
+#: the radar sees it (the Comparator's manoeuvre allowance)
+HISTORY_JERK_STEPS = 10
 #: plausible sensor readings; anything else is a sensor fault
 RADAR_RANGE_M = 1000.0  # beyond any automotive radar (about 250 m): not a reading
 #: below its minimum range (0.2 m for long-range automotive radars) a radar measures nothing:
@@ -68,6 +75,20 @@ SPEED_CONFIRM_RUN = 10
 RADAR_STALE_S = 0.25
 #: the longest a message's harder braking is back-dated (s) when the radar is blind
 ONSET_MAX_S = 0.5
+#: the noise ratio (``noise_ratio``): the time constant (s) of its running mean of the
+#: squared normalised radar innovations, and the most one sample adds (a cut-in, a restart
+#: of the filter or one hard manoeuvre moves it little; a noisier radar or a jerkier leader,
+#: sustained, moves it fully)
+NOISE_TAU_S = 30.0
+NOISE_NIS_CLIP = 9.0
+#: ... it counts a radar sample only once the filter has tracked the radar this long without a
+#: refused reading (s): a filter that has just started, restarted on a new target or come
+#: back from dead reckoning (which fresh messages steer) is not converged, and its
+#: innovations say nothing of the noise; the Comparator's manoeuvre allowance waits as long
+NOISE_SETTLE_S = 1.0
+#: ... and weighs a sample by at most this much time (s; the radar's nominal period): a
+#: sample after a gap stands for itself, not for the gap
+NOISE_SAMPLE_MAX_S = 0.04
 
 #: per-row feature state (a field of the on-board state record; see kernel.STATE_DTYPE)
 FEATURE_FIELDS = (
@@ -79,6 +100,8 @@ FEATURE_FIELDS = (
     ("cand_gap_m", "f8"), ("cand_speed_p_mps", "f8"), ("speed_seen", "f8"),
     ("radar_age_s", "f8"), ("speed_run", "f8"), ("speed_doubt", "f8"),
     ("kf_epoch", "f8"),  # counts the filter's starts and restarts (a new target)
+    ("noise_nis", "f8"), ("noise_age_s", "f8"), ("noise_n", "f8"),  # the noise ratio
+    ("settle_s", "f8"),  # time the filter has tracked the radar without a refused reading
 )
 FEATURE_DTYPE = np.dtype(list(FEATURE_FIELDS), align=True)
 
@@ -135,6 +158,7 @@ def sanitize_sensors(s, gap: float, v_p: float, v_e: float, a_e: float, radar_ne
                     s.gate_run = 0.0
                     s.radar_gated = 0.0
                     s.kf_epoch += 1.0
+                    s.settle_s = 0.0
                     s.gap_kf_m = gap
                     s.speed_p_kf_mps = v_p
                     s.accel_p_kf_mps2 = 0.0
@@ -204,6 +228,15 @@ def features_step(s, gains: np.ndarray, hist: np.ndarray, pos: int, b: int,
     have braked so since then (the time since that message arrived, at most
     :data:`ONSET_MAX_S`), and the dead-reckoned speed and gap are lowered accordingly.
     Writes the trusted features into ``xt`` and the paper's into ``xp``.
+
+    Each new radar sample also updates ``s.noise_nis``, the running mean (time constant
+    :data:`NOISE_TAU_S`) of its squared innovations, each divided by the variance the filter
+    expects (``gains[12:16]``) and averaged over gap and speed (at most
+    :data:`NOISE_NIS_CLIP` a sample), once the filter has tracked the radar for
+    :data:`NOISE_SETTLE_S` (``s.settle_s``). Its square root, the noise ratio, is the
+    Comparator's measure of how much noisier than nominal its trusted inputs are: the radar's
+    noise, and the preceding car's own manoeuvres (which its sender could make jerkier on
+    purpose: the Comparator bounds what that buys).
     """
     if not radar_ok and v2v_fresh and s.started != 0.0 and v2v < s.accel_p_kf_mps2:
         a_new = max(v2v, -d)
@@ -224,16 +257,27 @@ def features_step(s, gains: np.ndarray, hist: np.ndarray, pos: int, b: int,
             s.gap_prev_m = gap
             s.started = 1.0
             s.kf_epoch += 1.0
+            s.settle_s = 0.0
     else:
         s.gap_kf_m += (s.speed_p_kf_mps - v_e) * dt + 0.5 * s.accel_p_kf_mps2 * dt * dt
         s.speed_p_kf_mps += s.accel_p_kf_mps2 * dt
         if not radar_ok and s.speed_p_kf_mps < 0.0:  # dead reckoning: P stops, never reverses
             s.speed_p_kf_mps = 0.0
             s.accel_p_kf_mps2 = max(s.accel_p_kf_mps2, 0.0)
+    s.settle_s = s.settle_s + dt if (radar_ok and s.started != 0.0) else 0.0
+    s.noise_age_s += dt
     if radar_new:
         o = 6 if s.fast > 0.5 else 0
         ig = gap - s.gap_kf_m
         iv = v_p - s.speed_p_kf_mps
+        if s.settle_s >= NOISE_SETTLE_S:  # the innovations against their nominal variances,
+            # in a running mean over NOISE_TAU_S (a plain mean until there are that many)
+            nis = min(0.5 * (ig * ig * gains[12 + o // 3] + iv * iv * gains[13 + o // 3]),
+                      NOISE_NIS_CLIP)
+            s.noise_n += 1.0
+            w = max(min(s.noise_age_s, NOISE_SAMPLE_MAX_S) / NOISE_TAU_S, 1.0 / s.noise_n)
+            s.noise_nis += w * (nis - s.noise_nis)
+        s.noise_age_s = 0.0
         s.gap_kf_m += gains[o + 0] * ig + gains[o + 1] * iv
         s.speed_p_kf_mps += gains[o + 2] * ig + gains[o + 3] * iv
         s.accel_p_kf_mps2 += gains[o + 4] * ig + gains[o + 5] * iv
@@ -241,7 +285,7 @@ def features_step(s, gains: np.ndarray, hist: np.ndarray, pos: int, b: int,
     xt[0] = s.gap_kf_m
     xt[1] = s.speed_p_kf_mps
     xt[2] = s.accel_p_kf_mps2
-    xt[3] = hist[(pos - 10) % HISTORY_STEPS, b]
+    xt[3] = hist[(pos - HISTORY_JERK_STEPS) % HISTORY_STEPS, b]
     xt[4] = hist[(pos - 20) % HISTORY_STEPS, b]
     xt[5] = v_e
     xt[6] = a_e
@@ -260,7 +304,8 @@ def features_step(s, gains: np.ndarray, hist: np.ndarray, pos: int, b: int,
 def _replay(S: np.ndarray, G: np.ndarray, gap: np.ndarray, v_p: np.ndarray, v_e: np.ndarray,
             a_e: np.ndarray, v2v: np.ndarray, radar_new: np.ndarray, fast: np.ndarray,
             no_comm: np.ndarray, radar_fault: np.ndarray, d_max: np.ndarray, dt: float,
-            paper: np.ndarray, trusted: np.ndarray) -> None:
+            paper: np.ndarray, trusted: np.ndarray, nis: np.ndarray,
+            settled: np.ndarray) -> None:
     n_steps, batch = gap.shape
     hist = np.zeros((HISTORY_STEPS, batch))
     xt = np.empty(N_TRUSTED)
@@ -279,6 +324,20 @@ def _replay(S: np.ndarray, G: np.ndarray, gap: np.ndarray, v_p: np.ndarray, v_e:
                           d_max[b], dt, xt, xp)
             trusted[t, b, :] = xt
             paper[t, b, :] = xp
+            nis[t, b] = s.noise_nis
+            settled[t, b] = s.settle_s >= NOISE_SETTLE_S
+
+
+class Replay(NamedTuple):
+    """What :func:`replay_features` gives: per step and drive, the paper's features
+    (n_steps, B, 4), the trusted ones (n_steps, B, 8), the running mean of the squared
+    normalised radar innovations (n_steps, B; the noise ratio is its root) and whether the
+    filter had settled (n_steps, B; see :data:`NOISE_SETTLE_S`)."""
+
+    paper: np.ndarray
+    trusted: np.ndarray
+    noise_nis: np.ndarray
+    settled: np.ndarray
 
 
 def replay_features(gains: np.ndarray, dt_s: float, gap_m: np.ndarray,
@@ -286,15 +345,16 @@ def replay_features(gains: np.ndarray, dt_s: float, gap_m: np.ndarray,
                     v2v_accel_mps2: np.ndarray, radar_new: np.ndarray,
                     fast: np.ndarray | None = None, no_comm: np.ndarray | None = None,
                     radar_fault: np.ndarray | None = None,
-                    d_max_mps2: np.ndarray | float = 8.0) -> tuple[np.ndarray, np.ndarray]:
+                    d_max_mps2: np.ndarray | float = 8.0) -> Replay:
     """The paper's and the trusted features of recorded drives, as the vehicle computed them.
 
     Inputs are (n_steps, B) arrays in time order (B drives side by side); ``gains`` is
-    (B, 12) (see :func:`raccon.onboard.filters.filter_gains`); ``fast`` marks the steps whose
+    (B, N_GAINS) (see :func:`raccon.onboard.filters.filter_gains`); ``fast`` marks the steps
+    whose
     radar filter ran at F_max (the step after a mitigation step on board); ``no_comm`` the
     steps without a fresh message and ``radar_fault`` those whose radar reading the vehicle
     refused (the filter then dead-reckoned on the messages; ``d_max_mps2`` is each drive's
-    road limit, (B,)). Returns ``(paper (n_steps, B, 4), trusted (n_steps, B, 8))``.
+    road limit, (B,)). Returns a :class:`Replay`.
 
     For drives whose sensors never failed (every training drive, and every fleet row that
     retraining keeps) these are exactly the vehicle's features. Around a refused reading they
@@ -319,6 +379,12 @@ def replay_features(gains: np.ndarray, dt_s: float, gap_m: np.ndarray,
     state = np.zeros(batch, FEATURE_DTYPE)
     paper = np.empty((n_steps, batch, N_PAPER))
     trusted = np.empty((n_steps, batch, N_TRUSTED))
-    _replay(state, np.ascontiguousarray(gains, np.float64), gap, vp, ve, ae, v2v, radar, fast_,
-            flags[0], flags[1], d, dt_s, paper, trusted)
-    return paper, trusted
+    nis = np.empty((n_steps, batch))
+    settled = np.empty((n_steps, batch), bool)
+    g = np.ascontiguousarray(gains, np.float64)
+    if g.shape != (batch, N_GAINS):  # the kernel reads every column: refuse, never guess
+        raise ValueError(f"gains: got shape {g.shape}; expected ({batch}, {N_GAINS}) (see "
+                         "raccon.onboard.filters.filter_gains)")
+    _replay(state, g, gap, vp, ve, ae, v2v, radar, fast_, flags[0], flags[1], d, dt_s, paper,
+            trusted, nis, settled)
+    return Replay(paper, trusted, nis, settled)

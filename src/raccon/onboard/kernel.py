@@ -31,6 +31,7 @@ from raccon.onboard.features import (
     HISTORY_STEPS,
     N_PAPER,
     N_TRUSTED,
+    NOISE_SETTLE_S,
     features_step,
     sanitize_sensors,
 )
@@ -66,7 +67,7 @@ from raccon.world.layout import (
 #: Data Collector logs them), and counters
 STATE_DTYPE = np.dtype([
     *FEATURE_FIELDS,
-    ("threshold", "f8"), ("run", "f8"),  # Comparator
+    ("threshold", "f8"), ("run", "f8"), ("noise_ref", "f8"), ("jerk_ref", "f8"),  # Comparator
     ("mode", "f8"), ("since_alarm_s", "f8"), ("clean", "f8"), ("entries", "f8"),  # Mitigator
     ("ramp", "f8"), ("prev_cmd", "f8"), ("radar_fault_s", "f8"), ("d_valid_mps2", "f8"),
     ("since_msg_s", "f8"), ("msg_gap_s", "f8"),  # message arrivals (local clock)
@@ -86,7 +87,10 @@ STATE_DTYPE = np.dtype([
 
 #: the runtime's settings, one record
 CONFIG_DTYPE = np.dtype([
-    ("dt_s", "f8"), ("persistence", "f8"), ("hold_s", "f8"), ("clean_messages", "f8"),
+    ("dt_s", "f8"), ("persistence", "f8"), ("noise_max", "f8"), ("jerk_gain", "f8"),
+    ("allowance_max", "f8"),
+    ("hold_s", "f8"),
+    ("clean_messages", "f8"),
     ("ramp_s", "f8"), ("max_jerk_mps3", "f8"), ("horizon_s", "f8"), ("min_thw_s", "f8"),
     ("lag_s", "f8"), ("guard_hold_s", "f8"), ("sensor_fault_s", "f8"),
     ("sensor_fault_decel_mps2", "f8"),
@@ -182,7 +186,11 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
         pred = comp_law(pred, v_p, v_e, gap, d, d, T_GAP_CACC_S, 0.0)
     # a Predictor that gives no number cannot vouch for the message: an alarm, not a pass
     blind = not np.isfinite(pred)
-    anomalous = comparator_step(s, a_c, pred, c.persistence)
+    # the manoeuvre allowance reads P's jerk as the radar filter sees it (features 2 and 3:
+    # its acceleration estimate now and HISTORY_JERK_STEPS ago), once the filter has settled
+    change = xt[2] - xt[3] if s.settle_s >= NOISE_SETTLE_S else 0.0
+    anomalous = comparator_step(s, a_c, pred, c.persistence, c.noise_max, c.jerk_gain,
+                                c.allowance_max, change)
     check = CHECK_NONE
     if c.msg_enabled != 0.0:  # the message in its own terms: possible, and as the radar saw
         check = message_check(s, v2v, not no_comm, s.radar_fault_s == 0.0, s.speed_p_kf_mps,
@@ -273,7 +281,7 @@ def onboard_step(obs: np.ndarray, S: np.ndarray, C: np.ndarray, G: np.ndarray, H
     """One control step for every row, with both networks compiled in.
 
     ``obs`` (B, N_O) observations; ``S`` (B,) state records; ``C`` (1,) configuration; ``G``
-    (B, 12) filter gains; ``H`` (HISTORY_STEPS, B) filtered-acceleration ring; ``pm``/``em``
+    (B, N_GAINS) filter gains; ``H`` (HISTORY_STEPS, B) filtered-acceleration ring; ``pm``/``em``
     the packed Predictor and Response Estimator; ``OUT`` (B,) output records.
     """
     c = C[0]

@@ -24,7 +24,7 @@ import numpy as np
 from raccon.onboard import kernel as K
 from raccon.onboard.bundle import ModelBundle
 from raccon.onboard.collector import DataCollector
-from raccon.onboard.comparator import Comparator
+from raccon.onboard.comparator import Comparator, noise_scale_of
 from raccon.onboard.features import HISTORY_STEPS, N_PAPER, N_TRUSTED
 from raccon.onboard.filters import filter_gains
 from raccon.onboard.lag_id import LagIdentifier, lag_alphas
@@ -146,7 +146,7 @@ class OnboardRuntime:
                                       bundle.target(name))  # type: ignore[arg-type]
         est = ResponseEstimator.from_network(bundle.models["response_estimator"], "trusted",
                                              bundle.target("response_estimator"))  # type: ignore[arg-type]
-        comp = Comparator.from_thresholds(bundle.thresholds(name), bundle.persistence_steps)
+        comp = bundle.comparator(name)
         mit = mitigator or Mitigator()
         if mode == STRATEGY_DEGRADE and not mit.degrade:
             mit = Mitigator(**{**mit.get_params(), "degrade": True})
@@ -165,6 +165,7 @@ class OnboardRuntime:
         factors = sen.noise_factors(envs)
         self.state_ = np.zeros(B, K.STATE_DTYPE)
         self.state_["threshold"] = self.comparator.threshold_for(envs)
+        self.state_["noise_ref"], self.state_["jerk_ref"] = self.comparator.reference_for(envs)
         k = self.checker.noise_sigmas
         self.state_["allow_gap_m"] = k * sen.gap_noise_m * factors
         self.state_["allow_vp_mps"] = k * sen.speed_noise_mps * factors
@@ -196,6 +197,10 @@ class OnboardRuntime:
         c = np.zeros(1, K.CONFIG_DTYPE)
         c["dt_s"] = sen.dt_s
         c["persistence"] = self.comparator.persistence_steps
+        adaptive = self.comparator.adaptive_  # fixed thresholds: a scale of 1, no allowance
+        c["noise_max"] = 1.0 if adaptive is None else adaptive.max_scale
+        c["jerk_gain"] = 0.0 if adaptive is None else adaptive.jerk_gain(sen.dt_s)
+        c["allowance_max"] = 0.0 if adaptive is None else adaptive.allowance_max_mps2
         c["hold_s"] = m.hold_s
         c["clean_messages"] = m.clean_messages
         c["ramp_s"] = m.ramp_s
@@ -309,7 +314,16 @@ class OnboardRuntime:
 
     @property
     def threshold_(self) -> np.ndarray:
+        """The Comparator's thresholds per row as calibrated (m/s^2; see
+        :attr:`noise_scale_` for the factor on them now)."""
         return self.state_["threshold"]
+
+    @property
+    def noise_scale_(self) -> np.ndarray:
+        """Per row, the factor on the threshold now (1 where thresholds are fixed)."""
+        s = self.state_
+        return np.array([noise_scale_of(n, r, float(self.config_["noise_max"][0]))
+                         for n, r in zip(s["noise_nis"], s["noise_ref"], strict=True)])
 
     @property
     def lag_s_(self) -> np.ndarray:

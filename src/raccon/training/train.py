@@ -14,7 +14,9 @@ Pipeline of :func:`train_bundle`:
    trusted inputs and the same target, so the bundle stores the trusted network under
    ``response_estimator`` too (``"same_as": "trusted"``).
 3. Test-split MAE per environment, Comparator thresholds per environment calibrated on the
-   ``val`` split (:mod:`raccon.training.thresholds`), and :func:`raccon.onboard.bundle.save_bundle`.
+   ``val`` split (:mod:`raccon.training.thresholds`; the trusted Predictor's widen beyond the
+   noise and P's jerk the training drives had, as the radar measures them, see
+   :mod:`raccon.onboard.comparator`), and :func:`raccon.onboard.bundle.save_bundle`.
 
 Target. By default (``target="comp_accel"``, the paper's design) the networks predict the COMP
 output directly. With ``target="v2v_accel"`` they predict the preceding vehicle's acceleration
@@ -49,6 +51,7 @@ import pyarrow.parquet as pq
 import raccon
 from raccon.data.dataset import load_manifest
 from raccon.onboard.bundle import (
+    AdaptiveSpec,
     BundleError,
     BundleMeta,
     DataSpec,
@@ -58,8 +61,14 @@ from raccon.onboard.bundle import (
     TrainingSpec,
     save_bundle,
 )
-from raccon.onboard.comparator import Comparator
-from raccon.onboard.features import PAPER_FEATURES, TRUSTED_FEATURES, replay_features
+from raccon.onboard.comparator import JERK_REFERENCE_PCT, Adaptive, Comparator
+from raccon.onboard.features import (
+    NOISE_NIS_CLIP,
+    NOISE_TAU_S,
+    PAPER_FEATURES,
+    TRUSTED_FEATURES,
+    replay_features,
+)
 from raccon.onboard.filters import filter_gains
 from raccon.onboard.mlp import MLP
 from raccon.training import thresholds as thr_mod
@@ -76,6 +85,16 @@ MODEL_VERSION_SCHEME = "1"
 PREDICTORS: dict[str, tuple[str, ...]] = {"paper": PAPER_FEATURES, "trusted": TRUSTED_FEATURES}
 #: no environment's threshold below this fraction of the median over environments
 THRESHOLD_FLOOR_FRACTION = 0.75
+#: the trusted Predictor's thresholds adapt beyond the training worlds (see
+#: :mod:`raccon.onboard.comparator`): the noise scale up to this factor, and the manoeuvre
+#: allowance with this filter lag (s): the steady-state radar filter's lag behind a constant
+#: jerk is 0.18 s at the nominal radar noise and 0.25 s at twice it, the noisiest world the
+#: training mix draws. The paper's Predictor keeps fixed thresholds
+NOISE_MAX_SCALE = 2.0
+JERK_LAG_S = 0.25
+#: the largest manoeuvre allowance (m/s^2 of COMP output: 1.5 m/s^2 of P's acceleration)
+ALLOWANCE_MAX_MPS2 = 1.0
+ADAPTIVE_PREDICTORS = ("trusted",)
 
 #: bundle target name -> the data set column the networks learn
 TARGETS = {"comp_accel": "comp_accel_mps2", "v2v_accel": "v2v_accel_mps2"}
@@ -101,9 +120,19 @@ class EnvFeatures:
     speed_p_mps: np.ndarray  # (n,) radar preceding speed
     speed_e_mps: np.ndarray  # (n,) own speed
     d_max_mps2: float
+    #: (n,) the running mean of the normalised radar innovations after each step (the noise
+    #: ratio is its root; the Comparator's noise scale), and whether the filter had settled
+    noise_nis: np.ndarray
+    settled: np.ndarray
 
     def X(self, predictor: str) -> np.ndarray:
         return self.paper_X if predictor == "paper" else self.trusted_X
+
+    @property
+    def accel_change(self) -> np.ndarray:
+        """(n,) the filter's ``a_P`` now less HISTORY_JERK_STEPS ago, 0 where it had not
+        settled (the manoeuvre allowance's input, as on board)."""
+        return np.where(self.settled, self.trusted_X[:, 2] - self.trusted_X[:, 3], 0.0)
 
     def target(self, target: str) -> np.ndarray:
         """What a network with bundle target ``target`` learns (m/s^2)."""
@@ -178,9 +207,10 @@ def drive_features(raw: Sequence[dict[str, np.ndarray]], envs: Sequence[str],
                          world.sensors.speed_noise_mps * factor, JERK_PSD)
     if progress is not None:
         progress(0.0)
-    paper, trusted = replay_features(gains, dt, inputs["gap_m"], inputs["speed_p_mps"],
-                                     inputs["speed_e_mps"], inputs["accel_e_mps2"],
-                                     inputs["v2v_accel_mps2"], radar_new, fast)
+    rep = replay_features(gains, dt, inputs["gap_m"], inputs["speed_p_mps"],
+                          inputs["speed_e_mps"], inputs["accel_e_mps2"],
+                          inputs["v2v_accel_mps2"], radar_new, fast)
+    paper, trusted = rep.paper, rep.trusted
     out: list[EnvFeatures] = []
     for b, (name, r) in enumerate(zip(envs, raw, strict=True)):
         n = int(lengths[b])
@@ -193,7 +223,8 @@ def drive_features(raw: Sequence[dict[str, np.ndarray]], envs: Sequence[str],
             v2v_seq=np.asarray(r["v2v_seq"], np.int64)[keep], time_s=time_s[keep],
             **{c: np.asarray(r[c], float)[keep]
                for c in ("v2v_accel_mps2", "gap_m", "speed_p_mps", "speed_e_mps")},
-            d_max_mps2=get_environment(name).d_max_mps2))
+            d_max_mps2=get_environment(name).d_max_mps2,
+            noise_nis=rep.noise_nis[:n, b][keep], settled=rep.settled[:n, b][keep]))
     if progress is not None:
         progress(1.0)
     return out
@@ -324,13 +355,17 @@ def predicted_comp(mlp: MLP, f: EnvFeatures, predictor: str,
     return f.comp(mlp.predict(f.X(predictor)), target)
 
 
-def _model_version(models: dict[str, MLP], per_env: dict[str, dict[str, float]]) -> str:
+def _model_version(models: dict[str, MLP], per_env: dict[str, dict[str, float]],
+                   adaptive: Mapping[str, AdaptiveSpec] | None = None) -> str:
     h = hashlib.sha256()
     for name in sorted(models):
         for key, arr in sorted(models[name].to_arrays(name).items()):
             h.update(key.encode())
             h.update(np.ascontiguousarray(arr, dtype="<f8").tobytes())
     h.update(json.dumps(per_env, sort_keys=True).encode())
+    if adaptive:  # how the thresholds adapt is part of what the vehicle runs
+        h.update(json.dumps({k: v.model_dump(mode="json") for k, v in adaptive.items()},
+                            sort_keys=True).encode())
     return f"{MODEL_VERSION_SCHEME}-{h.hexdigest()[:12]}"
 
 
@@ -347,7 +382,9 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
                  target: str = "default", progress: Progress | None = None,
                  extra_train: Sequence[EnvFeatures] = (),
                  provenance: dict[str, Any] | None = None,
-                 feats: dict[str, EnvFeatures] | None = None) -> Path:
+                 feats: dict[str, EnvFeatures] | None = None,
+                 adapt: bool = True, jerk_lag_s: float = JERK_LAG_S,
+                 jerk_reference_pct: float = JERK_REFERENCE_PCT) -> Path:
     """Train the ``paper`` and ``trusted`` Predictors on a data set and write a bundle.
 
     Thresholds per environment come from the ``val`` split with
@@ -362,7 +399,10 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     ``"train"`` rows join the training set (the fleet's logs, see :mod:`raccon.fleet.retrain`);
     validation, thresholds and metrics stay on the data set alone. ``provenance`` is recorded
     under ``data.fleet``. ``feats`` is :func:`dataset_features` of ``data_dir`` when the caller
-    has it already (it is not computed again). Returns the bundle directory.
+    has it already (it is not computed again). ``adapt`` lets the trusted Predictor's
+    thresholds adapt beyond the training worlds (off: fixed, as before v2's adaptation), with
+    the manoeuvre allowance's filter lag ``jerk_lag_s`` beyond the ``jerk_reference_pct``
+    percentile of P's jerk in the training drives. Returns the bundle directory.
     """
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     if (out_dir / "bundle.json").exists():
@@ -401,30 +441,50 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     per_env: dict[str, dict[str, float]] = {name: {} for name in PREDICTORS}
     val_fp: dict[str, dict[str, float]] = {name: {} for name in PREDICTORS}
     residuals: dict[tuple[str, str], np.ndarray] = {}
+    signed_residuals: dict[tuple[str, str], np.ndarray] = {}
+    adaptive_specs: dict[str, AdaptiveSpec] = {}
+    dt_s = WorldConfig.model_validate(manifest["world"]).dt_s
     for name in PREDICTORS:
         for env, f in feats.items():
-            residual = np.abs(f.y - predicted_comp(models[name], f, name, tmap[name]))
+            signed = f.y - predicted_comp(models[name], f, name, tmap[name])
+            residual = np.abs(signed)
             for split in ("test", "val"):
                 rows = f.split == split
                 mae[split][name][env] = float(residual[rows].mean()) if rows.any() else None
             residuals[(name, env)] = residual
+            signed_residuals[(name, env)] = signed
         # the Comparator's own calibration (val split), with its floor at a fraction of the
         # median: a validation slice of a few minutes can miss an environment's rare manoeuvres
+        adaptive = (Adaptive(max_scale=NOISE_MAX_SCALE, jerk_lag_s=jerk_lag_s,
+                             allowance_max_mps2=ALLOWANCE_MAX_MPS2)
+                    if name in ADAPTIVE_PREDICTORS and adapt else None)
         comparator = Comparator(persistence_steps=persistence_steps,
                                 target_fp_pct=target_fp_pct,
                                 floor_fraction=THRESHOLD_FLOOR_FRACTION).fit(
             {env: residuals[(name, env)] for env in feats},
             {env: f.v2v_seq for env, f in feats.items()},
-            {env: f.split == "val" for env, f in feats.items()})
+            {env: f.split == "val" for env, f in feats.items()},
+            adaptive=adaptive,
+            noise_nis={env: f.noise_nis for env, f in feats.items()},
+            accel_change={env: f.accel_change for env, f in feats.items()},
+            jerk_reference_pct=jerk_reference_pct)
         per_env[name] = dict(comparator.thresholds_)
-        for env, f in feats.items():
+        a = comparator.adaptive_
+        if a is not None:
+            adaptive_specs[name] = AdaptiveSpec(
+                tau_s=NOISE_TAU_S, nis_clip=NOISE_NIS_CLIP, max_scale=a.max_scale,
+                reference=dict(a.reference), jerk_lag_s=a.jerk_lag_s,
+                jerk_reference=dict(a.jerk_reference), jerk_reference_pct=a.jerk_reference_pct,
+                allowance_max_mps2=a.allowance_max_mps2)
+        for env, f in feats.items():  # on the residual as the thresholds see it on board
             val_fp[name][env] = thr_mod.message_fp_pct(
-                residuals[(name, env)], f.v2v_seq, per_env[name][env], persistence_steps,
-                mask=f.split == "val")
+                comparator.compared_residual(env, signed_residuals[(name, env)], f.noise_nis,
+                                             f.accel_change, dt_s),
+                f.v2v_seq, per_env[name][env], persistence_steps, mask=f.split == "val")
     for split in mae:
         mae[split]["response_estimator"] = dict(mae[split]["trusted"])
     meta = BundleMeta(
-        model_version=_model_version(models, per_env),
+        model_version=_model_version(models, per_env, adaptive_specs),
         created_utc=datetime.now(UTC).replace(microsecond=0),
         default_predictor="trusted",
         models={
@@ -447,6 +507,7 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
             floor_fraction_of_median=THRESHOLD_FLOOR_FRACTION,
             per_env=per_env,
             val_message_fp_pct=val_fp,  # NaN (no message held) is recorded as null
+            adaptive=adaptive_specs or None,
         ),
         metrics={"mae_test": mae["test"], "mae_val": mae["val"]},
         data=DataSpec(
