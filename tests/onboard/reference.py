@@ -369,8 +369,9 @@ class ReferenceStep:
         x[:] = np.where(radar_new[:, None], x + upd, x)
         # the noise ratio: a running mean (time-weighted, each sample for at most the radar's
         # nominal period; a plain mean over the first samples) of the innovations squared
-        # over their expected variances, once the filter has tracked the radar for a second
-        # without a refused reading since it started or restarted on a new target
+        # over their expected variances at the sample's rate, once the filter has tracked the
+        # radar for NOISE_SETTLE_S without a refused reading since it started or restarted on
+        # a new target
         inv = np.where((self.fast > 0.5)[:, None], self.inv_s[:, 1], self.inv_s[:, 0])
         self.settle = np.where(restart | init, 0.0, self.settle)
         self.settle = np.where(radar_ok & self.started, self.settle + dt, 0.0)

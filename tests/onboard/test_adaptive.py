@@ -14,6 +14,8 @@ from raccon.onboard.comparator import Adaptive, Comparator, adapted_residual, al
 from raccon.onboard.features import (
     HISTORY_JERK_STEPS,
     NOISE_NIS_CLIP,
+    NOISE_SAMPLE_MAX_S,
+    NOISE_SETTLE_S,
     NOISE_TAU_S,
     replay_features,
 )
@@ -34,7 +36,8 @@ def adaptive_meta(reference: float = 0.5, jerk_lag_s: float = 0.25,
                   thr: float = 0.8, jerk_reference: float = 0.05) -> dict:
     meta = bundle_meta(thr)
     meta["thresholds"]["adaptive"] = {"trusted": {
-        "tau_s": NOISE_TAU_S, "nis_clip": NOISE_NIS_CLIP, "max_scale": 4.0,
+        "tau_s": NOISE_TAU_S, "nis_clip": NOISE_NIS_CLIP, "settle_s": NOISE_SETTLE_S,
+        "sample_max_s": NOISE_SAMPLE_MAX_S, "jerk_steps": HISTORY_JERK_STEPS, "max_scale": 4.0,
         "reference": {e: reference for e in ENVIRONMENTS}, "jerk_lag_s": jerk_lag_s,
         "jerk_reference": {e: jerk_reference for e in ENVIRONMENTS}, "jerk_reference_pct": 99.0,
         "allowance_max_mps2": 1.0}}
@@ -108,16 +111,16 @@ def test_the_noise_ratio_measures_how_noisy_the_radar_is(bundle) -> None:
     assert ((quotient > 1.3) & (quotient < 2.2)).all(), quotient
 
 
-def _stream(n: int, seed: int) -> dict[str, np.ndarray]:
+def _stream(n: int, seed: int, noise: float = 0.1) -> dict[str, np.ndarray]:
     """Sensor rows of a preceding car that brakes and accelerates, an ego at the CACC gap
-    behind it (radar every 4 steps)."""
+    behind it (radar every 4 steps, white noise of ``noise`` on gap and speed)."""
     rng = np.random.default_rng(seed)
     t = np.arange(n) * 0.01
     a_p = 1.0 * np.sin(0.4 * t) + 0.8 * np.sign(np.sin(1.3 * t))
     v_p = 20.0 + np.cumsum(a_p) * 0.01
     v_e = v_p.copy()  # the ego holds the CACC gap: COMP is not saturated
     gap = 1.0 + 0.55 * v_e
-    return {"gap": gap + rng.normal(0, 0.1, n), "vp": v_p + rng.normal(0, 0.1, n),
+    return {"gap": gap + rng.normal(0, noise, n), "vp": v_p + rng.normal(0, noise, n),
             "ve": v_e, "ae": np.zeros(n), "v2v": a_p + rng.normal(0, 0.3, n),
             "radar_new": (np.arange(n) % 4) == 0}
 
@@ -127,7 +130,10 @@ def test_training_calibrates_what_the_vehicle_compares(tmp_path: Path) -> None:
     step exceeds the adapted threshold on board exactly when the training-side adapted
     residual (:func:`adapted_residual`) exceeds the calibrated threshold."""
     env = ENVIRONMENTS[ENV]
-    adaptive_bundle = load_bundle(save_bundle(tmp_path / "m", adaptive_meta(thr=0.1),
+    # a radar twice as noisy as the filter assumes (ratio about 2.8), a reference of 2: the
+    # scale is neither 1 nor its largest (4)
+    adaptive_bundle = load_bundle(save_bundle(tmp_path / "m",
+                                              adaptive_meta(thr=0.1, reference=2.0),
                                               bundle_models()))
     rt = OnboardRuntime.from_bundle(adaptive_bundle,
                                     lag_id=LagIdentifier(enabled=False)).reset([ENV])
@@ -152,7 +158,9 @@ def test_training_calibrates_what_the_vehicle_compares(tmp_path: Path) -> None:
     np.testing.assert_array_equal(rep.noise_nis[:, 0], nis)
     comp = adaptive_bundle.comparator("trusted")
     change = np.where(rep.settled[:, 0], rep.trusted[:, 0, 2] - rep.trusted[:, 0, 3], 0.0)
-    assert not rep.settled[:50, 0].any() and rep.settled[200:, 0].all()
+    assert not rep.settled[:290, 0].any() and rep.settled[310:, 0].all()
+    scale = np.sqrt(nis[310:]) / 2.0
+    assert ((scale > 1.05) & (scale < 3.9)).mean() > 0.9
     seen = comp.compared_residual(ENV, signed, nis, change, sen.dt_s)
     assert 0.02 < exceed.mean() < 0.98  # both outcomes met
     np.testing.assert_array_equal(seen > comp.thresholds_[ENV], exceed.astype(bool))
@@ -242,29 +250,32 @@ def test_fixed_thresholds_when_the_bundle_says_nothing(tmp_path: Path) -> None:
     assert 0 < counted < fixed
 
 
-def test_the_noise_ratio_holds_through_a_radar_outage_and_a_new_target() -> None:
-    """Ten seconds of refused radar while messages steer the dead reckoning, then a cut-in:
-    the first samples back, far from the dead-reckoned state, are not taken for noise."""
+def test_the_noise_ratio_holds_through_radar_outages_and_a_new_target() -> None:
+    """Radar outages (10 s, then half a second every 5 s) while messages report a braking
+    that is not there and steer the dead reckoning, then a cut-in: the samples after each,
+    far from the dead-reckoned state, are not taken for noise (without the settle time the
+    short outages raise the ratio by about 60 %)."""
     from raccon.onboard.filters import filter_gains
     from raccon.world.config import SensorConfig
 
     sen = SensorConfig()
     gains = filter_gains(0.01, sen.radar_hz, sen.radar_max_hz, np.array([0.05]),
                          np.array([0.05]), 0.5)
-    x = _stream(8000, 2)
-    fault = np.zeros(8000, bool)
+    x = _stream(16000, 2, noise=0.05)
+    fault = np.zeros(16000, bool)
     fault[3000:4000] = True  # 10 s without a valid radar reading
+    for t0 in range(7000, 14000, 500):
+        fault[t0:t0 + 50] = True  # then half a second every 5 s
     gap = x["gap"].copy()
-    gap[6000:] += 15.0  # a new target, 15 m further
-    v2v = np.where(fault, -0.25, x["v2v"])  # the messages report a gentle braking meanwhile
+    gap[14500:] += 15.0  # a new target, 15 m further
+    v2v = np.where(fault, -3.0, x["v2v"])  # the messages report braking meanwhile
     rep = replay_features(gains, 0.01, gap[:, None], x["vp"][:, None], x["ve"][:, None],
                           x["ae"][:, None], v2v[:, None], x["radar_new"][:, None],
                           radar_fault=fault[:, None])
     ratio = np.sqrt(rep.noise_nis[:, 0])
     before = ratio[2999]
-    assert np.abs(ratio[3000:6000] / before - 1.0).max() < 0.1
-    assert np.abs(ratio[6000:] / before - 1.0).max() < 0.1
-    assert not rep.settled[3000:4090, 0].any() and not rep.settled[6000:6050, 0].any()
+    assert np.abs(ratio[3000:] / before - 1.0).max() < 0.1
+    assert not rep.settled[3000:4290, 0].any() and not rep.settled[14500:14550, 0].any()
     with pytest.raises(ValueError, match="gains: got shape"):
         replay_features(gains[:, :12], 0.01, gap[:, None], x["vp"][:, None], x["ve"][:, None],
                         x["ae"][:, None], v2v[:, None], x["radar_new"][:, None])

@@ -45,6 +45,11 @@ class _Twin(RacconStrategy):
         np.testing.assert_array_equal(self.runtime.flag_[alive], ref["flag"][alive])
         np.testing.assert_array_equal(self.runtime.out_["mode"][alive], ref["mode"][alive])
         np.testing.assert_array_equal(self.runtime.out_["choice"][alive], ref["choice"][alive])
+        # the adaptive thresholds' inputs: the noise ratio's running mean and the settle time
+        np.testing.assert_allclose(self.runtime.state_["noise_nis"][alive],
+                                   self.ref.nis[alive], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(self.runtime.state_["settle_s"][alive],
+                                   self.ref.settle[alive], rtol=0, atol=1e-9)
         self.steps_compared += 1
         return cmd
 

@@ -224,7 +224,8 @@ def three_stage(metrics: dict[float, dict[str, Any]], benign: dict[str, np.ndarr
 
 def write_bundle(src: Path, dst: Path, predictor: str, table: dict[str, float],
                  selection: dict[str, Any]) -> Path:
-    """A new bundle at ``dst``: ``src``'s models, ``predictor``'s thresholds from ``table``."""
+    """A new bundle at ``dst``: ``src``'s models, ``predictor``'s thresholds from ``table``
+    (fixed: they were chosen on fixed comparisons)."""
     orig = load_bundle(src)
     meta = orig.meta.model_dump()  # a plain copy; save_bundle validates the result
     thr = meta["thresholds"]
@@ -232,6 +233,9 @@ def write_bundle(src: Path, dst: Path, predictor: str, table: dict[str, float],
     per_env = dict(thr["per_env"][predictor])
     per_env.update({e: float(v) for e, v in table.items()})
     thr["per_env"][predictor] = per_env
+    # chosen in open loop on fixed comparisons: the new table is a fixed one
+    adaptive = {p: a for p, a in (thr.get("adaptive") or {}).items() if p != predictor}
+    thr["adaptive"] = adaptive or None
     thr["method"] = METHOD
     thr["methods_per_predictor"] = {p: (METHOD if p == predictor else old_method)
                                     for p in thr["per_env"]}

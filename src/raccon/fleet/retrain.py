@@ -124,7 +124,8 @@ def adaptation_of(bundle: ModelBundle | None) -> dict[str, Any]:
     if a is None:
         return {"adapt": False}
     return {"adapt": True, "jerk_lag_s": a.jerk_lag_s,
-            "jerk_reference_pct": a.jerk_reference_pct}
+            "jerk_reference_pct": a.jerk_reference_pct, "noise_max_scale": a.max_scale,
+            "allowance_max_mps2": a.allowance_max_mps2}
 
 
 def signed_residuals(bundle: ModelBundle,
@@ -153,8 +154,8 @@ def sustained_thresholds(residuals: dict[str, np.ndarray], feats: dict[str, EnvF
 def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float,
                guard_s: float = GUARD_S, screen: bool = True,
                quarantine_pct: float = QUARANTINE_PCT, sustained: float | None = None,
-               window_s: float = SUSTAINED_WINDOW_S, residual: np.ndarray | None = None,
-               compared: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, int]]:
+               window_s: float = SUSTAINED_WINDOW_S, residual: np.ndarray | None = None
+               ) -> tuple[np.ndarray, dict[str, int]]:
     """Mask of a batch's rows usable for training, and counts of why rows were dropped.
 
     Rows whose residual exceeds ``threshold``, or whose residual's centred ``window_s``
@@ -162,12 +163,11 @@ def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float
     not), are dropped with their ``guard_s`` surroundings. A trip with more than
     ``quarantine_pct`` % of its rows flagged or above the threshold is dropped whole (an
     attacked trip: the attack's undetected rows are in it too). ``residual`` is the signed
-    residual to screen (default: the logged ``comp - pred``), ``compared`` the residual as the
-    thresholds see it (default: its magnitude; see
-    :meth:`raccon.onboard.comparator.Comparator.compared_residual`; the replay restarts the
-    noise ratio's running mean at each trip, so in a trip's first seconds it can differ from
-    the vehicle's). The sustained screen does not adapt: a drive noisier than the reference
-    data loses more rows to it, which only costs training rows. ``screen=False`` keeps every
+    residual to screen (default: the logged ``comp - pred``). Both screens use the calibrated
+    thresholds, never the adaptive widening (:mod:`raccon.onboard.comparator`), which the
+    vehicle's own logged radar would set: a poisoning vehicle must not loosen its own screen
+    by logging a noisier radar or a jerkier leader. A benign drive noisier than the reference
+    data loses more rows, which only costs training rows. ``screen=False`` keeps every
     row (no defence: only for measuring what they buy)."""
     n = len(cols["anomaly"])
     if not screen:
@@ -178,8 +178,7 @@ def clean_rows(cols: dict[str, np.ndarray], threshold: float | None, dt_s: float
                | (cols["mode"] != 0))
     signed = (cols[TARGET].astype(float) - cols["pred_accel_mps2"] if residual is None
               else np.asarray(residual, float))
-    seen = np.abs(signed) if compared is None else np.asarray(compared, float)
-    screened = seen > threshold if threshold is not None else np.zeros(n, bool)
+    screened = np.abs(signed) > threshold if threshold is not None else np.zeros(n, bool)
     drift = (np.abs(rolling_mean(signed, int(round(window_s / dt_s)))) > sustained
              if sustained is not None else np.zeros(n, bool))
     bad = suspect | screened | drift
@@ -262,19 +261,16 @@ def screen_fleet(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
                                else current.radar_noise_factor)
         for (recs, cols), f in zip(part, feats, strict=True):
             n, k0 = len(cols["time_s"]), len(cols["time_s"]) - len(f.y)
-            residual = compared = None
+            residual = None
             env = recs[0].env
             if current is not None and name is not None:
                 residual = np.zeros(n)  # warm-up rows: no prediction (never trained on)
                 residual[k0:] = f.y - predicted_comp(current.models[name], f, name,
                                                      current.target(name))
-                compared = np.zeros(n)
-                if env in thresholds:  # as the thresholds see it (they may adapt)
-                    compared[k0:] = current.comparator(name).compared_residual(
-                        env, residual[k0:], f.noise_nis, f.accel_change, world.dt_s)
+            # the calibrated thresholds, not widened: a vehicle's logged radar would set the
+            # widening, and a poisoning vehicle controls its logs
             keep, why = clean_rows(cols, thresholds.get(env), world.dt_s, guard_s, screen,
-                                   quarantine_pct, sustained.get(env), residual=residual,
-                                   compared=compared)
+                                   quarantine_pct, sustained.get(env), residual=residual)
             trips.append(Trip(recs[0].vehicle_id, env, [r.batch_id for r in recs], keep, why,
                               replace(f, split=np.where(keep[k0:], "train", "guard"))))
     return trips

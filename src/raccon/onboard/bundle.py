@@ -66,7 +66,15 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 from raccon.onboard.comparator import Adaptive, Comparator
-from raccon.onboard.features import NOISE_NIS_CLIP, NOISE_TAU_S, PAPER_FEATURES, TRUSTED_FEATURES
+from raccon.onboard.features import (
+    HISTORY_JERK_STEPS,
+    NOISE_NIS_CLIP,
+    NOISE_SAMPLE_MAX_S,
+    NOISE_SETTLE_S,
+    NOISE_TAU_S,
+    PAPER_FEATURES,
+    TRUSTED_FEATURES,
+)
 from raccon.onboard.mlp import MLP
 from raccon.validation_errors import (
     NOT_GIVEN,
@@ -189,6 +197,12 @@ class AdaptiveSpec(_Section):
     tau_s: PositiveFinite = Field(description="time constant of the noise ratio's running "
                                               "mean (s); the runtime's own (NOISE_TAU_S)")
     nis_clip: PositiveFinite = Field(description="the most one radar sample adds (NIS)")
+    settle_s: PositiveFinite = Field(description="how long the filter tracks the radar before "
+                                     "a sample counts (s); the runtime's (NOISE_SETTLE_S)")
+    sample_max_s: PositiveFinite = Field(description="the most time one sample stands for "
+                                         "(s); the runtime's (NOISE_SAMPLE_MAX_S)")
+    jerk_steps: StrictPositiveInt = Field(description="the jerk window in control steps; the "
+                                          "runtime's (HISTORY_JERK_STEPS)")
     max_scale: Annotated[float, Field(ge=1, le=100, strict=True)] = Field(
         description="the largest factor on a threshold, within [1, 100]")
     reference: dict[EnvName, PositiveFinite] = Field(
@@ -211,10 +225,13 @@ class AdaptiveSpec(_Section):
     @model_validator(mode="after")
     def _check_runtime(self) -> AdaptiveSpec:
         for name, value, ours in (("tau_s", self.tau_s, NOISE_TAU_S),
-                                  ("nis_clip", self.nis_clip, NOISE_NIS_CLIP)):
+                                  ("nis_clip", self.nis_clip, NOISE_NIS_CLIP),
+                                  ("settle_s", self.settle_s, NOISE_SETTLE_S),
+                                  ("sample_max_s", self.sample_max_s, NOISE_SAMPLE_MAX_S),
+                                  ("jerk_steps", self.jerk_steps, HISTORY_JERK_STEPS)):
             if value != ours:
-                raise field_error(name, value, f"this runtime measures the noise ratio with "
-                                  f"{name} {ours:g}; the thresholds were calibrated for "
+                raise field_error(name, value, f"this runtime adapts thresholds with "
+                                  f"{name} {ours:g}; the references were measured with "
                                   f"another ({RETRAIN_HINT})")
         return self
 

@@ -84,10 +84,17 @@ NOISE_NIS_CLIP = 9.0
 #: ... it counts a radar sample only once the filter has tracked the radar this long without a
 #: refused reading (s): a filter that has just started, restarted on a new target or come
 #: back from dead reckoning (which fresh messages steer) is not converged, and its
-#: innovations say nothing of the noise; the Comparator's manoeuvre allowance waits as long
-NOISE_SETTLE_S = 1.0
-#: ... and weighs a sample by at most this much time (s; the radar's nominal period): a
-#: sample after a gap stands for itself, not for the gap
+#: innovations say nothing of the noise; the Comparator's manoeuvre allowance waits as long.
+#: Three time constants of the steady-state filter's slowest mode (1.0 s): an error the
+#: messages put into the dead reckoning is down to 5 % when samples count again
+NOISE_SETTLE_S = 3.0
+#: ... and weighs a sample by at most this much time (s; the default radar's period, 25 Hz): a
+#: sample after a gap stands for itself, not for the gap (with a slower radar the running
+#: mean's time constant grows in proportion). Samples at F_max (in mitigation, which the
+#: training drives never are) count for their shorter period; the radar's correlated noise
+#: makes the ratio there about 10 % higher than at the normal rate (measured), which widens
+#: the thresholds as much during a long mitigation (left out, a vehicle mitigating from its
+#: start would never measure its noise)
 NOISE_SAMPLE_MAX_S = 0.04
 
 #: per-row feature state (a field of the on-board state record; see kernel.STATE_DTYPE)
@@ -231,7 +238,7 @@ def features_step(s, gains: np.ndarray, hist: np.ndarray, pos: int, b: int,
 
     Each new radar sample also updates ``s.noise_nis``, the running mean (time constant
     :data:`NOISE_TAU_S`) of its squared innovations, each divided by the variance the filter
-    expects (``gains[12:16]``) and averaged over gap and speed (at most
+    expects at the rate it came at (``gains[12:16]``) and averaged over gap and speed (at most
     :data:`NOISE_NIS_CLIP` a sample), once the filter has tracked the radar for
     :data:`NOISE_SETTLE_S` (``s.settle_s``). Its square root, the noise ratio, is the
     Comparator's measure of how much noisier than nominal its trusted inputs are: the radar's
@@ -270,8 +277,9 @@ def features_step(s, gains: np.ndarray, hist: np.ndarray, pos: int, b: int,
         o = 6 if s.fast > 0.5 else 0
         ig = gap - s.gap_kf_m
         iv = v_p - s.speed_p_kf_mps
-        if s.settle_s >= NOISE_SETTLE_S:  # the innovations against their nominal variances,
-            # in a running mean over NOISE_TAU_S (a plain mean until there are that many)
+        if s.settle_s >= NOISE_SETTLE_S:  # the innovations against their nominal variances
+            # at this rate, in a running mean over NOISE_TAU_S (a plain mean until there are
+            # that many)
             nis = min(0.5 * (ig * ig * gains[12 + o // 3] + iv * iv * gains[13 + o // 3]),
                       NOISE_NIS_CLIP)
             s.noise_n += 1.0

@@ -63,7 +63,10 @@ from raccon.onboard.bundle import (
 )
 from raccon.onboard.comparator import JERK_REFERENCE_PCT, Adaptive, Comparator
 from raccon.onboard.features import (
+    HISTORY_JERK_STEPS,
     NOISE_NIS_CLIP,
+    NOISE_SAMPLE_MAX_S,
+    NOISE_SETTLE_S,
     NOISE_TAU_S,
     PAPER_FEATURES,
     TRUSTED_FEATURES,
@@ -384,7 +387,9 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
                  provenance: dict[str, Any] | None = None,
                  feats: dict[str, EnvFeatures] | None = None,
                  adapt: bool = True, jerk_lag_s: float = JERK_LAG_S,
-                 jerk_reference_pct: float = JERK_REFERENCE_PCT) -> Path:
+                 jerk_reference_pct: float = JERK_REFERENCE_PCT,
+                 noise_max_scale: float = NOISE_MAX_SCALE,
+                 allowance_max_mps2: float = ALLOWANCE_MAX_MPS2) -> Path:
     """Train the ``paper`` and ``trusted`` Predictors on a data set and write a bundle.
 
     Thresholds per environment come from the ``val`` split with
@@ -402,7 +407,8 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     has it already (it is not computed again). ``adapt`` lets the trusted Predictor's
     thresholds adapt beyond the training worlds (off: fixed, as before v2's adaptation), with
     the manoeuvre allowance's filter lag ``jerk_lag_s`` beyond the ``jerk_reference_pct``
-    percentile of P's jerk in the training drives. Returns the bundle directory.
+    percentile of P's jerk in the training drives, the noise scale up to ``noise_max_scale``
+    and the allowance up to ``allowance_max_mps2``. Returns the bundle directory.
     """
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     if (out_dir / "bundle.json").exists():
@@ -455,8 +461,8 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
             signed_residuals[(name, env)] = signed
         # the Comparator's own calibration (val split), with its floor at a fraction of the
         # median: a validation slice of a few minutes can miss an environment's rare manoeuvres
-        adaptive = (Adaptive(max_scale=NOISE_MAX_SCALE, jerk_lag_s=jerk_lag_s,
-                             allowance_max_mps2=ALLOWANCE_MAX_MPS2)
+        adaptive = (Adaptive(max_scale=noise_max_scale, jerk_lag_s=jerk_lag_s,
+                             allowance_max_mps2=allowance_max_mps2)
                     if name in ADAPTIVE_PREDICTORS and adapt else None)
         comparator = Comparator(persistence_steps=persistence_steps,
                                 target_fp_pct=target_fp_pct,
@@ -472,7 +478,9 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
         a = comparator.adaptive_
         if a is not None:
             adaptive_specs[name] = AdaptiveSpec(
-                tau_s=NOISE_TAU_S, nis_clip=NOISE_NIS_CLIP, max_scale=a.max_scale,
+                tau_s=NOISE_TAU_S, nis_clip=NOISE_NIS_CLIP, settle_s=NOISE_SETTLE_S,
+                sample_max_s=NOISE_SAMPLE_MAX_S, jerk_steps=HISTORY_JERK_STEPS,
+                max_scale=a.max_scale,
                 reference=dict(a.reference), jerk_lag_s=a.jerk_lag_s,
                 jerk_reference=dict(a.jerk_reference), jerk_reference_pct=a.jerk_reference_pct,
                 allowance_max_mps2=a.allowance_max_mps2)
