@@ -222,6 +222,16 @@ class AdaptiveSpec(_Section):
     allowance_max_mps2: Annotated[float, Field(ge=0, le=5, strict=True)] = Field(
         description="the largest manoeuvre allowance (m/s^2), within [0, 5]")
 
+    @classmethod
+    def of(cls, a: Adaptive) -> AdaptiveSpec:
+        """The spec of a fitted adaptation, with this runtime's constants."""
+        return cls(tau_s=NOISE_TAU_S, nis_clip=NOISE_NIS_CLIP, settle_s=NOISE_SETTLE_S,
+                   sample_max_s=NOISE_SAMPLE_MAX_S, jerk_steps=HISTORY_JERK_STEPS,
+                   max_scale=a.max_scale, reference=dict(a.reference),
+                   jerk_lag_s=a.jerk_lag_s, jerk_reference=dict(a.jerk_reference),
+                   jerk_reference_pct=a.jerk_reference_pct,
+                   allowance_max_mps2=a.allowance_max_mps2)
+
     @model_validator(mode="after")
     def _check_runtime(self) -> AdaptiveSpec:
         for name, value, ours in (("tau_s", self.tau_s, NOISE_TAU_S),

@@ -63,11 +63,6 @@ from raccon.onboard.bundle import (
 )
 from raccon.onboard.comparator import JERK_REFERENCE_PCT, Adaptive, Comparator
 from raccon.onboard.features import (
-    HISTORY_JERK_STEPS,
-    NOISE_NIS_CLIP,
-    NOISE_SAMPLE_MAX_S,
-    NOISE_SETTLE_S,
-    NOISE_TAU_S,
     PAPER_FEATURES,
     TRUSTED_FEATURES,
     replay_features,
@@ -477,13 +472,7 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
         per_env[name] = dict(comparator.thresholds_)
         a = comparator.adaptive_
         if a is not None:
-            adaptive_specs[name] = AdaptiveSpec(
-                tau_s=NOISE_TAU_S, nis_clip=NOISE_NIS_CLIP, settle_s=NOISE_SETTLE_S,
-                sample_max_s=NOISE_SAMPLE_MAX_S, jerk_steps=HISTORY_JERK_STEPS,
-                max_scale=a.max_scale,
-                reference=dict(a.reference), jerk_lag_s=a.jerk_lag_s,
-                jerk_reference=dict(a.jerk_reference), jerk_reference_pct=a.jerk_reference_pct,
-                allowance_max_mps2=a.allowance_max_mps2)
+            adaptive_specs[name] = AdaptiveSpec.of(a)
         for env, f in feats.items():  # on the residual as the thresholds see it on board
             val_fp[name][env] = thr_mod.message_fp_pct(
                 comparator.compared_residual(env, signed_residuals[(name, env)], f.noise_nis,
