@@ -35,6 +35,7 @@ from raccon.onboard.features import (
 from raccon.onboard.filters import steady_state
 from raccon.onboard.kernel import BLIND_S
 from raccon.onboard.mitigator import FAULT_BRAKE_SHORTFALL_MPS2
+from raccon.onboard.plausibility import GUARD_MAX_STEPS, GUARD_TOL_SHARE
 from raccon.onboard.runtime import OnboardRuntime
 from raccon.world import layout as lay
 from raccon.world.control import (
@@ -99,15 +100,29 @@ def stop_margin(c, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
 
 
 def guard(cmd, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
+    """The largest safe command: Illinois regula falsi on the margin, vectorised."""
     a0 = a_now
-    ok = stop_margin(cmd, gap, v_e, v_p, d, hold, lag, a0) >= 0.0
-    hopeless = stop_margin(-d, gap, v_e, v_p, d, hold, lag, a0) < 0.0
-    lo, hi = -d.astype(float), cmd.astype(float)
-    for _ in range(12):
-        mid = 0.5 * (lo + hi)
-        good = stop_margin(mid, gap, v_e, v_p, d, hold, lag, a0) >= 0.0
-        lo = np.where(good, mid, lo)
-        hi = np.where(good, hi, mid)
+    d = np.asarray(d, float) + np.zeros_like(cmd, dtype=float)
+    m_hi = stop_margin(cmd, gap, v_e, v_p, d, hold, lag, a0)
+    m_lo = stop_margin(-d, gap, v_e, v_p, d, hold, lag, a0)
+    ok, hopeless = m_hi >= 0.0, m_lo < 0.0
+    lo, hi = -d, cmd.astype(float)
+    tol = (cmd + d) * GUARD_TOL_SHARE
+    kept = np.zeros(cmd.shape, int)
+    for _ in range(GUARD_MAX_STEPS):
+        run = ~ok & ~hopeless & (hi - lo > tol)
+        if not run.any():
+            break
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = lo + (hi - lo) * (m_lo / (m_lo - m_hi))
+        x = np.minimum(np.maximum(x, lo + 0.25 * tol), hi - 0.25 * tol)
+        m = stop_margin(x, gap, v_e, v_p, d, hold, lag, a0)
+        good, bad = run & (m >= 0.0), run & ~(m >= 0.0)
+        m_hi = np.where(good & (kept == 1), 0.5 * m_hi, m_hi)
+        m_lo = np.where(bad & (kept == -1), 0.5 * m_lo, m_lo)
+        lo, m_lo = np.where(good, x, lo), np.where(good, m, m_lo)
+        hi, m_hi = np.where(bad, x, hi), np.where(bad, m, m_hi)
+        kept = np.where(good, 1, np.where(bad, -1, kept))
     return np.where(ok, cmd, np.where(hopeless, -d, lo))
 
 

@@ -105,6 +105,15 @@ class MLP:
                    activation)
 
 
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def fast_tanh(x: float) -> float:
+    """``tanh(x)`` as ``1 - 2 / (e^{2|x|} + 1)`` with the sign of ``x``: one ``exp``, about half
+    the time of libm's ``tanh`` here, within a few units of 1e-16 of it (an absolute error: the
+    relative one grows near 0, where the unit's contribution is that small)."""
+    y = 1.0 - 2.0 / (math.exp(2.0 * abs(x)) + 1.0)
+    return y if x >= 0.0 else -y
+
+
 @nb.njit(cache=True, error_model="numpy")
 def mlp_forward(p: np.ndarray, x: np.ndarray) -> float:
     """The network packed in ``p`` (:meth:`MLP.pack`) on one input vector ``x``."""
@@ -127,5 +136,5 @@ def mlp_forward(p: np.ndarray, x: np.ndarray) -> float:
             h[j] += z * p[row + j]
     y = p[o_b2]
     for j in range(n_h):
-        y += (max(h[j], 0.0) if relu else math.tanh(h[j])) * p[o_w2 + j]
+        y += (max(h[j], 0.0) if relu else fast_tanh(h[j])) * p[o_w2 + j]
     return y * p[o_b2 + 2] + p[o_b2 + 1]

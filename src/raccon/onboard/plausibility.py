@@ -109,11 +109,26 @@ def stop_margin_m(c: float, gap: float, v_e: float, v_p: float, d: float, hold_s
     return gap + v_p * v_p / (2.0 * d) - x - G_MIN_M
 
 
+#: the guard's answer is within this share of ``[-d, cmd]`` below the largest safe command
+GUARD_TOL_SHARE = 1.0 / 4096.0
+#: margins evaluated at most, past the first two (each step moves a bracket end by at least a
+#: quarter of the tolerance; the smooth margin needs 3 to 4 on average)
+GUARD_MAX_STEPS = 24
+
+
 @nb.njit(cache=True, error_model="numpy", inline="always")
 def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, hold_s: float,
                    lag_s: float, a_now: float) -> float:
-    """The largest command not above ``cmd`` that keeps :func:`stop_margin_m` >= 0 (12 steps
-    of bisection); full braking when even that does not restore the margin.
+    """The largest command not above ``cmd`` that keeps :func:`stop_margin_m` >= 0, to
+    :data:`GUARD_TOL_SHARE` of ``cmd + d``; full braking when even that does not restore the
+    margin.
+
+    The margin is continuous and decreasing in the command, so the answer is bracketed by
+    ``-d`` (margin >= 0) and ``cmd`` (margin < 0); the Illinois variant of regula falsi
+    narrows the bracket (the secant through its ends, the end kept twice in a row halving
+    the other's margin), each point kept a quarter of the tolerance inside it, until it is
+    no wider than the tolerance. The answer is the bracket's safe end: its margin was
+    evaluated and is >= 0.
 
     ``a_now`` is the ego's measured acceleration (its noise, 0.05 m/s^2 nominal, is left
     alone: an allowance subtracted from it would shorten the predicted stop): the actuator's
@@ -121,18 +136,34 @@ def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, hol
     margin counts with that.
     """
     a0 = a_now
-    if stop_margin_m(cmd, gap, v_e, v_p, d, hold_s, lag_s, a0) >= 0.0:
+    m_hi = stop_margin_m(cmd, gap, v_e, v_p, d, hold_s, lag_s, a0)
+    if m_hi >= 0.0:
         return cmd
-    if stop_margin_m(-d, gap, v_e, v_p, d, hold_s, lag_s, a0) < 0.0:
+    m_lo = stop_margin_m(-d, gap, v_e, v_p, d, hold_s, lag_s, a0)
+    if m_lo < 0.0:
         return -d
     lo = -d
     hi = cmd
-    for _ in range(12):  # to (cmd + d) / 4096, a few mm/s^2
-        mid = 0.5 * (lo + hi)
-        if stop_margin_m(mid, gap, v_e, v_p, d, hold_s, lag_s, a0) >= 0.0:
-            lo = mid
+    tol = (cmd + d) * GUARD_TOL_SHARE
+    kept = 0  # the end the last step moved: 1 the safe one, -1 the other
+    for _ in range(GUARD_MAX_STEPS):
+        if hi - lo <= tol:
+            break
+        x = lo + (hi - lo) * (m_lo / (m_lo - m_hi))
+        x = min(max(x, lo + 0.25 * tol), hi - 0.25 * tol)
+        m = stop_margin_m(x, gap, v_e, v_p, d, hold_s, lag_s, a0)
+        if m >= 0.0:
+            lo = x
+            m_lo = m
+            if kept == 1:
+                m_hi *= 0.5
+            kept = 1
         else:
-            hi = mid
+            hi = x
+            m_hi = m
+            if kept == -1:
+                m_lo *= 0.5
+            kept = -1
     return lo
 
 
