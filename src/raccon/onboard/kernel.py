@@ -29,8 +29,6 @@ from raccon.onboard.features import (
     ACCEL_ABS_MAX_MPS2,
     FEATURE_FIELDS,
     HISTORY_STEPS,
-    N_PAPER,
-    N_TRUSTED,
     NOISE_SETTLE_S,
     features_step,
     sanitize_sensors,
@@ -49,6 +47,7 @@ from raccon.onboard.mitigator import (
 )
 from raccon.onboard.mlp import mlp_forward
 from raccon.onboard.plausibility import choose, stopping_guard
+from raccon.world.borrow import borrow
 from raccon.world.control import T_GAP_CACC_S, comp_law
 from raccon.world.layout import (
     O_AE,
@@ -172,7 +171,7 @@ def _sense(obs: np.ndarray, b: int, s, c, G: np.ndarray, H: np.ndarray,
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
 def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
-            em: np.ndarray, est_given: float, have_est: bool) -> None:
+            em: np.ndarray, est_given: float, have_est: bool, hb: np.ndarray) -> None:
     """Comparator, Mitigator and Plausibility Checker for row ``b``; writes ``o``."""
     gap = s.in_gap_m
     v_p = s.in_speed_p_mps
@@ -214,7 +213,7 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
             vp_kf = s.speed_p_kf_mps
             a_p = trusted_accel_p(s.accel_p_kf_mps2, v2v, not no_comm, d)
             c0 = comp_law(a_p, vp_kf, v_e, g_kf, d, d, T_GAP_CACC_S, 0.0)
-            est = est_given if have_est else mlp_forward(em, xt)
+            est = est_given if have_est else mlp_forward(em, xt, hb)
             if c.est_v2v != 0.0:
                 est = comp_law(est, vp_kf, v_e, g_kf, d, d, T_GAP_CACC_S, 0.0)
             c1 = limit_estimate(est, d) if np.isfinite(est) else -d
@@ -277,28 +276,38 @@ def _next_pos(c) -> int:
 
 @nb.njit(cache=True, error_model="numpy")
 def onboard_step(obs: np.ndarray, S: np.ndarray, C: np.ndarray, G: np.ndarray, H: np.ndarray,
-                 pm: np.ndarray, em: np.ndarray, OUT: np.ndarray) -> None:
+                 pm: np.ndarray, em: np.ndarray, OUT: np.ndarray, XT: np.ndarray,
+                 XP: np.ndarray, HB: np.ndarray) -> None:
     """One control step for every row, with both networks compiled in.
 
     ``obs`` (B, N_O) observations; ``S`` (B,) state records; ``C`` (1,) configuration; ``G``
     (B, N_GAINS) filter gains; ``H`` (HISTORY_STEPS, B) filtered-acceleration ring; ``pm``/``em``
-    the packed Predictor and Response Estimator; ``OUT`` (B,) output records.
+    the packed Predictor and Response Estimator; ``OUT`` (B,) output records; ``XT``/``XP``
+    (B, N_TRUSTED)/(B, N_PAPER) the features (left as the step computed them); ``HB`` the
+    networks' hidden-layer scratch (:func:`~raccon.onboard.mlp.hidden_width`). The arrays
+    are borrowed (:mod:`raccon.world.borrow`): the rows' views and the inlined components
+    are not reference-counted.
     """
+    obs, S, C, G, H = borrow(obs), borrow(S), borrow(C), borrow(G), borrow(H)
+    pm, em, OUT, XT, XP, HB = (borrow(pm), borrow(em), borrow(OUT), borrow(XT), borrow(XP),
+                               borrow(HB))
     c = C[0]
     pos = _next_pos(c)
-    xt = np.empty(N_TRUSTED)
-    xp = np.empty(N_PAPER)
     for b in range(obs.shape[0]):
         s = S[b]
+        xt = XT[b]
+        xp = XP[b]
         _sense(obs, b, s, c, G, H, pos, xt, xp)
-        pred = mlp_forward(pm, xt) if c.pred_trusted != 0.0 else mlp_forward(pm, xp)
-        _decide(obs, b, s, c, OUT[b], pred, xt, em, 0.0, False)
+        pred = mlp_forward(pm, xt, HB) if c.pred_trusted != 0.0 else mlp_forward(pm, xp, HB)
+        _decide(obs, b, s, c, OUT[b], pred, xt, em, 0.0, False, HB)
 
 
 @nb.njit(cache=True, error_model="numpy")
 def features_kernel(obs: np.ndarray, S: np.ndarray, C: np.ndarray, G: np.ndarray,
                     H: np.ndarray, XT: np.ndarray, XP: np.ndarray) -> None:
     """The first half of :func:`onboard_step`: features of every row into ``XT``/``XP``."""
+    obs, S, C, G, H, XT, XP = (borrow(obs), borrow(S), borrow(C), borrow(G), borrow(H),
+                               borrow(XT), borrow(XP))
     c = C[0]
     pos = _next_pos(c)
     for b in range(obs.shape[0]):
@@ -308,10 +317,13 @@ def features_kernel(obs: np.ndarray, S: np.ndarray, C: np.ndarray, G: np.ndarray
 @nb.njit(cache=True, error_model="numpy")
 def decide_kernel(obs: np.ndarray, S: np.ndarray, C: np.ndarray, XT: np.ndarray,
                   pred: np.ndarray, est: np.ndarray, em: np.ndarray, have_est: bool,
-                  OUT: np.ndarray) -> None:
+                  OUT: np.ndarray, HB: np.ndarray) -> None:
     """The second half: ``pred`` (B,) from the Predictor; ``est`` (B,) from the Response
-    Estimator when ``have_est``, else the packed ``em`` runs."""
+    Estimator when ``have_est``, else the packed ``em`` runs (``HB`` its scratch)."""
+    obs, S, C, XT, pred, est, em, OUT, HB = (borrow(obs), borrow(S), borrow(C), borrow(XT),
+                                             borrow(pred), borrow(est), borrow(em),
+                                             borrow(OUT), borrow(HB))
     c = C[0]
     for b in range(obs.shape[0]):
         e = est[b] if have_est else 0.0
-        _decide(obs, b, S[b], c, OUT[b], pred[b], XT[b], em, e, have_est)
+        _decide(obs, b, S[b], c, OUT[b], pred[b], XT[b], em, e, have_est, HB)

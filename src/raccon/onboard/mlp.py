@@ -114,9 +114,16 @@ def fast_tanh(x: float) -> float:
     return y if x >= 0.0 else -y
 
 
+def hidden_width(*packed: np.ndarray | None) -> int:
+    """The scratch :func:`mlp_forward` needs for the packed networks given (at least 1)."""
+    return max([1, *(int(p[1]) for p in packed if p is not None)])
+
+
 @nb.njit(cache=True, error_model="numpy")
-def mlp_forward(p: np.ndarray, x: np.ndarray) -> float:
-    """The network packed in ``p`` (:meth:`MLP.pack`) on one input vector ``x``."""
+def mlp_forward(p: np.ndarray, x: np.ndarray, h: np.ndarray) -> float:
+    """The network packed in ``p`` (:meth:`MLP.pack`) on one input vector ``x``; ``h`` is
+    scratch for the hidden layer (at least :func:`hidden_width` long: a kernel calls this
+    for every row, and an allocation per call would cost more than the sums)."""
     n_in = int(p[0])
     n_h = int(p[1])
     relu = p[2] != 0.0
@@ -128,7 +135,8 @@ def mlp_forward(p: np.ndarray, x: np.ndarray) -> float:
     o_b2 = o_w2 + n_h
     # each input normalised once; every hidden unit still sums its terms in input order,
     # so the result is the same, bit for bit, as normalising inside the sum
-    h = p[o_b1:o_b1 + n_h].copy()
+    for j in range(n_h):
+        h[j] = p[o_b1 + j]
     for i in range(n_in):
         z = (x[i] - p[o_xm + i]) / p[o_xs + i]
         row = o_w1 + i * n_h

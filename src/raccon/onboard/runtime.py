@@ -30,6 +30,7 @@ from raccon.onboard.filters import filter_gains
 from raccon.onboard.lag_id import LagIdentifier, lag_alphas
 from raccon.onboard.message_checks import MessageChecker
 from raccon.onboard.mitigator import CHOICES, Mitigator
+from raccon.onboard.mlp import hidden_width
 from raccon.onboard.plausibility import PlausibilityChecker
 from raccon.onboard.predictor import (
     NotFittedError,
@@ -179,9 +180,9 @@ class OnboardRuntime:
         self.pm_ = compiled_params(self.predictor)
         self.em_ = compiled_params(self.estimator)
         self.fused_ = self.pm_ is not None and self.em_ is not None
-        if not self.fused_:
-            self.xt_ = np.zeros((B, N_TRUSTED))
-            self.xp_ = np.zeros((B, N_PAPER))
+        self.xt_ = np.zeros((B, N_TRUSTED))
+        self.xp_ = np.zeros((B, N_PAPER))
+        self.hidden_ = np.zeros(hidden_width(self.pm_, self.em_))
         self.envs_ = list(envs)
         return self
 
@@ -262,7 +263,7 @@ class OnboardRuntime:
         out = self.out_
         if self.pm_ is not None and self.em_ is not None:
             K.onboard_step(obs, self.state_, self.config_, self.gains_, self.hist_,
-                           self.pm_, self.em_, out)
+                           self.pm_, self.em_, out, self.xt_, self.xp_, self.hidden_)
         else:
             K.features_kernel(obs, self.state_, self.config_, self.gains_, self.hist_,
                               self.xt_, self.xp_)
@@ -271,10 +272,10 @@ class OnboardRuntime:
             if self.em_ is None:
                 K.decide_kernel(obs, self.state_, self.config_, self.xt_, pred,
                                 _column(self.estimator.predict(self.xt_), B, "estimator"),
-                                K._EMPTY, True, out)
+                                K._EMPTY, True, out, self.hidden_)
             else:
                 K.decide_kernel(obs, self.state_, self.config_, self.xt_, pred, K._EMPTY,
-                                self.em_, False, out)
+                                self.em_, False, out, self.hidden_)
         cmd = out["cmd_mps2"].copy()
         choice = out["choice"].astype(np.int64)
         self.choice_steps_[np.arange(cmd.shape[0]), choice] += 1

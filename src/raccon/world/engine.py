@@ -22,6 +22,7 @@ import numba as nb
 import numpy as np
 
 from raccon.world.attack_kernels import _triggers, attack_window
+from raccon.world.borrow import borrow
 from raccon.world.channel import _deliver, _inject, _send
 from raccon.world.control import G_MIN_M, T_GAP_CACC_S, acc_accel, cacc_accel, g_safe_m
 from raccon.world.kernel_constants import AIR_DENSITY, FASTMATH, GRAVITY, MIN_SPEED_FOR_THW_MPS
@@ -233,8 +234,14 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
     sample, and the online metrics are updated from the true state. The second half: COMP
     of the other followers, the ACM of every follower, integration, comfort metrics.
     The body is written out here, not split into helpers that take arrays, because numba
-    reference-counts array arguments at every call and that costs more than the physics.
+    reference-counts array arguments at every call and that costs more than the physics;
+    the arrays are borrowed (:mod:`raccon.world.borrow`), so the inlined helpers that take
+    them are not counted either.
     """
+    P, A, V, Q, L, R, K, S = (borrow(P), borrow(A), borrow(V), borrow(Q), borrow(L),
+                              borrow(R), borrow(K), borrow(S))
+    keys, lead, T, OBS = borrow(keys), borrow(lead), borrow(T), borrow(OBS)
+    a_ext, radar_fast = borrow(a_ext), borrow(radar_fast)
     for b in range(P.shape[0]):
         n = int(P[b, P_N_VEH])
         ego = int(P[b, P_EGO])

@@ -1,6 +1,6 @@
 """Constants the world's numba kernels share, and the map of those kernels by job.
 
-The closed-loop world is compiled from four modules, each working on the batch arrays named
+The closed-loop world is compiled from these modules, each working on the batch arrays named
 in :mod:`raccon.world.layout` (one row per scenario):
 
 - :mod:`raccon.world.rng`: the counter-based random streams and their stream ids;
@@ -8,7 +8,9 @@ in :mod:`raccon.world.layout` (one row per scenario):
 - :mod:`raccon.world.channel`: the V2V channel (sending, injection, latency, queueing,
   delivery through the receiver's checks, the ego's message log);
 - :mod:`raccon.world.engine`: the stepping engine (:func:`~raccon.world.engine.advance`),
-  the ACM, the online metrics and the trace recorder.
+  the ACM, the online metrics and the trace recorder;
+- :mod:`raccon.world.borrow`: array views the kernels hold without numba's reference
+  counting (the engine and the on-board step borrow their arguments on entry).
 
 They call each other's kernels, most of them inlined (``inline="always"``), while numba's
 cache only checks the file that defines a cached function; the cache directory that
