@@ -16,8 +16,8 @@ def _numba_cache_dir() -> None:
 
     numba invalidates a cached kernel only when the file that defines it changes, not when
     a function it inlines from another module does (the on-board step composes kernels from
-    six modules), so an edited component could run stale. A cache directory named by a hash
-    of every source file makes any change a fresh cache. ``NUMBA_CACHE_DIR``, when set, wins.
+    nine modules), so an edited component could run stale. A cache directory named by a
+    hash of every source file makes any change a fresh cache. ``NUMBA_CACHE_DIR``, when set, wins.
     """
     if os.environ.get("NUMBA_CACHE_DIR"):
         return

@@ -100,7 +100,8 @@ def stop_margin(c, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
 
 
 def guard(cmd, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
-    """The largest safe command: Illinois regula falsi on the margin, vectorised."""
+    """The largest safe command: Illinois regula falsi on the margin, a bisection where two
+    steps did not halve the bracket; vectorised."""
     a0 = a_now
     d = np.asarray(d, float) + np.zeros_like(cmd, dtype=float)
     m_hi = stop_margin(cmd, gap, v_e, v_p, d, hold, lag, a0)
@@ -109,13 +110,19 @@ def guard(cmd, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
     lo, hi = -d, cmd.astype(float)
     tol = (cmd + d) * GUARD_TOL_SHARE
     kept = np.zeros(cmd.shape, int)
+    w_prev = hi - lo
+    w_prev2 = 2.0 * w_prev
     for _ in range(GUARD_MAX_STEPS):
-        run = ~ok & ~hopeless & (hi - lo > tol)
+        w = hi - lo
+        run = ~ok & ~hopeless & (w > tol)
         if not run.any():
             break
         with np.errstate(divide="ignore", invalid="ignore"):
-            x = lo + (hi - lo) * (m_lo / (m_lo - m_hi))
-        x = np.minimum(np.maximum(x, lo + 0.25 * tol), hi - 0.25 * tol)
+            sec = lo + w * (m_lo / (m_lo - m_hi))
+        sec = np.minimum(np.maximum(sec, lo + 0.25 * tol), hi - 0.25 * tol)
+        x = np.where(w > 0.5 * w_prev2, lo + 0.5 * w, sec)
+        w_prev2 = np.where(run, w_prev, w_prev2)
+        w_prev = np.where(run, w, w_prev)
         m = stop_margin(x, gap, v_e, v_p, d, hold, lag, a0)
         good, bad = run & (m >= 0.0), run & ~(m >= 0.0)
         m_hi = np.where(good & (kept == 1), 0.5 * m_hi, m_hi)

@@ -195,3 +195,49 @@ def test_stopping_guard_leaves_steady_cacc_alone_at_the_default_lag() -> None:
     gap = 1.0 + 0.55 * v
     out, _ = PlausibilityChecker().guard(np.zeros(3), gap, v, v, 7.9, lag_s=0.3)
     np.testing.assert_array_equal(out, 0.0)
+
+
+def test_stopping_guard_reaches_its_tolerance_on_flat_margins_too() -> None:
+    """Against a 60-step bisection of the margin: the guard's command is safe and within
+    GUARD_TOL_SHARE of [-d, cmd] of the largest safe one, on moving drives and at standstill,
+    where the margin is flat over most commands (the ego cannot move within the hold) and
+    regula falsi alone crawls."""
+    from raccon.onboard.plausibility import GUARD_TOL_SHARE, stop_margin_m
+    from tests.onboard.reference import stop_margin
+
+    rng = np.random.default_rng(11)
+    n = 400000
+    stand = rng.random(n) < 0.5
+    d = rng.uniform(0.5, 15.0, n)
+    v_e = np.where(stand, 0.0, rng.uniform(0.0, 45.0, n))
+    v_p = np.where(stand, rng.uniform(0.0, 3.0, n), rng.uniform(0.0, 45.0, n))
+    gap = np.where(stand, rng.uniform(0.5, 2.0, n), rng.uniform(0.2, 150.0, n))
+    lag = rng.uniform(0.05, 1.05, n)
+    a0 = np.where(rng.random(n) < 0.5, rng.uniform(-d, 2.5), rng.normal(0.0, 0.05, n))
+    cmd = rng.uniform(-d, 2.5)
+    chk = PlausibilityChecker()
+    hold = chk.guard_extra_s
+    # the rows where the guard searches: cmd unsafe, full braking safe
+    searched = ((stop_margin(cmd, gap, v_e, v_p, d, hold, lag, a0) < 0.0)
+                & (stop_margin(-d, gap, v_e, v_p, d, hold, lag, a0) >= 0.0))
+    rows = np.concatenate([np.flatnonzero(searched & ~stand)[:3000],
+                           np.flatnonzero(searched & stand)[:3000]])
+    assert (stand[rows]).sum() > 1000 and (~stand[rows]).sum() > 1000
+    # the case a review found: regula falsi alone ended 0.55 m/s^2 (315 tolerances) low
+    cases = np.array([[0.5335, 0.96443, 0.0, 0.68548, 6.60503, 0.07365, -0.01184]])
+    cmd, gap, v_e, v_p, d, lag, a0 = (np.concatenate([x[rows], cases[:, i]]) for i, x in
+                                      enumerate((cmd, gap, v_e, v_p, d, lag, a0)))
+    out = np.array([chk.guard(np.array([c]), g, e, p, dd, la, a)[0][0]
+                    for c, g, e, p, dd, la, a in zip(cmd, gap, v_e, v_p, d, lag, a0, strict=True)])
+    lo, hi = -d.copy(), cmd.copy()
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        good = stop_margin(mid, gap, v_e, v_p, d, hold, lag, a0) >= 0.0
+        lo, hi = np.where(good, mid, lo), np.where(good, hi, mid)
+    tol = (cmd + d) * GUARD_TOL_SHARE
+    assert np.all(out >= lo - tol * (1 + 1e-9)), np.max((lo - out) / tol)
+    assert np.all(out <= hi + 1e-9)
+    margins = [stop_margin_m(o, g, e, p, dd, hold, la, a) for o, g, e, p, dd, la, a in
+               zip(out, gap, v_e, v_p, d, lag, a0, strict=True)]
+    assert min(margins) >= 0.0
+    assert out[-1] > 0.0  # the reviewed case: it pulls away, as the bisection did

@@ -133,6 +133,8 @@ def mlp_forward(p: np.ndarray, x: np.ndarray, h: np.ndarray) -> float:
     o_b1 = o_w1 + n_in * n_h
     o_w2 = o_b1 + n_h
     o_b2 = o_w2 + n_h
+    if h.shape[0] < n_h:  # no bounds checks in compiled code: a short scratch is no number
+        return np.nan
     # each input normalised once; every hidden unit still sums its terms in input order,
     # so the result is the same, bit for bit, as normalising inside the sum
     for j in range(n_h):

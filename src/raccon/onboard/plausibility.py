@@ -77,7 +77,7 @@ def stop_margin_m(c: float, gap: float, v_e: float, v_p: float, d: float, hold_s
     e^{-t/lag}``; then ``a`` tends to ``-d`` the same way, and the ego stops when its speed
     reaches 0 (after about ``(v_1 + (a_1 + d) lag) / d`` s, ``v_1``, ``a_1`` at the end of
     the hold; a few Newton steps find it). The margin is
-    continuous and decreasing in ``c``, so the guard's answer moves smoothly with the state
+    continuous and non-increasing in ``c``, so the guard's answer moves smoothly with the state
     (an acceleration under way is reckoned with, not assumed to hold)."""
     tau = max(lag_s, 1e-3)
     v0 = max(v_e, 0.0)  # a reading a little below 0 is a standing ego
@@ -111,9 +111,10 @@ def stop_margin_m(c: float, gap: float, v_e: float, v_p: float, d: float, hold_s
 
 #: the guard's answer is within this share of ``[-d, cmd]`` below the largest safe command
 GUARD_TOL_SHARE = 1.0 / 4096.0
-#: margins evaluated at most, past the first two (each step moves a bracket end by at least a
-#: quarter of the tolerance; the smooth margin needs 3 to 4 on average)
-GUARD_MAX_STEPS = 24
+#: margins evaluated at most, past the first two: the bracket at least halves every three
+#: steps (a bisection when two steps did not halve it), so 36 reach the tolerance; the smooth
+#: margin needs 3 to 4 on average
+GUARD_MAX_STEPS = 36
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
@@ -123,12 +124,14 @@ def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, hol
     :data:`GUARD_TOL_SHARE` of ``cmd + d``; full braking when even that does not restore the
     margin.
 
-    The margin is continuous and decreasing in the command, so the answer is bracketed by
-    ``-d`` (margin >= 0) and ``cmd`` (margin < 0); the Illinois variant of regula falsi
-    narrows the bracket (the secant through its ends, the end kept twice in a row halving
-    the other's margin), each point kept a quarter of the tolerance inside it, until it is
-    no wider than the tolerance. The answer is the bracket's safe end: its margin was
-    evaluated and is >= 0.
+    The margin is continuous and non-increasing in the command (flat where the ego stays
+    stopped through the hold whatever it commands), so the answer is bracketed by ``-d``
+    (margin >= 0) and ``cmd`` (margin < 0). The Illinois variant of regula falsi narrows the
+    bracket (the secant through its ends, the end kept twice in a row halving the other's
+    margin; each point a quarter of the tolerance inside the bracket); where two steps did
+    not halve the bracket (a flat stretch), the next step bisects it. It ends when the
+    bracket is no wider than the tolerance. The answer is the bracket's safe end: its margin
+    was evaluated and is >= 0.
 
     ``a_now`` is the ego's measured acceleration (its noise, 0.05 m/s^2 nominal, is left
     alone: an allowance subtracted from it would shorten the predicted stop): the actuator's
@@ -146,11 +149,19 @@ def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, hol
     hi = cmd
     tol = (cmd + d) * GUARD_TOL_SHARE
     kept = 0  # the end the last step moved: 1 the safe one, -1 the other
+    w_prev = hi - lo  # the bracket's width one and two steps ago
+    w_prev2 = 2.0 * w_prev
     for _ in range(GUARD_MAX_STEPS):
-        if hi - lo <= tol:
+        w = hi - lo
+        if w <= tol:
             break
-        x = lo + (hi - lo) * (m_lo / (m_lo - m_hi))
-        x = min(max(x, lo + 0.25 * tol), hi - 0.25 * tol)
+        if w > 0.5 * w_prev2:
+            x = lo + 0.5 * w
+        else:
+            x = lo + w * (m_lo / (m_lo - m_hi))
+            x = min(max(x, lo + 0.25 * tol), hi - 0.25 * tol)
+        w_prev2 = w_prev
+        w_prev = w
         m = stop_margin_m(x, gap, v_e, v_p, d, hold_s, lag_s, a0)
         if m >= 0.0:
             lo = x

@@ -10,8 +10,10 @@ in ``NRT_incref``/``NRT_decref``), more than the physics.
 :func:`borrow` gives a kernel a view of an array without the array's ``meminfo`` (the
 reference count) and parent: the same data, shape and strides, which numba's runtime does
 not count (``NRT_incref`` of a null meminfo does nothing, and the compiler drops it). A
-kernel borrows its arguments once on entry; it must not return a borrowed view or keep one
-beyond the call (the caller's arrays are what keep the data alive). It changes no result:
+kernel borrows its arguments once on entry, and only its arguments (or views of them): the
+caller's arrays are what keep the data alive. An array made inside the kernel must not be
+borrowed (numba frees it after its last use, which is the borrow), nor may a borrowed view
+be returned or kept beyond the call. It changes no result:
 the same runs, bit for bit (metrics, traces, message logs and strings of every built-in law).
 """
 
