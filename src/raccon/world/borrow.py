@@ -13,8 +13,8 @@ not count (``NRT_incref`` of a null meminfo does nothing, and the compiler drops
 kernel borrows its arguments once on entry, and only its arguments (or views of them): the
 caller's arrays are what keep the data alive. An array made inside the kernel must not be
 borrowed (numba frees it after its last use, which is the borrow), nor may a borrowed view
-be returned or kept beyond the call. It changes no result:
-the same runs, bit for bit (metrics, traces, message logs and strings of every built-in law).
+be returned or kept beyond the call. It changes no result: the same runs, bit for bit
+(metrics, traces, message logs and strings of every built-in law).
 """
 
 from __future__ import annotations

@@ -233,10 +233,9 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
     vehicles send and receive V2V messages, the attacker acts on the ego's link, radars
     sample, and the online metrics are updated from the true state. The second half: COMP
     of the other followers, the ACM of every follower, integration, comfort metrics.
-    The body is written out here, not split into helpers that take arrays, because numba
-    reference-counts array arguments at every call and that costs more than the physics;
-    the arrays are borrowed (:mod:`raccon.world.borrow`), so the inlined helpers that take
-    them are not counted either.
+    numba reference-counts array arguments at every call, inlined or not, and that cost
+    more than the physics: the arrays are borrowed on entry (:mod:`raccon.world.borrow`),
+    so the helpers that take them are not counted.
     """
     P, A, V, Q, L, R, K, S = (borrow(P), borrow(A), borrow(V), borrow(Q), borrow(L),
                               borrow(R), borrow(K), borrow(S))
