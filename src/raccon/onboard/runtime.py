@@ -179,6 +179,7 @@ class OnboardRuntime:
         self.choice_steps_ = np.zeros((B, len(CHOICES)), np.int64)
         self.pm_ = compiled_params(self.predictor)
         self.em_ = compiled_params(self.estimator)
+        self.fused_ = self.pm_ is not None and self.em_ is not None
         self.xt_ = np.zeros((B, N_TRUSTED))
         self.xp_ = np.zeros((B, N_PAPER))
         self.hidden_ = np.zeros(hidden_width(self.pm_, self.em_))
@@ -260,7 +261,7 @@ class OnboardRuntime:
                              f"({B}, {lay.N_O})")
         obs = np.ascontiguousarray(obs, np.float64)
         out = self.out_
-        if self.pm_ is not None and self.em_ is not None:  # both networks compiled in
+        if self.pm_ is not None and self.em_ is not None:
             K.onboard_step(obs, self.state_, self.config_, self.gains_, self.hist_,
                            self.pm_, self.em_, out, self.xt_, self.xp_, self.hidden_)
         else:
