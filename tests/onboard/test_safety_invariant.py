@@ -154,3 +154,57 @@ def test_the_default_guard_alone_holds_at_the_edge_on_snow(blind) -> None:
     res = simulate([Scenario(e, hide, 1, _stop_lead(26.0, 9.0, e.d_max_mps2, 0.0))],
                    _blind_raccon(blind, noise_sigmas=0.0), WorldConfig().with_lag(0.1), 44.0)
     assert res.metrics[0, lay.K_COLLIDED] == 0
+
+
+def _quiet(world: WorldConfig) -> WorldConfig:
+    """The world without sensor noise: the guard's inputs are the truth, aged."""
+    s = world.sensors.model_copy(update=dict(gap_noise_m=0.0, speed_noise_mps=0.0,
+                                             ego_speed_noise_mps=0.0, ego_accel_noise_mps2=0.0))
+    return world.model_copy(update={"sensors": s})
+
+
+_HIDE = AttackSpec(name="a", operation="mutation", frequency="continuous", start_s=1.0,
+                   bias={"kind": "floor", "b": 0.0}, mechanism="mitm")
+
+
+def _quiet_min_gap(bundle, hold: float, env: str, lag: float, v0: float,  # type: ignore[no-untyped-def]
+                   cruise: float) -> float:
+    """The smallest gap the blind guard (no allowance) keeps behind P's hidden full stop at
+    12 s, in the world without sensor noise."""
+    strat = RacconStrategy(bundle, make_runtime=lambda b, c: OnboardRuntime.from_bundle(
+        b, collector=c, messages=MessageChecker(enabled=False),
+        checker=PlausibilityChecker(guard_extra_s=hold, noise_sigmas=0.0)))
+    e = ENVIRONMENTS[env]
+    res = simulate([Scenario(e, _HIDE, 1, _stop_lead(v0, 12.0, e.d_max_mps2, cruise))],
+                   strat, _quiet(WorldConfig()).with_lag(lag), 44.0)
+    return float(res.metrics[0, lay.K_MIN_GAP]) if res.metrics[0, lay.K_COLLIDED] == 0 else 0.0
+
+
+def test_without_noise_a_hold_of_one_control_period_keeps_what_a_long_one_keeps(blind
+                                                                                ) -> None:
+    """The induction needs a hold of one control period (docs/safety.md, A3): with exact
+    inputs, a hold of 0.01 s keeps, behind a hidden full stop, what 0.2 s keeps to within
+    6 cm, on snow and on a dry highway; at a short lag, the whole standstill distance."""
+    assert _quiet_min_gap(blind, 0.01, "city-day-snowy", 0.1, 26.0, 0.0) >= 0.99 * G_MIN_M
+    for env, lag, v0, cruise in (("city-day-snowy", 0.6, 15.0, 0.0),
+                                 ("highway-day-clear", 0.6, 25.0, 0.2)):
+        short = _quiet_min_gap(blind, 0.01, env, lag, v0, cruise)
+        long = _quiet_min_gap(blind, 0.2, env, lag, v0, cruise)
+        assert 0.9 * G_MIN_M < short <= long < short + 0.06, (env, short, long)
+
+
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known model error (docs/safety.md, A2): the brake force lags "
+                   "behind the drag it makes up for, so a long stop at a 0.6 s lag falls "
+                   "about 1 m short of the guard's model, even without noise")
+def test_without_noise_the_default_guard_keeps_the_standstill_distance_at_34_mps_on_snow(
+        blind) -> None:
+    assert _quiet_min_gap(blind, 0.2, "city-day-snowy", 0.6, 32.0, 0.3) >= 0.9 * G_MIN_M
+
+
+def test_a_hold_shorter_than_the_control_period_is_refused(blind) -> None:
+    """The induction needs a hold of at least a control period: a shorter one is refused,
+    naming the setting and the value."""
+    with pytest.raises(ValueError, match=r"PlausibilityChecker.guard_extra_s: got 0.005"):
+        OnboardRuntime.from_bundle(blind, checker=PlausibilityChecker(
+            guard_extra_s=0.005)).reset(["highway-day-clear"])

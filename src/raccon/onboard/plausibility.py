@@ -14,10 +14,14 @@ then braking at its maximum, through its actuator's first-order lag (identified 
 :mod:`raccon.onboard.lag_id`) from the acceleration it has now; the paper's CACC law,
 closing a large gap at full throttle, otherwise collides in such a stop once the lag is
 0.3 s or more. Its inputs are the smaller of the reading (aged to now as if P had braked
-since the sample) and the filter's estimate; ``noise_sigmas`` moves them that many nominal
-noise sigmas further to the unsafe side. The default is 0: an allowance makes the cap bind
-at CACC's own headway and chatter with the radar noise (docs/safety.md, with the collisions
-found without it).
+since the sample) and the filter's estimate, moved ``noise_sigmas`` nominal noise sigmas
+further to the unsafe side (0 by default). The induction of docs/safety.md needs a hold of
+at least a control period, and the aged inputs already cover the sample's age: in a world
+without sensor noise a hold of 0.01 s keeps what 0.2 s keeps, within 6 cm. The hold's 0.2 s
+(:data:`GUARD_HOLD_S`) is a buffer against the radar's noise, which the default allowance does
+not cover (docs/safety.md, with what each setting keeps and costs, and the model error that
+the allowance hides: the ego's brakes fall short of ``D`` while the drag they make up for
+fades, about 1 m over a long stop at a 0.6 s lag).
 
 The scalar functions are compiled kernels; :class:`PlausibilityChecker` holds the settings
 and evaluates them over a batch (the same functions), for tests and analysis.
@@ -30,6 +34,14 @@ import numpy as np
 
 from raccon.onboard._params import Params
 from raccon.world.control import G_MIN_M, T_GAP_CACC_S
+
+#: the stopping guard's hold (s). The induction needs at least a control period; without
+#: sensor noise a longer hold keeps almost nothing more (docs/safety.md, tested), so what it
+#: adds is a buffer against the radar's noise, which :data:`GUARD_NOISE_SIGMAS` does not cover
+GUARD_HOLD_S = 0.2
+#: the guard's noise allowance, in nominal sigmas of the radar's gap and speed and of the own
+#: speed sensor (0: none; docs/safety.md says what 2 costs)
+GUARD_NOISE_SIGMAS = 0.0
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
@@ -216,14 +228,15 @@ class PlausibilityChecker(Params):
 
     ``horizon_s``: the ``GetTGap`` horizon; ``min_thw_s``: the headway a candidate must keep;
     ``guard_extra_s``: how long the stopping guard takes a command to hold before the ego
-    can brake (its reaction beyond the actuator lag, which the guard models itself);
-    ``noise_sigmas``: the guard's inputs are moved this many nominal noise sigmas to the
-    unsafe side (gap and P's speed down, the own speed up); ``guard_enabled``: off leaves the
-    candidate check alone (the paper's design, which has no stopping guard).
+    can brake (beyond the actuator lag, which the guard models itself; at least the control
+    period, which the runtime checks); ``noise_sigmas``: the guard's inputs are moved this
+    many nominal noise sigmas to the unsafe side (gap and P's speed down, the own speed up);
+    ``guard_enabled``: off leaves the candidate check alone (the paper's design, which has no
+    stopping guard).
     """
 
     def __init__(self, horizon_s: float = 0.3, min_thw_s: float = T_GAP_CACC_S,
-                 guard_extra_s: float = 0.2, noise_sigmas: float = 0.0,
+                 guard_extra_s: float = GUARD_HOLD_S, noise_sigmas: float = GUARD_NOISE_SIGMAS,
                  guard_enabled: bool = True) -> None:
         self.horizon_s = horizon_s
         self.min_thw_s = min_thw_s

@@ -241,8 +241,10 @@ class OnboardRuntime:
         c["power_per_kg"] = sen.power_per_kg
         c["drag_per_kg"] = sen.drag_per_kg
         c["rolling_mps2"] = sen.rolling_mps2
-        _require("PlausibilityChecker", (("noise_sigmas", chk.noise_sigmas,
-                                          0 <= chk.noise_sigmas <= 10, "within [0, 10]"),))
+        _require("PlausibilityChecker", (
+            ("noise_sigmas", chk.noise_sigmas, 0 <= chk.noise_sigmas <= 10, "within [0, 10]"),
+            ("guard_extra_s", chk.guard_extra_s, sen.dt_s <= chk.guard_extra_s <= 2.0,
+             f"within [{sen.dt_s:g}, 2] s (at least the control period)")))
         c["allow_ve_mps"] = chk.noise_sigmas * sen.ego_speed_noise_mps
         c["guard_enabled"] = 1.0 if chk.guard_enabled else 0.0
         return c
