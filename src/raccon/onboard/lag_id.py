@@ -1,6 +1,6 @@
 """Online identification of the ego's own actuator lag (RACCON v2, beyond the paper).
 
-The stopping guard's reaction time builds on the actuator lag (:mod:`raccon.onboard.
+The stopping guard's model of its own braking builds on the actuator lag (:mod:`raccon.onboard.
 plausibility`). The bundle gives a nominal lag, the one its training world had; a vehicle's
 real lag differs (another car, a worn brake, a heavier load) and a guard built on too short a
 lag promises a margin it does not keep. The ego identifies its own lag from what it alone

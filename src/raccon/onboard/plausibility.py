@@ -21,7 +21,7 @@ without sensor noise a hold of 0.01 s keeps what 0.2 s keeps, within 6 cm. The h
 (:data:`GUARD_HOLD_S`) is a buffer against the radar's noise, which the default allowance does
 not cover (docs/safety.md, with what each setting keeps and costs, and the model error that
 the allowance hides: the ego's brakes fall short of ``D`` while the drag they make up for
-fades, about 1 m over a long stop at a 0.6 s lag).
+fades, about 1.2 m of margin over a 13 s stop at a 0.6 s lag).
 
 The scalar functions are compiled kernels; :class:`PlausibilityChecker` holds the settings
 and evaluates them over a batch (the same functions), for tests and analysis.

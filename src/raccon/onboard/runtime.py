@@ -59,7 +59,7 @@ class SensorModel:
     """The nominal vehicle and sensor model the runtime is set up for (from the bundle)."""
 
     dt_s: float  # control period
-    lag_s: float  # nominal actuator lag (the stopping guard's reaction time builds on it)
+    lag_s: float  # nominal actuator lag (the stopping guard's model builds on it)
     radar_hz: float
     radar_max_hz: float
     gap_noise_m: float  # radar gap noise before the environment's factor
