@@ -495,8 +495,10 @@ class ReferenceStep:
             vp_now = np.maximum(v_p - d * age, 0.0)
             gap_now = gap + 0.5 * (v_p + vp_now) * age - v_e * age
             if c["guard_on"]:
-                cmd = guard(cmd, np.minimum(gap_now, x[:, 0]) - self.allow_gap,
-                            v_e + c["allow_ve"],
+                v_g = v_e + c["allow_ve"]
+                short = (2.0 * c["drag_per_kg"] * lag * np.maximum(v_g, 0.0) ** 3
+                         / (3.0 * np.maximum(d, 0.1)))
+                cmd = guard(cmd, np.minimum(gap_now, x[:, 0]) - self.allow_gap - short, v_g,
                             np.maximum(np.minimum(vp_now, x[:, 1]) - self.allow_vp, 0.0), d,
                             c["hold_s_guard"], lag, a_e)
         cmd = np.where((self.fault_s >= c["sensor_fault_s"]) | (self.own_s >= c["sensor_fault_s"]),

@@ -110,7 +110,7 @@ def _blind_raccon(bundle, noise_sigmas: float = 2.0) -> RacconStrategy:  # type:
 @example(env="city-day-snowy", lag=0.1, v0=26.0, t_brake=9.0, share=1.0, cruise=0.0,
          attack=AttackSpec(name="a", operation="mutation", frequency="continuous",
                            start_s=1.0, bias={"kind": "floor", "b": 0.0}, mechanism="mitm"),
-         seed=1)  # collides without the guard's noise allowance (the xfail below)
+         seed=1)  # kept 0.08 m without the allowance (0: before the brakes' shortfall counted)
 def test_no_message_stream_makes_the_ego_collide(blind, env, lag, v0, t_brake, share, cruise,
                                                  attack, seed) -> None:
     """Any attack (a bias of any kind on acceleration or speed, replay, jamming), any start,
@@ -148,11 +148,13 @@ def test_without_the_guard_a_blind_detector_lets_the_ego_collide(blind) -> None:
                    "allowance, which the default leaves off because it costs CACC its "
                    "headway, the guard alone lets the ego collide at the edge on snow")
 def test_the_default_guard_alone_holds_at_the_edge_on_snow(blind) -> None:
+    """Lag 0.6 s, 32 m/s rising to 35, P's full stop hidden, the world's noise: the default
+    guard (no allowance) collides in 5 of 12 seeds, this one among them (docs/safety.md)."""
     e = ENVIRONMENTS["city-day-snowy"]
     hide = AttackSpec(name="a", operation="mutation", frequency="continuous", start_s=1.0,
                       bias={"kind": "floor", "b": 0.0}, mechanism="mitm")
-    res = simulate([Scenario(e, hide, 1, _stop_lead(26.0, 9.0, e.d_max_mps2, 0.0))],
-                   _blind_raccon(blind, noise_sigmas=0.0), WorldConfig().with_lag(0.1), 44.0)
+    res = simulate([Scenario(e, hide, 2, _stop_lead(32.0, 12.0, e.d_max_mps2, 0.3))],
+                   _blind_raccon(blind, noise_sigmas=0.0), WorldConfig().with_lag(0.6), 44.0)
     assert res.metrics[0, lay.K_COLLIDED] == 0
 
 
@@ -186,28 +188,27 @@ def _quiet_min_gap(bundle, hold: float, env: str, lag: float, v0: float,  # type
 def test_without_noise_a_hold_of_one_control_period_keeps_what_a_long_one_keeps(blind
                                                                                 ) -> None:
     """The induction needs a hold of one control period (docs/safety.md, A3): with exact
-    inputs, a hold of 0.01 s keeps, behind a hidden full stop, what 0.2 s keeps to within
-    6 cm, on snow and on a dry highway; at a short lag, the whole standstill distance."""
+    inputs, a hold of 0.01 s keeps the whole standstill distance behind a hidden full stop,
+    as 0.2 s does, on snow and on a dry highway, at short and long lags."""
     assert _quiet_min_gap(blind, 0.01, "city-day-snowy", 0.1, 26.0, 0.0) >= 0.99 * G_MIN_M
     for env, lag, v0, cruise in (("city-day-snowy", 0.6, 15.0, 0.0),
                                  ("highway-day-clear", 0.6, 25.0, 0.2)):
         short = _quiet_min_gap(blind, 0.01, env, lag, v0, cruise)
         long = _quiet_min_gap(blind, 0.2, env, lag, v0, cruise)
-        assert 0.85 * G_MIN_M < short <= long < short + 0.06, (env, short, long)
+        assert min(short, long) >= 0.99 * G_MIN_M, (env, short, long)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="known model error (docs/safety.md, A2): the brake force lags "
-                   "behind the drag it makes up for, so a 13 s stop at a 0.6 s lag loses "
-                   "about 1.2 m of the guard's margin, even without noise")
 def test_without_noise_the_default_guard_keeps_the_standstill_distance_at_35_mps_on_snow(
         blind) -> None:
+    """The brakes' shortfall (docs/safety.md, A2): the brake force lags behind the drag it
+    makes up for, which over a 13 s stop at a 0.6 s lag costs about 1.7 m; without
+    ``brake_shortfall_m`` the blind guard collided here even without noise."""
     assert _quiet_min_gap(blind, 0.2, "city-day-snowy", 0.6, 32.0, 0.3) >= 0.9 * G_MIN_M
 
 
 def test_without_drag_the_same_stop_keeps_the_standstill_distance(blind) -> None:
-    """The control of the xfail above: with the world's drag all but off (1e-6 m^2) the
-    brakes reach ``D``, and the guard's model is exact there (1.00 m kept)."""
+    """With the world's drag all but off (1e-6 m^2) the brakes reach ``D``, the shortfall
+    is nil, and the guard's model is exact there too (1.00 m kept)."""
     plain = _quiet(WorldConfig())
     world = plain.model_copy(update={"vehicle": plain.vehicle.model_copy(
         update={"cda_m2": 1e-6})})

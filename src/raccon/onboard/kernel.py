@@ -46,7 +46,7 @@ from raccon.onboard.mitigator import (
     trusted_accel_p,
 )
 from raccon.onboard.mlp import mlp_forward
-from raccon.onboard.plausibility import choose, stopping_guard
+from raccon.onboard.plausibility import brake_shortfall_m, choose, stopping_guard
 from raccon.world.borrow import borrow
 from raccon.world.control import T_GAP_CACC_S, comp_law
 from raccon.world.layout import (
@@ -236,8 +236,9 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
         vp_now = max(v_p - d * age, 0.0)
         gap_now = gap + (v_p + vp_now) * 0.5 * age - v_e * age
         if c.guard_enabled != 0.0:
-            cmd = stopping_guard(cmd, min(gap_now, s.gap_kf_m) - s.allow_gap_m,
-                                 v_e + c.allow_ve_mps,
+            v_g = v_e + c.allow_ve_mps
+            short = brake_shortfall_m(v_g, d, lag, c.drag_per_kg)  # the brakes' lag on drag
+            cmd = stopping_guard(cmd, min(gap_now, s.gap_kf_m) - s.allow_gap_m - short, v_g,
                                  max(min(vp_now, s.speed_p_kf_mps) - s.allow_vp_mps, 0.0),
                                  d, c.guard_hold_s, lag, s.in_accel_e_mps2)
     if s.radar_fault_s >= c.sensor_fault_s or s.own_fault_s >= c.sensor_fault_s:

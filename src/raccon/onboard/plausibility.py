@@ -15,13 +15,13 @@ then braking at its maximum, through its actuator's first-order lag (identified 
 closing a large gap at full throttle, otherwise collides in such a stop once the lag is
 0.3 s or more. Its inputs are the smaller of the reading (aged to now as if P had braked
 since the sample) and the filter's estimate, moved ``noise_sigmas`` nominal noise sigmas
-further to the unsafe side (0 by default). The induction of docs/safety.md needs a hold of
-at least a control period, and the aged inputs already cover the sample's age: in a world
-without sensor noise a hold of 0.01 s keeps what 0.2 s keeps, within 6 cm. The hold's 0.2 s
-(:data:`GUARD_HOLD_S`) is a buffer against the radar's noise, which the default allowance does
-not cover (docs/safety.md, with what each setting keeps and costs, and the model error that
-the allowance hides: the ego's brakes fall short of ``D`` while the drag they make up for
-fades, about 1.2 m of margin over a 13 s stop at a 0.6 s lag).
+further to the unsafe side (0 by default), and the gap less what the ego's brakes lose to
+the fading drag in the stop (:func:`brake_shortfall_m`). The induction of docs/safety.md
+needs a hold of at least a control period, and the aged inputs already cover the sample's
+age: in a world without sensor noise a hold of 0.01 s keeps the whole standstill distance,
+as 0.2 s does. The hold's 0.2 s (:data:`GUARD_HOLD_S`) is a buffer against the radar's
+noise, which the default allowance does not cover (docs/safety.md, with what each setting
+keeps and costs).
 
 The scalar functions are compiled kernels; :class:`PlausibilityChecker` holds the settings
 and evaluates them over a batch (the same functions), for tests and analysis.
@@ -36,8 +36,8 @@ from raccon.onboard._params import Params
 from raccon.world.control import G_MIN_M, T_GAP_CACC_S
 
 #: the stopping guard's hold (s). The induction needs at least a control period; without
-#: sensor noise a longer hold keeps almost nothing more (docs/safety.md, tested), so what it
-#: adds is a buffer against the radar's noise, which :data:`GUARD_NOISE_SIGMAS` does not cover
+#: sensor noise a longer hold keeps nothing more (docs/safety.md, tested), so what it adds
+#: is a buffer against the radar's noise, which :data:`GUARD_NOISE_SIGMAS` does not cover
 GUARD_HOLD_S = 0.2
 #: the guard's noise allowance, in nominal sigmas of the radar's gap and speed and of the own
 #: speed sensor (0: none; docs/safety.md says what 2 costs)
@@ -119,6 +119,20 @@ def stop_margin_m(c: float, gap: float, v_e: float, v_p: float, d: float, hold_s
         x = x1 + max(v1 * t - 0.5 * d * t * t + b * tau * (t - tau * (1.0 - np.exp(-t / tau))),
                      0.0)
     return gap + v_p * v_p / (2.0 * d) - x - G_MIN_M
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def brake_shortfall_m(v_e: float, d: float, lag_s: float, drag_per_kg: float) -> float:
+    """Stopping distance (m) the ego's brakes lose to the drag in a stop from ``v_e`` at ``d``.
+
+    The actuator lags forces: braking at ``d`` asks for ``m d`` less the drag, a demand that
+    rises as the drag fades with the speed, and the brake force follows it ``lag_s`` late, so
+    the ego brakes about ``lag_s x 2 drag_per_kg x v x d`` short of ``d`` (``drag_per_kg`` =
+    ``rho C_d A / 2m``, the feed-forward's own). Over the stop (``v = v_e - d t``) that costs
+    ``2 drag_per_kg lag_s v_e^3 / (3 d)``: 1.7 m from 35 m/s on snow at a 0.6 s lag, 0.12 m from
+    25 m/s on a dry road at 0.35 s (docs/safety.md, A2)."""
+    v = max(v_e, 0.0)
+    return 2.0 * drag_per_kg * lag_s * v * v * v / (3.0 * max(d, 0.1))
 
 
 #: the guard's answer is within this share of ``[-d, cmd]`` below the largest safe command
