@@ -193,7 +193,6 @@ class ReferenceStep:
             "allow_ve": chk.noise_sigmas * sen.ego_speed_noise_mps,
         }
         f = np.array([sen.radar_noise_factor[e] for e in envs])
-        self.allow_gap = chk.noise_sigmas * sen.gap_noise_m * f
         self.allow_vp = chk.noise_sigmas * sen.speed_noise_mps * f
         self.taus = np.arange(1, 17) * 0.05  # the lag bank, written out again
         self.lag_a = np.zeros((B, len(self.taus)))
@@ -496,9 +495,9 @@ class ReferenceStep:
             gap_now = gap + 0.5 * (v_p + vp_now) * age - v_e * age
             if c["guard_on"]:
                 v_g = v_e + c["allow_ve"]
-                short = (2.0 * c["drag_per_kg"] * lag * np.maximum(v_g, 0.0) ** 3
-                         / (3.0 * np.maximum(d, 0.1)))
-                cmd = guard(cmd, np.minimum(gap_now, x[:, 0]) - self.allow_gap - short, v_g,
+                v3 = np.maximum(v_g, 0.0)  # the kernel's order of operations, to the bit
+                short = 2.0 * c["drag_per_kg"] * lag * v3 * v3 * v3 / (3.0 * np.maximum(d, 0.1))
+                cmd = guard(cmd, np.minimum(gap_now, x[:, 0]) - short, v_g,
                             np.maximum(np.minimum(vp_now, x[:, 1]) - self.allow_vp, 0.0), d,
                             c["hold_s_guard"], lag, a_e)
         cmd = np.where((self.fault_s >= c["sensor_fault_s"]) | (self.own_s >= c["sensor_fault_s"]),

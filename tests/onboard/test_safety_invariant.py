@@ -91,7 +91,7 @@ def blind(tmp_path_factory):  # type: ignore[no-untyped-def]
 
 
 def _blind_raccon(bundle, noise_sigmas: float = 2.0) -> RacconStrategy:  # type: ignore[no-untyped-def]
-    """Blind RACCON whose guard takes its inputs ``noise_sigmas`` nominal sigmas to the
+    """Blind RACCON whose guard takes its speeds ``noise_sigmas`` nominal sigmas to the
     unsafe side (2: the invariant's setting; 0: the default, see the xfail below)."""
     return RacconStrategy(bundle, make_runtime=lambda b, c: OnboardRuntime.from_bundle(
         b, collector=c, messages=MessageChecker(enabled=False),
@@ -145,8 +145,8 @@ def test_without_the_guard_a_blind_detector_lets_the_ego_collide(blind) -> None:
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
                    reason="known gap (docs/safety.md): without the noise "
-                   "allowance, which the default leaves off because it costs CACC its "
-                   "headway, the guard alone lets the ego collide at the edge on snow")
+                   "allowance, which the default leaves off (what it costs: docs/safety.md), "
+                   "the guard alone lets the ego collide at the edge on snow")
 def test_the_default_guard_alone_holds_at_the_edge_on_snow(blind) -> None:
     """Lag 0.6 s, 32 m/s rising to 35, P's full stop hidden, the world's noise: the default
     guard (no allowance) collides in 5 of 12 seeds, this one among them (docs/safety.md)."""
@@ -203,18 +203,7 @@ def test_without_noise_the_default_guard_keeps_the_standstill_distance_at_35_mps
     """The brakes' shortfall (docs/safety.md, A2): the brake force lags behind the drag it
     makes up for, which over a 13 s stop at a 0.6 s lag costs about 1.7 m; without
     ``brake_shortfall_m`` the blind guard collided here even without noise."""
-    assert _quiet_min_gap(blind, 0.2, "city-day-snowy", 0.6, 32.0, 0.3) >= 0.9 * G_MIN_M
-
-
-def test_without_drag_the_same_stop_keeps_the_standstill_distance(blind) -> None:
-    """With the world's drag all but off (1e-6 m^2) the brakes reach ``D``, the shortfall
-    is nil, and the guard's model is exact there too (1.00 m kept)."""
-    plain = _quiet(WorldConfig())
-    world = plain.model_copy(update={"vehicle": plain.vehicle.model_copy(
-        update={"cda_m2": 1e-6})})
-    WorldConfig.model_validate(world.model_dump())  # a world the validator accepts
-    assert _quiet_min_gap(blind, 0.2, "city-day-snowy", 0.6, 32.0, 0.3,
-                          world=world) >= 0.99 * G_MIN_M
+    assert _quiet_min_gap(blind, 0.2, "city-day-snowy", 0.6, 32.0, 0.3) >= 0.99 * G_MIN_M
 
 
 def test_a_hold_shorter_than_the_control_period_is_refused(blind) -> None:

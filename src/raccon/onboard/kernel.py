@@ -76,7 +76,7 @@ STATE_DTYPE = np.dtype([
     ("lag_est_s", "f8"), ("lag_used_s", "f8"), ("lag_started", "f8"), ("lag_run", "f8"),
     ("lag_sxx", "f8", (N_LAG,)), ("lag_sxy", "f8", (N_LAG,)), ("lag_sx", "f8", (N_LAG,)),
     ("lag_sy", "f8"), ("lag_syy", "f8"), ("lag_sn", "f8"),
-    ("allow_gap_m", "f8"), ("allow_vp_mps", "f8"),  # the guard's noise allowances
+    ("allow_vp_mps", "f8"),  # the guard's noise allowance on P's speed
     ("in_bad_msg", "f8"),
     ("in_gap_m", "f8"), ("in_speed_p_mps", "f8"), ("in_speed_e_mps", "f8"),
     ("in_accel_e_mps2", "f8"), ("in_v2v_mps2", "f8"), ("in_d_mps2", "f8"),
@@ -238,7 +238,7 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
         if c.guard_enabled != 0.0:
             v_g = v_e + c.allow_ve_mps
             short = brake_shortfall_m(v_g, d, lag, c.drag_per_kg)  # the brakes' lag on drag
-            cmd = stopping_guard(cmd, min(gap_now, s.gap_kf_m) - s.allow_gap_m - short, v_g,
+            cmd = stopping_guard(cmd, min(gap_now, s.gap_kf_m) - short, v_g,
                                  max(min(vp_now, s.speed_p_kf_mps) - s.allow_vp_mps, 0.0),
                                  d, c.guard_hold_s, lag, s.in_accel_e_mps2)
     if s.radar_fault_s >= c.sensor_fault_s or s.own_fault_s >= c.sensor_fault_s:

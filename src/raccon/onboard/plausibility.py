@@ -14,14 +14,17 @@ then braking at its maximum, through its actuator's first-order lag (identified 
 :mod:`raccon.onboard.lag_id`) from the acceleration it has now; the paper's CACC law,
 closing a large gap at full throttle, otherwise collides in such a stop once the lag is
 0.3 s or more. Its inputs are the smaller of the reading (aged to now as if P had braked
-since the sample) and the filter's estimate, moved ``noise_sigmas`` nominal noise sigmas
-further to the unsafe side (0 by default), and the gap less what the ego's brakes lose to
-the fading drag in the stop (:func:`brake_shortfall_m`). The induction of docs/safety.md
-needs a hold of at least a control period, and the aged inputs already cover the sample's
-age: in a world without sensor noise a hold of 0.01 s keeps the whole standstill distance,
-as 0.2 s does. The hold's 0.2 s (:data:`GUARD_HOLD_S`) is a buffer against the radar's
-noise, which the default allowance does not cover (docs/safety.md, with what each setting
-keeps and costs).
+since the sample) and the filter's estimate; the speeds can be moved ``noise_sigmas``
+nominal noise sigmas further to the unsafe side (P's down, the ego's up; 0 by default), and
+the gap is shortened by what the ego's brakes lose to the fading drag in the stop
+(:func:`brake_shortfall_m`). The gap's own noise (0.05-0.1 m) is left to ``G_min``, the
+metre the guard keeps at the stop: an allowance on it left CACC no margin at its standstill
+gap. The induction of docs/safety.md needs a hold of at least a control period, and the
+aged inputs already cover the sample's age: without sensor noise a hold of 0.01 s keeps the
+whole standstill distance, as 0.2 s does. The hold's 0.2 s (:data:`GUARD_HOLD_S`) is a
+buffer against the radar's noise, which the default allowance does not cover (docs/safety.md,
+with what each setting keeps and costs, and why a shorter hold with an allowance was not
+made the default).
 
 The scalar functions are compiled kernels; :class:`PlausibilityChecker` holds the settings
 and evaluates them over a batch (the same functions), for tests and analysis.
@@ -39,8 +42,9 @@ from raccon.world.control import G_MIN_M, T_GAP_CACC_S
 #: sensor noise a longer hold keeps nothing more (docs/safety.md, tested), so what it adds
 #: is a buffer against the radar's noise, which :data:`GUARD_NOISE_SIGMAS` does not cover
 GUARD_HOLD_S = 0.2
-#: the guard's noise allowance, in nominal sigmas of the radar's gap and speed and of the own
-#: speed sensor (0: none; docs/safety.md says what 2 costs)
+#: the guard's noise allowance on the speeds, in nominal sigmas of the radar's speed (times
+#: the environment's factor) and of the own speed sensor (0: none; docs/safety.md says what
+#: 2 keeps and costs)
 GUARD_NOISE_SIGMAS = 0.0
 
 
@@ -243,8 +247,8 @@ class PlausibilityChecker(Params):
     ``horizon_s``: the ``GetTGap`` horizon; ``min_thw_s``: the headway a candidate must keep;
     ``guard_extra_s``: how long the stopping guard takes a command to hold before the ego
     can brake (beyond the actuator lag, which the guard models itself; at least the control
-    period, which the runtime checks); ``noise_sigmas``: the guard's inputs are moved this
-    many nominal noise sigmas to the unsafe side (gap and P's speed down, the own speed up);
+    period, which the runtime checks); ``noise_sigmas``: the guard's speed inputs are moved
+    this many nominal noise sigmas to the unsafe side (P's speed down, the own speed up);
     ``guard_enabled``: off leaves the candidate check alone (the paper's design, which has no
     stopping guard).
     """
@@ -277,12 +281,16 @@ class PlausibilityChecker(Params):
 
     def guard(self, cmd: np.ndarray, gap_m: np.ndarray, speed_e_mps: np.ndarray,
               speed_p_mps: np.ndarray, d_max_mps2: np.ndarray | float, lag_s: float,
-              accel_e_mps2: np.ndarray | float | None = None
+              accel_e_mps2: np.ndarray | float | None = None, drag_per_kg: float = 0.0
               ) -> tuple[np.ndarray, np.ndarray]:
         """The guarded commands and the stopping margin (m) they leave; ``accel_e_mps2`` is
         the ego's measured acceleration now (by default: the command, as if the actuator
-        were there already)."""
+        were there already); ``drag_per_kg`` (``rho C_d A / 2m``) takes the brakes' shortfall
+        (:func:`brake_shortfall_m`) off the gap, as the on-board step does (0: none)."""
         c, gap, ve, vp, d = _arrays(cmd, gap_m, speed_e_mps, speed_p_mps, d_max_mps2)
+        if drag_per_kg:
+            v3 = np.maximum(ve, 0.0)
+            gap = gap - 2.0 * drag_per_kg * lag_s * v3 * v3 * v3 / (3.0 * np.maximum(d, 0.1))
         if accel_e_mps2 is None:
             a = c
         else:

@@ -168,7 +168,6 @@ class OnboardRuntime:
         self.state_["threshold"] = self.comparator.threshold_for(envs)
         self.state_["noise_ref"], self.state_["jerk_ref"] = self.comparator.reference_for(envs)
         k = self.checker.noise_sigmas
-        self.state_["allow_gap_m"] = k * sen.gap_noise_m * factors
         self.state_["allow_vp_mps"] = k * sen.speed_noise_mps * factors
         self.gains_ = filter_gains(sen.dt_s, sen.radar_hz, sen.radar_max_hz,
                                    sen.gap_noise_m * factors, sen.speed_noise_mps * factors,
