@@ -241,3 +241,19 @@ def test_stopping_guard_reaches_its_tolerance_on_flat_margins_too() -> None:
                zip(out, gap, v_e, v_p, d, lag, a0, strict=True)]
     assert min(margins) >= 0.0
     assert out[-1] > 0.0  # the reviewed case: it pulls away, as the bisection did
+
+
+def test_the_batch_guard_takes_the_brakes_shortfall_off_the_gap_as_the_step_does() -> None:
+    """``guard(..., drag_per_kg=k)`` is the guard on a gap shorter by the shortfall: the same
+    commands and margins, and at 35 m/s on snow a lower command than without it."""
+    from raccon.onboard.plausibility import brake_shortfall_m
+
+    chk, k = PlausibilityChecker(), 0.5 * 1.225 * 0.66 / 1500.0
+    cmd, gap, v_e, v_p, d = np.array([1.0, 0.5, 2.0]), np.array([30.0, 30.0, 12.0]), \
+        np.array([35.0, 25.0, 10.0]), np.array([35.0, 24.0, 11.0]), np.array([2.65, 7.9, 4.8])
+    with_drag = chk.guard(cmd, gap, v_e, v_p, d, 0.6, 0.0, drag_per_kg=k)
+    short = np.array([brake_shortfall_m(v, dd, 0.6, k) for v, dd in zip(v_e, d, strict=True)])
+    by_hand = chk.guard(cmd, gap - short, v_e, v_p, d, 0.6, 0.0)
+    np.testing.assert_array_equal(with_drag[0], by_hand[0])
+    np.testing.assert_array_equal(with_drag[1], by_hand[1])
+    assert with_drag[0][0] < chk.guard(cmd, gap, v_e, v_p, d, 0.6, 0.0)[0][0]

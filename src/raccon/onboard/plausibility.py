@@ -227,12 +227,13 @@ def _batch_choose(c, gap, v_e, v_p, d, h, min_thw):
 
 
 @nb.njit(cache=True, error_model="numpy")
-def _batch_guard(cmd, gap, v_e, v_p, d, hold, lag, a_now):
+def _batch_guard(cmd, gap, v_e, v_p, d, hold, lag, a_now, drag):
     out = np.empty(cmd.shape[0])
     margin = np.empty(cmd.shape[0])
     for i in range(cmd.shape[0]):
-        out[i] = stopping_guard(cmd[i], gap[i], v_e[i], v_p[i], d[i], hold, lag, a_now[i])
-        margin[i] = stop_margin_m(out[i], gap[i], v_e[i], v_p[i], d[i], hold, lag, a_now[i])
+        g = gap[i] - brake_shortfall_m(v_e[i], d[i], lag, drag)  # as the on-board step
+        out[i] = stopping_guard(cmd[i], g, v_e[i], v_p[i], d[i], hold, lag, a_now[i])
+        margin[i] = stop_margin_m(out[i], g, v_e[i], v_p[i], d[i], hold, lag, a_now[i])
     return out, margin
 
 
@@ -288,12 +289,10 @@ class PlausibilityChecker(Params):
         were there already); ``drag_per_kg`` (``rho C_d A / 2m``) takes the brakes' shortfall
         (:func:`brake_shortfall_m`) off the gap, as the on-board step does (0: none)."""
         c, gap, ve, vp, d = _arrays(cmd, gap_m, speed_e_mps, speed_p_mps, d_max_mps2)
-        if drag_per_kg:
-            v3 = np.maximum(ve, 0.0)
-            gap = gap - 2.0 * drag_per_kg * lag_s * v3 * v3 * v3 / (3.0 * np.maximum(d, 0.1))
         if accel_e_mps2 is None:
             a = c
         else:
             a = _arrays(accel_e_mps2, c)[0]
-        out, margin = _batch_guard(c, gap, ve, vp, d, self.guard_extra_s, lag_s, a)
+        out, margin = _batch_guard(c, gap, ve, vp, d, self.guard_extra_s, lag_s, a,
+                                   float(drag_per_kg))
         return np.asarray(out), np.asarray(margin)
