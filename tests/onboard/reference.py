@@ -34,6 +34,7 @@ from raccon.onboard.features import (
 )
 from raccon.onboard.filters import steady_state
 from raccon.onboard.kernel import BLIND_S
+from raccon.onboard.lag_id import LAG_GAIN_SPREAD, LAG_GAIN_STEP
 from raccon.onboard.mitigator import FAULT_BRAKE_SHORTFALL_MPS2
 from raccon.onboard.plausibility import GUARD_MAX_STEPS, GUARD_TOL_SHARE
 from raccon.onboard.runtime import OnboardRuntime
@@ -234,21 +235,26 @@ class ReferenceStep:
         self.gate_run = np.zeros(B)
         self.gated = np.zeros(B, bool)
 
-    def _lag(self, v_e: np.ndarray, a_e: np.ndarray, d: np.ndarray) -> np.ndarray:
-        """The lag bank (see lag_id): first-order models on last step's command, each fitted
-        to the accelerometer with a gain (0.75-1.35) and an offset by weighted least
-        squares; the parabola-refined best fit, guarded by the nominal lag early on."""
+    def _lag(self, v_e: np.ndarray, a_e: np.ndarray, d: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray]:
+        """The lag bank (see lag_id): first-order models of the force per kg the
+        feed-forward asks for (last step's command plus the resistance), less the
+        resistance, each fitted to the accelerometer with a gain (0.75-1.35) and an offset
+        by weighted least squares; the parabola-refined best fit, guarded by the nominal lag
+        early on. Also the share of a braking command the guard counts on (from the best
+        fit's gain)."""
         c, dt = self.c, self.c["dt_s"]
         own_ok = self.own_s == 0.0
         first = ~self.lag_started
-        drive = (np.minimum(c["drive"], c["power_per_kg"] / np.maximum(v_e, 1.0))
-                 - c["drag_per_kg"] * v_e * v_e - c["rolling"])
-        u = np.clip(self.prev_cmd, -d, drive)
+        res = c["drag_per_kg"] * v_e * v_e + c["rolling"]
+        drive = np.minimum(c["drive"], c["power_per_kg"] / np.maximum(v_e, 1.0)) - res
+        u = np.clip(self.prev_cmd, -d, drive) + res
         inside = (self.prev_cmd > -d + 0.2) & (self.prev_cmd < 0.9 * drive)
         self.lag_run = np.where(inside, self.lag_run + dt, 0.0)
         sample = own_ok & (v_e > 1.0) & (self.lag_run >= 0.5) & ~first
         lam = 1.0 - dt / c["lag_window"]
-        a_new = self.lag_a + (1.0 - np.exp(-dt / self.taus)) * (u[:, None] - self.lag_a)
+        f_new = self.lag_a + (1.0 - np.exp(-dt / self.taus)) * (u[:, None] - self.lag_a)
+        a_new = f_new - res[:, None]
         sm = sample[:, None]
         for name, val in (("sxx", a_new * a_new), ("sxy", a_new * a_e[:, None]),
                           ("sx", a_new)):
@@ -267,10 +273,10 @@ class ReferenceStep:
                          + o * o * sn, 0.0)
         self.lag_j = np.where(sm & (sn > 0), rss, self.lag_j)
         standing = own_ok & (v_e <= 1.0)
-        a_new = np.where(standing[:, None] & ~sm, a_e[:, None], a_new)
+        f_new = np.where(standing[:, None] & ~sm, (a_e + res)[:, None], f_new)
         start = first & own_ok
-        self.lag_a = np.where(start[:, None], a_e[:, None],
-                              np.where(first[:, None], self.lag_a, a_new))
+        self.lag_a = np.where(start[:, None], (a_e + res)[:, None],
+                              np.where(first[:, None], self.lag_a, f_new))
         self.lag_started |= start
         self.lag_n += np.where(sample, dt, 0.0)
         k = np.argmin(self.lag_j, axis=1)
@@ -286,7 +292,19 @@ class ReferenceStep:
                         np.where(self.lag_n < c["lag_min"],
                                  np.maximum(c["lag_s"], est + c["lag_margin"]),
                                  est + c["lag_margin"]))
-        return np.where(first, c["lag_s"], used)
+        gain = np.where((self.lag_n >= c["lag_min"]) & (sn[:, 0] > 0),
+                        np.floor(g[rows, k] / LAG_GAIN_STEP) * LAG_GAIN_STEP, 1.0)
+        m = LAG_GAIN_SPREAD  # brake_share: 1 within the spread, the gain beyond twice it
+        share = np.where(gain >= 1.0 - m, 1.0, np.where(
+            gain <= 1.0 - 2.0 * m, gain, 1.0 - 2.0 * m + 2.0 * (gain - (1.0 - 2.0 * m))))
+        return np.where(first, c["lag_s"], used), np.where(first, 1.0, share)
+
+    def applied(self, cmd: np.ndarray) -> None:
+        """The command the vehicle applied this step (the compiled step's): what the next
+        step's jerk limit and lag bank build on. The two steps agree to 1e-9, not to the
+        bit, and the accelerometer measures the response to the applied one: the lag bank
+        fed the oracle's own command would fit a response to a command never given."""
+        self.prev_cmd = np.array(cmd, dtype=np.float64)
 
     def step(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         c, x = self.c, self.x
@@ -488,7 +506,8 @@ class ReferenceStep:
             mit_cmd = np.minimum(chosen, self.prev_cmd + c["max_jerk_mps3"] * dt)
             cmd = np.where(mit, mit_cmd, cmd)
             choice = np.where(mit, col + 1, choice)
-            lag = self._lag(v_e, a_e, d) if c["lag_on"] else np.full(len(cmd), c["lag_s"])
+            lag, share = ((self._lag(v_e, a_e, d)) if c["lag_on"]
+                          else (np.full(len(cmd), c["lag_s"]), np.ones(len(cmd))))
             # P may have braked since the sample (a refused reading is the filter's: not aged)
             age = np.where(self.fault_s == 0.0, np.minimum(self.radar_age, 0.25), 0.0)
             vp_now = np.maximum(v_p - d * age, 0.0)
@@ -496,7 +515,11 @@ class ReferenceStep:
             if c["guard_on"]:
                 v_g = v_e + c["allow_ve"]
                 v3 = np.maximum(v_g, 0.0)  # the kernel's order of operations, to the bit
-                short = 2.0 * c["drag_per_kg"] * lag * v3 * v3 * v3 / (3.0 * np.maximum(d, 0.1))
+                dd = np.maximum(d, 0.1)
+                short = 2.0 * c["drag_per_kg"] * lag * v3 * v3 * v3 / (3.0 * dd)
+                # brakes that deliver share x d stop 1/share - 1 longer
+                short = np.where(share < 1.0, short + v3 * v3 / (2.0 * dd) * (1.0 / share - 1.0),
+                                 short)
                 cmd = guard(cmd, np.minimum(gap_now, x[:, 0]) - short, v_g,
                             np.maximum(np.minimum(vp_now, x[:, 1]) - self.allow_vp, 0.0), d,
                             c["hold_s_guard"], lag, a_e)

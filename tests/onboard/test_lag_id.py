@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from raccon.onboard.lag_id import LAG_GRID_S, LagIdentifier
+from raccon.onboard.lag_id import LAG_GAIN_SPREAD, LAG_GRID_S, LagIdentifier, brake_share
 from raccon.onboard.runtime import OnboardRuntime
 from raccon.onboard.strategy import RacconStrategy
 from raccon.world import layout as lay
@@ -113,6 +113,34 @@ def test_a_load_the_feed_forward_does_not_know_does_not_fool_it(bundle, mass_kg)
     simulate([Scenario(e, None, 3) for e in envs], strat, world, 30.0)
     assert np.all(np.abs(strat.runtime.lag_estimate_s_ - 0.45) < 0.04), \
         strat.runtime.lag_estimate_s_
+    # the gain is the feed-forward's mass over the true one; the guard counts on brakes
+    # that deliver that share of a command, and no more than the command (a lighter car)
+    gain = strat.runtime.state_["lag_gain"]
+    assert np.all(np.abs(gain - 1500.0 / mass_kg) < 0.02), gain
+    share = strat.runtime.brake_share_
+    np.testing.assert_array_equal(share, gain if mass_kg > 1500.0 else 1.0)
+
+
+@pytest.mark.parametrize("lag_s", [0.1, 0.3, 0.6])
+def test_at_the_nominal_mass_the_guard_counts_on_the_whole_brake(bundle, lag_s) -> None:
+    """The fitted gain spreads by about 1 % around 1 at the nominal mass; within
+    ``LAG_GAIN_SPREAD`` it is not believed, so the guard does not keep a longer gap for a
+    car that brakes as it should."""
+    strat, _ = _drive(bundle, lag_s)
+    gain = strat.runtime.state_["lag_gain"]
+    assert np.all(np.abs(gain - 1.0) < LAG_GAIN_SPREAD), gain
+    np.testing.assert_array_equal(strat.runtime.brake_share_, 1.0)
+
+
+def test_the_brake_share_is_continuous_and_believes_a_clear_gain() -> None:
+    """1 within the spread, the gain itself beyond twice the spread, a line between: never
+    above 1, never below the gain, and no step anywhere (the guard's gap moves with it)."""
+    g = np.linspace(0.75, 1.35, 60001)
+    share = np.array([brake_share(x) for x in g])
+    assert np.all(share <= 1.0) and np.all(share >= np.minimum(g, 1.0) - 1e-15)
+    assert np.all(share[g <= 1.0 - 2 * LAG_GAIN_SPREAD] == g[g <= 1.0 - 2 * LAG_GAIN_SPREAD])
+    assert np.all(share[g >= 1.0 - LAG_GAIN_SPREAD] == 1.0)
+    assert np.all(np.diff(share) >= 0.0) and np.max(np.diff(share)) < 3 * (g[1] - g[0])
 
 
 @pytest.mark.parametrize(("kw", "needle"), [

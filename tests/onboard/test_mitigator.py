@@ -257,3 +257,27 @@ def test_the_batch_guard_takes_the_brakes_shortfall_off_the_gap_as_the_step_does
     np.testing.assert_array_equal(with_drag[0], by_hand[0])
     np.testing.assert_array_equal(with_drag[1], by_hand[1])
     assert with_drag[0][0] < chk.guard(cmd, gap, v_e, v_p, d, 0.6, 0.0)[0][0]
+
+
+def test_brakes_that_deliver_a_share_of_the_command_take_that_much_longer_to_stop() -> None:
+    """A brake share ``g`` < 1 adds ``v^2 / (2 d) (1 / g - 1)`` to the shortfall (the stop at
+    ``g d`` instead of ``d``); a share of 1 adds nothing; the batch guard applies it as the
+    step does, and a bad share is refused by name."""
+    from raccon.onboard.plausibility import brake_shortfall_m
+
+    k = 0.5 * 1.225 * 0.66 / 1500.0
+    for v, dd, g in ((32.0, 2.65, 0.8333), (25.0, 7.9, 0.95), (0.0, 4.8, 0.8)):
+        extra = brake_shortfall_m(v, dd, 0.3, k, g) - brake_shortfall_m(v, dd, 0.3, k)
+        assert extra == pytest.approx(v * v / (2 * dd) * (1 / g - 1), rel=1e-12, abs=1e-12)
+    assert brake_shortfall_m(32.0, 2.65, 0.3, k, 1.0) == brake_shortfall_m(32.0, 2.65, 0.3, k)
+    assert brake_shortfall_m(32.0, 2.65, 0.3, k, 1.25) == brake_shortfall_m(32.0, 2.65, 0.3, k)
+    chk = PlausibilityChecker()
+    cmd, gap, v_e, v_p, d = np.array([1.0, 0.5]), np.array([30.0, 18.0]), \
+        np.array([30.0, 25.0]), np.array([30.0, 24.0]), np.array([2.65, 7.9])
+    weak = chk.guard(cmd, gap, v_e, v_p, d, 0.3, 0.0, drag_per_kg=k, brake_share=0.85)
+    short = np.array([brake_shortfall_m(v, dd, 0.3, k, 0.85) for v, dd in zip(v_e, d, strict=True)])
+    by_hand = chk.guard(cmd, gap - short, v_e, v_p, d, 0.3, 0.0)
+    np.testing.assert_array_equal(weak[0], by_hand[0])
+    assert np.all(weak[0] < chk.guard(cmd, gap, v_e, v_p, d, 0.3, 0.0, drag_per_kg=k)[0])
+    with pytest.raises(ValueError, match=r"brake_share: got 0.0"):
+        chk.guard(cmd, gap, v_e, v_p, d, 0.3, 0.0, brake_share=0.0)

@@ -42,6 +42,7 @@ class _Twin(RacconStrategy):
         ref = self.ref.step(obs)
         alive = obs[:, lay.O_ALIVE] > 0.5
         np.testing.assert_allclose(cmd[alive], ref["cmd"][alive], rtol=1e-9, atol=1e-9)
+        self.ref.applied(cmd)
         np.testing.assert_array_equal(self.runtime.flag_[alive], ref["flag"][alive])
         np.testing.assert_array_equal(self.runtime.out_["mode"][alive], ref["mode"][alive])
         np.testing.assert_array_equal(self.runtime.out_["choice"][alive], ref["choice"][alive])
@@ -574,6 +575,7 @@ def test_long_sensor_faults_compiled_and_oracle_agree(bundle, mode) -> None:
         cmd = rt.step(obs)
         want = ref.step(obs)
         np.testing.assert_allclose(cmd, want["cmd"], rtol=1e-9, atol=1e-9, err_msg=str(i))
+        ref.applied(cmd)
         np.testing.assert_array_equal(rt.out_["sensor_fault"] > 0.5, want["fault"],
                                       err_msg=str(i))
         np.testing.assert_array_equal(rt.out_["msg_check"], want["msg_check"], err_msg=str(i))

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from raccon.attacks.spec import AttackSpec
 from raccon.onboard.bundle import load_bundle
+from raccon.onboard.lag_id import LagIdentifier
 from raccon.onboard.message_checks import MessageChecker
 from raccon.onboard.plausibility import PlausibilityChecker
 from raccon.onboard.runtime import OnboardRuntime
@@ -149,7 +150,7 @@ def test_without_the_guard_a_blind_detector_lets_the_ego_collide(blind) -> None:
                    "the guard alone lets the ego collide at the edge on snow")
 def test_the_default_guard_alone_holds_at_the_edge_on_snow(blind) -> None:
     """Lag 0.6 s, 32 m/s rising to 35, P's full stop hidden, the world's noise: the default
-    guard (no allowance) collides in 5 of 12 seeds, this one among them (docs/safety.md)."""
+    guard (no allowance) collides in 4 of 12 seeds, this one among them (docs/safety.md)."""
     e = ENVIRONMENTS["city-day-snowy"]
     hide = AttackSpec(name="a", operation="mutation", frequency="continuous", start_s=1.0,
                       bias={"kind": "floor", "b": 0.0}, mechanism="mitm")
@@ -170,12 +171,13 @@ _HIDE = AttackSpec(name="a", operation="mutation", frequency="continuous", start
 
 
 def _quiet_min_gap(bundle, hold: float, env: str, lag: float, v0: float,  # type: ignore[no-untyped-def]
-                   cruise: float, world: WorldConfig | None = None) -> float:
+                   cruise: float, world: WorldConfig | None = None,
+                   lag_id: LagIdentifier | None = None) -> float:
     """The smallest gap the blind guard (no allowance, hold ``hold``) keeps behind P's
     hidden full stop at 12 s, in ``world`` (by default the world without sensor noise);
     0 for a collision."""
     strat = RacconStrategy(bundle, make_runtime=lambda b, c: OnboardRuntime.from_bundle(
-        b, collector=c, messages=MessageChecker(enabled=False),
+        b, collector=c, messages=MessageChecker(enabled=False), lag_id=lag_id,
         checker=PlausibilityChecker(guard_extra_s=hold, noise_sigmas=0.0)))
     rt = strat.make_runtime(bundle, None).reset([env])
     assert rt.config_["guard_hold_s"][0] == hold  # the hold reaches the kernel
@@ -204,6 +206,22 @@ def test_without_noise_the_default_guard_keeps_the_standstill_distance_at_35_mps
     makes up for, which over a 13 s stop at a 0.6 s lag costs about 1.7 m; without
     ``brake_shortfall_m`` the blind guard collided here even without noise."""
     assert _quiet_min_gap(blind, 0.2, "city-day-snowy", 0.6, 32.0, 0.3) >= 0.99 * G_MIN_M
+
+
+def test_without_noise_a_car_heavier_than_its_feed_forward_believes_keeps_its_distance(
+        blind) -> None:
+    """Mass +20 % with the feed-forward at 1500 kg: a command of ``-D`` brakes at ``D / 1.2``.
+    The identified gain (0.83) tells the guard, which then keeps the standstill distance on
+    snow and on a dry highway; with the identification off (the nominal lag is the true
+    one here, so only the gain is missing) the same stops collide."""
+    from raccon.world.config import VehicleConfig
+
+    heavy = _quiet(WorldConfig(vehicle=VehicleConfig(mass_kg=1800.0, controller_mass_kg=1500.0)))
+    for env, v0, cruise in (("city-day-snowy", 20.0, 0.2), ("highway-day-clear", 30.0, 0.0)):
+        kept = _quiet_min_gap(blind, 0.2, env, 0.3, v0, cruise, world=heavy)
+        unaware = _quiet_min_gap(blind, 0.2, env, 0.3, v0, cruise, world=heavy,
+                                 lag_id=LagIdentifier(enabled=False))
+        assert kept >= 0.99 * G_MIN_M and unaware == 0.0, (env, kept, unaware)
 
 
 def test_a_hold_shorter_than_the_control_period_is_refused(blind) -> None:

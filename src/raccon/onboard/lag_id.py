@@ -7,11 +7,15 @@ lag promises a margin it does not keep. The ego identifies its own lag from what
 knows: the command it gave last step and the acceleration its accelerometer measures now.
 
 A bank of first-order models, one per candidate lag ``tau_k`` of :data:`LAG_GRID_S` (0.05 to
-0.80 s), runs on the commanded acceleration (clipped to what the vehicle can do: ``-D_max``
-to its drive limit); each model's output is fitted to the measured acceleration with a gain
-(0.75 to 1.35: a load or a lighter car the feed-forward does not know) and an offset (drag,
-grade), by least squares over weighted sums that forget with a time of ``window_s``; the
-fitted squared error ranks the models. The estimate is the grid minimum, refined
+0.80 s), runs on what the feed-forward asks the actuator for: the commanded acceleration
+(clipped to what the vehicle can do: ``-D_max`` to its drive limit) plus the resistance per
+kilogram it adds (drag and rolling, the bundle's vehicle); the force lags, the resistance
+does not, so each model's output is its lagged demand less the resistance now (a bank on
+the command alone read the fading drag as a gain of about 0.995 at highway speeds). Each
+output is fitted to the measured acceleration with a gain (0.75 to 1.35: a load or a
+lighter car the feed-forward does not know) and an offset (a resistance it does not know),
+by least squares over weighted sums that forget with a time of ``window_s``; the fitted
+squared error ranks the models. The estimate is the grid minimum, refined
 by a parabola through its neighbours. It is an output-error estimate: measurement noise
 enters only the error, never a regressor, so it is unbiased (measured on benign drives at
 lags 0.1 to 0.6 s: within 0.025 s after 5 s of driving). A sample counts only while the own
@@ -25,6 +29,11 @@ The guard then uses (``lag_used_s``):
   seconds of valid samples (the identification is not yet sure, and only a longer lag is
   believed early);
 * the identified lag plus ``margin_s`` after that.
+
+The best model's gain (``s.lag_gain``, once ``min_s`` seconds of samples are in) is the
+share of a command the car delivers: ``m_ff / m`` for a car heavier than its feed-forward
+believes, whose brakes then give that share of ``D_max``. :func:`brake_share` turns it into
+the share the stopping guard counts on (its spread at the nominal mass is not believed).
 
 V2V attacks cannot touch it: it reads only the ego's own command and accelerometer.
 :func:`lag_identify` is the compiled step; :class:`LagIdentifier` holds the settings.
@@ -52,6 +61,11 @@ LAG_SETTLE_S = 0.5
 #: feed-forward does not know (mass +-20 %: 0.83-1.25), fitted with an offset (drag, grade)
 LAG_GAIN_MIN = 0.75
 LAG_GAIN_MAX = 1.35
+#: the fitted gain's spread below 1 on benign drives at the nominal mass (p1 0.986 over
+#: drives at lags 0.1-0.6 s): :func:`brake_share` believes a gain only beyond it
+LAG_GAIN_SPREAD = 0.015
+#: the fitted gain is rounded down to this step
+LAG_GAIN_STEP = 1e-4
 #: valid samples (s) before the identified lag is believed at all
 LAG_FIRST_S = 1.0
 
@@ -62,27 +76,50 @@ def lag_alphas(dt_s: float) -> np.ndarray:
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
+def _fit_gain(sxx: float, sxy: float, sx: float, sy: float, sn: float) -> float:
+    """The least-squares gain of ``a ~ g * model + o`` over the weighted sums, held within
+    [:data:`LAG_GAIN_MIN`, :data:`LAG_GAIN_MAX`] (1 where the sums do not determine it)."""
+    det = sxx * sn - sx * sx
+    g = (sxy * sn - sx * sy) / det if det > 1e-12 * max(sxx * sn, 1e-300) else 1.0
+    return min(max(g, LAG_GAIN_MIN), LAG_GAIN_MAX)
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
 def _fit_rss(sxx: float, sxy: float, sx: float, sy: float, syy: float, sn: float) -> float:
     """The least squared error of ``a ~ g * model + o`` over the weighted sums, the gain
     ``g`` held within [:data:`LAG_GAIN_MIN`, :data:`LAG_GAIN_MAX`]."""
     if sn <= 0.0:
         return 0.0
-    det = sxx * sn - sx * sx
-    g = (sxy * sn - sx * sy) / det if det > 1e-12 * max(sxx * sn, 1e-300) else 1.0
-    g = min(max(g, LAG_GAIN_MIN), LAG_GAIN_MAX)
+    g = _fit_gain(sxx, sxy, sx, sy, sn)
     o = (sy - g * sx) / sn
     rss = syy - 2.0 * g * sxy - 2.0 * o * sy + g * g * sxx + 2.0 * g * o * sx + o * o * sn
     return max(rss, 0.0)
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
+def brake_share(gain: float) -> float:
+    """The share of a braking command the stopping guard counts on, from the identified gain:
+    1 while the gain is within :data:`LAG_GAIN_SPREAD` of 1 (the fit's spread at the nominal
+    mass), the gain itself once it is twice that below, and in between a line that joins
+    the two (so the guard's gap moves continuously with the estimate)."""
+    m = LAG_GAIN_SPREAD
+    if gain >= 1.0 - m:
+        return 1.0
+    if gain <= 1.0 - 2.0 * m:
+        return gain
+    return 1.0 - 2.0 * m + 2.0 * (gain - (1.0 - 2.0 * m))
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
 def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
-                 own_ok: bool, d: float, drive_max: float, lam: float, dt: float,
+                 own_ok: bool, d: float, drive_max: float, res: float, lam: float, dt: float,
                  nominal: float, min_s: float, margin: float) -> float:
-    """Advance the row's model bank (``s.lag_a`` and the weighted sums of the fits) by one
-    step; return the lag the guard uses now (also left in ``s.lag_used_s``; the estimate
-    itself in ``s.lag_est_s``, each model's fitted error in ``s.lag_j``)."""
-    u = min(max(u_prev, -d), drive_max)
+    """Advance the row's model bank (``s.lag_a``: each model's lagged force per kg, and the
+    weighted sums of the fits) by one step; return the lag the guard uses now (also left in
+    ``s.lag_used_s``; the estimate itself in ``s.lag_est_s``, the best fit's gain in
+    ``s.lag_gain``, each model's fitted error in ``s.lag_j``). ``res``: the resistance per kg
+    the feed-forward adds to the command at this speed (drag and rolling)."""
+    u = min(max(u_prev, -d), drive_max) + res
     # a command at a limit is not followed as the model says (the resistances are only
     # nominal), and the models need a while to forget one
     inside = -d + LAG_LIMIT_MARGIN_MPS2 < u_prev < LAG_DRIVE_SHARE * drive_max
@@ -95,9 +132,10 @@ def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
     if s.lag_started == 0.0:
         if own_ok:
             for k in range(n):
-                am[k] = a_meas
+                am[k] = a_meas + res
             s.lag_started = 1.0
         s.lag_used_s = nominal
+        s.lag_gain = 1.0
         return nominal
     if sample:
         s.lag_sy = lam * s.lag_sy + a_meas
@@ -107,15 +145,16 @@ def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
     standing = own_ok and v_e <= LAG_MIN_SPEED_MPS
     best = 0
     for k in range(n):
-        ak = am[k] + alpha[k] * (u - am[k])
+        fk = am[k] + alpha[k] * (u - am[k])
         if sample:
+            ak = fk - res  # the force lags, the resistance does not
             sxx[k] = lam * sxx[k] + ak * ak
             sxy[k] = lam * sxy[k] + ak * a_meas
             sx[k] = lam * sx[k] + ak
             jm[k] = _fit_rss(sxx[k], sxy[k], sx[k], sy, syy, sn)
         elif standing:
-            ak = a_meas  # standing: the models restart from what is measured
-        am[k] = ak
+            fk = a_meas + res  # standing: the models restart from what is measured
+        am[k] = fk
         if jm[k] < jm[best]:
             best = k
     if sample:
@@ -128,6 +167,10 @@ def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
             shift = min(0.5, max(-0.5, 0.5 * (jm[best - 1] - jm[best + 1]) / den))
     est = grid[best] + shift * (grid[1] - grid[0])
     s.lag_est_s = est
+    # the best model's gain: the share of a command the vehicle delivers (1 until believed),
+    # rounded down to LAG_GAIN_STEP (its fit cancels digits: the guard must not chase them)
+    s.lag_gain = (np.floor(_fit_gain(sxx[best], sxy[best], sx[best], sy, sn) / LAG_GAIN_STEP)
+                  * LAG_GAIN_STEP if s.lag_n_s >= min_s and sn > 0.0 else 1.0)
     if s.lag_n_s < LAG_FIRST_S:
         used = nominal
     elif s.lag_n_s < min_s:

@@ -16,8 +16,9 @@ closing a large gap at full throttle, otherwise collides in such a stop once the
 0.3 s or more. Its inputs are the smaller of the reading (aged to now as if P had braked
 since the sample) and the filter's estimate; the speeds can be moved ``noise_sigmas``
 nominal noise sigmas further to the unsafe side (P's down, the ego's up; 0 by default), and
-the gap is shortened by what the ego's brakes lose to the fading drag in the stop
-(:func:`brake_shortfall_m`). The gap's own noise (0.05-0.1 m) is left to ``G_min``, the
+the gap is shortened by what the ego's brakes lose in the stop, to the fading drag and,
+in a car heavier than its feed-forward believes, to brakes that deliver only a share of
+the command (:func:`brake_shortfall_m`). The gap's own noise (0.05-0.1 m) is left to ``G_min``, the
 metre the guard keeps at the stop: an allowance on it left CACC no margin at its standstill
 gap. The induction of docs/safety.md needs a hold of at least a control period, and the
 aged inputs already cover the sample's age: without sensor noise a hold of 0.01 s keeps the
@@ -126,17 +127,30 @@ def stop_margin_m(c: float, gap: float, v_e: float, v_p: float, d: float, hold_s
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
-def brake_shortfall_m(v_e: float, d: float, lag_s: float, drag_per_kg: float) -> float:
-    """Stopping distance (m) the ego's brakes lose to the drag in a stop from ``v_e`` at ``d``.
+def brake_shortfall_m(v_e: float, d: float, lag_s: float, drag_per_kg: float,
+                      gain: float = 1.0) -> float:
+    """Stopping distance (m) the ego's brakes lose in a stop from ``v_e`` at ``d``: to the
+    drag, and to a car that delivers only ``gain`` of a braking command.
 
     The actuator lags forces: braking at ``d`` asks for ``m d`` less the drag, a demand that
     rises as the drag fades with the speed, and the brake force follows it ``lag_s`` late, so
     the ego brakes about ``lag_s x 2 drag_per_kg x v x d`` short of ``d`` (``drag_per_kg`` =
     ``rho C_d A / 2m``, the feed-forward's own). Over the stop (``v = v_e - d t``) that costs
     ``2 drag_per_kg lag_s v_e^3 / (3 d)``: 1.7 m from 35 m/s on snow at a 0.6 s lag, 0.12 m from
-    25 m/s on a dry road at 0.35 s (docs/safety.md, A2)."""
+    25 m/s on a dry road at 0.35 s (docs/safety.md, A2).
+
+    A car heavier than its feed-forward believes brakes at ``gain x d`` (``gain`` = the
+    feed-forward's mass over the true one: the brake force asked for is the feed-forward's
+    ``m d``): its stop from ``v_e`` is ``v_e^2 / (2 d) x (1 / gain - 1)`` longer, 30 m from
+    32 m/s on snow at +20 %. The gain is the lag identification's
+    (:func:`raccon.onboard.lag_id.brake_share`); above 1 (a lighter car) the brakes still
+    deliver only ``d``, the command's limit."""
     v = max(v_e, 0.0)
-    return 2.0 * drag_per_kg * lag_s * v * v * v / (3.0 * max(d, 0.1))
+    dd = max(d, 0.1)
+    short = 2.0 * drag_per_kg * lag_s * v * v * v / (3.0 * dd)
+    if gain < 1.0:  # the brakes deliver gain x d: the stop from v is 1/gain - 1 longer
+        short += v * v / (2.0 * dd) * (1.0 / gain - 1.0)
+    return short
 
 
 #: the guard's answer is within this share of ``[-d, cmd]`` below the largest safe command
@@ -227,11 +241,11 @@ def _batch_choose(c, gap, v_e, v_p, d, h, min_thw):
 
 
 @nb.njit(cache=True, error_model="numpy")
-def _batch_guard(cmd, gap, v_e, v_p, d, hold, lag, a_now, drag):
+def _batch_guard(cmd, gap, v_e, v_p, d, hold, lag, a_now, drag, share):
     out = np.empty(cmd.shape[0])
     margin = np.empty(cmd.shape[0])
     for i in range(cmd.shape[0]):
-        g = gap[i] - brake_shortfall_m(v_e[i], d[i], lag, drag)  # as the on-board step
+        g = gap[i] - brake_shortfall_m(v_e[i], d[i], lag, drag, share)  # as the on-board step
         out[i] = stopping_guard(cmd[i], g, v_e[i], v_p[i], d[i], hold, lag, a_now[i])
         margin[i] = stop_margin_m(out[i], g, v_e[i], v_p[i], d[i], hold, lag, a_now[i])
     return out, margin
@@ -282,17 +296,21 @@ class PlausibilityChecker(Params):
 
     def guard(self, cmd: np.ndarray, gap_m: np.ndarray, speed_e_mps: np.ndarray,
               speed_p_mps: np.ndarray, d_max_mps2: np.ndarray | float, lag_s: float,
-              accel_e_mps2: np.ndarray | float | None = None, drag_per_kg: float = 0.0
-              ) -> tuple[np.ndarray, np.ndarray]:
+              accel_e_mps2: np.ndarray | float | None = None, drag_per_kg: float = 0.0,
+              brake_share: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """The guarded commands and the stopping margin (m) they leave; ``accel_e_mps2`` is
         the ego's measured acceleration now (by default: the command, as if the actuator
-        were there already); ``drag_per_kg`` (``rho C_d A / 2m``) takes the brakes' shortfall
-        (:func:`brake_shortfall_m`) off the gap, as the on-board step does (0: none)."""
+        were there already); ``drag_per_kg`` (``rho C_d A / 2m``) and ``brake_share`` (the
+        share of a braking command the brakes deliver, :func:`raccon.onboard.lag_id.
+        brake_share`) take the brakes' shortfall (:func:`brake_shortfall_m`) off the gap, as
+        the on-board step does (0 and 1: none)."""
+        if not 0.0 < brake_share <= 1.0:
+            raise ValueError(f"brake_share: got {brake_share}; expected within (0, 1]")
         c, gap, ve, vp, d = _arrays(cmd, gap_m, speed_e_mps, speed_p_mps, d_max_mps2)
         if accel_e_mps2 is None:
             a = c
         else:
             a = _arrays(accel_e_mps2, c)[0]
         out, margin = _batch_guard(c, gap, ve, vp, d, self.guard_extra_s, lag_s, a,
-                                   float(drag_per_kg))
+                                   float(drag_per_kg), float(brake_share))
         return np.asarray(out), np.asarray(margin)

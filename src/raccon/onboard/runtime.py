@@ -27,7 +27,7 @@ from raccon.onboard.collector import DataCollector
 from raccon.onboard.comparator import Comparator, noise_scale_of
 from raccon.onboard.features import HISTORY_STEPS, N_PAPER, N_TRUSTED
 from raccon.onboard.filters import filter_gains
-from raccon.onboard.lag_id import LagIdentifier, lag_alphas
+from raccon.onboard.lag_id import LagIdentifier, brake_share, lag_alphas
 from raccon.onboard.message_checks import MessageChecker
 from raccon.onboard.mitigator import CHOICES, Mitigator
 from raccon.onboard.mlp import hidden_width
@@ -166,6 +166,7 @@ class OnboardRuntime:
         factors = sen.noise_factors(envs)
         self.state_ = np.zeros(B, K.STATE_DTYPE)
         self.state_["threshold"] = self.comparator.threshold_for(envs)
+        self.state_["lag_gain"] = 1.0  # the brakes deliver what is asked, until identified
         self.state_["noise_ref"], self.state_["jerk_ref"] = self.comparator.reference_for(envs)
         k = self.checker.noise_sigmas
         self.state_["allow_vp_mps"] = k * sen.speed_noise_mps * factors
@@ -332,6 +333,15 @@ class OnboardRuntime:
         """Per row, the actuator lag the stopping guard uses now (identified, or nominal; 0
         where no guard runs: degrade-to-ACC, the paper's design)."""
         return self.state_["lag_used_s"].copy()
+
+    @property
+    def brake_share_(self) -> np.ndarray:
+        """Per row, the share of a braking command the stopping guard counts on: from the
+        identified gain (:func:`raccon.onboard.lag_id.brake_share`; 1 before it is
+        believed, and where no identification runs)."""
+        s = self.state_
+        on = bool(self.config_["lag_enabled"][0]) and bool(self.config_["guard_enabled"][0])
+        return np.array([brake_share(g) if on else 1.0 for g in s["lag_gain"]])
 
     @property
     def lag_estimate_s_(self) -> np.ndarray:
