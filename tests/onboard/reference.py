@@ -34,7 +34,7 @@ from raccon.onboard.features import (
 )
 from raccon.onboard.filters import steady_state
 from raccon.onboard.kernel import BLIND_S
-from raccon.onboard.lag_id import LAG_GAIN_SPREAD, LAG_GAIN_STEP
+from raccon.onboard.lag_id import LAG_GAIN_MAX, LAG_GAIN_MIN, LAG_GAIN_SPREAD, LAG_GAIN_STEP
 from raccon.onboard.mitigator import FAULT_BRAKE_SHORTFALL_MPS2
 from raccon.onboard.plausibility import GUARD_MAX_STEPS, GUARD_TOL_SHARE
 from raccon.onboard.runtime import OnboardRuntime
@@ -70,10 +70,11 @@ def worst_thw(a_e, gap, v_e, v_p, d, h):  # noqa: ANN001, ANN201
     return np.where(gap_h >= 0.0, gap_h / np.maximum(v_h, 1.0), gap_h / np.maximum(v_e, 1.0))
 
 
-def stop_margin(c, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
+def stop_margin(c, gap, v_e, v_p, d, hold, lag, a_now, share=1.0):  # noqa: ANN001, ANN201
     """The lagged stopping model, vectorised (see plausibility.stop_margin_m)."""
     tau = np.maximum(lag, 1e-3)
     v0 = np.maximum(v_e, 0.0)
+    c = np.where(c >= 0.0, c, share * c)  # a braking command, as the brakes deliver it
     k = np.exp(-hold / tau)
     v1 = v0 + c * hold + (a_now - c) * tau * (1.0 - k)
     lo_t, hi_t = np.zeros_like(v1), np.full_like(v1, hold)
@@ -86,27 +87,28 @@ def stop_margin(c, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
                         + (a_now - c) * tau * (th - tau * (1.0 - np.exp(-th / tau))), 0.0)
     x1 = np.maximum(v0 * hold + 0.5 * c * hold * hold
                     + (a_now - c) * tau * (hold - tau * (1.0 - k)), 0.0)
-    b = c + (a_now - c) * k + d
-    t = np.maximum((v1 + b * tau) / d, 0.0)
+    de = share * d  # what the ego's brakes deliver
+    b = c + (a_now - c) * k + de
+    t = np.maximum((v1 + b * tau) / de, 0.0)
     for _ in range(4):
         e = np.exp(-t / tau)
-        slope = -d + b * e
-        step = np.where(slope < -1e-9, (v1 - d * t + b * tau * (1.0 - e))
+        slope = -de + b * e
+        step = np.where(slope < -1e-9, (v1 - de * t + b * tau * (1.0 - e))
                         / np.where(slope < -1e-9, slope, -1.0), 0.0)
         t = np.maximum(t - step, 0.0)
-    x2 = np.maximum(v1 * t - 0.5 * d * t * t + b * tau * (t - tau * (1.0 - np.exp(-t / tau))),
+    x2 = np.maximum(v1 * t - 0.5 * de * t * t + b * tau * (t - tau * (1.0 - np.exp(-t / tau))),
                     0.0)
     x = np.where(v1 <= 0.0, x_hold, x1 + x2)
     return gap + v_p * v_p / (2.0 * d) - x - G_MIN_M
 
 
-def guard(cmd, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
+def guard(cmd, gap, v_e, v_p, d, hold, lag, a_now, share=1.0):  # noqa: ANN001, ANN201
     """The largest safe command: Illinois regula falsi on the margin, a bisection where two
     steps did not halve the bracket; vectorised."""
     a0 = a_now
     d = np.asarray(d, float) + np.zeros_like(cmd, dtype=float)
-    m_hi = stop_margin(cmd, gap, v_e, v_p, d, hold, lag, a0)
-    m_lo = stop_margin(-d, gap, v_e, v_p, d, hold, lag, a0)
+    m_hi = stop_margin(cmd, gap, v_e, v_p, d, hold, lag, a0, share)
+    m_lo = stop_margin(-d, gap, v_e, v_p, d, hold, lag, a0, share)
     ok, hopeless = m_hi >= 0.0, m_lo < 0.0
     lo, hi = -d, cmd.astype(float)
     tol = (cmd + d) * GUARD_TOL_SHARE
@@ -124,7 +126,7 @@ def guard(cmd, gap, v_e, v_p, d, hold, lag, a_now):  # noqa: ANN001, ANN201
         x = np.where(w > 0.5 * w_prev2, lo + 0.5 * w, sec)
         w_prev2 = np.where(run, w_prev, w_prev2)
         w_prev = np.where(run, w, w_prev)
-        m = stop_margin(x, gap, v_e, v_p, d, hold, lag, a0)
+        m = stop_margin(x, gap, v_e, v_p, d, hold, lag, a0, share)
         good, bad = run & (m >= 0.0), run & ~(m >= 0.0)
         m_hi = np.where(good & (kept == 1), 0.5 * m_hi, m_hi)
         m_lo = np.where(bad & (kept == -1), 0.5 * m_lo, m_lo)
@@ -239,7 +241,7 @@ class ReferenceStep:
              ) -> tuple[np.ndarray, np.ndarray]:
         """The lag bank (see lag_id): first-order models of the force per kg the
         feed-forward asks for (last step's command plus the resistance), less the
-        resistance, each fitted to the accelerometer with a gain (0.75-1.35) and an offset
+        resistance, each fitted to the accelerometer with a gain (0.5-1.35) and an offset
         by weighted least squares; the parabola-refined best fit, guarded by the nominal lag
         early on. Also the share of a braking command the guard counts on (from the best
         fit's gain)."""
@@ -267,7 +269,7 @@ class ReferenceStep:
             det = sxx * sn - sx * sx
             g = np.where(det > 1e-12 * np.maximum(sxx * sn, 1e-300),
                          (sxy * sn - sx * sy) / det, 1.0)
-            g = np.clip(g, 0.75, 1.35)
+            g = np.clip(g, LAG_GAIN_MIN, LAG_GAIN_MAX)
             o = np.where(sn > 0, (sy - g * sx) / sn, 0.0)
         rss = np.maximum(syy - 2 * g * sxy - 2 * o * sy + g * g * sxx + 2 * g * o * sx
                          + o * o * sn, 0.0)
@@ -292,12 +294,20 @@ class ReferenceStep:
                         np.where(self.lag_n < c["lag_min"],
                                  np.maximum(c["lag_s"], est + c["lag_margin"]),
                                  est + c["lag_margin"]))
-        gain = np.where((self.lag_n >= c["lag_min"]) & (sn[:, 0] > 0),
-                        np.floor(g[rows, k] / LAG_GAIN_STEP) * LAG_GAIN_STEP, 1.0)
+        known = (self.lag_n >= 1.0) & (sn[:, 0] > 0)
+        gain = np.where(known, np.floor(g[rows, k] / LAG_GAIN_STEP) * LAG_GAIN_STEP, 1.0)
         m = LAG_GAIN_SPREAD  # brake_share: 1 within the spread, the gain beyond twice it
         share = np.where(gain >= 1.0 - m, 1.0, np.where(
             gain <= 1.0 - 2.0 * m, gain, 1.0 - 2.0 * m + 2.0 * (gain - (1.0 - 2.0 * m))))
-        return np.where(first, c["lag_s"], used), np.where(first, 1.0, share)
+        with np.errstate(divide="ignore", invalid="ignore"):  # phased in from 1 s to min_s
+            w = np.where(self.lag_n >= c["lag_min"], 1.0,
+                         (self.lag_n - 1.0) / (c["lag_min"] - 1.0))
+        share = np.where(known, 1.0 - w * (1.0 - share), 1.0)
+        # what the compiled step keeps in its state, for the twin to compare
+        self.lag_out = np.where(first, c["lag_s"], used)
+        self.gain_out = np.where(first, 1.0, gain)
+        self.share_out = np.where(first, 1.0, share)
+        return self.lag_out, self.share_out
 
     def applied(self, cmd: np.ndarray) -> None:
         """The command the vehicle applied this step (the compiled step's): what the next
@@ -506,7 +516,7 @@ class ReferenceStep:
             mit_cmd = np.minimum(chosen, self.prev_cmd + c["max_jerk_mps3"] * dt)
             cmd = np.where(mit, mit_cmd, cmd)
             choice = np.where(mit, col + 1, choice)
-            lag, share = ((self._lag(v_e, a_e, d)) if c["lag_on"]
+            lag, share = (self._lag(v_e, a_e, d) if c["lag_on"]
                           else (np.full(len(cmd), c["lag_s"]), np.ones(len(cmd))))
             # P may have braked since the sample (a refused reading is the filter's: not aged)
             age = np.where(self.fault_s == 0.0, np.minimum(self.radar_age, 0.25), 0.0)
@@ -515,14 +525,10 @@ class ReferenceStep:
             if c["guard_on"]:
                 v_g = v_e + c["allow_ve"]
                 v3 = np.maximum(v_g, 0.0)  # the kernel's order of operations, to the bit
-                dd = np.maximum(d, 0.1)
-                short = 2.0 * c["drag_per_kg"] * lag * v3 * v3 * v3 / (3.0 * dd)
-                # brakes that deliver share x d stop 1/share - 1 longer
-                short = np.where(share < 1.0, short + v3 * v3 / (2.0 * dd) * (1.0 / share - 1.0),
-                                 short)
+                short = 2.0 * c["drag_per_kg"] * lag * v3 * v3 * v3 / (3.0 * np.maximum(d, 0.1))
                 cmd = guard(cmd, np.minimum(gap_now, x[:, 0]) - short, v_g,
                             np.maximum(np.minimum(vp_now, x[:, 1]) - self.allow_vp, 0.0), d,
-                            c["hold_s_guard"], lag, a_e)
+                            c["hold_s_guard"], lag, a_e, share)
         cmd = np.where((self.fault_s >= c["sensor_fault_s"]) | (self.own_s >= c["sensor_fault_s"]),
                        np.minimum(cmd, -np.minimum(c["sensor_fault_decel_mps2"], d)), cmd)
         cmd = np.where(self.doubt, np.minimum(cmd, 0.0), cmd)

@@ -118,7 +118,7 @@ def test_a_load_the_feed_forward_does_not_know_does_not_fool_it(bundle, mass_kg)
     gain = strat.runtime.state_["lag_gain"]
     assert np.all(np.abs(gain - 1500.0 / mass_kg) < 0.02), gain
     share = strat.runtime.brake_share_
-    np.testing.assert_array_equal(share, gain if mass_kg > 1500.0 else 1.0)
+    np.testing.assert_allclose(share, gain if mass_kg > 1500.0 else 1.0, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("lag_s", [0.1, 0.3, 0.6])

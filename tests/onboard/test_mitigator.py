@@ -163,29 +163,31 @@ def test_stopping_guard_never_raises_and_restores_the_margin(cmd: float, gap: fl
 @settings(max_examples=300, deadline=None)
 @given(gap=st.floats(0.0, 80.0), v_e=st.floats(0.0, 35.0), v_p=st.floats(0.0, 35.0),
        d=st.floats(2.0, 8.0), lag=st.floats(0.05, 0.7), a_now=st.floats(-8.0, 2.5),
-       c1=st.floats(-8.0, 2.5), c2=st.floats(-8.0, 2.5))
+       c1=st.floats(-8.0, 2.5), c2=st.floats(-8.0, 2.5),
+       share=st.one_of(st.just(1.0), st.floats(0.5, 1.0)))
 def test_stop_margin_is_monotone_and_matches_a_simulated_stop(gap, v_e, v_p, d, lag, a_now,
-                                                              c1, c2) -> None:
+                                                              c1, c2, share) -> None:
     """Harder braking never leaves less room; and the closed form never promises more room
-    than a fine simulation of the lagged ego (hold, then full braking) leaves, by more than
-    3 cm, nor less by more than 5 cm plus 1 % of the distance."""
+    than a fine simulation of the lagged ego (hold, then full braking, its brakes delivering
+    ``share`` of ``d``) leaves, by more than 3 cm, nor less by more than 5 cm plus 1 % of the
+    distance."""
     from raccon.onboard.plausibility import stop_margin_m
 
     lo, hi = sorted((max(c1, -d), max(c2, -d)))
     a0 = max(a_now, -d)
     hold = 0.2
-    assert (stop_margin_m(lo, gap, v_e, v_p, d, hold, lag, a0)
-            >= stop_margin_m(hi, gap, v_e, v_p, d, hold, lag, a0) - 1e-9)
+    assert (stop_margin_m(lo, gap, v_e, v_p, d, hold, lag, a0, share)
+            >= stop_margin_m(hi, gap, v_e, v_p, d, hold, lag, a0, share) - 1e-9)
     dt, v, a, x, t = 1e-4, v_e, a0, 0.0, 0.0
     while (t < hold or v > 0.0) and t < 60.0:  # the ego never reverses
-        u = hi if t < hold else -d
+        u = (hi if hi >= 0.0 else share * hi) if t < hold else -share * d
         a = u + (a - u) * np.exp(-dt / lag)  # the lag, exactly over the step
         v_next = max(v + a * dt, 0.0)
         x += 0.5 * (v + v_next) * dt
         v = v_next
         t += dt
     want = gap + v_p * v_p / (2 * d) - x - G_MIN_M
-    got = stop_margin_m(hi, gap, v_e, v_p, d, hold, lag, a0)
+    got = stop_margin_m(hi, gap, v_e, v_p, d, hold, lag, a0, share)
     assert got <= want + 0.03  # never optimistic beyond 3 cm
     assert got >= want - 0.05 - 0.01 * x
 
@@ -259,25 +261,27 @@ def test_the_batch_guard_takes_the_brakes_shortfall_off_the_gap_as_the_step_does
     assert with_drag[0][0] < chk.guard(cmd, gap, v_e, v_p, d, 0.6, 0.0)[0][0]
 
 
-def test_brakes_that_deliver_a_share_of_the_command_take_that_much_longer_to_stop() -> None:
-    """A brake share ``g`` < 1 adds ``v^2 / (2 d) (1 / g - 1)`` to the shortfall (the stop at
-    ``g d`` instead of ``d``); a share of 1 adds nothing; the batch guard applies it as the
-    step does, and a bad share is refused by name."""
-    from raccon.onboard.plausibility import brake_shortfall_m
+def test_the_batch_guard_counts_brakes_that_deliver_a_share_of_the_command() -> None:
+    """``guard(..., brake_share=g)``: the ego's braking is ``g d`` in the stopping model, P's
+    still ``d``. At 30 m/s on snow and 25 m/s on a dry road a command the whole brake
+    allows is cut; the margins are those of ``stop_margin_m`` with the share; a share of 1 is
+    the default; a bad share is refused by name and value."""
+    from raccon.onboard.plausibility import stop_margin_m
 
-    k = 0.5 * 1.225 * 0.66 / 1500.0
-    for v, dd, g in ((32.0, 2.65, 0.8333), (25.0, 7.9, 0.95), (0.0, 4.8, 0.8)):
-        extra = brake_shortfall_m(v, dd, 0.3, k, g) - brake_shortfall_m(v, dd, 0.3, k)
-        assert extra == pytest.approx(v * v / (2 * dd) * (1 / g - 1), rel=1e-12, abs=1e-12)
-    assert brake_shortfall_m(32.0, 2.65, 0.3, k, 1.0) == brake_shortfall_m(32.0, 2.65, 0.3, k)
-    assert brake_shortfall_m(32.0, 2.65, 0.3, k, 1.25) == brake_shortfall_m(32.0, 2.65, 0.3, k)
-    chk = PlausibilityChecker()
+    chk, k = PlausibilityChecker(), 0.5 * 1.225 * 0.66 / 1500.0
     cmd, gap, v_e, v_p, d = np.array([1.0, 0.5]), np.array([30.0, 18.0]), \
         np.array([30.0, 25.0]), np.array([30.0, 24.0]), np.array([2.65, 7.9])
+    whole = chk.guard(cmd, gap, v_e, v_p, d, 0.3, 0.0, drag_per_kg=k)
     weak = chk.guard(cmd, gap, v_e, v_p, d, 0.3, 0.0, drag_per_kg=k, brake_share=0.85)
-    short = np.array([brake_shortfall_m(v, dd, 0.3, k, 0.85) for v, dd in zip(v_e, d, strict=True)])
-    by_hand = chk.guard(cmd, gap - short, v_e, v_p, d, 0.3, 0.0)
-    np.testing.assert_array_equal(weak[0], by_hand[0])
-    assert np.all(weak[0] < chk.guard(cmd, gap, v_e, v_p, d, 0.3, 0.0, drag_per_kg=k)[0])
-    with pytest.raises(ValueError, match=r"brake_share: got 0.0"):
+    np.testing.assert_array_equal(whole[0], cmd)
+    assert np.all(weak[0] < cmd)
+    np.testing.assert_array_equal(
+        chk.guard(cmd, gap, v_e, v_p, d, 0.3, 0.0, drag_per_kg=k, brake_share=1.0)[0], whole[0])
+    from raccon.onboard.plausibility import brake_shortfall_m
+
+    for i in range(2):
+        g = gap[i] - brake_shortfall_m(v_e[i], d[i], 0.3, k)
+        assert weak[1][i] == stop_margin_m(weak[0][i], g, v_e[i], v_p[i], d[i],
+                                           chk.guard_extra_s, 0.3, 0.0, 0.85)
+    with pytest.raises(ValueError, match=r"PlausibilityChecker.guard brake_share: got 0.0"):
         chk.guard(cmd, gap, v_e, v_p, d, 0.3, 0.0, brake_share=0.0)

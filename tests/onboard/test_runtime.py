@@ -36,13 +36,22 @@ class _Twin(RacconStrategy):
         super().start(context)
         self.ref = ReferenceStep(self.runtime)
         self.steps_compared = 0
+        self.lag_compared = 0
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         cmd = super().act(obs)
         ref = self.ref.step(obs)
         alive = obs[:, lay.O_ALIVE] > 0.5
-        np.testing.assert_allclose(cmd[alive], ref["cmd"][alive], rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(cmd[alive], ref["cmd"][alive], rtol=1e-11, atol=1e-11)
         self.ref.applied(cmd)
+        if getattr(self.ref, "share_out", None) is not None:  # the lag bank ran: its outputs
+            s = self.runtime.state_
+            for name, want in (("lag_used_s", self.ref.lag_out), ("lag_gain", self.ref.gain_out),
+                               ("lag_share", self.ref.share_out)):
+                np.testing.assert_allclose(s[name][alive], want[alive], rtol=1e-12, atol=1e-12,
+                                           err_msg=name)
+            self.ref.share_out = None
+            self.lag_compared += 1
         np.testing.assert_array_equal(self.runtime.flag_[alive], ref["flag"][alive])
         np.testing.assert_array_equal(self.runtime.out_["mode"][alive], ref["mode"][alive])
         np.testing.assert_array_equal(self.runtime.out_["choice"][alive], ref["choice"][alive])
@@ -66,6 +75,24 @@ def test_compiled_step_decides_like_the_numpy_oracle(bundle, mode, predictor) ->
     assert res.strategy_results["runs"][0]["model_version"] == bundle.version
     if mode != "degrade_acc":  # the attacks were met: mitigation ran, its branch compared
         assert strat.runtime.counters()["mitigation_steps"].max() > 100
+    if mode == "raccon":  # the guard ran, and the lag bank with it
+        assert strat.lag_compared == 4000
+
+
+def test_compiled_step_counts_a_heavier_cars_brakes_like_the_numpy_oracle(bundle) -> None:
+    """A car 20 % heavier than its feed-forward believes: the gain, its phase-in and the
+    share of the brakes the guard counts on, compared every step, and the guard's commands
+    with them."""
+    from raccon.world.config import VehicleConfig, WorldConfig
+
+    world = WorldConfig(vehicle=VehicleConfig(mass_kg=1800.0, controller_mass_kg=1500.0))
+    sc = [Scenario(e, a, 1) for e in parse_env_list("highway-day-windy,city-night-rainy")
+          for a in (None, RAMP, JAM)]
+    strat = _Twin(bundle)
+    simulate(sc, strat, world, duration_s=40.0)
+    assert strat.lag_compared == 4000
+    share = strat.runtime.brake_share_
+    assert np.all(np.abs(share - 1500.0 / 1800.0) < 0.02), share
 
 
 finite_or_not = st.one_of(st.floats(-1e6, 1e6), st.just(np.nan), st.just(np.inf),

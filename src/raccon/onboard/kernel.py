@@ -33,7 +33,7 @@ from raccon.onboard.features import (
     features_step,
     sanitize_sensors,
 )
-from raccon.onboard.lag_id import N_LAG, brake_share, lag_identify
+from raccon.onboard.lag_id import N_LAG, lag_identify
 from raccon.onboard.message_checks import CHECK_NONE, CHECK_RANGE, message_check
 from raccon.onboard.mitigator import (
     CHOICE_ACC,
@@ -73,7 +73,8 @@ STATE_DTYPE = np.dtype([
     ("msg_e", "f8"), ("msg_vp_prev", "f8"), ("msg_epoch", "f8"),  # Message Checker
     ("msg_radar_prev", "f8"),
     ("lag_a", "f8", (N_LAG,)), ("lag_j", "f8", (N_LAG,)), ("lag_n_s", "f8"),  # lag bank
-    ("lag_est_s", "f8"), ("lag_gain", "f8"), ("lag_used_s", "f8"), ("lag_started", "f8"),
+    ("lag_est_s", "f8"), ("lag_gain", "f8"), ("lag_share", "f8"), ("lag_used_s", "f8"),
+    ("lag_started", "f8"),
     ("lag_run", "f8"),
     ("lag_sxx", "f8", (N_LAG,)), ("lag_sxy", "f8", (N_LAG,)), ("lag_sx", "f8", (N_LAG,)),
     ("lag_sy", "f8"), ("lag_syy", "f8"), ("lag_sn", "f8"),
@@ -223,7 +224,7 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
             cmd = min(chosen, s.prev_cmd + c.max_jerk_mps3 * c.dt_s)
             choice = col + 1
         lag = c.lag_s
-        gain = 1.0
+        share = 1.0  # the share of a braking command the brakes deliver
         s.lag_used_s = lag if c.guard_enabled != 0.0 else 0.0  # 0: no guard ran
         if c.lag_enabled != 0.0 and c.guard_enabled != 0.0:  # the own lag, identified from
             # the last command's response (for the guard: without one, nothing uses it)
@@ -232,7 +233,7 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
             lag = lag_identify(s, c.lag_alpha, s.prev_cmd, s.in_accel_e_mps2, v_e,
                                s.own_fault_s == 0.0, d, drive, res, c.lag_lam, c.dt_s,
                                c.lag_s, c.lag_min_s, c.lag_margin_s)
-            gain = brake_share(s.lag_gain)  # the share of a braking command delivered
+            share = s.lag_share
         # the radar's last sample is up to a period old: P may have braked at d since (a
         # refused reading is already the filter's estimate of now: not aged again)
         age = min(s.radar_age_s, RADAR_AGE_CAP_S) if s.radar_fault_s == 0.0 else 0.0
@@ -240,10 +241,10 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
         gap_now = gap + (v_p + vp_now) * 0.5 * age - v_e * age
         if c.guard_enabled != 0.0:
             v_g = v_e + c.allow_ve_mps
-            short = brake_shortfall_m(v_g, d, lag, c.drag_per_kg, gain)  # the brakes' lag on drag
+            short = brake_shortfall_m(v_g, d, lag, c.drag_per_kg)  # the brakes' lag on drag
             cmd = stopping_guard(cmd, min(gap_now, s.gap_kf_m) - short, v_g,
                                  max(min(vp_now, s.speed_p_kf_mps) - s.allow_vp_mps, 0.0),
-                                 d, c.guard_hold_s, lag, s.in_accel_e_mps2)
+                                 d, c.guard_hold_s, lag, s.in_accel_e_mps2, share)
     if s.radar_fault_s >= c.sensor_fault_s or s.own_fault_s >= c.sensor_fault_s:
         cmd = min(cmd, -min(c.sensor_fault_decel_mps2, d))
     if s.speed_doubt != 0.0:  # own speed not known: no acceleration on a guess

@@ -12,7 +12,7 @@ A bank of first-order models, one per candidate lag ``tau_k`` of :data:`LAG_GRID
 kilogram it adds (drag and rolling, the bundle's vehicle); the force lags, the resistance
 does not, so each model's output is its lagged demand less the resistance now (a bank on
 the command alone read the fading drag as a gain of about 0.995 at highway speeds). Each
-output is fitted to the measured acceleration with a gain (0.75 to 1.35: a load or a
+output is fitted to the measured acceleration with a gain (0.5 to 1.35: a load or a
 lighter car the feed-forward does not know) and an offset (a resistance it does not know),
 by least squares over weighted sums that forget with a time of ``window_s``; the fitted
 squared error ranks the models. The estimate is the grid minimum, refined
@@ -58,8 +58,9 @@ LAG_DRIVE_SHARE = 0.9
 #: the commands must have stayed inside the limits this long before a sample counts (s)
 LAG_SETTLE_S = 0.5
 #: the response's gain may differ from 1 this much: a load or a lighter car that the
-#: feed-forward does not know (mass +-20 %: 0.83-1.25), fitted with an offset (drag, grade)
-LAG_GAIN_MIN = 0.75
+#: feed-forward does not know (m_ff / m: 0.83-1.25 at mass +-20 %; 0.5 is a car twice as
+#: heavy, 1.35 one 26 % lighter), fitted with an offset (a resistance it does not know)
+LAG_GAIN_MIN = 0.5
 LAG_GAIN_MAX = 1.35
 #: the fitted gain's spread below 1 on benign drives at the nominal mass (p1 0.986 over
 #: drives at lags 0.1-0.6 s): :func:`brake_share` believes a gain only beyond it
@@ -117,7 +118,8 @@ def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
     """Advance the row's model bank (``s.lag_a``: each model's lagged force per kg, and the
     weighted sums of the fits) by one step; return the lag the guard uses now (also left in
     ``s.lag_used_s``; the estimate itself in ``s.lag_est_s``, the best fit's gain in
-    ``s.lag_gain``, each model's fitted error in ``s.lag_j``). ``res``: the resistance per kg
+    ``s.lag_gain``, the share of a braking command the guard counts on in ``s.lag_share``,
+    each model's fitted error in ``s.lag_j``). ``res``: the resistance per kg
     the feed-forward adds to the command at this speed (drag and rolling)."""
     u = min(max(u_prev, -d), drive_max) + res
     # a command at a limit is not followed as the model says (the resistances are only
@@ -136,6 +138,7 @@ def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
             s.lag_started = 1.0
         s.lag_used_s = nominal
         s.lag_gain = 1.0
+        s.lag_share = 1.0
         return nominal
     if sample:
         s.lag_sy = lam * s.lag_sy + a_meas
@@ -167,10 +170,19 @@ def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
             shift = min(0.5, max(-0.5, 0.5 * (jm[best - 1] - jm[best + 1]) / den))
     est = grid[best] + shift * (grid[1] - grid[0])
     s.lag_est_s = est
-    # the best model's gain: the share of a command the vehicle delivers (1 until believed),
-    # rounded down to LAG_GAIN_STEP (its fit cancels digits: the guard must not chase them)
-    s.lag_gain = (np.floor(_fit_gain(sxx[best], sxy[best], sx[best], sy, sn) / LAG_GAIN_STEP)
-                  * LAG_GAIN_STEP if s.lag_n_s >= min_s and sn > 0.0 else 1.0)
+    # the best model's gain: the share of a command the vehicle delivers, rounded down to
+    # LAG_GAIN_STEP (its fit cancels digits: the guard must not chase them); the share the
+    # guard counts on is phased in between LAG_FIRST_S and min_s of samples, so that its
+    # gap grows with the evidence instead of jumping
+    if s.lag_n_s >= LAG_FIRST_S and sn > 0.0:
+        g = np.floor(_fit_gain(sxx[best], sxy[best], sx[best], sy, sn) / LAG_GAIN_STEP) \
+            * LAG_GAIN_STEP
+        w = 1.0 if s.lag_n_s >= min_s else (s.lag_n_s - LAG_FIRST_S) / (min_s - LAG_FIRST_S)
+        s.lag_gain = g
+        s.lag_share = 1.0 - w * (1.0 - brake_share(g))
+    else:
+        s.lag_gain = 1.0
+        s.lag_share = 1.0
     if s.lag_n_s < LAG_FIRST_S:
         used = nominal
     elif s.lag_n_s < min_s:

@@ -10,22 +10,22 @@ brakes at the maximum when none is (*addition*).
 The stopping guard (:func:`stopping_guard`, *addition*, beyond the paper) is RACCON's last
 line in every mode: the largest command not above the chosen one that still leaves room to
 stop if P made an emergency stop now, the ego holding the command for ``guard_extra_s`` and
-then braking at its maximum, through its actuator's first-order lag (identified on board,
-:mod:`raccon.onboard.lag_id`) from the acceleration it has now; the paper's CACC law,
-closing a large gap at full throttle, otherwise collides in such a stop once the lag is
-0.3 s or more. Its inputs are the smaller of the reading (aged to now as if P had braked
-since the sample) and the filter's estimate; the speeds can be moved ``noise_sigmas``
-nominal noise sigmas further to the unsafe side (P's down, the ego's up; 0 by default), and
-the gap is shortened by what the ego's brakes lose in the stop, to the fading drag and,
-in a car heavier than its feed-forward believes, to brakes that deliver only a share of
-the command (:func:`brake_shortfall_m`). The gap's own noise (0.05-0.1 m) is left to ``G_min``, the
-metre the guard keeps at the stop: an allowance on it left CACC no margin at its standstill
-gap. The induction of docs/safety.md needs a hold of at least a control period, and the
-aged inputs already cover the sample's age: without sensor noise a hold of 0.01 s keeps the
-whole standstill distance, as 0.2 s does. The hold's 0.2 s (:data:`GUARD_HOLD_S`) is a
-buffer against the radar's noise, which the default allowance does not cover (docs/safety.md,
-with what each setting keeps and costs, and why a shorter hold with an allowance was not
-made the default).
+then braking at its maximum (what its brakes deliver of it: all of ``D`` but in a car
+heavier than its feed-forward believes, whose share is identified on board), through its
+actuator's first-order lag (identified on board too, :mod:`raccon.onboard.lag_id`) from the
+acceleration it has now; the paper's CACC law, closing a large gap at full throttle,
+otherwise collides in such a stop once the lag is 0.3 s or more. Its inputs are the smaller
+of the reading (aged to now as if P had braked since the sample) and the filter's estimate;
+the speeds can be moved ``noise_sigmas`` nominal noise sigmas further to the unsafe side
+(P's down, the ego's up; 0 by default), and the gap is shortened by what the ego's brakes
+lose to the fading drag in the stop (:func:`brake_shortfall_m`). The gap's own noise
+(0.05-0.1 m) is left to ``G_min``, the metre the guard keeps at the stop: an allowance on it
+left CACC no margin at its standstill gap. The induction of docs/safety.md needs a hold of
+at least a control period, and the aged inputs already cover the sample's age: without
+sensor noise a hold of 0.01 s keeps the whole standstill distance, as 0.2 s does. The hold's
+0.2 s (:data:`GUARD_HOLD_S`) is a buffer against the radar's noise, which the default
+allowance does not cover (docs/safety.md, with what each setting keeps and costs, and why a
+shorter hold with an allowance was not made the default).
 
 The scalar functions are compiled kernels; :class:`PlausibilityChecker` holds the settings
 and evaluates them over a batch (the same functions), for tests and analysis.
@@ -85,19 +85,24 @@ def choose(c0: float, c1: float, c2: float, gap: float, v_e: float, v_p: float, 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
 def stop_margin_m(c: float, gap: float, v_e: float, v_p: float, d: float, hold_s: float,
-                  lag_s: float, a_now: float) -> float:
+                  lag_s: float, a_now: float, share: float = 1.0) -> float:
     """Distance left (m, beyond G_min) if P brakes at ``d`` now, the ego commands ``c`` for
     ``hold_s`` s (until it can react) and then ``-d``, and its actuator follows the commands
-    with the first-order lag ``lag_s`` from the acceleration ``a_now`` it has now.
+    with the first-order lag ``lag_s`` from the acceleration ``a_now`` it has now, its brakes
+    delivering ``share`` of a braking command (``share * d`` is written ``d_e`` below). The
+    share is 1 but in a car heavier than its feed-forward believes
+    (:func:`raccon.onboard.lag_id.brake_share`); a command to accelerate is taken whole,
+    which such a car falls short of.
 
     With ``u`` the command, ``a' = (u - a) / lag``: during the hold ``a(t) = c + (a_now - c)
     e^{-t/lag}``; then ``a`` tends to ``-d`` the same way, and the ego stops when its speed
     reaches 0 (after about ``(v_1 + (a_1 + d) lag) / d`` s, ``v_1``, ``a_1`` at the end of
-    the hold; a few Newton steps find it). The margin is
+    the hold; ``d_e`` in place of ``d`` there; a few Newton steps find it). The margin is
     continuous and non-increasing in ``c``, so the guard's answer moves smoothly with the state
     (an acceleration under way is reckoned with, not assumed to hold)."""
     tau = max(lag_s, 1e-3)
     v0 = max(v_e, 0.0)  # a reading a little below 0 is a standing ego
+    c = c if c >= 0.0 else share * c  # a braking command, as the brakes deliver it
     k = np.exp(-hold_s / tau)
     v1 = v0 + c * hold_s + (a_now - c) * tau * (1.0 - k)
     if v1 <= 0.0:  # stopped within the hold: where its speed reaches 0 (bisection)
@@ -114,43 +119,32 @@ def stop_margin_m(c: float, gap: float, v_e: float, v_p: float, d: float, hold_s
     else:
         x1 = max(v0 * hold_s + 0.5 * c * hold_s * hold_s
                  + (a_now - c) * tau * (hold_s - tau * (1.0 - k)), 0.0)
-        b = c + (a_now - c) * k + d
-        t = max((v1 + b * tau) / d, 0.0)  # the stop, once the lag has settled
+        de = share * d  # what the ego's brakes deliver
+        b = c + (a_now - c) * k + de
+        t = max((v1 + b * tau) / de, 0.0)  # the stop, once the lag has settled
         for _ in range(4):  # Newton on v(t) = 0, from there (it stops earlier at low speed)
             e = np.exp(-t / tau)
-            slope = -d + b * e
+            slope = -de + b * e
             if slope < -1e-9:
-                t = max(t - (v1 - d * t + b * tau * (1.0 - e)) / slope, 0.0)
-        x = x1 + max(v1 * t - 0.5 * d * t * t + b * tau * (t - tau * (1.0 - np.exp(-t / tau))),
+                t = max(t - (v1 - de * t + b * tau * (1.0 - e)) / slope, 0.0)
+        x = x1 + max(v1 * t - 0.5 * de * t * t + b * tau * (t - tau * (1.0 - np.exp(-t / tau))),
                      0.0)
     return gap + v_p * v_p / (2.0 * d) - x - G_MIN_M
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
-def brake_shortfall_m(v_e: float, d: float, lag_s: float, drag_per_kg: float,
-                      gain: float = 1.0) -> float:
-    """Stopping distance (m) the ego's brakes lose in a stop from ``v_e`` at ``d``: to the
-    drag, and to a car that delivers only ``gain`` of a braking command.
+def brake_shortfall_m(v_e: float, d: float, lag_s: float, drag_per_kg: float) -> float:
+    """Stopping distance (m) the ego's brakes lose to the drag in a stop from ``v_e`` at ``d``.
 
     The actuator lags forces: braking at ``d`` asks for ``m d`` less the drag, a demand that
     rises as the drag fades with the speed, and the brake force follows it ``lag_s`` late, so
     the ego brakes about ``lag_s x 2 drag_per_kg x v x d`` short of ``d`` (``drag_per_kg`` =
     ``rho C_d A / 2m``, the feed-forward's own). Over the stop (``v = v_e - d t``) that costs
     ``2 drag_per_kg lag_s v_e^3 / (3 d)``: 1.7 m from 35 m/s on snow at a 0.6 s lag, 0.12 m from
-    25 m/s on a dry road at 0.35 s (docs/safety.md, A2).
-
-    A car heavier than its feed-forward believes brakes at ``gain x d`` (``gain`` = the
-    feed-forward's mass over the true one: the brake force asked for is the feed-forward's
-    ``m d``): its stop from ``v_e`` is ``v_e^2 / (2 d) x (1 / gain - 1)`` longer, 30 m from
-    32 m/s on snow at +20 %. The gain is the lag identification's
-    (:func:`raccon.onboard.lag_id.brake_share`); above 1 (a lighter car) the brakes still
-    deliver only ``d``, the command's limit."""
+    25 m/s on a dry road at 0.35 s (docs/safety.md, A2). (Brakes that deliver less than
+    ``d`` are :func:`stop_margin_m`'s ``share``.)"""
     v = max(v_e, 0.0)
-    dd = max(d, 0.1)
-    short = 2.0 * drag_per_kg * lag_s * v * v * v / (3.0 * dd)
-    if gain < 1.0:  # the brakes deliver gain x d: the stop from v is 1/gain - 1 longer
-        short += v * v / (2.0 * dd) * (1.0 / gain - 1.0)
-    return short
+    return 2.0 * drag_per_kg * lag_s * v * v * v / (3.0 * max(d, 0.1))
 
 
 #: the guard's answer is within this share of ``[-d, cmd]`` below the largest safe command
@@ -163,7 +157,7 @@ GUARD_MAX_STEPS = 36
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
 def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, hold_s: float,
-                   lag_s: float, a_now: float) -> float:
+                   lag_s: float, a_now: float, share: float = 1.0) -> float:
     """The largest command not above ``cmd`` that keeps :func:`stop_margin_m` >= 0, to
     :data:`GUARD_TOL_SHARE` of ``cmd + d``; full braking when even that does not restore the
     margin.
@@ -183,10 +177,10 @@ def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, hol
     margin counts with that.
     """
     a0 = a_now
-    m_hi = stop_margin_m(cmd, gap, v_e, v_p, d, hold_s, lag_s, a0)
+    m_hi = stop_margin_m(cmd, gap, v_e, v_p, d, hold_s, lag_s, a0, share)
     if m_hi >= 0.0:
         return cmd
-    m_lo = stop_margin_m(-d, gap, v_e, v_p, d, hold_s, lag_s, a0)
+    m_lo = stop_margin_m(-d, gap, v_e, v_p, d, hold_s, lag_s, a0, share)
     if m_lo < 0.0:
         return -d
     lo = -d
@@ -206,7 +200,7 @@ def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, hol
             x = min(max(x, lo + 0.25 * tol), hi - 0.25 * tol)
         w_prev2 = w_prev
         w_prev = w
-        m = stop_margin_m(x, gap, v_e, v_p, d, hold_s, lag_s, a0)
+        m = stop_margin_m(x, gap, v_e, v_p, d, hold_s, lag_s, a0, share)
         if m >= 0.0:
             lo = x
             m_lo = m
@@ -245,9 +239,9 @@ def _batch_guard(cmd, gap, v_e, v_p, d, hold, lag, a_now, drag, share):
     out = np.empty(cmd.shape[0])
     margin = np.empty(cmd.shape[0])
     for i in range(cmd.shape[0]):
-        g = gap[i] - brake_shortfall_m(v_e[i], d[i], lag, drag, share)  # as the on-board step
-        out[i] = stopping_guard(cmd[i], g, v_e[i], v_p[i], d[i], hold, lag, a_now[i])
-        margin[i] = stop_margin_m(out[i], g, v_e[i], v_p[i], d[i], hold, lag, a_now[i])
+        g = gap[i] - brake_shortfall_m(v_e[i], d[i], lag, drag)  # as the on-board step
+        out[i] = stopping_guard(cmd[i], g, v_e[i], v_p[i], d[i], hold, lag, a_now[i], share)
+        margin[i] = stop_margin_m(out[i], g, v_e[i], v_p[i], d[i], hold, lag, a_now[i], share)
     return out, margin
 
 
@@ -300,12 +294,13 @@ class PlausibilityChecker(Params):
               brake_share: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         """The guarded commands and the stopping margin (m) they leave; ``accel_e_mps2`` is
         the ego's measured acceleration now (by default: the command, as if the actuator
-        were there already); ``drag_per_kg`` (``rho C_d A / 2m``) and ``brake_share`` (the
-        share of a braking command the brakes deliver, :func:`raccon.onboard.lag_id.
-        brake_share`) take the brakes' shortfall (:func:`brake_shortfall_m`) off the gap, as
+        were there already); ``drag_per_kg`` (``rho C_d A / 2m``) takes the brakes' shortfall
+        to the drag (:func:`brake_shortfall_m`) off the gap, and ``brake_share`` is the share
+        of ``d`` the ego's brakes deliver (:func:`raccon.onboard.lag_id.brake_share`), as
         the on-board step does (0 and 1: none)."""
         if not 0.0 < brake_share <= 1.0:
-            raise ValueError(f"brake_share: got {brake_share}; expected within (0, 1]")
+            raise ValueError(f"PlausibilityChecker.guard brake_share: got {brake_share}; "
+                             "expected within (0, 1]")
         c, gap, ve, vp, d = _arrays(cmd, gap_m, speed_e_mps, speed_p_mps, d_max_mps2)
         if accel_e_mps2 is None:
             a = c

@@ -27,7 +27,7 @@ from raccon.onboard.collector import DataCollector
 from raccon.onboard.comparator import Comparator, noise_scale_of
 from raccon.onboard.features import HISTORY_STEPS, N_PAPER, N_TRUSTED
 from raccon.onboard.filters import filter_gains
-from raccon.onboard.lag_id import LagIdentifier, brake_share, lag_alphas
+from raccon.onboard.lag_id import LagIdentifier, lag_alphas
 from raccon.onboard.message_checks import MessageChecker
 from raccon.onboard.mitigator import CHOICES, Mitigator
 from raccon.onboard.mlp import hidden_width
@@ -82,9 +82,10 @@ class SensorModel:
                    speed_noise_mps=w.sensors.speed_noise_mps, jerk_psd=bundle.kalman_jerk_psd,
                    radar_noise_factor=bundle.radar_noise_factor,
                    drive_accel_mps2=w.vehicle.max_drive_accel_mps2,
-                   power_per_kg=w.vehicle.power_w / w.vehicle.mass_kg,
+                   power_per_kg=w.vehicle.power_w / w.vehicle.controller_mass,
                    ego_speed_noise_mps=w.sensors.ego_speed_noise_mps,
-                   drag_per_kg=0.5 * AIR_DENSITY * w.vehicle.cda_m2 / w.vehicle.mass_kg,
+                   drag_per_kg=(0.5 * AIR_DENSITY * w.vehicle.controller_cda
+                                / w.vehicle.controller_mass),
                    rolling_mps2=w.vehicle.rolling_resistance * GRAVITY)
 
     def noise_factors(self, envs: Sequence[str]) -> np.ndarray:
@@ -167,6 +168,7 @@ class OnboardRuntime:
         self.state_ = np.zeros(B, K.STATE_DTYPE)
         self.state_["threshold"] = self.comparator.threshold_for(envs)
         self.state_["lag_gain"] = 1.0  # the brakes deliver what is asked, until identified
+        self.state_["lag_share"] = 1.0
         self.state_["noise_ref"], self.state_["jerk_ref"] = self.comparator.reference_for(envs)
         k = self.checker.noise_sigmas
         self.state_["allow_vp_mps"] = k * sen.speed_noise_mps * factors
@@ -336,12 +338,10 @@ class OnboardRuntime:
 
     @property
     def brake_share_(self) -> np.ndarray:
-        """Per row, the share of a braking command the stopping guard counts on: from the
-        identified gain (:func:`raccon.onboard.lag_id.brake_share`; 1 before it is
-        believed, and where no identification runs)."""
-        s = self.state_
-        on = bool(self.config_["lag_enabled"][0]) and bool(self.config_["guard_enabled"][0])
-        return np.array([brake_share(g) if on else 1.0 for g in s["lag_gain"]])
+        """Per row, the share of a braking command the stopping guard counts on now: from
+        the identified gain (:func:`raccon.onboard.lag_id.brake_share`, phased in between
+        1 s and ``min_s`` of samples; 1 before, and where no identification runs)."""
+        return self.state_["lag_share"].copy()
 
     @property
     def lag_estimate_s_(self) -> np.ndarray:
