@@ -34,7 +34,13 @@ from raccon.onboard.features import (
 )
 from raccon.onboard.filters import steady_state
 from raccon.onboard.kernel import BLIND_S
-from raccon.onboard.lag_id import LAG_GAIN_MAX, LAG_GAIN_MIN, LAG_GAIN_SPREAD, LAG_GAIN_STEP
+from raccon.onboard.lag_id import (
+    LAG_FIRST_S,
+    LAG_GAIN_MAX,
+    LAG_GAIN_MIN,
+    LAG_GAIN_SPREAD,
+    LAG_GAIN_STEP,
+)
 from raccon.onboard.mitigator import FAULT_BRAKE_SHORTFALL_MPS2
 from raccon.onboard.plausibility import GUARD_MAX_STEPS, GUARD_TOL_SHARE
 from raccon.onboard.runtime import OnboardRuntime
@@ -290,18 +296,18 @@ class ReferenceStep:
         with np.errstate(divide="ignore", invalid="ignore"):
             shift = np.where(inner & (den > 0), np.clip(0.5 * (jm - jp) / den, -0.5, 0.5), 0.0)
         est = self.taus[k] + 0.05 * shift
-        used = np.where(self.lag_n < 1.0, c["lag_s"],
+        used = np.where(self.lag_n < LAG_FIRST_S, c["lag_s"],
                         np.where(self.lag_n < c["lag_min"],
                                  np.maximum(c["lag_s"], est + c["lag_margin"]),
                                  est + c["lag_margin"]))
-        known = (self.lag_n >= 1.0) & (sn[:, 0] > 0)
+        known = (self.lag_n >= LAG_FIRST_S) & (sn[:, 0] > 0)
         gain = np.where(known, np.floor(g[rows, k] / LAG_GAIN_STEP) * LAG_GAIN_STEP, 1.0)
         m = LAG_GAIN_SPREAD  # brake_share: 1 within the spread, the gain beyond twice it
         share = np.where(gain >= 1.0 - m, 1.0, np.where(
             gain <= 1.0 - 2.0 * m, gain, 1.0 - 2.0 * m + 2.0 * (gain - (1.0 - 2.0 * m))))
         with np.errstate(divide="ignore", invalid="ignore"):  # phased in from 1 s to min_s
             w = np.where(self.lag_n >= c["lag_min"], 1.0,
-                         (self.lag_n - 1.0) / (c["lag_min"] - 1.0))
+                         (self.lag_n - LAG_FIRST_S) / (c["lag_min"] - LAG_FIRST_S))
         share = np.where(known, 1.0 - w * (1.0 - share), 1.0)
         # what the compiled step keeps in its state, for the twin to compare
         self.lag_out = np.where(first, c["lag_s"], used)
@@ -311,7 +317,7 @@ class ReferenceStep:
 
     def applied(self, cmd: np.ndarray) -> None:
         """The command the vehicle applied this step (the compiled step's): what the next
-        step's jerk limit and lag bank build on. The two steps agree to 1e-9, not to the
+        step's jerk limit and lag bank build on. The two steps agree to 1e-11, not to the
         bit, and the accelerometer measures the response to the applied one: the lag bank
         fed the oracle's own command would fit a response to a command never given."""
         self.prev_cmd = np.array(cmd, dtype=np.float64)
@@ -516,7 +522,7 @@ class ReferenceStep:
             mit_cmd = np.minimum(chosen, self.prev_cmd + c["max_jerk_mps3"] * dt)
             cmd = np.where(mit, mit_cmd, cmd)
             choice = np.where(mit, col + 1, choice)
-            lag, share = (self._lag(v_e, a_e, d) if c["lag_on"]
+            lag, share = (self._lag(v_e, a_e, d) if c["lag_on"] and c["guard_on"]
                           else (np.full(len(cmd), c["lag_s"]), np.ones(len(cmd))))
             # P may have braked since the sample (a refused reading is the filter's: not aged)
             age = np.where(self.fault_s == 0.0, np.minimum(self.radar_age, 0.25), 0.0)

@@ -6,7 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from raccon.onboard.lag_id import LAG_GAIN_SPREAD, LAG_GRID_S, LagIdentifier, brake_share
+from raccon.onboard.lag_id import (
+    LAG_FIRST_S,
+    LAG_GAIN_MAX,
+    LAG_GAIN_MIN,
+    LAG_GAIN_SPREAD,
+    LAG_GRID_S,
+    LagIdentifier,
+    brake_share,
+)
 from raccon.onboard.runtime import OnboardRuntime
 from raccon.onboard.strategy import RacconStrategy
 from raccon.world import layout as lay
@@ -132,10 +140,58 @@ def test_at_the_nominal_mass_the_guard_counts_on_the_whole_brake(bundle, lag_s) 
     np.testing.assert_array_equal(strat.runtime.brake_share_, 1.0)
 
 
+def test_a_heavier_cars_share_is_phased_in_from_the_first_second_to_min_s(bundle) -> None:
+    """Mass +20 %: the guard counts on the whole brake until 1 s of samples, then on a share
+    that falls step by step (never by more than 1 % of the brake in a step) to
+    ``brake_share(gain)`` at ``min_s`` (5 s), and on that share after."""
+    from raccon.world.config import VehicleConfig
+
+    world = WorldConfig(vehicle=VehicleConfig(mass_kg=1800.0, controller_mass_kg=1500.0))
+
+    class _Share(_Watch):
+        def act(self, obs: np.ndarray) -> np.ndarray:
+            cmd = super().act(obs)
+            s = self.runtime.state_
+            self.rows.append((s["lag_n_s"].copy(), self.runtime.brake_share_, s["lag_gain"].copy()))
+            return cmd
+
+    strat = _Share(bundle)
+    strat.rows = []
+    envs = parse_env_list("highway-day-clear,city-day-rainy")
+    simulate([Scenario(e, None, 3) for e in envs], strat, world, 20.0)
+    n = np.array([r[0] for r in strat.rows])
+    share = np.array([r[1] for r in strat.rows])
+    gain = np.array([r[2] for r in strat.rows])
+    assert np.all(share[n < LAG_FIRST_S] == 1.0)
+    assert np.all(np.abs(np.diff(share, axis=0)) < 0.01)
+    late = n >= 5.0
+    assert late.any(axis=0).all()
+    np.testing.assert_allclose(share[late], [brake_share(g) for g in gain[late]], atol=1e-12)
+    assert np.all(np.abs(share[-1] - 1500.0 / 1800.0) < 0.02)
+
+
+def test_the_runtime_takes_the_feed_forwards_resistance_from_the_controllers_vehicle() -> None:
+    """A bundle whose vehicle's feed-forward assumes another mass and drag area: the lag
+    bank's resistance per kilogram is the feed-forward's (what it adds to the command), not
+    the true vehicle's, which the vehicle does not know."""
+    from raccon.onboard.runtime import SensorModel
+    from raccon.world.config import VehicleConfig
+
+    class _B:
+        world = WorldConfig(vehicle=VehicleConfig(mass_kg=1800.0, controller_mass_kg=1500.0,
+                                                  cda_m2=0.9, controller_cda_m2=0.6))
+        kalman_jerk_psd = 1.0
+        radar_noise_factor: dict[str, float] = {}
+
+    sen = SensorModel.from_bundle(_B())  # type: ignore[arg-type]
+    assert sen.drag_per_kg == pytest.approx(0.5 * 1.225 * 0.6 / 1500.0, rel=1e-3)
+    assert sen.power_per_kg == pytest.approx(_B.world.vehicle.power_w / 1500.0)
+
+
 def test_the_brake_share_is_continuous_and_believes_a_clear_gain() -> None:
     """1 within the spread, the gain itself beyond twice the spread, a line between: never
     above 1, never below the gain, and no step anywhere (the guard's gap moves with it)."""
-    g = np.linspace(0.75, 1.35, 60001)
+    g = np.linspace(LAG_GAIN_MIN, LAG_GAIN_MAX, 60001)
     share = np.array([brake_share(x) for x in g])
     assert np.all(share <= 1.0) and np.all(share >= np.minimum(g, 1.0) - 1e-15)
     assert np.all(share[g <= 1.0 - 2 * LAG_GAIN_SPREAD] == g[g <= 1.0 - 2 * LAG_GAIN_SPREAD])

@@ -30,10 +30,12 @@ The guard then uses (``lag_used_s``):
   believed early);
 * the identified lag plus ``margin_s`` after that.
 
-The best model's gain (``s.lag_gain``, once ``min_s`` seconds of samples are in) is the
-share of a command the car delivers: ``m_ff / m`` for a car heavier than its feed-forward
+The best model's gain (``s.lag_gain``, from :data:`LAG_FIRST_S` of samples on) is the share
+of a command the car delivers: ``m_ff / m`` for a car heavier than its feed-forward
 believes, whose brakes then give that share of ``D_max``. :func:`brake_share` turns it into
-the share the stopping guard counts on (its spread at the nominal mass is not believed).
+the share the stopping guard counts on (its spread at the nominal mass is not believed),
+phased in linearly until ``min_s`` seconds of samples (``s.lag_share``; with ``min_s`` at
+or below :data:`LAG_FIRST_S` it is believed at once, in one step).
 
 V2V attacks cannot touch it: it reads only the ego's own command and accelerometer.
 :func:`lag_identify` is the compiled step; :class:`LagIdentifier` holds the settings.
@@ -197,7 +199,8 @@ class LagIdentifier(Params):
     """Settings of the online lag identification (see the module).
 
     ``window_s``: the forgetting time of the model errors; ``min_s``: valid samples (s)
-    before the identified lag alone is used; ``margin_s``: added to the estimate (its error
+    before the identified lag alone is used, and the end of the brake share's phase-in;
+    ``margin_s``: added to the estimate (its error
     on benign drives is within 0.025 s); ``enabled``: off gives the bundle's nominal lag (the
     earlier design).
     """

@@ -160,7 +160,8 @@ def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, hol
                    lag_s: float, a_now: float, share: float = 1.0) -> float:
     """The largest command not above ``cmd`` that keeps :func:`stop_margin_m` >= 0, to
     :data:`GUARD_TOL_SHARE` of ``cmd + d``; full braking when even that does not restore the
-    margin.
+    margin. ``share``: the share of a braking command the ego's brakes deliver
+    (:func:`stop_margin_m`).
 
     The margin is continuous and non-increasing in the command (flat where the ego stays
     stopped through the hold whatever it commands), so the answer is bracketed by ``-d``
