@@ -36,6 +36,7 @@ from raccon.onboard.filters import steady_state
 from raccon.onboard.kernel import BLIND_S
 from raccon.onboard.lag_id import (
     LAG_FIRST_S,
+    LAG_FIT_MIN_R2,
     LAG_GAIN_MAX,
     LAG_GAIN_MIN,
     LAG_GAIN_SPREAD,
@@ -211,6 +212,7 @@ class ReferenceStep:
         self.sums = {k: np.zeros((B, len(self.taus))) for k in ("sxx", "sxy", "sx")}
         self.sums.update({k: np.zeros(B) for k in ("sy", "syy", "sn")})
         self.lag_started = np.zeros(B, bool)
+        self.gain_last, self.share_last = np.ones(B), np.ones(B)
         self.x = np.zeros((B, 3))
         self.prev = np.zeros((B, 4))
         self.hist = np.zeros((HISTORY_STEPS, B))
@@ -300,7 +302,11 @@ class ReferenceStep:
                         np.where(self.lag_n < c["lag_min"],
                                  np.maximum(c["lag_s"], est + c["lag_margin"]),
                                  est + c["lag_margin"]))
+        with np.errstate(divide="ignore", invalid="ignore"):  # explained share of variance
+            var = np.where(sn[:, 0] > 0.0, syy[:, 0] - sy[:, 0] * sy[:, 0] / sn[:, 0], 0.0)
+            r2 = np.where(var > 0.0, 1.0 - self.lag_j[rows, k] / var, 0.0)
         known = (self.lag_n >= LAG_FIRST_S) & (sn[:, 0] > 0)
+        fits = known & (r2 >= LAG_FIT_MIN_R2)
         gain = np.where(known, np.floor(g[rows, k] / LAG_GAIN_STEP) * LAG_GAIN_STEP, 1.0)
         m = LAG_GAIN_SPREAD  # brake_share: 1 within the spread, the gain beyond twice it
         share = np.where(gain >= 1.0 - m, 1.0, np.where(
@@ -309,10 +315,14 @@ class ReferenceStep:
             w = np.where(self.lag_n >= c["lag_min"], 1.0,
                          (self.lag_n - LAG_FIRST_S) / (c["lag_min"] - LAG_FIRST_S))
         share = np.where(known, 1.0 - w * (1.0 - share), 1.0)
+        # a fit that explains too little keeps the last gain and share
+        gain = np.where(known & ~fits, self.gain_last, gain)
+        share = np.where(known & ~fits, self.share_last, share)
         # what the compiled step keeps in its state, for the twin to compare
         self.lag_out = np.where(first, c["lag_s"], used)
         self.gain_out = np.where(first, 1.0, gain)
         self.share_out = np.where(first, 1.0, share)
+        self.gain_last, self.share_last = self.gain_out, self.share_out
         return self.lag_out, self.share_out
 
     def applied(self, cmd: np.ndarray) -> None:

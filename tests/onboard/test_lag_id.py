@@ -76,8 +76,11 @@ def test_a_car_that_does_not_follow_its_commands_is_treated_as_the_slowest(bundl
     """An accelerometer stuck at 0 (plausible, so no sensor fault) while the commands vary:
     no lag explains it, the bank settles at its slowest model and the guard assumes the
     longest reaction: the safe error."""
-    _, used = _drive(bundle, 0.3, stuck_accel=True)
+    strat, used = _drive(bundle, 0.3, stuck_accel=True)
     assert np.all(used[-100:] >= LAG_GRID_S[-2])
+    # the fit explains nothing of what it reads: the gain does not move the brake share
+    # (it would have been driven to its floor, half the brakes, and the guard with it)
+    np.testing.assert_array_equal(strat.runtime.brake_share_, 1.0)
 
 
 def test_disabled_it_uses_the_bundles_nominal_lag(bundle) -> None:

@@ -73,9 +73,8 @@ STATE_DTYPE = np.dtype([
     ("msg_e", "f8"), ("msg_vp_prev", "f8"), ("msg_epoch", "f8"),  # Message Checker
     ("msg_radar_prev", "f8"),
     ("lag_a", "f8", (N_LAG,)), ("lag_j", "f8", (N_LAG,)), ("lag_n_s", "f8"),  # lag bank
-    ("lag_est_s", "f8"), ("lag_gain", "f8"), ("lag_share", "f8"), ("lag_used_s", "f8"),
-    ("lag_started", "f8"),
-    ("lag_run", "f8"),
+    ("lag_est_s", "f8"), ("lag_gain", "f8"), ("lag_share", "f8"), ("lag_r2", "f8"),
+    ("lag_used_s", "f8"), ("lag_started", "f8"), ("lag_run", "f8"),
     ("lag_sxx", "f8", (N_LAG,)), ("lag_sxy", "f8", (N_LAG,)), ("lag_sx", "f8", (N_LAG,)),
     ("lag_sy", "f8"), ("lag_syy", "f8"), ("lag_sn", "f8"),
     ("allow_vp_mps", "f8"),  # the guard's noise allowance on P's speed

@@ -35,7 +35,10 @@ of a command the car delivers: ``m_ff / m`` for a car heavier than its feed-forw
 believes, whose brakes then give that share of ``D_max``. :func:`brake_share` turns it into
 the share the stopping guard counts on (its spread at the nominal mass is not believed),
 phased in linearly until ``min_s`` seconds of samples (``s.lag_share``; with ``min_s`` at
-or below :data:`LAG_FIRST_S` it is believed at once, in one step).
+or below :data:`LAG_FIRST_S` it is believed at once, in one step). A fit that explains less
+than :data:`LAG_FIT_MIN_R2` of the accelerometer's variance (``s.lag_r2``) leaves the gain
+and the share as they were: an accelerometer stuck at a value would otherwise drive the gain
+to its floor and the guard to half the brakes.
 
 V2V attacks cannot touch it: it reads only the ego's own command and accelerometer.
 :func:`lag_identify` is the compiled step; :class:`LagIdentifier` holds the settings.
@@ -67,6 +70,10 @@ LAG_GAIN_MAX = 1.35
 #: the fitted gain's spread below 1 on benign drives at the nominal mass (p1 0.986 over
 #: drives at lags 0.1-0.6 s): :func:`brake_share` believes a gain only beyond it
 LAG_GAIN_SPREAD = 0.015
+#: a fit must explain at least this share of the accelerometer's variance to move the brake
+#: share (benign drives at lags 0.1-0.6 s and mass +-20 %: 0.45 at the least, p1 0.71; an
+#: accelerometer stuck at a value: 0)
+LAG_FIT_MIN_R2 = 0.25
 #: the fitted gain is rounded down to this step
 LAG_GAIN_STEP = 1e-4
 #: valid samples (s) before the identified lag is believed at all
@@ -141,6 +148,7 @@ def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
         s.lag_used_s = nominal
         s.lag_gain = 1.0
         s.lag_share = 1.0
+        s.lag_r2 = 0.0
         return nominal
     if sample:
         s.lag_sy = lam * s.lag_sy + a_meas
@@ -176,12 +184,18 @@ def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
     # LAG_GAIN_STEP (its fit cancels digits: the guard must not chase them); the share the
     # guard counts on is phased in between LAG_FIRST_S and min_s of samples, so that its
     # gap grows with the evidence instead of jumping
+    # the share of the measured variance the best fit explains: an accelerometer that does
+    # not follow the commands (stuck, or noise alone) explains nothing and moves no share
+    var = syy - sy * sy / sn if sn > 0.0 else 0.0
+    s.lag_r2 = 1.0 - jm[best] / var if var > 0.0 else 0.0
     if s.lag_n_s >= LAG_FIRST_S and sn > 0.0:
-        g = np.floor(_fit_gain(sxx[best], sxy[best], sx[best], sy, sn) / LAG_GAIN_STEP) \
-            * LAG_GAIN_STEP
-        w = 1.0 if s.lag_n_s >= min_s else (s.lag_n_s - LAG_FIRST_S) / (min_s - LAG_FIRST_S)
-        s.lag_gain = g
-        s.lag_share = 1.0 - w * (1.0 - brake_share(g))
+        if s.lag_r2 >= LAG_FIT_MIN_R2:
+            g = np.floor(_fit_gain(sxx[best], sxy[best], sx[best], sy, sn) / LAG_GAIN_STEP) \
+                * LAG_GAIN_STEP
+            w = (1.0 if s.lag_n_s >= min_s
+                 else (s.lag_n_s - LAG_FIRST_S) / (min_s - LAG_FIRST_S))
+            s.lag_gain = g
+            s.lag_share = 1.0 - w * (1.0 - brake_share(g))
     else:
         s.lag_gain = 1.0
         s.lag_share = 1.0
