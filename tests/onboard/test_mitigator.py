@@ -266,7 +266,7 @@ def test_the_batch_guard_counts_brakes_that_deliver_a_share_of_the_command() -> 
     still ``d``. At 30 m/s on snow and 25 m/s on a dry road a command the whole brake
     allows is cut; the margins are those of ``stop_margin_m`` with the share; a share of 1 is
     the default; a bad share is refused by name and value."""
-    from raccon.onboard.plausibility import stop_margin_m
+    from raccon.onboard.plausibility import brake_shortfall_m, stop_margin_m
 
     chk, k = PlausibilityChecker(), 0.5 * 1.225 * 0.66 / 1500.0
     cmd, gap, v_e, v_p, d = np.array([1.0, 0.5]), np.array([30.0, 18.0]), \
@@ -277,8 +277,6 @@ def test_the_batch_guard_counts_brakes_that_deliver_a_share_of_the_command() -> 
     assert np.all(weak[0] < cmd)
     np.testing.assert_array_equal(
         chk.guard(cmd, gap, v_e, v_p, d, 0.3, 0.0, drag_per_kg=k, brake_share=1.0)[0], whole[0])
-    from raccon.onboard.plausibility import brake_shortfall_m
-
     for i in range(2):
         g = gap[i] - brake_shortfall_m(v_e[i], d[i], 0.3, k)
         assert weak[1][i] == stop_margin_m(weak[0][i], g, v_e[i], v_p[i], d[i],

@@ -180,15 +180,15 @@ def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
             shift = min(0.5, max(-0.5, 0.5 * (jm[best - 1] - jm[best + 1]) / den))
     est = grid[best] + shift * (grid[1] - grid[0])
     s.lag_est_s = est
-    # the best model's gain: the share of a command the vehicle delivers, rounded down to
-    # LAG_GAIN_STEP (its fit cancels digits: the guard must not chase them); the share the
-    # guard counts on is phased in between LAG_FIRST_S and min_s of samples, so that its
-    # gap grows with the evidence instead of jumping
     # the share of the measured variance the best fit explains: an accelerometer that does
     # not follow the commands (stuck, or noise alone) explains nothing and moves no share
     var = syy - sy * sy / sn if sn > 0.0 else 0.0
     s.lag_r2 = 1.0 - jm[best] / var if var > 0.0 else 0.0
     if s.lag_n_s >= LAG_FIRST_S and sn > 0.0:
+        # the best model's gain: the share of a command the vehicle delivers, rounded down
+        # to LAG_GAIN_STEP (its fit cancels digits: the guard must not chase them); the
+        # share the guard counts on is phased in between LAG_FIRST_S and min_s of samples,
+        # so that its gap grows with the evidence instead of jumping
         if s.lag_r2 >= LAG_FIT_MIN_R2:
             g = np.floor(_fit_gain(sxx[best], sxy[best], sx[best], sy, sn) / LAG_GAIN_STEP) \
                 * LAG_GAIN_STEP
