@@ -102,12 +102,15 @@ def test_attacks_on_messages_cannot_move_it(bundle) -> None:
 
 
 def test_noisier_accelerometer_still_identifies(bundle) -> None:
-    """Four times the accelerometer noise (0.2 m/s^2): still within 0.05 s after 30 s."""
+    """Four times the accelerometer noise (0.2 m/s^2): within 0.06 s after 30 s (measured
+    over 12 seeds x these 2 roads: 0.476 to 0.556 s for 0.5 s; 0.05 s held for some seeds,
+    not for all)."""
     world = WorldConfig(sensors=SensorConfig(ego_accel_noise_mps2=0.2)).with_lag(0.5)
-    strat = _Watch(bundle)
     envs = parse_env_list("highway-day-clear,city-day-rainy")
-    simulate([Scenario(e, None, 3) for e in envs], strat, world, 30.0)
-    assert np.all(np.abs(strat.runtime.lag_estimate_s_ - 0.5) < 0.05)
+    for seed in (1, 3, 5):
+        strat = _Watch(bundle)
+        simulate([Scenario(e, None, seed) for e in envs], strat, world, 30.0)
+        assert np.all(np.abs(strat.runtime.lag_estimate_s_ - 0.5) < 0.06)
 
 
 @pytest.mark.parametrize("mass_kg", [1200.0, 1800.0])

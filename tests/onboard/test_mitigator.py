@@ -1,5 +1,5 @@
-"""Plausibility Checker, GetTGap, the stopping guard, the trust rule and the anti-flapping
-mode rule, through the compiled kernels the on-board step uses."""
+"""Plausibility Checker, GetTGap, the stopping guard, the corrected CACC under fake braking
+and the anti-flapping mode rule, through the compiled kernels the on-board step uses."""
 
 from __future__ import annotations
 
@@ -9,16 +9,22 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from raccon.attacks.spec import AttackSpec
+from raccon.onboard.bundle import load_bundle
 from raccon.onboard.kernel import STATE_DTYPE
 from raccon.onboard.mitigator import (
     MODE_MITIGATION,
     MODE_NORMAL,
     mode_step,
     smooth_acc,
-    trusted_accel_p,
 )
 from raccon.onboard.plausibility import PlausibilityChecker
-from raccon.world.control import G_MIN_M, K_A, K_G_PER_S2, acc_accel, cacc_accel
+from raccon.world import layout as lay
+from raccon.world.config import WorldConfig
+from raccon.world.control import G_MIN_M, acc_accel, cacc_accel
+from raccon.world.environments import ENVIRONMENTS
+from raccon.world.simulation import Scenario, simulate
+from tests.onboard.conftest import write_bundle
 
 CHECK = PlausibilityChecker()
 
@@ -56,19 +62,34 @@ def test_smooth_fallback_is_cacc_at_zero_and_acc_at_one() -> None:
             acc_accel(0.0, v_p, v_e, gap, d, d), abs=1e-12)
 
 
-@settings(max_examples=300, deadline=None)
-@given(a_kf=st.floats(-10, 5), v2v=st.floats(-1e12, 1e12), fresh=st.booleans(),
-       d=st.floats(1.0, 9.0))
-def test_trust_in_reported_braking_is_bounded_by_the_road(a_kf: float, v2v: float,
-                                                          fresh: bool, d: float) -> None:
-    a = trusted_accel_p(a_kf, v2v, fresh, d)
-    assert a <= a_kf
-    assert a >= min(a_kf, -d)  # no message asks for more braking than the road gives
-    if not fresh:
-        assert a == a_kf
-    # bounded, a message moves the corrected CACC's gap by at most K_a (a_kf + d) / K_g
-    # (about 1.3 m on a dry road with the leader cruising)
-    assert K_A * (a_kf - a) / K_G_PER_S2 <= K_A * max(0.0, a_kf + d) / K_G_PER_S2 + 1e-9
+@pytest.fixture(scope="module")
+def blind_comparator(tmp_path_factory):  # type: ignore[no-untyped-def]
+    """A bundle whose Comparator never flags: the Message Checker alone starts mitigation."""
+    return load_bundle(write_bundle(tmp_path_factory.mktemp("blindc") / "m", thr=1e6))
+
+
+@pytest.mark.parametrize("bias", [{"kind": "constant", "b": -3.7}, {"kind": "linear", "b": -0.1}])
+def test_phantom_braking_does_not_steer_the_corrected_cacc(blind_comparator, bias) -> None:  # type: ignore[no-untyped-def]
+    """Fake braking in every message from 20 s on (the Message Checker flags it: the radar
+    shows none) costs naive CACC 6 to 58 points of time above 0.75 s on snow; RACCON drives on
+    the radar's estimate and stays within 2 points of its own benign run. Driving on the lower
+    of the message and the filter (the earlier rule) cost it 4.4 and 2.7 points here, and 70
+    of 723 taxonomy runs more than 2 points (README)."""
+    from raccon.onboard.strategy import RacconStrategy
+    from raccon.world.strategies import make_strategy
+
+    e = ENVIRONMENTS["city-day-snowy"]
+    fake = AttackSpec(name="fake", operation="mutation", frequency="continuous", start_s=20.0,
+                      bias=bias, mechanism="falsification")
+    above = {}
+    for name, strat in (("naive", make_strategy("naive_cacc")),
+                        ("raccon", RacconStrategy(blind_comparator))):
+        k = simulate([Scenario(e, None, 3), Scenario(e, fake, 3)], strat, WorldConfig(),
+                     180.0).metrics
+        assert not k[:, lay.K_COLLIDED].any()
+        above[name] = 100.0 * k[:, lay.K_ABOVE] / k[:, lay.K_N_THW]
+    assert above["naive"][1] - above["naive"][0] > 5.0  # the attack costs CACC
+    assert above["raccon"][1] - above["raccon"][0] <= 2.0
 
 
 def test_worst_case_headway_hand_computed() -> None:

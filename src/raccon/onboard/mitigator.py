@@ -8,12 +8,13 @@
 3. Candidates: the corrected CACC output (COMP on the estimated ``a_P``), the Response
    Estimator's ``a_E^est`` (trusted inputs only), and RACCON's smooth ACC fallback; the
    Plausibility Checker applies the first safe one (:mod:`raccon.onboard.plausibility`).
-   The corrected CACC uses the lower of the filtered ``a_P`` and a fresh V2V value, the
-   latter bounded below by the road's own limit ``-D_max`` (*addition*: a message may be
-   trusted when it reports harder braking than the radar shows, but no message content can
-   ask for more than the road gives: bounded, it shifts the CACC gap by at most
-   ``K_a (a_P + D_max) / K_g``, about 1.3 m behind a cruising leader, and cannot hold the ego
-   at a standstill).
+   No message content reaches the corrected CACC, not even one reporting harder braking
+   than the radar shows: an earlier version drove on the lower of the two (bounded by
+   ``-D_max``), and a forger reporting phantom braking, or zero-mean noise whose negative
+   half the minimum kept, then cost RACCON as much time above 0.75 s as naive CACC (70 of
+   723 taxonomy runs more than 2 points above RACCON's own benign run; 1 without it, README).
+   P's real braking reaches the ego through the radar and the stopping guard, whose margin
+   assumes no message at all (docs/safety.md).
 4. Leave mitigation only after ``hold_s`` seconds without an alarm and ``clean_messages``
    fresh messages in a row that the Comparator accepts (no flapping).
 5. A radar that has given no valid reading for ``sensor_fault_s`` seconds makes the ego
@@ -70,15 +71,6 @@ def smooth_acc(v_p: float, v_e: float, gap: float, d: float, ramp: float) -> flo
     paper's ``-K_a D_P`` term faded in)."""
     return comp_law(0.0, v_p, v_e, gap, d, d, T_GAP_CACC_S + (T_GAP_ACC_S - T_GAP_CACC_S) * ramp,
                     -ramp * K_A * d)
-
-
-@nb.njit(cache=True, error_model="numpy", inline="always")
-def trusted_accel_p(a_p_kf: float, v2v: float, fresh: bool, d: float) -> float:
-    """The preceding acceleration to drive on in mitigation: the filter's, or a fresh V2V
-    value that reports harder braking, never below the road's limit ``-d``."""
-    if fresh and v2v < a_p_kf:
-        return min(a_p_kf, max(v2v, -d))
-    return a_p_kf
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
