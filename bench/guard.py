@@ -10,11 +10,12 @@ Efficiency, with ``--model M`` (a trained bundle): RACCON's time above 0.75 s le
 CACC's over benign 3-minute drives (seeds 1 and 2) on four roads where the guard binds at
 CACC's own headway (city snow, city clear, suburban rain, city rain at night).
 
-    python bench/guard.py [--model DIR] [--setting HOLD:SIGMAS[:MARGIN]] ...
+    python bench/guard.py [--model DIR] [--setting HOLD:SIGMAS[:MARGIN] | off] ...
 
-A setting is the guard's hold (``guard_extra_s``), its noise allowance in sigmas
-(``noise_sigmas``) and, optionally, the lag identifier's margin (``margin_s``); the default
-(0.2:0:0.05) is always measured first, as the baseline of the same run.
+A setting is the guard's hold (``guard_extra_s``, at least the control period), its noise
+allowance in sigmas (``noise_sigmas``) and, optionally, the lag identifier's margin
+(``margin_s``), or ``off`` (no guard: the blind stops then show what it prevents); the
+default (0.2:0:0.05) is always measured first, as the baseline of the same run.
 """
 
 from __future__ import annotations
@@ -49,20 +50,21 @@ CORNERS = [("city-day-snowy", 0.1, 26.0, 9.0, 0.0), ("city-day-snowy", 0.3, 20.0
 ROADS = ["city-day-snowy", "city-day-clear", "suburban-night-rainy", "city-night-rainy"]
 HIDE = AttackSpec(name="hide", operation="mutation", frequency="continuous", start_s=1.0,
                   bias={"kind": "floor", "b": 0.0}, mechanism="mitm")
-DEFAULT = (GUARD_HOLD_S, GUARD_NOISE_SIGMAS, LagIdentifier().margin_s)
+#: (hold s, sigmas, lag margin s, guard on)
+Setting = tuple[float, float, float, bool]
+DEFAULT: Setting = (GUARD_HOLD_S, GUARD_NOISE_SIGMAS, LagIdentifier().margin_s, True)
 
 
-def _strategy(bundle: ModelBundle, setting: tuple[float, float, float], blind: bool
-              ) -> RacconStrategy:
-    hold, sigmas, margin = setting
+def _strategy(bundle: ModelBundle, setting: Setting, blind: bool) -> RacconStrategy:
+    hold, sigmas, margin, on = setting
     extra = {"messages": MessageChecker(enabled=False)} if blind else {}
-    checker = PlausibilityChecker(guard_extra_s=hold, noise_sigmas=sigmas)
+    checker = PlausibilityChecker(guard_extra_s=hold, noise_sigmas=sigmas, guard_enabled=on)
     lag_id = LagIdentifier(margin_s=margin)
     return RacconStrategy(bundle, record=False, make_runtime=lambda b, c: OnboardRuntime.
                           from_bundle(b, collector=c, checker=checker, lag_id=lag_id, **extra))
 
 
-def blind_stops(bundle: ModelBundle, setting: tuple[float, float, float], noise: float
+def blind_stops(bundle: ModelBundle, setting: Setting, noise: float
                 ) -> tuple[int, list[float]]:
     """Collisions out of 72 and the smallest gap per corner, radar noise times ``noise``."""
     world = WorldConfig()
@@ -93,15 +95,26 @@ def main() -> None:
                     help="HOLD:SIGMAS[:MARGIN], repeatable")
     args = ap.parse_args()
     settings = [DEFAULT]
+    dt = WorldConfig().dt_s
     for text in args.setting:
-        parts = [float(x) for x in text.split(":")]
-        if len(parts) not in (2, 3):
-            ap.error(f"--setting {text!r}: expected HOLD:SIGMAS or HOLD:SIGMAS:MARGIN")
-        settings.append((parts[0], parts[1], parts[2] if len(parts) == 3 else DEFAULT[2]))
+        if text == "off":
+            settings.append((DEFAULT[0], DEFAULT[1], DEFAULT[2], False))
+            continue
+        try:
+            parts = [float(x) for x in text.split(":")]
+        except ValueError:
+            parts = []
+        if len(parts) not in (2, 3) or not all(np.isfinite(parts)):
+            ap.error(f"--setting {text!r}: expected HOLD:SIGMAS, HOLD:SIGMAS:MARGIN or off")
+        if parts[0] < dt or parts[1] < 0 or (len(parts) == 3 and parts[2] < 0):
+            ap.error(f"--setting {text!r}: the hold must be at least the control period "
+                     f"({dt:g} s), the sigmas and the margin at least 0")
+        settings.append((parts[0], parts[1], parts[2] if len(parts) == 3 else DEFAULT[2],
+                         True))
     blind = load_bundle(write_bundle(Path(tempfile.mkdtemp()) / "blind", thr=1e6))
     model = load_bundle(args.model) if args.model else None
     cacc = _above(make_strategy("naive_cacc")) if model else None
-    print("hold s | sigmas | lag margin s | blind collisions /72 (noise x1, x2) | "
+    print("guard (hold s, sigmas, lag margin s) | blind collisions /72 (noise x1, x2) | "
           "smallest gap per corner, x1 | above 0.75 s - naive CACC, points: "
           + ", ".join(ROADS))
     for setting in settings:
@@ -109,7 +122,8 @@ def main() -> None:
         n2, _ = blind_stops(blind, setting, 2.0)
         eff = "-" if model is None else ", ".join(
             f"{x:.2f}" for x in _above(_strategy(model, setting, False)) - cacc)
-        print(f"{setting[0]:g} | {setting[1]:g} | {setting[2]:g} | {n1}, {n2} | "
+        name = f"{setting[0]:g}, {setting[1]:g}, {setting[2]:g}" if setting[3] else "off"
+        print(f"{name} | {n1}, {n2} | "
               f"{', '.join(f'{g:.2f}' for g in g1)} | {eff}", flush=True)
 
 

@@ -513,7 +513,10 @@ class ReferenceStep:
             self.ramp = np.where(mit, np.minimum(1.0, self.ramp + step),
                                  np.maximum(0.0, self.ramp - step))
             g, vp = x[:, 0], x[:, 1]
-            c0 = law(x[:, 2], vp, v_e, g, d, T_GAP_CACC_S, 0.0)
+            # a fresh message's harder braking, down to -d, until the filter has settled
+            early = ~no_comm & (v2v < x[:, 2]) & (self.settle < NOISE_SETTLE_S)
+            a_p = np.where(early, np.minimum(x[:, 2], np.maximum(v2v, -d)), x[:, 2])
+            c0 = law(a_p, vp, v_e, g, d, T_GAP_CACC_S, 0.0)
             est = self.rt.estimator.predict(xt)
             if c["est_v2v"]:
                 est = law(est, vp, v_e, g, d, T_GAP_CACC_S, 0.0)

@@ -102,15 +102,17 @@ def test_attacks_on_messages_cannot_move_it(bundle) -> None:
 
 
 def test_noisier_accelerometer_still_identifies(bundle) -> None:
-    """Four times the accelerometer noise (0.2 m/s^2): within 0.06 s after 30 s (measured
-    over 12 seeds x these 2 roads: 0.476 to 0.556 s for 0.5 s; 0.05 s held for some seeds,
-    not for all)."""
+    """Four times the accelerometer noise (0.2 m/s^2), a 0.5 s lag, 30 s: never more than
+    0.04 s short (what would shorten the guard's stop: it adds ``margin_s``, 0.05 s) and at
+    most 0.08 s long (measured over 12 seeds x these 2 roads: 0.482 to 0.552 s; seeds 3 and
+    5 give the longest)."""
     world = WorldConfig(sensors=SensorConfig(ego_accel_noise_mps2=0.2)).with_lag(0.5)
     envs = parse_env_list("highway-day-clear,city-day-rainy")
     for seed in (1, 3, 5):
         strat = _Watch(bundle)
         simulate([Scenario(e, None, seed) for e in envs], strat, world, 30.0)
-        assert np.all(np.abs(strat.runtime.lag_estimate_s_ - 0.5) < 0.06)
+        est = strat.runtime.lag_estimate_s_
+        assert np.all(est > 0.5 - 0.04) and np.all(est < 0.5 + 0.08)
 
 
 @pytest.mark.parametrize("mass_kg", [1200.0, 1800.0])

@@ -71,25 +71,28 @@ def blind_comparator(tmp_path_factory):  # type: ignore[no-untyped-def]
 @pytest.mark.parametrize("bias", [{"kind": "constant", "b": -3.7}, {"kind": "linear", "b": -0.1}])
 def test_phantom_braking_does_not_steer_the_corrected_cacc(blind_comparator, bias) -> None:  # type: ignore[no-untyped-def]
     """Fake braking in every message from 20 s on (the Message Checker flags it: the radar
-    shows none) costs naive CACC 6 to 58 points of time above 0.75 s on snow; RACCON drives on
-    the radar's estimate and stays within 2 points of its own benign run. Driving on the lower
-    of the message and the filter (the earlier rule) cost it 4.4 and 2.7 points here, and 70
-    of 723 taxonomy runs more than 2 points (README)."""
+    shows none), behind two seeds' leaders on snow: naive CACC spends 30 to 56 points more
+    of its time above 0.75 s than in its benign run; RACCON, driving on the radar's
+    estimate, stays within 2 points of its own (measured: -3.0 to +0.1). Driving on the
+    lower of the message and the filter throughout (the earlier rule) cost it 14 and 45-46
+    points."""
     from raccon.onboard.strategy import RacconStrategy
     from raccon.world.strategies import make_strategy
 
     e = ENVIRONMENTS["city-day-snowy"]
     fake = AttackSpec(name="fake", operation="mutation", frequency="continuous", start_s=20.0,
                       bias=bias, mechanism="falsification")
-    above = {}
+    seeds = (1, 2)
+    excess = {}
     for name, strat in (("naive", make_strategy("naive_cacc")),
                         ("raccon", RacconStrategy(blind_comparator))):
-        k = simulate([Scenario(e, None, 3), Scenario(e, fake, 3)], strat, WorldConfig(),
-                     180.0).metrics
+        k = simulate([Scenario(e, a, s) for a in (None, fake) for s in seeds], strat,
+                     WorldConfig(), 180.0).metrics
         assert not k[:, lay.K_COLLIDED].any()
-        above[name] = 100.0 * k[:, lay.K_ABOVE] / k[:, lay.K_N_THW]
-    assert above["naive"][1] - above["naive"][0] > 5.0  # the attack costs CACC
-    assert above["raccon"][1] - above["raccon"][0] <= 2.0
+        above = 100.0 * k[:, lay.K_ABOVE] / k[:, lay.K_N_THW]
+        excess[name] = above[len(seeds):] - above[:len(seeds)]
+    assert np.all(excess["naive"] > 20.0)  # the attack costs CACC
+    assert np.all(excess["raccon"] <= 2.0)
 
 
 def test_worst_case_headway_hand_computed() -> None:

@@ -165,7 +165,9 @@ def test_a_sensor_fault_is_refused_reported_and_degrades_safely(bundle) -> None:
 
 
 def test_absurd_v2v_braking_cannot_pin_the_ego_to_a_standstill(bundle) -> None:
-    """A fresh message reporting -1e6 m/s^2 with the leader far ahead: bounded trust."""
+    """A fresh message reporting -1e6 m/s^2 with the leader far ahead: no vehicle reports
+    that, so it is dropped as no message (beyond +-30 m/s^2) and flagged, and the ego is not
+    held at a standstill by it."""
     env = ENVIRONMENTS["highway-day-clear"]
     d = env.d_max_mps2
     rt = OnboardRuntime.from_bundle(bundle).reset([env.name])

@@ -43,6 +43,7 @@ from raccon.onboard.mitigator import (
     literal_acc,
     mode_step,
     smooth_acc,
+    trusted_accel_p,
 )
 from raccon.onboard.mlp import mlp_forward
 from raccon.onboard.plausibility import brake_shortfall_m, choose, stopping_guard
@@ -211,7 +212,9 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
         if mit:
             g_kf = s.gap_kf_m
             vp_kf = s.speed_p_kf_mps
-            c0 = comp_law(s.accel_p_kf_mps2, vp_kf, v_e, g_kf, d, d, T_GAP_CACC_S, 0.0)
+            a_p = trusted_accel_p(s.accel_p_kf_mps2, v2v, not no_comm, d,
+                                  s.settle_s >= NOISE_SETTLE_S)
+            c0 = comp_law(a_p, vp_kf, v_e, g_kf, d, d, T_GAP_CACC_S, 0.0)
             est = est_given if have_est else mlp_forward(em, xt, hb)
             if c.est_v2v != 0.0:
                 est = comp_law(est, vp_kf, v_e, g_kf, d, d, T_GAP_CACC_S, 0.0)

@@ -8,13 +8,20 @@
 3. Candidates: the corrected CACC output (COMP on the estimated ``a_P``), the Response
    Estimator's ``a_E^est`` (trusted inputs only), and RACCON's smooth ACC fallback; the
    Plausibility Checker applies the first safe one (:mod:`raccon.onboard.plausibility`).
-   No message content reaches the corrected CACC, not even one reporting harder braking
-   than the radar shows: an earlier version drove on the lower of the two (bounded by
-   ``-D_max``), and a forger reporting phantom braking, or zero-mean noise whose negative
-   half the minimum kept, then cost RACCON as much time above 0.75 s as naive CACC (70 of
-   723 taxonomy runs more than 2 points above RACCON's own benign run; 1 without it, README).
-   P's real braking reaches the ego through the radar and the stopping guard, whose margin
-   assumes no message at all (docs/safety.md).
+   Once the radar filter has settled on P (``NOISE_SETTLE_S`` of tracking after a start, a
+   new target or a refused reading), no message content reaches the corrected CACC, not
+   even one reporting harder braking than the radar shows: an earlier version drove on the
+   lower of the two (bounded by ``-D_max``) throughout, and a forger reporting phantom
+   braking, or zero-mean noise whose negative half the minimum kept, then cost RACCON as
+   much time above 0.75 s as naive CACC (70 of 720 attacked taxonomy runs more than 2
+   points above RACCON's own benign run; 1 without it, README). P's real braking reaches
+   the ego through the radar and the stopping guard, whose margin assumes no message at all
+   (docs/safety.md). Before the filter has settled its estimate of ``a_P`` starts at 0 and
+   lags: a drive starts in mitigation (no message yet), and behind a leader braking then the
+   filter alone let the ego come 9 cm closer (behind a CARMA leader on snow); there a fresh
+   message's harder braking is still believed, down to ``-D_max``
+   (:func:`trusted_accel_p`). While the radar is blind the filter's dead reckoning takes
+   such a message too (:func:`raccon.onboard.features.features_step`).
 4. Leave mitigation only after ``hold_s`` seconds without an alarm and ``clean_messages``
    fresh messages in a row that the Comparator accepts (no flapping).
 5. A radar that has given no valid reading for ``sensor_fault_s`` seconds makes the ego
@@ -71,6 +78,16 @@ def smooth_acc(v_p: float, v_e: float, gap: float, d: float, ramp: float) -> flo
     paper's ``-K_a D_P`` term faded in)."""
     return comp_law(0.0, v_p, v_e, gap, d, d, T_GAP_CACC_S + (T_GAP_ACC_S - T_GAP_CACC_S) * ramp,
                     -ramp * K_A * d)
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def trusted_accel_p(a_p_kf: float, v2v: float, fresh: bool, d: float, settled: bool) -> float:
+    """The preceding acceleration the corrected CACC drives on: the filter's; until the
+    filter has ``settled``, a fresh V2V value that reports harder braking, never below the
+    road's limit ``-d``."""
+    if fresh and not settled and v2v < a_p_kf:
+        return min(a_p_kf, max(v2v, -d))
+    return a_p_kf
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
