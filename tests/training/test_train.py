@@ -125,6 +125,7 @@ def test_bundle_contents(bundle_dir: Path, features: dict, data_dir: Path) -> No
     assert b.version.startswith("1-") and b.default_predictor == "trusted"
     th = meta.thresholds
     assert th.method == METHOD and th.persistence_steps == 5 == b.persistence_steps
+    assert th.split == "train+val"
     for pred in ("paper", "trusted"):
         table = b.thresholds(pred)
         assert set(table) == set(ENVS)
@@ -163,12 +164,18 @@ def test_bundle_contents(bundle_dir: Path, features: dict, data_dir: Path) -> No
         mae = float(np.mean(np.abs(pred[test] - f.y[test])))
         assert mae == pytest.approx(meta.metrics["mae_test"]["trusted"][env])
         assert mae < MAX_TEST_MAE[env], env
-        # the recorded thresholds meet the target on the val rows
+        # the recorded thresholds meet the target on the calibration rows (train and val),
+        # and are the smallest that do, up to the margin: 0.9 x a threshold misses it
+        calib = (f.split == "train") | (f.split == "val")
         for pred in ("paper", "trusted"):
             resid = np.abs(f.y - predicted_comp(b.models[pred], f, pred, b.target(pred)))
-            fp = message_fp_pct(resid, f.v2v_seq, b.thresholds(pred)[env], 5,
-                                mask=f.split == "val")
+            thr = b.thresholds(pred)[env]
+            fp = message_fp_pct(resid, f.v2v_seq, thr, 5, mask=calib)
             assert th.target_fp_pct is not None and fp <= th.target_fp_pct
+            floor = 0.75 * float(np.median(list(b.thresholds(pred).values())))
+            if thr > floor * 1.01:  # not raised to the floor
+                assert message_fp_pct(resid, f.v2v_seq, thr / 1.1 * 0.999, 5,
+                                      mask=calib) > th.target_fp_pct
 
 
 def test_cli_train_and_model_info(data_dir: Path, tmp_path: Path, capsys) -> None:

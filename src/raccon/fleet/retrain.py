@@ -319,9 +319,10 @@ def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures],
                      residuals: dict[str, np.ndarray] | None = None) -> dict[str, float]:
     """Mean MAE (m/s^2) and benign message FP (%) of a bundle's default Predictor on a split.
 
-    The thresholds are calibrated on ``val`` (at most 0.5 % FP with a 1.1 margin), so the FP
-    there is near zero by construction: the FP criterion of the gate catches a broken
-    calibration, MAE is what mostly decides. ``test`` is reported beside it, for information.
+    The thresholds are calibrated on the ``train`` and ``val`` rows (at most 0.5 % FP with a
+    1.1 margin), so the FP on ``val`` is small by construction: the FP criterion of the gate
+    catches a broken calibration, MAE is what mostly decides. ``test`` is reported beside
+    it, for information.
     ``residuals`` (:func:`signed_residuals` of the bundle) are computed when not given.
     """
     table = bundle.thresholds(bundle.default_predictor)

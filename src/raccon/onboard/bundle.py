@@ -257,10 +257,13 @@ class ThresholdSpec(_Section):
     target_fp_pct: Annotated[float, BeforeValidator(_not_bool),
                              Field(ge=0, lt=100, strict=True)] | None = (
         Field(None, description="benign message-level FP target of the calibration (%)"))
-    split: Literal["train", "val", "test"] | None = None
+    split: Literal["train", "val", "test", "train+val"] | None = Field(
+        None, description="the data set's rows the thresholds were calibrated on")
     safety_margin: Annotated[float, Field(ge=1, strict=True)] | None = None
     floor_fraction_of_median: Annotated[float, Field(ge=0, le=1, strict=True)] | None = None
-    val_message_fp_pct: dict[Predictor, dict[EnvName, FpPct]] | None = None
+    val_message_fp_pct: dict[Predictor, dict[EnvName, FpPct]] | None = Field(
+        None, description="per predictor and environment, the benign message-level FP (%) "
+        "on the calibration rows (``split``)")
     methods_per_predictor: dict[Predictor, str | None] | None = None
     paper_three_stage: PaperThreeStage | None = None
     adaptive: dict[Predictor, AdaptiveSpec] | None = Field(

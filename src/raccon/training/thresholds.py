@@ -32,7 +32,15 @@ import numpy as np
 SAFETY_MARGIN = 1.1
 #: the smallest threshold a table may hold (m/s^2); keeps it positive on degenerate data
 MIN_THRESHOLD_MPS2 = 1e-6
-METHOD = "raccon-val-message-fp"
+METHOD = "raccon-trainval-message-fp"
+#: the data set's splits the thresholds are calibrated on. The ``val`` split alone (10 %:
+#: 90 s of a 15-minute environment) gave per-environment thresholds from 0.24 to 0.90 m/s^2
+#: whose benign false positives in new drives reached 16 % of steps (highway-night-snowy:
+#: its 3 validation blocks were calmer than its drives); the ``train`` and ``val`` rows
+#: (12 minutes) keep every environment at or below 0.53 % in new drives (README). The
+#: networks barely fit their training rows (their thresholds there are within a few % of
+#: the test split's), and ``test`` stays held out for the reported MAE and FP.
+CALIBRATION_SPLITS = ("train", "val")
 
 
 def _check(residual: np.ndarray, persistence: int) -> np.ndarray:

@@ -14,7 +14,8 @@ Pipeline of :func:`train_bundle`:
    trusted inputs and the same target, so the bundle stores the trusted network under
    ``response_estimator`` too (``"same_as": "trusted"``).
 3. Test-split MAE per environment, Comparator thresholds per environment calibrated on the
-   ``val`` split (:mod:`raccon.training.thresholds`; the trusted Predictor's widen beyond the
+   ``train`` and ``val`` rows (:data:`raccon.training.thresholds.CALIBRATION_SPLITS`, which
+   says why not ``val`` alone; the trusted Predictor's widen beyond the
    noise and P's jerk the training drives had, as the radar measures them, see
    :mod:`raccon.onboard.comparator`), and :func:`raccon.onboard.bundle.save_bundle`.
 
@@ -387,15 +388,17 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
                  allowance_max_mps2: float = ALLOWANCE_MAX_MPS2) -> Path:
     """Train the ``paper`` and ``trusted`` Predictors on a data set and write a bundle.
 
-    Thresholds per environment come from the ``val`` split with
+    Thresholds per environment come from the ``train`` and ``val`` rows
+    (:data:`~raccon.training.thresholds.CALIBRATION_SPLITS`) with
     :func:`raccon.training.thresholds.calibrate_threshold` (benign message-level FP rate
     ``<= target_fp_pct`` %, ``persistence_steps`` consecutive exceedances, 1.1 margin); the
-    bundle records the method as ``"raccon-val-message-fp"``. ``target`` is ``"comp_accel"``
-    (predict a_E^C) or ``"v2v_accel"`` (see the module docstring) for both predictors, or
-    ``"default"``: the paper-faithful Predictor predicts a_E^C as in the paper, the trusted one
-    (and the Response Estimator) ``v2v_accel``, which cancels COMP's collision-avoidance
-    switching at standstill on both sides of the residual. MAE (m/s^2) is on the
-    predicted COMP output per environment and split. ``extra_train`` adds drives whose
+    bundle records the method as ``"raccon-trainval-message-fp"`` and the FP on those rows
+    (``val_message_fp_pct``, so named since the calibration used ``val`` alone). ``target``
+    is ``"comp_accel"`` (predict a_E^C) or ``"v2v_accel"`` (see the module docstring) for
+    both predictors, or ``"default"``: the paper-faithful Predictor predicts a_E^C as in the
+    paper, the trusted one (and the Response Estimator) ``v2v_accel``, which cancels COMP's
+    collision-avoidance switching at standstill on both sides of the residual. MAE (m/s^2)
+    is on the predicted COMP output per environment and split. ``extra_train`` adds drives whose
     ``"train"`` rows join the training set (the fleet's logs, see :mod:`raccon.fleet.retrain`);
     validation, thresholds and metrics stay on the data set alone. ``provenance`` is recorded
     under ``data.fleet``. ``feats`` is :func:`dataset_features` of ``data_dir`` when the caller
@@ -445,6 +448,7 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     signed_residuals: dict[tuple[str, str], np.ndarray] = {}
     adaptive_specs: dict[str, AdaptiveSpec] = {}
     dt_s = WorldConfig.model_validate(manifest["world"]).dt_s
+    calib = {env: np.isin(f.split, thr_mod.CALIBRATION_SPLITS) for env, f in feats.items()}
     for name in PREDICTORS:
         for env, f in feats.items():
             signed = f.y - predicted_comp(models[name], f, name, tmap[name])
@@ -454,8 +458,8 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
                 mae[split][name][env] = float(residual[rows].mean()) if rows.any() else None
             residuals[(name, env)] = residual
             signed_residuals[(name, env)] = signed
-        # the Comparator's own calibration (val split), with its floor at a fraction of the
-        # median: a validation slice of a few minutes can miss an environment's rare manoeuvres
+        # the Comparator's own calibration (train and val rows), with its floor at a fraction
+        # of the median: an environment's drive can miss its rare manoeuvres
         adaptive = (Adaptive(max_scale=noise_max_scale, jerk_lag_s=jerk_lag_s,
                              allowance_max_mps2=allowance_max_mps2)
                     if name in ADAPTIVE_PREDICTORS and adapt else None)
@@ -464,7 +468,7 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
                                 floor_fraction=THRESHOLD_FLOOR_FRACTION).fit(
             {env: residuals[(name, env)] for env in feats},
             {env: f.v2v_seq for env, f in feats.items()},
-            {env: f.split == "val" for env, f in feats.items()},
+            {env: calib[env] for env in feats},
             adaptive=adaptive,
             noise_nis={env: f.noise_nis for env, f in feats.items()},
             accel_change={env: f.accel_change for env, f in feats.items()},
@@ -477,7 +481,7 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
             val_fp[name][env] = thr_mod.message_fp_pct(
                 comparator.compared_residual(env, signed_residuals[(name, env)], f.noise_nis,
                                              f.accel_change, dt_s),
-                f.v2v_seq, per_env[name][env], persistence_steps, mask=f.split == "val")
+                f.v2v_seq, per_env[name][env], persistence_steps, mask=calib[env])
     for split in mae:
         mae[split]["response_estimator"] = dict(mae[split]["trusted"])
     meta = BundleMeta(
@@ -497,7 +501,7 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
         },
         thresholds=ThresholdSpec(
             method=thr_mod.METHOD,
-            split="val",
+            split="+".join(thr_mod.CALIBRATION_SPLITS),
             target_fp_pct=target_fp_pct,
             persistence_steps=persistence_steps,
             safety_margin=thr_mod.SAFETY_MARGIN,
