@@ -530,7 +530,8 @@ class ReferenceStep:
             first = np.argmax(safe, axis=1)
             chosen = np.where(safe.any(axis=1), cands[np.arange(len(cmd)), first], -d)
             col = np.where(safe.any(axis=1), first, 3)
-            mit_cmd = np.minimum(chosen, self.prev_cmd + c["max_jerk_mps3"] * dt)
+            mit_cmd = np.where(col == 0, chosen,
+                               np.minimum(chosen, self.prev_cmd + c["max_jerk_mps3"] * dt))
             cmd = np.where(mit, mit_cmd, cmd)
             choice = np.where(mit, col + 1, choice)
             lag, share = (self._lag(v_e, a_e, d) if c["lag_on"] and c["guard_on"]

@@ -119,22 +119,28 @@ def test_noisier_accelerometer_still_identifies(bundle) -> None:
 def test_a_load_the_feed_forward_does_not_know_does_not_fool_it(bundle, mass_kg) -> None:
     """Mass -20 % or +20 % with the feed-forward at 1500 kg: the car follows its commands
     with a gain of 1.25 or 0.83 (and an offset); the gain is fitted, so a lighter car does
-    not look like a faster actuator (unity-gain models read 0.45 s as 0.32-0.37 s)."""
+    not look like a faster actuator (unity-gain models read 0.45 s as 0.32-0.37 s).
+    Measured over seeds 1-8 x these 2 roads after 30 s: the heavier car's gain within 0.013
+    of 0.833 and its lag within 0.01 s; the lighter car's gain -0.068 to +0.014 off 1.25 (it
+    moves no share: a lighter car's brakes are counted whole) and its lag 0.042 s short to
+    0.01 s long (within the guard's 0.05 s margin)."""
     from raccon.world.config import VehicleConfig
 
     world = WorldConfig(vehicle=VehicleConfig(mass_kg=mass_kg, controller_mass_kg=1500.0,
                                               lag_s=0.45))
-    strat = _Watch(bundle)
+    heavy = mass_kg > 1500.0
     envs = parse_env_list("highway-day-clear,city-day-rainy")
-    simulate([Scenario(e, None, 3) for e in envs], strat, world, 30.0)
-    assert np.all(np.abs(strat.runtime.lag_estimate_s_ - 0.45) < 0.04), \
-        strat.runtime.lag_estimate_s_
-    # the gain is the feed-forward's mass over the true one; the guard counts on brakes
-    # that deliver that share of a command, and no more than the command (a lighter car)
-    gain = strat.runtime.state_["lag_gain"]
-    assert np.all(np.abs(gain - 1500.0 / mass_kg) < 0.02), gain
-    share = strat.runtime.brake_share_
-    np.testing.assert_allclose(share, gain if mass_kg > 1500.0 else 1.0, rtol=0, atol=1e-12)
+    for seed in (1, 3, 5):
+        strat = _Watch(bundle)
+        simulate([Scenario(e, None, seed) for e in envs], strat, world, 30.0)
+        lag = strat.runtime.lag_estimate_s_
+        assert np.all(np.abs(lag - 0.45) < (0.02 if heavy else 0.05)), lag
+        # the gain is the feed-forward's mass over the true one; the guard counts on brakes
+        # that deliver that share of a command, and no more than the command (a lighter car)
+        gain = strat.runtime.state_["lag_gain"]
+        assert np.all(np.abs(gain - 1500.0 / mass_kg) < (0.02 if heavy else 0.08)), gain
+        share = strat.runtime.brake_share_
+        np.testing.assert_allclose(share, gain if heavy else 1.0, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("lag_s", [0.1, 0.3, 0.6])
@@ -150,8 +156,11 @@ def test_at_the_nominal_mass_the_guard_counts_on_the_whole_brake(bundle, lag_s) 
 
 def test_a_heavier_cars_share_is_phased_in_from_the_first_second_to_min_s(bundle) -> None:
     """Mass +20 %: the guard counts on the whole brake until 1 s of samples, then on a share
-    that falls step by step (never by more than 1 % of the brake in a step) to
-    ``brake_share(gain)`` at ``min_s`` (5 s), and on that share after."""
+    that falls step by step to ``brake_share(gain)`` at ``min_s`` (5 s), and on that share
+    after. A step moves the share by the phase-in's weight times the gain's move, and the
+    early gain can move by a tenth in a step: over seeds 1-8 the largest step is 2.3 % of
+    the brake (0.1-2.3 % per seed; a jump straight to ``brake_share(gain)`` at 5 s moved it
+    by 17 %)."""
     from raccon.world.config import VehicleConfig
 
     world = WorldConfig(vehicle=VehicleConfig(mass_kg=1800.0, controller_mass_kg=1500.0))
@@ -163,19 +172,21 @@ def test_a_heavier_cars_share_is_phased_in_from_the_first_second_to_min_s(bundle
             self.rows.append((s["lag_n_s"].copy(), self.runtime.brake_share_, s["lag_gain"].copy()))
             return cmd
 
-    strat = _Share(bundle)
-    strat.rows = []
     envs = parse_env_list("highway-day-clear,city-day-rainy")
-    simulate([Scenario(e, None, 3) for e in envs], strat, world, 20.0)
-    n = np.array([r[0] for r in strat.rows])
-    share = np.array([r[1] for r in strat.rows])
-    gain = np.array([r[2] for r in strat.rows])
-    assert np.all(share[n < LAG_FIRST_S] == 1.0)
-    assert np.all(np.abs(np.diff(share, axis=0)) < 0.01)
-    late = n >= 5.0
-    assert late.any(axis=0).all()
-    np.testing.assert_allclose(share[late], [brake_share(g) for g in gain[late]], atol=1e-12)
-    assert np.all(np.abs(share[-1] - 1500.0 / 1800.0) < 0.02)
+    for seed in (1, 3, 6):
+        strat = _Share(bundle)
+        strat.rows = []
+        simulate([Scenario(e, None, seed) for e in envs], strat, world, 20.0)
+        n = np.array([r[0] for r in strat.rows])
+        share = np.array([r[1] for r in strat.rows])
+        gain = np.array([r[2] for r in strat.rows])
+        assert np.all(share[n < LAG_FIRST_S] == 1.0)
+        assert np.all(np.abs(np.diff(share, axis=0)) < 0.03)
+        late = n >= 5.0
+        assert late.any(axis=0).all()
+        np.testing.assert_allclose(share[late], [brake_share(g) for g in gain[late]],
+                                   atol=1e-12)
+        assert np.all(np.abs(share[-1] - 1500.0 / 1800.0) < 0.02)
 
 
 def test_the_runtime_takes_the_feed_forwards_resistance_from_the_controllers_vehicle() -> None:

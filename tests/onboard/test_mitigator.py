@@ -95,6 +95,25 @@ def test_phantom_braking_does_not_steer_the_corrected_cacc(blind_comparator, bia
     assert np.all(excess["raccon"] <= 2.0)
 
 
+def test_the_corrected_cacc_keeps_up_with_an_accelerating_leader(blind_comparator) -> None:  # type: ignore[no-untyped-def]
+    """Every message jammed from 20 s on: RACCON drives the rest of the city drive in
+    mitigation, on the corrected CACC, and stays within 2 points of its own benign run's time
+    above 0.75 s (measured -0.4 to +0.3 over seeds 1-3). With the fallbacks' bounded rise on
+    the corrected CACC too (the earlier rule) the ego fell behind each of P's accelerations:
+    +7.2, +2.3 and +3.6 points."""
+    from raccon.onboard.strategy import RacconStrategy
+
+    e = ENVIRONMENTS["city-night-clear"]
+    jam = AttackSpec(name="jam", operation="delivery_prevention", frequency="continuous",
+                     start_s=20.0, mechanism="jamming")
+    seeds = (1, 2, 3)
+    k = simulate([Scenario(e, a, s) for a in (None, jam) for s in seeds],
+                 RacconStrategy(blind_comparator), WorldConfig(), 180.0).metrics
+    assert not k[:, lay.K_COLLIDED].any()
+    above = 100.0 * k[:, lay.K_ABOVE] / k[:, lay.K_N_THW]
+    assert np.all(above[len(seeds):] - above[:len(seeds)] <= 2.0)
+
+
 def test_worst_case_headway_hand_computed() -> None:
     # P brakes at 8 for 0.3 s from 25 m/s: 7.5 - 0.36 = 7.14 m; E keeps 25 m/s: 7.5 m
     thw = worst_case_thw(np.array([0.0]), np.array([14.75]), np.array([25.0]),

@@ -221,7 +221,8 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
             c1 = limit_estimate(est, d) if np.isfinite(est) else -d
             c2 = smooth_acc(vp_kf, v_e, g_kf, d, s.ramp)
             chosen, col = choose(c0, c1, c2, g_kf, v_e, vp_kf, d, c.horizon_s, c.min_thw_s)
-            cmd = min(chosen, s.prev_cmd + c.max_jerk_mps3 * c.dt_s)
+            # the fallbacks' rise is bounded; the corrected CACC follows P as CACC does
+            cmd = chosen if col == 0 else min(chosen, s.prev_cmd + c.max_jerk_mps3 * c.dt_s)
             choice = col + 1
         lag = c.lag_s
         share = 1.0  # the share of a braking command the brakes deliver

@@ -32,6 +32,13 @@ The smooth ACC fallback ramps the time gap from 0.55 s to 1.2 s (and fades in th
 ``-K_a D_P`` term) over ``ramp_s`` seconds, with a bounded rise of the command (jerk), instead
 of the literal switch to the paper's ACC law, which at a CACC gap asks for about -70 m/s^2 at
 25 m/s; the literal switch is the ``degrade_acc`` baseline (``Mitigator(degrade=True)``).
+The bound (``max_jerk_mps3``) holds for the fallbacks (the Response Estimator and the smooth
+ACC), not for the corrected CACC, which follows P as CACC does: an earlier version bounded
+every command in mitigation, and the ego then fell behind each of P's accelerations and
+caught up later. Measured over the built-in suites in all 24 environments (3-minute
+drives, one bundle): attacked runs more than 2 points above RACCON's own benign run in time
+above 0.75 s 260 -> 8 of 1,944, and the jerk RMS fell too (mean 1.89 -> 1.76 m/s^3, p95
+4.01 -> 3.36; README).
 """
 
 from __future__ import annotations
@@ -102,7 +109,8 @@ def limit_estimate(est: float, d: float) -> float:
 
 
 class Mitigator(Params):
-    """Mode logic and fallback settings (``degrade=True``: the literal switch to ACC)."""
+    """Mode logic and fallback settings (``degrade=True``: the literal switch to ACC;
+    ``max_jerk_mps3``: the fallbacks' bounded rise)."""
 
     def __init__(self, hold_s: float = 1.0, clean_messages: int = 5, ramp_s: float = 6.0,
                  max_jerk_mps3: float = 5.0, sensor_fault_s: float = 0.5,
