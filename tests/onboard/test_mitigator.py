@@ -107,9 +107,15 @@ def test_the_corrected_cacc_keeps_up_with_an_accelerating_leader(blind_comparato
     jam = AttackSpec(name="jam", operation="delivery_prevention", frequency="continuous",
                      start_s=20.0, mechanism="jamming")
     seeds = (1, 2, 3)
-    k = simulate([Scenario(e, a, s) for a in (None, jam) for s in seeds],
-                 RacconStrategy(blind_comparator), WorldConfig(), 180.0).metrics
+    strat = RacconStrategy(blind_comparator)
+    k = simulate([Scenario(e, a, s) for a in (None, jam) for s in seeds], strat,
+                 WorldConfig(), 180.0).metrics
     assert not k[:, lay.K_COLLIDED].any()
+    # the jammed drives: in mitigation from the jamming on, on the corrected CACC throughout
+    cnt = strat.runtime.counters()
+    jammed = cnt["choice_steps"][len(seeds):]
+    assert np.all(cnt["mitigation_steps"][len(seeds):] >= 16000)
+    assert np.all(jammed[:, 1] >= 0.99 * cnt["mitigation_steps"][len(seeds):])
     above = 100.0 * k[:, lay.K_ABOVE] / k[:, lay.K_N_THW]
     assert np.all(above[len(seeds):] - above[:len(seeds)] <= 2.0)
 

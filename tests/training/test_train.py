@@ -125,7 +125,7 @@ def test_bundle_contents(bundle_dir: Path, features: dict, data_dir: Path) -> No
     assert b.version.startswith("1-") and b.default_predictor == "trusted"
     th = meta.thresholds
     assert th.method == METHOD and th.persistence_steps == 5 == b.persistence_steps
-    assert th.split == "train+val"
+    assert th.split is None  # the method names the rows; older vehicles know one split only
     for pred in ("paper", "trusted"):
         table = b.thresholds(pred)
         assert set(table) == set(ENVS)

@@ -1,14 +1,14 @@
 """Beyond the paper: what RACCON's detection threshold trades (recall, latency, efficiency).
 
 The Comparator's per-environment thresholds are calibrated for 0.5 % benign false positives
-on the validation slice. Scaling them all by one factor moves along the detector's operating
-curve: lower thresholds catch more attacks sooner, and raise more false alarms, each of which
-costs time in mitigation. This experiment drives the same suites with RACCON at several
-scales (everything else, the Message Checker included, as in the bundle) and reports, per
-scale: benign false positives (pooled and the worst environment), recall on impactful
-attacks, detection latency, collisions, and the efficiency goals (time above 0.75 s within
-2 points of benign CACC; not more than 2 points above naive CACC under the same attack;
-not more than 2 points above RACCON's own benign run of the same drive).
+on the data set's training and validation rows. Scaling them all by one factor moves along
+the detector's operating curve: lower thresholds catch more attacks sooner, and raise more
+false alarms, each of which costs time in mitigation. This experiment drives the same suites
+with RACCON at several scales (everything else, the Message Checker included, as in the
+bundle) and reports, per scale: benign false positives (pooled and the worst environment),
+recall on impactful attacks, detection latency, collisions, and the efficiency goals (time
+above 0.75 s within 2 points of benign CACC; not more than 2 points above naive CACC under
+the same attack; not more than 2 points above RACCON's own benign run of the same drive).
 """
 
 from __future__ import annotations

@@ -31,9 +31,16 @@ agree with its radar history).
    measures what each defence keeps out).
 4. **Per-vehicle cap.** One vehicle contributes at most ``vehicle_cap`` x the base training
    rows (whole trips, oldest first), so one compromised vehicle cannot dominate.
-5. **Validation and thresholds on the fixed reference set only.** Model selection, the
-   thresholds and the gate use the base data set's ``val`` split; fleet rows only ever enter
-   the ``train`` rows, so they cannot widen the thresholds.
+5. **Validation and thresholds on the fixed reference set only.** Model selection and the
+   gate use the base data set's ``val`` split, the thresholds its ``train`` and ``val``
+   rows (:data:`raccon.training.thresholds.CALIBRATION_SPLITS`): the calibration reads the
+   base data set's features alone, never the fleet's drives (``extra_train`` joins the
+   networks' training rows only), so fleet rows cannot widen the thresholds. The gate's FP
+   on ``val`` is in-sample for both versions' thresholds; a version calibrated on ``val``
+   alone has the advantage there (measured on one data set: 0.126 % against 0.183 % mean,
+   the same networks; on the held-out ``test`` rows 0.192 % against 0.073 %), so the first
+   retraining after the change spends about 0.06 of the 0.1-point FP tolerance on the
+   method. Judging FP on ``test`` is open.
 6. **The gate.** Mean MAE of the default Predictor over the reference rows must not exceed the
    current version's by more than ``mae_tolerance`` (relative), and the benign message-level
    false-positive rate on the reference rows (each version with its own thresholds) must not

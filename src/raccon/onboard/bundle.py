@@ -258,7 +258,9 @@ class ThresholdSpec(_Section):
                              Field(ge=0, lt=100, strict=True)] | None = (
         Field(None, description="benign message-level FP target of the calibration (%)"))
     split: Literal["train", "val", "test", "train+val"] | None = Field(
-        None, description="the data set's rows the thresholds were calibrated on")
+        None, description="the data set's split the thresholds were calibrated on, where one "
+        "split was (the method raccon-val-message-fp: val); unset where the method names "
+        "the rows (raccon-trainval-message-fp: train and val)")
     safety_margin: Annotated[float, Field(ge=1, strict=True)] | None = None
     floor_fraction_of_median: Annotated[float, Field(ge=0, le=1, strict=True)] | None = None
     val_message_fp_pct: dict[Predictor, dict[EnvName, FpPct]] | None = Field(

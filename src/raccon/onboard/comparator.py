@@ -201,7 +201,7 @@ class Comparator(Params):
             jerk_reference_pct: float = JERK_REFERENCE_PCT) -> Comparator:
         """Calibrate a threshold per environment on benign residuals (m/s^2) with the held
         V2V sequence number of each step (message-level false positives) and an optional
-        mask of the rows to use (the validation split).
+        mask of the rows to use (training: the train and val rows).
 
         With ``adaptive`` the thresholds adapt beyond the worlds of these drives: its
         references are filled in here from ``noise_nis`` and ``accel_change`` (per

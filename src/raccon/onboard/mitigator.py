@@ -37,8 +37,9 @@ ACC), not for the corrected CACC, which follows P as CACC does: an earlier versi
 every command in mitigation, and the ego then fell behind each of P's accelerations and
 caught up later. Measured over the built-in suites in all 24 environments (3-minute
 drives, one bundle): attacked runs more than 2 points above RACCON's own benign run in time
-above 0.75 s 260 -> 8 of 1,944, and the jerk RMS fell too (mean 1.89 -> 1.76 m/s^3, p95
-4.01 -> 3.36; README).
+above 0.75 s 260 -> 8 of 1,944, and the jerk RMS fell there (mean 1.89 -> 1.76 m/s^3, p95
+4.01 -> 3.36; README); in the other suites it rose by 1-4 % (behind NGSIM leaders single
+runs by up to 1 m/s^3). The paper's design (``raccon_paper``) shares this step.
 """
 
 from __future__ import annotations

@@ -37,9 +37,11 @@ METHOD = "raccon-trainval-message-fp"
 #: 90 s of a 15-minute environment) gave per-environment thresholds from 0.24 to 0.90 m/s^2
 #: whose benign false positives in new drives reached 16 % of steps (highway-night-snowy:
 #: its 3 validation blocks were calmer than its drives); the ``train`` and ``val`` rows
-#: (12 minutes) keep every environment at or below 0.53 % in new drives (README). The
-#: networks barely fit their training rows (their thresholds there are within a few % of
-#: the test split's), and ``test`` stays held out for the reported MAE and FP.
+#: (12 minutes) keep every environment at or below 0.50 % of the steps of new benign drives
+#: and 0.68 % of the messages of the built-in suites (README). The networks barely fit
+#: their training rows (on average the thresholds the train rows give are 1.07 and 1.17
+#: times the test rows', trusted and paper; per environment 0.54 to 1.85), and the test
+#: rows stay out of the calibration (the adaptive references read every row).
 CALIBRATION_SPLITS = ("train", "val")
 
 

@@ -392,9 +392,10 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     (:data:`~raccon.training.thresholds.CALIBRATION_SPLITS`) with
     :func:`raccon.training.thresholds.calibrate_threshold` (benign message-level FP rate
     ``<= target_fp_pct`` %, ``persistence_steps`` consecutive exceedances, 1.1 margin); the
-    bundle records the method as ``"raccon-trainval-message-fp"`` and the FP on those rows
-    (``val_message_fp_pct``, so named since the calibration used ``val`` alone). ``target``
-    is ``"comp_accel"`` (predict a_E^C) or ``"v2v_accel"`` (see the module docstring) for
+    bundle records the method as ``"raccon-trainval-message-fp"`` (``thresholds.split``
+    unset, so that vehicles on older software still load it) and the FP on those rows,
+    in-sample (``val_message_fp_pct``, so named since the calibration used ``val`` alone).
+    ``target`` is ``"comp_accel"`` (predict a_E^C) or ``"v2v_accel"`` (see the module docstring) for
     both predictors, or ``"default"``: the paper-faithful Predictor predicts a_E^C as in the
     paper, the trusted one (and the Response Estimator) ``v2v_accel``, which cancels COMP's
     collision-avoidance switching at standstill on both sides of the residual. MAE (m/s^2)
@@ -501,7 +502,10 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
         },
         thresholds=ThresholdSpec(
             method=thr_mod.METHOD,
-            split="+".join(thr_mod.CALIBRATION_SPLITS),
+            # the method names the rows (train and val); "split" stays unset, since a vehicle
+            # on the software before this method knows only one split there and would
+            # refuse the bundle
+            split=None,
             target_fp_pct=target_fp_pct,
             persistence_steps=persistence_steps,
             safety_margin=thr_mod.SAFETY_MARGIN,
