@@ -7,8 +7,9 @@ how far the held V2V value is from what the preceding vehicle sent, which a
 vehicle does not know) measures how many attacked rows each retraining would train on.
 Two candidates are trained from the same logs: with the defences (default settings of
 ``raccon fleet retrain``) and without (every row, no per-vehicle cap). Both, and version 1,
-are then scored on the reference val split and evaluated under attack on drives of another
-seed (RACCON's recall on impactful attacks, benign false positives, collisions).
+are then scored on the reference rows as the gate scores them (MAE on val, benign false
+positives on test) and evaluated under attack on drives of another seed (RACCON's recall on
+impactful attacks, benign false positives, collisions).
 
     python bench/fleet_poisoning.py [--minutes 5] [--epochs 10] [--envs A,B,C]
 """
@@ -116,7 +117,7 @@ def main() -> None:
         assert cur is not None
         models = {"v1": (v1, cur)} | {k: (c.path, c.scores) for k, c in cands.items()}
         suites = resolve_suites("builtin:closed-loop,builtin:paper-collision")
-        print(f"\n{'model':<11} {'val MAE':>8} {'val FP%':>8} {'recall':>7} {'benign FP%':>10} "
+        print(f"\n{'model':<11} {'val MAE':>8} {'test FP%':>8} {'recall':>7} {'benign FP%':>10} "
               f"{'collisions':>10} {'runs':>5}")
         for name, (path, sc) in models.items():
             res = evaluate(path, suites, envs, seeds=(7,), duration_s=args.eval_minutes * 60,

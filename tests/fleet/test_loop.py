@@ -260,3 +260,27 @@ def test_https_upload_and_sync_and_unreadable_batches_set_aside(
         assert main(["vehicle", "sync", "--server", srv.url, "--trust-root", str(root),
                      "--models", str(tmp_path / "m"), "--ca-cert", str(cert)]) == 0
         assert installed_version(tmp_path / "m") == 1
+
+
+def test_the_gate_reads_false_positives_on_rows_no_calibration_saw(tiny_dataset: Path,
+                                                                    tiny_bundle: Path) -> None:
+    """The thresholds are calibrated on the train and val rows, so the gate's false positives
+    come from the test rows: val rows whose residuals are made huge move the FP on val, not
+    the FP the gate reads; the MAE stays on val."""
+    import dataclasses
+
+    import numpy as np
+
+    from raccon.fleet.retrain import reference_scores
+    from raccon.onboard.bundle import load_bundle
+    from raccon.training.train import dataset_features
+
+    bundle = load_bundle(tiny_bundle)
+    feats = dataset_features(tiny_dataset)
+    gate_view = reference_scores(bundle, feats, "val", fp_split="test")
+    bad = {env: dataclasses.replace(f, y=np.where(f.split == "val", f.y + 50.0, f.y))
+           for env, f in feats.items()}
+    worse = reference_scores(bundle, bad, "val", fp_split="test")
+    assert worse["fp_pct"] == gate_view["fp_pct"]
+    assert worse["mae_mps2"] > gate_view["mae_mps2"] + 10.0
+    assert reference_scores(bundle, bad, "val")["fp_pct"] > 50.0  # on val: every message

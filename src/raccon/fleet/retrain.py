@@ -35,16 +35,17 @@ agree with its radar history).
    gate use the base data set's ``val`` split, the thresholds its ``train`` and ``val``
    rows (:data:`raccon.training.thresholds.CALIBRATION_SPLITS`): the calibration reads the
    base data set's features alone, never the fleet's drives (``extra_train`` joins the
-   networks' training rows only), so fleet rows cannot widen the thresholds. The gate's FP
-   on ``val`` is in-sample for both versions' thresholds; a version calibrated on ``val``
-   alone has the advantage there (measured on one data set: 0.126 % against 0.183 % mean,
-   the same networks; on the held-out ``test`` rows 0.192 % against 0.073 %), so the first
-   retraining after the change spends about 0.06 of the 0.1-point FP tolerance on the
-   method. Judging FP on ``test`` is open.
-6. **The gate.** Mean MAE of the default Predictor over the reference rows must not exceed the
-   current version's by more than ``mae_tolerance`` (relative), and the benign message-level
-   false-positive rate on the reference rows (each version with its own thresholds) must not
-   exceed the current one's by more than ``fp_tolerance`` percentage points. Otherwise the
+   networks' training rows only), so fleet rows cannot widen the thresholds. The gate
+   judges false positives on the base data set's ``test`` rows, which neither version's
+   thresholds saw (on ``val`` where it has none): on ``val``, in-sample for the thresholds,
+   a version calibrated on ``val`` alone had the advantage (measured on one data set with
+   the same networks: 0.126 % against 0.183 % mean on ``val``, 0.192 % against 0.073 % on
+   ``test``).
+6. **The gate.** Mean MAE of the default Predictor over the reference ``val`` rows must not
+   exceed the current version's by more than ``mae_tolerance`` (relative), and the benign
+   message-level false-positive rate on the reference ``test`` rows (each version with its
+   own thresholds) must not exceed the current one's by more than ``fp_tolerance``
+   percentage points. Otherwise the
    current version stays and the report says which criterion failed.
 7. Uploads were already validated (schema, finite values, plausible ranges) and are
    authenticated per vehicle (:mod:`raccon.fleet.validate`, :mod:`raccon.fleet.app`).
@@ -323,13 +324,14 @@ def fleet_drives(fleet: Fleet, current: ModelBundle | None, world: WorldConfig,
 
 def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures],
                      split: str = "val",
-                     residuals: dict[str, np.ndarray] | None = None) -> dict[str, float]:
-    """Mean MAE (m/s^2) and benign message FP (%) of a bundle's default Predictor on a split.
+                     residuals: dict[str, np.ndarray] | None = None,
+                     fp_split: str | None = None) -> dict[str, float]:
+    """Mean MAE (m/s^2) on ``split`` and benign message FP (%) on ``fp_split`` (default: the
+    same) of a bundle's default Predictor.
 
     The thresholds are calibrated on the ``train`` and ``val`` rows (at most 0.5 % FP with a
-    1.1 margin), so the FP on ``val`` is small by construction: the FP criterion of the gate
-    catches a broken calibration, MAE is what mostly decides. ``test`` is reported beside
-    it, for information.
+    1.1 margin), so the FP there is small by construction; the gate reads it on ``test``
+    (``fp_split``), which the calibration did not see. MAE is what mostly decides.
     ``residuals`` (:func:`signed_residuals` of the bundle) are computed when not given.
     """
     table = bundle.thresholds(bundle.default_predictor)
@@ -340,7 +342,8 @@ def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures],
     errs, fps = [], []
     for env, f in feats.items():
         val = f.split == split
-        if not val.any():
+        fp_rows = val if fp_split is None else f.split == fp_split
+        if not (val.any() or fp_rows.any()):
             continue
         if env not in table:
             raise ValueError(f"bundle {bundle.version} has no threshold for {env}")
@@ -349,10 +352,10 @@ def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures],
         # false positives on the residual as the thresholds see it (they may adapt)
         seen = comp.compared_residual(env, residuals[env], f.noise_nis, f.accel_change, dt_s)
         fp = thr_mod.message_fp_pct(seen, f.v2v_seq, table[env], bundle.persistence_steps,
-                                    mask=val)
+                                    mask=fp_rows)
         if np.isfinite(fp):
             fps.append(fp)
-    if not errs:
+    if not errs or not np.concatenate(errs).size:
         raise ValueError(f"the reference data set has no {split} rows")
     return {"mae_mps2": float(np.mean(np.concatenate(errs))),
             "fp_pct": float(np.mean(fps)) if fps else 0.0}
@@ -435,7 +438,8 @@ def build_candidate(fleet: Fleet, data_dir: Path, out_dir: Path, *, epochs: int 
                     progress: Callable[[float], None] | None = None,
                     seeds: int = 1) -> Candidate:
     """Train a candidate into ``out_dir`` with ``seeds`` seeds (``seed``, ``seed + 1``, ...)
-    and score it and the current version on ``val`` (see :class:`Candidate`)."""
+    and score it and the current version: MAE on ``val``, false positives on ``test`` (on
+    ``val`` without test rows; see :class:`Candidate`)."""
     if not (isinstance(seeds, int) and seeds >= 1):
         raise ValueError(f"seeds: got {seeds!r}; must be a whole number, at least 1")
     data_dir = Path(data_dir)
@@ -464,12 +468,16 @@ def build_candidate(fleet: Fleet, data_dir: Path, out_dir: Path, *, epochs: int 
         bundle = load_bundle(path)
         trained.append((path, bundle, signed_residuals(bundle, base)))
     has_test = any((f.split == "test").any() for f in base.values())
+    # the gate's FP on the held-out test rows, which neither version's thresholds saw (the
+    # thresholds are calibrated on train and val); on val where the data set has no test rows
+    fp_split = "test" if has_test else None
 
     def scores(bundle: ModelBundle | None, res: dict[str, np.ndarray] | None,
                split: str) -> dict[str, float] | None:
         if bundle is None or (split == "test" and not has_test):
             return None
-        return reference_scores(bundle, base, split, res)
+        return reference_scores(bundle, base, split, res,
+                                fp_split if split == "val" else None)
 
     per_seed: list[dict[str, Any]] = []
     for k, (_, bundle, res) in enumerate(trained):
@@ -484,7 +492,9 @@ def build_candidate(fleet: Fleet, data_dir: Path, out_dir: Path, *, epochs: int 
         if seeds % 2 else abs(per_seed[k]["mae_mps2"] - mean["mae_mps2"]), k))
     path, candidate, cand_res = trained[median]
     return Candidate(path, candidate, current, mean, scores(current, cur_res, "val"),
-                     provenance, f"{data_dir} val split ({manifest['content_sha256'][:12]})",
+                     provenance,
+                     f"{data_dir} {'MAE on val, FP on test' if has_test else 'val split'} "
+                     f"({manifest['content_sha256'][:12]})",
                      {"candidate": scores(candidate, cand_res, "test"),
                       "current": scores(current, cur_res, "test")}, per_seed, seed + median)
 
