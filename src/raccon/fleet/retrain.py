@@ -355,9 +355,10 @@ def reference_scores(bundle: ModelBundle, feats: dict[str, EnvFeatures],
                                     mask=fp_rows)
         if np.isfinite(fp):
             fps.append(fp)
-    if not errs or not np.concatenate(errs).size:
+    err = np.concatenate(errs) if errs else np.empty(0)
+    if not err.size:
         raise ValueError(f"the reference data set has no {split} rows")
-    return {"mae_mps2": float(np.mean(np.concatenate(errs))),
+    return {"mae_mps2": float(np.mean(err)),
             "fp_pct": float(np.mean(fps)) if fps else 0.0}
 
 

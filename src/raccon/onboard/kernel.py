@@ -186,9 +186,10 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
         pred = comp_law(pred, v_p, v_e, gap, d, d, T_GAP_CACC_S, 0.0)
     # a Predictor that gives no number cannot vouch for the message: an alarm, not a pass
     blind = not np.isfinite(pred)
+    settled = s.settle_s >= NOISE_SETTLE_S  # the radar filter has tracked P long enough
     # the manoeuvre allowance reads P's jerk as the radar filter sees it (features 2 and 3:
     # its acceleration estimate now and HISTORY_JERK_STEPS ago), once the filter has settled
-    change = xt[2] - xt[3] if s.settle_s >= NOISE_SETTLE_S else 0.0
+    change = xt[2] - xt[3] if settled else 0.0
     anomalous = comparator_step(s, a_c, pred, c.persistence, c.noise_max, c.jerk_gain,
                                 c.allowance_max, change)
     check = CHECK_NONE
@@ -212,8 +213,7 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
         if mit:
             g_kf = s.gap_kf_m
             vp_kf = s.speed_p_kf_mps
-            a_p = trusted_accel_p(s.accel_p_kf_mps2, v2v, not no_comm, d,
-                                  s.settle_s >= NOISE_SETTLE_S)
+            a_p = trusted_accel_p(s.accel_p_kf_mps2, v2v, not no_comm, d, settled)
             c0 = comp_law(a_p, vp_kf, v_e, g_kf, d, d, T_GAP_CACC_S, 0.0)
             est = est_given if have_est else mlp_forward(em, xt, hb)
             if c.est_v2v != 0.0:
