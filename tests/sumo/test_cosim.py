@@ -179,6 +179,45 @@ def test_the_traffic_behind_reacts_to_the_string(small: Path) -> None:
     assert res.metrics[0, lay.K_THW_MAX] > ref.metrics[0, lay.K_THW_MAX] + 0.02
 
 
+class Traffic(SumoBridge):
+    """The bridge, noting each step the summed speed of SUMO's own vehicles (not the leader
+    nor raccon's string)."""
+
+    def __init__(self, *args: Any) -> None:
+        super().__init__(*args)
+        self.speeds: list[float] = []
+
+    def before_step(self, k: int, t: float) -> bool:
+        go = super().before_step(k, t)
+        veh, mine = self.ls.vehicle, {self.scenario.leader, *self.followers}
+        self.speeds.append(sum(veh.getSpeed(v) for v in veh.getIDList() if v not in mine))
+        return go
+
+
+def test_an_attacked_run_meets_its_benign_runs_leader_in_the_shipped_scenario() -> None:
+    """SUMO draws a vehicle's dawdling from its lane's random numbers, shared with the
+    traffic behind raccon's string; the shipped scenario drives without dawdling, so when an
+    attack makes the ego fall back and the traffic behind it moves otherwise, the leader is
+    the benign run's to the last bit. (With the trucks' sigma 0.5 of before, the two leaders
+    parted within this 150 s drive: half its steps differed.)"""
+    scenario = SumoScenario(BUILTIN_SCENARIOS["highway-waves"], "leader")
+    seen = []
+    for attack in (None, fake_braking()):
+        strategy = make_strategy("naive_cacc")
+        with Traffic(scenario, WORLD, 3) as bridge:
+            lead = bridge.wait_for_room(ENV.d_max_mps2, 150.0, strategy.equilibrium_gap_m)
+            res = simulate([Scenario(ENV, attack, 3, lead)], strategy, WORLD, 150.0,
+                           cosim=bridge)
+            assert bridge.report()["end"] == "duration"
+            seen.append((bridge.lead_table(15001), np.array(bridge.speeds), res))
+    (benign, traffic_b, res_b), (attacked, traffic_a, res_a) = seen
+    # the attack bit, and the traffic behind moved otherwise
+    assert res_a.metrics[0, lay.K_THW_MAX] > res_b.metrics[0, lay.K_THW_MAX] + 0.1
+    assert np.abs(traffic_a - traffic_b).max() > 0.1
+    np.testing.assert_array_equal(attacked.position_m, benign.position_m)
+    np.testing.assert_array_equal(attacked.speed_mps, benign.speed_mps)
+
+
 def test_a_cut_in_ends_the_drive_and_says_who(two_lanes: Path) -> None:
     """A SUMO car that changes lanes into the gap between the leader and the ego (here
     moved there from the next lane at 10 s) ends the drive: raccon's radar would see it."""
