@@ -101,9 +101,18 @@ def stop_margin_m(c: float, gap: float, v_e: float, v_p: float, d: float, hold_s
     continuous and non-increasing in ``c``, so the guard's answer moves smoothly with the state
     (an acceleration under way is reckoned with, not assumed to hold)."""
     tau = max(lag_s, 1e-3)
+    return _margin(c, gap, v_e, v_p, d, hold_s, tau, np.exp(-hold_s / tau), a_now, share)
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def _margin(c: float, gap: float, v_e: float, v_p: float, d: float, hold_s: float,
+            tau: float, k: float, a_now: float, share: float) -> float:
+    """:func:`stop_margin_m` with its lag ``tau`` already floored and ``k =
+    exp(-hold_s / tau)`` given (the guard evaluates many commands at one lag). The Newton
+    steps end once one leaves the stop time as it was (each further step would repeat it,
+    so the result is the four steps' to the bit) and reuse its exponential."""
     v0 = max(v_e, 0.0)  # a reading a little below 0 is a standing ego
     c = c if c >= 0.0 else share * c  # a braking command, as the brakes deliver it
-    k = np.exp(-hold_s / tau)
     v1 = v0 + c * hold_s + (a_now - c) * tau * (1.0 - k)
     if v1 <= 0.0:  # stopped within the hold: where its speed reaches 0 (bisection)
         lo_t, hi_t = 0.0, hold_s
@@ -122,13 +131,17 @@ def stop_margin_m(c: float, gap: float, v_e: float, v_p: float, d: float, hold_s
         de = share * d  # what the ego's brakes deliver
         b = c + (a_now - c) * k + de
         t = max((v1 + b * tau) / de, 0.0)  # the stop, once the lag has settled
+        e = np.exp(-t / tau)
         for _ in range(4):  # Newton on v(t) = 0, from there (it stops earlier at low speed)
-            e = np.exp(-t / tau)
             slope = -de + b * e
-            if slope < -1e-9:
-                t = max(t - (v1 - de * t + b * tau * (1.0 - e)) / slope, 0.0)
-        x = x1 + max(v1 * t - 0.5 * de * t * t + b * tau * (t - tau * (1.0 - np.exp(-t / tau))),
-                     0.0)
+            if not slope < -1e-9:
+                break
+            t_next = max(t - (v1 - de * t + b * tau * (1.0 - e)) / slope, 0.0)
+            if t_next == t:
+                break
+            t = t_next
+            e = np.exp(-t / tau)
+        x = x1 + max(v1 * t - 0.5 * de * t * t + b * tau * (t - tau * (1.0 - e)), 0.0)
     return gap + v_p * v_p / (2.0 * d) - x - G_MIN_M
 
 
@@ -178,10 +191,12 @@ def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, hol
     margin counts with that.
     """
     a0 = a_now
-    m_hi = stop_margin_m(cmd, gap, v_e, v_p, d, hold_s, lag_s, a0, share)
+    tau = max(lag_s, 1e-3)
+    k = np.exp(-hold_s / tau)  # the same for every command: once
+    m_hi = _margin(cmd, gap, v_e, v_p, d, hold_s, tau, k, a0, share)
     if m_hi >= 0.0:
         return cmd
-    m_lo = stop_margin_m(-d, gap, v_e, v_p, d, hold_s, lag_s, a0, share)
+    m_lo = _margin(-d, gap, v_e, v_p, d, hold_s, tau, k, a0, share)
     if m_lo < 0.0:
         return -d
     lo = -d
@@ -201,7 +216,7 @@ def stopping_guard(cmd: float, gap: float, v_e: float, v_p: float, d: float, hol
             x = min(max(x, lo + 0.25 * tol), hi - 0.25 * tol)
         w_prev2 = w_prev
         w_prev = w
-        m = stop_margin_m(x, gap, v_e, v_p, d, hold_s, lag_s, a0, share)
+        m = _margin(x, gap, v_e, v_p, d, hold_s, tau, k, a0, share)
         if m >= 0.0:
             lo = x
             m_lo = m
