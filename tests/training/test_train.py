@@ -106,9 +106,12 @@ def test_training_is_reproducible_and_seed_dependent(features: dict) -> None:
         MlpRegressor().predict(X)
 
 
-def test_train_bundle_reproduces_bit_for_bit(data_dir: Path, bundle_dir: Path,
-                                             tmp_path: Path) -> None:
-    again = train_bundle(data_dir, tmp_path / "again", epochs=EPOCHS, batch_size=BATCH, seed=0)
+def test_train_bundle_reproduces_bit_for_bit_whatever_the_workers(
+        data_dir: Path, bundle_dir: Path, tmp_path: Path) -> None:
+    """The same bundle again, its two networks now fitted at once in two worker processes
+    (``bundle_dir`` fitted them one after the other in this one)."""
+    again = train_bundle(data_dir, tmp_path / "again", epochs=EPOCHS, batch_size=BATCH, seed=0,
+                         workers=2)
     with np.load(bundle_dir / "weights.npz") as z1, np.load(again / "weights.npz") as z2:
         assert z1.files == z2.files
         for k in z1.files:

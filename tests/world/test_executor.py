@@ -37,6 +37,30 @@ def test_shards_put_results_back_in_order_in_this_process_and_in_a_pool() -> Non
         Shards(0)
 
 
+def _threads(_: int) -> tuple[str | None, ...]:
+    import os
+
+    return tuple(os.environ.get(v) for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
+                                             "MKL_NUM_THREADS"))
+
+
+def test_workers_run_the_numerical_libraries_on_one_thread_unless_told_otherwise(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two workers already fill two cores: their BLAS and OpenMP pools get one thread each
+    (a variable the user set is theirs), and this process's environment is as it was once
+    the pool closes."""
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("MKL_NUM_THREADS", "3")
+    with Shards(2) as pool:
+        seen = pool.each(_threads, [0, 1])
+    assert seen == [("1", "1", "3"), ("1", "1", "3")]
+    import os
+
+    assert "OPENBLAS_NUM_THREADS" not in os.environ and "OMP_NUM_THREADS" not in os.environ
+    assert os.environ["MKL_NUM_THREADS"] == "3"
+
+
 def test_the_default_number_of_workers_comes_from_the_environment(
         monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("RACCON_WORKERS", "3")

@@ -85,6 +85,10 @@ def train(
         "--jerk-reference-pct", parser=opt.float_in(0.0, 100.0, "%"),
         help="the allowance starts beyond this percentile of P's jerk in the training drives, "
              "0 to 100 [default: 99]")] = None,
+    workers: Annotated[int | None, typer.Option(
+        "--workers", parser=opt.WORKERS, help="processes: with 2 or more the two networks "
+        "fit at once (default: every core, or $RACCON_WORKERS); the bundle is the same")
+    ] = None,
 ) -> int:
     """Train the paper and trusted Predictors and write a model bundle."""
     from raccon.cli import UserError
@@ -97,11 +101,13 @@ def train(
     require("torch")
     from raccon.onboard.comparator import JERK_REFERENCE_PCT
     from raccon.training.train import JERK_LAG_S, train_bundle
+    from raccon.world.executor import default_workers
 
     with progress_bar("train") as update:
         path = train_bundle(
             data, out, epochs=epochs, hidden=hidden, seed=seed, target=target,
             progress=update, adapt=not fixed_thresholds,
+            workers=default_workers() if workers is None else workers,
             jerk_lag_s=JERK_LAG_S if jerk_lag_s is None else jerk_lag_s,
             jerk_reference_pct=(JERK_REFERENCE_PCT if jerk_reference_pct is None
                                 else jerk_reference_pct))

@@ -94,27 +94,28 @@ def reproduce(out_dir: Path, *, quick: bool = False, only: Sequence[str] | None 
         if progress is not None:
             progress(stage, frac)
 
-    if data_dir is None:
-        data_dir = out_dir / "dataset"
-        t0 = time.perf_counter()
-        build_dataset(data_dir, list(ENVIRONMENTS.values()), 3.0 if quick else 15.0, 0,
-                      progress=lambda f: note("data set", f))
-        timings["data set"] = time.perf_counter() - t0
-    manifest = load_manifest(data_dir)
-    if model_dir is None:
-        model_dir = out_dir / "model"
-        if (model_dir / "bundle.json").exists():
-            load_bundle(model_dir)  # reuse a bundle this report folder already trained
-        else:
+    with shards(workers) as pool:  # started on first use, shared by the training and the
+        # experiments
+        if data_dir is None:
+            data_dir = out_dir / "dataset"
             t0 = time.perf_counter()
-            train_bundle(data_dir, model_dir, epochs=5 if quick else 30,
-                         progress=lambda f: note("train", f))
-            timings["train"] = time.perf_counter() - t0
-    bundle = load_bundle(model_dir)
-    env_list = list(envs) if envs else (parse_env_list(QUICK_ENVS) if quick
-                                        else list(ENVIRONMENTS.values()))
-    results: list[ExperimentResult] = []
-    with shards(workers) as pool:  # started on first use, shared by the experiments
+            build_dataset(data_dir, list(ENVIRONMENTS.values()), 3.0 if quick else 15.0, 0,
+                          progress=lambda f: note("data set", f))
+            timings["data set"] = time.perf_counter() - t0
+        manifest = load_manifest(data_dir)
+        if model_dir is None:
+            model_dir = out_dir / "model"
+            if (model_dir / "bundle.json").exists():
+                load_bundle(model_dir)  # reuse a bundle this report folder already trained
+            else:
+                t0 = time.perf_counter()
+                train_bundle(data_dir, model_dir, epochs=5 if quick else 30,
+                             progress=lambda f: note("train", f), workers=pool)
+                timings["train"] = time.perf_counter() - t0
+        bundle = load_bundle(model_dir)
+        env_list = list(envs) if envs else (parse_env_list(QUICK_ENVS) if quick
+                                            else list(ENVIRONMENTS.values()))
+        results: list[ExperimentResult] = []
         for name in names:
             ctx = ExperimentContext(
                 out_dir=out_dir / name, data_dir=data_dir, model_dir=model_dir, envs=env_list,

@@ -74,6 +74,7 @@ from raccon.training import thresholds as thr_mod
 from raccon.world.config import WorldConfig
 from raccon.world.control import get_controller
 from raccon.world.environments import get_environment, radar_noise_table
+from raccon.world.executor import Shards, shards
 
 #: white-jerk power spectral density of the radar Kalman filter (m^2/s^5), recorded in bundles
 JERK_PSD = 0.5
@@ -339,6 +340,18 @@ class MlpRegressor:
         return self.mlp_.predict(np.asarray(X, float))
 
 
+def _fit(task: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+         settings: MlpRegressor, progress: Progress | None) -> tuple[MLP, int]:
+    """One network fitted on ``task`` (train rows and targets, val rows and targets) with
+    the hyperparameters of ``settings``: its export and best epoch (what a worker sends
+    back)."""
+    X, y, X_val, y_val = task
+    reg = MlpRegressor(hidden=settings.hidden, epochs=settings.epochs,
+                       batch_size=settings.batch_size, lr=settings.lr, seed=settings.seed)
+    reg.fit(X, y, X_val, y_val, progress=progress)
+    return reg.mlp_, reg.best_epoch_
+
+
 def _rows(feats: dict[str, EnvFeatures], predictor: str, split: str,
           target: str = "comp_accel",
           extra: Sequence[EnvFeatures] = ()) -> tuple[np.ndarray, np.ndarray]:
@@ -385,7 +398,8 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
                  adapt: bool = True, jerk_lag_s: float = JERK_LAG_S,
                  jerk_reference_pct: float = JERK_REFERENCE_PCT,
                  noise_max_scale: float = NOISE_MAX_SCALE,
-                 allowance_max_mps2: float = ALLOWANCE_MAX_MPS2) -> Path:
+                 allowance_max_mps2: float = ALLOWANCE_MAX_MPS2,
+                 workers: int | Shards = 1) -> Path:
     """Train the ``paper`` and ``trusted`` Predictors on a data set and write a bundle.
 
     Thresholds per environment come from the ``train`` and ``val`` rows
@@ -407,7 +421,9 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     thresholds adapt beyond the training worlds (off: fixed, as before v2's adaptation), with
     the manoeuvre allowance's filter lag ``jerk_lag_s`` beyond the ``jerk_reference_pct``
     percentile of P's jerk in the training drives, the noise scale up to ``noise_max_scale``
-    and the allowance up to ``allowance_max_mps2``. Returns the bundle directory.
+    and the allowance up to ``allowance_max_mps2``. ``workers`` > 1 (or a pool) fits the two
+    networks at once, one per worker process; each fit is the same, bit for bit, wherever it
+    runs (one thread, seeded), so the bundle is too. Returns the bundle directory.
     """
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     if (out_dir / "bundle.json").exists():
@@ -429,16 +445,23 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     manifest = load_manifest(data_dir)
     if feats is None:
         feats = dataset_features(data_dir, progress=stage(0.0, 0.2))
+    settings = MlpRegressor(hidden=hidden, epochs=epochs, batch_size=batch_size, lr=lr,
+                            seed=seed)
+    tasks = [(*_rows(feats, name, "train", tmap[name], extra_train),
+              *_rows(feats, name, "val", tmap[name])) for name in PREDICTORS]
+    with shards(workers) as pool:
+        if pool.in_process:  # one after the other, each epoch on the progress bar
+            spans = [(0.2, 0.6), (0.6, 0.98)]
+            fitted = [_fit(task, settings, stage(*span))
+                      for task, span in zip(tasks, spans, strict=True)]
+        else:  # one network per worker, each on one thread as in this process
+            fitted = pool.each(_fit, tasks, settings, None, progress=stage(0.2, 0.98),
+                               weights=[len(task[0]) for task in tasks])
     models: dict[str, MLP] = {}
     best_epoch: dict[str, int] = {}
-    spans = {"paper": (0.2, 0.6), "trusted": (0.6, 0.98)}
-    for name in PREDICTORS:
-        X, y = _rows(feats, name, "train", tmap[name], extra_train)
-        X_val, y_val = _rows(feats, name, "val", tmap[name])
-        reg = MlpRegressor(hidden=hidden, epochs=epochs, batch_size=batch_size, lr=lr,
-                           seed=seed).fit(X, y, X_val, y_val, progress=stage(*spans[name]))
-        models[name] = reg.mlp_
-        best_epoch[name] = reg.best_epoch_
+    for name, (mlp, epoch) in zip(PREDICTORS, fitted, strict=True):
+        models[name] = mlp
+        best_epoch[name] = epoch
     models["response_estimator"] = models["trusted"]
 
     mae: dict[str, dict[str, dict[str, float | None]]] = {

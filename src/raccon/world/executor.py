@@ -82,6 +82,7 @@ class Shards:
     def __init__(self, workers: int) -> None:
         self.workers = check_workers(workers)
         self._pool: ProcessPoolExecutor | None = None
+        self._env: dict[str, str | None] = {}
 
     @property
     def in_process(self) -> bool:
@@ -98,12 +99,15 @@ class Shards:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+            _restore(self._env)
 
     def _start(self, fn: Callable[..., Any], args: tuple[Any, ...], first: Any
                ) -> ProcessPoolExecutor:
         _picklable(fn, args, first)
         if self._pool is None:
             warm_world_kernels()
+            # the workers inherit this environment when they start (on the first tasks)
+            self._env = _one_thread_each()
             self._pool = ProcessPoolExecutor(
                 max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
         return self._pool
@@ -313,6 +317,32 @@ def _picklable(fn: Callable[..., Any], args: tuple[Any, ...], first: Any) -> Non
                          f"be sent to a worker process ({err}); give a strategy name, a "
                          "StrategySpec or another factory that pickles (RacconFactory), "
                          "not a lambda or a local function") from None
+
+
+#: the thread pools of the numerical libraries a worker loads (numpy's BLAS, torch's OpenMP):
+#: one thread each, since the workers already fill the cores. Left to spin, the BLAS threads
+#: of two workers took each other's core: fitting the two Predictors at once took 77 s
+#: against 60 s with one thread each (and 91 s one after the other)
+WORKER_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _one_thread_each() -> dict[str, str | None]:
+    """Set :data:`WORKER_THREAD_VARS` to 1 where the user has not set them; returns what to
+    restore."""
+    before: dict[str, str | None] = {}
+    for var in WORKER_THREAD_VARS:
+        if var not in os.environ:
+            before[var] = None
+            os.environ[var] = "1"
+    return before
+
+
+def _restore(before: dict[str, str | None]) -> None:
+    for var, value in before.items():
+        if value is None:
+            os.environ.pop(var, None)
+        else:
+            os.environ[var] = value
 
 
 _warmed = False
