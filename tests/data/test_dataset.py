@@ -67,11 +67,15 @@ def test_manifest_records_provenance_and_detects_tampering(dataset) -> None:
         target.write_bytes(data)
 
 
-def test_build_is_reproducible(tmp_path, dataset) -> None:
+def test_build_is_reproducible_whatever_the_workers(tmp_path, dataset) -> None:
+    """Again, each environment now its own task of two worker processes: the same files,
+    byte for byte (the manifest's content hash is over their hashes)."""
     _, manifest = dataset
     again = build_dataset(tmp_path, parse_env_list("highway-day-clear,city-night-snowy"),
-                          minutes=5.0, seed=4)
+                          minutes=5.0, seed=4, envs_per_batch=1, workers=2)
+    assert again["files"] == manifest["files"]
     assert again["content_sha256"] == manifest["content_sha256"]
+    assert again["blocks"] == manifest["blocks"]
 
 
 def test_assign_blocks_keeps_a_training_block() -> None:

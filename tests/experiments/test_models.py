@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -51,8 +52,15 @@ def _check_figures(res: ExperimentResult, out: Path) -> None:
         assert fig.read_bytes()[:8] == PNG_MAGIC
 
 
-def test_architectures_table_ii(data_dir: Path, tmp_path: Path) -> None:
-    res = run_architectures(_ctx(data_dir, tmp_path))
+@pytest.fixture(scope="module")
+def architectures(data_dir: Path, tmp_path_factory: pytest.TempPathFactory
+                  ) -> tuple[ExperimentResult, Path]:
+    out = tmp_path_factory.mktemp("architectures")
+    return run_architectures(_ctx(data_dir, out)), out
+
+
+def test_architectures_table_ii(architectures: tuple[ExperimentResult, Path]) -> None:
+    res, tmp_path = architectures
     assert res.name == "architectures"
     (table,) = res.tables
     rows = table.rows
@@ -70,6 +78,21 @@ def test_architectures_table_ii(data_dir: Path, tmp_path: Path) -> None:
     assert "Env 1 =" in table.why
     assert res.extra["figure_envs"] == ["highway-day-windy", "city-night-snowy"]
     _check_figures(res, tmp_path)
+
+
+def test_architectures_on_two_workers_give_the_same_table(
+        architectures: tuple[ExperimentResult, Path], data_dir: Path, tmp_path: Path) -> None:
+    """The five models fitted and their predictions made in two worker processes (one task
+    each): Table II is the one process's, bit for bit."""
+    from raccon.world.executor import Shards
+
+    one, _ = architectures
+    ctx = _ctx(data_dir, tmp_path)
+    with Shards(2) as pool:
+        two = run_architectures(dataclasses.replace(ctx, workers=pool))
+        assert pool._pool is not None
+    assert json.dumps(one.tables[0].rows, sort_keys=True) == \
+        json.dumps(two.tables[0].rows, sort_keys=True)
 
 
 def test_global_vs_env_table_iv(data_dir: Path, tmp_path: Path) -> None:

@@ -101,3 +101,21 @@ def test_tdnn_adapter_matches_model() -> None:
     x[:, 0] = series[0]
     np.testing.assert_allclose(ad.predict(x), ad.predict_windows(np.repeat(series[0][:, None],
                                                                            10, axis=1)))
+
+
+def test_two_workers_give_the_same_table(result: ExperimentResult, tmp_path: Path,
+                                         tiny_inputs: tuple[Path, Path]) -> None:
+    """The two fits and the three strategies' drives as tasks of two worker processes: the
+    tables are the one process's, bit for bit."""
+    from raccon.world.executor import Shards
+
+    data, model = tiny_inputs
+    with Shards(2) as pool:
+        ctx = ExperimentContext(out_dir=tmp_path / "out", data_dir=data, model_dir=model,
+                                envs=parse_env_list(ENVS)[:1], quick=True, epochs=2,
+                                minutes=0.5, workers=pool)
+        two = run_fnn_vs_tdnn(ctx)
+        assert pool._pool is not None  # the pool did the work
+    assert [t.name for t in two.tables] == [t.name for t in result.tables]
+    for a, b in zip(result.tables, two.tables, strict=True):
+        assert json.dumps(a.rows, sort_keys=True) == json.dumps(b.rows, sort_keys=True)

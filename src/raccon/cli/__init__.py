@@ -596,16 +596,22 @@ def data_build(
         "with the ego third in a string of three), minutes/worlds each, so that the "
         "detector trained on it holds in worlds it was not trained in; 1 (the given world "
         "only) to 64")] = DEFAULT_WORLDS,
+    workers: Annotated[int | None, typer.Option(
+        "--workers", parser=opt.WORKERS, help="processes, each driving and writing six "
+        "environments at a time (default: every core, or $RACCON_WORKERS); the files are the "
+        "same")] = None,
 ) -> int:
     """Simulate benign CACC in each environment and write the Parquet data set."""
     from raccon.data.dataset import build_dataset
     from raccon.world.environments import parse_env_list
+    from raccon.world.executor import default_workers
 
     env_list = parse_env_list(env)
     world = _world(lag_s, 2, None)
     with progress_bar("data build") as update:
         manifest = build_dataset(out, env_list, minutes, seed, world, progress=update,
-                                 worlds=worlds)
+                                 worlds=worlds,
+                                 workers=default_workers() if workers is None else workers)
     rows = sum(f["rows"] for f in manifest["files"].values())
     mixed = len(manifest["worlds"] or [None])
     console.print(f"{len(manifest['files'])} environments, {rows} rows -> {out} "

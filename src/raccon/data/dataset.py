@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,7 @@ import raccon
 from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
 from raccon.world.environments import Environment
+from raccon.world.executor import Shards, shards
 from raccon.world.simulation import Scenario, simulate
 from raccon.world.strategies import make_strategy
 
@@ -173,6 +175,63 @@ def _file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+@dataclass(frozen=True)
+class _Job:
+    """What every chunk of environments shares (a worker's task carries it)."""
+
+    out_dir: Path
+    mix: tuple[WorldConfig, ...]
+    seed: int
+    seg_s: float
+    block_s: float
+    guard_s: float
+
+
+def _write_chunk(chunk: Sequence[Environment], job: _Job,
+                 progress: Callable[[int, int], None] | None
+                 ) -> tuple[dict[str, Any], dict[str, list[str]]]:
+    """Drive the environments of ``chunk`` and write their files: the manifest's entries
+    for them (``files``, ``blocks``). The same bytes in any process."""
+    out_dir, mix, seed, seg_s = job.out_dir, job.mix, job.seed, job.seg_s
+    block_s, guard_s = job.block_s, job.guard_s
+    files: dict[str, Any] = {}
+    blocks: dict[str, list[str]] = {}
+    _p = progress or (lambda done, n: None)
+    traces = _drive_worlds(chunk, mix, seed, seg_s, _p)
+    for b, env in enumerate(chunk):
+        tr = traces[b]
+        t = tr[:, lay.T_T].astype(np.float64)
+        block = np.floor(t / block_s + 1e-9).astype(np.int32)
+        n_blocks = int(block.max()) + 1
+        labels = assign_blocks(n_blocks, np.random.default_rng(
+            np.random.SeedSequence([seed, env.index, 3])))
+        split = np.array(labels, dtype=object)[block]
+        in_block = t - block * block_s
+        changed = np.array([i > 0 and labels[i] != labels[i - 1] for i in range(n_blocks)])
+        split[(in_block < guard_s) & changed[block]] = "guard"
+        if len(mix) > 1:  # a new world: the filter restarts on the jump
+            split[(np.mod(t + 1e-9, seg_s) < SEGMENT_GUARD_S) & (t >= seg_s - 1e-9)] = "guard"
+        cols: dict[str, Any] = {
+            "env": pa.array([env.name] * len(t), pa.string()),
+            "env_index": pa.array(np.full(len(t), env.index, np.int16)),
+            "block": pa.array(block),
+            "split": pa.array(split.tolist(), pa.string()),
+            "no_comm": pa.array(tr[:, lay.T_NO_COMM] > 0.5),
+            "radar_new": pa.array(tr[:, lay.T_RADAR_NEW] > 0.5),
+            "v2v_seq": pa.array(tr[:, lay.T_HELD_SEQ].astype(np.int64)),
+        }
+        for name, col in _FROM_TRACE.items():
+            typ = SCHEMA[name][0]
+            cols[name] = pa.array(tr[:, col].astype(np.float64 if typ == pa.float64()
+                                                    else np.float32))
+        table = pa.table({name: cols[name] for name in SCHEMA}, schema=arrow_schema())
+        rel = f"data/{env.name}.parquet"
+        pq.write_table(table, out_dir / rel, compression="zstd")
+        files[rel] = {"rows": table.num_rows, "sha256": _file_sha256(out_dir / rel)}
+        blocks[env.name] = labels
+    return files, blocks
+
+
 def build_dataset(
     out_dir: Path,
     envs: Sequence[Environment],
@@ -184,6 +243,7 @@ def build_dataset(
     progress: Callable[[float], None] | None = None,
     envs_per_batch: int = 6,
     worlds: int = 1,
+    workers: int | Shards = 1,
 ) -> dict[str, Any]:
     """Simulate benign CACC in ``envs`` and write the data set; returns the manifest.
 
@@ -194,6 +254,8 @@ def build_dataset(
     one vehicle. The segments follow each other in one file per environment (time goes on);
     the first :data:`SEGMENT_GUARD_S` seconds after a change of world are ``guard`` (the
     radar filter restarts on the jump), and the manifest lists the worlds and their times.
+    ``workers`` > 1 (or a pool) drives and writes the chunks of ``envs_per_batch``
+    environments in worker processes: the files are the same, byte for byte.
     """
     world = world or WorldConfig()
     if minutes <= 0:
@@ -214,45 +276,23 @@ def build_dataset(
     files: dict[str, Any] = {}
     blocks: dict[str, list[str]] = {}
     envs = list(envs)
-    for start in range(0, len(envs), envs_per_batch):
-        chunk = envs[start:start + envs_per_batch]
-
-        def _p(done: int, n: int, _s: int = start, _c: int = len(chunk)) -> None:
-            if progress is not None:
-                progress((_s + _c * done / max(n, 1)) / len(envs))
-
-        traces = _drive_worlds(chunk, mix, seed, seg_s, _p)
-        for b, env in enumerate(chunk):
-            tr = traces[b]
-            t = tr[:, lay.T_T].astype(np.float64)
-            block = np.floor(t / block_s + 1e-9).astype(np.int32)
-            n_blocks = int(block.max()) + 1
-            labels = assign_blocks(n_blocks, np.random.default_rng(
-                np.random.SeedSequence([seed, env.index, 3])))
-            split = np.array(labels, dtype=object)[block]
-            in_block = t - block * block_s
-            changed = np.array([i > 0 and labels[i] != labels[i - 1] for i in range(n_blocks)])
-            split[(in_block < guard_s) & changed[block]] = "guard"
-            if len(mix) > 1:  # a new world: the filter restarts on the jump
-                split[(np.mod(t + 1e-9, seg_s) < SEGMENT_GUARD_S) & (t >= seg_s - 1e-9)] = "guard"
-            cols: dict[str, Any] = {
-                "env": pa.array([env.name] * len(t), pa.string()),
-                "env_index": pa.array(np.full(len(t), env.index, np.int16)),
-                "block": pa.array(block),
-                "split": pa.array(split.tolist(), pa.string()),
-                "no_comm": pa.array(tr[:, lay.T_NO_COMM] > 0.5),
-                "radar_new": pa.array(tr[:, lay.T_RADAR_NEW] > 0.5),
-                "v2v_seq": pa.array(tr[:, lay.T_HELD_SEQ].astype(np.int64)),
-            }
-            for name, col in _FROM_TRACE.items():
-                typ = SCHEMA[name][0]
-                cols[name] = pa.array(tr[:, col].astype(np.float64 if typ == pa.float64()
-                                                        else np.float32))
-            table = pa.table({name: cols[name] for name in SCHEMA}, schema=arrow_schema())
-            rel = f"data/{env.name}.parquet"
-            pq.write_table(table, out_dir / rel, compression="zstd")
-            files[rel] = {"rows": table.num_rows, "sha256": _file_sha256(out_dir / rel)}
-            blocks[env.name] = labels
+    chunks = [envs[i:i + envs_per_batch] for i in range(0, len(envs), envs_per_batch)]
+    job = _Job(out_dir, tuple(mix), seed, seg_s, block_s, guard_s)
+    with shards(workers) as pool:
+        if pool.in_process:  # step by step on the progress bar
+            def _p(k: int) -> Callable[[int, int], None]:
+                def p(done: int, n: int) -> None:
+                    if progress is not None:
+                        progress((k * envs_per_batch + len(chunks[k]) * done / max(n, 1))
+                                 / len(envs))
+                return p
+            written = [_write_chunk(chunk, job, _p(k)) for k, chunk in enumerate(chunks)]
+        else:  # a chunk of environments per task, each file written by its worker
+            written = pool.each(_write_chunk, chunks, job, None, progress=progress,
+                                weights=[len(c) for c in chunks])
+    for chunk_files, chunk_blocks in written:  # in the order of the environments
+        files.update(chunk_files)
+        blocks.update(chunk_blocks)
     content = hashlib.sha256(json.dumps(files, sort_keys=True).encode()).hexdigest()
     manifest = {
         "schema_version": SCHEMA_VERSION,

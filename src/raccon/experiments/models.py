@@ -33,11 +33,13 @@ from raccon.experiments.base import ExperimentContext, ExperimentResult, ResultT
 from raccon.onboard.features import PAPER_FEATURES
 from raccon.training.train import EnvFeatures, MlpRegressor, dataset_features
 from raccon.world.environments import get_environment
+from raccon.world.executor import shards
 
 #: steps in a TDNN / LSTM input window (0.1 s at the default 100 Hz control rate)
 WINDOW_STEPS = 10
 #: index in PAPER_FEATURES of the univariate TDNN's series (the held V2V acceleration)
 TDNN_FEATURE = PAPER_FEATURES.index("v2v_accel_prev_mps2")
+TDNN_SLICE = slice(TDNN_FEATURE, TDNN_FEATURE + 1)  # the TDNN's one series of the windows
 #: Table II's columns, in the paper's order
 MODELS = ("RF", "FNN", "LSTM", "TDNN", "SVM")
 #: Table II's six test environments (Env 1..6) when the data set has them: every terrain,
@@ -217,44 +219,64 @@ def _table2_envs(names: list[str]) -> list[str]:
 
 
 # ---------------------------------------------------------------------- Table II
-def _fit_architectures(feats: dict[str, EnvFeatures], ctx: ExperimentContext
-                       ) -> dict[str, Any]:
-    from sklearn.ensemble import RandomForestRegressor
-    from sklearn.pipeline import make_pipeline
-    from sklearn.preprocessing import StandardScaler
-    from sklearn.svm import SVR
-
+def _predictions(feats: dict[str, EnvFeatures], ctx: ExperimentContext,
+                 envs: list[str]) -> dict[str, dict[str, np.ndarray]]:
+    """Each model's predictions on the test rows (:func:`_select`) of ``envs``: the five
+    fitted at once on ``ctx.workers`` (one task each; every fit seeded and on one thread, so
+    the same wherever it runs)."""
     X, W, y = _stack(feats, "train", _stride(ctx))
     X_val, W_val, y_val = _stack(feats, "val", _stride(ctx))
     rng = np.random.default_rng(ctx.seed)
-    models: dict[str, Any] = {}
-    models["RF"] = RandomForestRegressor(n_estimators=30, max_depth=12, n_jobs=1,
-                                         random_state=ctx.seed).fit(X, y)
-    ctx.report(0.3)
     sub = np.sort(rng.choice(len(X), size=min(SVR_MAX_ROWS, len(X)), replace=False))
-    models["SVM"] = make_pipeline(StandardScaler(), SVR(kernel="rbf", C=1.0, epsilon=0.05)
-                                  ).fit(X[sub], y[sub])
-    ctx.report(0.4)
-    models["FNN"] = MlpRegressor(hidden=32, epochs=ctx.epochs, seed=ctx.seed).fit(
-        X, y, X_val, y_val)
-    ctx.report(0.5)
-    tdnn = slice(TDNN_FEATURE, TDNN_FEATURE + 1)
-    models["TDNN"] = _SeqRegressor("tdnn", hidden=32, epochs=ctx.epochs, seed=ctx.seed).fit(
-        W[:, :, tdnn], y, W_val[:, :, tdnn], y_val)
-    ctx.report(0.6)
-    models["LSTM"] = _SeqRegressor("lstm", hidden=16, epochs=ctx.epochs, seed=ctx.seed).fit(
-        W, y, W_val, y_val)
-    ctx.report(0.85)
-    return models
+    tests = {}
+    for env in envs:
+        f = feats[env]
+        rows = _select(f, "test")
+        tests[env] = (f.paper_X[rows], _windows(f.paper_X, rows))
+    data = {"RF": (X, y, None, None), "SVM": (X[sub], y[sub], None, None),
+            "FNN": (X, y, X_val, y_val),
+            "TDNN": (W[:, :, TDNN_SLICE], y, W_val[:, :, TDNN_SLICE], y_val),
+            "LSTM": (W, y, W_val, y_val)}
+    order = ("LSTM", "TDNN", "FNN", "RF", "SVM")  # the longest first: the pool's tail
+    with shards(ctx.workers) as pool:
+        preds = pool.each(_fit_predict, [(name, *data[name]) for name in order], tests,
+                          ctx.epochs, ctx.seed, progress=lambda f: ctx.report(0.1 + 0.75 * f))
+    return dict(zip(order, preds, strict=True))
 
 
-def _predict_all(models: dict[str, Any], f: EnvFeatures, rows: np.ndarray
+def _fit_predict(task: tuple[str, np.ndarray, np.ndarray, np.ndarray | None,
+                             np.ndarray | None],
+                 tests: dict[str, tuple[np.ndarray, np.ndarray]], epochs: int, seed: int
                  ) -> dict[str, np.ndarray]:
-    X, W = f.paper_X[rows], _windows(f.paper_X, rows)
-    tdnn = slice(TDNN_FEATURE, TDNN_FEATURE + 1)
-    return {"RF": models["RF"].predict(X), "FNN": models["FNN"].predict(X),
-            "LSTM": models["LSTM"].predict(W), "TDNN": models["TDNN"].predict(W[:, :, tdnn]),
-            "SVM": models["SVM"].predict(X)}
+    """One model of Table II fitted (a worker's task), and its predictions on ``tests``
+    (per environment: the flat rows and their windows)."""
+    name, A, y, A_val, y_val = task
+    model: Any
+    if name == "RF":
+        from sklearn.ensemble import RandomForestRegressor
+
+        model = RandomForestRegressor(n_estimators=30, max_depth=12, n_jobs=1,
+                                      random_state=seed).fit(A, y)
+    elif name == "SVM":
+        from sklearn.pipeline import make_pipeline
+        from sklearn.preprocessing import StandardScaler
+        from sklearn.svm import SVR
+
+        model = make_pipeline(StandardScaler(), SVR(kernel="rbf", C=1.0, epsilon=0.05)
+                              ).fit(A, y)
+    elif A_val is None or y_val is None:
+        raise ValueError(f"{name}: the networks need the val rows")
+    elif name == "FNN":
+        model = MlpRegressor(hidden=32, epochs=epochs, seed=seed).fit(A, y, A_val, y_val)
+    else:
+        model = _SeqRegressor(name.lower(), hidden=32 if name == "TDNN" else 16,
+                              epochs=epochs, seed=seed).fit(A, y, A_val, y_val)
+    out = {}
+    for env, (X, Wn) in tests.items():
+        inputs = X if name in ("RF", "SVM", "FNN") else (
+            Wn[:, :, TDNN_SLICE] if name == "TDNN" else Wn)
+        out[env] = np.asarray(model.predict(inputs), float)
+    return out
 
 
 def _plot_predictions(series: dict[str, tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]],
@@ -286,14 +308,17 @@ def run_architectures(ctx: ExperimentContext) -> ExperimentResult:
     ctx.out_dir.mkdir(parents=True, exist_ok=True)
     feats = dataset_features(ctx.data_dir)
     ctx.report(0.1)
-    models = _fit_architectures(feats, ctx)
     envs = _table2_envs(list(feats))
+    fig_envs = [e for e in FIGURE_ENVS if e in feats] or list(feats)[:2]
+    if len(fig_envs) < 2:
+        fig_envs += [e for e in feats if e not in fig_envs][:2 - len(fig_envs)]
+    by_model = _predictions(feats, ctx, list(dict.fromkeys([*envs, *fig_envs])))
     paper = _paper_tables(ctx)["II"]["cells"]
     rows: list[dict[str, Any]] = []
     for i, env in enumerate(envs, start=1):
         f = feats[env]
         test = _select(f, "test")
-        preds = _predict_all(models, f, test)
+        preds = {name: by_model[name][env] for name in MODELS}
         row: dict[str, Any] = {"test_environment": f"Env {i}", "env": env,
                                "test_rows": int(len(test))}
         for name in MODELS:
@@ -303,16 +328,14 @@ def run_architectures(ctx: ExperimentContext) -> ExperimentResult:
         rows.append(row)
     ctx.report(0.9)
 
-    fig_envs = [e for e in FIGURE_ENVS if e in feats] or list(feats)[:2]
-    if len(fig_envs) < 2:
-        fig_envs += [e for e in feats if e not in fig_envs][:2 - len(fig_envs)]
     series = {}
     for env in fig_envs:
         f = feats[env]
         test = _select(f, "test")
         dt = float(np.median(np.diff(f.time_s)))
-        test = test[:max(1, int(round(FIGURE_SPAN_S / dt)))]
-        series[env] = (f.time_s[test], f.y[test], _predict_all(models, f, test))
+        n = max(1, int(round(FIGURE_SPAN_S / dt)))  # the first of the test rows
+        series[env] = (f.time_s[test[:n]], f.y[test[:n]],
+                       {name: by_model[name][env][:n] for name in MODELS})
     fig_path = ctx.out_dir / "architectures-predictions.png"
     _plot_predictions(series, fig_path)
     ctx.report(1.0)

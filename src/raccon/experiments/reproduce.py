@@ -100,7 +100,7 @@ def reproduce(out_dir: Path, *, quick: bool = False, only: Sequence[str] | None 
             data_dir = out_dir / "dataset"
             t0 = time.perf_counter()
             build_dataset(data_dir, list(ENVIRONMENTS.values()), 3.0 if quick else 15.0, 0,
-                          progress=lambda f: note("data set", f))
+                          progress=lambda f: note("data set", f), workers=pool)
             timings["data set"] = time.perf_counter() - t0
         manifest = load_manifest(data_dir)
         if model_dir is None:

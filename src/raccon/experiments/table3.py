@@ -20,6 +20,8 @@ three THW bands (below 0.55 s, 0.55-0.75 s, above 0.75 s) is averaged over envir
 
 from __future__ import annotations
 
+import copy
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +47,9 @@ from raccon.onboard.runtime import OnboardRuntime
 from raccon.onboard.strategy import RacconStrategy
 from raccon.training.thresholds import calibrate_threshold
 from raccon.training.train import EnvFeatures, MlpRegressor, dataset_features
-from raccon.world.simulation import simulate
+from raccon.world.config import WorldConfig
+from raccon.world.executor import shards
+from raccon.world.simulation import Scenario, simulate
 from raccon.world.strategies import Strategy, make_strategy
 
 TARGET_FP_PCT = 0.5
@@ -143,6 +147,32 @@ class SwappedPredictorStrategy(RacconStrategy):
             collector)
 
 
+@dataclass(frozen=True)
+class _Drive:
+    """One strategy's drives, as a worker's task: ``predictor`` None is naive CACC, else
+    RACCON with a fresh copy of it (per run) and ``thresholds`` in place of the bundle's."""
+
+    name: str
+    model_dir: Path
+    predictor: Any
+    thresholds: dict[str, float]
+
+
+def _drive(task: _Drive, scenarios: list[Scenario], world: WorldConfig, duration_s: float
+           ) -> list[dict[str, Any]]:
+    strategy: Strategy
+    if task.predictor is None:
+        strategy = make_strategy("naive_cacc")
+    else:
+        template = task.predictor
+        strategy = SwappedPredictorStrategy(load_bundle(task.model_dir), task.name,
+                                            lambda: copy.deepcopy(template), task.thresholds)
+    runs = summarize_batch(simulate(scenarios, strategy, world, duration_s))
+    for r in runs:
+        r["strategy"] = task.name
+    return runs
+
+
 # ------------------------------------------------------------------------ training
 def _train_models(feats: dict[str, EnvFeatures], ctx: ExperimentContext
                   ) -> tuple[MlpRegressor, _SeqRegressor]:
@@ -164,13 +194,24 @@ def _train_models(feats: dict[str, EnvFeatures], ctx: ExperimentContext
             win = np.flatnonzero((f.split == split) & _window_ends(f))[::stride]
             ws.append(_windows(f.paper_X[:, col], win))
             yws.append(f.y[win])
-    fnn = MlpRegressor(hidden=32, epochs=ctx.epochs, seed=ctx.seed).fit(
-        np.concatenate(X), np.concatenate(y), np.concatenate(Xv), np.concatenate(yv))
-    ctx.report(0.15)
-    tdnn = _SeqRegressor("tdnn", hidden=32, epochs=ctx.epochs, seed=ctx.seed).fit(
-        np.concatenate(W), np.concatenate(yw), np.concatenate(Wv), np.concatenate(ywv))
-    ctx.report(0.3)
+    tasks = [("fnn", np.concatenate(X), np.concatenate(y), np.concatenate(Xv),
+              np.concatenate(yv)),
+             ("tdnn", np.concatenate(W), np.concatenate(yw), np.concatenate(Wv),
+              np.concatenate(ywv))]
+    with shards(ctx.workers) as pool:  # the two at once on two workers, each seeded
+        fnn, tdnn = pool.each(_fit_model, tasks, ctx.epochs, ctx.seed,
+                              progress=lambda f: ctx.report(0.05 + 0.25 * f))
     return fnn, tdnn
+
+
+def _fit_model(task: tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+               epochs: int, seed: int) -> Any:
+    """The FNN or the TDNN fitted (a worker's task: one thread, seeded, so the same
+    wherever it runs)."""
+    kind, X, y, X_val, y_val = task
+    if kind == "fnn":
+        return MlpRegressor(hidden=32, epochs=epochs, seed=seed).fit(X, y, X_val, y_val)
+    return _SeqRegressor("tdnn", hidden=32, epochs=epochs, seed=seed).fit(X, y, X_val, y_val)
 
 
 def _calibrate(feats: dict[str, EnvFeatures], fnn: MlpRegressor, tdnn: TdnnPredictor
@@ -273,25 +314,20 @@ def run_fnn_vs_tdnn(ctx: ExperimentContext) -> ExperimentResult:
     names = [e.name for e in envs]
     attacks = table3_attacks()
     scenarios = build_scenarios(Campaign(attacks=attacks), envs, [ctx.seed])
-    bundle = load_bundle(ctx.model_dir)
     duration = ctx.minutes * 60.0
-
-    strategies: dict[str, Any] = {
-        "naive_cacc": lambda: make_strategy("naive_cacc"),
-        "raccon_fnn": lambda: SwappedPredictorStrategy(
-            bundle, "raccon_fnn", lambda: Predictor.from_network(fnn.mlp_, "paper"),
-            _complete(thr_fnn, names)),
-        "raccon_tdnn": lambda: SwappedPredictorStrategy(
-            bundle, "raccon_tdnn", lambda: TdnnPredictor(tdnn_model), _complete(thr_tdnn, names)),
-    }
-    runs: list[dict[str, Any]] = []
-    for i, (sname, factory) in enumerate(strategies.items()):
-        strat: Strategy = factory()
-        res = simulate(scenarios, strat, ctx.world, duration)
-        for r in summarize_batch(res):
-            r["strategy"] = sname
-            runs.append(r)
-        ctx.report(0.35 + 0.6 * (i + 1) / len(strategies))
+    # one task per strategy, each the whole batch (as in one process); the RACCON ones
+    # rebuilt in the worker from the bundle's folder, the Predictor and the thresholds
+    drives: list[_Drive] = [
+        _Drive("naive_cacc", ctx.model_dir, None, {}),
+        _Drive("raccon_fnn", ctx.model_dir, Predictor.from_network(fnn.mlp_, "paper"),
+               _complete(thr_fnn, names)),
+        _Drive("raccon_tdnn", ctx.model_dir, TdnnPredictor(tdnn_model),
+               _complete(thr_tdnn, names)),
+    ]
+    with shards(ctx.workers) as pool:
+        per_strategy = pool.each(_drive, drives, scenarios, ctx.world, duration,
+                                 progress=lambda f: ctx.report(0.35 + 0.6 * f))
+    runs = [r for batch in per_strategy for r in batch]
 
     paper = _paper_tables(ctx)["III"]["cells"]
     attack_names = [a.name for a in attacks]
