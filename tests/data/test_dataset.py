@@ -70,9 +70,13 @@ def test_manifest_records_provenance_and_detects_tampering(dataset) -> None:
 def test_build_is_reproducible_whatever_the_workers(tmp_path, dataset) -> None:
     """Again, each environment now its own task of two worker processes: the same files,
     byte for byte (the manifest's content hash is over their hashes)."""
+    from raccon.world.executor import Shards
+
     _, manifest = dataset
-    again = build_dataset(tmp_path, parse_env_list("highway-day-clear,city-night-snowy"),
-                          minutes=5.0, seed=4, envs_per_batch=1, workers=2)
+    with Shards(2) as pool:
+        again = build_dataset(tmp_path, parse_env_list("highway-day-clear,city-night-snowy"),
+                              minutes=5.0, seed=4, envs_per_batch=1, workers=pool)
+        assert pool._pool is not None  # the workers wrote them
     assert again["files"] == manifest["files"]
     assert again["content_sha256"] == manifest["content_sha256"]
     assert again["blocks"] == manifest["blocks"]

@@ -108,10 +108,17 @@ def test_training_is_reproducible_and_seed_dependent(features: dict) -> None:
 
 def test_train_bundle_reproduces_bit_for_bit_whatever_the_workers(
         data_dir: Path, bundle_dir: Path, tmp_path: Path) -> None:
-    """The same bundle again, its two networks now fitted at once in two worker processes
+    """The same bundle again, its two networks now fitted at once, one in a worker process
     (``bundle_dir`` fitted them one after the other in this one)."""
-    again = train_bundle(data_dir, tmp_path / "again", epochs=EPOCHS, batch_size=BATCH, seed=0,
-                         workers=2)
+    from raccon.world.executor import Shards
+
+    seen: list[float] = []
+    with Shards(2) as pool:
+        again = train_bundle(data_dir, tmp_path / "again", epochs=EPOCHS, batch_size=BATCH,
+                             seed=0, workers=pool, progress=seen.append)
+        assert pool._pool is not None  # a worker fitted one
+    # the bar moved with the epochs of the network fitted here
+    assert len(seen) > 4 and seen == sorted(seen) and seen[-1] >= 0.98
     with np.load(bundle_dir / "weights.npz") as z1, np.load(again / "weights.npz") as z2:
         assert z1.files == z2.files
         for k in z1.files:

@@ -59,6 +59,15 @@ def test_workers_run_the_numerical_libraries_on_one_thread_unless_told_otherwise
 
     assert "OPENBLAS_NUM_THREADS" not in os.environ and "OMP_NUM_THREADS" not in os.environ
     assert os.environ["MKL_NUM_THREADS"] == "3"
+    # two pools closed out of order: the second's workers keep one thread until it closes
+    first, second = Shards(2), Shards(3)
+    first.each(_threads, [0, 1])
+    second.each(_threads, [0, 1])  # two of its three workers start
+    first.close()
+    assert os.environ.get("OPENBLAS_NUM_THREADS") == "1"
+    assert {t[0] for t in second.each(_threads, list(range(6)))} == {"1"}  # and the third
+    second.close()
+    assert "OPENBLAS_NUM_THREADS" not in os.environ
 
 
 def test_the_default_number_of_workers_comes_from_the_environment(

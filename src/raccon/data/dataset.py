@@ -32,7 +32,7 @@ import raccon
 from raccon.world import layout as lay
 from raccon.world.config import WorldConfig
 from raccon.world.environments import Environment
-from raccon.world.executor import Shards, shards
+from raccon.world.executor import RayShards, Shards, shards
 from raccon.world.simulation import Scenario, simulate
 from raccon.world.strategies import make_strategy
 
@@ -254,8 +254,9 @@ def build_dataset(
     one vehicle. The segments follow each other in one file per environment (time goes on);
     the first :data:`SEGMENT_GUARD_S` seconds after a change of world are ``guard`` (the
     radar filter restarts on the jump), and the manifest lists the worlds and their times.
-    ``workers`` > 1 (or a pool) drives and writes the chunks of ``envs_per_batch``
-    environments in worker processes: the files are the same, byte for byte.
+    ``workers`` > 1 (or a local pool) drives and writes the chunks of ``envs_per_batch``
+    environments in worker processes (a Ray pool, whose workers may be on other machines,
+    is not used): the files are the same, byte for byte.
     """
     world = world or WorldConfig()
     if minutes <= 0:
@@ -279,7 +280,9 @@ def build_dataset(
     chunks = [envs[i:i + envs_per_batch] for i in range(0, len(envs), envs_per_batch)]
     job = _Job(out_dir, tuple(mix), seed, seg_s, block_s, guard_s)
     with shards(workers) as pool:
-        if pool.in_process:  # step by step on the progress bar
+        # a Ray cluster's workers may sit on other machines: the files are written here
+        if pool.in_process or len(chunks) <= 1 or isinstance(pool, RayShards):
+            # step by step on the progress bar
             def _p(k: int) -> Callable[[int, int], None]:
                 def p(done: int, n: int) -> None:
                     if progress is not None:

@@ -34,8 +34,8 @@ class ExperimentContext:
     real_dir: Path | None = None
     paper_tables: Path | None = None  # the package's copy of paper-tables.json
     progress: Callable[[float], None] | None = None
-    #: the processes that drive the closed-loop batches (raccon reproduce --workers): a
-    #: count, or one pool every experiment shares
+    #: the processes that fit the experiments' models and drive their closed-loop batches
+    #: (raccon reproduce --workers): a count, or one pool every experiment shares
     workers: int | Shards = 1
 
     def report(self, frac: float) -> None:

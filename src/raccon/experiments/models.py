@@ -228,29 +228,31 @@ def _predictions(feats: dict[str, EnvFeatures], ctx: ExperimentContext,
     X_val, W_val, y_val = _stack(feats, "val", _stride(ctx))
     rng = np.random.default_rng(ctx.seed)
     sub = np.sort(rng.choice(len(X), size=min(SVR_MAX_ROWS, len(X)), replace=False))
-    tests = {}
+    flat, windows = {}, {}
     for env in envs:
         f = feats[env]
         rows = _select(f, "test")
-        tests[env] = (f.paper_X[rows], _windows(f.paper_X, rows))
-    data = {"RF": (X, y, None, None), "SVM": (X[sub], y[sub], None, None),
-            "FNN": (X, y, X_val, y_val),
-            "TDNN": (W[:, :, TDNN_SLICE], y, W_val[:, :, TDNN_SLICE], y_val),
-            "LSTM": (W, y, W_val, y_val)}
+        flat[env], windows[env] = f.paper_X[rows], _windows(f.paper_X, rows)
+    tdnn = {env: w[:, :, TDNN_SLICE] for env, w in windows.items()}
+    # each model with its own training rows and the inputs it predicts from
+    data = {"RF": (X, y, None, None, flat), "SVM": (X[sub], y[sub], None, None, flat),
+            "FNN": (X, y, X_val, y_val, flat),
+            "TDNN": (W[:, :, TDNN_SLICE], y, W_val[:, :, TDNN_SLICE], y_val, tdnn),
+            "LSTM": (W, y, W_val, y_val, windows)}
     order = ("LSTM", "TDNN", "FNN", "RF", "SVM")  # the longest first: the pool's tail
     with shards(ctx.workers) as pool:
-        preds = pool.each(_fit_predict, [(name, *data[name]) for name in order], tests,
+        preds = pool.each(_fit_predict, [(name, *data[name]) for name in order],
                           ctx.epochs, ctx.seed, progress=lambda f: ctx.report(0.1 + 0.75 * f))
     return dict(zip(order, preds, strict=True))
 
 
 def _fit_predict(task: tuple[str, np.ndarray, np.ndarray, np.ndarray | None,
-                             np.ndarray | None],
-                 tests: dict[str, tuple[np.ndarray, np.ndarray]], epochs: int, seed: int
-                 ) -> dict[str, np.ndarray]:
-    """One model of Table II fitted (a worker's task), and its predictions on ``tests``
-    (per environment: the flat rows and their windows)."""
-    name, A, y, A_val, y_val = task
+                             np.ndarray | None, dict[str, np.ndarray]],
+                 epochs: int, seed: int) -> dict[str, np.ndarray]:
+    """One model of Table II fitted (a worker's task), and its predictions on the test
+    inputs of each environment (the last item of ``task``), on one thread as it was fitted
+    (so the same wherever it runs)."""
+    name, A, y, A_val, y_val, tests = task
     model: Any
     if name == "RF":
         from sklearn.ensemble import RandomForestRegressor
@@ -271,12 +273,16 @@ def _fit_predict(task: tuple[str, np.ndarray, np.ndarray, np.ndarray | None,
     else:
         model = _SeqRegressor(name.lower(), hidden=32 if name == "TDNN" else 16,
                               epochs=epochs, seed=seed).fit(A, y, A_val, y_val)
-    out = {}
-    for env, (X, Wn) in tests.items():
-        inputs = X if name in ("RF", "SVM", "FNN") else (
-            Wn[:, :, TDNN_SLICE] if name == "TDNN" else Wn)
-        out[env] = np.asarray(model.predict(inputs), float)
-    return out
+    if name in ("TDNN", "LSTM"):
+        import torch
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return {env: np.asarray(model.predict(x), float) for env, x in tests.items()}
+        finally:
+            torch.set_num_threads(threads)
+    return {env: np.asarray(model.predict(x), float) for env, x in tests.items()}
 
 
 def _plot_predictions(series: dict[str, tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]],

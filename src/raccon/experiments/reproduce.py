@@ -77,8 +77,9 @@ def reproduce(out_dir: Path, *, quick: bool = False, only: Sequence[str] | None 
               workers: int | Shards = 1) -> Path:
     """Run the experiments and write the report; returns the path of ``index.md``.
 
-    ``workers`` processes drive the closed-loop experiments' batches (the results do not
-    depend on it)."""
+    ``workers`` processes (one pool, opened before the data set) build the data set, train the
+    bundle, fit Tables II and III's models and drive the closed-loop experiments' batches;
+    the results do not depend on it."""
     from raccon.data.dataset import build_dataset, load_manifest
     from raccon.evaluation.evaluate import paper_tables_path
     from raccon.onboard.bundle import load_bundle

@@ -153,7 +153,7 @@ class _Drive:
     RACCON with a fresh copy of it (per run) and ``thresholds`` in place of the bundle's."""
 
     name: str
-    model_dir: Path
+    bundle: ModelBundle
     predictor: Any
     thresholds: dict[str, float]
 
@@ -165,7 +165,7 @@ def _drive(task: _Drive, scenarios: list[Scenario], world: WorldConfig, duration
         strategy = make_strategy("naive_cacc")
     else:
         template = task.predictor
-        strategy = SwappedPredictorStrategy(load_bundle(task.model_dir), task.name,
+        strategy = SwappedPredictorStrategy(task.bundle, task.name,
                                             lambda: copy.deepcopy(template), task.thresholds)
     runs = summarize_batch(simulate(scenarios, strategy, world, duration_s))
     for r in runs:
@@ -315,13 +315,14 @@ def run_fnn_vs_tdnn(ctx: ExperimentContext) -> ExperimentResult:
     attacks = table3_attacks()
     scenarios = build_scenarios(Campaign(attacks=attacks), envs, [ctx.seed])
     duration = ctx.minutes * 60.0
+    bundle = load_bundle(ctx.model_dir)
     # one task per strategy, each the whole batch (as in one process); the RACCON ones
-    # rebuilt in the worker from the bundle's folder, the Predictor and the thresholds
+    # rebuilt in the worker from the bundle, the Predictor and the thresholds
     drives: list[_Drive] = [
-        _Drive("naive_cacc", ctx.model_dir, None, {}),
-        _Drive("raccon_fnn", ctx.model_dir, Predictor.from_network(fnn.mlp_, "paper"),
+        _Drive("naive_cacc", bundle, None, {}),
+        _Drive("raccon_fnn", bundle, Predictor.from_network(fnn.mlp_, "paper"),
                _complete(thr_fnn, names)),
-        _Drive("raccon_tdnn", ctx.model_dir, TdnnPredictor(tdnn_model),
+        _Drive("raccon_tdnn", bundle, TdnnPredictor(tdnn_model),
                _complete(thr_tdnn, names)),
     ]
     with shards(ctx.workers) as pool:

@@ -422,8 +422,9 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     the manoeuvre allowance's filter lag ``jerk_lag_s`` beyond the ``jerk_reference_pct``
     percentile of P's jerk in the training drives, the noise scale up to ``noise_max_scale``
     and the allowance up to ``allowance_max_mps2``. ``workers`` > 1 (or a pool) fits the two
-    networks at once, one per worker process; each fit is the same, bit for bit, wherever it
-    runs (one thread, seeded), so the bundle is too. Returns the bundle directory.
+    networks at once, the paper one in a worker process and the trusted one here; each fit
+    is the same, bit for bit, wherever it runs (one thread, seeded), so the bundle is too.
+    Returns the bundle directory.
     """
     data_dir, out_dir = Path(data_dir), Path(out_dir)
     if (out_dir / "bundle.json").exists():
@@ -454,9 +455,11 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
             spans = [(0.2, 0.6), (0.6, 0.98)]
             fitted = [_fit(task, settings, stage(*span))
                       for task, span in zip(tasks, spans, strict=True)]
-        else:  # one network per worker, each on one thread as in this process
-            fitted = pool.each(_fit, tasks, settings, None, progress=stage(0.2, 0.98),
-                               weights=[len(task[0]) for task in tasks])
+        else:  # the paper network in a worker, the trusted one here, its epochs on the bar
+            # (each on one thread, seeded: the same wherever it runs)
+            paper = pool.background(_fit, tasks[0], settings, None)
+            trusted = _fit(tasks[1], settings, stage(0.2, 0.98))
+            fitted = [paper(), trusted]
     models: dict[str, MLP] = {}
     best_epoch: dict[str, int] = {}
     for name, (mlp, epoch) in zip(PREDICTORS, fitted, strict=True):

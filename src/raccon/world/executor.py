@@ -82,7 +82,6 @@ class Shards:
     def __init__(self, workers: int) -> None:
         self.workers = check_workers(workers)
         self._pool: ProcessPoolExecutor | None = None
-        self._env: dict[str, str | None] = {}
 
     @property
     def in_process(self) -> bool:
@@ -97,9 +96,11 @@ class Shards:
 
     def close(self) -> None:
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
-            _restore(self._env)
+            try:
+                self._pool.shutdown(wait=True, cancel_futures=True)
+            finally:
+                self._pool = None
+                _release_threads()
 
     def _start(self, fn: Callable[..., Any], args: tuple[Any, ...], first: Any
                ) -> ProcessPoolExecutor:
@@ -107,10 +108,23 @@ class Shards:
         if self._pool is None:
             warm_world_kernels()
             # the workers inherit this environment when they start (on the first tasks)
-            self._env = _one_thread_each()
-            self._pool = ProcessPoolExecutor(
-                max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
+            _hold_threads()
+            try:
+                self._pool = ProcessPoolExecutor(
+                    max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"))
+            except BaseException:
+                _release_threads()
+                raise
         return self._pool
+
+    def background(self, fn: Callable[..., R], task: T, *args: Any) -> Callable[[], R]:
+        """``fn(task, *args)`` started in a worker while this process goes on; the function
+        returned waits for its result (with one worker it runs here, at once)."""
+        if self.in_process:
+            result = fn(task, *args)
+            return lambda: result
+        fut = self._start(fn, args, task).submit(fn, task, *args)
+        return lambda: _result(fut)
 
     def each(self, fn: Callable[..., R], tasks: Sequence[T], *args: Any,
              progress: Callable[[float], None] | None = None,
@@ -231,6 +245,13 @@ class RayShards(Shards):
             self._ray.shutdown()
         self._started = False
 
+    def background(self, fn: Callable[..., R], task: T, *args: Any) -> Callable[[], R]:
+        ray = self._ray
+        _picklable(fn, args, task)
+        warm_world_kernels()
+        ref = self._task.remote(ray.put((fn, args)), task)
+        return lambda: _ray_result(ray, ref)
+
     def _completed(self, fn: Callable[..., R], tasks: Sequence[T], args: tuple[Any, ...]
                    ) -> Iterator[tuple[int, R]]:
         ray = self._ray
@@ -326,23 +347,30 @@ def _picklable(fn: Callable[..., Any], args: tuple[Any, ...], first: Any) -> Non
 WORKER_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def _one_thread_each() -> dict[str, str | None]:
-    """Set :data:`WORKER_THREAD_VARS` to 1 where the user has not set them; returns what to
-    restore."""
-    before: dict[str, str | None] = {}
-    for var in WORKER_THREAD_VARS:
-        if var not in os.environ:
-            before[var] = None
+_thread_holders = 0  # local pools open now
+_threads_set: list[str] = []  # the variables the first of them set (the user set the others)
+
+
+def _hold_threads() -> None:
+    """Set :data:`WORKER_THREAD_VARS` to 1 where the user has not set them, while any local
+    pool is open (this process's environment, which a library loaded meanwhile reads too:
+    torch imported then starts with one thread)."""
+    global _thread_holders
+    if _thread_holders == 0:
+        _threads_set[:] = [v for v in WORKER_THREAD_VARS if v not in os.environ]
+        for var in _threads_set:
             os.environ[var] = "1"
-    return before
+    _thread_holders += 1
 
 
-def _restore(before: dict[str, str | None]) -> None:
-    for var, value in before.items():
-        if value is None:
+def _release_threads() -> None:
+    """The environment as it was, once the last local pool has closed."""
+    global _thread_holders
+    _thread_holders = max(0, _thread_holders - 1)
+    if _thread_holders == 0:
+        for var in _threads_set:
             os.environ.pop(var, None)
-        else:
-            os.environ[var] = value
+        _threads_set.clear()
 
 
 _warmed = False
