@@ -162,6 +162,17 @@ from raccon.world.rng import S_EGO_V, S_RADAR_GAP, rand_n2
 THW_LOW_S = T_GAP_CACC_S
 THW_HIGH_S = 0.75
 
+# The engine's own compiled entry points to the COMP laws, with its fast-math flags. numba
+# compiles a callee that is not inlined with the flags of its first caller and keeps that
+# variant for every later caller, in the process and in its on-disk cache (numba issue
+# #7168): the engine calling ``cacc_accel`` made it fast for everyone after it, so that a
+# standalone call (the training's COMP mapping) differed in its last bits from one in a
+# process that had not compiled the engine first. These are the same functions compiled
+# again, uncached (the engine's cache holds them), so ``cacc_accel`` and ``acc_accel``
+# keep their own flags.
+_cacc_world = nb.njit(error_model="numpy", fastmath=FASTMATH)(cacc_accel.py_func)
+_acc_world = nb.njit(error_model="numpy", fastmath=FASTMATH)(acc_accel.py_func)
+
 # the built-in law of fused runs (``advance``'s ``law``)
 LAW_CACC = 0
 LAW_ACC = 1
@@ -432,17 +443,17 @@ def advance(P: np.ndarray, A: np.ndarray, V: np.ndarray, Q: np.ndarray, L: np.nd
                         zv, za = rand_n2(wkey, S_EGO_V, j, k)
                         v_in = V[b, j, V_V] + P[b, P_EGO_V_NOISE] * zv
                         if law == LAW_ACC:
-                            a_des = acc_accel(V[b, j, V_HELD_A], V[b, j, V_VP_MEAS], v_in,
-                                              V[b, j, V_GAP_MEAS], d, d)
-                        else:
-                            a_des = cacc_accel(V[b, j, V_HELD_A], V[b, j, V_VP_MEAS], v_in,
+                            a_des = _acc_world(V[b, j, V_HELD_A], V[b, j, V_VP_MEAS], v_in,
                                                V[b, j, V_GAP_MEAS], d, d)
+                        else:
+                            a_des = _cacc_world(V[b, j, V_HELD_A], V[b, j, V_VP_MEAS], v_in,
+                                                V[b, j, V_GAP_MEAS], d, d)
                     if not np.isfinite(a_des):
                         a_des = -d  # fail safe: a non-finite command brakes
                     a_des = min(max(a_des, -d), 10.0)
                 else:
-                    a_des = cacc_accel(V[b, j, V_HELD_A], V[b, j, V_VP_MEAS], V[b, j, V_V],
-                                       V[b, j, V_GAP_MEAS], d, d)
+                    a_des = _cacc_world(V[b, j, V_HELD_A], V[b, j, V_VP_MEAS], V[b, j, V_V],
+                                        V[b, j, V_GAP_MEAS], d, d)
                 V[b, j, V_A_DES] = a_des
                 V[b, j, V_A_PREV] = V[b, j, V_A]
                 a_j, fd, fb = acm_accel(V[b, j, V_V], a_des, V[b, j, V_FD], V[b, j, V_FB], mass,
