@@ -20,6 +20,7 @@ gap, 0.80 on the preceding speed and 0.81 on the own speed.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 from importlib import resources
@@ -31,7 +32,7 @@ from matplotlib.figure import Figure
 
 from raccon.experiments.base import ExperimentContext, ExperimentResult, ResultTable
 from raccon.onboard.features import PAPER_FEATURES
-from raccon.training.train import EnvFeatures, MlpRegressor, dataset_features
+from raccon.training.train import EnvFeatures, MlpRegressor, dataset_features, one_torch_thread
 from raccon.world.environments import get_environment
 from raccon.world.executor import shards
 
@@ -154,37 +155,32 @@ class _SeqRegressor:
         self.x_std_ = np.where(self.x_std_ > 1e-9, self.x_std_, 1.0)
         self.y_mean_ = float(y.mean())
         self.y_std_ = float(y.std()) if y.std() > 1e-9 else 1.0
-        prev_threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(self.seed)
-                net = self._net(torch, W.shape[-1])
-                opt = torch.optim.Adam(net.parameters(), lr=self.lr)
-                Xt = torch.from_numpy(self._norm(W))
-                yt = torch.from_numpy(((y - self.y_mean_) / self.y_std_).astype(np.float32))
-                rng = np.random.default_rng(self.seed)
-                best, best_state = np.inf, copy.deepcopy(net.state_dict())
-                self.val_mae_: list[float] = []
-                for _ in range(self.epochs):
-                    net.train()
-                    order = torch.from_numpy(rng.permutation(len(Xt)))
-                    for start in range(0, len(Xt), self.batch_size):
-                        idx = order[start:start + self.batch_size]
-                        opt.zero_grad(set_to_none=True)
-                        loss = torch.mean((net(Xt[idx])[:, 0] - yt[idx]) ** 2)
-                        loss.backward()
-                        opt.step()
-                    self.net_ = net
-                    mae = float(np.mean(np.abs(self.predict(W_val) - y_val)))
-                    self.val_mae_.append(mae)
-                    if mae < best:
-                        best, best_state = mae, copy.deepcopy(net.state_dict())
-                net.load_state_dict(best_state)
-                net.eval()
+        with one_torch_thread(), torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            net = self._net(torch, W.shape[-1])
+            opt = torch.optim.Adam(net.parameters(), lr=self.lr)
+            Xt = torch.from_numpy(self._norm(W))
+            yt = torch.from_numpy(((y - self.y_mean_) / self.y_std_).astype(np.float32))
+            rng = np.random.default_rng(self.seed)
+            best, best_state = np.inf, copy.deepcopy(net.state_dict())
+            self.val_mae_: list[float] = []
+            for _ in range(self.epochs):
+                net.train()
+                order = torch.from_numpy(rng.permutation(len(Xt)))
+                for start in range(0, len(Xt), self.batch_size):
+                    idx = order[start:start + self.batch_size]
+                    opt.zero_grad(set_to_none=True)
+                    loss = torch.mean((net(Xt[idx])[:, 0] - yt[idx]) ** 2)
+                    loss.backward()
+                    opt.step()
                 self.net_ = net
-        finally:
-            torch.set_num_threads(prev_threads)
+                mae = float(np.mean(np.abs(self.predict(W_val) - y_val)))
+                self.val_mae_.append(mae)
+                if mae < best:
+                    best, best_state = mae, copy.deepcopy(net.state_dict())
+            net.load_state_dict(best_state)
+            net.eval()
+            self.net_ = net
         return self
 
     def _norm(self, W: np.ndarray) -> np.ndarray:
@@ -273,16 +269,8 @@ def _fit_predict(task: tuple[str, np.ndarray, np.ndarray, np.ndarray | None,
     else:
         model = _SeqRegressor(name.lower(), hidden=32 if name == "TDNN" else 16,
                               epochs=epochs, seed=seed).fit(A, y, A_val, y_val)
-    if name in ("TDNN", "LSTM"):
-        import torch
-
-        threads = torch.get_num_threads()
-        torch.set_num_threads(1)
-        try:
-            return {env: np.asarray(model.predict(x), float) for env, x in tests.items()}
-        finally:
-            torch.set_num_threads(threads)
-    return {env: np.asarray(model.predict(x), float) for env, x in tests.items()}
+    with one_torch_thread() if name in ("TDNN", "LSTM") else contextlib.nullcontext():
+        return {env: np.asarray(model.predict(x), float) for env, x in tests.items()}
 
 
 def _plot_predictions(series: dict[str, tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]],

@@ -36,11 +36,12 @@ version (training is bit-reproducible), and any change to what a vehicle would r
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import json
 import platform
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -268,18 +269,15 @@ class MlpRegressor:
             raise ValueError("training needs rows in both the train and the val split")
         x_mean, x_std = X.mean(axis=0), _std(X)
         y_mean, y_std = float(y.mean()), float(_std(y[:, None])[0])
-        prev_threads = torch.get_num_threads()
         prev_det = torch.are_deterministic_algorithms_enabled()
-        torch.set_num_threads(1)
         torch.use_deterministic_algorithms(True)
         try:
-            with torch.random.fork_rng(devices=[]):
+            with one_torch_thread(), torch.random.fork_rng(devices=[]):
                 torch.manual_seed(self.seed)
                 net, self.best_epoch_, self.val_mae_ = self._train(
                     torch, (X - x_mean) / x_std, (y - y_mean) / y_std,
                     (X_val - x_mean) / x_std, y_val, y_mean, y_std, progress)
         finally:
-            torch.set_num_threads(prev_threads)
             torch.use_deterministic_algorithms(prev_det)
         lin1, lin2 = net[0], net[2]
         self.mlp_ = MLP(
@@ -340,15 +338,27 @@ class MlpRegressor:
         return self.mlp_.predict(np.asarray(X, float))
 
 
+@contextlib.contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """torch on one thread inside (the setting before restored after): a fit or a prediction
+    that is the same, bit for bit, in any process."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def _fit(task: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
          settings: MlpRegressor, progress: Progress | None) -> tuple[MLP, int]:
     """One network fitted on ``task`` (train rows and targets, val rows and targets) with
-    the hyperparameters of ``settings``: its export and best epoch (what a worker sends
-    back)."""
+    the hyperparameters of ``settings`` (an unfitted regressor): its export and best epoch
+    (what a worker sends back)."""
     X, y, X_val, y_val = task
-    reg = MlpRegressor(hidden=settings.hidden, epochs=settings.epochs,
-                       batch_size=settings.batch_size, lr=settings.lr, seed=settings.seed)
-    reg.fit(X, y, X_val, y_val, progress=progress)
+    reg = copy.copy(settings).fit(X, y, X_val, y_val, progress=progress)
     return reg.mlp_, reg.best_epoch_
 
 
