@@ -65,6 +65,24 @@ def test_features_cover_every_env_after_the_warm_up(features: dict) -> None:
         assert np.mean(np.abs(f.trusted_X[:, 0] - gap_prev)) < 0.2
 
 
+def test_each_world_of_a_mix_is_replayed_as_its_own_drive(tmp_path: Path) -> None:
+    """A data set of several worlds holds one drive per world, end to end in one file; the
+    features replay each as the drive it was: the filter starts afresh at each change of
+    world (its warm-up dropped), so the filtered gap tracks the radar from the first row on.
+    Replayed as one drive, the filter took the jump for an outlier and tracked a gap metres
+    off for seconds (up to 5.4 m here, 9 s of it more than 1.5 m off, in train rows)."""
+    envs = parse_env_list("highway-day-clear,city-day-clear")
+    build_dataset(tmp_path, envs, minutes=3.0, seed=4, worlds=3)
+    feats = dataset_features(tmp_path)
+    for name, f in feats.items():
+        for start in (0.0, 60.0, 120.0):  # the three worlds, each missing only its warm-up
+            mine = (f.time_s >= start) & (f.time_s < start + 60.0)
+            assert f.time_s[mine][0] == pytest.approx(start + WARMUP_S)
+            assert mine.sum() == 6000 - round(WARMUP_S / 0.01)
+        off = np.abs(f.trusted_X[:, 0] - f.gap_m)  # filtered gap against this step's radar
+        assert off.max() < 0.5, (name, float(off.max()), float(f.time_s[np.argmax(off)]))
+
+
 def test_features_handle_unequal_lengths(data_dir: Path, features: dict,
                                          tmp_path: Path) -> None:
     import pyarrow.parquet as pq
@@ -104,6 +122,46 @@ def test_training_is_reproducible_and_seed_dependent(features: dict) -> None:
     assert 1 <= fits[0].best_epoch_ <= 2
     with pytest.raises(RuntimeError, match="not fitted"):
         MlpRegressor().predict(X)
+
+
+def test_a_network_fitted_on_some_inputs_ignores_the_others(features: dict) -> None:
+    """``inputs``: fitted on those columns alone, exported over all of them with zero
+    weights on the rest, so that what the other columns hold changes nothing it predicts;
+    the same fit as on the columns alone."""
+    X, y = _xy(features, "train")
+    Xv, yv = _xy(features, "val")
+    part = MlpRegressor(hidden=8, epochs=2, seed=3, inputs=[1, 2, 3]).fit(X, y, Xv, yv)
+    alone = MlpRegressor(hidden=8, epochs=2, seed=3).fit(X[:, 1:4], y, Xv[:, 1:4], yv)
+    assert part.mlp_.inputs_read == (1, 2, 3) and part.mlp_.n_features == X.shape[1]
+    assert alone.mlp_.inputs_read == (0, 1, 2)
+    scrambled = Xv.copy()
+    scrambled[:, [0, 4, 5, 6, 7]] = np.random.default_rng(0).normal(
+        0.0, 50.0, (len(Xv), 5))
+    np.testing.assert_array_equal(part.predict(scrambled), part.predict(Xv))
+    np.testing.assert_allclose(part.predict(Xv), alone.predict(Xv[:, 1:4]), atol=1e-12)
+    for bad in ([], [1, 1], [8], [-1]):
+        with pytest.raises(ValueError, match=r"inputs: got"):
+            MlpRegressor(epochs=1, inputs=bad).fit(X, y, Xv, yv)
+
+
+def test_the_trusted_predictor_reads_only_the_track_by_default(bundle_dir: Path,
+                                                                features: dict) -> None:
+    """The bundle's trusted Predictor (and the Response Estimator, the same network) reads
+    P's radar track alone: how the ego drives (gap, own speed and acceleration, relative
+    speed) changes nothing it predicts. The paper Predictor reads all its inputs."""
+    from raccon.onboard.features import TRACK_FEATURES
+
+    b = load_bundle(bundle_dir)
+    read = [TRUSTED_FEATURES[i] for i in b.models["trusted"].inputs_read]
+    assert read == list(TRACK_FEATURES)
+    assert b.models["response_estimator"].inputs_read == b.models["trusted"].inputs_read
+    assert b.models["paper"].inputs_read == tuple(range(len(PAPER_FEATURES)))
+    f = features[ENVS[0]]
+    other = f.trusted_X.copy()
+    ego = [i for i, name in enumerate(TRUSTED_FEATURES) if name not in TRACK_FEATURES]
+    other[:, ego] *= 1.7
+    mlp = b.models["trusted"]
+    np.testing.assert_array_equal(mlp.predict(other), mlp.predict(f.trusted_X))
 
 
 def test_train_bundle_reproduces_bit_for_bit_whatever_the_workers(
@@ -197,8 +255,17 @@ def test_cli_train_and_model_info(data_dir: Path, tmp_path: Path, capsys) -> Non
     assert version in printed and ENVS[0] in printed
     assert main(["model", "info", str(out)]) == 0
     printed = capsys.readouterr().out
-    for text in (version, METHOD, ENVS[1], "torch", "lag"):
+    for text in (version, METHOD, ENVS[1], "torch", "lag", "reads 4"):
         assert text in printed
+    everything = tmp_path / "all-inputs"
+    assert main(["train", "--data", str(data_dir), "--out", str(everything), "--epochs", "1",
+                 "--hidden", "8", "--trusted-inputs", "all"]) == 0
+    read = load_bundle(everything).models["trusted"].inputs_read
+    assert read == tuple(range(len(TRUSTED_FEATURES)))
+    capsys.readouterr()
+    assert main(["train", "--data", str(data_dir), "--out", str(tmp_path / "x"),
+                 "--trusted-inputs", "ego"]) == 2
+    assert "--trusted-inputs" in capsys.readouterr().err
     # a second train into the same directory is refused
     assert main(["train", "--data", str(data_dir), "--out", str(out), "--epochs", "1"]) == 2
     assert "already holds a bundle" in capsys.readouterr().err

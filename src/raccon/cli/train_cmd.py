@@ -85,6 +85,11 @@ def train(
         "--jerk-reference-pct", parser=opt.float_in(0.0, 100.0, "%"),
         help="the allowance starts beyond this percentile of P's jerk in the training drives, "
              "0 to 100 [default: 99]")] = None,
+    trusted_inputs: Annotated[str, typer.Option(
+        "--trusted-inputs", parser=opt.one_of("track", "all"),
+        help="what the trusted Predictor reads: track (P's radar track alone, none of the "
+             "inputs that follow how the ego drives) or all (every trusted feature, as "
+             "bundles before)")] = "track",
     workers: Annotated[int | None, typer.Option(
         "--workers", parser=opt.WORKERS, help="processes: with 2 or more the two networks "
         "fit at once (default: every core, or $RACCON_WORKERS); the bundle is the same")
@@ -106,7 +111,7 @@ def train(
     with progress_bar("train") as update:
         path = train_bundle(
             data, out, epochs=epochs, hidden=hidden, seed=seed, target=target,
-            progress=update, adapt=not fixed_thresholds,
+            progress=update, adapt=not fixed_thresholds, trusted_inputs=trusted_inputs,
             workers=default_workers() if workers is None else workers,
             jerk_lag_s=JERK_LAG_S if jerk_lag_s is None else jerk_lag_s,
             jerk_reference_pct=(JERK_REFERENCE_PCT if jerk_reference_pct is None
@@ -167,8 +172,11 @@ def model_info(
         rows.append((f"{name} thresholds", "fixed" if a is None else (
             f"adapt: noise scale up to x{a.max_scale:g}, {allowance}")))
     for name, spec in meta.models.items():
-        desc = (f"{len(spec.features)} inputs, hidden {spec.hidden}, {spec.activation}, "
-                f"target {spec.target}")
+        read = bundle.models[name].inputs_read
+        reads = (f"{len(spec.features)} inputs" if len(read) == len(spec.features) else
+                 f"{len(spec.features)} inputs, reads {len(read)} "
+                 f"({', '.join(spec.features[i] for i in read)})")
+        desc = f"{reads}, hidden {spec.hidden}, {spec.activation}, target {spec.target}"
         if spec.same_as is not None:
             desc += f" (same as {spec.same_as})"
         rows.append((f"model {name}", desc))

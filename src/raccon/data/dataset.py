@@ -104,7 +104,8 @@ def assign_blocks(n_blocks: int, rng: np.random.Generator, test_frac: float = 0.
 MAX_WORLDS = 64
 #: a later world's message numbers start this far on
 SEQ_STRIDE = 10**9
-#: after a change of world, this long is guard (the radar filter restarts and converges)
+#: after a change of world, this long is guard (training replays each world's drive on its
+#: own, its radar filter starting afresh and converging)
 SEGMENT_GUARD_S = 3.0
 
 
@@ -209,7 +210,7 @@ def _write_chunk(chunk: Sequence[Environment], job: _Job,
         in_block = t - block * block_s
         changed = np.array([i > 0 and labels[i] != labels[i - 1] for i in range(n_blocks)])
         split[(in_block < guard_s) & changed[block]] = "guard"
-        if len(mix) > 1:  # a new world: the filter restarts on the jump
+        if len(mix) > 1:  # a new world: a new drive, whose filter starts afresh
             split[(np.mod(t + 1e-9, seg_s) < SEGMENT_GUARD_S) & (t >= seg_s - 1e-9)] = "guard"
         cols: dict[str, Any] = {
             "env": pa.array([env.name] * len(t), pa.string()),
@@ -252,8 +253,9 @@ def build_dataset(
     ``world`` itself, then draws from :func:`world_mix` (other lags, unknown loads and
     drag, sensor noise and offsets), so that a detector trained on the data meets more than
     one vehicle. The segments follow each other in one file per environment (time goes on);
-    the first :data:`SEGMENT_GUARD_S` seconds after a change of world are ``guard`` (the
-    radar filter restarts on the jump), and the manifest lists the worlds and their times.
+    the first :data:`SEGMENT_GUARD_S` seconds after a change of world are ``guard`` (training
+    replays each world's drive on its own, its radar filter starting afresh), and the
+    manifest lists the worlds and their times.
     ``workers`` > 1 (or a local pool) drives and writes the chunks of ``envs_per_batch``
     environments in worker processes (a Ray pool, whose workers may be on other machines,
     is not used): the files are the same, byte for byte.

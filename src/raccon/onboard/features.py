@@ -37,6 +37,14 @@ TRUSTED_FEATURES = (
     "gap_kf_m", "speed_p_kf_mps", "accel_p_kf_mps2", "accel_p_kf_lag10_mps2",
     "accel_p_kf_lag20_mps2", "speed_e_mps", "accel_e_mps2", "rel_speed_kf_mps",
 )
+#: the trusted features that describe the preceding vehicle's own motion as the radar tracks
+#: it (its speed, its acceleration now, 0.1 s and 0.2 s ago). The others (the gap, the own
+#: speed and acceleration, the relative speed) follow how the ego drives: behind a car on
+#: CACC's law, whose own acceleration answers the message, they tell a network what the
+#: message said (so a forged one drags the prediction along), and a car that drives
+#: otherwise (through the stopping guard, in degrade-to-ACC, after a mitigation) meets inputs
+#: its training drives never had. The bundle's trusted Predictor reads only these by default
+TRACK_FEATURES = TRUSTED_FEATURES[1:5]
 N_PAPER = len(PAPER_FEATURES)
 N_TRUSTED = len(TRUSTED_FEATURES)
 #: steps of filtered preceding acceleration kept (the lag-10 and lag-20 features)

@@ -55,6 +55,12 @@ class MLP:
     def n_features(self) -> int:
         return int(self.weights[0].shape[0])
 
+    @property
+    def inputs_read(self) -> tuple[int, ...]:
+        """The input columns the network reads (a column whose first-layer weights are all
+        zero changes nothing it computes)."""
+        return tuple(int(i) for i in np.flatnonzero(np.any(self.weights[0] != 0.0, axis=1)))
+
     def predict(self, X: np.ndarray) -> np.ndarray:
         """Predictions for the rows of ``X`` (shape (B, n_features)) -> (B,)."""
         h = (X - self.x_mean) / self.x_std

@@ -66,6 +66,7 @@ from raccon.onboard.bundle import (
 from raccon.onboard.comparator import JERK_REFERENCE_PCT, Adaptive, Comparator
 from raccon.onboard.features import (
     PAPER_FEATURES,
+    TRACK_FEATURES,
     TRUSTED_FEATURES,
     replay_features,
 )
@@ -84,6 +85,9 @@ WARMUP_S = 1.0
 #: version of the bundle's model-version scheme (the part before the hash)
 MODEL_VERSION_SCHEME = "1"
 PREDICTORS: dict[str, tuple[str, ...]] = {"paper": PAPER_FEATURES, "trusted": TRUSTED_FEATURES}
+#: what the trusted Predictor reads (``train_bundle(trusted_inputs=...)``, ``raccon train
+#: --trusted-inputs``): P's radar track alone (the default), or every trusted feature
+TRUSTED_INPUTS: dict[str, tuple[str, ...]] = {"track": TRACK_FEATURES, "all": TRUSTED_FEATURES}
 #: no environment's threshold below this fraction of the median over environments
 THRESHOLD_FLOOR_FRACTION = 0.75
 #: the trusted Predictor's thresholds adapt beyond the training worlds (see
@@ -164,7 +168,32 @@ def dataset_features(data_dir: Path, progress: Progress | None = None) -> dict[s
     if not names:
         raise ValueError(f"data set {data_dir} has no environment files")
     raw = [_read_env(data_dir / rel) for rel in manifest["files"]]
-    return dict(zip(names, drive_features(raw, names, world, progress), strict=True))
+    # a data set of several worlds holds one drive per world and environment, end to end: each
+    # is replayed as the drive it was (the filter starting afresh, its warm-up dropped), not as
+    # one drive whose radar jumps at every change of world (the filter, taking the jump for an
+    # outlier, then tracked a gap metres off for up to 7 s, rows the network and the
+    # thresholds learnt from)
+    starts = [float(w["start_s"]) for w in manifest.get("worlds") or []][1:]
+    drives: list[dict[str, np.ndarray]] = []
+    owner: list[int] = []
+    for i, r in enumerate(raw):
+        edges = np.searchsorted(r["time_s"], np.array(starts) - 1e-9)
+        for lo, hi in zip([0, *edges], [*edges, len(r["time_s"])], strict=True):
+            if hi > lo:
+                drives.append({c: v[lo:hi] for c, v in r.items()})
+                owner.append(i)
+    parts = drive_features(drives, [names[i] for i in owner], world, progress)
+    return {name: _joined([f for f, o in zip(parts, owner, strict=True) if o == i])
+            for i, name in enumerate(names)}
+
+
+def _joined(parts: Sequence[EnvFeatures]) -> EnvFeatures:
+    """One environment's drives, in time order, as one :class:`EnvFeatures`."""
+    if len(parts) == 1:
+        return parts[0]
+    fields = {k: np.concatenate([getattr(p, k) for p in parts])
+              for k, v in vars(parts[0]).items() if isinstance(v, np.ndarray)}
+    return EnvFeatures(**fields, d_max_mps2=parts[0].d_max_mps2)
 
 
 def drive_features(raw: Sequence[dict[str, np.ndarray]], envs: Sequence[str],
@@ -247,15 +276,21 @@ class MlpRegressor:
     ``torch.random.fork_rng`` (the caller's global state is left alone), batches are shuffled
     by a seeded ``numpy.random.Generator``, and deterministic algorithms and one thread are
     used while fitting (the previous settings are restored).
+
+    ``inputs`` (column indices; all by default): the columns the network reads. It is fitted
+    on those alone and exported over every column, with zero weights on the others, so that
+    it runs where the full feature vector is computed (on board) and provably ignores them.
     """
 
     def __init__(self, hidden: int = 32, epochs: int = 30, batch_size: int = 512,
-                 lr: float = 3e-3, seed: int = 0) -> None:
+                 lr: float = 3e-3, seed: int = 0,
+                 inputs: Sequence[int] | None = None) -> None:
         self.hidden = hidden
         self.epochs = epochs
         self.batch_size = batch_size
         self.lr = lr
         self.seed = seed
+        self.inputs = inputs
 
     def fit(self, X: np.ndarray, y: np.ndarray, X_val: np.ndarray, y_val: np.ndarray,
             progress: Progress | None = None) -> MlpRegressor:
@@ -267,6 +302,14 @@ class MlpRegressor:
         X_val, y_val = np.asarray(X_val, float), np.asarray(y_val, float)
         if len(X) == 0 or len(X_val) == 0:
             raise ValueError("training needs rows in both the train and the val split")
+        n_in = X.shape[1]
+        cols = np.arange(n_in) if self.inputs is None else np.asarray(self.inputs, int)
+        if cols.size == 0 or len(set(cols.tolist())) != cols.size or not (
+                (cols >= 0) & (cols < n_in)).all():
+            raise ValueError(f"inputs: got {self.inputs!r}; expected distinct column indices "
+                             f"within 0-{n_in - 1}")
+        X_val_all = X_val
+        X, X_val = X[:, cols], X_val[:, cols]
         x_mean, x_std = X.mean(axis=0), _std(X)
         y_mean, y_std = float(y.mean()), float(_std(y[:, None])[0])
         prev_det = torch.are_deterministic_algorithms_enabled()
@@ -280,19 +323,23 @@ class MlpRegressor:
         finally:
             torch.use_deterministic_algorithms(prev_det)
         lin1, lin2 = net[0], net[2]
+        # over every column: the unread ones with zero weights (and a neutral normalisation)
+        w1 = np.zeros((n_in, self.hidden))
+        w1[cols] = lin1.weight.detach().numpy().T.astype(float)
+        mean_all, std_all = np.zeros(n_in), np.ones(n_in)
+        mean_all[cols], std_all[cols] = x_mean, x_std
         self.mlp_ = MLP(
-            weights=(lin1.weight.detach().numpy().T.astype(float),
-                     lin2.weight.detach().numpy().T.astype(float)),
+            weights=(w1, lin2.weight.detach().numpy().T.astype(float)),
             biases=(lin1.bias.detach().numpy().astype(float),
                     lin2.bias.detach().numpy().astype(float)),
-            x_mean=x_mean, x_std=x_std, y_mean=y_mean, y_std=y_std, activation="tanh")
+            x_mean=mean_all, x_std=std_all, y_mean=y_mean, y_std=y_std, activation="tanh")
         # the export must reproduce torch's predictions (same weights, evaluated in float64)
         check = X_val[: min(len(X_val), 4096)]
         net64 = copy.deepcopy(net).double()
         with torch.no_grad():
             ref = net64(torch.from_numpy((check - x_mean) / x_std)).numpy()[:, 0]
         ref = ref * y_std + y_mean
-        diff = float(np.max(np.abs(self.mlp_.predict(check) - ref)))
+        diff = float(np.max(np.abs(self.mlp_.predict(X_val_all[: len(check)]) - ref)))
         assert diff <= 1e-5, f"numpy MLP differs from torch by {diff:.3g} m/s^2"
         return self
 
@@ -409,6 +456,7 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
                  jerk_reference_pct: float = JERK_REFERENCE_PCT,
                  noise_max_scale: float = NOISE_MAX_SCALE,
                  allowance_max_mps2: float = ALLOWANCE_MAX_MPS2,
+                 trusted_inputs: str = "track",
                  workers: int | Shards = 1) -> Path:
     """Train the ``paper`` and ``trusted`` Predictors on a data set and write a bundle.
 
@@ -431,7 +479,11 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     thresholds adapt beyond the training worlds (off: fixed, as before v2's adaptation), with
     the manoeuvre allowance's filter lag ``jerk_lag_s`` beyond the ``jerk_reference_pct``
     percentile of P's jerk in the training drives, the noise scale up to ``noise_max_scale``
-    and the allowance up to ``allowance_max_mps2``. ``workers`` > 1 (or a pool) fits the two
+    and the allowance up to ``allowance_max_mps2``. ``trusted_inputs``: ``"track"`` (the
+    default) has the trusted Predictor (and the Response Estimator, the same network) read
+    only P's radar track (:data:`~raccon.onboard.features.TRACK_FEATURES`), none of the
+    inputs that follow how the ego drives; ``"all"`` reads every trusted feature, as bundles
+    did before (see :data:`TRUSTED_INPUTS`). ``workers`` > 1 (or a pool) fits the two
     networks at once, the paper one in a worker process and the trusted one here; each fit
     is the same, bit for bit, wherever it runs (one thread, seeded), so the bundle is too.
     Returns the bundle directory.
@@ -444,6 +496,9 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     if target != "default" and target not in TARGETS:
         raise ValueError(f"unknown target {target!r}; expected default or one of "
                          f"{', '.join(TARGETS)}")
+    if trusted_inputs not in TRUSTED_INPUTS:
+        raise ValueError(f"trusted_inputs: got {trusted_inputs!r}; expected one of "
+                         f"{', '.join(map(repr, TRUSTED_INPUTS))}")
     tmap = ({"paper": "comp_accel", "trusted": "v2v_accel"} if target == "default"
             else {"paper": target, "trusted": target})
 
@@ -456,19 +511,21 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     manifest = load_manifest(data_dir)
     if feats is None:
         feats = dataset_features(data_dir, progress=stage(0.0, 0.2))
-    settings = MlpRegressor(hidden=hidden, epochs=epochs, batch_size=batch_size, lr=lr,
-                            seed=seed)
+    reads = {"paper": PAPER_FEATURES, "trusted": TRUSTED_INPUTS[trusted_inputs]}
+    settings = {name: MlpRegressor(hidden=hidden, epochs=epochs, batch_size=batch_size, lr=lr,
+                                   seed=seed, inputs=[feats_of.index(f) for f in reads[name]])
+                for name, feats_of in PREDICTORS.items()}
     tasks = [(*_rows(feats, name, "train", tmap[name], extra_train),
               *_rows(feats, name, "val", tmap[name])) for name in PREDICTORS]
     with shards(workers) as pool:
         if pool.in_process:  # one after the other, each epoch on the progress bar
             spans = [(0.2, 0.6), (0.6, 0.98)]
-            fitted = [_fit(task, settings, stage(*span))
-                      for task, span in zip(tasks, spans, strict=True)]
+            fitted = [_fit(task, settings[name], stage(*span))
+                      for name, task, span in zip(PREDICTORS, tasks, spans, strict=True)]
         else:  # the paper network in a worker, the trusted one here, its epochs on the bar
             # (each on one thread, seeded: the same wherever it runs)
-            paper = pool.background(_fit, tasks[0], settings, None)
-            trusted = _fit(tasks[1], settings, stage(0.2, 0.98))
+            paper = pool.background(_fit, tasks[0], settings["paper"], None)
+            trusted = _fit(tasks[1], settings["trusted"], stage(0.2, 0.98))
             fitted = [paper(), trusted]
     models: dict[str, MLP] = {}
     best_epoch: dict[str, int] = {}
