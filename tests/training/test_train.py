@@ -139,9 +139,9 @@ def test_a_network_fitted_on_some_inputs_ignores_the_others(features: dict) -> N
         0.0, 50.0, (len(Xv), 5))
     np.testing.assert_array_equal(part.predict(scrambled), part.predict(Xv))
     np.testing.assert_allclose(part.predict(Xv), alone.predict(Xv[:, 1:4]), atol=1e-12)
-    for bad in ([], [1, 1], [8], [-1]):
+    for bad in ([], [1, 1], [8], [-1], [1.7], [True, False], ["gap_kf_m"], [[1, 2]], 3):
         with pytest.raises(ValueError, match=r"inputs: got"):
-            MlpRegressor(epochs=1, inputs=bad).fit(X, y, Xv, yv)
+            MlpRegressor(epochs=1, inputs=bad).fit(X, y, Xv, yv)  # type: ignore[arg-type]
 
 
 def test_the_trusted_predictor_reads_only_the_track_by_default(bundle_dir: Path,
@@ -262,6 +262,17 @@ def test_cli_train_and_model_info(data_dir: Path, tmp_path: Path, capsys) -> Non
                  "--hidden", "8", "--trusted-inputs", "all"]) == 0
     read = load_bundle(everything).models["trusted"].inputs_read
     assert read == tuple(range(len(TRUSTED_FEATURES)))
+    # a trusted network that predicts COMP's output needs the gap and the own speed: it
+    # reads everything unless told otherwise
+    comp = tmp_path / "comp-target"
+    assert main(["train", "--data", str(data_dir), "--out", str(comp), "--epochs", "1",
+                 "--hidden", "8", "--target", "comp_accel"]) == 0
+    assert load_bundle(comp).models["trusted"].inputs_read == read
+    # the fleet retrains a candidate that reads what the current bundle reads
+    from raccon.fleet.retrain import adaptation_of
+
+    assert adaptation_of(load_bundle(everything))["trusted_inputs"] == "all"
+    assert adaptation_of(load_bundle(out))["trusted_inputs"] == "track"
     capsys.readouterr()
     assert main(["train", "--data", str(data_dir), "--out", str(tmp_path / "x"),
                  "--trusted-inputs", "ego"]) == 2

@@ -85,11 +85,11 @@ def train(
         "--jerk-reference-pct", parser=opt.float_in(0.0, 100.0, "%"),
         help="the allowance starts beyond this percentile of P's jerk in the training drives, "
              "0 to 100 [default: 99]")] = None,
-    trusted_inputs: Annotated[str, typer.Option(
+    trusted_inputs: Annotated[str | None, typer.Option(
         "--trusted-inputs", parser=opt.one_of("track", "all"),
         help="what the trusted Predictor reads: track (P's radar track alone, none of the "
              "inputs that follow how the ego drives) or all (every trusted feature, as "
-             "bundles before)")] = "track",
+             "bundles before) [default: track; all with --target comp_accel]")] = None,
     workers: Annotated[int | None, typer.Option(
         "--workers", parser=opt.WORKERS, help="processes: with 2 or more the two networks "
         "fit at once (default: every core, or $RACCON_WORKERS); the bundle is the same")

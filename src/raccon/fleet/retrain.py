@@ -79,6 +79,7 @@ from raccon.training.train import (
     drive_features,
     predicted_comp,
     train_bundle,
+    trusted_inputs_of,
 )
 from raccon.world.config import WorldConfig
 
@@ -125,13 +126,15 @@ def rolling_mean(x: np.ndarray, steps: int) -> np.ndarray:
 
 def adaptation_of(bundle: ModelBundle | None) -> dict[str, Any]:
     """:func:`train_bundle`'s settings for thresholds that adapt as ``bundle``'s trusted
-    Predictor's do (fixed ones stay fixed; without a bundle, training's defaults)."""
+    Predictor's do (fixed ones stay fixed; without a bundle, training's defaults), and for
+    a trusted Predictor that reads what ``bundle``'s reads."""
     if bundle is None:
         return {}
+    reads = {"trusted_inputs": trusted_inputs_of(bundle.models["trusted"])}
     a = bundle.adaptive("trusted")
     if a is None:
-        return {"adapt": False}
-    return {"adapt": True, "jerk_lag_s": a.jerk_lag_s,
+        return {"adapt": False, **reads}
+    return {**reads, "adapt": True, "jerk_lag_s": a.jerk_lag_s,
             "jerk_reference_pct": a.jerk_reference_pct, "noise_max_scale": a.max_scale,
             "allowance_max_mps2": a.allowance_max_mps2}
 

@@ -44,7 +44,9 @@ TRUSTED_FEATURES = (
 #: message said (so a forged one drags the prediction along), and a car that drives
 #: otherwise (through the stopping guard, in degrade-to-ACC, after a mitigation) meets inputs
 #: its training drives never had. The bundle's trusted Predictor reads only these by default
-TRACK_FEATURES = TRUSTED_FEATURES[1:5]
+TRACK_FEATURES = ("speed_p_kf_mps", "accel_p_kf_mps2", "accel_p_kf_lag10_mps2",
+                  "accel_p_kf_lag20_mps2")
+assert set(TRACK_FEATURES) <= set(TRUSTED_FEATURES)
 N_PAPER = len(PAPER_FEATURES)
 N_TRUSTED = len(TRUSTED_FEATURES)
 #: steps of filtered preceding acceleration kept (the lag-10 and lag-20 features)

@@ -76,7 +76,9 @@ class Predictor(Params):
     def fit(self, X: np.ndarray, y: np.ndarray, X_val: np.ndarray, y_val: np.ndarray
             ) -> Predictor:
         """Train on rows ``X`` (n, n_features) with targets ``y`` (m/s^2), keeping the epoch
-        with the best MAE on the validation rows; needs the ``train`` extra (PyTorch)."""
+        with the best MAE on the validation rows; needs the ``train`` extra (PyTorch). It
+        reads every column of its feature set (a bundle's trusted network reads P's track
+        alone: :func:`raccon.training.train.train_bundle`'s ``trusted_inputs``)."""
         from raccon.training.train import MlpRegressor
 
         reg = MlpRegressor(hidden=self.hidden, epochs=self.epochs, seed=self.seed)

@@ -8,7 +8,9 @@ Pipeline of :func:`train_bundle`:
    see exactly the inputs the vehicle will compute. The first :data:`WARMUP_S` seconds of
    each drive (filter warm-up) are dropped.
 2. :class:`MlpRegressor` trains one single-hidden-layer network per feature set (``paper``,
-   ``trusted``) on the ``train`` rows of all environments to predict (by default) the COMP
+   ``trusted``; the trusted one by default on P's radar track alone, see ``trusted_inputs``
+   in :func:`train_bundle`) on the ``train`` rows of all environments to predict (by
+   default) the COMP
    output ``comp_accel_mps2``, keeping the epoch with the best ``val`` MAE, and exports it to the
    numpy :class:`raccon.onboard.mlp.MLP` the vehicle runs. The Response Estimator uses the
    trusted inputs and the same target, so the bundle stores the trusted network under
@@ -171,7 +173,7 @@ def dataset_features(data_dir: Path, progress: Progress | None = None) -> dict[s
     # a data set of several worlds holds one drive per world and environment, end to end: each
     # is replayed as the drive it was (the filter starting afresh, its warm-up dropped), not as
     # one drive whose radar jumps at every change of world (the filter, taking the jump for an
-    # outlier, then tracked a gap metres off for up to 7 s, rows the network and the
+    # outlier, then tracked a gap up to 5.4 m off for about 9 s, rows the network and the
     # thresholds learnt from)
     starts = [float(w["start_s"]) for w in manifest.get("worlds") or []][1:]
     drives: list[dict[str, np.ndarray]] = []
@@ -179,12 +181,19 @@ def dataset_features(data_dir: Path, progress: Progress | None = None) -> dict[s
     for i, r in enumerate(raw):
         edges = np.searchsorted(r["time_s"], np.array(starts) - 1e-9)
         for lo, hi in zip([0, *edges], [*edges, len(r["time_s"])], strict=True):
-            if hi > lo:
+            if hi > lo or (lo == 0 and hi == len(r["time_s"])):  # an empty file stays one
                 drives.append({c: v[lo:hi] for c, v in r.items()})
                 owner.append(i)
     parts = drive_features(drives, [names[i] for i in owner], world, progress)
     return {name: _joined([f for f, o in zip(parts, owner, strict=True) if o == i])
             for i, name in enumerate(names)}
+
+
+def trusted_inputs_of(mlp: MLP) -> str:
+    """Which of :data:`TRUSTED_INPUTS` a trusted network reads (``"all"`` unless exactly
+    P's track)."""
+    track = tuple(TRUSTED_FEATURES.index(f) for f in TRACK_FEATURES)
+    return "track" if mlp.inputs_read == track else "all"
 
 
 def _joined(parts: Sequence[EnvFeatures]) -> EnvFeatures:
@@ -279,7 +288,8 @@ class MlpRegressor:
 
     ``inputs`` (column indices; all by default): the columns the network reads. It is fitted
     on those alone and exported over every column, with zero weights on the others, so that
-    it runs where the full feature vector is computed (on board) and provably ignores them.
+    it runs where the full feature vector is computed (on board) and ignores any finite
+    value they hold.
     """
 
     def __init__(self, hidden: int = 32, epochs: int = 30, batch_size: int = 512,
@@ -303,7 +313,10 @@ class MlpRegressor:
         if len(X) == 0 or len(X_val) == 0:
             raise ValueError("training needs rows in both the train and the val split")
         n_in = X.shape[1]
-        cols = np.arange(n_in) if self.inputs is None else np.asarray(self.inputs, int)
+        given = list(range(n_in)) if self.inputs is None else self.inputs
+        whole = isinstance(given, Sequence | np.ndarray) and all(
+            isinstance(i, int | np.integer) and not isinstance(i, bool) for i in given)
+        cols = np.asarray(given if whole else [], int)
         if cols.size == 0 or len(set(cols.tolist())) != cols.size or not (
                 (cols >= 0) & (cols < n_in)).all():
             raise ValueError(f"inputs: got {self.inputs!r}; expected distinct column indices "
@@ -456,7 +469,7 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
                  jerk_reference_pct: float = JERK_REFERENCE_PCT,
                  noise_max_scale: float = NOISE_MAX_SCALE,
                  allowance_max_mps2: float = ALLOWANCE_MAX_MPS2,
-                 trusted_inputs: str = "track",
+                 trusted_inputs: str | None = None,
                  workers: int | Shards = 1) -> Path:
     """Train the ``paper`` and ``trusted`` Predictors on a data set and write a bundle.
 
@@ -479,11 +492,13 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     thresholds adapt beyond the training worlds (off: fixed, as before v2's adaptation), with
     the manoeuvre allowance's filter lag ``jerk_lag_s`` beyond the ``jerk_reference_pct``
     percentile of P's jerk in the training drives, the noise scale up to ``noise_max_scale``
-    and the allowance up to ``allowance_max_mps2``. ``trusted_inputs``: ``"track"`` (the
-    default) has the trusted Predictor (and the Response Estimator, the same network) read
-    only P's radar track (:data:`~raccon.onboard.features.TRACK_FEATURES`), none of the
-    inputs that follow how the ego drives; ``"all"`` reads every trusted feature, as bundles
-    did before (see :data:`TRUSTED_INPUTS`). ``workers`` > 1 (or a pool) fits the two
+    and the allowance up to ``allowance_max_mps2``. ``trusted_inputs``: ``"track"`` has the
+    trusted Predictor (and the Response Estimator, the same network) read only P's radar
+    track (:data:`~raccon.onboard.features.TRACK_FEATURES`), none of the inputs that follow
+    how the ego drives; ``"all"`` reads every trusted feature, as bundles did before (see
+    :data:`TRUSTED_INPUTS`). By default ``"track"`` where the trusted network predicts P's
+    reported acceleration (the default target) and ``"all"`` where it predicts COMP's output,
+    which depends on the gap and the own speed. ``workers`` > 1 (or a pool) fits the two
     networks at once, the paper one in a worker process and the trusted one here; each fit
     is the same, bit for bit, wherever it runs (one thread, seeded), so the bundle is too.
     Returns the bundle directory.
@@ -496,11 +511,13 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
     if target != "default" and target not in TARGETS:
         raise ValueError(f"unknown target {target!r}; expected default or one of "
                          f"{', '.join(TARGETS)}")
+    tmap = ({"paper": "comp_accel", "trusted": "v2v_accel"} if target == "default"
+            else {"paper": target, "trusted": target})
+    if trusted_inputs is None:
+        trusted_inputs = "track" if tmap["trusted"] == "v2v_accel" else "all"
     if trusted_inputs not in TRUSTED_INPUTS:
         raise ValueError(f"trusted_inputs: got {trusted_inputs!r}; expected one of "
                          f"{', '.join(map(repr, TRUSTED_INPUTS))}")
-    tmap = ({"paper": "comp_accel", "trusted": "v2v_accel"} if target == "default"
-            else {"paper": target, "trusted": target})
 
     def stage(lo: float, hi: float) -> Progress | None:
         if progress is None:
