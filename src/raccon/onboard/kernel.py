@@ -46,7 +46,12 @@ from raccon.onboard.mitigator import (
     trusted_accel_p,
 )
 from raccon.onboard.mlp import mlp_forward
-from raccon.onboard.plausibility import brake_shortfall_m, choose, stopping_guard
+from raccon.onboard.plausibility import (
+    brake_shortfall_m,
+    choose,
+    stopping_guard,
+    worst_case_thw,
+)
 from raccon.world.borrow import borrow
 from raccon.world.control import T_GAP_CACC_S, comp_law
 from raccon.world.layout import (
@@ -215,12 +220,16 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
             vp_kf = s.speed_p_kf_mps
             a_p = trusted_accel_p(s.accel_p_kf_mps2, v2v, not no_comm, d, settled)
             c0 = comp_law(a_p, vp_kf, v_e, g_kf, d, d, T_GAP_CACC_S, 0.0)
-            est = est_given if have_est else mlp_forward(em, xt, hb)
-            if c.est_v2v != 0.0:
-                est = comp_law(est, vp_kf, v_e, g_kf, d, d, T_GAP_CACC_S, 0.0)
-            c1 = limit_estimate(est, d) if np.isfinite(est) else -d
-            c2 = smooth_acc(vp_kf, v_e, g_kf, d, s.ramp)
-            chosen, col = choose(c0, c1, c2, g_kf, v_e, vp_kf, d, c.horizon_s, c.min_thw_s)
+            if worst_case_thw(c0, g_kf, v_e, vp_kf, d, c.horizon_s) >= c.min_thw_s:
+                chosen, col = c0, 0  # choose()'s first pick: the others are not needed
+            else:
+                est = est_given if have_est else mlp_forward(em, xt, hb)
+                if c.est_v2v != 0.0:
+                    est = comp_law(est, vp_kf, v_e, g_kf, d, d, T_GAP_CACC_S, 0.0)
+                c1 = limit_estimate(est, d) if np.isfinite(est) else -d
+                c2 = smooth_acc(vp_kf, v_e, g_kf, d, s.ramp)
+                chosen, col = choose(c0, c1, c2, g_kf, v_e, vp_kf, d, c.horizon_s,
+                                     c.min_thw_s)
             # the fallbacks' rise is bounded; the corrected CACC follows P as CACC does
             cmd = chosen if col == 0 else min(chosen, s.prev_cmd + c.max_jerk_mps3 * c.dt_s)
             choice = col + 1
