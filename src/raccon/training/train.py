@@ -2,11 +2,12 @@
 
 Pipeline of :func:`train_bundle`:
 
-1. :func:`dataset_features` replays every environment's benign drive through the on-board
-   feature kernel (:func:`raccon.onboard.features.replay_features`, the radar Kalman
-   filter and histories the vehicle runs), all environments as one batch, so the networks
-   see exactly the inputs the vehicle will compute. The first :data:`WARMUP_S` seconds of
-   each drive (filter warm-up) are dropped.
+1. :func:`dataset_features` replays every environment's benign drives (one per world of
+   the data set) through the on-board feature kernel
+   (:func:`raccon.onboard.features.replay_features`, the radar Kalman filter and histories
+   the vehicle runs), all of them as one batch, so the networks see exactly the inputs the
+   vehicle will compute. The first :data:`WARMUP_S` seconds of each drive (filter warm-up)
+   are dropped.
 2. :class:`MlpRegressor` trains one single-hidden-layer network per feature set (``paper``,
    ``trusted``; the trusted one by default on P's radar track alone, see ``trusted_inputs``
    in :func:`train_bundle`) on the ``train`` rows of all environments to predict (by
