@@ -9,7 +9,9 @@ Two feature sets, for the two Predictors evaluated side by side:
 * ``TRUSTED_FEATURES``: the project's Predictor rests on evidence the attacker cannot forge in
   the same message: the radar history, summarised by a Kalman filter (gap, preceding speed and
   acceleration, and the acceleration estimate 0.1 s and 0.2 s ago, since a V2V value is the
-  sender's acceleration at its send time), and the ego's own speed and acceleration.
+  sender's acceleration at its send time), and the ego's own speed and acceleration. A
+  bundle's trusted network reads only the track's part of them (:data:`TRACK_FEATURES`,
+  which says why).
 
 Sensor input is checked before it reaches the filter (:func:`sanitize_sensors`): a reading
 that is not finite or physically absurd (a gap outside the radar's range of 0.2 m to 1 km,
