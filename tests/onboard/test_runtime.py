@@ -79,6 +79,22 @@ def test_compiled_step_decides_like_the_numpy_oracle(bundle, mode, predictor) ->
         assert strat.lag_compared == 4000
 
 
+def test_the_estimators_branch_decides_like_the_numpy_oracle(bundle) -> None:
+    """The step computes the Response Estimator and the smooth ACC only when the corrected
+    CACC fails the worst-case headway check; the oracle computes every candidate in every
+    step. A drive where the estimate is chosen (found in the taxonomy suite) agrees with
+    it step by step."""
+    from raccon.attacks.spec import builtin_campaign
+
+    attack = next(a for a in builtin_campaign("taxonomy").attacks
+                  if a.name == "clus-inst-random-mitm")
+    strat = _Twin(bundle)
+    simulate([Scenario(ENVIRONMENTS["city-day-rainy"], attack, 1)], strat, duration_s=120.0)
+    assert strat.steps_compared == 12000
+    choices = strat.runtime.choice_steps_[0]
+    assert choices[2] >= 1 and choices[1] > 1000  # the estimate chosen, and c0 most often
+
+
 def test_compiled_step_counts_a_heavier_cars_brakes_like_the_numpy_oracle(bundle) -> None:
     """A car 20 % heavier than its feed-forward believes: the gain, its phase-in and the
     share of the brakes the guard counts on, compared every step, and the guard's commands
