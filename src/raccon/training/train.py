@@ -190,11 +190,16 @@ def dataset_features(data_dir: Path, progress: Progress | None = None) -> dict[s
             for i, name in enumerate(names)}
 
 
+def _columns(features: Sequence[str], read: Sequence[str]) -> tuple[int, ...]:
+    """The columns of ``features`` named in ``read``, in column order."""
+    return tuple(sorted(features.index(f) for f in read))
+
+
 def trusted_inputs_of(mlp: MLP) -> str:
-    """Which of :data:`TRUSTED_INPUTS` a trusted network reads (``"all"`` unless exactly
-    P's track)."""
-    track = tuple(TRUSTED_FEATURES.index(f) for f in TRACK_FEATURES)
-    return "track" if mlp.inputs_read == track else "all"
+    """Which of :data:`TRUSTED_INPUTS` a trusted network reads (``"all"`` where it reads
+    another set of columns)."""
+    return next((name for name, read in TRUSTED_INPUTS.items()
+                 if mlp.inputs_read == _columns(TRUSTED_FEATURES, read)), "all")
 
 
 def _joined(parts: Sequence[EnvFeatures]) -> EnvFeatures:
@@ -531,7 +536,7 @@ def train_bundle(data_dir: Path, out_dir: Path, *, epochs: int = 30, hidden: int
         feats = dataset_features(data_dir, progress=stage(0.0, 0.2))
     reads = {"paper": PAPER_FEATURES, "trusted": TRUSTED_INPUTS[trusted_inputs]}
     settings = {name: MlpRegressor(hidden=hidden, epochs=epochs, batch_size=batch_size, lr=lr,
-                                   seed=seed, inputs=[feats_of.index(f) for f in reads[name]])
+                                   seed=seed, inputs=list(_columns(feats_of, reads[name])))
                 for name, feats_of in PREDICTORS.items()}
     tasks = [(*_rows(feats, name, "train", tmap[name], extra_train),
               *_rows(feats, name, "val", tmap[name])) for name in PREDICTORS]
