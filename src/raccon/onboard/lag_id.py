@@ -107,6 +107,26 @@ def _fit_rss(sxx: float, sxy: float, sx: float, sy: float, syy: float, sn: float
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
+def _fit_rss_bank(sxx: np.ndarray, sxy: np.ndarray, sx: np.ndarray, sy: float, syy: float,
+                  sn: float, out: np.ndarray) -> None:
+    """:func:`_fit_rss` of every model of the bank into ``out``, the same numbers, written
+    without a branch per model so that the compiler vectorises it (the gain's division is
+    computed for every model and kept only where the sums determine it)."""
+    if sn <= 0.0:
+        out[:] = 0.0
+        return
+    for k in range(sxx.shape[0]):
+        a, b, c = sxx[k], sxy[k], sx[k]
+        det = a * sn - c * c
+        g = (b * sn - c * sy) / det
+        g = g if det > 1e-12 * max(a * sn, 1e-300) else 1.0
+        g = min(max(g, LAG_GAIN_MIN), LAG_GAIN_MAX)
+        o = (sy - g * c) / sn
+        rss = syy - 2.0 * g * b - 2.0 * o * sy + g * g * a + 2.0 * g * o * c + o * o * sn
+        out[k] = max(rss, 0.0)
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
 def brake_share(gain: float) -> float:
     """The share of a braking command the stopping guard counts on, from the identified gain:
     1 while the gain is within :data:`LAG_GAIN_SPREAD` of 1 (the fit's spread at the nominal
@@ -155,19 +175,25 @@ def lag_identify(s, alpha: np.ndarray, u_prev: float, a_meas: float, v_e: float,
         s.lag_syy = lam * s.lag_syy + a_meas * a_meas
         s.lag_sn = lam * s.lag_sn + 1.0
     sy, syy, sn = s.lag_sy, s.lag_syy, s.lag_sn
-    standing = own_ok and v_e <= LAG_MIN_SPEED_MPS
-    best = 0
-    for k in range(n):
-        fk = am[k] + alpha[k] * (u - am[k])
-        if sample:
+    # the models are independent of each other: each loop below runs over them all without
+    # a branch inside, which the compiler vectorises (this bank was 40 % of the step)
+    if sample:
+        for k in range(n):
+            fk = am[k] + alpha[k] * (u - am[k])
             ak = fk - res  # the force lags, the resistance does not
             sxx[k] = lam * sxx[k] + ak * ak
             sxy[k] = lam * sxy[k] + ak * a_meas
             sx[k] = lam * sx[k] + ak
-            jm[k] = _fit_rss(sxx[k], sxy[k], sx[k], sy, syy, sn)
-        elif standing:
-            fk = a_meas + res  # standing: the models restart from what is measured
-        am[k] = fk
+            am[k] = fk
+        _fit_rss_bank(sxx, sxy, sx, sy, syy, sn, jm)
+    elif own_ok and v_e <= LAG_MIN_SPEED_MPS:
+        for k in range(n):
+            am[k] = a_meas + res  # standing: the models restart from what is measured
+    else:
+        for k in range(n):
+            am[k] = am[k] + alpha[k] * (u - am[k])
+    best = 0
+    for k in range(1, n):
         if jm[k] < jm[best]:
             best = k
     if sample:
