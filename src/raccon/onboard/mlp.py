@@ -62,11 +62,14 @@ class MLP:
         return tuple(int(i) for i in np.flatnonzero(np.any(self.weights[0] != 0.0, axis=1)))
 
     def predict(self, X: np.ndarray) -> np.ndarray:
-        """Predictions for the rows of ``X`` (shape (B, n_features)) -> (B,)."""
-        h = (X - self.x_mean) / self.x_std
+        """Predictions for the rows of ``X`` (shape (B, n_features)) -> (B,). A column the
+        network does not read (:attr:`inputs_read`) is not looked at: not even a NaN there
+        changes a prediction."""
+        read = list(self.inputs_read)
+        h = (X[:, read] - self.x_mean[read]) / self.x_std[read]
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = h @ w + b
+            h = h @ (w[read] if i == 0 else w) + b
             if i < last:
                 h = np.tanh(h) if self.activation == "tanh" else np.maximum(h, 0.0)
         return h[:, 0] * self.y_std + self.y_mean
@@ -77,15 +80,17 @@ class MLP:
         return len(self.weights) == 2
 
     def pack(self) -> np.ndarray:
-        """[n_in, n_hidden, act, x_mean, x_std, W1 (in x h), b1, W2 (h), b2, y_mean, y_std]."""
+        """[n_in, n_hidden, act, x_mean, x_std, W1 (in x h), b1, W2 (h), b2, y_mean, y_std,
+        n_read, the columns read (:attr:`inputs_read`, in order)]."""
         if not self.compilable:
             raise ValueError("the compiled runtime takes single-hidden-layer networks")
         w1, w2 = self.weights
         n_in, n_h = w1.shape
         act = 0.0 if self.activation == "tanh" else 1.0
+        read = self.inputs_read
         return np.concatenate([[n_in, n_h, act], self.x_mean, self.x_std, w1.ravel(),
                                self.biases[0], w2[:, 0], self.biases[1],
-                               [self.y_mean, self.y_std]]).astype(np.float64)
+                               [self.y_mean, self.y_std, len(read)], read]).astype(np.float64)
 
     def to_arrays(self, prefix: str) -> dict[str, np.ndarray]:
         out = {f"{prefix}.x_mean": self.x_mean, f"{prefix}.x_std": self.x_std,
@@ -111,13 +116,43 @@ class MLP:
                    activation)
 
 
+#: ``2^k`` for ``k`` = 0 to 63, exact: the scale of :func:`tanh_units`' exponential
+_POW2 = np.ldexp(1.0, np.arange(64))
+#: ``ln 2`` split in two (fdlibm's): ``k ln 2`` is exact in its first part for ``k`` < 2^11
+_LN2_HI = 6.93147180369123816490e-01
+_LN2_LO = 1.90821492927058770002e-10
+_INV_LN2 = 1.44269504088896338700e+00
+#: ``1 / n!`` for ``n`` = 13 down to 2: Taylor's series of ``e^r`` on ``|r| <= ln 2 / 2``,
+#: whose remainder is below 2e-18 there
+_EXP_TAYLOR = tuple(1.0 / math.factorial(n) for n in range(13, 1, -1))
+#: ``tanh`` of anything beyond half this is 1 to the last bit of a double
+_TANH_ARG_MAX = 40.0
+
+
 @nb.njit(cache=True, error_model="numpy", inline="always")
-def fast_tanh(x: float) -> float:
-    """``tanh(x)`` as ``1 - 2 / (e^{2|x|} + 1)`` with the sign of ``x``: one ``exp``, about half
-    the time of libm's ``tanh`` here, within a few units of 1e-16 of it (an absolute error: the
-    relative one grows near 0, where the unit's contribution is that small)."""
-    y = 1.0 - 2.0 / (math.exp(2.0 * abs(x)) + 1.0)
-    return y if x >= 0.0 else -y
+def tanh_units(h: np.ndarray, n: int) -> None:
+    """``h[:n] = tanh(h[:n])`` as ``1 - 2 / (e^{2|x|} + 1)`` with the sign of ``x``, within a
+    few units of 1e-16 of libm's ``tanh`` (an absolute error: the relative one grows near 0,
+    where the unit's contribution is that small); a NaN stays a NaN.
+
+    ``e^a`` is ``2^k e^r`` with ``k`` the nearest integer to ``a / ln 2`` (a table gives
+    ``2^k``) and ``e^r`` Taylor's polynomial: arithmetic alone, with no branch and no call,
+    so the compiler runs it on several units at once. It was a call of libm's ``exp`` per
+    unit, a fifth of the on-board step."""
+    c = _EXP_TAYLOR
+    for j in range(n):
+        x = h[j]
+        a = 2.0 * abs(x)
+        a = _TANH_ARG_MAX if a > _TANH_ARG_MAX else a  # a NaN stays one
+        k = np.floor(a * _INV_LN2 + 0.5)
+        ki = int(k) if a <= _TANH_ARG_MAX else 0  # a NaN gives k = 0, and a NaN below
+        r = (a - k * _LN2_HI) - k * _LN2_LO
+        q = c[0]
+        for m in range(1, len(c)):
+            q = q * r + c[m]
+        e = ((q * r + 1.0) * r + 1.0) * _POW2[ki]
+        t = 1.0 - 2.0 / (e + 1.0)
+        h[j] = t if x >= 0.0 else -t
 
 
 def hidden_width(*packed: np.ndarray | None) -> int:
@@ -141,16 +176,25 @@ def mlp_forward(p: np.ndarray, x: np.ndarray, h: np.ndarray) -> float:
     o_b2 = o_w2 + n_h
     if h.shape[0] < n_h:  # no bounds checks in compiled code: a short scratch is no number
         return np.nan
-    # each input normalised once; every hidden unit still sums its terms in input order,
-    # so the result is the same, bit for bit, as normalising inside the sum
+    o_rd = o_b2 + 3
+    # each input read normalised once; every hidden unit still sums its terms in input
+    # order, so the result is the same, bit for bit, as normalising inside the sum; a column
+    # whose weights are all zero adds nothing and is skipped (the trusted Predictor reads 4
+    # of its 8)
     for j in range(n_h):
         h[j] = p[o_b1 + j]
-    for i in range(n_in):
+    for r in range(int(p[o_rd])):
+        i = int(p[o_rd + 1 + r])
         z = (x[i] - p[o_xm + i]) / p[o_xs + i]
         row = o_w1 + i * n_h
         for j in range(n_h):
             h[j] += z * p[row + j]
+    if relu:
+        for j in range(n_h):
+            h[j] = max(h[j], 0.0)
+    else:
+        tanh_units(h, n_h)
     y = p[o_b2]
     for j in range(n_h):
-        y += (max(h[j], 0.0) if relu else fast_tanh(h[j])) * p[o_w2 + j]
+        y += h[j] * p[o_w2 + j]
     return y * p[o_b2 + 2] + p[o_b2 + 1]
