@@ -115,6 +115,34 @@ def test_a_factory_that_cannot_reach_a_worker_is_refused_with_a_clear_message() 
     assert len(one["runs"]) == 1
 
 
+def _fail_or_sleep(x: float) -> float:
+    import time
+
+    if x < 0:
+        raise RuntimeError("task failed")
+    time.sleep(x)
+    return x
+
+
+def test_a_task_that_cannot_be_sent_is_refused_even_when_it_is_not_the_first() -> None:
+    import threading
+
+    tasks: list[object] = [1, 2, threading.Lock()]  # the third cannot be pickled
+    with Shards(2) as pool, pytest.raises(ValueError, match=r"task 2 of 3 .* cannot be sent"):
+        pool.each(_tagged, tasks, "t")
+
+
+def test_an_error_in_one_task_shows_without_waiting_for_the_others() -> None:
+    """One task fails at once while another would run for a minute: the error reaches the
+    caller, and the pool is stopped, long before that minute is up."""
+    import time
+
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match="task failed"), Shards(2) as pool:
+        pool.each(_fail_or_sleep, [60.0, -1.0])
+    assert time.monotonic() - t0 < 30.0
+
+
 def test_a_bad_worker_count_is_a_usage_error(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     rc = main(["simulate", "--workers", "0", "--out", str(tmp_path / "o")])

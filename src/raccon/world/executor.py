@@ -91,20 +91,28 @@ class Shards:
     def __enter__(self) -> Shards:
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type: object, *exc: object) -> None:
+        self.close(abort=exc_type is not None)
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
+        """Stop the pool once its running tasks end; ``abort`` (an error on the way out):
+        at once, the running tasks stopped too (their results are no longer wanted, and the
+        error should not wait for them)."""
         if self._pool is not None:
             try:
+                if abort:
+                    # the pool has no public call for this: its processes, stopped
+                    procs = getattr(self._pool, "_processes", None) or {}
+                    for proc in list(procs.values()):
+                        proc.terminate()
                 self._pool.shutdown(wait=True, cancel_futures=True)
             finally:
                 self._pool = None
                 _release_threads()
 
-    def _start(self, fn: Callable[..., Any], args: tuple[Any, ...], first: Any
+    def _start(self, fn: Callable[..., Any], args: tuple[Any, ...], tasks: Sequence[Any]
                ) -> ProcessPoolExecutor:
-        _picklable(fn, args, first)
+        _picklable(fn, args, tasks)
         if self._pool is None:
             warm_world_kernels()
             # the workers inherit this environment when they start (on the first tasks)
@@ -123,7 +131,7 @@ class Shards:
         if self.in_process:
             result = fn(task, *args)
             return lambda: result
-        fut = self._start(fn, args, task).submit(fn, task, *args)
+        fut = self._start(fn, args, [task]).submit(fn, task, *args)
         return lambda: _result(fut)
 
     def each(self, fn: Callable[..., R], tasks: Sequence[T], *args: Any,
@@ -156,7 +164,7 @@ class Shards:
             for i, task in enumerate(tasks):
                 yield i, fn(task, *args)
             return
-        pool = self._start(fn, args, tasks[0])
+        pool = self._start(fn, args, tasks)
         futures = {pool.submit(fn, task, *args): i for i, task in enumerate(tasks)}
         try:
             for fut in as_completed(list(futures)):
@@ -247,7 +255,7 @@ class RayShards(Shards):
 
     def background(self, fn: Callable[..., R], task: T, *args: Any) -> Callable[[], R]:
         ray = self._ray
-        _picklable(fn, args, task)
+        _picklable(fn, args, [task])
         warm_world_kernels()
         ref = self._task.remote(ray.put((fn, args)), task)
         return lambda: _ray_result(ray, ref)
@@ -255,7 +263,7 @@ class RayShards(Shards):
     def _completed(self, fn: Callable[..., R], tasks: Sequence[T], args: tuple[Any, ...]
                    ) -> Iterator[tuple[int, R]]:
         ray = self._ray
-        _picklable(fn, args, tasks[0] if tasks else None)
+        _picklable(fn, args, tasks)
         warm_world_kernels()
         shared = ray.put((fn, args))  # sent once, not with every task
         pending: dict[Any, int] = {}
@@ -330,14 +338,23 @@ def executor(name: str, workers: int | None = None, address: str | None = None) 
     raise ValueError(f"--executor: got {name!r}; expected local or ray")
 
 
-def _picklable(fn: Callable[..., Any], args: tuple[Any, ...], first: Any) -> None:
-    try:  # the function, its arguments and a task (the others are alike)
-        pickle.dumps((fn, args, first))
+def _picklable(fn: Callable[..., Any], args: tuple[Any, ...], tasks: Sequence[Any]) -> None:
+    """An error naming what cannot be sent to a worker: the function, its arguments or a
+    task (every task: a pool pickles them later, in a thread, where an error is no message)."""
+    try:
+        pickle.dumps((fn, args))
     except Exception as err:  # pickling raises several types (PicklingError, TypeError)
         raise ValueError(f"workers: {getattr(fn, '__name__', fn)} or its arguments cannot "
                          f"be sent to a worker process ({err}); give a strategy name, a "
                          "StrategySpec or another factory that pickles (RacconFactory), "
                          "not a lambda or a local function") from None
+    for i, task in enumerate(tasks):
+        try:
+            pickle.dumps(task)
+        except Exception as err:
+            raise ValueError(f"workers: task {i} of {len(tasks)} for "
+                             f"{getattr(fn, '__name__', fn)} cannot be sent to a worker "
+                             f"process ({err})") from None
 
 
 #: the thread pools of the numerical libraries a worker loads (numpy's BLAS, torch's OpenMP):
