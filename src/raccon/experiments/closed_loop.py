@@ -13,7 +13,7 @@ from matplotlib.figure import Figure
 
 from raccon.attacks.spec import Campaign, builtin_campaign
 from raccon.evaluation.campaign import run_campaign
-from raccon.evaluation.evaluate import evaluate, resolve_suites
+from raccon.evaluation.evaluate import evaluate, goals, resolve_suites
 from raccon.evaluation.scoring import pooled_detection
 from raccon.evaluation.tables import (
     Table,
@@ -219,11 +219,10 @@ def run_resiliency(ctx: ExperimentContext, lags: tuple[float, ...] | None = None
             res.tables.append(ResultTable(f"table-{tid}", t.title, _table_rows(t), WHY_LOOP,
                                           markdown=render_markdown(t)))
     res.tables.append(nday_table(result["runs"], suites))
-    goals = result["goals"]
     res.tables.append(ResultTable("goals", "Goals (all four suites)",
                                   [{"strategy": s, **{k: v for k, v in g.items()
                                                       if k != "collision_runs"}}
-                                   for s, g in goals.items()]))
+                                   for s, g in result["goals"].items()]))
     res.figures = sorted((ctx.out_dir / "evaluate" / "figures").glob("*.png"))
     res.links.append(("full evaluation report (every suite, run and detection score)",
                       ctx.out_dir / "evaluate" / "report.md"))
@@ -231,12 +230,19 @@ def run_resiliency(ctx: ExperimentContext, lags: tuple[float, ...] | None = None
     rows = []
     envs = ctx.envs[: 2 if ctx.quick else len(ctx.envs)]
     lag_suite = resolve_suites("builtin:paper-collision")
+    names = {e.name for e in envs}
     for i, lag in enumerate(lags):
-        world = ctx.world.model_copy(update={"vehicle": VehicleConfig(
-            **{**ctx.world.vehicle.model_dump(), "lag_s": lag})})
-        r = evaluate(ctx.model_dir, lag_suite, envs, seeds=[ctx.seed], world=world,
-                     duration_s=ctx.minutes * 60.0, out_dir=None, examples=False,
-                     paper_design=True, workers=ctx.workers)
+        if lag == ctx.world.vehicle.lag_s:  # the world above: its drives of that suite,
+            # environments and seed are these (a run does not depend on who shared its batch)
+            lag_runs = [x for x in result["runs"] if x["suite"] == "paper-collision"
+                        and x["seed"] == ctx.seed and x["env"] in names]
+            r = {"runs": lag_runs, "goals": goals(lag_runs)}
+        else:
+            world = ctx.world.model_copy(update={"vehicle": VehicleConfig(
+                **{**ctx.world.vehicle.model_dump(), "lag_s": lag})})
+            r = evaluate(ctx.model_dir, lag_suite, envs, seeds=[ctx.seed], world=world,
+                         duration_s=ctx.minutes * 60.0, out_dir=None, examples=False,
+                         paper_design=True, workers=ctx.workers)
         naive = [x for x in r["runs"] if x["strategy"] == "naive_cacc" and x["attack"] != "benign"]
         for s, g in r["goals"].items():
             rows.append({"lag_s": lag, "strategy": s, "collisions": g["collisions"],
