@@ -634,3 +634,36 @@ def test_long_sensor_faults_compiled_and_oracle_agree(bundle, mode) -> None:
         ve = np.maximum(ve + np.clip(cmd, -d, 2.5) * 0.01, 0.0)
         gap = np.maximum(gap + (vp - ve) * 0.01, 0.5)
     assert paths["cap"] > 100 and paths["onset"] > 5  # the slow paths did run
+
+
+def test_after_the_warm_up_a_runtime_compiles_nothing_more(tmp_path) -> None:
+    """``warm_kernels`` gives the step the types the runtime passes: in a fresh interpreter,
+    a RACCON drive after it adds no compiled signature (else each worker would compile its
+    own after all). The training replay has one signature whatever optional inputs a caller
+    gives (a read-only broadcast or a new array)."""
+    script = f"""
+from pathlib import Path
+import numpy as np
+from raccon.onboard.runtime import warm_kernels
+from raccon.onboard import features, kernel as K
+warm_kernels()
+assert len(K.onboard_step.signatures) == 1
+from tests.onboard.conftest import write_bundle
+from raccon.onboard.strategy import RacconStrategy
+from raccon.world.environments import ENVIRONMENTS
+from raccon.world.simulation import Scenario, simulate
+bundle = write_bundle(Path({str(tmp_path)!r}) / "m")
+simulate([Scenario(ENVIRONMENTS["highway-day-clear"])], RacconStrategy(bundle), None, 2.0)
+assert len(K.onboard_step.signatures) == 1, K.onboard_step.signatures
+from raccon.onboard.filters import filter_gains
+g = filter_gains(0.01, 10.0, 50.0, np.array([0.1, 0.2]), np.array([0.05, 0.05]), 0.5)
+z = np.zeros((30, 2))
+features.replay_features(g, 0.01, z + 20.0, z + 25.0, z + 25.0, z, z, z == 0.0, fast=z,
+                         no_comm=z > 1.0, radar_fault=z > 1.0, d_max_mps2=np.full(2, 8.0))
+features.replay_features(g.tolist(), 0.01, z + 20.0, 25.0, z + 25.0, z, z, True)
+assert len(features._replay.signatures) == 1, features._replay.signatures
+print("ok")
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]

@@ -159,3 +159,37 @@ def test_a_bad_executor_is_a_usage_error_naming_the_option(
     rc = main(["simulate", *args, "--minutes", "0.1", "--out", str(tmp_path / "o")])
     assert rc == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "o" / "results.json").exists()
+
+
+def _note_pid(path: str) -> None:
+    import os
+
+    Path(path).write_text(str(os.getpid()))
+
+
+def _warm_note() -> None:
+    import os
+
+    _note_pid(os.environ["RACCON_TEST_WARM_NOTE"])
+
+
+def test_a_registered_warm_up_runs_once_in_a_process_of_its_own(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+
+    from raccon.world import executor
+
+    note = tmp_path / "pid"
+    monkeypatch.setenv("RACCON_TEST_WARM_NOTE", str(note))
+    monkeypatch.setattr(executor, "_warm_ups", [])
+    monkeypatch.setattr(executor, "_warmed_ups", set())
+    executor.register_warm_up("tests.world.test_executor:_warm_note")
+    executor.register_warm_up("tests.world.test_executor:_warm_note")  # once is enough
+    assert executor._warm_ups == ["tests.world.test_executor:_warm_note"]
+    executor.warm_world_kernels()
+    assert note.exists() and int(note.read_text()) != os.getpid()
+    note.unlink()
+    executor.warm_world_kernels()  # done: not again
+    assert not note.exists()
+    with pytest.raises(ValueError, match="warm-up: got 'no_function'"):
+        executor.register_warm_up("no_function")

@@ -236,7 +236,7 @@ def run_resiliency(ctx: ExperimentContext, lags: tuple[float, ...] | None = None
             # environments and seed are these (a run does not depend on who shared its batch)
             lag_runs = [x for x in result["runs"] if x["suite"] == "paper-collision"
                         and x["seed"] == ctx.seed and x["env"] in names]
-            r = {"runs": lag_runs, "goals": goals(lag_runs)}
+            r: dict[str, Any] = {"runs": lag_runs, "goals": goals(lag_runs)}
         else:
             world = ctx.world.model_copy(update={"vehicle": VehicleConfig(
                 **{**ctx.world.vehicle.model_dump(), "lag_s": lag})})

@@ -27,7 +27,7 @@ sees on board (around a sensor fault, see its caveats).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numba as nb
 import numpy as np
@@ -360,6 +360,15 @@ class Replay(NamedTuple):
     settled: np.ndarray
 
 
+def _input(x: Any, dtype: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """``x`` as a C-contiguous array of ``shape``, read-only whatever the caller gave (a
+    broadcast view is read-only, a copy is not: one type for the compiled replay, else each
+    kind of call compiles its own, 10 s and more on a cold cache)."""
+    a = np.ascontiguousarray(np.broadcast_to(np.asarray(x, dtype), shape))
+    a.flags.writeable = False  # this view or copy only: the caller's array is left alone
+    return a
+
+
 def replay_features(gains: np.ndarray, dt_s: float, gap_m: np.ndarray,
                     speed_p_mps: np.ndarray, speed_e_mps: np.ndarray, accel_e_mps2: np.ndarray,
                     v2v_accel_mps2: np.ndarray, radar_new: np.ndarray,
@@ -384,24 +393,20 @@ def replay_features(gains: np.ndarray, dt_s: float, gap_m: np.ndarray,
     surroundings.
     """
     shape = np.shape(gap_m)
-    gap, vp, ve, ae, v2v = (np.ascontiguousarray(np.broadcast_to(np.asarray(x, np.float64),
-                                                                 shape))
+    gap, vp, ve, ae, v2v = (_input(x, np.float64, shape)
                             for x in (gap_m, speed_p_mps, speed_e_mps, accel_e_mps2,
                                       v2v_accel_mps2))
-    radar = np.ascontiguousarray(np.broadcast_to(np.asarray(radar_new, bool), shape))
-    fast_ = (np.zeros(shape) if fast is None
-             else np.ascontiguousarray(np.broadcast_to(np.asarray(fast, np.float64), shape)))
-    flags = [np.zeros(shape, bool) if f is None
-             else np.ascontiguousarray(np.broadcast_to(np.asarray(f, bool), shape))
-             for f in (no_comm, radar_fault)]
+    radar = _input(radar_new, bool, shape)
+    fast_ = _input(0.0 if fast is None else fast, np.float64, shape)
+    flags = [_input(False if f is None else f, bool, shape) for f in (no_comm, radar_fault)]
     n_steps, batch = shape
-    d = np.ascontiguousarray(np.broadcast_to(np.asarray(d_max_mps2, np.float64), (batch,)))
+    d = _input(d_max_mps2, np.float64, (batch,))
     state = np.zeros(batch, FEATURE_DTYPE)
     paper = np.empty((n_steps, batch, N_PAPER))
     trusted = np.empty((n_steps, batch, N_TRUSTED))
     nis = np.empty((n_steps, batch))
     settled = np.empty((n_steps, batch), bool)
-    g = np.ascontiguousarray(gains, np.float64)
+    g = _input(gains, np.float64, np.shape(gains))
     if g.shape != (batch, N_GAINS):  # the kernel reads every column: refuse, never guess
         raise ValueError(f"gains: got shape {g.shape}; expected ({batch}, {N_GAINS}) (see "
                          "raccon.onboard.filters.filter_gains)")

@@ -54,6 +54,29 @@ STRATEGY_PAPER = "raccon_paper"
 MODES = (STRATEGY_RACCON, STRATEGY_DEGRADE, STRATEGY_PAPER)
 
 
+def warm_kernels() -> None:
+    """Compile the on-board step in this process (or load it from numba's on-disk cache),
+    with the array types :meth:`OnboardRuntime.reset` gives it. A worker pool runs this in
+    a process of its own while the parent warms the world's engine
+    (:func:`raccon.world.executor.register_warm_up`), so that the workers load the step
+    rather than each compiling it (23 s here on a cold cache); a test holds that a runtime's
+    steps then compile nothing more. Only the fused step: the split one
+    (:func:`~raccon.onboard.kernel.features_kernel`, for an experiment's own Predictor)
+    would double the compilation for what few runs use."""
+    from raccon.onboard.filters import N_GAINS
+    from raccon.onboard.mlp import MLP
+
+    B = 1
+    net = MLP((np.zeros((N_TRUSTED, 1)), np.zeros((1, 1))), (np.zeros(1), np.zeros(1)),
+              np.zeros(N_TRUSTED), np.ones(N_TRUSTED), 0.0, 1.0).pack()
+    obs = np.zeros((B, lay.N_O))
+    S, C, OUT = np.zeros(B, K.STATE_DTYPE), np.zeros(1, K.CONFIG_DTYPE), np.zeros(B, K.OUT_DTYPE)
+    C["dt_s"] = 0.01
+    G, H = np.zeros((B, N_GAINS)), np.zeros((HISTORY_STEPS, B))
+    XT, XP, HB = np.zeros((B, N_TRUSTED)), np.zeros((B, N_PAPER)), np.zeros(hidden_width(net))
+    K.onboard_step(obs, S, C, G, H, net, net, OUT, XT, XP, HB)
+
+
 @dataclass(frozen=True)
 class SensorModel:
     """The nominal vehicle and sensor model the runtime is set up for (from the bundle)."""

@@ -26,6 +26,7 @@ from raccon.onboard.runtime import (
     _seq,
 )
 from raccon.world import layout as lay
+from raccon.world.executor import register_warm_up
 from raccon.world.strategies import STRATEGIES, Strategy, StrategyContext, register_strategy
 
 
@@ -182,3 +183,5 @@ def _factory(mode: str) -> Any:
 for _mode in (STRATEGY_RACCON, STRATEGY_DEGRADE, STRATEGY_PAPER):
     if _mode not in STRATEGIES:
         register_strategy(_mode, _factory(_mode))
+# a worker pool compiles (or loads) the on-board step once, beside the world's engine
+register_warm_up("raccon.onboard.runtime:warm_kernels")

@@ -23,6 +23,7 @@ others). Its tasks are the same as the processes', so the results are too, bit f
 from __future__ import annotations
 
 import contextlib
+import importlib
 import multiprocessing
 import os
 import pickle
@@ -248,7 +249,8 @@ class RayShards(Shards):
     def in_process(self) -> bool:
         return False
 
-    def close(self) -> None:
+    def close(self, abort: bool = False) -> None:
+        # (an error's running tasks are cancelled where it is raised: see _completed)
         if self._started and self._ray.is_initialized():
             self._ray.shutdown()
         self._started = False
@@ -391,25 +393,58 @@ def _release_threads() -> None:
 
 
 _warmed = False
+#: other packages' kernel warm-ups, as ``"module:function"`` (the on-board step's registers
+#: itself when RACCON's strategies are loaded: the world never imports the on-board code)
+_warm_ups: list[str] = []
+_warmed_ups: set[str] = set()
+
+
+def register_warm_up(name: str) -> None:
+    """Have :func:`warm_world_kernels` also run ``name`` (``"module:function"``, a function
+    of no arguments that compiles or loads a package's kernels), in a process of its own."""
+    if name.count(":") != 1:
+        raise ValueError(f"warm-up: got {name!r}; expected 'module:function'")
+    if name not in _warm_ups:
+        _warm_ups.append(name)
+
+
+def _run_warm_ups(names: list[str]) -> None:
+    for name in names:
+        module, fn = name.split(":")
+        getattr(importlib.import_module(module), fn)()
 
 
 def warm_world_kernels() -> None:
     """Compile the world's engine here, once, before workers start: on a cold numba cache
     (the first run after an install or a change) it compiles in this process and every
     worker then loads it from the on-disk cache, instead of each worker compiling its own
-    (15 s each here); on a warm cache it loads in well under a second. Workers on other
-    machines of a Ray cluster compile theirs once per node's cache. The on-board step
-    (RACCON's strategies) is compiled by the first worker that needs it."""
+    (15 s each here); on a warm cache it loads in well under a second. The registered
+    warm-ups (:func:`register_warm_up`: the on-board step's, 23 s cold) run meanwhile in a
+    process of their own, joined before this returns; a warm-up that fails leaves the
+    kernels to the workers, as before. Workers on other machines of a Ray cluster compile
+    theirs once per node's cache."""
     global _warmed
-    if _warmed:
+    pending = [n for n in _warm_ups if n not in _warmed_ups]
+    if _warmed and not pending:
         return
-    from raccon.world.environments import ENVIRONMENTS
-    from raccon.world.simulation import Scenario, simulate
-    from raccon.world.strategies import NaiveCacc
+    side = None
+    if pending:
+        side = multiprocessing.get_context("spawn").Process(
+            target=_run_warm_ups, args=(pending,), daemon=True)
+        side.start()
+    try:
+        if not _warmed:
+            from raccon.world.environments import ENVIRONMENTS
+            from raccon.world.simulation import Scenario, simulate
+            from raccon.world.strategies import NaiveCacc
 
-    env = next(iter(ENVIRONMENTS.values()))
-    simulate([Scenario(env)], NaiveCacc(), None, 0.05)  # the one kernel, both of its paths
-    _warmed = True
+            env = next(iter(ENVIRONMENTS.values()))
+            simulate([Scenario(env)], NaiveCacc(), None, 0.05)  # the one kernel, both paths
+            _warmed = True
+    finally:
+        if side is not None:
+            side.join()
+            _warmed_ups.update(pending)
 
 
 def worker_count(workers: int | Shards) -> int:
