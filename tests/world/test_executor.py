@@ -132,11 +132,15 @@ def test_a_task_that_cannot_be_sent_is_refused_even_when_it_is_not_the_first() -
         pool.each(_tagged, tasks, "t")
 
 
-def test_an_error_in_one_task_shows_without_waiting_for_the_others() -> None:
+def test_an_error_in_one_task_shows_without_waiting_for_the_others(
+        monkeypatch: pytest.MonkeyPatch) -> None:
     """One task fails at once while another would run for a minute: the error reaches the
     caller, and the pool is stopped, long before that minute is up."""
     import time
 
+    from raccon.world import executor
+
+    monkeypatch.setattr(executor, "warm_world_kernels", lambda: None)  # not timed here
     t0 = time.monotonic()
     with pytest.raises(RuntimeError, match="task failed"), Shards(2) as pool:
         pool.each(_fail_or_sleep, [60.0, -1.0])
@@ -193,3 +197,7 @@ def test_a_registered_warm_up_runs_once_in_a_process_of_its_own(
     assert not note.exists()
     with pytest.raises(ValueError, match="warm-up: got 'no_function'"):
         executor.register_warm_up("no_function")
+    # one that fails (here: no such module) leaves its kernels to the workers, no error
+    executor.register_warm_up("raccon_no_such_module:warm")
+    executor.warm_world_kernels()
+    assert "raccon_no_such_module:warm" in executor._warmed_ups

@@ -233,8 +233,10 @@ def run_resiliency(ctx: ExperimentContext, lags: tuple[float, ...] | None = None
     names = {e.name for e in envs}
     for i, lag in enumerate(lags):
         if lag == ctx.world.vehicle.lag_s:  # the world above: its drives of that suite,
-            # environments and seed are these (a run does not depend on who shared its batch)
-            lag_runs = [x for x in result["runs"] if x["suite"] == "paper-collision"
+            # environments and seed are these (a run does not depend on who shared its
+            # batch; the one exception, a batch whose every row collided, stops early and
+            # scores detection over its own steps, cannot arise: each batch holds benign runs)
+            lag_runs = [x for x in result["runs"] if x["suite"] == lag_suite[0][0]
                         and x["seed"] == ctx.seed and x["env"] in names]
             r: dict[str, Any] = {"runs": lag_runs, "goals": goals(lag_runs)}
         else:

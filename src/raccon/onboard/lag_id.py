@@ -90,37 +90,24 @@ def _fit_gain(sxx: float, sxy: float, sx: float, sy: float, sn: float) -> float:
     """The least-squares gain of ``a ~ g * model + o`` over the weighted sums, held within
     [:data:`LAG_GAIN_MIN`, :data:`LAG_GAIN_MAX`] (1 where the sums do not determine it)."""
     det = sxx * sn - sx * sx
-    g = (sxy * sn - sx * sy) / det if det > 1e-12 * max(sxx * sn, 1e-300) else 1.0
+    g = (sxy * sn - sx * sy) / det  # computed either way (no branch: the bank vectorises)
+    g = g if det > 1e-12 * max(sxx * sn, 1e-300) else 1.0
     return min(max(g, LAG_GAIN_MIN), LAG_GAIN_MAX)
-
-
-@nb.njit(cache=True, error_model="numpy", inline="always")
-def _fit_rss(sxx: float, sxy: float, sx: float, sy: float, syy: float, sn: float) -> float:
-    """The least squared error of ``a ~ g * model + o`` over the weighted sums, the gain
-    ``g`` held within [:data:`LAG_GAIN_MIN`, :data:`LAG_GAIN_MAX`]."""
-    if sn <= 0.0:
-        return 0.0
-    g = _fit_gain(sxx, sxy, sx, sy, sn)
-    o = (sy - g * sx) / sn
-    rss = syy - 2.0 * g * sxy - 2.0 * o * sy + g * g * sxx + 2.0 * g * o * sx + o * o * sn
-    return max(rss, 0.0)
 
 
 @nb.njit(cache=True, error_model="numpy", inline="always")
 def _fit_rss_bank(sxx: np.ndarray, sxy: np.ndarray, sx: np.ndarray, sy: float, syy: float,
                   sn: float, out: np.ndarray) -> None:
-    """:func:`_fit_rss` of every model of the bank into ``out``, the same numbers, written
-    without a branch per model so that the compiler vectorises it (the gain's division is
-    computed for every model and kept only where the sums determine it)."""
+    """Per model of the bank, the least squared error of ``a ~ g * model + o`` over its
+    weighted sums into ``out``, the gain ``g`` held within [:data:`LAG_GAIN_MIN`,
+    :data:`LAG_GAIN_MAX`] (:func:`_fit_gain`). The loop has no branch (``sn`` is the bank's,
+    checked once), so the compiler vectorises it."""
     if sn <= 0.0:
         out[:] = 0.0
         return
     for k in range(sxx.shape[0]):
         a, b, c = sxx[k], sxy[k], sx[k]
-        det = a * sn - c * c
-        g = (b * sn - c * sy) / det
-        g = g if det > 1e-12 * max(a * sn, 1e-300) else 1.0
-        g = min(max(g, LAG_GAIN_MIN), LAG_GAIN_MAX)
+        g = _fit_gain(a, b, c, sy, sn)
         o = (sy - g * c) / sn
         rss = syy - 2.0 * g * b - 2.0 * o * sy + g * g * a + 2.0 * g * o * c + o * o * sn
         out[k] = max(rss, 0.0)

@@ -65,6 +65,9 @@ class MLP:
         """Predictions for the rows of ``X`` (shape (B, n_features)) -> (B,). A column the
         network does not read (:attr:`inputs_read`) is not looked at: not even a NaN there
         changes a prediction."""
+        if np.shape(X)[-1:] != (self.n_features,):
+            raise ValueError(f"X: got shape {np.shape(X)}; this network takes "
+                             f"{self.n_features} inputs per row")
         read = list(self.inputs_read)
         h = (X[:, read] - self.x_mean[read]) / self.x_std[read]
         last = len(self.weights) - 1

@@ -72,6 +72,20 @@ def check_workers(workers: int) -> int:
     return workers
 
 
+#: on an error, how long each stopped worker is waited for (s)
+ABORT_JOIN_S = 5.0
+#: how long a pool's start waits for the warm-ups' process (s; a cold on-board step is 23 s
+#: here): beyond it the workers compile what it has not
+WARM_UP_WAIT_S = 180.0
+
+
+class _Discard:
+    """A file that keeps nothing: pickling into it checks a task without a copy of it."""
+
+    def write(self, data: Any) -> None:  # (large buffers come as PickleBuffer views)
+        return None
+
+
 class Shards:
     """Work spread over ``workers`` processes: :meth:`map` splits a list round-robin into one
     shard per worker, :meth:`each` runs one task per call.
@@ -102,11 +116,17 @@ class Shards:
         if self._pool is not None:
             try:
                 if abort:
-                    # the pool has no public call for this: its processes, stopped
-                    procs = getattr(self._pool, "_processes", None) or {}
-                    for proc in list(procs.values()):
+                    # the pool has no public call for this: its processes, stopped, and not
+                    # waited for through the pool (whose result reader may be stuck on a
+                    # result half sent by a process now dead), each joined a short while
+                    procs = list((getattr(self._pool, "_processes", None) or {}).values())
+                    for proc in procs:
                         proc.terminate()
-                self._pool.shutdown(wait=True, cancel_futures=True)
+                    self._pool.shutdown(wait=False, cancel_futures=True)
+                    for proc in procs:
+                        proc.join(ABORT_JOIN_S)
+                else:
+                    self._pool.shutdown(wait=True, cancel_futures=True)
             finally:
                 self._pool = None
                 _release_threads()
@@ -258,7 +278,7 @@ class RayShards(Shards):
     def background(self, fn: Callable[..., R], task: T, *args: Any) -> Callable[[], R]:
         ray = self._ray
         _picklable(fn, args, [task])
-        warm_world_kernels()
+        warm_world_kernels(warm_ups=False)
         ref = self._task.remote(ray.put((fn, args)), task)
         return lambda: _ray_result(ray, ref)
 
@@ -266,7 +286,7 @@ class RayShards(Shards):
                    ) -> Iterator[tuple[int, R]]:
         ray = self._ray
         _picklable(fn, args, tasks)
-        warm_world_kernels()
+        warm_world_kernels(warm_ups=False)
         shared = ray.put((fn, args))  # sent once, not with every task
         pending: dict[Any, int] = {}
         queue = iter(enumerate(tasks))
@@ -352,7 +372,7 @@ def _picklable(fn: Callable[..., Any], args: tuple[Any, ...], tasks: Sequence[An
                          "not a lambda or a local function") from None
     for i, task in enumerate(tasks):
         try:
-            pickle.dumps(task)
+            pickle.Pickler(_Discard(), pickle.HIGHEST_PROTOCOL).dump(task)
         except Exception as err:
             raise ValueError(f"workers: task {i} of {len(tasks)} for "
                              f"{getattr(fn, '__name__', fn)} cannot be sent to a worker "
@@ -414,24 +434,31 @@ def _run_warm_ups(names: list[str]) -> None:
         getattr(importlib.import_module(module), fn)()
 
 
-def warm_world_kernels() -> None:
+def warm_world_kernels(warm_ups: bool = True) -> None:
     """Compile the world's engine here, once, before workers start: on a cold numba cache
     (the first run after an install or a change) it compiles in this process and every
     worker then loads it from the on-disk cache, instead of each worker compiling its own
     (15 s each here); on a warm cache it loads in well under a second. The registered
     warm-ups (:func:`register_warm_up`: the on-board step's, 23 s cold) run meanwhile in a
-    process of their own, joined before this returns; a warm-up that fails leaves the
-    kernels to the workers, as before. Workers on other machines of a Ray cluster compile
-    theirs once per node's cache."""
+    process of their own, waited for (up to :data:`WARM_UP_WAIT_S`) before this returns;
+    one that fails or hangs leaves its kernels to the workers, as before. ``warm_ups=False``
+    (a Ray driver) runs the engine's alone. Workers on other machines of a Ray cluster
+    compile theirs once per node's cache."""
     global _warmed
-    pending = [n for n in _warm_ups if n not in _warmed_ups]
+    # (not for Ray's driver: a spawned process re-imports the main script, which a Ray
+    # driver, unlike a local pool's, has not had to guard with ``if __name__ == ...``)
+    pending = [n for n in _warm_ups if n not in _warmed_ups] if warm_ups else []
     if _warmed and not pending:
         return
     side = None
     if pending:
-        side = multiprocessing.get_context("spawn").Process(
-            target=_run_warm_ups, args=(pending,), daemon=True)
-        side.start()
+        try:
+            side = multiprocessing.get_context("spawn").Process(
+                target=_run_warm_ups, args=(pending,), daemon=True)
+            side.start()
+        except Exception:  # (a daemonic process may not start one): left to the workers
+            side = None
+    ok = False
     try:
         if not _warmed:
             from raccon.world.environments import ENVIRONMENTS
@@ -441,10 +468,15 @@ def warm_world_kernels() -> None:
             env = next(iter(ENVIRONMENTS.values()))
             simulate([Scenario(env)], NaiveCacc(), None, 0.05)  # the one kernel, both paths
             _warmed = True
+        ok = True
     finally:
         if side is not None:
-            side.join()
-            _warmed_ups.update(pending)
+            if ok:
+                side.join(WARM_UP_WAIT_S)
+            if side.is_alive():  # an error here, or a warm-up that hangs: not waited for
+                side.terminate()
+        _warmed_ups.update(pending)  # tried once; one that failed leaves its kernels to
+        # the workers, as without it
 
 
 def worker_count(workers: int | Shards) -> int:
