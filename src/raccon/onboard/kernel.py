@@ -48,7 +48,7 @@ from raccon.onboard.mitigator import (
 from raccon.onboard.mlp import mlp_forward
 from raccon.onboard.plausibility import (
     brake_shortfall_m,
-    choose,
+    choose_fallback,
     stopping_guard,
     worst_case_thw,
 )
@@ -228,8 +228,8 @@ def _decide(obs: np.ndarray, b: int, s, c, o, pred: float, xt: np.ndarray,
                     est = comp_law(est, vp_kf, v_e, g_kf, d, d, T_GAP_CACC_S, 0.0)
                 c1 = limit_estimate(est, d) if np.isfinite(est) else -d
                 c2 = smooth_acc(vp_kf, v_e, g_kf, d, s.ramp)
-                chosen, col = choose(c0, c1, c2, g_kf, v_e, vp_kf, d, c.horizon_s,
-                                     c.min_thw_s)
+                chosen, col = choose_fallback(c1, c2, g_kf, v_e, vp_kf, d, c.horizon_s,
+                                              c.min_thw_s)
             # the fallbacks' rise is bounded; the corrected CACC follows P as CACC does
             cmd = chosen if col == 0 else min(chosen, s.prev_cmd + c.max_jerk_mps3 * c.dt_s)
             choice = col + 1

@@ -76,6 +76,14 @@ def choose(c0: float, c1: float, c2: float, gap: float, v_e: float, v_p: float, 
     its column; ``(-d, 3)`` (brake at the maximum) when none is."""
     if worst_case_thw(c0, gap, v_e, v_p, d, h) >= min_thw:
         return c0, 0
+    return choose_fallback(c1, c2, gap, v_e, v_p, d, h, min_thw)
+
+
+@nb.njit(cache=True, error_model="numpy", inline="always")
+def choose_fallback(c1: float, c2: float, gap: float, v_e: float, v_p: float, d: float,
+                    h: float, min_thw: float) -> tuple[float, int]:
+    """:func:`choose` once its first candidate has failed: the on-board step computes the
+    other two only then."""
     if worst_case_thw(c1, gap, v_e, v_p, d, h) >= min_thw:
         return c1, 1
     if worst_case_thw(c2, gap, v_e, v_p, d, h) >= min_thw:
